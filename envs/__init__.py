@@ -1,0 +1,1 @@
+"""The paper's environments as batched torch EnvBase classes, registered with gymnasium."""

@@ -1,0 +1,44 @@
+"""Exact kernel sums by blocks of the Gram matrix (CPU and CUDA): the reference backend."""
+
+from __future__ import annotations
+
+from torch import Tensor
+
+from kernel_rl.kernels import Kernel
+
+#: default number of Gram entries held at once (2^22 float32 entries = 16 MiB per block).
+DEFAULT_BLOCK = 1 << 22
+
+
+def dense_kernel_sum(
+    kernel: Kernel,
+    centres: Tensor,
+    coefficients: Tensor,
+    queries: Tensor,
+    block: int = DEFAULT_BLOCK,
+) -> Tensor:
+    """sum_i coefficients[i] * k(centres[i], queries[j]) for every query.
+
+    Args:
+        kernel: the kernel k.
+        centres: [N, d].
+        coefficients: [N, A].
+        queries: [M, d], same dtype and device as ``centres``.
+        block: at most this many Gram entries are materialised at a time, so memory is
+            O(block + M * A) whatever N * M is.
+
+    Returns:
+        [M, A].
+    """
+    n, m = centres.shape[0], queries.shape[0]
+    out = queries.new_zeros(m, coefficients.shape[1])
+    if n == 0 or m == 0:
+        return out
+    nb = min(n, block)
+    qb = max(1, block // nb)
+    for q0 in range(0, m, qb):
+        q = queries[q0 : q0 + qb]
+        acc = out[q0 : q0 + qb]
+        for c0 in range(0, n, nb):
+            acc.addmm_(kernel.gram(q, centres[c0 : c0 + nb]), coefficients[c0 : c0 + nb])
+    return out

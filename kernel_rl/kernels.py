@@ -1,0 +1,245 @@
+"""Positive-definite kernels on R^d, in torch.
+
+Every kernel is an ``nn.Module`` whose call ``k(x1 [N, d], x2 [M, d]) -> Gram [N, M]`` works on any
+device and dtype (the kernel's buffers follow ``.to()``). Stationary kernels are functions of the
+scaled distance r = ||(x - y) / lengthscale|| only, and decrease with r: ``k.profile(r)`` exposes
+that radial profile, which the fast kernel-sum backends bound node by node.
+
+Kernels combine with ``+`` (sum), ``*`` (product) and ``c * k`` (positive scaling); all of these
+stay positive definite.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+__all__ = [
+    "Kernel",
+    "StationaryKernel",
+    "RBFKernel",
+    "LaplacianKernel",
+    "MaternKernel",
+    "SumKernel",
+    "ProductKernel",
+    "ScaleKernel",
+    "kernel_from_config",
+]
+
+
+def _check_points(x: Tensor, name: str, dim: int | None) -> None:
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if x.ndim != 2:
+        raise ValueError(f"{name} must have shape [N, d], got {tuple(x.shape)}")
+    if dim is not None and x.shape[-1] != dim:
+        raise ValueError(f"{name} has d={x.shape[-1]} but the kernel's lengthscale has d={dim}")
+
+
+class Kernel(nn.Module):
+    """A symmetric positive-definite function k(x, y) of two points of R^d."""
+
+    #: input dimension the kernel is tied to (a per-dimension lengthscale), or None for any d.
+    input_dim: int | None = None
+
+    def forward(self, x1: Tensor, x2: Tensor) -> Tensor:
+        """Gram matrix ``K[i, j] = k(x1[i], x2[j])``: x1 [N, d], x2 [M, d] -> [N, M]."""
+        _check_points(x1, "x1", self.input_dim)
+        _check_points(x2, "x2", self.input_dim)
+        if x1.shape[-1] != x2.shape[-1]:
+            raise ValueError(f"x1 has d={x1.shape[-1]} but x2 has d={x2.shape[-1]}")
+        return self.gram(x1, x2)
+
+    def gram(self, x1: Tensor, x2: Tensor) -> Tensor:
+        """The Gram matrix without input validation (the hot path of kernel sums)."""
+        raise NotImplementedError
+
+    def diag(self, x: Tensor) -> Tensor:
+        """``k(x[i], x[i])`` for x [N, d] -> [N]."""
+        raise NotImplementedError
+
+    def config(self) -> dict:
+        """A plain dict (JSON-able) from which ``kernel_from_config`` rebuilds this kernel."""
+        raise NotImplementedError
+
+    def __add__(self, other: Kernel) -> SumKernel:
+        return SumKernel(self, other)
+
+    def __mul__(self, other: Kernel | float) -> Kernel:
+        if isinstance(other, Kernel):
+            return ProductKernel(self, other)
+        return ScaleKernel(self, other)
+
+    __rmul__ = __mul__
+
+
+class StationaryKernel(Kernel):
+    """k(x, y) = profile(||(x - y) / lengthscale||), with a profile that decreases from profile(0)=1.
+
+    Args:
+        lengthscale: a positive scalar, or one positive value per input dimension (shape [d]).
+    """
+
+    def __init__(self, lengthscale: float | Tensor | list[float]):
+        super().__init__()
+        ls = torch.as_tensor(lengthscale, dtype=torch.float64)
+        if ls.ndim > 1 or ls.numel() == 0:
+            raise ValueError(
+                f"lengthscale must be a scalar or a 1-D tensor [d], got shape {tuple(ls.shape)}"
+            )
+        if not torch.isfinite(ls).all() or (ls <= 0).any():
+            raise ValueError(f"lengthscale must be finite and > 0, got {ls.tolist()}")
+        self.input_dim = int(ls.numel()) if ls.ndim == 1 else None
+        self.register_buffer("lengthscale", ls.to(torch.get_default_dtype()))
+
+    def scale_inputs(self, x: Tensor) -> Tensor:
+        """x / lengthscale, in x's dtype: after it the kernel depends on Euclidean distance only."""
+        return x / self.lengthscale.to(x.dtype)
+
+    def profile(self, r: Tensor) -> Tensor:
+        """k as a function of the scaled distance r >= 0 (any shape), non-increasing in r."""
+        raise NotImplementedError
+
+    #: a subclass that defines ``profile_sq`` (a smooth function of r^2) gets the fast Gram path.
+    profile_sq = None
+
+    def gram(self, x1: Tensor, x2: Tensor) -> Tensor:
+        z1, z2 = self.scale_inputs(x1), self.scale_inputs(x2)
+        if self.profile_sq is None:
+            # sqrt(r^2) amplifies the rounding of the matmul expansion near r = 0: take exact
+            # differences for profiles that are not smooth in r^2.
+            return self.profile(torch.cdist(z1, z2, compute_mode="donot_use_mm_for_euclid_dist"))
+        # ||a-b||^2 = |a|^2 + |b|^2 - 2 a.b, built in one buffer, then mapped in place.
+        r2 = torch.addmm(z1.pow(2).sum(-1, keepdim=True), z1, z2.T, alpha=-2.0)
+        return self.profile_sq(r2.add_(z2.pow(2).sum(-1)))
+
+    def diag(self, x: Tensor) -> Tensor:
+        return self.profile(x.new_zeros(x.shape[0]))
+
+    def config(self) -> dict:
+        return {"type": type(self).__name__, "lengthscale": self.lengthscale.tolist()}
+
+    def extra_repr(self) -> str:
+        return f"lengthscale={self.lengthscale.tolist()}"
+
+
+class RBFKernel(StationaryKernel):
+    """Gaussian kernel k(x, y) = exp(-||x - y||^2 / (2 lengthscale^2))."""
+
+    def profile(self, r: Tensor) -> Tensor:
+        return torch.exp(-0.5 * r * r)
+
+    def profile_sq(self, r2: Tensor) -> Tensor:
+        """exp(-r^2 / 2) of the squared scaled distance, in place."""
+        return r2.clamp_min_(0).mul_(-0.5).exp_()
+
+
+class LaplacianKernel(StationaryKernel):
+    """Laplacian kernel k(x, y) = exp(-||x - y|| / lengthscale)."""
+
+    def profile(self, r: Tensor) -> Tensor:
+        return torch.exp(-r)
+
+
+class MaternKernel(StationaryKernel):
+    """Matérn kernel with smoothness nu in {1.5, 2.5}.
+
+    nu = 1.5: (1 + sqrt(3) r) exp(-sqrt(3) r);  nu = 2.5: (1 + sqrt(5) r + 5 r^2 / 3) exp(-sqrt(5) r).
+    """
+
+    def __init__(self, lengthscale: float | Tensor | list[float], nu: float = 2.5):
+        if nu not in (1.5, 2.5):
+            raise ValueError(f"nu must be 1.5 or 2.5, got {nu}")
+        super().__init__(lengthscale)
+        self.nu = float(nu)
+
+    def profile(self, r: Tensor) -> Tensor:
+        if self.nu == 1.5:
+            s = math.sqrt(3.0) * r
+            return (1.0 + s) * torch.exp(-s)
+        s = math.sqrt(5.0) * r
+        return (1.0 + s + s * s / 3.0) * torch.exp(-s)
+
+    def config(self) -> dict:
+        return {**super().config(), "nu": self.nu}
+
+    def extra_repr(self) -> str:
+        return f"{super().extra_repr()}, nu={self.nu}"
+
+
+class _Combined(Kernel):
+    def __init__(self, k1: Kernel, k2: Kernel):
+        super().__init__()
+        for name, k in (("k1", k1), ("k2", k2)):
+            if not isinstance(k, Kernel):
+                raise TypeError(f"{name} must be a Kernel, got {type(k).__name__}")
+        if None not in (k1.input_dim, k2.input_dim) and k1.input_dim != k2.input_dim:
+            raise ValueError(f"kernels disagree on d: {k1.input_dim} vs {k2.input_dim}")
+        self.k1, self.k2 = k1, k2
+        self.input_dim = k1.input_dim if k1.input_dim is not None else k2.input_dim
+
+    def config(self) -> dict:
+        return {"type": type(self).__name__, "k1": self.k1.config(), "k2": self.k2.config()}
+
+
+class SumKernel(_Combined):
+    """k(x, y) = k1(x, y) + k2(x, y)."""
+
+    def gram(self, x1: Tensor, x2: Tensor) -> Tensor:
+        return self.k1.gram(x1, x2).add_(self.k2.gram(x1, x2))
+
+    def diag(self, x: Tensor) -> Tensor:
+        return self.k1.diag(x) + self.k2.diag(x)
+
+
+class ProductKernel(_Combined):
+    """k(x, y) = k1(x, y) * k2(x, y)."""
+
+    def gram(self, x1: Tensor, x2: Tensor) -> Tensor:
+        return self.k1.gram(x1, x2).mul_(self.k2.gram(x1, x2))
+
+    def diag(self, x: Tensor) -> Tensor:
+        return self.k1.diag(x) * self.k2.diag(x)
+
+
+class ScaleKernel(Kernel):
+    """k(x, y) = outputscale * base(x, y), outputscale > 0."""
+
+    def __init__(self, base: Kernel, outputscale: float):
+        super().__init__()
+        if not isinstance(base, Kernel):
+            raise TypeError(f"base must be a Kernel, got {type(base).__name__}")
+        c = float(outputscale)
+        if not math.isfinite(c) or c <= 0:
+            raise ValueError(f"outputscale must be finite and > 0, got {outputscale}")
+        self.base, self.outputscale = base, c
+        self.input_dim = base.input_dim
+
+    def gram(self, x1: Tensor, x2: Tensor) -> Tensor:
+        return self.base.gram(x1, x2).mul_(self.outputscale)
+
+    def diag(self, x: Tensor) -> Tensor:
+        return self.base.diag(x) * self.outputscale
+
+    def config(self) -> dict:
+        return {"type": "ScaleKernel", "base": self.base.config(), "outputscale": self.outputscale}
+
+    def extra_repr(self) -> str:
+        return f"outputscale={self.outputscale}"
+
+
+def kernel_from_config(config: dict) -> Kernel:
+    """Rebuild a kernel from ``Kernel.config()`` (no code is unpickled)."""
+    kinds = {k.__name__: k for k in (RBFKernel, LaplacianKernel, MaternKernel)}
+    kind = config.get("type")
+    if kind in kinds:
+        extra = {"nu": config["nu"]} if kind == "MaternKernel" else {}
+        return kinds[kind](config["lengthscale"], **extra)
+    if kind in ("SumKernel", "ProductKernel"):
+        cls = SumKernel if kind == "SumKernel" else ProductKernel
+        return cls(kernel_from_config(config["k1"]), kernel_from_config(config["k2"]))
+    if kind == "ScaleKernel":
+        return ScaleKernel(kernel_from_config(config["base"]), config["outputscale"])
+    raise ValueError(f"unknown kernel type {kind!r} in kernel config")

@@ -1,0 +1,364 @@
+"""Stochastic policies whose logits (or Gaussian means) are functions in an RKHS (paper §2).
+
+``KernelPolicy`` is a ``TensorDictModule``: observation -> normalised point y -> f(y) (+ an optional
+parametric part, §5) -> distribution parameters. ``make_kernel_actor`` wraps it in a torchrl
+``ProbabilisticActor`` for an action space:
+
+- ``sigmoid`` (two actions, the paper's policy): one function f, logits (0, f(y)), so that
+  mu(u=1 | y) = sigmoid(f(y));
+- ``softmax`` (n actions): one function per action, mu(u | y) = exp f_u(y) / sum_a exp f_a(y);
+- ``gaussian`` (Box actions): the mean in the RKHS, a learned state-independent log-std, squashed
+  into the action bounds by a tanh (torchrl's ``TanhNormal``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tensordict.nn import InteractionType, TensorDictModule
+from torch import Tensor, nn
+from torchrl.data import Bounded, Categorical, OneHot, TensorSpec
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import OneHotCategorical, ProbabilisticActor, TanhNormal
+
+from kernel_rl.kernels import Kernel
+from kernel_rl.rkhs import RKHSFunction
+
+__all__ = [
+    "ActionSpace",
+    "ObservationNormalizer",
+    "KernelPolicy",
+    "make_kernel_actor",
+    "policy_of",
+    "predict",
+]
+
+Head = Literal["sigmoid", "softmax", "gaussian"]
+
+
+@dataclass(frozen=True)
+class ActionSpace:
+    """What a policy needs to know of an action spec, in plain (serialisable) values.
+
+    Attributes:
+        encoding: ``"one_hot"`` or ``"categorical"`` (discrete, ``n`` actions) or ``"box"``.
+        n: number of discrete actions, or the action dimension for a box.
+        low, high: the box's bounds (one value per dimension), None for discrete actions.
+    """
+
+    encoding: Literal["one_hot", "categorical", "box"]
+    n: int
+    low: tuple[float, ...] | None = None
+    high: tuple[float, ...] | None = None
+
+    def __post_init__(self):
+        if self.encoding not in ("one_hot", "categorical", "box"):
+            raise ValueError(f"encoding must be one_hot, categorical or box, got {self.encoding!r}")
+        if self.n < 1 or (self.encoding != "box" and self.n < 2):
+            raise ValueError(f"n must be >= 2 for discrete actions, >= 1 for a box; got {self.n}")
+        if self.encoding == "box":
+            if self.low is None or self.high is None:
+                raise ValueError("a box action space needs low and high")
+            if len(self.low) != self.n or len(self.high) != self.n:
+                raise ValueError("low and high must have one value per action dimension")
+            if not all(lo < hi for lo, hi in zip(self.low, self.high, strict=True)):
+                raise ValueError("every low must be < high")
+
+    @classmethod
+    def from_spec(cls, spec: TensorSpec) -> ActionSpace:
+        """Read a torchrl action spec (``OneHot``, ``Categorical`` or ``Bounded``)."""
+        if isinstance(spec, OneHot):
+            return cls("one_hot", int(spec.space.n))
+        if isinstance(spec, Categorical):
+            return cls("categorical", int(spec.space.n))
+        if isinstance(spec, Bounded) and spec.dtype.is_floating_point:
+            low = spec.space.low.reshape(-1, spec.shape[-1])[0]
+            high = spec.space.high.reshape(-1, spec.shape[-1])[0]
+            return cls("box", int(spec.shape[-1]), tuple(low.tolist()), tuple(high.tolist()))
+        raise TypeError(
+            f"unsupported action spec {type(spec).__name__}: use OneHot, Categorical or Bounded"
+        )
+
+    @property
+    def discrete(self) -> bool:
+        return self.encoding != "box"
+
+
+class OneHotCategoricalArgmax(OneHotCategorical):
+    """torchrl's ``OneHotCategorical`` whose mode is the one-hot of the first argmax.
+
+    torchrl marks every tied maximum (``probs == max``), which is not a valid one-hot action: an
+    empty kernel policy ties all actions.
+    """
+
+    @property
+    def mode(self) -> Tensor:
+        return nn.functional.one_hot(self.logits.argmax(-1), self.logits.shape[-1]).to(torch.long)
+
+    @property
+    def deterministic_sample(self) -> Tensor:
+        return self.mode
+
+
+class ObservationNormalizer(nn.Module):
+    """A fixed affine map z = (y - loc) / scale, applied before the kernel.
+
+    ``from_bounds`` maps a box [low, high] onto [-1, 1]^d; unbounded dimensions are left as they are.
+    """
+
+    def __init__(self, loc: Tensor, scale: Tensor):
+        super().__init__()
+        loc, scale = torch.as_tensor(loc).flatten(), torch.as_tensor(scale).flatten()
+        if loc.shape != scale.shape:
+            raise ValueError(f"loc {tuple(loc.shape)} and scale {tuple(scale.shape)} differ")
+        if not (torch.isfinite(loc).all() and torch.isfinite(scale).all()) or (scale <= 0).any():
+            raise ValueError("normaliser scale must be finite and > 0, loc finite")
+        self.register_buffer("loc", loc.to(torch.get_default_dtype()))
+        self.register_buffer("scale", scale.to(torch.get_default_dtype()))
+
+    @classmethod
+    def from_bounds(cls, low: Tensor, high: Tensor) -> ObservationNormalizer:
+        low, high = torch.as_tensor(low).flatten(), torch.as_tensor(high).flatten()
+        finite = torch.isfinite(low) & torch.isfinite(high) & (high > low)
+        loc = torch.where(finite, (high + low) / 2, torch.zeros_like(low))
+        scale = torch.where(finite, (high - low) / 2, torch.ones_like(low))
+        return cls(loc, scale)
+
+    @classmethod
+    def identity(cls, dim: int) -> ObservationNormalizer:
+        return cls(torch.zeros(dim), torch.ones(dim))
+
+    def forward(self, y: Tensor) -> Tensor:
+        return (y - self.loc.to(y.dtype)) / self.scale.to(y.dtype)
+
+
+class _KernelHead(nn.Module):
+    """observation -> distribution parameters, through z = normalise(y) and f(z) (+ parametric(z))."""
+
+    def __init__(
+        self,
+        function: RKHSFunction,
+        normalizer: ObservationNormalizer,
+        head: Head,
+        parametric: nn.Module | None,
+        init_log_std: float,
+    ):
+        super().__init__()
+        self.function, self.normalizer, self.head, self.parametric = (
+            function,
+            normalizer,
+            head,
+            parametric,
+        )
+        if head == "gaussian":
+            self.log_std = nn.Parameter(torch.full((function.output_dim,), float(init_log_std)))
+
+    def features(self, observation: Tensor) -> Tensor:
+        return self.normalizer(observation)
+
+    def values(self, z: Tensor) -> tuple[Tensor, Tensor | None]:
+        """(f(z), parametric(z) or None): the RKHS part without grad, the parametric part with."""
+        with torch.no_grad():
+            fz = self.function(z)
+        return fz, (None if self.parametric is None else self.parametric(z))
+
+    def link(self, f: Tensor) -> tuple[Tensor, ...]:
+        """Distribution parameters from the function values f [..., A_f]."""
+        if self.head == "sigmoid":
+            return (torch.cat([torch.zeros_like(f), f], dim=-1),)
+        if self.head == "softmax":
+            return (f,)
+        return f, self.log_std.exp().to(f.dtype).expand_as(f)
+
+    def forward(self, observation: Tensor) -> tuple[Tensor, ...]:
+        fz, p = self.values(self.features(observation))
+        fz = fz.to(observation.dtype)
+        return self.link(fz if p is None else fz + p)
+
+
+class KernelPolicy(TensorDictModule):
+    """A TensorDictModule from observations to the parameters of mu_f(u | y).
+
+    Reads ``in_keys`` (default ``["observation"]``), writes ``["logits"]`` for discrete heads and
+    ``["loc", "scale"]`` for the Gaussian head.
+
+    Args:
+        function: the RKHS function f on normalised observations (output_dim 1 for ``sigmoid``,
+            n for ``softmax``, the action dimension for ``gaussian``).
+        head: ``"sigmoid"``, ``"softmax"`` or ``"gaussian"``.
+        normalizer: the fixed observation map (identity if None).
+        parametric: optional ``nn.Module`` from the normalised observation [..., d] to
+            [..., output_dim], added to f (the semi-parametric policy of §5).
+        init_log_std: initial log standard deviation of the Gaussian head.
+        in_keys: the observation key(s) (one key).
+    """
+
+    def __init__(
+        self,
+        function: RKHSFunction,
+        head: Head,
+        normalizer: ObservationNormalizer | None = None,
+        parametric: nn.Module | None = None,
+        init_log_std: float = 0.0,
+        in_keys: list | None = None,
+    ):
+        if head not in ("sigmoid", "softmax", "gaussian"):
+            raise ValueError(f"head must be sigmoid, softmax or gaussian, got {head!r}")
+        if head == "sigmoid" and function.output_dim != 1:
+            raise ValueError(f"the sigmoid head needs output_dim=1, got {function.output_dim}")
+        normalizer = normalizer or ObservationNormalizer.identity(function.input_dim)
+        if normalizer.loc.numel() != function.input_dim:
+            raise ValueError(
+                f"normaliser has d={normalizer.loc.numel()}, function has d={function.input_dim}"
+            )
+        in_keys = list(in_keys or ["observation"])
+        if len(in_keys) != 1:
+            raise ValueError(f"KernelPolicy reads one observation key, got in_keys={in_keys}")
+        out_keys = ["loc", "scale"] if head == "gaussian" else ["logits"]
+        module = _KernelHead(function, normalizer, head, parametric, init_log_std)
+        super().__init__(module, in_keys=in_keys, out_keys=out_keys)
+
+    @property
+    def function(self) -> RKHSFunction:
+        return self.module.function
+
+    @property
+    def head(self) -> Head:
+        return self.module.head
+
+    @property
+    def parametric(self) -> nn.Module | None:
+        return self.module.parametric
+
+    def features(self, observation: Tensor) -> Tensor:
+        """The normalised points y where kernels are centred, [..., d]."""
+        return self.module.features(observation)
+
+    def values(self, z: Tensor) -> tuple[Tensor, Tensor | None]:
+        """(f(z) without grad, parametric(z) with grad or None), each [..., output_dim]."""
+        return self.module.values(z)
+
+    def link(self, f: Tensor) -> tuple[Tensor, ...]:
+        """Distribution parameters from f [..., output_dim], in ``out_keys`` order."""
+        return self.module.link(f)
+
+
+def policy_of(actor: ProbabilisticActor) -> KernelPolicy:
+    """The KernelPolicy inside an actor built by ``make_kernel_actor``."""
+    for m in actor.modules():
+        if isinstance(m, KernelPolicy):
+            return m
+    raise TypeError("this actor holds no KernelPolicy")
+
+
+def make_kernel_actor(
+    action_space: ActionSpace | TensorSpec,
+    observation_dim: int,
+    kernel: Kernel,
+    *,
+    capacity: int = 10_000,
+    head: Head | Literal["auto"] = "auto",
+    normalizer: ObservationNormalizer | None = None,
+    parametric: nn.Module | None = None,
+    init_log_std: float = 0.0,
+    observation_key: str = "observation",
+    dtype: torch.dtype | None = None,
+    device: torch.device | str | None = None,
+) -> ProbabilisticActor:
+    """A torchrl ``ProbabilisticActor`` over an empty kernel policy (f = 0: uniform / centred).
+
+    Args:
+        action_space: an ``ActionSpace`` or a torchrl action spec.
+        observation_dim: d.
+        kernel: the kernel on normalised observations.
+        capacity: the kernel budget of f.
+        head: ``"auto"`` picks sigmoid for 2 actions, softmax for more, gaussian for a box.
+        normalizer, parametric, init_log_std, observation_key: see ``KernelPolicy``.
+
+    Returns:
+        An actor writing ``"action"`` (in the spec's encoding) and ``"action_log_prob"``.
+    """
+    space = (
+        action_space
+        if isinstance(action_space, ActionSpace)
+        else ActionSpace.from_spec(action_space)
+    )
+    if head == "auto":
+        head = "gaussian" if not space.discrete else ("sigmoid" if space.n == 2 else "softmax")
+    if space.discrete == (head == "gaussian") or (head == "sigmoid" and space.n != 2):
+        raise ValueError(f"head={head!r} does not fit the action space {space}")
+    output_dim = 1 if head == "sigmoid" else space.n
+    function = RKHSFunction(
+        kernel, observation_dim, output_dim, capacity, dtype=dtype, device=device
+    )
+    policy = KernelPolicy(function, head, normalizer, parametric, init_log_std, [observation_key])
+    policy.action_space = space
+    #: what ``load_policy`` needs to rebuild this actor, in plain values.
+    policy.build_config = {
+        "action_space": asdict(space),
+        "observation_dim": int(observation_dim),
+        "kernel": kernel.config(),
+        "capacity": int(capacity),
+        "head": head,
+        "init_log_std": float(init_log_std),
+        "observation_key": observation_key,
+        "dtype": str(function.centres.dtype).removeprefix("torch."),
+        "parametric": parametric is not None,
+    }
+    if space.encoding == "box":
+        dist_class = TanhNormal
+        dist_kwargs = {
+            "low": torch.tensor(space.low, device=device),
+            "high": torch.tensor(space.high, device=device),
+            "tanh_loc": False,
+        }
+    else:
+        dist_class = (
+            OneHotCategoricalArgmax
+            if space.encoding == "one_hot"
+            else torch.distributions.Categorical
+        )
+        dist_kwargs = {}
+    actor = ProbabilisticActor(
+        policy,
+        in_keys=policy.out_keys,
+        distribution_class=dist_class,
+        distribution_kwargs=dist_kwargs,
+        return_log_prob=True,
+        default_interaction_type=InteractionType.RANDOM,
+    )
+    return actor.to(device) if device is not None else actor
+
+
+@torch.no_grad()
+def predict(
+    actor: ProbabilisticActor, observation: np.ndarray | Tensor, deterministic: bool = True
+) -> int | np.ndarray:
+    """Actions for a numpy observation [d] or batch [B, d], in gymnasium's encoding.
+
+    Returns an ``int`` for one observation and a discrete space, an int64 array [B] for a batch;
+    a float array [n] (or [B, n]) for a box. ``deterministic`` takes the mode (greedy) action.
+    """
+    policy = policy_of(actor)
+    d = policy.function.input_dim
+    obs = torch.as_tensor(np.asarray(observation), dtype=policy.function.centres.dtype)
+    if obs.shape[-1:] != (d,) or obs.ndim > 2:
+        raise ValueError(f"observation must have shape [{d}] or [B, {d}], got {tuple(obs.shape)}")
+    single = obs.ndim == 1
+    obs = obs.reshape(-1, d).to(policy.function.centres.device)
+    td = TensorDict({policy.in_keys[0]: obs}, batch_size=[obs.shape[0]])
+    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    with set_exploration_type(mode):
+        action = actor(td)["action"]
+    space = policy.action_space
+    if space.encoding == "one_hot":
+        action = action.argmax(-1)
+    action = action.cpu().numpy()
+    if space.discrete:
+        action = action.astype(np.int64)
+        return int(action[0]) if single else action
+    return action[0] if single else action

@@ -1,0 +1,189 @@
+"""Vector-valued functions in a Reproducing Kernel Hilbert Space.
+
+f(y) = sum_{i < n} a_i k(c_i, y), with centres c_i in R^d and coefficients a_i in R^A: one scalar
+function per output (per action for a softmax policy). The RKHS of such functions is H^A, with
+<f, g>_H = sum_{i,j} a_i . b_j k(c_i, c'_j).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, dense_kernel_sum
+from kernel_rl.kernels import Kernel
+
+__all__ = ["RKHSFunction"]
+
+
+class RKHSFunction(nn.Module):
+    """f(y) = sum_i a_i k(c_i, y) held in fixed-capacity buffers.
+
+    ``centres`` [capacity, d] and ``coefficients`` [capacity, A] are buffers of a fixed shape and
+    ``count`` says how many rows are live. Every update writes in place, so the module can be
+    shared with torchrl's multi-process collectors (whose weight sync copies tensors in place)
+    and memory is bounded by the capacity (the kernel budget).
+
+    Args:
+        kernel: the reproducing kernel k.
+        input_dim: d, the dimension of the points y.
+        output_dim: A, the number of scalar functions.
+        capacity: the most kernels the function can hold.
+        block: Gram entries materialised at a time during evaluation.
+        dtype, device: of the buffers; queries are cast to this dtype.
+    """
+
+    def __init__(
+        self,
+        kernel: Kernel,
+        input_dim: int,
+        output_dim: int = 1,
+        capacity: int = 10_000,
+        block: int = DEFAULT_BLOCK,
+        dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
+    ):
+        super().__init__()
+        if not isinstance(kernel, Kernel):
+            raise TypeError(f"kernel must be a kernel_rl Kernel, got {type(kernel).__name__}")
+        for name, value in (("input_dim", input_dim), ("output_dim", output_dim)):
+            if int(value) != value or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value}")
+        if int(capacity) != capacity or capacity < 1:
+            raise ValueError(f"capacity must be a positive integer, got {capacity}")
+        if block < 1:
+            raise ValueError(f"block must be >= 1, got {block}")
+        if kernel.input_dim is not None and kernel.input_dim != input_dim:
+            raise ValueError(f"input_dim={input_dim} but the kernel has d={kernel.input_dim}")
+        dtype = dtype or torch.get_default_dtype()
+        self.kernel = kernel.to(device)
+        self.block = int(block)
+        self.register_buffer(
+            "centres", torch.zeros(capacity, input_dim, dtype=dtype, device=device)
+        )
+        self.register_buffer(
+            "coefficients", torch.zeros(capacity, output_dim, dtype=dtype, device=device)
+        )
+        self.register_buffer("count", torch.zeros((), dtype=torch.long, device=device))
+
+    # ------------------------------------------------------------------ shape
+    @property
+    def input_dim(self) -> int:
+        return self.centres.shape[1]
+
+    @property
+    def output_dim(self) -> int:
+        return self.coefficients.shape[1]
+
+    @property
+    def capacity(self) -> int:
+        return self.centres.shape[0]
+
+    @property
+    def num_kernels(self) -> int:
+        return int(self.count)
+
+    @property
+    def active_centres(self) -> Tensor:
+        """The live centres, [n, d] (a view)."""
+        return self.centres[: self.num_kernels]
+
+    @property
+    def active_coefficients(self) -> Tensor:
+        """The live coefficients, [n, A] (a view)."""
+        return self.coefficients[: self.num_kernels]
+
+    def like(self, capacity: int | None = None) -> RKHSFunction:
+        """An empty function with the same kernel, dims, dtype and device."""
+        return RKHSFunction(
+            self.kernel,
+            self.input_dim,
+            self.output_dim,
+            capacity=capacity or self.capacity,
+            block=self.block,
+            dtype=self.centres.dtype,
+            device=self.centres.device,
+        )
+
+    # ------------------------------------------------------------- evaluation
+    def forward(self, y: Tensor) -> Tensor:
+        """f(y): y [..., d] -> [..., A]; 0 for an empty function."""
+        if y.shape[-1] != self.input_dim:
+            raise ValueError(f"y must have last dimension d={self.input_dim}, got {tuple(y.shape)}")
+        flat = y.reshape(-1, self.input_dim).to(self.centres.dtype)
+        out = dense_kernel_sum(
+            self.kernel, self.active_centres, self.active_coefficients, flat, self.block
+        )
+        return out.reshape(*y.shape[:-1], self.output_dim)
+
+    def inner(self, other: RKHSFunction) -> Tensor:
+        """<f, g>_H = sum_j b_j . f(c'_j), a scalar tensor."""
+        if not isinstance(other, RKHSFunction):
+            raise TypeError(f"other must be an RKHSFunction, got {type(other).__name__}")
+        if (other.input_dim, other.output_dim) != (self.input_dim, self.output_dim):
+            raise ValueError("functions differ in input or output dimension")
+        return (self(other.active_centres) * other.active_coefficients).sum()
+
+    def norm(self) -> Tensor:
+        """||f||_H = sqrt(a^T K a), a scalar tensor."""
+        return self.inner(self).clamp_min(0).sqrt()
+
+    # ---------------------------------------------------------------- updates
+    def _check_terms(self, centres: Tensor, coefficients: Tensor) -> tuple[Tensor, Tensor]:
+        if centres.ndim != 2 or centres.shape[1] != self.input_dim:
+            raise ValueError(f"centres must be [n, {self.input_dim}], got {tuple(centres.shape)}")
+        if coefficients.shape != (centres.shape[0], self.output_dim):
+            raise ValueError(
+                f"coefficients must be [{centres.shape[0]}, {self.output_dim}], "
+                f"got {tuple(coefficients.shape)}"
+            )
+        if not (torch.isfinite(centres).all() and torch.isfinite(coefficients).all()):
+            raise ValueError("centres and coefficients must be finite (found NaN or inf)")
+        like = self.centres
+        return centres.to(like), coefficients.to(like)
+
+    @torch.no_grad()
+    def add_(self, centres: Tensor, coefficients: Tensor) -> RKHSFunction:
+        """Append kernel terms: f <- f + sum_j b_j k(c'_j, .). centres [m, d], coefficients [m, A]."""
+        centres, coefficients = self._check_terms(centres, coefficients)
+        n, m = self.num_kernels, centres.shape[0]
+        if n + m > self.capacity:
+            raise ValueError(
+                f"adding {m} kernels to {n} exceeds capacity={self.capacity}: compress first "
+                "(kernel_rl.compression) or raise the capacity"
+            )
+        self.centres[n : n + m] = centres
+        self.coefficients[n : n + m] = coefficients
+        self.count.add_(m)
+        return self
+
+    @torch.no_grad()
+    def assign_(self, centres: Tensor, coefficients: Tensor) -> RKHSFunction:
+        """Replace every term by the given ones (in place, same buffers)."""
+        self.clear_()
+        return self.add_(centres, coefficients)
+
+    @torch.no_grad()
+    def copy_(self, other: RKHSFunction) -> RKHSFunction:
+        """Make this function equal to ``other`` (in place)."""
+        return self.assign_(other.active_centres, other.active_coefficients)
+
+    @torch.no_grad()
+    def scale_(self, c: float | Tensor) -> RKHSFunction:
+        """f <- c f (the shrinkage of norm regularisation)."""
+        self.coefficients[: self.num_kernels] *= c
+        return self
+
+    @torch.no_grad()
+    def clear_(self) -> RKHSFunction:
+        """f <- 0."""
+        self.centres.zero_()
+        self.coefficients.zero_()
+        self.count.zero_()
+        return self
+
+    def extra_repr(self) -> str:
+        return (
+            f"input_dim={self.input_dim}, output_dim={self.output_dim}, "
+            f"num_kernels={self.num_kernels}, capacity={self.capacity}"
+        )

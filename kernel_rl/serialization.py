@@ -1,0 +1,120 @@
+"""Saving and loading kernel policies without pickled code.
+
+A policy file is ``torch.save`` of a dict of plain values (the actor's build config) and tensors
+(its state dict); ``load_policy`` reads it with ``torch.load(weights_only=True)``, which refuses
+to run code, and rebuilds the actor with ``make_kernel_actor``.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+from torch import nn
+from torchrl.modules import ProbabilisticActor
+
+from kernel_rl.kernels import kernel_from_config
+from kernel_rl.policy import ActionSpace, make_kernel_actor, policy_of
+
+__all__ = ["save_policy", "load_policy", "atomic_save", "safe_load"]
+
+FORMAT = "kernel_rl.policy/1"
+
+
+def atomic_save(obj: object, path: str | Path) -> Path:
+    """``torch.save`` to a temporary file in the same folder, then rename: never a partial file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            torch.save(obj, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def safe_load(path: str | Path, map_location: str | torch.device | None = "cpu") -> dict:
+    """``torch.load(weights_only=True)`` with a clear error for a missing, truncated or foreign file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such file: {path}")
+    try:
+        obj = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # torch raises several types for a damaged or unsafe archive
+        raise ValueError(
+            f"{path} is not a readable kernel_rl file (truncated or corrupt?): {err}"
+        ) from err
+    if not isinstance(obj, dict) or "format" not in obj:
+        raise ValueError(f"{path} is not a kernel_rl file (no 'format' entry)")
+    return obj
+
+
+def policy_record(actor: ProbabilisticActor) -> dict:
+    """The plain dict that ``save_policy`` writes (also embedded in training checkpoints)."""
+    policy = policy_of(actor)
+    config = getattr(policy, "build_config", None)
+    if config is None:
+        raise TypeError("this actor was not built by make_kernel_actor; it cannot be saved")
+    state = {k: v.detach().cpu() for k, v in actor.state_dict().items()}
+    return {"format": FORMAT, "config": config, "state_dict": state}
+
+
+def save_policy(actor: ProbabilisticActor, path: str | Path) -> Path:
+    """Write the actor (kernels, normaliser, log-std, parametric weights) to ``path`` atomically."""
+    return atomic_save(policy_record(actor), path)
+
+
+def actor_from_record(
+    record: dict, parametric: nn.Module | None = None, device: str | torch.device | None = None
+) -> ProbabilisticActor:
+    """Rebuild an actor from ``policy_record``'s dict."""
+    if record.get("format") != FORMAT:
+        raise ValueError(f"unknown policy format {record.get('format')!r}, expected {FORMAT!r}")
+    c = record["config"]
+    if c["parametric"] and parametric is None:
+        raise ValueError(
+            "this policy has a parametric part: pass an nn.Module of the same structure as "
+            "parametric= (its weights are loaded from the file)"
+        )
+    space = c["action_space"]
+    space = ActionSpace(
+        space["encoding"],
+        space["n"],
+        None if space["low"] is None else tuple(space["low"]),
+        None if space["high"] is None else tuple(space["high"]),
+    )
+    actor = make_kernel_actor(
+        space,
+        c["observation_dim"],
+        kernel_from_config(c["kernel"]),
+        capacity=c["capacity"],
+        head=c["head"],
+        parametric=parametric if c["parametric"] else None,
+        init_log_std=c["init_log_std"],
+        observation_key=c["observation_key"],
+        dtype=getattr(torch, c["dtype"]),
+    )
+    actor.load_state_dict(record["state_dict"])
+    return actor.to(device) if device is not None else actor
+
+
+def load_policy(
+    path: str | Path, parametric: nn.Module | None = None, device: str | torch.device = "cpu"
+) -> ProbabilisticActor:
+    """Load a policy written by ``save_policy`` (or a training checkpoint) without unpickling code.
+
+    Args:
+        path: a policy file or a training checkpoint (which embeds the policy).
+        parametric: the module structure of a semi-parametric policy, if it has one.
+        device: where to put the actor.
+    """
+    obj = safe_load(path)
+    record = obj.get("policy", obj)
+    return actor_from_record(record, parametric, device)

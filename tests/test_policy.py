@@ -1,0 +1,155 @@
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import distributions as D
+from torch import nn
+from torchrl.data import Bounded, Categorical, OneHot
+
+from kernel_rl import (
+    ActionSpace,
+    ObservationNormalizer,
+    RBFKernel,
+    load_policy,
+    make_kernel_actor,
+    policy_of,
+    predict,
+    save_policy,
+)
+
+D_OBS = 3
+SPECS = {
+    "sigmoid": OneHot(2, dtype=torch.int64),
+    "sigmoid_int": Categorical(2),
+    "softmax": OneHot(4, dtype=torch.int64),
+    "softmax_int": Categorical(4),
+    "gaussian": Bounded(low=torch.tensor([-2.0, 0.0]), high=torch.tensor([2.0, 1.0]), shape=(2,)),
+}
+
+
+def filled_actor(name, parametric=None, n=20):
+    actor = make_kernel_actor(
+        SPECS[name],
+        D_OBS,
+        RBFKernel(0.8),
+        capacity=32,
+        normalizer=ObservationNormalizer(
+            torch.tensor([0.5, 0.0, -1.0]), torch.tensor([2.0, 1.0, 0.5])
+        ),
+        parametric=parametric,
+        init_log_std=-0.3,
+    )
+    f = policy_of(actor).function
+    f.add_(torch.randn(n, D_OBS), torch.randn(n, f.output_dim))
+    return actor
+
+
+def by_hand(name, actor, obs, action):
+    """log mu(u | y) from torch.distributions and the RKHS sum written out."""
+    pol = policy_of(actor)
+    f = pol.function
+    z = (obs - pol.module.normalizer.loc) / pol.module.normalizer.scale
+    K = f.kernel(z, f.active_centres)
+    fz = K @ f.active_coefficients
+    if pol.parametric is not None:
+        fz = fz + pol.parametric(z)
+    if name.startswith("sigmoid"):
+        u = action.argmax(-1) if action.ndim == 2 else action
+        return D.Bernoulli(logits=fz[:, 0]).log_prob(u.float())
+    if name.startswith("softmax"):
+        u = action.argmax(-1) if action.ndim == 2 else action
+        return D.Categorical(logits=fz).log_prob(u)
+    low, high = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 1.0])
+    base = D.Normal(fz, pol.module.log_std.exp().expand_as(fz))
+    squash = [D.TanhTransform(), D.AffineTransform((high + low) / 2, (high - low) / 2)]
+    return D.TransformedDistribution(base, squash).log_prob(action).sum(-1)
+
+
+@pytest.mark.parametrize("name", SPECS)
+@pytest.mark.parametrize("parametric", [False, True])
+def test_log_prob_matches_torch_distributions(name, parametric):
+    head_dim = {"sigmoid": 1, "softmax": 4, "gaussian": 2}[name.split("_")[0]]
+    param = nn.Linear(D_OBS, head_dim) if parametric else None
+    actor = filled_actor(name, param)
+    obs = torch.randn(64, D_OBS)
+    td = actor(TensorDict({"observation": obs}, [64]))
+    action = td["action"]
+    assert SPECS[name].is_in(action[0])
+    expected = by_hand(name, actor, obs, action)
+    torch.testing.assert_close(td["action_log_prob"], expected, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(actor.get_dist(td).log_prob(action), expected, atol=1e-4, rtol=1e-4)
+
+
+def test_empty_policy_is_uniform_and_sigmoid_is_one_function():
+    actor = make_kernel_actor(OneHot(2), 2, RBFKernel(1.0))
+    assert policy_of(actor).head == "sigmoid" and policy_of(actor).function.output_dim == 1
+    td = actor(TensorDict({"observation": torch.randn(5, 2)}, [5]))
+    torch.testing.assert_close(td["action_log_prob"], torch.full((5,), np.log(0.5)))
+
+
+@pytest.mark.parametrize("name", SPECS)
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_save_load_predict_identical(tmp_path, name, deterministic):
+    actor = filled_actor(name)
+    path = save_policy(actor, tmp_path / "policy.pt")
+    loaded = load_policy(path)
+    obs = np.random.default_rng(0).normal(size=(50, D_OBS)).astype(np.float32)
+    torch.manual_seed(1)
+    a = predict(actor, obs, deterministic=deterministic)
+    torch.manual_seed(1)
+    b = predict(loaded, obs, deterministic=deterministic)
+    np.testing.assert_array_equal(a, b)
+    one = predict(loaded, obs[0])
+    if name == "gaussian":
+        assert isinstance(one, np.ndarray) and one.shape == (2,)
+        assert (a >= np.array([-2, 0])).all() and (a <= np.array([2, 1])).all()
+    else:
+        assert isinstance(one, int) and a.dtype == np.int64 and a.shape == (50,)
+
+
+def test_semi_parametric_needs_its_module(tmp_path):
+    actor = filled_actor("softmax", nn.Linear(D_OBS, 4))
+    path = save_policy(actor, tmp_path / "p.pt")
+    with pytest.raises(ValueError, match="parametric"):
+        load_policy(path)
+    loaded = load_policy(path, parametric=nn.Linear(D_OBS, 4))
+    obs = np.zeros((3, D_OBS), np.float32)
+    np.testing.assert_array_equal(predict(actor, obs), predict(loaded, obs))
+
+
+def test_load_never_unpickles_code(tmp_path):
+    import pickle
+
+    class Evil:
+        def __reduce__(self):
+            return (print, ("pwned",))
+
+    path = tmp_path / "evil.pt"
+    with open(path, "wb") as fh:
+        pickle.dump({"format": "kernel_rl.policy/1", "x": Evil()}, fh)
+    with pytest.raises(ValueError, match="not a readable"):
+        load_policy(path)
+    (tmp_path / "trunc.pt").write_bytes((tmp_path / "evil.pt").read_bytes()[:10])
+    with pytest.raises(ValueError, match="truncated or corrupt"):
+        load_policy(tmp_path / "trunc.pt")
+
+
+def test_bad_policy_arguments():
+    with pytest.raises(ValueError, match="head"):
+        make_kernel_actor(OneHot(3), 2, RBFKernel(1.0), head="sigmoid")
+    with pytest.raises(ValueError, match="head"):
+        make_kernel_actor(OneHot(3), 2, RBFKernel(1.0), head="gaussian")
+    with pytest.raises(ValueError, match="low"):
+        ActionSpace("box", 1, (1.0,), (0.0,))
+    with pytest.raises(ValueError, match="scale"):
+        ObservationNormalizer(torch.zeros(2), torch.tensor([1.0, 0.0]))
+    with pytest.raises(ValueError, match="observation"):
+        predict(filled_actor("softmax"), np.zeros(5))
+
+
+def test_normalizer_from_bounds_maps_box_to_unit_cube():
+    n = ObservationNormalizer.from_bounds(
+        torch.tensor([-1.2, -0.07, -np.inf]), torch.tensor([0.6, 0.07, np.inf])
+    )
+    z = n(torch.tensor([[-1.2, -0.07, 5.0], [0.6, 0.07, -3.0]]))
+    torch.testing.assert_close(z, torch.tensor([[-1.0, -1.0, 5.0], [1.0, 1.0, -3.0]]))

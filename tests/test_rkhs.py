@@ -1,0 +1,156 @@
+import resource
+import subprocess
+import sys
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from kernel_rl import LaplacianKernel, MaternKernel, RBFKernel, RKHSFunction
+
+
+def make(n, d=2, a=2, kernel=None, capacity=None, dtype=torch.float64, block=1 << 22):
+    f = RKHSFunction(
+        kernel or RBFKernel(0.5), d, a, capacity=capacity or max(n, 1), block=block, dtype=dtype
+    )
+    if n:
+        f.add_(torch.randn(n, d, dtype=dtype), torch.randn(n, a, dtype=dtype))
+    return f
+
+
+def naive_eval(f, y):
+    out = torch.zeros(len(y), f.output_dim, dtype=torch.float64)
+    for j in range(len(y)):
+        for i in range(f.num_kernels):
+            k = f.kernel(f.centres[i : i + 1], y[j : j + 1])[0, 0]
+            out[j] += f.coefficients[i] * k
+    return out
+
+
+@pytest.mark.parametrize("kernel", [RBFKernel(0.5), LaplacianKernel(0.7), MaternKernel(0.4, 1.5)])
+@pytest.mark.parametrize("block", [1, 7, 64, 1 << 22])
+def test_chunked_equals_double_loop(kernel, block):
+    f = make(23, d=3, kernel=kernel.double(), block=block)
+    y = torch.randn(11, 3, dtype=torch.float64)
+    torch.testing.assert_close(f(y), naive_eval(f, y), atol=1e-10, rtol=0)
+
+
+def test_batched_shape_and_empty():
+    f = make(0)
+    y = torch.randn(4, 5, 2, dtype=torch.float64)
+    assert f(y).shape == (4, 5, 2) and (f(y) == 0).all()
+    assert f.norm() == 0
+    f.add_(torch.zeros(1, 2), torch.ones(1, 2))
+    assert f(y).shape == (4, 5, 2)
+
+
+@given(n=st.integers(1, 15), seed=st.integers(0, 10_000))
+def test_reproducing_property(n, seed):
+    torch.manual_seed(seed)
+    f = make(n)
+    x = torch.randn(1, 2, dtype=torch.float64)
+    kx = make(0, capacity=1).add_(x, torch.eye(2, dtype=torch.float64)[:1])  # k(x,.) e_0
+    kx2 = make(0, capacity=1).add_(x, torch.eye(2, dtype=torch.float64)[1:])  # k(x,.) e_1
+    fx = f(x)[0]
+    torch.testing.assert_close(f.inner(kx), fx[0])
+    torch.testing.assert_close(f.inner(kx2), fx[1])
+
+
+@given(n=st.integers(1, 12), seed=st.integers(0, 10_000))
+def test_norm_is_double_sum(n, seed):
+    torch.manual_seed(seed)
+    f = make(n)
+    c, a = f.active_centres, f.active_coefficients
+    double = sum(
+        float(a[i] @ a[j]) * float(f.kernel(c[i : i + 1], c[j : j + 1]))
+        for i in range(n)
+        for j in range(n)
+    )
+    K = f.kernel(c, c)
+    torch.testing.assert_close(f.norm() ** 2, torch.trace(a.T @ K @ a))
+    assert abs(float(f.norm() ** 2) - double) < 1e-9 * max(1, abs(double))
+
+
+def test_inner_is_bilinear_and_symmetric():
+    f, g = make(6), make(9)
+    torch.testing.assert_close(f.inner(g), g.inner(f))
+    h = make(0, capacity=15).copy_(f)
+    h.add_(g.active_centres, g.active_coefficients)
+    torch.testing.assert_close(h.norm() ** 2, f.norm() ** 2 + 2 * f.inner(g) + g.norm() ** 2)
+
+
+def test_scale_add_assign_in_place():
+    f = make(5, capacity=20)
+    ptr = f.centres.data_ptr(), f.coefficients.data_ptr()
+    y = torch.randn(3, 2, dtype=torch.float64)
+    before = f(y)
+    f.scale_(0.5)
+    torch.testing.assert_close(f(y), 0.5 * before)
+    f.add_(torch.randn(4, 2, dtype=torch.float64), torch.randn(4, 2, dtype=torch.float64))
+    assert f.num_kernels == 9 and f.capacity == 20
+    f.assign_(torch.randn(2, 2), torch.randn(2, 2))
+    assert f.num_kernels == 2
+    assert (f.centres.data_ptr(), f.coefficients.data_ptr()) == ptr
+
+
+def test_capacity_and_bad_terms_raise():
+    f = make(3, capacity=4)
+    with pytest.raises(ValueError, match="capacity"):
+        f.add_(torch.randn(2, 2), torch.randn(2, 2))
+    with pytest.raises(ValueError, match="centres"):
+        f.add_(torch.randn(1, 3), torch.randn(1, 2))
+    with pytest.raises(ValueError, match="coefficients"):
+        f.add_(torch.randn(1, 2), torch.randn(1, 3))
+    with pytest.raises(ValueError, match="finite"):
+        f.add_(torch.full((1, 2), float("nan")), torch.randn(1, 2))
+    with pytest.raises(ValueError, match="last dimension"):
+        f(torch.randn(3, 5))
+    with pytest.raises(ValueError, match="capacity"):
+        RKHSFunction(RBFKernel(1.0), 2, 1, capacity=0)
+    with pytest.raises(ValueError, match="input_dim"):
+        RKHSFunction(RBFKernel([1.0, 1.0, 1.0]), 2, 1)
+
+
+def test_state_dict_round_trip():
+    f = make(7, capacity=10)
+    g = make(0, capacity=10)
+    g.load_state_dict(f.state_dict())
+    y = torch.randn(5, 2, dtype=torch.float64)
+    assert g.num_kernels == 7
+    torch.testing.assert_close(g(y), f(y))
+
+
+@pytest.mark.gpu
+def test_cuda_matches_cpu():
+    f = make(50, capacity=64)
+    g = make(0, capacity=64).cuda()
+    g.load_state_dict(f.state_dict())
+    y = torch.randn(20, 2, dtype=torch.float64)
+    torch.testing.assert_close(g(y.cuda()).cpu(), f(y))
+    torch.testing.assert_close(g.norm().cpu(), f.norm())
+
+
+MEMORY_SCRIPT = """
+import resource, torch
+from kernel_rl import RBFKernel, RKHSFunction
+f = RKHSFunction(RBFKernel(0.1), 2, 1, capacity=100_000)
+f.add_(torch.rand(100_000, 2) * 2 - 1, torch.randn(100_000, 1))
+q = torch.rand(10_000, 2) * 2 - 1
+f(q[:10])
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+out = f(q)
+after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+assert out.shape == (10_000, 1)
+print((after - before) / 1024)
+"""
+
+
+def test_large_evaluation_memory_bounded():
+    """1e5 centres x 1e4 queries (d=2, float32): less than 1 GiB of extra peak memory."""
+    out = subprocess.run(
+        [sys.executable, "-c", MEMORY_SCRIPT], capture_output=True, text=True, check=True
+    )
+    extra_mib = float(out.stdout.strip().splitlines()[-1])
+    assert extra_mib < 1024, f"evaluation took {extra_mib:.0f} MiB extra"
+    assert resource  # the child measures its own peak RSS
