@@ -1,1 +1,71 @@
-"""The paper's environments as batched torch EnvBase classes, registered with gymnasium."""
+"""The paper's environments as batched torch ``EnvBase`` classes, and one factory for any env.
+
+``make_env("mountain_car", batch_size=64, ...)`` and ``make_env("portfolio", ...)`` build the
+project's envs; any other name is a gymnasium id, made through torchrl's ``GymEnv``. Importing
+this package also registers ``kernel_rl/MountainCar-v0`` and ``kernel_rl/Portfolio-v0`` with
+gymnasium (batch 1, numpy in and out).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import torch
+from torchrl.envs import EnvBase, GymEnv
+
+from envs.base import BatchedTorchEnv
+from envs.gym_adapter import TorchEnvAsGym
+from envs.mountain_car import MountainCarEnv, optimal_steps
+from envs.portfolio import PortfolioEnv, fixed_level_baselines, modified_sharpe
+
+__all__ = [
+    "BatchedTorchEnv",
+    "MountainCarEnv",
+    "PortfolioEnv",
+    "TorchEnvAsGym",
+    "fixed_level_baselines",
+    "make_env",
+    "modified_sharpe",
+    "optimal_steps",
+]
+
+PROJECT_ENVS: dict[str, type[BatchedTorchEnv]] = {
+    "mountain_car": MountainCarEnv,
+    "portfolio": PortfolioEnv,
+}
+
+GYM_IDS = {"kernel_rl/MountainCar-v0": MountainCarEnv, "kernel_rl/Portfolio-v0": PortfolioEnv}
+for _id, _cls in GYM_IDS.items():
+    if _id not in gym.registry:
+        gym.register(_id, entry_point=TorchEnvAsGym, kwargs={"env_cls": _cls})
+
+
+def make_env(
+    name: str,
+    batch_size: int = 1,
+    device: str | torch.device = "cpu",
+    seed: int | None = None,
+    **kwargs: Any,
+) -> EnvBase:
+    """Build an env by name: ``mountain_car``, ``portfolio`` or any gymnasium id.
+
+    Args:
+        name: a project env name or a gymnasium id (``CartPole-v1``, ``Pendulum-v1``, ...).
+        batch_size: number of parallel copies (gymnasium ids: a gymnasium vector env).
+        device: torch device of the env's outputs.
+        seed: the env's seed.
+        **kwargs: the env's own options (for a gymnasium id: passed to ``gymnasium.make``).
+    """
+    if name in PROJECT_ENVS:
+        return PROJECT_ENVS[name](batch_size=batch_size, device=device, seed=seed, **kwargs)
+    if name not in gym.registry:
+        known = ", ".join(sorted(PROJECT_ENVS))
+        raise ValueError(f"unknown env {name!r}: not one of {known} nor a gymnasium id")
+    if batch_size > 1:
+        env = GymEnv(name, num_envs=batch_size, device=device, **kwargs)
+    else:
+        env = GymEnv(name, device=device, **kwargs)
+    if seed is not None:
+        env.set_seed(seed)
+    return env

@@ -1,0 +1,106 @@
+"""A batched, stateful torch environment base: one tensor of state per batch element.
+
+Subclasses hold their state in tensors of shape ``batch_size`` and implement:
+
+- ``_make_specs()``: set ``observation_spec`` and ``action_spec`` (``reward_spec`` and the done
+  specs are set here);
+- ``_init_state(mask)``: draw the initial state of the elements where ``mask`` is True;
+- ``_transition(action) -> (reward, terminated)``: advance every element by one step;
+- ``_observe() -> TensorDict``: the observation entries of the current state.
+
+The base class handles seeding (one ``torch.Generator`` per env), partial resets through the
+``"_reset"`` mask that torchrl collectors send, the step counter and truncation at ``max_steps``.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+
+class BatchedTorchEnv(EnvBase):
+    """Base of the project's batched torch environments.
+
+    Args:
+        batch_size: number of independent copies (an int).
+        max_steps: truncation horizon (episodes end with ``truncated=True`` after it).
+        device: torch device of the state and of every output.
+        seed: seed of the env's generator (None: drawn from torch's global generator).
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        batch_size: int = 1,
+        max_steps: int = 200,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+    ):
+        if int(batch_size) != batch_size or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive integer, got {batch_size}")
+        if int(max_steps) != max_steps or max_steps < 1:
+            raise ValueError(f"max_steps must be a positive integer, got {max_steps}")
+        super().__init__(device=device, batch_size=torch.Size([int(batch_size)]))
+        self.max_steps = int(max_steps)
+        self.steps = torch.zeros(self.batch_size, dtype=torch.long, device=self.device)
+        self._make_specs()
+        shape = (*self.batch_size, 1)
+        self.reward_spec = Unbounded(shape=shape, dtype=torch.float32, device=self.device)
+        flag = Categorical(2, shape=shape, dtype=torch.bool, device=self.device)
+        self.full_done_spec = Composite(
+            done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=self.batch_size
+        )
+        self.rng = torch.Generator(device=self.device)
+        self.set_seed(seed if seed is not None else int(torch.randint(2**31, ()).item()))
+
+    # -------------------------------------------------------- to implement
+    def _make_specs(self) -> None:
+        raise NotImplementedError
+
+    def _init_state(self, mask: torch.Tensor) -> None:
+        raise NotImplementedError
+
+    def _transition(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        raise NotImplementedError
+
+    def _observe(self) -> TensorDictBase:
+        raise NotImplementedError
+
+    # -------------------------------------------------------------- EnvBase
+    def _set_seed(self, seed: int | None) -> None:
+        self.rng.manual_seed(int(seed))
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        mask = (
+            torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
+            if mask is None
+            else mask.reshape(self.batch_size).to(self.device)
+        )
+        self._init_state(mask)
+        self.steps = torch.where(mask, 0, self.steps)
+        out = self._observe()
+        false = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
+        out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        reward, terminated = self._transition(tensordict["action"])
+        self.steps = self.steps + 1
+        truncated = (self.steps >= self.max_steps) & ~terminated
+        out = self._observe()
+        out.update(
+            {
+                "reward": reward.to(torch.float32).unsqueeze(-1),
+                "terminated": terminated.unsqueeze(-1),
+                "truncated": truncated.unsqueeze(-1),
+                "done": (terminated | truncated).unsqueeze(-1),
+            }
+        )
+        return out
+
+    def _td(self, **entries: torch.Tensor) -> TensorDict:
+        return TensorDict(entries, batch_size=self.batch_size, device=self.device)

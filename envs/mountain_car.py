@@ -1,0 +1,187 @@
+"""Mountain Car (paper §4.1), a batch of independent cars in torch.
+
+Dynamics are gymnasium's ``MountainCar-v0``, step for step (computed in float64 as gymnasium does):
+
+    v <- clip(v + force * push - gravity * cos(3 x), -0.07, 0.07);  x <- x + v
+
+with force 0.001, gravity 0.0025, x in [-1.2, 0.6], goal x >= 0.5 with v >= 0.
+
+The paper's variant (the defaults): two actions (push back / push forward), start at (-0.5, 0),
+reward -1 and the end of the episode for leaving the back of the state space (x < -1.2), +1 for
+reaching the top (discounted by the return's gamma^t), 0 otherwise. Gymnasium's variant:
+``num_actions=3`` (back / none / forward), ``start="uniform"`` (x ~ U[-0.6, -0.4]),
+``back="wall"`` (x clipped at -1.2, v zeroed), ``reward="gym"`` (-1 per step).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torchrl.data import Bounded, Categorical, Composite
+
+from envs.base import BatchedTorchEnv
+
+__all__ = ["MountainCarEnv", "optimal_steps"]
+
+FORCE, GRAVITY, MAX_SPEED = 0.001, 0.0025, 0.07
+MIN_POSITION, MAX_POSITION, GOAL_POSITION = -1.2, 0.6, 0.5
+PAPER_START = (-0.5, 0.0)
+
+
+def _push(action: torch.Tensor, num_actions: int) -> torch.Tensor:
+    """Action index -> push in {-1, 0, +1}."""
+    a = action.to(torch.float64)
+    return a - 1.0 if num_actions == 3 else 2.0 * a - 1.0
+
+
+def _dynamics(x, v, push, back: str):
+    """One step of gymnasium's dynamics. Returns (x, v, out_of_back)."""
+    v = (v + push * FORCE + torch.cos(3 * x) * (-GRAVITY)).clamp(-MAX_SPEED, MAX_SPEED)
+    x = x + v
+    out_back = x < MIN_POSITION
+    x = x.clamp(MIN_POSITION, MAX_POSITION)
+    if back == "wall":
+        v = torch.where((x == MIN_POSITION) & (v < 0), torch.zeros_like(v), v)
+    return x, v, out_back if back == "penalty" else torch.zeros_like(out_back)
+
+
+class MountainCarEnv(BatchedTorchEnv):
+    """A batch of Mountain Cars.
+
+    Args:
+        batch_size: number of cars.
+        num_actions: 2 (the paper: back / forward) or 3 (gymnasium: back / none / forward).
+        start: ``"fixed"`` at ``start_state`` (the paper) or ``"uniform"`` (gymnasium's).
+        start_state: (x, v) of the fixed start.
+        back: ``"penalty"`` (leaving x < -1.2 ends the episode) or ``"wall"`` (gymnasium).
+        reward: ``"paper"`` (+1 at the goal, -1 out of the back) or ``"gym"`` (-1 per step).
+        max_steps: horizon; the episode is truncated after it.
+        device, seed: see ``BatchedTorchEnv``.
+
+    Observation ``"observation"`` [B, 2] = (position, velocity), float32. Action ``"action"`` [B]:
+    an integer index (``Categorical``).
+    """
+
+    def __init__(
+        self,
+        batch_size: int = 1,
+        num_actions: Literal[2, 3] = 2,
+        start: Literal["fixed", "uniform"] = "fixed",
+        start_state: tuple[float, float] = PAPER_START,
+        back: Literal["penalty", "wall"] = "penalty",
+        reward: Literal["paper", "gym"] = "paper",
+        max_steps: int = 400,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+    ):
+        for name, value, allowed in (
+            ("num_actions", num_actions, (2, 3)),
+            ("start", start, ("fixed", "uniform")),
+            ("back", back, ("penalty", "wall")),
+            ("reward", reward, ("paper", "gym")),
+        ):
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+        x0, v0 = start_state
+        if not (MIN_POSITION <= x0 <= MAX_POSITION and -MAX_SPEED <= v0 <= MAX_SPEED):
+            raise ValueError(f"start_state {start_state} is outside the state space")
+        self.num_actions, self.start, self.start_state = int(num_actions), start, (x0, v0)
+        self.back, self.reward_kind = back, reward
+        super().__init__(batch_size, max_steps, device, seed)
+        self.x = torch.zeros(self.batch_size, dtype=torch.float64, device=self.device)
+        self.v = torch.zeros_like(self.x)
+
+    def _make_specs(self) -> None:
+        bs = self.batch_size
+        self.observation_spec = Composite(
+            observation=Bounded(
+                low=torch.tensor([MIN_POSITION, -MAX_SPEED]).expand(*bs, 2),
+                high=torch.tensor([MAX_POSITION, MAX_SPEED]).expand(*bs, 2),
+                shape=(*bs, 2),
+                dtype=torch.float32,
+                device=self.device,
+            ),
+            shape=bs,
+        )
+        self.action_spec = Categorical(self.num_actions, shape=bs, device=self.device)
+
+    def _init_state(self, mask: torch.Tensor) -> None:
+        if self.start == "fixed":
+            x0 = torch.full_like(self.x, self.start_state[0])
+            v0 = torch.full_like(self.v, self.start_state[1])
+        else:
+            u = torch.rand(
+                self.batch_size, generator=self.rng, device=self.device, dtype=torch.float64
+            )
+            x0, v0 = -0.6 + 0.2 * u, torch.zeros_like(self.v)
+        self.x = torch.where(mask, x0, self.x)
+        self.v = torch.where(mask, v0, self.v)
+
+    def _transition(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        push = _push(action.reshape(self.batch_size), self.num_actions)
+        self.x, self.v, out_back = _dynamics(self.x, self.v, push, self.back)
+        at_goal = (self.x >= GOAL_POSITION) & (self.v >= 0)
+        if self.reward_kind == "paper":
+            reward = at_goal.double() - out_back.double()
+        else:
+            reward = -torch.ones_like(self.x)
+        return reward, at_goal | out_back
+
+    def _observe(self):
+        return self._td(observation=torch.stack([self.x, self.v], -1).to(torch.float32))
+
+    def set_state(self, x: torch.Tensor, v: torch.Tensor) -> None:
+        """Put every car at (x [B], v [B]) (for plots and tests); does not reset the step count."""
+        self.x = (
+            torch.as_tensor(x, dtype=torch.float64, device=self.device)
+            .expand(self.batch_size)
+            .clone()
+        )
+        self.v = (
+            torch.as_tensor(v, dtype=torch.float64, device=self.device)
+            .expand(self.batch_size)
+            .clone()
+        )
+
+
+@torch.no_grad()
+def optimal_steps(
+    start_state: tuple[float, float] = PAPER_START,
+    num_actions: int = 2,
+    back: Literal["penalty", "wall"] = "penalty",
+    max_switches: int = 3,
+    horizon: int = 200,
+) -> int | None:
+    """The minimal number of steps from ``start_state`` to the goal on the deterministic dynamics.
+
+    Exhaustive search over every bang-bang action sequence (full push back or forward, which is
+    what a minimum-time control of this system uses; the 3-action "none" never shortens a path)
+    with at most ``max_switches`` switches within ``horizon`` steps, all simulated at once in
+    float64. Returns None if no such sequence reaches the goal.
+    """
+    if num_actions not in (2, 3):
+        raise ValueError(f"num_actions must be 2 or 3, got {num_actions}")
+    best = None
+    for k in range(max_switches + 1):
+        times = (
+            torch.combinations(torch.arange(1, horizon), r=k)
+            if k
+            else torch.empty(1, 0, dtype=torch.long)
+        )
+        times = times.repeat(2, 1)
+        first = torch.cat([torch.zeros(len(times) // 2), torch.ones(len(times) // 2)])  # 0: back
+        x = torch.full((len(times),), float(start_state[0]), dtype=torch.float64)
+        v = torch.full_like(x, float(start_state[1]))
+        alive = torch.ones_like(x, dtype=torch.bool)
+        for t in range(horizon):
+            forward = (first + (times <= t).sum(1)) % 2 == 1
+            push = torch.where(forward, 1.0, -1.0).to(torch.float64)
+            x, v, out_back = _dynamics(x, v, push, back)
+            alive &= ~out_back
+            if ((x >= GOAL_POSITION) & (v >= 0) & alive).any():
+                best = t + 1 if best is None else min(best, t + 1)
+                break
+            if best is not None and t + 1 >= best:
+                break
+    return best

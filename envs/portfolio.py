@@ -1,0 +1,241 @@
+"""Stochastic-volatility portfolio (paper §4.2, after Ormoneit & Glynn), batched in torch.
+
+The market (time in years, mean-adjusted so that the riskless asset pays nothing):
+
+    dS = mu S dt + sqrt(v) S dB,        dv = kappa (v_hat - v) dt + sigma_v v dB~,
+
+with independent Brownian motions B, B~ and the paper's mu = 1.03, v_hat = 0.3, kappa = 10,
+sigma_v = 5.0. The seed text lost the symbols of the last two parameters and printed the drift of
+v as "(v_hat - v) S dt" and its noise as "v dB~"; we read them as the mean-reversion speed
+``kappa`` and the volatility-of-volatility ``sigma_v`` of a mean-reverting process with
+multiplicative noise (the S in the drift is a garbled kappa: a drift proportional to the price
+would not be mean-reverting).
+
+The scheme: exact in S given v over the step, and a splitting in v that keeps it positive
+(the mean reversion solved exactly, then the multiplicative noise exactly):
+
+    log S' = log S + (mu - v / 2) dt + sqrt(v dt) Z,
+    v* = v_hat + (v - v_hat) exp(-kappa dt),   v' = v* exp(sigma_v sqrt(dt) Z~ - sigma_v^2 dt / 2).
+
+E[v_t] = v_hat + (v_0 - v_hat) exp(-kappa t) and E[S_t / S_0] = exp(mu t) hold exactly under it.
+
+The investor holds a fraction A_t in {0, 0.1, ..., 1} of its wealth in the stock. Actions are
+small changes of the position (by default -0.1, 0, +0.1), which makes the problem sequential.
+Reward per step: log(1 + A_t (S_{t+1} - S_t) / S_t), so an episode's return is its log wealth.
+An episode is a two-month window (1/6 year; 42 trading days at dt = 1/252).
+
+Observation ``"observation"``: (v, A, fraction of time left) and optionally the last k stock log
+returns (divided by sqrt(dt)). Also written at every step: ``"log_wealth"`` and
+``"mean_volatility"`` (the mean of sqrt(v_t) over the episode so far), for the metrics below.
+
+The modified Sharpe ratio (§4.2): performance (log wealth) divided by the period's mean volatility
+when it is a gain; a net loss is divided by the long-run mean volatility sqrt(v_hat) instead, so
+that bad luck in a volatile period is not down-weighted ("it is better that our metric downweight
+good luck, but not down-weight bad luck").
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Categorical, Composite, Unbounded
+
+from envs.base import BatchedTorchEnv
+
+__all__ = ["PortfolioEnv", "modified_sharpe", "fixed_level_baselines"]
+
+
+def modified_sharpe(
+    log_wealth: torch.Tensor, mean_volatility: torch.Tensor, v_hat: float = 0.3
+) -> torch.Tensor:
+    """The paper's modified Sharpe ratio, elementwise (see the module docstring)."""
+    return torch.where(log_wealth >= 0, log_wealth / mean_volatility, log_wealth / math.sqrt(v_hat))
+
+
+class PortfolioEnv(BatchedTorchEnv):
+    """A batch of investors, each facing its own market path.
+
+    Args:
+        batch_size: number of independent paths.
+        mu, v_hat, kappa, sigma_v: the SDE's parameters (paper values by default).
+        dt: time step in years.
+        window: episode length in years (1/6: two months).
+        levels: number of investment levels (11: 0.0, 0.1, ..., 1.0).
+        moves: position changes an action can make, in levels (default -1, 0, +1).
+        initial_position: the starting fraction invested (rounded to a level).
+        initial_volatility: v_0, or ``"stationary"`` for a draw after a one-year burn-in.
+        returns_window: k recent stock returns added to the observation (0: none).
+        noise: False switches both Brownian motions off (deterministic paths, for tests).
+        device, seed: see ``BatchedTorchEnv``.
+    """
+
+    def __init__(
+        self,
+        batch_size: int = 1,
+        mu: float = 1.03,
+        v_hat: float = 0.3,
+        kappa: float = 10.0,
+        sigma_v: float = 5.0,
+        dt: float = 1 / 252,
+        window: float = 1 / 6,
+        levels: int = 11,
+        moves: tuple[int, ...] = (-1, 0, 1),
+        initial_position: float = 0.5,
+        initial_volatility: float | str = "stationary",
+        returns_window: int = 0,
+        noise: bool = True,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+    ):
+        for name, value in (("v_hat", v_hat), ("kappa", kappa), ("dt", dt), ("window", window)):
+            if not value > 0:
+                raise ValueError(f"{name} must be > 0, got {value}")
+        if sigma_v < 0:
+            raise ValueError(f"sigma_v must be >= 0, got {sigma_v}")
+        if levels < 2 or not moves or 0 not in moves:
+            raise ValueError("levels must be >= 2 and moves must include 0 (hold)")
+        if not 0 <= initial_position <= 1:
+            raise ValueError(f"initial_position must be in [0, 1], got {initial_position}")
+        if initial_volatility != "stationary" and not float(initial_volatility) > 0:
+            raise ValueError(
+                f"initial_volatility must be > 0 or 'stationary', got {initial_volatility}"
+            )
+        if returns_window < 0:
+            raise ValueError(f"returns_window must be >= 0, got {returns_window}")
+        self.mu, self.v_hat, self.kappa, self.sigma_v = mu, v_hat, kappa, sigma_v
+        self.dt, self.levels = dt, int(levels)
+        self.moves = torch.tensor(moves, dtype=torch.long)
+        self.initial_level = round(initial_position * (levels - 1))
+        self.initial_volatility, self.returns_window, self.noise = (
+            initial_volatility,
+            int(returns_window),
+            bool(noise),
+        )
+        super().__init__(batch_size, max(1, round(window / dt)), device, seed)
+        self.moves = self.moves.to(self.device)
+        zeros = torch.zeros(self.batch_size, dtype=torch.float64, device=self.device)
+        self.v, self.log_price, self.log_wealth, self.vol_sum = (zeros.clone() for _ in range(4))
+        self.level = torch.zeros(self.batch_size, dtype=torch.long, device=self.device)
+        self.returns = torch.zeros(
+            *self.batch_size, self.returns_window, dtype=torch.float64, device=self.device
+        )
+
+    def _make_specs(self) -> None:
+        bs = self.batch_size
+        obs_dim = 3 + self.returns_window
+        scalar = Unbounded(shape=(*bs, 1), dtype=torch.float32, device=self.device)
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(*bs, obs_dim), dtype=torch.float32, device=self.device),
+            log_wealth=scalar,
+            mean_volatility=scalar.clone(),
+            shape=bs,
+        )
+        self.action_spec = Categorical(len(self.moves), shape=bs, device=self.device)
+
+    # ------------------------------------------------------------- market
+    def _normal(self) -> torch.Tensor:
+        if not self.noise:
+            return torch.zeros(self.batch_size, dtype=torch.float64, device=self.device)
+        return torch.randn(
+            self.batch_size, generator=self.rng, dtype=torch.float64, device=self.device
+        )
+
+    def _market_step(self, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step of the scheme from volatility v [B]: (log(S'/S), v'), both [B]."""
+        dt = self.dt
+        log_return = (self.mu - v / 2) * dt + torch.sqrt(v * dt) * self._normal()
+        # Lie splitting: the mean reversion solved exactly, then the multiplicative noise exactly.
+        # Both keep v > 0, neither blows up for small v, and E[v] is propagated exactly.
+        v = self.v_hat + (v - self.v_hat) * math.exp(-self.kappa * dt)
+        if self.noise:
+            v = v * torch.exp(
+                self.sigma_v * math.sqrt(dt) * self._normal() - self.sigma_v**2 / 2 * dt
+            )
+        return log_return, v
+
+    def _init_state(self, mask: torch.Tensor) -> None:
+        v0 = torch.full_like(
+            self.v,
+            self.v_hat
+            if self.initial_volatility == "stationary"
+            else float(self.initial_volatility),
+        )
+        if self.initial_volatility == "stationary":
+            for _ in range(round(1.0 / self.dt)):  # one-year burn-in towards the stationary law
+                v0 = self._market_step(v0)[1]
+        zero = torch.zeros_like(self.v)
+        self.v = torch.where(mask, v0, self.v)
+        self.log_price = torch.where(mask, zero, self.log_price)
+        self.log_wealth = torch.where(mask, zero, self.log_wealth)
+        self.vol_sum = torch.where(mask, zero, self.vol_sum)
+        self.level = torch.where(mask, self.initial_level, self.level)
+        self.returns = torch.where(mask.unsqueeze(-1), 0.0, self.returns)
+
+    def _transition(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        move = self.moves[action.reshape(self.batch_size).long()]
+        self.level = (self.level + move).clamp(0, self.levels - 1)
+        fraction = self.level.to(torch.float64) / (self.levels - 1)
+        self.vol_sum = self.vol_sum + torch.sqrt(self.v)
+        log_return, self.v = self._market_step(self.v)
+        self.log_price = self.log_price + log_return
+        reward = torch.log1p(fraction * torch.expm1(log_return))
+        self.log_wealth = self.log_wealth + reward
+        if self.returns_window:
+            scaled = (log_return / math.sqrt(self.dt)).unsqueeze(-1)
+            self.returns = torch.cat([self.returns[:, 1:], scaled], dim=-1)
+        return reward, self.steps + 1 >= self.max_steps
+
+    def _observe(self) -> TensorDictBase:
+        fraction = self.level.to(torch.float64) / (self.levels - 1)
+        time_left = 1.0 - self.steps.to(torch.float64) / self.max_steps
+        obs = torch.cat([torch.stack([self.v, fraction, time_left], -1), self.returns], -1)
+        mean_vol = torch.where(
+            self.steps > 0, self.vol_sum / self.steps.clamp_min(1), torch.sqrt(self.v)
+        )
+        return self._td(
+            observation=obs.to(torch.float32),
+            log_wealth=self.log_wealth.to(torch.float32).unsqueeze(-1),
+            mean_volatility=mean_vol.to(torch.float32).unsqueeze(-1),
+        )
+
+
+@torch.no_grad()
+def fixed_level_baselines(num_paths: int, seed: int, **env_kwargs) -> dict[str, torch.Tensor]:
+    """Log wealth and modified Sharpe of every fixed investment level, on the same paths.
+
+    Each level l is held for the whole window (start at l, always "hold"); the market paths
+    do not depend on the actions, so every level sees the same ``num_paths`` paths for a seed.
+
+    Returns:
+        ``levels`` [L], ``log_wealth`` [L, num_paths], ``sharpe`` [L, num_paths],
+        ``buy_and_hold`` (the level-1.0 row index), ``best_fixed`` (the level with the best mean
+        modified Sharpe).
+    """
+    env_kwargs.pop("initial_position", None)
+    probe = PortfolioEnv(1, **env_kwargs)
+    levels = torch.arange(probe.levels, dtype=torch.float64) / (probe.levels - 1)
+    hold = int((probe.moves == 0).nonzero()[0])
+    wealth, sharpe = [], []
+    for level in levels.tolist():
+        env = PortfolioEnv(num_paths, initial_position=level, seed=seed, **env_kwargs)
+        td = env.reset()
+        for _ in range(env.max_steps):
+            td = env.step(td.set("action", torch.full(env.batch_size, hold, device=env.device)))
+            td = td["next"]
+        wealth.append(td["log_wealth"].squeeze(-1).double().cpu())
+        sharpe.append(
+            modified_sharpe(td["log_wealth"], td["mean_volatility"], env.v_hat)
+            .squeeze(-1)
+            .double()
+            .cpu()
+        )
+    sharpe_t = torch.stack(sharpe)
+    return {
+        "levels": levels,
+        "log_wealth": torch.stack(wealth),
+        "sharpe": sharpe_t,
+        "buy_and_hold": torch.tensor(probe.levels - 1),
+        "best_fixed": sharpe_t.mean(1).argmax(),
+    }

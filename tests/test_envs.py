@@ -1,0 +1,170 @@
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from envs import (
+    MountainCarEnv,
+    PortfolioEnv,
+    fixed_level_baselines,
+    make_env,
+    modified_sharpe,
+    optimal_steps,
+)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_mountain_car_matches_gymnasium(seed):
+    """Wall mode, 3 actions: the same transitions as gymnasium's MountainCar-v0."""
+    rng = np.random.default_rng(seed)
+    ref = gym.make("MountainCar-v0").unwrapped
+    obs, _ = ref.reset(seed=seed)
+    env = MountainCarEnv(
+        1, num_actions=3, start="uniform", back="wall", reward="gym", max_steps=10_000
+    )
+    td = env.reset()
+    env.set_state(torch.tensor(ref.state[0]), torch.tensor(ref.state[1]))
+    for _ in range(500):
+        a = int(rng.integers(3))
+        obs, r, term, _, _ = ref.step(a)
+        td = env.step(td.set("action", torch.tensor([a])))["next"]
+        np.testing.assert_allclose(td["observation"][0].numpy(), obs, atol=1e-6, rtol=0)
+        assert float(td["reward"]) == r and bool(td["terminated"]) == term
+        if term:
+            break
+
+
+def test_mountain_car_back_penalty_ends_episode():
+    env = MountainCarEnv(3, back="penalty")
+    td = env.reset()
+    env.set_state(torch.tensor([-1.19, -0.5, -0.5]), torch.tensor([-0.05, 0.0, 0.0]))
+    td = env.step(td.set("action", torch.tensor([0, 0, 1])))["next"]
+    assert td["reward"].squeeze(-1).tolist() == [-1.0, 0.0, 0.0]
+    assert td["terminated"].squeeze(-1).tolist() == [True, False, False]
+
+
+def test_mountain_car_goal_gives_plus_one():
+    env = MountainCarEnv(1)
+    td = env.reset()
+    env.set_state(torch.tensor(0.49), torch.tensor(0.05))
+    td = env.step(td.set("action", torch.tensor([1])))["next"]
+    assert float(td["reward"]) == 1.0 and bool(td["terminated"])
+
+
+def test_mountain_car_truncates_at_horizon():
+    env = MountainCarEnv(2, max_steps=5)
+    r = env.rollout(5, break_when_any_done=False)
+    assert r["next", "truncated"][:, -1].all() and not r["next", "truncated"][:, :-1].any()
+
+
+def test_reference_optimum_is_102_steps():
+    assert optimal_steps((-0.5, 0.0), max_switches=3, horizon=120) == 102
+
+
+def test_portfolio_without_noise_full_investment_is_the_stock():
+    env = PortfolioEnv(2, noise=False, initial_position=1.0, initial_volatility=0.5)
+    td = env.reset()
+    for _ in range(env.max_steps):
+        td = env.step(td.set("action", torch.full((2,), 1)))["next"]  # hold
+    torch.testing.assert_close(env.log_wealth, env.log_price)
+    assert td["done"].all()
+    # without noise the price is deterministic: S_T / S_0 = exp(int (mu - v/2) dt) > 1
+    assert (env.log_price > 0).all()
+
+
+def test_portfolio_moments_match_the_sde():
+    """E[v_t] = v_hat + (v_0 - v_hat) e^{-kappa t} and E[S_t / S_0] = e^{mu t}, at small dt."""
+    n, dt, v0 = 20_000, 1 / 2520, 0.6
+    env = PortfolioEnv(n, dt=dt, window=0.1, initial_volatility=v0, seed=0)
+    env.reset()
+    v, growth = [], []
+    for _ in range(env.max_steps):
+        log_return, env.v = env._market_step(env.v)
+        env.log_price = env.log_price + log_return
+    t = env.max_steps * dt
+    v, growth = env.v, env.log_price.exp()
+    ev = env.v_hat + (v0 - env.v_hat) * math.exp(-env.kappa * t)
+    es = math.exp(env.mu * t)
+    se_v, se_s = v.std() / math.sqrt(n), growth.std() / math.sqrt(n)
+    assert abs(v.mean() - ev) < 4 * se_v + 0.01 * ev
+    assert abs(growth.mean() - es) < 4 * se_s + 1e-3
+
+
+def test_portfolio_volatility_stays_positive():
+    env = PortfolioEnv(4096, sigma_v=8.0, kappa=30.0, dt=1 / 52, window=2.0, seed=3)
+    r = env.rollout(env.max_steps, break_when_any_done=False)
+    assert (r["next", "observation"][..., 0] > 0).all()
+    assert torch.isfinite(r["next", "reward"]).all()
+
+
+@pytest.mark.parametrize("cls", [MountainCarEnv, PortfolioEnv])
+def test_same_seed_same_paths(cls):
+    kw = {"start": "uniform"} if cls is MountainCarEnv else {}
+
+    def run(seed):
+        torch.manual_seed(0)  # rollout's random actions come from torch's global generator
+        return cls(8, seed=seed, **kw).rollout(30, break_when_any_done=False)
+
+    a, b, c = run(5), run(5), run(6)
+    torch.testing.assert_close(a["next", "observation"], b["next", "observation"])
+    assert not torch.equal(a["next", "observation"], c["next", "observation"])
+
+
+def test_partial_reset_keeps_other_elements():
+    env = PortfolioEnv(3, seed=0)
+    env.reset()
+    td = env.rand_step(env.reset())
+    v_before = env.v.clone()
+    mask = torch.tensor([[True], [False], [False]])
+    out = env.reset(td["next"].set("_reset", mask))
+    assert torch.equal(env.v[1:], v_before[1:]) and out["observation"].shape == (3, 3)
+
+
+def test_modified_sharpe():
+    lw = torch.tensor([0.2, -0.2, 0.0])
+    vol = torch.tensor([0.5, 2.0, 1.0])
+    torch.testing.assert_close(modified_sharpe(lw, vol, v_hat=0.25), torch.tensor([0.4, -0.4, 0.0]))
+
+
+def test_fixed_level_baselines_share_paths():
+    b = fixed_level_baselines(256, seed=0, noise=True)
+    assert b["sharpe"].shape == (11, 256) and (b["log_wealth"][0] == 0).all()
+    # every level sees the same market: level 1.0's rewards are the stock's log returns r_t, and
+    # level 0.3's log wealth is sum_t log(1 + 0.3 (e^{r_t} - 1)) on those same returns.
+    env = PortfolioEnv(256, seed=0, initial_position=1.0)
+    r = env.rollout(env.max_steps, lambda td: td.set("action", torch.full((256,), 1)))
+    stock = r["next", "reward"].squeeze(-1).double()
+    torch.testing.assert_close(b["log_wealth"][-1], stock.sum(1), atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        b["log_wealth"][3], torch.log1p(0.3 * torch.expm1(stock)).sum(1), atol=1e-4, rtol=0
+    )
+    assert int(b["best_fixed"]) == int(b["sharpe"].mean(1).argmax())
+
+
+ENV_NAMES = [
+    "mountain_car",
+    "portfolio",
+    "CartPole-v1",
+    "Acrobot-v1",
+    "Pendulum-v1",
+    "kernel_rl/MountainCar-v0",
+    "kernel_rl/Portfolio-v0",
+]
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_check_env_specs(name):
+    env = make_env(name, batch_size=1, seed=0)
+    check_env_specs(env)
+
+
+def test_batched_gym_env_and_bad_name():
+    env = make_env("CartPole-v1", batch_size=3, seed=0)
+    assert env.batch_size == (3,)
+    with pytest.raises(ValueError, match="unknown env"):
+        make_env("NoSuchEnv-v9")
+    with pytest.raises(ValueError, match="num_actions"):
+        make_env("mountain_car", num_actions=4)
