@@ -160,6 +160,12 @@ class RKHSFunction(nn.Module):
     @torch.no_grad()
     def assign_(self, centres: Tensor, coefficients: Tensor) -> RKHSFunction:
         """Replace every term by the given ones (in place, same buffers)."""
+        centres, coefficients = self._check_terms(centres, coefficients)
+        if centres.shape[0] > self.capacity:
+            raise ValueError(
+                f"{centres.shape[0]} kernels exceed capacity={self.capacity}: compress first "
+                "(kernel_rl.compression) or raise the capacity"
+            )
         self.clear_()
         return self.add_(centres, coefficients)
 

@@ -1,0 +1,99 @@
+"""Critics for a value-function baseline (paper §5): an MLP and a kernel ridge regression.
+
+Both are TensorDict modules reading ``"observation"`` and writing ``"state_value"`` [..., 1].
+The MLP is trained by the loss's ``loss_critic`` term with an ordinary optimizer; the kernel
+critic has no parameters to step and is refitted with ``fit`` on the loss's value targets.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+from torchrl.modules import MLP, ValueOperator
+
+from kernel_rl.kernels import Kernel
+from kernel_rl.policy import ObservationNormalizer
+from kernel_rl.rkhs import RKHSFunction
+
+__all__ = ["make_mlp_critic", "KernelRidgeCritic"]
+
+
+def make_mlp_critic(
+    observation_dim: int,
+    hidden: tuple[int, ...] = (64, 64),
+    normalizer: ObservationNormalizer | None = None,
+    in_key: str = "observation",
+) -> ValueOperator:
+    """A torchrl ``ValueOperator``: observation [..., d] -> state_value [..., 1] (tanh MLP)."""
+    mlp = MLP(
+        in_features=observation_dim,
+        out_features=1,
+        num_cells=list(hidden),
+        activation_class=nn.Tanh,
+    )
+    body = mlp if normalizer is None else nn.Sequential(normalizer, mlp)
+    return ValueOperator(body, in_keys=[in_key])
+
+
+class _KernelValue(nn.Module):
+    def __init__(self, function: RKHSFunction, normalizer: ObservationNormalizer):
+        super().__init__()
+        self.function, self.normalizer = function, normalizer
+
+    def forward(self, observation: Tensor) -> Tensor:
+        return self.function(self.normalizer(observation)).to(observation.dtype)
+
+
+class KernelRidgeCritic(TensorDictModule):
+    """V(y) = sum_j alpha_j k(b_j, y) fitted by kernel ridge regression of returns on observations.
+
+    ``fit`` uses the subset-of-regressors form on a random basis of at most ``budget`` samples:
+    alpha = (K_nb^T K_nb + ridge * K_bb)^{-1} K_nb^T target, which is exact kernel ridge
+    regression when every sample is in the basis.
+
+    Args:
+        kernel: kernel on normalised observations.
+        observation_dim: d.
+        ridge: the regulariser lambda > 0.
+        budget: basis size.
+        normalizer: observation map (identity if None).
+    """
+
+    def __init__(
+        self,
+        kernel: Kernel,
+        observation_dim: int,
+        ridge: float = 1e-2,
+        budget: int = 500,
+        normalizer: ObservationNormalizer | None = None,
+        in_key: str = "observation",
+    ):
+        if not ridge > 0:
+            raise ValueError(f"ridge must be > 0, got {ridge}")
+        function = RKHSFunction(kernel, observation_dim, 1, capacity=budget, dtype=torch.float64)
+        normalizer = normalizer or ObservationNormalizer.identity(observation_dim)
+        super().__init__(
+            _KernelValue(function, normalizer), in_keys=[in_key], out_keys=["state_value"]
+        )
+        self.ridge, self.budget = float(ridge), int(budget)
+
+    @property
+    def function(self) -> RKHSFunction:
+        return self.module.function
+
+    @torch.no_grad()
+    def fit(
+        self, observation: Tensor, target: Tensor, generator: torch.Generator | None = None
+    ) -> None:
+        """Refit on observation [N, d] and target [N] or [N, 1]."""
+        z = self.module.normalizer(observation.reshape(-1, observation.shape[-1]).double())
+        y = target.reshape(-1, 1).double()
+        n = z.shape[0]
+        basis = z[torch.randperm(n, generator=generator, device=z.device)[: self.budget]]
+        k = self.function.kernel
+        knb, kbb = k.gram(z, basis), k.gram(basis, basis)
+        a = knb.T @ knb + self.ridge * kbb
+        a.diagonal().add_(1e-10 * a.diagonal().mean())
+        alpha = torch.linalg.solve(a, knb.T @ y)
+        self.function.assign_(basis, alpha)

@@ -1,0 +1,393 @@
+"""Functional-gradient objectives against exact answers on a problem small enough to enumerate.
+
+The chain: 1-D observations, start at y0; action a in {0, 1} moves to y_{1+a}; a second action
+there ends the episode with reward R[state, action]. The sigmoid kernel policy depends on f only
+through f(y0), f(y1), f(y2), so J(f) is a closed-form function of three numbers, and its
+functional gradient is sum_s dJ/df(y_s) k(y_s, .).
+"""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Categorical
+
+from kernel_rl import RBFKernel, make_kernel_actor, policy_of
+from kernel_rl.compression import GreedyBasis, RandomSubset, project
+from kernel_rl.objectives import FunctionalReinforceLoss, OnlineGPOMDP
+from kernel_rl.update import FunctionalUpdate, StepSize
+
+Y = torch.tensor([[0.0], [0.7], [-0.6]], dtype=torch.float64)  # y0, y1 (after a=0), y2 (after a=1)
+R = torch.tensor([[1.0, 0.0], [0.2, 0.6]], dtype=torch.float64)  # reward at y1 / y2 for a = 0, 1
+TEST_POINTS = torch.linspace(-1.5, 1.5, 13, dtype=torch.float64).unsqueeze(-1)
+
+
+def make_actor():
+    actor = make_kernel_actor(Categorical(2), 1, RBFKernel(0.5), capacity=64, dtype=torch.float64)
+    f = policy_of(actor).function
+    f.add_(torch.tensor([[0.3], [-0.5]]), torch.tensor([[0.4], [-0.8]]))
+    return actor
+
+
+def exact_J(fvals: torch.Tensor) -> torch.Tensor:
+    """J from (f(y0), f(y1), f(y2)); mu(a=1 | y) = sigmoid(f(y))."""
+    p = torch.sigmoid(fvals)
+    second = torch.stack(
+        [(1 - p[1]) * R[0, 0] + p[1] * R[0, 1], (1 - p[2]) * R[1, 0] + p[2] * R[1, 1]]
+    )
+    return (1 - p[0]) * second[0] + p[0] * second[1]
+
+
+def J_of(actor) -> torch.Tensor:
+    return exact_J(policy_of(actor).function(Y)[:, 0])
+
+
+def exact_gradient_at(actor, points):
+    fvals = policy_of(actor).function(Y)[:, 0].clone().requires_grad_(True)
+    (d,) = torch.autograd.grad(exact_J(fvals), fvals)
+    return policy_of(actor).function.kernel(points, Y) @ d
+
+
+def sample_chain(actor, n, generator=None):
+    """n trajectories [n, 2] of the chain, sampled with the actor (a TensorDict like a collector's)."""
+    f = policy_of(actor).function
+    with torch.no_grad():
+        p0 = torch.sigmoid(f(Y[:1])[0, 0]).expand(n)
+        a0 = torch.bernoulli(p0, generator=generator).long()
+        y1 = Y[1 + a0]
+        p1 = torch.sigmoid(f(y1)[:, 0])
+        a1 = torch.bernoulli(p1, generator=generator).long()
+    obs = torch.stack([Y[0].expand(n, 1), y1], 1)
+    action = torch.stack([a0, a1], 1)
+    logp = torch.stack(
+        [torch.where(a0 == 1, p0, 1 - p0).log(), torch.where(a1 == 1, p1, 1 - p1).log()], 1
+    )
+    reward = torch.stack([torch.zeros(n, dtype=torch.float64), R[a0, a1]], 1)
+    done = torch.tensor([False, True]).expand(n, 2)
+    return TensorDict(
+        {
+            "observation": obs,
+            "action": action,
+            "action_log_prob": logp,
+            "next": {
+                "observation": torch.stack([y1, y1], 1),
+                "reward": reward.unsqueeze(-1),
+                "done": done.unsqueeze(-1),
+                "terminated": done.unsqueeze(-1),
+            },
+        },
+        batch_size=[n, 2],
+    )
+
+
+def estimate_at(out, kernel, points):
+    g = out["gradient"]
+    return kernel(points, g["centres"].double()) @ g["coefficients"].double()[:, 0]
+
+
+@pytest.mark.parametrize(
+    "returns, baseline",
+    [("total", "none"), ("total", "mean"), ("reward_to_go", "none"), ("reward_to_go", "mean")],
+)
+def test_batch_gradient_matches_exact_functional_gradient(returns, baseline):
+    torch.manual_seed(0)
+    actor = make_actor()
+    loss = FunctionalReinforceLoss(actor, gamma=1.0, returns=returns, baseline=baseline)
+    kernel = policy_of(actor).function.kernel
+    estimates = torch.stack(
+        [estimate_at(loss(sample_chain(actor, 4000)), kernel, TEST_POINTS) for _ in range(20)]
+    )
+    mean, se = estimates.mean(0), estimates.std(0) / math.sqrt(len(estimates))
+    exact = exact_gradient_at(actor, TEST_POINTS)
+    assert ((mean - exact).abs() <= 4 * se + 2e-3).all(), (mean, exact, se)
+
+
+def test_small_step_along_the_estimate_increases_J():
+    torch.manual_seed(1)
+    actor = make_actor()
+    before = J_of(actor)
+    out = FunctionalReinforceLoss(actor, gamma=1.0, baseline="mean")(sample_chain(actor, 20_000))
+    FunctionalUpdate(StepSize("constant", eta=0.5))(policy_of(actor).function, out["gradient"], 0)
+    assert J_of(actor) > before + 1e-4
+
+
+def test_directional_derivative_matches_finite_difference():
+    actor = make_actor()
+    f = policy_of(actor).function
+    x = torch.tensor([[0.25]], dtype=torch.float64)
+    eps = 1e-5
+    h = f.kernel(Y, x)[:, 0]  # f + eps k(x, .) shifts f(y_s) by eps k(y_s, x)
+    base = f(Y)[:, 0]
+    fd = (exact_J(base + eps * h) - exact_J(base - eps * h)) / (2 * eps)
+    # <grad J, k(x, .)>_H = (grad J)(x) by the reproducing property
+    torch.testing.assert_close(exact_gradient_at(actor, x)[0], fd, atol=1e-8, rtol=1e-6)
+
+
+def test_shrinkage_is_the_gradient_of_the_norm_penalty():
+    actor = make_actor()
+    f = policy_of(actor).function
+    old = f.like().copy_(f)
+    eta, lam = 0.1, 0.5
+    empty = TensorDict(
+        {"centres": torch.zeros(0, 1), "coefficients": torch.zeros(0, 1)}, batch_size=[0]
+    )
+    stats = FunctionalUpdate(StepSize("constant", eta=eta), regularization=lam)(f, empty, 0)
+    assert stats["shrink"] == pytest.approx(1 - eta * lam)
+    # (f_new - f) / eta = -lam f, the functional gradient of -lam/2 ||f||^2: check it on a direction h
+    h = old.like().add_(torch.tensor([[0.1]]), torch.tensor([[1.0]]))
+    step = (
+        old.like(capacity=old.capacity * 2)
+        .copy_(f)
+        .add_(old.active_centres, -old.active_coefficients)
+    )
+    e = 1e-6
+
+    def penalty(sign):
+        g = (
+            old.like(capacity=old.capacity * 2)
+            .copy_(old)
+            .add_(h.active_centres, sign * e * h.active_coefficients)
+        )
+        return -lam / 2 * g.norm() ** 2
+
+    fd = (penalty(1) - penalty(-1)) / (2 * e)
+    torch.testing.assert_close(step.inner(h) / eta, fd, atol=1e-6, rtol=1e-5)
+
+
+def make_g(n=200, d=2, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    return (
+        RBFKernel(0.4).double(),
+        torch.rand(n, d, generator=gen, dtype=torch.float64),
+        torch.randn(n, 2, generator=gen, dtype=torch.float64),
+    )
+
+
+def test_projection_residual_is_orthogonal_to_the_basis():
+    kernel, c, a = make_g()
+    basis = c[torch.randperm(200)[:40]]
+    comp = project(kernel, c, a, basis, eps=0.0)
+    # <g~ - g, k(b_i, .)>_H = g~(b_i) - g(b_i)
+    residual_at_basis = kernel(basis, basis) @ comp.coefficients - kernel(basis, c) @ a
+    assert residual_at_basis.abs().max() < 1e-7 * a.abs().max()
+    assert 0 < comp.relative_residual < 1
+
+
+@pytest.mark.parametrize("tol", [0.3, 0.1, 0.01])
+def test_greedy_meets_its_residual_target(tol):
+    kernel, c, a = make_g()
+    comp = GreedyBasis(budget=200, tol=tol)(kernel, c, a)
+    assert comp.relative_residual <= tol + 1e-6
+    assert comp.centres.shape[0] < 200
+    # and does better than a random basis of the same size
+    random = RandomSubset(comp.centres.shape[0], generator=torch.Generator().manual_seed(0))(
+        kernel, c, a
+    )
+    assert comp.relative_residual <= random.relative_residual
+
+
+def test_greedy_stops_at_budget():
+    kernel, c, a = make_g()
+    comp = GreedyBasis(budget=25)(kernel, c, a)
+    assert comp.centres.shape[0] == 25 and comp.relative_residual > 0
+
+
+def test_importance_weights_are_one_on_policy():
+    torch.manual_seed(2)
+    actor = make_actor()
+    td = sample_chain(actor, 500)
+    plain = FunctionalReinforceLoss(actor, gamma=1.0, importance="plain")(td)
+    none = FunctionalReinforceLoss(actor, gamma=1.0, importance="none")(td)
+    torch.testing.assert_close(plain["gradient", "coefficients"], none["gradient", "coefficients"])
+    assert float(plain["ess"]) == pytest.approx(500, rel=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["plain", "self_normalized"])
+def test_reweighted_old_data_matches_on_policy_in_expectation(mode):
+    torch.manual_seed(3)
+    old = make_actor()
+    new = make_actor()
+    policy_of(new).function.add_(torch.tensor([[0.0]]), torch.tensor([[0.7]]))
+    kernel = policy_of(new).function.kernel
+    loss = FunctionalReinforceLoss(new, gamma=1.0, baseline="none", importance=mode)
+    est = torch.stack(
+        [estimate_at(loss(sample_chain(old, 4000)), kernel, TEST_POINTS) for _ in range(20)]
+    )
+    mean, se = est.mean(0), est.std(0) / math.sqrt(len(est))
+    exact = exact_gradient_at(new, TEST_POINTS)
+    assert ((mean - exact).abs() <= 4 * se + 5e-3).all(), (mean, exact)
+
+
+@pytest.mark.parametrize("compressor", [RandomSubset(50), GreedyBasis(50)])
+def test_budget_is_never_exceeded(compressor):
+    torch.manual_seed(4)
+    actor = make_actor()
+    f = policy_of(actor).function
+    loss = FunctionalReinforceLoss(actor, gamma=1.0)
+    update = FunctionalUpdate(StepSize("constant", eta=0.3), 0.01, compressor=compressor)
+    ptr = f.centres.data_ptr()
+    for it in range(100):
+        update(f, loss(sample_chain(actor, 16))["gradient"], it)
+        assert f.num_kernels <= 50
+    assert f.centres.data_ptr() == ptr and f.capacity == 64
+
+
+def test_step_rules():
+    assert StepSize("constant", eta=0.2)(5) == 0.2
+    assert StepSize("decay", eta=1.0, decay_steps=10, decay_power=1)(10) == pytest.approx(0.5)
+    assert StepSize("norm", delta=0.5)(0, gradient_norm=2.0) == pytest.approx(0.25)
+    actor = make_actor()
+    f = policy_of(actor).function
+    out = FunctionalReinforceLoss(actor, gamma=1.0)(sample_chain(actor, 64))
+    g = f.like(capacity=256).add_(out["gradient", "centres"], out["gradient", "coefficients"])
+    before = f.like().copy_(f)
+    FunctionalUpdate(StepSize("norm", delta=0.1))(f, out["gradient"], 0)
+    diff = f.like(capacity=128).copy_(f).add_(before.active_centres, -before.active_coefficients)
+    assert float(diff.norm()) == pytest.approx(0.1, rel=1e-6) and float(g.norm()) > 0
+
+
+def test_set_keys_round_trip_and_errors():
+    actor = make_actor()
+    td = sample_chain(actor, 8)
+    loss = FunctionalReinforceLoss(actor, gamma=1.0)
+    expected = loss(td)["gradient", "coefficients"]
+    renamed = td.clone().rename_key_("observation", "obs")
+    loss.set_keys(observation="obs")
+    assert loss.tensor_keys.observation == "obs"
+    torch.testing.assert_close(loss(renamed)["gradient", "coefficients"], expected)
+    with pytest.raises(KeyError, match="obs"):
+        loss(td)
+    loss.set_keys(observation="observation")
+    bad = td.clone()
+    bad["next", "reward"][0, 1] = float("nan")
+    with pytest.raises(ValueError, match="reward"):
+        loss(bad)
+    with pytest.raises(KeyError, match="action_log_prob"):
+        FunctionalReinforceLoss(actor, importance="clip")(td.exclude("action_log_prob"))
+    with pytest.raises(ValueError, match="baseline"):
+        FunctionalReinforceLoss(actor, baseline="nope")
+    with pytest.raises(ValueError, match="gamma"):
+        FunctionalReinforceLoss(actor, gamma=1.5)
+
+
+def test_wrong_reward_shape_names_the_key():
+    actor = make_actor()
+    td = sample_chain(actor, 8)
+    bad = TensorDict({k: v for k, v in td.items() if k != "next"}, batch_size=[8, 2])
+    bad["next"] = TensorDict(
+        {"reward": torch.zeros(8, 2, 3), "done": td["next", "done"]}, batch_size=[8, 2]
+    )
+    with pytest.raises(ValueError, match="reward"):
+        FunctionalReinforceLoss(actor, gamma=1.0)(bad)
+
+
+def test_gpomdp_follows_algorithm_1():
+    """One env, T steps: Delta = (1/T) sum_t R_t sum_{s<=t} beta^(t-s) score_s, per kernel."""
+    torch.manual_seed(5)
+    actor = make_actor()
+    beta, T = 0.8, 6
+    est = OnlineGPOMDP(actor, num_envs=1, beta=beta, capacity=16)
+    obs = torch.randn(T, 1, 1, dtype=torch.float64)
+    act = torch.randint(2, (T, 1))
+    rew = torch.randn(T, 1, 1, dtype=torch.float64)
+    f = policy_of(actor).function
+    for t in range(T):
+        step = TensorDict(
+            {
+                "observation": obs[t],
+                "action": act[t],
+                "next": {"reward": rew[t], "done": torch.zeros(1, 1, dtype=torch.bool)},
+            },
+            batch_size=[1],
+        )
+        est.step(step)
+    p = torch.sigmoid(f(obs[:, 0])[:, 0])
+    score = act[:, 0].double() - p  # d log mu / d f for the sigmoid policy (eq. 1)
+    expected = torch.tensor(
+        [sum(rew[t, 0, 0] * beta ** (t - s) * score[s] for t in range(s, T)) / T for s in range(T)]
+    )
+    torch.testing.assert_close(est.gradient()["coefficients"][:, 0], expected.double())
+    est.restart()
+    assert est.count <= T and (est.delta == 0).all()
+
+
+def test_gpomdp_on_one_step_episodes_estimates_the_gradient():
+    """Bandit at y0 (each step a whole episode, beta=0): the estimate's mean is grad J."""
+    torch.manual_seed(6)
+    actor = make_actor()
+    f = policy_of(actor).function
+    B, T = 512, 40
+    est = OnlineGPOMDP(actor, num_envs=B, beta=0.0, capacity=B * T)
+    pay = torch.tensor([0.3, 1.0], dtype=torch.float64)
+    with torch.no_grad():
+        p = torch.sigmoid(f(Y[:1])[0, 0])
+    for _ in range(T):
+        a = torch.bernoulli(p.expand(B)).long()
+        est.step(
+            TensorDict(
+                {
+                    "observation": Y[0].expand(B, 1),
+                    "action": a,
+                    "next": {
+                        "reward": pay[a].unsqueeze(-1),
+                        "done": torch.ones(B, 1, dtype=torch.bool),
+                    },
+                },
+                batch_size=[B],
+            )
+        )
+    g = est.gradient()
+    value = float(g["coefficients"].sum())  # all kernels sit at y0
+    exact = float((pay[1] - pay[0]) * p * (1 - p))
+    assert value == pytest.approx(exact, abs=0.02)
+
+
+@pytest.mark.parametrize("kind", ["mlp", "kernel"])
+def test_critic_baseline_keeps_the_gradient_unbiased(kind):
+    from kernel_rl.objectives import KernelRidgeCritic, make_mlp_critic
+
+    torch.manual_seed(7)
+    actor = make_actor()
+    if kind == "mlp":
+        critic = make_mlp_critic(1, hidden=(8,)).double()
+    else:
+        critic = KernelRidgeCritic(RBFKernel(0.5), 1, ridge=1e-3, budget=8)
+        critic.fit(torch.tensor([[0.0], [0.7], [-0.6]]), torch.tensor([0.5, 0.4, 0.3]))
+    loss = FunctionalReinforceLoss(actor, gamma=1.0, baseline="critic", critic=critic)
+    kernel = policy_of(actor).function.kernel
+    outs = [loss(sample_chain(actor, 4000)) for _ in range(20)]
+    est = torch.stack([estimate_at(o, kernel, TEST_POINTS) for o in outs])
+    mean, se = est.mean(0), est.std(0) / math.sqrt(len(est))
+    assert ((mean - exact_gradient_at(actor, TEST_POINTS)).abs() <= 4 * se + 2e-3).all()
+    assert outs[0]["loss_critic"].requires_grad == (kind == "mlp")
+    targets = outs[0]["critic", "value_target"]
+    assert targets.shape == (8000, 1) and torch.isfinite(targets).all()
+
+
+def test_kernel_critic_fits_returns():
+    from kernel_rl.objectives import KernelRidgeCritic
+
+    critic = KernelRidgeCritic(RBFKernel(0.3), 1, ridge=1e-6, budget=100)
+    x = torch.linspace(-1, 1, 100).unsqueeze(-1)
+    critic.fit(x, torch.sin(3 * x))
+    out = critic(TensorDict({"observation": x}, [100]))["state_value"]
+    assert (out - torch.sin(3 * x)).abs().max() < 1e-3
+
+
+def test_gae_advantage_runs_with_a_critic():
+    from kernel_rl.objectives import make_mlp_critic
+
+    actor = make_actor()
+    loss = FunctionalReinforceLoss(
+        actor,
+        gamma=0.9,
+        baseline="critic",
+        critic=make_mlp_critic(1).double(),
+        advantage="gae",
+        normalize_advantage=True,
+    )
+    out = loss(sample_chain(actor, 64))
+    assert (
+        torch.isfinite(out["gradient", "coefficients"]).all() and out["loss_critic"].requires_grad
+    )
