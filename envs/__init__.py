@@ -12,7 +12,7 @@ from typing import Any
 
 import gymnasium as gym
 import torch
-from torchrl.envs import EnvBase, GymEnv
+from torchrl.envs import EnvBase, GymEnv, GymWrapper
 
 from envs.base import BatchedTorchEnv
 from envs.gym_adapter import TorchEnvAsGym
@@ -52,10 +52,12 @@ def make_env(
 
     Args:
         name: a project env name or a gymnasium id (``CartPole-v1``, ``Pendulum-v1``, ...).
-        batch_size: number of parallel copies (gymnasium ids: a gymnasium vector env).
+        batch_size: number of parallel copies (gymnasium ids: a synchronous gymnasium vector env).
         device: torch device of the env's outputs.
         seed: the env's seed.
         **kwargs: the env's own options (for a gymnasium id: passed to ``gymnasium.make``).
+
+    Discrete gymnasium actions use integer (``Categorical``) encoding, like the project's envs.
     """
     if name in PROJECT_ENVS:
         return PROJECT_ENVS[name](batch_size=batch_size, device=device, seed=seed, **kwargs)
@@ -63,9 +65,14 @@ def make_env(
         known = ", ".join(sorted(PROJECT_ENVS))
         raise ValueError(f"unknown env {name!r}: not one of {known} nor a gymnasium id")
     if batch_size > 1:
-        env = GymEnv(name, num_envs=batch_size, device=device, **kwargs)
+        # a synchronous gymnasium vector env (same-step autoreset): no worker processes
+        vector = gym.vector.SyncVectorEnv(
+            [lambda: gym.make(name, **kwargs) for _ in range(batch_size)],
+            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+        )
+        env = GymWrapper(vector, device=device, categorical_action_encoding=True)
     else:
-        env = GymEnv(name, device=device, **kwargs)
+        env = GymEnv(name, device=device, categorical_action_encoding=True, **kwargs)
     if seed is not None:
         env.set_seed(seed)
     return env

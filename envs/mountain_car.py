@@ -15,6 +15,7 @@ reaching the top (discounted by the return's gamma^t), 0 otherwise. Gymnasium's 
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Literal
 
 import torch
@@ -52,7 +53,9 @@ class MountainCarEnv(BatchedTorchEnv):
     Args:
         batch_size: number of cars.
         num_actions: 2 (the paper: back / forward) or 3 (gymnasium: back / none / forward).
-        start: ``"fixed"`` at ``start_state`` (the paper) or ``"uniform"`` (gymnasium's).
+        start: ``"fixed"`` at ``start_state`` (the paper), ``"uniform"`` (gymnasium's
+            x ~ U[-0.6, -0.4], v = 0) or ``"state_space"`` (exploring starts: x ~ U[-1.2, 0.5),
+            v ~ U[-0.07, 0.07]).
         start_state: (x, v) of the fixed start.
         back: ``"penalty"`` (leaving x < -1.2 ends the episode) or ``"wall"`` (gymnasium).
         reward: ``"paper"`` (+1 at the goal, -1 out of the back) or ``"gym"`` (-1 per step).
@@ -67,7 +70,7 @@ class MountainCarEnv(BatchedTorchEnv):
         self,
         batch_size: int = 1,
         num_actions: Literal[2, 3] = 2,
-        start: Literal["fixed", "uniform"] = "fixed",
+        start: Literal["fixed", "uniform", "state_space"] = "fixed",
         start_state: tuple[float, float] = PAPER_START,
         back: Literal["penalty", "wall"] = "penalty",
         reward: Literal["paper", "gym"] = "paper",
@@ -77,7 +80,7 @@ class MountainCarEnv(BatchedTorchEnv):
     ):
         for name, value, allowed in (
             ("num_actions", num_actions, (2, 3)),
-            ("start", start, ("fixed", "uniform")),
+            ("start", start, ("fixed", "uniform", "state_space")),
             ("back", back, ("penalty", "wall")),
             ("reward", reward, ("paper", "gym")),
         ):
@@ -112,9 +115,13 @@ class MountainCarEnv(BatchedTorchEnv):
             v0 = torch.full_like(self.v, self.start_state[1])
         else:
             u = torch.rand(
-                self.batch_size, generator=self.rng, device=self.device, dtype=torch.float64
+                2, *self.batch_size, generator=self.rng, device=self.device, dtype=torch.float64
             )
-            x0, v0 = -0.6 + 0.2 * u, torch.zeros_like(self.v)
+            if self.start == "uniform":
+                x0, v0 = -0.6 + 0.2 * u[0], torch.zeros_like(self.v)
+            else:
+                x0 = MIN_POSITION + (GOAL_POSITION - MIN_POSITION) * u[0]
+                v0 = MAX_SPEED * (2 * u[1] - 1)
         self.x = torch.where(mask, x0, self.x)
         self.v = torch.where(mask, v0, self.v)
 
@@ -145,6 +152,7 @@ class MountainCarEnv(BatchedTorchEnv):
         )
 
 
+@lru_cache(maxsize=32)
 @torch.no_grad()
 def optimal_steps(
     start_state: tuple[float, float] = PAPER_START,

@@ -67,6 +67,9 @@ class PortfolioEnv(BatchedTorchEnv):
         initial_position: the starting fraction invested (rounded to a level).
         initial_volatility: v_0, or ``"stationary"`` for a draw after a one-year burn-in.
         returns_window: k recent stock returns added to the observation (0: none).
+        reward: ``"log"`` (the per-step log growth, additive: Figure 5) or ``"sharpe"`` (the
+            episode's modified Sharpe ratio, paid at its last step: a path-dependent reward
+            that policy search optimises directly, Figure 4).
         noise: False switches both Brownian motions off (deterministic paths, for tests).
         device, seed: see ``BatchedTorchEnv``.
     """
@@ -85,6 +88,7 @@ class PortfolioEnv(BatchedTorchEnv):
         initial_position: float = 0.5,
         initial_volatility: float | str = "stationary",
         returns_window: int = 0,
+        reward: str = "log",
         noise: bool = True,
         device: str | torch.device = "cpu",
         seed: int | None = None,
@@ -102,6 +106,9 @@ class PortfolioEnv(BatchedTorchEnv):
             raise ValueError(
                 f"initial_volatility must be > 0 or 'stationary', got {initial_volatility}"
             )
+        if reward not in ("log", "sharpe"):
+            raise ValueError(f"reward must be 'log' or 'sharpe', got {reward!r}")
+        self.reward_kind = reward
         if returns_window < 0:
             raise ValueError(f"returns_window must be >= 0, got {returns_window}")
         self.mu, self.v_hat, self.kappa, self.sigma_v = mu, v_hat, kappa, sigma_v
@@ -180,12 +187,16 @@ class PortfolioEnv(BatchedTorchEnv):
         self.vol_sum = self.vol_sum + torch.sqrt(self.v)
         log_return, self.v = self._market_step(self.v)
         self.log_price = self.log_price + log_return
-        reward = torch.log1p(fraction * torch.expm1(log_return))
-        self.log_wealth = self.log_wealth + reward
+        log_growth = torch.log1p(fraction * torch.expm1(log_return))
+        self.log_wealth = self.log_wealth + log_growth
         if self.returns_window:
             scaled = (log_return / math.sqrt(self.dt)).unsqueeze(-1)
             self.returns = torch.cat([self.returns[:, 1:], scaled], dim=-1)
-        return reward, self.steps + 1 >= self.max_steps
+        end = self.steps + 1 >= self.max_steps
+        if self.reward_kind == "log":
+            return log_growth, end
+        sharpe = modified_sharpe(self.log_wealth, self.vol_sum / (self.steps + 1), self.v_hat)
+        return torch.where(end, sharpe, 0.0), end
 
     def _observe(self) -> TensorDictBase:
         fraction = self.level.to(torch.float64) / (self.levels - 1)

@@ -35,6 +35,7 @@ __all__ = [
     "make_kernel_actor",
     "policy_of",
     "predict",
+    "resolve_head",
 ]
 
 Head = Literal["sigmoid", "softmax", "gaussian"]
@@ -255,6 +256,16 @@ def policy_of(actor: ProbabilisticActor) -> KernelPolicy:
     raise TypeError("this actor holds no KernelPolicy")
 
 
+def resolve_head(space: ActionSpace, head: Head | Literal["auto"] = "auto") -> tuple[Head, int]:
+    """The head for an action space (``auto``: sigmoid for 2 actions, softmax for more, gaussian
+    for a box) and the output dimension of f it needs."""
+    if head == "auto":
+        head = "gaussian" if not space.discrete else ("sigmoid" if space.n == 2 else "softmax")
+    if space.discrete == (head == "gaussian") or (head == "sigmoid" and space.n != 2):
+        raise ValueError(f"head={head!r} does not fit the action space {space}")
+    return head, 1 if head == "sigmoid" else space.n
+
+
 def make_kernel_actor(
     action_space: ActionSpace | TensorSpec,
     observation_dim: int,
@@ -287,11 +298,7 @@ def make_kernel_actor(
         if isinstance(action_space, ActionSpace)
         else ActionSpace.from_spec(action_space)
     )
-    if head == "auto":
-        head = "gaussian" if not space.discrete else ("sigmoid" if space.n == 2 else "softmax")
-    if space.discrete == (head == "gaussian") or (head == "sigmoid" and space.n != 2):
-        raise ValueError(f"head={head!r} does not fit the action space {space}")
-    output_dim = 1 if head == "sigmoid" else space.n
+    head, output_dim = resolve_head(space, head)
     function = RKHSFunction(
         kernel, observation_dim, output_dim, capacity, dtype=dtype, device=device
     )

@@ -43,7 +43,7 @@ class FunctionalReinforceLoss(LossModule):
 
     Output: a TensorDict with ``loss_objective`` (minus the surrogate: its backward steps any
     parametric part and the Gaussian log-std), ``loss_critic``, ``loss_entropy`` (minus the mean
-    entropy, for logging), ``entropy``, ``num_trajectories``, ``return_mean`` (mean r(tau)),
+    entropy, for logging), ``entropy``, ``num_trajectories``, ``return_mean`` (mean discounted r(tau)),
     ``ess`` (effective sample size of rho), and two sample tables:
     ``gradient`` [N] with ``centres`` [N, d] and ``coefficients`` [N, A], and ``critic`` [N]
     with ``observation`` and ``value_target`` [N, 1].
@@ -267,7 +267,7 @@ class FunctionalReinforceLoss(LossModule):
                 "loss_entropy": -terms.entropy.mean().detach(),
                 "entropy": terms.entropy.mean().detach(),
                 "num_trajectories": torch.tensor(n),
-                "return_mean": total.mean().float(),
+                "return_mean": total[has_samples].mean().float(),
                 "ess": ess.float(),
             },
             batch_size=[],

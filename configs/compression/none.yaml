@@ -1,0 +1,2 @@
+name: none
+budget: 2000

@@ -1,0 +1,10 @@
+# Gymnasium's Mountain Car: 3 actions, wall at the back, -1 per step, start x ~ U[-0.6, -0.4].
+name: mountain_car
+batch_size: 32
+max_steps: 200
+options:
+  num_actions: 3
+  start: uniform
+  back: wall
+  reward: gym
+eval_options: {}

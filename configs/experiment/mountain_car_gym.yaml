@@ -1,0 +1,21 @@
+# @package _global_
+# Trained on gymnasium's start distribution and rewards (3 actions, wall, -1 per step), evaluated
+# on gymnasium's own MountainCar-v0 through torchrl's GymEnv (its 200-step limit).
+defaults:
+  - override /env: mountain_car_gym
+
+env:
+  eval_name: MountainCar-v0
+  eval_options: {}
+  batch_size: 32
+  max_steps: 200
+kernel:
+  lengthscale: 0.2
+algorithm:
+  iterations: 40
+  gamma: 0.99
+  baseline: mean
+  step: norm
+  delta: 5.0
+eval:
+  episodes: 100

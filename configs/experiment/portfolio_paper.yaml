@@ -1,0 +1,24 @@
+# @package _global_
+# §4.2: the stochastic-volatility portfolio, small position changes, the modified Sharpe ratio as
+# the (path-dependent) reward; learning curve against buy-and-hold and the best fixed level.
+defaults:
+  - override /env: portfolio
+
+env:
+  batch_size: 128
+  options:
+    reward: sharpe
+policy:
+  normalize: none
+kernel:
+  lengthscale: 0.3
+algorithm:
+  iterations: 40
+  gamma: 1.0
+  returns: total
+  baseline: mean
+  step: norm
+  delta: 2.0
+eval:
+  episodes: 1000
+  every: 5

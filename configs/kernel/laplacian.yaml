@@ -1,0 +1,2 @@
+name: laplacian
+lengthscale: 0.3

@@ -1,0 +1,2 @@
+name: rbf
+lengthscale: 0.2    # in normalised observation units (the obs box mapped to [-1, 1]^d)

@@ -1,0 +1,3 @@
+# needs `pip install -e ".[tensorboard]"`
+name: tensorboard
+progress: true

@@ -1,0 +1,7 @@
+# §5: f plus a small MLP, the MLP stepped by Adam from the same surrogate.
+head: auto
+capacity: 2000
+normalize: bounds
+init_log_std: 0.0
+parametric_hidden: [32]
+parametric_lr: 0.001

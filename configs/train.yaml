@@ -1,0 +1,33 @@
+# A training run: one entry per swappable part. `python train.py group=option key=value ...`
+defaults:
+  - train_schema
+  - _self_
+  - env: mountain_car
+  - kernel: rbf
+  - policy: kernel
+  - algorithm: batch
+  - critic: none
+  - compression: random
+  - collector: sync
+  - logger: csv
+  - experiment: null
+
+seed: 0
+device: cpu          # cpu | cuda | cuda:N
+resume: null         # a run dir or a checkpoint file to continue from
+checkpoint_every: 10
+plots: true
+eval:
+  episodes: 10
+  every: 5
+  greedy: true
+  seed: 12345
+
+hydra:
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

@@ -1,0 +1,92 @@
+"""Training checkpoints: everything needed to continue a run exactly, without pickled code.
+
+A checkpoint is a dict of plain values and tensors (``torch.load(weights_only=True)`` reads it):
+the policy (as ``save_policy`` writes it, so ``load_policy`` opens a checkpoint too), the critic
+and optimizer states, the replay store's batches, the compression generator, the iteration and
+env-step counters, the metric history and the run's config.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+
+from kernel_rl.serialization import atomic_save, policy_record, safe_load
+
+__all__ = ["TrainState", "save_checkpoint", "load_checkpoint", "find_checkpoint"]
+
+FORMAT = "kernel_rl.checkpoint/1"
+FILENAME = "checkpoint.pt"
+
+
+@dataclass
+class TrainState:
+    """The counters and logs of a run (the modules hold the rest)."""
+
+    iteration: int = 0
+    env_steps: int = 0
+    wall_time_s: float = 0.0
+    history: list[dict] = field(default_factory=list)
+    near_optimal_iteration: int | None = None
+
+
+def _td_to_dict(td: TensorDict) -> dict:
+    return {"batch_size": list(td.batch_size), "data": td.to_dict()}
+
+
+def save_checkpoint(
+    path: str | Path,
+    *,
+    cfg: DictConfig,
+    state: TrainState,
+    actor,
+    critic=None,
+    optimizers: dict[str, torch.optim.Optimizer] | None = None,
+    generator: torch.Generator | None = None,
+    replay: list[TensorDict] | None = None,
+) -> Path:
+    """Write the checkpoint atomically (temp file + rename)."""
+    record = {
+        "format": FORMAT,
+        "config": OmegaConf.to_container(cfg, resolve=True),
+        "policy": policy_record(actor),
+        "critic": None
+        if critic is None
+        else {k: v.detach().cpu() for k, v in critic.state_dict().items()},
+        "optimizers": {k: o.state_dict() for k, o in (optimizers or {}).items()},
+        "generator": None if generator is None else generator.get_state(),
+        "replay": [_td_to_dict(td.cpu()) for td in (replay or [])],
+        "state": {
+            "iteration": state.iteration,
+            "env_steps": state.env_steps,
+            "wall_time_s": state.wall_time_s,
+            "history": state.history,
+            "near_optimal_iteration": state.near_optimal_iteration,
+        },
+    }
+    return atomic_save(record, path)
+
+
+def find_checkpoint(path: str | Path) -> Path:
+    """A checkpoint file, or the ``checkpoint.pt`` inside a run directory."""
+    path = Path(path)
+    candidate = path / FILENAME if path.is_dir() else path
+    if not candidate.is_file():
+        raise FileNotFoundError(f"no checkpoint at {candidate}")
+    return candidate
+
+
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> dict:
+    """Read a checkpoint (no code is unpickled); replay batches come back as TensorDicts."""
+    obj = safe_load(find_checkpoint(path), map_location=device)
+    if obj.get("format") != FORMAT:
+        raise ValueError(
+            f"{path} is not a kernel_rl training checkpoint (format {obj.get('format')!r})"
+        )
+    obj["replay"] = [TensorDict(r["data"], batch_size=r["batch_size"]) for r in obj["replay"]]
+    obj["state"] = TrainState(**obj["state"])
+    return obj

@@ -1,0 +1,248 @@
+"""Structured configs of a training run, registered in Hydra's ConfigStore.
+
+Each dataclass is the schema of one config group (``configs/<group>/*.yaml`` fill it in); OmegaConf
+rejects a wrong type with the key's name, and ``validate`` rejects out-of-range values, before any
+training starts. The same dataclasses build a run from Python without Hydra:
+``run(OmegaConf.structured(TrainConfig(...)))``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
+
+__all__ = [
+    "EnvConfig",
+    "KernelConfig",
+    "PolicyConfig",
+    "AlgorithmConfig",
+    "CriticConfig",
+    "CompressionConfig",
+    "CollectorConfig",
+    "LoggerConfig",
+    "EvalConfig",
+    "TrainConfig",
+    "EvaluateConfig",
+    "validate",
+    "register_configs",
+]
+
+
+@dataclass
+class EnvConfig:
+    """``name``: ``mountain_car``, ``portfolio`` or a gymnasium id; ``options``: the env's kwargs
+    for training; ``eval_name`` / ``eval_options``: another env and option overrides for
+    evaluation; ``max_steps``: the steps per env copy in each collected batch (and the episode
+    limit of Mountain Car)."""
+
+    name: str = MISSING
+    eval_name: str | None = None
+    batch_size: int = 32
+    max_steps: int = 400
+    options: dict[str, Any] = field(default_factory=dict)
+    eval_options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class KernelConfig:
+    """``name``: rbf | laplacian | matern; ``lengthscale`` in normalised observation units."""
+
+    name: str = "rbf"
+    lengthscale: Any = 0.2
+    nu: float = 2.5
+
+
+@dataclass
+class PolicyConfig:
+    """``head``: auto | sigmoid | softmax | gaussian; ``normalize``: bounds | none;
+    ``parametric_hidden``: hidden sizes of an MLP added to f (empty: none)."""
+
+    head: str = "auto"
+    capacity: int = 2000
+    normalize: str = "bounds"
+    init_log_std: float = 0.0
+    parametric_hidden: list[int] = field(default_factory=list)
+    parametric_lr: float = 1e-3
+
+
+@dataclass
+class AlgorithmConfig:
+    """``name``: batch (§3) | online (Algorithm 1). ``step``: constant | decay | norm."""
+
+    name: str = "batch"
+    iterations: int = 30
+    gamma: float = 0.99
+    returns: str = "reward_to_go"
+    baseline: str = "mean"
+    normalize_advantage: bool = False
+    entropy_coef: float = 0.0
+    step: str = "norm"
+    eta: float = 1.0
+    delta: float = 5.0
+    decay_steps: float = 10.0
+    decay_power: float = 1.0
+    regularization: float = 0.0
+    reuse_batches: int = 0
+    importance: str = "self_normalized"
+    importance_clip: float = 10.0
+    beta: float = 0.95
+    update_every: int = 50
+
+
+@dataclass
+class CriticConfig:
+    """``name``: none | mlp | kernel. ``advantage``: mc | gae."""
+
+    name: str = "none"
+    advantage: str = "mc"
+    gae_lambda: float = 0.95
+    hidden: list[int] = field(default_factory=lambda: [64, 64])
+    lr: float = 1e-3
+    updates: int = 5
+    ridge: float = 1e-2
+    budget: int = 500
+    lengthscale: float = 0.3
+
+
+@dataclass
+class CompressionConfig:
+    """``name``: none | random | greedy; ``budget``: most kernels in the policy."""
+
+    name: str = "random"
+    budget: int = 1500
+    tol: float = 0.0
+    eps: float = 1e-8
+    gradient_budget: int | None = None
+
+
+@dataclass
+class CollectorConfig:
+    """``name``: sync (torchrl ``Collector``) | multi_sync (``MultiSyncCollector``)."""
+
+    name: str = "sync"
+    num_workers: int = 2
+
+
+@dataclass
+class LoggerConfig:
+    """``name``: csv | tensorboard."""
+
+    name: str = "csv"
+    progress: bool = True
+
+
+@dataclass
+class EvalConfig:
+    episodes: int = 10
+    every: int = 5
+    greedy: bool = True
+    seed: int = 12345
+
+
+@dataclass
+class TrainConfig:
+    seed: int = 0
+    device: str = "cpu"
+    resume: str | None = None
+    checkpoint_every: int = 10
+    plots: bool = True
+    env: EnvConfig = field(default_factory=EnvConfig)
+    kernel: KernelConfig = field(default_factory=KernelConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    algorithm: AlgorithmConfig = field(default_factory=AlgorithmConfig)
+    critic: CriticConfig = field(default_factory=CriticConfig)
+    compression: CompressionConfig = field(default_factory=CompressionConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+@dataclass
+class EvaluateConfig(TrainConfig):
+    """``python -m kernel_rl.evaluate checkpoint=PATH env=NAME``."""
+
+    checkpoint: str = MISSING
+
+
+def _choices(key: str, value: Any, allowed: tuple) -> None:
+    if value not in allowed:
+        raise ValueError(f"{key} must be one of {list(allowed)}, got {value!r}")
+
+
+def _positive(key: str, value: Any, strict: bool = True) -> None:
+    if value is None or (value <= 0 if strict else value < 0):
+        raise ValueError(f"{key} must be {'>' if strict else '>='} 0, got {value!r}")
+
+
+def validate(cfg: DictConfig) -> DictConfig:
+    """Check every value against its schema and range; raises ``ValueError`` naming the key.
+
+    Returns the config merged onto the ``TrainConfig`` schema (so types are checked too).
+    """
+    try:
+        schema = EvaluateConfig if "checkpoint" in cfg else TrainConfig
+        cfg = OmegaConf.merge(OmegaConf.structured(schema), cfg)
+    except Exception as err:  # omegaconf's ValidationError names the full key
+        raise ValueError(f"invalid config: {err}") from err
+    a, c, k, p, x = cfg.algorithm, cfg.compression, cfg.kernel, cfg.policy, cfg.critic
+    if not str(cfg.device).startswith(("cpu", "cuda")):
+        raise ValueError(f"device must be cpu or cuda[:n], got {cfg.device!r}")
+    _positive("env.batch_size", cfg.env.batch_size)
+    _positive("env.max_steps", cfg.env.max_steps)
+    _choices("kernel.name", k.name, ("rbf", "laplacian", "matern"))
+    ls = list(k.lengthscale) if isinstance(k.lengthscale, ListConfig) else [k.lengthscale]
+    for v in ls:
+        if not isinstance(v, int | float) or isinstance(v, bool) or not v > 0:
+            raise ValueError(
+                f"kernel.lengthscale must be a positive number or list of them, got {k.lengthscale!r}"
+            )
+    _choices("kernel.nu", k.nu, (1.5, 2.5))
+    _choices("policy.head", p.head, ("auto", "sigmoid", "softmax", "gaussian"))
+    _choices("policy.normalize", p.normalize, ("bounds", "none"))
+    _positive("policy.capacity", p.capacity)
+    _positive("policy.parametric_lr", p.parametric_lr)
+    _choices("algorithm.name", a.name, ("batch", "online"))
+    _positive("algorithm.iterations", a.iterations)
+    if not 0 <= a.gamma <= 1:
+        raise ValueError(f"algorithm.gamma must be in [0, 1], got {a.gamma}")
+    _choices("algorithm.returns", a.returns, ("total", "reward_to_go"))
+    _choices("algorithm.baseline", a.baseline, ("none", "mean", "critic"))
+    _choices("algorithm.step", a.step, ("constant", "decay", "norm"))
+    for key in ("eta", "delta", "decay_steps", "importance_clip", "update_every"):
+        _positive(f"algorithm.{key}", a[key])
+    for key in ("regularization", "reuse_batches", "entropy_coef", "decay_power"):
+        _positive(f"algorithm.{key}", a[key], strict=False)
+    _choices("algorithm.importance", a.importance, ("none", "plain", "clip", "self_normalized"))
+    if not 0 <= a.beta < 1:
+        raise ValueError(f"algorithm.beta must be in [0, 1), got {a.beta}")
+    _choices("critic.name", x.name, ("none", "mlp", "kernel"))
+    _choices("critic.advantage", x.advantage, ("mc", "gae"))
+    if (a.baseline == "critic") != (x.name != "none"):
+        raise ValueError("algorithm.baseline=critic and critic.name (mlp | kernel) go together")
+    for key in ("lr", "updates", "ridge", "budget", "lengthscale"):
+        _positive(f"critic.{key}", x[key])
+    _choices("compression.name", c.name, ("none", "random", "greedy"))
+    _positive("compression.budget", c.budget)
+    if c.name != "none" and c.budget > p.capacity:
+        raise ValueError(f"compression.budget={c.budget} exceeds policy.capacity={p.capacity}")
+    if not 0 <= c.tol < 1:
+        raise ValueError(f"compression.tol must be in [0, 1), got {c.tol}")
+    _positive("compression.eps", c.eps, strict=False)
+    if c.gradient_budget is not None:
+        _positive("compression.gradient_budget", c.gradient_budget)
+    _choices("collector.name", cfg.collector.name, ("sync", "multi_sync"))
+    _positive("collector.num_workers", cfg.collector.num_workers)
+    _choices("logger.name", cfg.logger.name, ("csv", "tensorboard"))
+    _positive("eval.episodes", cfg.eval.episodes)
+    _positive("eval.every", cfg.eval.every)
+    _positive("checkpoint_every", cfg.checkpoint_every)
+    return cfg
+
+
+def register_configs() -> None:
+    """Register the schemas ``train_schema`` and ``evaluate_schema`` (first in the root configs)."""
+    ConfigStore.instance().store(name="train_schema", node=TrainConfig)
+    ConfigStore.instance().store(name="evaluate_schema", node=EvaluateConfig)
