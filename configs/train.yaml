@@ -14,6 +14,7 @@ defaults:
 
 seed: 0
 device: cpu          # cpu | cuda | cuda:N
+run_dir: null        # where outputs go (null: Hydra's run dir)
 resume: null         # a run dir or a checkpoint file to continue from
 checkpoint_every: 10
 plots: true

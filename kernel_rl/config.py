@@ -146,6 +146,7 @@ class EvalConfig:
 class TrainConfig:
     seed: int = 0
     device: str = "cpu"
+    run_dir: str | None = None
     resume: str | None = None
     checkpoint_every: int = 10
     plots: bool = True

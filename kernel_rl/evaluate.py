@@ -43,13 +43,12 @@ def rollout_episodes(actor: ProbabilisticActor, env, steps: int, greedy: bool) -
 
 
 def optimum_for(cfg: DictConfig) -> int | None:
-    """The reference optimum of the evaluation Mountain Car, if its start is fixed."""
+    """The reference optimum of the evaluation Mountain Car (within 200 steps, whatever the episode
+    limit), if its start is fixed."""
     env = make_env(cfg, evaluation=True, batch_size=1)
     if not isinstance(env, envs.MountainCarEnv) or env.start != "fixed":
         return None
-    return envs.optimal_steps(
-        env.start_state, env.num_actions, env.back, horizon=min(env.max_steps, 200)
-    )
+    return envs.optimal_steps(env.start_state, env.num_actions, env.back, horizon=200)
 
 
 @torch.no_grad()

@@ -123,10 +123,13 @@ class ObservationNormalizer(nn.Module):
 
     @classmethod
     def from_bounds(cls, low: Tensor, high: Tensor) -> ObservationNormalizer:
-        low, high = torch.as_tensor(low).flatten(), torch.as_tensor(high).flatten()
-        finite = torch.isfinite(low) & torch.isfinite(high) & (high > low)
-        loc = torch.where(finite, (high + low) / 2, torch.zeros_like(low))
-        scale = torch.where(finite, (high - low) / 2, torch.ones_like(low))
+        low = torch.as_tensor(low, dtype=torch.float64).flatten()
+        high = torch.as_tensor(high, dtype=torch.float64).flatten()
+        loc, scale = (high + low) / 2, (high - low) / 2
+        # unbounded dimensions (infinite or float-max bounds) are left as they are
+        bounded = torch.isfinite(loc) & torch.isfinite(scale) & (scale > 0) & (scale < 1e30)
+        loc = torch.where(bounded, loc, torch.zeros_like(loc))
+        scale = torch.where(bounded, scale, torch.ones_like(scale))
         return cls(loc, scale)
 
     @classmethod

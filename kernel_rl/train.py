@@ -9,6 +9,7 @@ resumed from its checkpoint ends with the same policy as an uninterrupted run.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import time
 from contextlib import contextmanager
@@ -37,12 +38,16 @@ NEAR_OPTIMAL = 1.05
 
 
 def output_dir(cfg: DictConfig) -> Path:
-    """Hydra's run dir (version_base 1.3 does not chdir), or ``outputs/python`` outside Hydra."""
+    """``run_dir`` if set, else Hydra's run dir (version_base 1.3 does not chdir), else a fresh
+    ``outputs/python/<time>-<pid>`` outside Hydra."""
     from hydra.core.hydra_config import HydraConfig
 
-    if HydraConfig.initialized():
-        return Path(HydraConfig.get().runtime.output_dir)
-    path = Path("outputs") / "python" / time.strftime("%Y-%m-%d_%H-%M-%S")
+    if cfg.run_dir is not None:
+        path = Path(cfg.run_dir)
+    elif HydraConfig.initialized():
+        path = Path(HydraConfig.get().runtime.output_dir)
+    else:
+        path = Path("outputs") / "python" / f"{time.strftime('%Y-%m-%d_%H-%M-%S')}-{os.getpid()}"
     path.mkdir(parents=True, exist_ok=True)
     return path
 
@@ -96,6 +101,11 @@ def make_collector(cfg: DictConfig, env, actor, frames: int, reset_each: bool):
     return Collector(
         env, actor, frames_per_batch=frames, total_frames=-1, reset_at_each_iter=reset_each
     )
+
+
+def chronological(replay: ReplayBuffer) -> list[TensorDictBase]:
+    """The stored batches, oldest first (the ring buffer's order depends on where it wrapped)."""
+    return sorted(replay.storage, key=lambda b: int(b["collector", "iteration"].reshape(-1)[0]))
 
 
 def episode_stats(batch: TensorDictBase) -> dict[str, float]:
@@ -171,7 +181,7 @@ def run(cfg: DictConfig) -> float:
             critic=critic,
             optimizers=optimizers,
             generator=generator,
-            replay=list(replay.storage),
+            replay=chronological(replay),
         )
 
     iterator = iter(collector)
@@ -201,8 +211,11 @@ def run(cfg: DictConfig) -> float:
             else:
                 batch.set(("collector", "mask"), first_episode_mask(batch["next", "done"]))
                 metrics.update(episode_stats(batch))
+                batch.set(
+                    ("collector", "iteration"), torch.full(batch.shape, it, device=batch.device)
+                )
                 replay.extend([batch])
-                outs = [loss(old) for old in replay.storage]
+                outs = [loss(old) for old in chronological(replay)]
                 out = outs[-1]
                 gradient = (
                     torch.cat([o["gradient"] for o in outs]) if len(outs) > 1 else out["gradient"]

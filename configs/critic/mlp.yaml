@@ -1,6 +1,10 @@
-# a torchrl ValueOperator MLP; pair with algorithm.baseline=critic
-name: mlp
-advantage: mc
-hidden: [64, 64]
-lr: 0.001
-updates: 5
+# @package _global_
+# a torchrl ValueOperator MLP as the baseline (sets algorithm.baseline=critic)
+critic:
+  name: mlp
+  advantage: mc
+  hidden: [64, 64]
+  lr: 0.001
+  updates: 5
+algorithm:
+  baseline: critic

@@ -1,0 +1,255 @@
+"""The training pipeline end to end: configs, train.py, multirun, resume, evaluation, errors."""
+
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
+
+from kernel_rl import builders, load_policy, policy_of
+from kernel_rl.checkpoint import load_checkpoint
+from kernel_rl.config import register_configs, validate
+from kernel_rl.train import run
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "configs"
+GROUPS = ["env", "kernel", "policy", "algorithm", "critic", "compression", "collector", "logger"]
+EXPERIMENTS = sorted(p.stem for p in (CONFIGS / "experiment").glob("*.yaml"))
+TINY = [
+    "env.batch_size=4",
+    "env.max_steps=60",
+    "eval.episodes=2",
+    "logger.progress=false",
+    "plots=false",
+]
+register_configs()
+
+
+def compose_train(overrides=()):
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        return compose("train", overrides=list(overrides))
+
+
+def options(group):
+    return sorted(p.stem for p in (CONFIGS / group).glob("*.yaml"))
+
+
+@pytest.mark.parametrize("group, option", [(g, o) for g in GROUPS for o in options(g)])
+def test_every_config_composes_and_instantiates(group, option):
+    cfg = validate(compose_train([f"{group}={option}"]))
+    env = builders.make_env(cfg, batch_size=2)
+    actor = builders.make_actor(cfg, env)
+    critic = builders.make_critic(cfg, env)
+    loss = builders.make_loss(cfg, actor, critic)
+    update = builders.make_update(cfg, torch.Generator().manual_seed(0))
+    td = env.rollout(3, actor, break_when_any_done=False)
+    assert loss is not None and update is not None and td.shape == (2, 3)
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_experiments_compose(experiment):
+    cfg = validate(compose_train([f"experiment={experiment}"]))
+    assert cfg.algorithm.iterations >= 1
+
+
+def train(tmp_path, *overrides, check=True, timeout=300):
+    cmd = [sys.executable, str(ROOT / "train.py"), f"hydra.run.dir={tmp_path}", *overrides]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=tmp_path)
+    if check:
+        assert out.returncode == 0, out.stderr[-3000:]
+    return out
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_two_iterations_per_experiment_through_train_py(tmp_path, experiment):
+    train(tmp_path, f"experiment={experiment}", "algorithm.iterations=2", *TINY, "plots=true")
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    for key in (
+        "eval_return",
+        "eval_episode_length",
+        "iterations",
+        "env_steps",
+        "wall_time_s",
+        "num_kernels",
+        "checkpoint",
+    ):
+        assert key in summary
+    assert summary["iterations"] == 2 and Path(summary["checkpoint"]).is_file()
+    assert (tmp_path / "learning_curve.png").stat().st_size > 0
+    assert (tmp_path / "policy.png").stat().st_size > 0
+    assert (tmp_path / "logs" / "scalars").is_dir()
+    if "mountain_car" in experiment:
+        assert {"eval_steps_to_goal", "optimal_steps", "near_optimal_iteration"} <= set(summary)
+    if experiment == "mountain_car_paper":
+        assert summary["optimal_steps"] == 102
+    load_policy(summary["checkpoint"])  # the checkpoint opens as a policy
+
+
+def test_multirun_two_jobs(tmp_path):
+    cmd = [
+        sys.executable,
+        str(ROOT / "train.py"),
+        "-m",
+        "seed=0,1",
+        "algorithm.iterations=1",
+        *TINY,
+        f"hydra.sweep.dir={tmp_path}",
+        "hydra/launcher=joblib_local",
+    ]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-3000:]
+    summaries = sorted(tmp_path.glob("*/summary.json"))
+    assert len(summaries) == 2
+    seeds = {OmegaConf.load(p.parent / "config.yaml").seed for p in summaries}
+    assert seeds == {0, 1}
+
+
+def final_coefficients(checkpoint):
+    actor = load_policy(checkpoint)
+    f = policy_of(actor).function
+    return f.active_centres.clone(), f.active_coefficients.clone()
+
+
+def test_resumed_run_equals_uninterrupted(tmp_path):
+    base = TINY + ["compression.budget=150", "policy.capacity=300", "algorithm.reuse_batches=1"]
+    run(compose_train(base + ["algorithm.iterations=4", f"run_dir={tmp_path / 'full'}"]))
+    run(compose_train(base + ["algorithm.iterations=2", f"run_dir={tmp_path / 'half'}"]))
+    run(
+        compose_train(
+            base
+            + [
+                "algorithm.iterations=4",
+                f"run_dir={tmp_path / 'resumed'}",
+                f"resume={tmp_path / 'half'}",
+            ]
+        )
+    )
+    a = final_coefficients(tmp_path / "full" / "checkpoint.pt")
+    b = final_coefficients(tmp_path / "resumed" / "checkpoint.pt")
+    assert a[0].shape[0] > 0
+    torch.testing.assert_close(a[0], b[0], atol=0, rtol=0)
+    torch.testing.assert_close(a[1], b[1], atol=0, rtol=0)
+    state = load_checkpoint(tmp_path / "resumed")["state"]
+    assert state.iteration == 4 and len(state.history) == 4
+
+
+def test_sigterm_checkpoints_and_resumes(tmp_path):
+    args = [
+        f"hydra.run.dir={tmp_path / 'run'}",
+        "algorithm.iterations=200",
+        *TINY,
+        "checkpoint_every=1000",
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), *args],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    logs = tmp_path / "run" / "logs" / "scalars" / "train"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (logs.is_dir() and any(logs.iterdir())):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-2000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["interrupted"] and 1 <= summary["iterations"] < 200
+    k = summary["iterations"]
+    # resuming the interrupted run to k+1 iterations equals an uninterrupted run of k+1
+    run(
+        compose_train(
+            [
+                *TINY,
+                f"algorithm.iterations={k + 1}",
+                f"run_dir={tmp_path / 'resumed'}",
+                f"resume={tmp_path / 'run'}",
+            ]
+        )
+    )
+    run(compose_train([*TINY, f"algorithm.iterations={k + 1}", f"run_dir={tmp_path / 'full'}"]))
+    a = final_coefficients(tmp_path / "full" / "checkpoint.pt")
+    b = final_coefficients(tmp_path / "resumed" / "checkpoint.pt")
+    torch.testing.assert_close(a[1], b[1], atol=0, rtol=0)
+
+
+INVALID = [
+    ("kernel.lengthscale=-1", "kernel.lengthscale"),
+    ("kernel.lengthscale=abc", "kernel.lengthscale"),
+    ("kernel.name=polynomial", "kernel.name"),
+    ("algorithm.iterations=0", "algorithm.iterations"),
+    ("algorithm.iterations=many", "algorithm.iterations"),
+    ("algorithm.gamma=1.5", "algorithm.gamma"),
+    ("algorithm.step=adam", "algorithm.step"),
+    ("algorithm.beta=1.0", "algorithm.beta"),
+    ("compression.budget=0", "compression.budget"),
+    ("compression.budget=100000", "compression.budget"),
+    ("compression.name=pca", "compression.name"),
+    ("env.batch_size=0", "env.batch_size"),
+    ("device=tpu", "device"),
+    ("seed=abc", "seed"),
+    ("algorithm.baseline=critic", "critic.name"),
+    ("policy.head=tanh", "policy.head"),
+    ("logger.name=wandb", "logger.name"),
+]
+
+
+@pytest.mark.parametrize("override, key", INVALID)
+def test_invalid_config_rejected_naming_the_key(tmp_path, override, key):
+    # a wrong type fails when Hydra composes onto the schema, a bad value in validate()
+    with pytest.raises((ValueError, ConfigCompositionException), match=key.replace(".", r"\.")):
+        run(compose_train([override, f"run_dir={tmp_path}"]))
+    assert not (tmp_path / "checkpoint.pt").exists()
+
+
+def test_invalid_config_through_train_py_fails_before_training(tmp_path):
+    out = train(tmp_path, "kernel.lengthscale=-0.5", check=False)
+    assert out.returncode != 0 and "kernel.lengthscale" in out.stderr
+    assert not (tmp_path / "checkpoint.pt").exists()
+
+
+def test_corrupt_or_truncated_checkpoint_gives_a_clear_error(tmp_path):
+    run(compose_train([*TINY, "algorithm.iterations=1", f"run_dir={tmp_path / 'ok'}"]))
+    good = (tmp_path / "ok" / "checkpoint.pt").read_bytes()
+    (tmp_path / "trunc.pt").write_bytes(good[: len(good) // 2])
+    with pytest.raises(ValueError, match="truncated or corrupt"):
+        run(compose_train([*TINY, f"run_dir={tmp_path / 'r'}", f"resume={tmp_path / 'trunc.pt'}"]))
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        run(compose_train([*TINY, f"run_dir={tmp_path / 'r2'}", f"resume={tmp_path / 'missing'}"]))
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("echo pwned",))
+
+    (tmp_path / "evil.pt").write_bytes(
+        pickle.dumps({"format": "kernel_rl.checkpoint/1", "x": Evil()})
+    )
+    with pytest.raises(ValueError, match="not a readable"):
+        load_checkpoint(tmp_path / "evil.pt")
+
+
+def test_evaluate_cli(tmp_path):
+    run(compose_train([*TINY, "algorithm.iterations=1", f"run_dir={tmp_path / 'run'}"]))
+    cmd = [
+        sys.executable,
+        "-m",
+        "kernel_rl.evaluate",
+        f"checkpoint={tmp_path / 'run' / 'checkpoint.pt'}",
+        "env=mountain_car",
+        "eval.episodes=3",
+        f"hydra.run.dir={tmp_path / 'eval'}",
+    ]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    metrics = json.loads((tmp_path / "eval" / "eval.json").read_text())
+    assert {"return", "episode_length", "goal_rate"} <= set(metrics)
