@@ -21,6 +21,7 @@ from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import ListStorage, ReplayBuffer
 from torchrl.record.loggers import CSVLogger, Logger
+from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
 import envs
@@ -88,19 +89,23 @@ def make_logger(cfg: DictConfig, run_dir: Path) -> Logger:
 
 
 def make_collector(cfg: DictConfig, env, actor, frames: int, reset_each: bool):
-    if cfg.collector.name == "multi_sync":
-        return MultiSyncCollector(
-            [lambda: builders.make_env(cfg)] * cfg.collector.num_workers,
-            actor,
-            frames_per_batch=frames * cfg.collector.num_workers,
-            total_frames=-1,
-            reset_at_each_iter=reset_each,
-            cat_results="stack",
-            auto_register_policy_transforms=False,
-        )
-    return Collector(
-        env, actor, frames_per_batch=frames, total_frames=-1, reset_at_each_iter=reset_each
+    """A torchrl collector of ``frames`` steps per env copy set (``[B, T]`` batches)."""
+    common = dict(
+        total_frames=-1, reset_at_each_iter=reset_each, auto_register_policy_transforms=False
     )
+    if cfg.collector.name == "multi_sync":
+        workers = cfg.collector.num_workers
+        return MultiSyncCollector(
+            [lambda: builders.make_env(cfg)] * workers,
+            actor,
+            frames_per_batch=frames * workers,
+            cat_results="stack",
+            # workers read a private copy, refreshed by update_policy_weights_() after each update:
+            # the policy's fixed-capacity buffers make that in-place copy possible
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+            **common,
+        )
+    return Collector(env, actor, frames_per_batch=frames, **common)
 
 
 def chronological(replay: ReplayBuffer) -> list[TensorDictBase]:
@@ -192,11 +197,10 @@ def run(cfg: DictConfig) -> float:
             t0 = time.perf_counter()
             if not online or it == 0:
                 s = iteration_seed(cfg.seed, it)
-                env.set_seed(s)
+                collector.set_seed(s)  # every worker's env, from (seed, iteration)
                 torch.manual_seed(s)
             batch = next(iterator)
-            if batch.batch_dims == 1:
-                batch = batch.unsqueeze(0)
+            batch = batch.reshape(-1, batch.shape[-1])  # [copies, T], whatever the collector
             t1 = time.perf_counter()
             metrics = {"iteration": it + 1}
             if online:

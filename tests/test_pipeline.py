@@ -253,3 +253,14 @@ def test_evaluate_cli(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     metrics = json.loads((tmp_path / "eval" / "eval.json").read_text())
     assert {"return", "episode_length", "goal_rate"} <= set(metrics)
+
+
+def test_multi_process_collector_trains(tmp_path):
+    """MultiSyncCollector workers get the updated policy through the in-place weight sync."""
+    run(
+        compose_train(
+            [*TINY, "collector=multi_sync", "algorithm.iterations=2", f"run_dir={tmp_path}"]
+        )
+    )
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["iterations"] == 2 and summary["env_steps"] == 2 * 2 * 4 * 60
