@@ -1,0 +1,263 @@
+"""Kernel sums by a kd-tree with cached node weights and a guaranteed error (paper §3.2).
+
+The tree is built over the centres in scaled coordinates z = c / lengthscale, where a stationary
+kernel is a non-increasing profile of the Euclidean distance. Each node caches its bounding box and
+the sum of its coefficients (signed, per output) and of their absolute values. A query y descends
+the tree; at a node whose box lies between distances r_min and r_max of y, every kernel value in
+it lies in [k(r_max), k(r_min)], so replacing each by the midpoint k_mid errs by at most
+(k(r_min) - k(r_max)) / 2 per unit of |coefficient|. The node's cached estimate
+k_mid * sum(a_i) is taken when that half-width is at most ``atol``; otherwise the query recurses
+(and sums a leaf exactly). Summed over the nodes taken, for every query and output j:
+
+    |f_tree(y)_j - f(y)_j| <= atol * sum_i |a_ij|.
+
+``atol = 0`` takes only nodes whose kernel values are all equal (in practice: exact sums).
+Build O(N log N) (median splits on the widest dimension, by quickselect); queries run in
+parallel over the CPU's cores (numba). Arithmetic is float64.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from numba import njit, prange
+from torch import Tensor
+
+from kernel_rl.kernels import (
+    Kernel,
+    LaplacianKernel,
+    MaternKernel,
+    RBFKernel,
+    ScaleKernel,
+    StationaryKernel,
+)
+
+__all__ = ["KDTree", "tree_supports"]
+
+RBF, LAPLACE, MATERN15, MATERN25 = 0, 1, 2, 3
+
+
+def _kernel_code(kernel: Kernel) -> tuple[StationaryKernel, int, float]:
+    """(stationary base kernel, profile code, output scale), or ValueError."""
+    scale = 1.0
+    while isinstance(kernel, ScaleKernel):
+        scale *= kernel.outputscale
+        kernel = kernel.base
+    if isinstance(kernel, RBFKernel):
+        return kernel, RBF, scale
+    if isinstance(kernel, LaplacianKernel):
+        return kernel, LAPLACE, scale
+    if isinstance(kernel, MaternKernel):
+        return kernel, MATERN15 if kernel.nu == 1.5 else MATERN25, scale
+    raise ValueError(
+        f"the tree backend needs a stationary kernel (RBF, Laplacian, Matérn, or a scaling of one), "
+        f"got {type(kernel).__name__}"
+    )
+
+
+def tree_supports(kernel: Kernel) -> bool:
+    try:
+        _kernel_code(kernel)
+    except ValueError:
+        return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _profile_sq(code, r2):
+    if code == 0:
+        return math.exp(-0.5 * r2)
+    r = math.sqrt(r2)
+    if code == 1:
+        return math.exp(-r)
+    if code == 2:
+        s = math.sqrt(3.0) * r
+        return (1.0 + s) * math.exp(-s)
+    s = math.sqrt(5.0) * r
+    return (1.0 + s + s * s / 3.0) * math.exp(-s)
+
+
+@njit(cache=True)
+def _select(perm, z, start, end, k, dim):
+    """Reorder perm[start:end] so that perm[k] has the k-th smallest z[., dim] (quickselect)."""
+    lo, hi = start, end - 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        pivot = z[perm[mid], dim]
+        i, j = lo, hi
+        while i <= j:
+            while z[perm[i], dim] < pivot:
+                i += 1
+            while z[perm[j], dim] > pivot:
+                j -= 1
+            if i <= j:
+                perm[i], perm[j] = perm[j], perm[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            return
+
+
+@njit(cache=True)
+def _build(z, a, leaf_size):
+    n, d = z.shape
+    out_dim = a.shape[1]
+    leaves = 1  # median splits halve the size: at most this many leaves
+    while leaves * leaf_size < n:
+        leaves *= 2
+    max_nodes = 2 * leaves
+    perm = np.arange(n)
+    start = np.zeros(max_nodes, np.int64)
+    end = np.zeros(max_nodes, np.int64)
+    left = -np.ones(max_nodes, np.int64)
+    right = -np.ones(max_nodes, np.int64)
+    lo = np.zeros((max_nodes, d))
+    hi = np.zeros((max_nodes, d))
+    wsum = np.zeros((max_nodes, out_dim))
+    stack = np.zeros(max_nodes, np.int64)
+    count = 1
+    start[0], end[0] = 0, n
+    top = 1
+    stack[0] = 0
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        s, e = start[node], end[node]
+        for j in range(d):
+            lo[node, j] = np.inf
+            hi[node, j] = -np.inf
+        for p in range(s, e):
+            i = perm[p]
+            for j in range(d):
+                v = z[i, j]
+                if v < lo[node, j]:
+                    lo[node, j] = v
+                if v > hi[node, j]:
+                    hi[node, j] = v
+        if e - s <= leaf_size:
+            for p in range(s, e):
+                for c in range(out_dim):
+                    wsum[node, c] += a[perm[p], c]
+            continue
+        dim, width = 0, -1.0
+        for j in range(d):
+            if hi[node, j] - lo[node, j] > width:
+                dim, width = j, hi[node, j] - lo[node, j]
+        if width <= 0.0:  # all points equal: a leaf, however many
+            for p in range(s, e):
+                for c in range(out_dim):
+                    wsum[node, c] += a[perm[p], c]
+            continue
+        m = (s + e) // 2
+        _select(perm, z, s, e, m, dim)
+        for child, cs, ce in ((count, s, m), (count + 1, m, e)):
+            start[child], end[child] = cs, ce
+            stack[top] = child
+            top += 1
+        left[node], right[node] = count, count + 1
+        count += 2
+    # internal weights, children before parents (children have larger indices)
+    for node in range(count - 1, -1, -1):
+        if left[node] >= 0:
+            for c in range(out_dim):
+                wsum[node, c] = wsum[left[node], c] + wsum[right[node], c]
+    return perm, start[:count], end[:count], left[:count], right[:count], lo[:count], hi[:count], wsum[:count]
+
+
+@njit(cache=True, parallel=True, fastmath=True)
+def _query(zq, z, a, start, end, left, right, lo, hi, wsum, code, outscale, atol, depth):
+    """z, a in tree order (leaf points contiguous)."""
+    m, d = zq.shape
+    out_dim = a.shape[1]
+    out = np.zeros((m, out_dim))
+    half = atol / outscale  # accept a node when (k_max - k_min) / 2 <= half
+    for q in prange(m):
+        stack = np.empty(2 * depth + 2, np.int64)
+        top = 1
+        stack[0] = 0
+        while top > 0:
+            top -= 1
+            node = stack[top]
+            dmin, dmax = 0.0, 0.0
+            for j in range(d):
+                x = zq[q, j]
+                below, above = lo[node, j] - x, x - hi[node, j]
+                g = below if below > 0.0 else (above if above > 0.0 else 0.0)
+                dmin += g * g
+                far = x - lo[node, j] if x - lo[node, j] > hi[node, j] - x else hi[node, j] - x
+                dmax += far * far
+            kmax, kmin = _profile_sq(code, dmin), _profile_sq(code, dmax)
+            if kmax - kmin <= 2.0 * half:
+                mid = 0.5 * (kmax + kmin)
+                for c in range(out_dim):
+                    out[q, c] += mid * wsum[node, c]
+            elif left[node] < 0:
+                for p in range(start[node], end[node]):
+                    r2 = 0.0
+                    for j in range(d):
+                        t = z[p, j] - zq[q, j]
+                        r2 += t * t
+                    k = _profile_sq(code, r2)
+                    for c in range(out_dim):
+                        out[q, c] += k * a[p, c]
+            else:
+                stack[top] = left[node]
+                stack[top + 1] = right[node]
+                top += 2
+        for c in range(out_dim):
+            out[q, c] *= outscale
+    return out
+
+
+class KDTree:
+    """A kd-tree over the terms of f = sum_i a_i k(c_i, .) that evaluates f within ``atol``.
+
+    Args:
+        kernel: a stationary kernel (or a positive scaling of one).
+        centres: [N, d].
+        coefficients: [N, A].
+        leaf_size: most points in a leaf.
+    """
+
+    def __init__(self, kernel: Kernel, centres: Tensor, coefficients: Tensor, leaf_size: int = 32):
+        base, self.code, self.outscale = _kernel_code(kernel)
+        if leaf_size < 1:
+            raise ValueError(f"leaf_size must be >= 1, got {leaf_size}")
+        ls = base.lengthscale.detach().cpu().double().numpy()
+        self.inv_lengthscale = 1.0 / ls
+        self.z = np.ascontiguousarray(centres.detach().cpu().double().numpy() * self.inv_lengthscale)
+        self.a = np.ascontiguousarray(coefficients.detach().cpu().double().numpy())
+        self.n, self.out_dim = self.a.shape
+        if self.n:
+            perm, self.start, self.end, self.left, self.right, self.lo, self.hi, self.wsum = _build(
+                self.z, self.a, leaf_size
+            )
+            # points in tree order: a leaf's points are contiguous in memory
+            self.z, self.a = np.ascontiguousarray(self.z[perm]), np.ascontiguousarray(self.a[perm])
+            self.depth = int(math.ceil(math.log2(max(2, self.n / leaf_size)))) + 2
+        self.leaf_size = leaf_size
+
+    @property
+    def num_nodes(self) -> int:
+        return 0 if not self.n else len(self.start)
+
+    def __call__(self, queries: Tensor, atol: float) -> Tensor:
+        """f(queries) [M, d] -> [M, A], within atol * sum_i |a_i| per output."""
+        if atol < 0 or not math.isfinite(atol):
+            raise ValueError(f"atol must be finite and >= 0, got {atol}")
+        m = queries.shape[0]
+        if self.n == 0 or m == 0:
+            return queries.new_zeros(m, self.out_dim)
+        zq = np.ascontiguousarray(queries.detach().cpu().double().numpy() * self.inv_lengthscale)
+        out = _query(
+            zq, self.z, self.a, self.start, self.end, self.left, self.right,
+            self.lo, self.hi, self.wsum, self.code, self.outscale, float(atol), self.depth + 64,
+        )
+        return torch.from_numpy(out).to(device=queries.device, dtype=queries.dtype)
+
