@@ -29,6 +29,16 @@ __all__ = [
 ]
 
 
+def neg_exp_(x: Tensor) -> Tensor:
+    """exp(-x) in place, with x capped where exp(-x) would become a denormal float.
+
+    Denormal arithmetic is tens of times slower on x86 (in exp and in the matmul that follows);
+    the cap changes a kernel value by less than 1e-34 (float32) or 1e-300 (float64).
+    """
+    cap = 80.0 if x.dtype in (torch.float32, torch.float16, torch.bfloat16) else 700.0
+    return x.clamp_(max=cap).neg_().exp_()
+
+
 def _check_points(x: Tensor, name: str, dim: int | None) -> None:
     if not isinstance(x, Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
@@ -129,18 +139,27 @@ class RBFKernel(StationaryKernel):
     """Gaussian kernel k(x, y) = exp(-||x - y||^2 / (2 lengthscale^2))."""
 
     def profile(self, r: Tensor) -> Tensor:
-        return torch.exp(-0.5 * r * r)
+        return neg_exp_(0.5 * r * r)
 
     def profile_sq(self, r2: Tensor) -> Tensor:
         """exp(-r^2 / 2) of the squared scaled distance, in place."""
-        return r2.clamp_min_(0).mul_(-0.5).exp_()
+        return neg_exp_(r2.clamp_min_(0).mul_(0.5))
+
+    def gram(self, x1: Tensor, x2: Tensor) -> Tensor:
+        # -r^2 / 2 = a.b - |a|^2/2 - |b|^2/2 as one matmul of augmented points [a, -|a|^2/2, 1] and
+        # [b, 1, -|b|^2/2]; then one clamp and exp in place: two passes over the Gram block.
+        z1, z2 = self.scale_inputs(x1), self.scale_inputs(x2)
+        u = torch.cat([z1, -0.5 * z1.pow(2).sum(-1, keepdim=True), torch.ones_like(z1[:, :1])], -1)
+        v = torch.cat([z2, torch.ones_like(z2[:, :1]), -0.5 * z2.pow(2).sum(-1, keepdim=True)], -1)
+        cap = 80.0 if z1.dtype == torch.float32 else 700.0  # see neg_exp_
+        return (u @ v.T).clamp_(min=-cap, max=0.0).exp_()
 
 
 class LaplacianKernel(StationaryKernel):
     """Laplacian kernel k(x, y) = exp(-||x - y|| / lengthscale)."""
 
     def profile(self, r: Tensor) -> Tensor:
-        return torch.exp(-r)
+        return neg_exp_(r.clone())
 
 
 class MaternKernel(StationaryKernel):
@@ -158,9 +177,9 @@ class MaternKernel(StationaryKernel):
     def profile(self, r: Tensor) -> Tensor:
         if self.nu == 1.5:
             s = math.sqrt(3.0) * r
-            return (1.0 + s) * torch.exp(-s)
+            return (1.0 + s) * neg_exp_(s.clone())
         s = math.sqrt(5.0) * r
-        return (1.0 + s + s * s / 3.0) * torch.exp(-s)
+        return (1.0 + s + s * s / 3.0) * neg_exp_(s.clone())
 
     def config(self) -> dict:
         return {**super().config(), "nu": self.nu}

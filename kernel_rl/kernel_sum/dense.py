@@ -6,8 +6,8 @@ from torch import Tensor
 
 from kernel_rl.kernels import Kernel
 
-#: default number of Gram entries held at once (2^22 float32 entries = 16 MiB per block).
-DEFAULT_BLOCK = 1 << 22
+#: default number of Gram entries held at once (2^20 float32 entries = 4 MiB per block).
+DEFAULT_BLOCK = 1 << 20
 
 
 def dense_kernel_sum(
@@ -34,8 +34,8 @@ def dense_kernel_sum(
     out = queries.new_zeros(m, coefficients.shape[1])
     if n == 0 or m == 0:
         return out
-    nb = min(n, block)
-    qb = max(1, block // nb)
+    qb = min(m, 2048, block)  # wide query blocks, so the centre loop streams over memory
+    nb = max(1, block // qb)
     for q0 in range(0, m, qb):
         q = queries[q0 : q0 + qb]
         acc = out[q0 : q0 + qb]

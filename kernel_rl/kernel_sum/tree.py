@@ -6,8 +6,10 @@ the sum of its coefficients (signed, per output) and of their absolute values. A
 the tree; at a node whose box lies between distances r_min and r_max of y, every kernel value in
 it lies in [k(r_max), k(r_min)], so replacing each by the midpoint k_mid errs by at most
 (k(r_min) - k(r_max)) / 2 per unit of |coefficient|. The node's cached estimate
-k_mid * sum(a_i) is taken when that half-width is at most ``atol``; otherwise the query recurses
-(and sums a leaf exactly). Summed over the nodes taken, for every query and output j:
+k_mid * sum(a_i) is taken when that error fits the remaining error budget: every node visited
+brings atol * sum|a_i| of its own, and what earlier nodes left unused carries over (far nodes,
+visited first, use almost none of theirs). Otherwise the query recurses, and sums a leaf exactly.
+For every query and output j:
 
     |f_tree(y)_j - f(y)_j| <= atol * sum_i |a_ij|.
 
@@ -120,6 +122,7 @@ def _build(z, a, leaf_size):
     lo = np.zeros((max_nodes, d))
     hi = np.zeros((max_nodes, d))
     wsum = np.zeros((max_nodes, out_dim))
+    wabs = np.zeros((max_nodes, out_dim))
     stack = np.zeros(max_nodes, np.int64)
     count = 1
     start[0], end[0] = 0, n
@@ -144,6 +147,7 @@ def _build(z, a, leaf_size):
             for p in range(s, e):
                 for c in range(out_dim):
                     wsum[node, c] += a[perm[p], c]
+                    wabs[node, c] += abs(a[perm[p], c])
             continue
         dim, width = 0, -1.0
         for j in range(d):
@@ -153,6 +157,7 @@ def _build(z, a, leaf_size):
             for p in range(s, e):
                 for c in range(out_dim):
                     wsum[node, c] += a[perm[p], c]
+                    wabs[node, c] += abs(a[perm[p], c])
             continue
         m = (s + e) // 2
         _select(perm, z, s, e, m, dim)
@@ -167,36 +172,57 @@ def _build(z, a, leaf_size):
         if left[node] >= 0:
             for c in range(out_dim):
                 wsum[node, c] = wsum[left[node], c] + wsum[right[node], c]
-    return perm, start[:count], end[:count], left[:count], right[:count], lo[:count], hi[:count], wsum[:count]
+                wabs[node, c] = wabs[left[node], c] + wabs[right[node], c]
+    n_ = count
+    return perm, start[:n_], end[:n_], left[:n_], right[:n_], lo[:n_], hi[:n_], wsum[:n_], wabs[:n_]
+
+
+@njit(cache=True, inline="always")
+def _box_dist2(zq, q, lo, hi, node, d):
+    """Squared distances from query q to the nearest and farthest points of a node's box."""
+    dmin, dmax = 0.0, 0.0
+    for j in range(d):
+        x = zq[q, j]
+        below, above = lo[node, j] - x, x - hi[node, j]
+        g = below if below > 0.0 else (above if above > 0.0 else 0.0)
+        dmin += g * g
+        far = x - lo[node, j] if x - lo[node, j] > hi[node, j] - x else hi[node, j] - x
+        dmax += far * far
+    return dmin, dmax
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def _query(zq, z, a, start, end, left, right, lo, hi, wsum, code, outscale, atol, depth):
-    """z, a in tree order (leaf points contiguous)."""
+def _query(zq, z, a, start, end, left, right, lo, hi, wsum, wabs, code, outscale, atol, depth):
+    """Depth-first, farther child first; z, a in tree order (a leaf's points contiguous).
+
+    Every node visited is allotted atol * sum|a| of its points; an accepted node's error is at most
+    (k_max - k_min) / 2 * sum|a|, exact leaves err by 0, and what a node does not use carries over
+    (``slack``) to the nodes after it. The errors so never exceed atol * sum_i |a_i| in total.
+    """
     m, d = zq.shape
     out_dim = a.shape[1]
     out = np.zeros((m, out_dim))
-    half = atol / outscale  # accept a node when (k_max - k_min) / 2 <= half
+    tol = atol / outscale  # in units of the unscaled profile
     for q in prange(m):
         stack = np.empty(2 * depth + 2, np.int64)
+        slack = np.zeros(out_dim)
         top = 1
         stack[0] = 0
         while top > 0:
             top -= 1
             node = stack[top]
-            dmin, dmax = 0.0, 0.0
-            for j in range(d):
-                x = zq[q, j]
-                below, above = lo[node, j] - x, x - hi[node, j]
-                g = below if below > 0.0 else (above if above > 0.0 else 0.0)
-                dmin += g * g
-                far = x - lo[node, j] if x - lo[node, j] > hi[node, j] - x else hi[node, j] - x
-                dmax += far * far
+            dmin, dmax = _box_dist2(zq, q, lo, hi, node, d)
             kmax, kmin = _profile_sq(code, dmin), _profile_sq(code, dmax)
-            if kmax - kmin <= 2.0 * half:
+            half = 0.5 * (kmax - kmin)
+            ok = True
+            for c in range(out_dim):
+                if half * wabs[node, c] > tol * wabs[node, c] + slack[c]:
+                    ok = False
+            if ok:
                 mid = 0.5 * (kmax + kmin)
                 for c in range(out_dim):
                     out[q, c] += mid * wsum[node, c]
+                    slack[c] += (tol - half) * wabs[node, c]
             elif left[node] < 0:
                 for p in range(start[node], end[node]):
                     r2 = 0.0
@@ -206,9 +232,15 @@ def _query(zq, z, a, start, end, left, right, lo, hi, wsum, code, outscale, atol
                     k = _profile_sq(code, r2)
                     for c in range(out_dim):
                         out[q, c] += k * a[p, c]
+                for c in range(out_dim):
+                    slack[c] += tol * wabs[node, c]
             else:
-                stack[top] = left[node]
-                stack[top + 1] = right[node]
+                l, r = left[node], right[node]
+                dl = _box_dist2(zq, q, lo, hi, l, d)[0]
+                dr = _box_dist2(zq, q, lo, hi, r, d)[0]
+                near, far = (l, r) if dl <= dr else (r, l)
+                stack[top] = near
+                stack[top + 1] = far  # popped first: far nodes are cheap and leave slack
                 top += 2
         for c in range(out_dim):
             out[q, c] *= outscale
@@ -235,8 +267,8 @@ class KDTree:
         self.a = np.ascontiguousarray(coefficients.detach().cpu().double().numpy())
         self.n, self.out_dim = self.a.shape
         if self.n:
-            perm, self.start, self.end, self.left, self.right, self.lo, self.hi, self.wsum = _build(
-                self.z, self.a, leaf_size
+            perm, self.start, self.end, self.left, self.right, self.lo, self.hi, self.wsum, self.wabs = (
+                _build(self.z, self.a, leaf_size)
             )
             # points in tree order: a leaf's points are contiguous in memory
             self.z, self.a = np.ascontiguousarray(self.z[perm]), np.ascontiguousarray(self.a[perm])
@@ -257,7 +289,7 @@ class KDTree:
         zq = np.ascontiguousarray(queries.detach().cpu().double().numpy() * self.inv_lengthscale)
         out = _query(
             zq, self.z, self.a, self.start, self.end, self.left, self.right,
-            self.lo, self.hi, self.wsum, self.code, self.outscale, float(atol), self.depth + 64,
+            self.lo, self.hi, self.wsum, self.wabs, self.code, self.outscale, float(atol), self.depth + 64,
         )
         return torch.from_numpy(out).to(device=queries.device, dtype=queries.dtype)
 
