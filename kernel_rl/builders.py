@@ -89,6 +89,8 @@ def make_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
         normalizer=make_normalizer(cfg, env),
         parametric=parametric,
         init_log_std=cfg.policy.init_log_std,
+        backend=cfg.policy.backend,
+        atol=cfg.policy.atol,
         device=cfg.device,
     )
 

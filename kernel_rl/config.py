@@ -58,7 +58,8 @@ class KernelConfig:
 @dataclass
 class PolicyConfig:
     """``head``: auto | sigmoid | softmax | gaussian; ``normalize``: bounds | none;
-    ``parametric_hidden``: hidden sizes of an MLP added to f (empty: none)."""
+    ``parametric_hidden``: hidden sizes of an MLP added to f (empty: none); ``backend``:
+    dense | tree | auto kernel sums, ``atol`` the tree's tolerance (per unit of sum |a_i|)."""
 
     head: str = "auto"
     capacity: int = 2000
@@ -66,6 +67,8 @@ class PolicyConfig:
     init_log_std: float = 0.0
     parametric_hidden: list[int] = field(default_factory=list)
     parametric_lr: float = 1e-3
+    backend: str = "dense"
+    atol: float = 1e-4
 
 
 @dataclass
@@ -205,6 +208,10 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choices("policy.normalize", p.normalize, ("bounds", "none"))
     _positive("policy.capacity", p.capacity)
     _positive("policy.parametric_lr", p.parametric_lr)
+    _choices("policy.backend", p.backend, ("dense", "tree", "auto"))
+    _positive("policy.atol", p.atol, strict=False)
+    if p.backend == "tree" and cfg.kernel.name not in ("rbf", "laplacian", "matern"):
+        raise ValueError(f"policy.backend=tree needs a stationary kernel, got {cfg.kernel.name}")
     _choices("algorithm.name", a.name, ("batch", "online"))
     _positive("algorithm.iterations", a.iterations)
     if not 0 <= a.gamma <= 1:

@@ -280,6 +280,8 @@ def make_kernel_actor(
     parametric: nn.Module | None = None,
     init_log_std: float = 0.0,
     observation_key: str = "observation",
+    backend: str = "dense",
+    atol: float = 0.0,
     dtype: torch.dtype | None = None,
     device: torch.device | str | None = None,
 ) -> ProbabilisticActor:
@@ -292,6 +294,7 @@ def make_kernel_actor(
         capacity: the kernel budget of f.
         head: ``"auto"`` picks sigmoid for 2 actions, softmax for more, gaussian for a box.
         normalizer, parametric, init_log_std, observation_key: see ``KernelPolicy``.
+        backend, atol: how f is evaluated (see ``RKHSFunction``).
 
     Returns:
         An actor writing ``"action"`` (in the spec's encoding) and ``"action_log_prob"``.
@@ -303,7 +306,14 @@ def make_kernel_actor(
     )
     head, output_dim = resolve_head(space, head)
     function = RKHSFunction(
-        kernel, observation_dim, output_dim, capacity, dtype=dtype, device=device
+        kernel,
+        observation_dim,
+        output_dim,
+        capacity,
+        dtype=dtype,
+        device=device,
+        backend=backend,
+        atol=atol,
     )
     policy = KernelPolicy(function, head, normalizer, parametric, init_log_std, [observation_key])
     policy.action_space = space
@@ -316,6 +326,8 @@ def make_kernel_actor(
         "head": head,
         "init_log_std": float(init_log_std),
         "observation_key": observation_key,
+        "backend": backend,
+        "atol": float(atol),
         "dtype": str(function.centres.dtype).removeprefix("torch."),
         "parametric": parametric is not None,
     }

@@ -7,10 +7,14 @@ function per output (per action for a softmax policy). The RKHS of such function
 
 from __future__ import annotations
 
+import math
+from typing import Literal
+
 import torch
 from torch import Tensor, nn
 
 from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, dense_kernel_sum
+from kernel_rl.kernel_sum.tree import KDTree, tree_supports
 from kernel_rl.kernels import Kernel
 
 __all__ = ["RKHSFunction"]
@@ -31,7 +35,15 @@ class RKHSFunction(nn.Module):
         capacity: the most kernels the function can hold.
         block: Gram entries materialised at a time during evaluation.
         dtype, device: of the buffers; queries are cast to this dtype.
+        backend: ``"dense"`` (exact, chunked, CPU or CUDA), ``"tree"`` (a kd-tree on the CPU,
+            within ``atol * sum_i |a_i|`` of f for every query and output; stationary kernels) or
+            ``"auto"`` (the tree for many kernels and queries on the CPU with ``atol > 0``, dense
+            otherwise; the repr says which it used last).
+        atol: the tree's error tolerance (0: exact).
     """
+
+    #: ``auto`` uses the tree from this many kernels and kernel evaluations on.
+    AUTO_MIN_KERNELS, AUTO_MIN_EVALS = 20_000, 10**8
 
     def __init__(
         self,
@@ -42,6 +54,8 @@ class RKHSFunction(nn.Module):
         block: int = DEFAULT_BLOCK,
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
+        backend: Literal["dense", "tree", "auto"] = "dense",
+        atol: float = 0.0,
     ):
         super().__init__()
         if not isinstance(kernel, Kernel):
@@ -55,9 +69,21 @@ class RKHSFunction(nn.Module):
             raise ValueError(f"block must be >= 1, got {block}")
         if kernel.input_dim is not None and kernel.input_dim != input_dim:
             raise ValueError(f"input_dim={input_dim} but the kernel has d={kernel.input_dim}")
+        if backend not in ("dense", "tree", "auto"):
+            raise ValueError(f"backend must be dense, tree or auto, got {backend!r}")
+        if not (atol >= 0 and math.isfinite(atol)):
+            raise ValueError(f"atol must be finite and >= 0, got {atol}")
+        if backend == "tree" and not tree_supports(kernel):
+            raise ValueError(
+                f"backend='tree' needs a stationary kernel, got {type(kernel).__name__}"
+            )
         dtype = dtype or torch.get_default_dtype()
         self.kernel = kernel.to(device)
         self.block = int(block)
+        self.backend, self.atol = backend, float(atol)
+        self.last_backend: str | None = None
+        self._version = 0  # bumped by every change of the terms; the tree is rebuilt on a change
+        self._tree: tuple[int, KDTree] | None = None
         self.register_buffer(
             "centres", torch.zeros(capacity, input_dim, dtype=dtype, device=device)
         )
@@ -103,6 +129,8 @@ class RKHSFunction(nn.Module):
             block=self.block,
             dtype=self.centres.dtype,
             device=self.centres.device,
+            backend=self.backend,
+            atol=self.atol,
         )
 
     # ------------------------------------------------------------- evaluation
@@ -111,10 +139,43 @@ class RKHSFunction(nn.Module):
         if y.shape[-1] != self.input_dim:
             raise ValueError(f"y must have last dimension d={self.input_dim}, got {tuple(y.shape)}")
         flat = y.reshape(-1, self.input_dim).to(self.centres.dtype)
-        out = dense_kernel_sum(
-            self.kernel, self.active_centres, self.active_coefficients, flat, self.block
-        )
+        self.last_backend = self._pick(flat.shape[0])
+        if self.last_backend == "tree":
+            out = self._kd_tree()(flat, self.atol)
+        else:
+            out = dense_kernel_sum(
+                self.kernel, self.active_centres, self.active_coefficients, flat, self.block
+            )
         return out.reshape(*y.shape[:-1], self.output_dim)
+
+    def _pick(self, num_queries: int) -> str:
+        if self.backend != "auto":
+            return self.backend
+        n = self.num_kernels
+        use_tree = (
+            self.atol > 0
+            and self.centres.device.type == "cpu"
+            and n >= self.AUTO_MIN_KERNELS
+            and n * num_queries >= self.AUTO_MIN_EVALS
+            and self.input_dim <= 6
+            and tree_supports(self.kernel)
+        )
+        return "tree" if use_tree else "dense"
+
+    def _kd_tree(self) -> KDTree:
+        if self._tree is None or self._tree[0] != self._version:
+            self._tree = (
+                self._version,
+                KDTree(self.kernel, self.active_centres, self.active_coefficients),
+            )
+        return self._tree[1]
+
+    def _changed(self) -> None:
+        self._version += 1
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        super()._load_from_state_dict(*args, **kwargs)
+        self._changed()
 
     def inner(self, other: RKHSFunction) -> Tensor:
         """<f, g>_H = sum_j b_j . f(c'_j), a scalar tensor."""
@@ -155,6 +216,7 @@ class RKHSFunction(nn.Module):
         self.centres[n : n + m] = centres
         self.coefficients[n : n + m] = coefficients
         self.count.add_(m)
+        self._changed()
         return self
 
     @torch.no_grad()
@@ -178,6 +240,10 @@ class RKHSFunction(nn.Module):
     def scale_(self, c: float | Tensor) -> RKHSFunction:
         """f <- c f (the shrinkage of norm regularisation)."""
         self.coefficients[: self.num_kernels] *= c
+        if self._tree is not None and self._tree[0] == self._version:
+            self._tree[1].scale_(float(c))  # the same tree, scaled weights: no rebuild
+            self._tree = (self._version + 1, self._tree[1])
+        self._changed()
         return self
 
     @torch.no_grad()
@@ -186,10 +252,17 @@ class RKHSFunction(nn.Module):
         self.centres.zero_()
         self.coefficients.zero_()
         self.count.zero_()
+        self._changed()
         return self
 
     def extra_repr(self) -> str:
         return (
             f"input_dim={self.input_dim}, output_dim={self.output_dim}, "
-            f"num_kernels={self.num_kernels}, capacity={self.capacity}"
+            f"num_kernels={self.num_kernels}, capacity={self.capacity}, backend={self.backend}"
+            + (
+                f"(last: {self.last_backend})"
+                if self.backend == "auto" and self.last_backend
+                else ""
+            )
+            + (f", atol={self.atol}" if self.backend != "dense" else "")
         )

@@ -99,6 +99,8 @@ def actor_from_record(
         parametric=parametric if c["parametric"] else None,
         init_log_std=c["init_log_std"],
         observation_key=c["observation_key"],
+        backend=c["backend"],
+        atol=c["atol"],
         dtype=getattr(torch, c["dtype"]),
     )
     actor.load_state_dict(record["state_dict"])

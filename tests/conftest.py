@@ -1,9 +1,12 @@
+import os
+
 import pytest
 import torch
 from hypothesis import settings
 
 settings.register_profile("ci", max_examples=30, deadline=None)
-settings.load_profile("ci")
+settings.register_profile("thorough", max_examples=500, deadline=None)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 def pytest_collection_modifyitems(config, items):

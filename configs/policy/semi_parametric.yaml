@@ -5,3 +5,5 @@ normalize: bounds
 init_log_std: 0.0
 parametric_hidden: [32]
 parametric_lr: 0.001
+backend: dense     # dense | tree | auto (kernel sums, §3.2)
+atol: 1.0e-04

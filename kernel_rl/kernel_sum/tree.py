@@ -263,17 +263,35 @@ class KDTree:
             raise ValueError(f"leaf_size must be >= 1, got {leaf_size}")
         ls = base.lengthscale.detach().cpu().double().numpy()
         self.inv_lengthscale = 1.0 / ls
-        self.z = np.ascontiguousarray(centres.detach().cpu().double().numpy() * self.inv_lengthscale)
+        self.z = np.ascontiguousarray(
+            centres.detach().cpu().double().numpy() * self.inv_lengthscale
+        )
         self.a = np.ascontiguousarray(coefficients.detach().cpu().double().numpy())
         self.n, self.out_dim = self.a.shape
         if self.n:
-            perm, self.start, self.end, self.left, self.right, self.lo, self.hi, self.wsum, self.wabs = (
-                _build(self.z, self.a, leaf_size)
-            )
+            (
+                perm,
+                self.start,
+                self.end,
+                self.left,
+                self.right,
+                self.lo,
+                self.hi,
+                self.wsum,
+                self.wabs,
+            ) = _build(self.z, self.a, leaf_size)
             # points in tree order: a leaf's points are contiguous in memory
             self.z, self.a = np.ascontiguousarray(self.z[perm]), np.ascontiguousarray(self.a[perm])
             self.depth = int(math.ceil(math.log2(max(2, self.n / leaf_size)))) + 2
         self.leaf_size = leaf_size
+
+    def scale_(self, c: float) -> KDTree:
+        """The tree of c f: the same boxes, scaled weights."""
+        if self.n:
+            self.a *= c
+            self.wsum *= c
+            self.wabs *= abs(c)
+        return self
 
     @property
     def num_nodes(self) -> int:
@@ -288,8 +306,20 @@ class KDTree:
             return queries.new_zeros(m, self.out_dim)
         zq = np.ascontiguousarray(queries.detach().cpu().double().numpy() * self.inv_lengthscale)
         out = _query(
-            zq, self.z, self.a, self.start, self.end, self.left, self.right,
-            self.lo, self.hi, self.wsum, self.wabs, self.code, self.outscale, float(atol), self.depth + 64,
+            zq,
+            self.z,
+            self.a,
+            self.start,
+            self.end,
+            self.left,
+            self.right,
+            self.lo,
+            self.hi,
+            self.wsum,
+            self.wabs,
+            self.code,
+            self.outscale,
+            float(atol),
+            self.depth + 64,
         )
         return torch.from_numpy(out).to(device=queries.device, dtype=queries.dtype)
-

@@ -1,0 +1,128 @@
+"""The kd-tree backend: its error never exceeds atol * sum |a|; atol = 0 is dense."""
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from kernel_rl import LaplacianKernel, MaternKernel, RBFKernel, RKHSFunction, SumKernel
+from kernel_rl.kernel_sum import KDTree, dense_kernel_sum
+
+KERNELS = {
+    "rbf": lambda: RBFKernel(0.3),
+    "laplacian": lambda: LaplacianKernel(0.4),
+    "matern15": lambda: MaternKernel(0.3, 1.5),
+    "matern25": lambda: MaternKernel(0.2, 2.5),
+    "scaled": lambda: 3.0 * RBFKernel(0.25),
+}
+#: float rounding on top of the bound: float64 sums, and the cast of the output to float32.
+ROUNDING = {torch.float64: 1e-12, torch.float32: 3e-7}
+
+
+def points(gen, n, d, layout, dtype):
+    if layout == "uniform":
+        return torch.rand(n, d, generator=gen, dtype=torch.float64).mul(2).sub(1).to(dtype)
+    centres = torch.rand(4, d, generator=gen, dtype=torch.float64) * 2 - 1
+    pick = torch.randint(4, (n,), generator=gen)
+    return (centres[pick] + 0.03 * torch.randn(n, d, generator=gen, dtype=torch.float64)).to(dtype)
+
+
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 3000),
+    d=st.integers(1, 6),
+    outputs=st.integers(1, 3),
+    layout=st.sampled_from(["uniform", "clustered"]),
+    dtype=st.sampled_from([torch.float32, torch.float64]),
+    atol=st.sampled_from([0.0, 1e-6, 1e-4, 1e-2, 0.1]),
+    kernel=st.sampled_from(sorted(KERNELS)),
+)
+def test_tree_error_never_exceeds_the_bound(seed, n, d, outputs, layout, dtype, atol, kernel):
+    gen = torch.Generator().manual_seed(seed)
+    k = KERNELS[kernel]()
+    c = points(gen, n, d, layout, dtype)
+    a = torch.randn(n, outputs, generator=gen, dtype=torch.float64).to(dtype)
+    q = points(gen, 200, d, layout, dtype)
+    exact = dense_kernel_sum(k.double(), c.double(), a.double(), q.double())
+    tree = KDTree(k, c, a, leaf_size=8)(q, atol)
+    assert tree.dtype == dtype and tree.shape == (200, outputs)
+    bound = (atol + ROUNDING[dtype]) * a.double().abs().sum(0)
+    err = (tree.double() - exact).abs().max(0).values
+    assert (err <= bound).all(), (err, bound)
+
+
+@pytest.mark.parametrize("kernel", sorted(KERNELS))
+def test_atol_zero_equals_dense(kernel):
+    k = KERNELS[kernel]().double()
+    c, a, q = (
+        torch.randn(2000, 3, dtype=torch.float64),
+        torch.randn(2000, 2, dtype=torch.float64),
+        torch.randn(100, 3, dtype=torch.float64),
+    )
+    torch.testing.assert_close(
+        KDTree(k, c, a)(q, 0.0), dense_kernel_sum(k, c, a, q), atol=1e-10, rtol=0
+    )
+
+
+def test_empty_and_one_centre():
+    k = RBFKernel(0.5)
+    q = torch.randn(7, 2)
+    assert (KDTree(k, torch.zeros(0, 2), torch.zeros(0, 1))(q, 1e-3) == 0).all()
+    c, a = torch.tensor([[0.1, -0.2]]), torch.tensor([[2.0]])
+    torch.testing.assert_close(
+        KDTree(k, c, a)(q, 0.0), dense_kernel_sum(k, c, a, q), atol=1e-6, rtol=0
+    )
+
+
+def test_duplicate_centres_and_tiny_leaves():
+    k = LaplacianKernel(0.3).double()
+    c = torch.zeros(500, 2, dtype=torch.float64)
+    a = torch.randn(500, 1, dtype=torch.float64)
+    q = torch.randn(10, 2, dtype=torch.float64)
+    torch.testing.assert_close(
+        KDTree(k, c, a, leaf_size=1)(q, 0.0), dense_kernel_sum(k, c, a, q), atol=1e-10, rtol=0
+    )
+
+
+def test_function_backends_and_rebuild_on_change():
+    f = RKHSFunction(
+        RBFKernel(0.2), 2, 1, capacity=50_000, backend="tree", atol=1e-6, dtype=torch.float64
+    )
+    c, a = torch.rand(30_000, 2, dtype=torch.float64), torch.randn(30_000, 1, dtype=torch.float64)
+    f.add_(c, a)
+    q = torch.rand(50, 2, dtype=torch.float64)
+    exact = dense_kernel_sum(f.kernel, c, a, q)
+    bound = 1e-6 * a.abs().sum() + 1e-12
+    assert (f(q) - exact).abs().max() <= bound
+    f.scale_(0.5)  # the tree's weights are scaled, not rebuilt
+    assert (f(q) - 0.5 * exact).abs().max() <= 0.5 * bound
+    f.add_(
+        torch.tensor([[0.5, 0.5]], dtype=torch.float64), torch.tensor([[10.0]], dtype=torch.float64)
+    )
+    after = dense_kernel_sum(f.kernel, f.active_centres, f.active_coefficients, q)
+    assert (f(q) - after).abs().max() <= 1e-6 * f.active_coefficients.abs().sum() + 1e-12
+    g = RKHSFunction(
+        RBFKernel(0.2), 2, 1, capacity=50_000, backend="tree", atol=1e-6, dtype=torch.float64
+    )
+    g(q)
+    g.load_state_dict(f.state_dict())  # a load changes the terms too
+    torch.testing.assert_close(g(q), f(q))
+
+
+def test_auto_picks_and_says_which():
+    f = RKHSFunction(RBFKernel(0.1), 2, 1, capacity=40_000, backend="auto", atol=1e-4)
+    f.add_(torch.rand(10, 2), torch.randn(10, 1))
+    f(torch.rand(5, 2))
+    assert f.last_backend == "dense" and "last: dense" in repr(f)
+    f.add_(torch.rand(30_000, 2), torch.randn(30_000, 1))
+    f(torch.rand(5000, 2))
+    assert f.last_backend == "tree" and "last: tree" in repr(f)
+
+
+def test_tree_rejects_what_it_cannot_bound():
+    with pytest.raises(ValueError, match="stationary"):
+        RKHSFunction(SumKernel(RBFKernel(0.1), RBFKernel(1.0)), 2, 1, backend="tree")
+    with pytest.raises(ValueError, match="backend"):
+        RKHSFunction(RBFKernel(0.1), 2, 1, backend="kdtree")
+    with pytest.raises(ValueError, match="atol"):
+        RKHSFunction(RBFKernel(0.1), 2, 1, backend="tree", atol=-1.0)
