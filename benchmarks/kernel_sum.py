@@ -33,9 +33,10 @@ from kernel_rl.kernels import RBFKernel
 LENGTHSCALE = {2: 0.05, 3: 0.1, 6: 0.3}
 
 
-def timed(fn):
+def timed(fn, *args):
+    """(fn(*args), seconds)."""
     start = time.perf_counter()
-    out = fn()
+    out = fn(*args)
     return out, time.perf_counter() - start
 
 
@@ -47,8 +48,9 @@ def sklearn_sum(c, w, q, h, atol_f):
     kde = KernelDensity(
         kernel="gaussian", bandwidth=h, algorithm="kd_tree", atol=atol_f * norm, rtol=0.0
     )
-    (_, build) = timed(lambda: kde.fit(c.numpy(), sample_weight=w.numpy()))
-    dens, query = timed(lambda: np.exp(kde.score_samples(q.numpy())))
+    (_, build) = timed(kde.fit, c.numpy(), None, w.numpy())
+    dens, query = timed(kde.score_samples, q.numpy())
+    dens = np.exp(dens)
     return torch.from_numpy(dens) * float(w.sum()) / norm, build, query
 
 
@@ -82,14 +84,14 @@ def main() -> None:
             w = a.abs()
             q = torch.rand(m, d, generator=gen) * 2 - 1
             qe = q[: args.error_queries]
-            dense, dense_s = timed(lambda: dense_kernel_sum(kernel, c, a, q))
+            dense, dense_s = timed(dense_kernel_sum, kernel, c, a, q)
             ref = dense_kernel_sum(kernel.double(), c.double(), a.double(), qe.double())
             ref_pos = dense_kernel_sum(kernel.double(), c.double(), w.double(), qe.double())
-            tree, build_s = timed(lambda: KDTree(kernel, c, a))
+            tree, build_s = timed(KDTree, kernel, c, a)
             tree_pos = KDTree(kernel, c, w)
             for atol in (1e-3, 1e-6):
-                _, tree_s = timed(lambda: tree(q, atol))
-                _, tree_pos_s = timed(lambda: tree_pos(q, atol))
+                _, tree_s = timed(tree, q, atol)
+                _, tree_pos_s = timed(tree_pos, q, atol)
                 ks = min(args.sklearn_queries, m)
                 skl, _, skl_q = sklearn_sum(c.double(), w.double()[:, 0], qe[:ks].double(), h, atol)
                 row = {
