@@ -264,3 +264,20 @@ def test_multi_process_collector_trains(tmp_path):
     )
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["iterations"] == 2 and summary["env_steps"] == 2 * 2 * 4 * 60
+
+
+def test_tensorboard_logger(tmp_path):
+    run(
+        compose_train(
+            [*TINY, "logger=tensorboard", "algorithm.iterations=1", f"run_dir={tmp_path}"]
+        )
+    )
+    assert list((tmp_path / "logs").rglob("events.out.tfevents.*"))
+
+
+def test_default_training_reaches_the_goal(tmp_path):
+    """`python train.py` as it is: the greedy policy reaches the goal from (-0.5, 0)."""
+    train(tmp_path, "logger.progress=false")
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["eval_steps_to_goal"] is not None, summary
+    assert summary["optimal_steps"] == 102 and summary["eval_steps_to_goal"] >= 102

@@ -205,13 +205,15 @@ def _query(zq, z, a, start, end, left, right, lo, hi, wsum, wabs, code, outscale
     tol = atol / outscale  # in units of the unscaled profile
     for q in prange(m):
         stack = np.empty(2 * depth + 2, np.int64)
+        dists = np.empty((2 * depth + 2, 2))  # each stacked node's (d_min^2, d_max^2)
         slack = np.zeros(out_dim)
         top = 1
         stack[0] = 0
+        dists[0, 0], dists[0, 1] = _box_dist2(zq, q, lo, hi, 0, d)
         while top > 0:
             top -= 1
             node = stack[top]
-            dmin, dmax = _box_dist2(zq, q, lo, hi, node, d)
+            dmin, dmax = dists[top, 0], dists[top, 1]
             kmax, kmin = _profile_sq(code, dmin), _profile_sq(code, dmax)
             half = 0.5 * (kmax - kmin)
             ok = True
@@ -236,11 +238,12 @@ def _query(zq, z, a, start, end, left, right, lo, hi, wsum, wabs, code, outscale
                     slack[c] += tol * wabs[node, c]
             else:
                 l, r = left[node], right[node]
-                dl = _box_dist2(zq, q, lo, hi, l, d)[0]
-                dr = _box_dist2(zq, q, lo, hi, r, d)[0]
-                near, far = (l, r) if dl <= dr else (r, l)
-                stack[top] = near
-                stack[top + 1] = far  # popped first: far nodes are cheap and leave slack
+                l0, l1 = _box_dist2(zq, q, lo, hi, l, d)
+                r0, r1 = _box_dist2(zq, q, lo, hi, r, d)
+                if l0 > r0:  # the farther child is pushed last, so popped first: far nodes
+                    l, r, l0, l1, r0, r1 = r, l, r0, r1, l0, l1  # are cheap and leave slack
+                stack[top], dists[top, 0], dists[top, 1] = l, l0, l1
+                stack[top + 1], dists[top + 1, 0], dists[top + 1, 1] = r, r0, r1
                 top += 2
         for c in range(out_dim):
             out[q, c] *= outscale
