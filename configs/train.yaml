@@ -22,6 +22,7 @@ eval:
   episodes: 10
   every: 5
   greedy: true
+  stochastic: false   # also evaluate the stochastic policy (eval_stochastic/*)
   seed: 12345
 
 hydra:

@@ -31,7 +31,8 @@ class TrainState:
     env_steps: int = 0
     wall_time_s: float = 0.0
     history: list[dict] = field(default_factory=list)
-    near_optimal_iteration: int | None = None
+    #: first iteration within 1.05x of the optimum, per evaluation mode ("eval", "eval_stochastic")
+    near_optimal: dict[str, int] = field(default_factory=dict)
 
 
 def _td_to_dict(td: TensorDict) -> dict:
@@ -65,7 +66,7 @@ def save_checkpoint(
             "env_steps": state.env_steps,
             "wall_time_s": state.wall_time_s,
             "history": state.history,
-            "near_optimal_iteration": state.near_optimal_iteration,
+            "near_optimal": state.near_optimal,
         },
     }
     return atomic_save(record, path)

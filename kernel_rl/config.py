@@ -142,6 +142,7 @@ class EvalConfig:
     episodes: int = 10
     every: int = 5
     greedy: bool = True
+    stochastic: bool = False
     seed: int = 12345
 
 

@@ -64,6 +64,22 @@ def action_preference(actor: ProbabilisticActor, observation: torch.Tensor) -> t
     return (probs * idx).sum(-1) / (probs.shape[-1] - 1)
 
 
+def _heatmap(xs, ys, values, names, label, **style):
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    fig.colorbar(ax.pcolormesh(xs, ys, values, shading="auto", **style), ax=ax, label=label)
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    return fig, ax
+
+
+def _save(fig, ax, title, path: Path) -> Path:
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def _grid(low, high, dims, base, n=80):
     xs = torch.linspace(float(low[dims[0]]), float(high[dims[0]]), n)
     ys = torch.linspace(float(low[dims[1]]), float(high[dims[1]]), n)
@@ -101,24 +117,14 @@ def plot_policy_slice(
     paths = []
 
     pref = action_preference(actor, pts_dev).reshape(n, n).cpu()
-    fig, ax = plt.subplots(figsize=(6, 4.5))
-    im = ax.pcolormesh(xs, ys, pref, shading="auto", cmap="RdBu_r")
-    fig.colorbar(
-        im,
-        ax=ax,
-        label={"sigmoid": "P(a = 1)", "softmax": "E[a] / (n - 1)"}.get(policy.head, "mean action"),
-    )
+    label = {"sigmoid": "P(a = 1)", "softmax": "E[a] / (n - 1)"}.get(policy.head, "mean action")
+    fig, ax = _heatmap(xs, ys, pref, names, label, cmap="RdBu_r")
     for row in range(min(trajectories, obs.shape[0])):
         traj = obs[row][mask[row]].cpu()
         ax.plot(traj[:, dims[0]], traj[:, dims[1]], color="k", lw=0.8, alpha=0.7)
         ax.plot(traj[:1, dims[0]], traj[:1, dims[1]], "o", color="k", ms=3)
-    ax.set_xlabel(names[0])
-    ax.set_ylabel(names[1])
-    ax.set_title(f"policy ({policy.function.num_kernels} kernels) and sample trajectories")
-    fig.tight_layout()
-    paths.append(out_dir / "policy.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    title = f"policy ({policy.function.num_kernels} kernels) and sample trajectories"
+    paths.append(_save(fig, ax, title, out_dir / "policy.png"))
 
     if gradient is not None and gradient.batch_size[0] > 0:
         z = policy.features(pts_dev).to(policy.function.centres.dtype)
@@ -126,14 +132,9 @@ def plot_policy_slice(
         b = gradient["coefficients"].to(z)
         g = dense_kernel_sum(policy.function.kernel, c, b, z)[:, -1].reshape(n, n).cpu()
         lim = float(g.abs().max()) or 1.0
-        fig, ax = plt.subplots(figsize=(6, 4.5))
-        im = ax.pcolormesh(xs, ys, g, shading="auto", cmap="PuOr", vmin=-lim, vmax=lim)
-        fig.colorbar(im, ax=ax, label="functional gradient")
-        ax.set_xlabel(names[0])
-        ax.set_ylabel(names[1])
-        ax.set_title(f"last functional gradient ({c.shape[0]} kernels)")
-        fig.tight_layout()
-        paths.append(out_dir / "gradient.png")
-        fig.savefig(paths[-1], dpi=100)
-        plt.close(fig)
+        fig, ax = _heatmap(
+            xs, ys, g, names, "functional gradient", cmap="PuOr", vmin=-lim, vmax=lim
+        )
+        title = f"last functional gradient ({c.shape[0]} kernels)"
+        paths.append(_save(fig, ax, title, out_dir / "gradient.png"))
     return paths

@@ -157,7 +157,7 @@ class RKHSFunction(nn.Module):
             and self.centres.device.type == "cpu"
             and n >= self.AUTO_MIN_KERNELS
             and n * num_queries >= self.AUTO_MIN_EVALS
-            and self.input_dim <= 6
+            and self.input_dim <= 3  # benchmarks/kernel_sum.py: dense wins beyond
             and tree_supports(self.kernel)
         )
         return "tree" if use_tree else "dense"

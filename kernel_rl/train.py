@@ -122,6 +122,28 @@ def episode_stats(batch: TensorDictBase) -> dict[str, float]:
     }
 
 
+def evaluate_iteration(actor, cfg: DictConfig, optimum: int | None, state: TrainState) -> dict:
+    """``eval/*`` metrics (greedy unless ``eval.greedy=false``) and, with ``eval.stochastic``,
+    ``eval_stochastic/*``; records the first iteration within 1.05x of the optimum."""
+    metrics = {}
+    modes = [("eval", cfg.eval.greedy)] + (
+        [("eval_stochastic", False)] if cfg.eval.stochastic else []
+    )
+    for prefix, greedy in modes:
+        ev = evaluate_policy(actor, cfg, greedy=greedy)
+        metrics.update({f"{prefix}/{k}": v for k, v in ev.items()})
+        steps = ev.get("steps_to_goal")
+        near = (
+            optimum is not None
+            and steps is not None
+            and ev.get("goal_rate") == 1.0
+            and steps <= NEAR_OPTIMAL * optimum
+        )
+        if near and state.near_optimal.get(prefix) is None:
+            state.near_optimal[prefix] = state.iteration
+    return metrics
+
+
 def run(cfg: DictConfig) -> float:
     """Train a kernel policy as the config says; returns the final evaluation return."""
     cfg = validate(cfg)
@@ -265,17 +287,8 @@ def run(cfg: DictConfig) -> float:
                 or state.iteration % cfg.eval.every == 0
                 or state.iteration == a.iterations
             ):
-                ev = evaluate_policy(actor, cfg)
-                metrics.update({f"eval/{k}": v for k, v in ev.items()})
+                metrics.update(evaluate_iteration(actor, cfg, optimum, state))
                 metrics["time/eval_s"] = time.perf_counter() - t2
-                steps_to_goal = ev.get("steps_to_goal")
-                if (
-                    optimum is not None
-                    and steps_to_goal is not None
-                    and state.near_optimal_iteration is None
-                    and steps_to_goal <= NEAR_OPTIMAL * optimum
-                ):
-                    state.near_optimal_iteration = state.iteration
             state.history.append(metrics)
             for k, v in metrics.items():
                 if k != "iteration" and v is not None:
@@ -310,7 +323,8 @@ def run(cfg: DictConfig) -> float:
             {
                 "eval_steps_to_goal": final.get("steps_to_goal"),
                 "optimal_steps": optimum,
-                "near_optimal_iteration": state.near_optimal_iteration,
+                "near_optimal_iteration": state.near_optimal.get("eval"),
+                "near_optimal_iteration_stochastic": state.near_optimal.get("eval_stochastic"),
             }
         )
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -319,9 +333,11 @@ def run(cfg: DictConfig) -> float:
             state.history, run_dir / "learning_curve.png", f"{cfg.env.name}, seed {cfg.seed}"
         )
         if batch is not None:
-            dims, names = (1, 0), ("position A", "volatility v")
-            if not isinstance(env, envs.PortfolioEnv):
-                dims, names = (0, 1), None
+            dims, names = (0, 1), None
+            if isinstance(env, envs.PortfolioEnv):
+                dims, names = (1, 0), ("position A", "volatility v")
+            elif isinstance(env, envs.MountainCarEnv):
+                names = ("position x", "velocity v")
             plot_policy_slice(
                 actor, batch, None if out is None else out["gradient"], run_dir, dims, names
             )

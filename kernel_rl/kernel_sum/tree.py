@@ -272,17 +272,9 @@ class KDTree:
         self.a = np.ascontiguousarray(coefficients.detach().cpu().double().numpy())
         self.n, self.out_dim = self.a.shape
         if self.n:
-            (
-                perm,
-                self.start,
-                self.end,
-                self.left,
-                self.right,
-                self.lo,
-                self.hi,
-                self.wsum,
-                self.wabs,
-            ) = _build(self.z, self.a, leaf_size)
+            perm, *nodes = _build(self.z, self.a, leaf_size)
+            #: (start, end, left, right, lo, hi, wsum, wabs), in _query's argument order
+            self.nodes = tuple(nodes)
             # points in tree order: a leaf's points are contiguous in memory
             self.z, self.a = np.ascontiguousarray(self.z[perm]), np.ascontiguousarray(self.a[perm])
             self.depth = int(math.ceil(math.log2(max(2, self.n / leaf_size)))) + 2
@@ -291,14 +283,15 @@ class KDTree:
     def scale_(self, c: float) -> KDTree:
         """The tree of c f: the same boxes, scaled weights."""
         if self.n:
+            wsum, wabs = self.nodes[6], self.nodes[7]
             self.a *= c
-            self.wsum *= c
-            self.wabs *= abs(c)
+            wsum *= c
+            wabs *= abs(c)
         return self
 
     @property
     def num_nodes(self) -> int:
-        return 0 if not self.n else len(self.start)
+        return 0 if not self.n else len(self.nodes[0])
 
     def __call__(self, queries: Tensor, atol: float) -> Tensor:
         """f(queries) [M, d] -> [M, A], within atol * sum_i |a_i| per output."""
@@ -309,20 +302,6 @@ class KDTree:
             return queries.new_zeros(m, self.out_dim)
         zq = np.ascontiguousarray(queries.detach().cpu().double().numpy() * self.inv_lengthscale)
         out = _query(
-            zq,
-            self.z,
-            self.a,
-            self.start,
-            self.end,
-            self.left,
-            self.right,
-            self.lo,
-            self.hi,
-            self.wsum,
-            self.wabs,
-            self.code,
-            self.outscale,
-            float(atol),
-            self.depth + 64,
+            zq, self.z, self.a, *self.nodes, self.code, self.outscale, float(atol), self.depth + 64
         )
         return torch.from_numpy(out).to(device=queries.device, dtype=queries.dtype)
