@@ -135,7 +135,6 @@ def ppo(out: Path, seeds: list[int], budget: int) -> list[dict]:
     return rows
 
 
-@torch.no_grad()
 def mountain_car_gym(out: Path, seeds: list[int], extra: list[str]) -> list[dict]:
     rows = []
     for seed in seeds:

@@ -391,3 +391,12 @@ def test_gae_advantage_runs_with_a_critic():
     assert (
         torch.isfinite(out["gradient", "coefficients"]).all() and out["loss_critic"].requires_grad
     )
+
+
+def test_loss_works_under_no_grad():
+    actor = make_actor()
+    td = sample_chain(actor, 16)
+    expected = FunctionalReinforceLoss(actor, gamma=1.0)(td)["gradient", "coefficients"]
+    with torch.no_grad():
+        out = FunctionalReinforceLoss(actor, gamma=1.0)(td)
+    torch.testing.assert_close(out["gradient", "coefficients"], expected)

@@ -76,8 +76,9 @@ class OnlineGPOMDP:
             raise ValueError(
                 f"OnlineGPOMDP is full ({self.capacity} kernels): update the policy and restart()"
             )
-        terms = score_terms(self.actor, td.get(obs_k), td.get(act_k))
-        score = functional_gradient(terms.log_prob.sum(), terms, retain_graph=False).detach()
+        with torch.enable_grad():  # the score comes from autograd, whatever the caller's mode
+            terms = score_terms(self.actor, td.get(obs_k), td.get(act_k))
+            score = functional_gradient(terms.log_prob.sum(), terms, retain_graph=False).detach()
         live = slice(0, n + b)
         self.eligibility[:n] *= self.beta
         self.centres[n : n + b] = terms.centres

@@ -188,6 +188,10 @@ class FunctionalReinforceLoss(LossModule):
 
     # ---------------------------------------------------------------- forward
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        with torch.enable_grad():  # the coefficients come from autograd, whatever the caller's mode
+            return self._forward(tensordict)
+
+    def _forward(self, tensordict: TensorDictBase) -> TensorDict:
         x = self._read(tensordict)
         mask, done = x["mask"], x["done"] | ~x["mask"]
         reward = torch.where(mask, x["reward"], 0.0).double()
