@@ -12,7 +12,7 @@ env:
 kernel:
   lengthscale: 0.2
 algorithm:
-  iterations: 40
+  iterations: 7     # 7 x 32 x 200 = 44,800 env steps: inside the 50k budget of the target
   gamma: 0.99
   baseline: mean
   step: norm
