@@ -54,8 +54,9 @@ class MountainCarEnv(BatchedTorchEnv):
         batch_size: number of cars.
         num_actions: 2 (the paper: back / forward) or 3 (gymnasium: back / none / forward).
         start: ``"fixed"`` at ``start_state`` (the paper), ``"uniform"`` (gymnasium's
-            x ~ U[-0.6, -0.4], v = 0) or ``"state_space"`` (exploring starts: x ~ U[-1.2, 0.5),
-            v ~ U[-0.07, 0.07]).
+            x ~ U[-0.6, -0.4], v = 0), ``"state_space"`` (exploring starts: x ~ U[-1.2, 0.5),
+            v ~ U[-0.07, 0.07]) or ``"mixed"`` (the first half of the batch at ``start_state``,
+            the rest exploring).
         start_state: (x, v) of the fixed start.
         back: ``"penalty"`` (leaving x < -1.2 ends the episode) or ``"wall"`` (gymnasium).
         reward: ``"paper"`` (+1 at the goal, -1 out of the back) or ``"gym"`` (-1 per step).
@@ -70,7 +71,7 @@ class MountainCarEnv(BatchedTorchEnv):
         self,
         batch_size: int = 1,
         num_actions: Literal[2, 3] = 2,
-        start: Literal["fixed", "uniform", "state_space"] = "fixed",
+        start: Literal["fixed", "uniform", "state_space", "mixed"] = "fixed",
         start_state: tuple[float, float] = PAPER_START,
         back: Literal["penalty", "wall"] = "penalty",
         reward: Literal["paper", "gym"] = "paper",
@@ -80,7 +81,7 @@ class MountainCarEnv(BatchedTorchEnv):
     ):
         for name, value, allowed in (
             ("num_actions", num_actions, (2, 3)),
-            ("start", start, ("fixed", "uniform", "state_space")),
+            ("start", start, ("fixed", "uniform", "state_space", "mixed")),
             ("back", back, ("penalty", "wall")),
             ("reward", reward, ("paper", "gym")),
         ):
@@ -122,6 +123,9 @@ class MountainCarEnv(BatchedTorchEnv):
             else:
                 x0 = MIN_POSITION + (GOAL_POSITION - MIN_POSITION) * u[0]
                 v0 = MAX_SPEED * (2 * u[1] - 1)
+            if self.start == "mixed":
+                half = self.batch_size[0] // 2
+                x0[:half], v0[:half] = self.start_state
         self.x = torch.where(mask, x0, self.x)
         self.v = torch.where(mask, v0, self.v)
 

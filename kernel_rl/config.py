@@ -73,7 +73,7 @@ class PolicyConfig:
 
 @dataclass
 class AlgorithmConfig:
-    """``name``: batch (§3) | online (Algorithm 1). ``step``: constant | decay | norm."""
+    """``name``: batch (§3) | online (Algorithm 1). ``step``: constant | decay | norm | norm_decay."""
 
     name: str = "batch"
     iterations: int = 30
@@ -219,7 +219,7 @@ def validate(cfg: DictConfig) -> DictConfig:
         raise ValueError(f"algorithm.gamma must be in [0, 1], got {a.gamma}")
     _choices("algorithm.returns", a.returns, ("total", "reward_to_go"))
     _choices("algorithm.baseline", a.baseline, ("none", "mean", "critic"))
-    _choices("algorithm.step", a.step, ("constant", "decay", "norm"))
+    _choices("algorithm.step", a.step, ("constant", "decay", "norm", "norm_decay"))
     for key in ("eta", "delta", "decay_steps", "importance_clip", "update_every"):
         _positive(f"algorithm.{key}", a[key])
     for key in ("regularization", "reuse_batches", "entropy_coef", "decay_power"):

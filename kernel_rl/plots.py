@@ -28,8 +28,13 @@ __all__ = ["plot_learning_curve", "plot_policy_slice", "action_preference"]
 
 
 def plot_learning_curve(history: list[dict], path: Path, title: str = "") -> Path:
-    """Every ``train/return_mean`` and ``eval/*return|sharpe`` series against the iteration."""
-    fig, ax = plt.subplots(figsize=(6, 4))
+    """Every ``train/return_mean`` and ``eval/*return|sharpe`` series against the iteration, and
+    the greedy steps to the goal (Mountain Car) in a second panel."""
+    steps = [
+        (h["iteration"], h["eval/steps_to_goal"]) for h in history if h.get("eval/steps_to_goal")
+    ]
+    fig, axes = plt.subplots(1, 2 if steps else 1, figsize=(11 if steps else 6, 4), squeeze=False)
+    ax = axes[0, 0]
     keys = sorted(
         {k for h in history for k in h if k.endswith(("return_mean", "/return", "sharpe"))}
     )
@@ -43,6 +48,12 @@ def plot_learning_curve(history: list[dict], path: Path, title: str = "") -> Pat
     ax.set_title(title or "learning curve")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+    if steps:
+        x, y = zip(*steps, strict=True)
+        axes[0, 1].plot(x, y, marker="o", ms=3)
+        axes[0, 1].set_xlabel("iteration")
+        axes[0, 1].set_ylabel("greedy steps to the goal")
+        axes[0, 1].grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -33,7 +33,8 @@ class StepSize:
 
     - ``constant``: eta_k = eta;
     - ``decay``: eta_k = eta / (1 + k / decay_steps) ** decay_power;
-    - ``norm``: eta_k = delta / ||g_k||_H, a step of fixed length delta in H.
+    - ``norm``: eta_k = delta / ||g_k||_H, a step of fixed length delta in H;
+    - ``norm_decay``: a step of length delta / (1 + k / decay_steps) ** decay_power in H.
     """
 
     def __init__(
@@ -44,8 +45,8 @@ class StepSize:
         decay_power: float = 1.0,
         delta: float = 1.0,
     ):
-        if rule not in ("constant", "decay", "norm"):
-            raise ValueError(f"rule must be constant, decay or norm, got {rule!r}")
+        if rule not in ("constant", "decay", "norm", "norm_decay"):
+            raise ValueError(f"rule must be constant, decay, norm or norm_decay, got {rule!r}")
         for name, value in (("eta", eta), ("decay_steps", decay_steps), ("delta", delta)):
             if not value > 0:
                 raise ValueError(f"{name} must be > 0, got {value}")
@@ -56,14 +57,16 @@ class StepSize:
 
     @property
     def needs_norm(self) -> bool:
-        return self.rule == "norm"
+        return self.rule.startswith("norm")
 
     def __call__(self, iteration: int, gradient_norm: float | None = None) -> float:
+        decay = (1 + iteration / self.decay_steps) ** -self.decay_power
         if self.rule == "constant":
             return self.eta
         if self.rule == "decay":
-            return self.eta / (1 + iteration / self.decay_steps) ** self.decay_power
-        return self.delta / gradient_norm if gradient_norm and gradient_norm > 0 else 0.0
+            return self.eta * decay
+        length = self.delta * (decay if self.rule == "norm_decay" else 1.0)
+        return length / gradient_norm if gradient_norm and gradient_norm > 0 else 0.0
 
 
 class FunctionalUpdate:

@@ -1,0 +1,79 @@
+seed: 0
+device: cpu
+run_dir: /work/main/reports/runs/mountain_car_gym/0
+resume: null
+checkpoint_every: 10
+plots: false
+env:
+  name: mountain_car
+  eval_name: MountainCar-v0
+  batch_size: 32
+  max_steps: 200
+  options:
+    num_actions: 3
+    start: uniform
+    back: wall
+    reward: gym
+  eval_options: {}
+kernel:
+  name: rbf
+  lengthscale: 0.2
+  nu: 2.5
+policy:
+  head: auto
+  capacity: 2000
+  normalize: bounds
+  init_log_std: 0.0
+  parametric_hidden: []
+  parametric_lr: 0.001
+  backend: dense
+  atol: 0.0001
+algorithm:
+  name: batch
+  iterations: 7
+  gamma: 0.99
+  returns: reward_to_go
+  baseline: mean
+  normalize_advantage: false
+  entropy_coef: 0.0
+  step: norm
+  eta: 1.0
+  delta: 5.0
+  decay_steps: 10.0
+  decay_power: 1.0
+  regularization: 0.0
+  reuse_batches: 0
+  importance: self_normalized
+  importance_clip: 10.0
+  beta: 0.95
+  update_every: 50
+critic:
+  name: none
+  advantage: mc
+  gae_lambda: 0.95
+  hidden:
+  - 64
+  - 64
+  lr: 0.001
+  updates: 5
+  ridge: 0.01
+  budget: 500
+  lengthscale: 0.3
+compression:
+  name: random
+  budget: 1500
+  tol: 0.0
+  eps: 1.0e-08
+  gradient_budget: null
+collector:
+  name: sync
+  num_workers: 2
+logger:
+  name: csv
+  progress: false
+eval:
+  episodes: 100
+  every: 5
+  greedy: true
+  stochastic: false
+  seed: 12345

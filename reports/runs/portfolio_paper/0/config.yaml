@@ -1,0 +1,79 @@
+seed: 0
+device: cpu
+run_dir: /work/main/reports/runs/portfolio_paper/0
+resume: null
+checkpoint_every: 10
+plots: true
+env:
+  name: portfolio
+  eval_name: null
+  batch_size: 128
+  max_steps: 42
+  options:
+    dt: 0.003968253968253968
+    window: 0.16666666666666666
+    initial_position: 0.5
+    reward: sharpe
+  eval_options: {}
+kernel:
+  name: rbf
+  lengthscale: 0.3
+  nu: 2.5
+policy:
+  head: auto
+  capacity: 2000
+  normalize: none
+  init_log_std: 0.0
+  parametric_hidden: []
+  parametric_lr: 0.001
+  backend: dense
+  atol: 0.0001
+algorithm:
+  name: batch
+  iterations: 40
+  gamma: 1.0
+  returns: total
+  baseline: mean
+  normalize_advantage: false
+  entropy_coef: 0.0
+  step: norm
+  eta: 1.0
+  delta: 2.0
+  decay_steps: 10.0
+  decay_power: 1.0
+  regularization: 0.0
+  reuse_batches: 0
+  importance: self_normalized
+  importance_clip: 10.0
+  beta: 0.95
+  update_every: 50
+critic:
+  name: none
+  advantage: mc
+  gae_lambda: 0.95
+  hidden:
+  - 64
+  - 64
+  lr: 0.001
+  updates: 5
+  ridge: 0.01
+  budget: 500
+  lengthscale: 0.3
+compression:
+  name: random
+  budget: 1500
+  tol: 0.0
+  eps: 1.0e-08
+  gradient_budget: null
+collector:
+  name: sync
+  num_workers: 2
+logger:
+  name: csv
+  progress: false
+eval:
+  episodes: 1000
+  every: 5
+  greedy: true
+  stochastic: false
+  seed: 12345
