@@ -168,3 +168,9 @@ def test_batched_gym_env_and_bad_name():
         make_env("NoSuchEnv-v9")
     with pytest.raises(ValueError, match="num_actions"):
         make_env("mountain_car", num_actions=4)
+
+
+def test_mountain_car_mixed_start():
+    env = MountainCarEnv(6, start="mixed", seed=0)
+    obs = env.reset()["observation"]
+    assert (obs[:3] == torch.tensor([-0.5, 0.0])).all() and not (obs[3:, 1] == 0).all()
