@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import ListStorage, ReplayBuffer
 from torchrl.record.loggers import CSVLogger, Logger
@@ -120,6 +120,55 @@ def episode_stats(batch: TensorDictBase) -> dict[str, float]:
         "train/return_mean": float(torch.where(mask, reward, 0).sum(-1).mean()),
         "train/episode_length": float(mask.sum(-1).double().mean()),
     }
+
+
+def online_gradient(batch, gpomdp: OnlineGPOMDP) -> tuple:
+    """Algorithm 1 over the steps of ``batch`` [B, T]: (gradient terms, mean reward)."""
+    batch.set(("collector", "mask"), torch.ones(batch.shape, dtype=torch.bool, device=batch.device))
+    for t in range(batch.shape[-1]):
+        gpomdp.step(batch[:, t])
+    return gpomdp.gradient(), float(batch["next", "reward"].mean())
+
+
+def batch_gradient(batch, it: int, loss, replay: ReplayBuffer, optimizers: dict) -> tuple:
+    """The functional gradient of the current batch and the stored ones (importance-weighted,
+    averaged); steps the parametric part from the same surrogate.
+
+    Returns (gradient terms, the current batch's loss output, metrics)."""
+    batch.set(("collector", "mask"), first_episode_mask(batch["next", "done"]))
+    batch.set(("collector", "iteration"), torch.full(batch.shape, it, device=batch.device))
+    replay.extend([batch])
+    outs = [loss(old) for old in chronological(replay)]
+    out = outs[-1]
+    gradient = torch.cat([o["gradient"] for o in outs])
+    gradient["coefficients"] /= len(outs)
+    if "policy" in optimizers:
+        optimizers["policy"].zero_grad()
+        (sum(o["loss_objective"] for o in outs) / len(outs)).backward()
+        optimizers["policy"].step()
+    metrics = {
+        **episode_stats(batch),
+        "train/entropy": float(out["entropy"]),
+        "train/ess": float(out["ess"]),
+    }
+    if "loss_critic" in out.keys():
+        metrics["train/loss_critic"] = float(out["loss_critic"].detach())
+    return gradient, out, metrics
+
+
+def fit_critic(critic, optimizer, out: TensorDictBase, cfg: DictConfig, generator) -> None:
+    """Regress the critic on the loss's value targets: refit the kernel critic, or take
+    ``critic.updates`` Adam steps of the MLP's squared error."""
+    obs, target = out["critic", "observation"], out["critic", "value_target"]
+    if isinstance(critic, KernelRidgeCritic):
+        critic.fit(obs, target, generator)
+        return
+    key = critic.in_keys[0]
+    for _ in range(cfg.critic.updates):
+        optimizer.zero_grad()
+        value = critic(TensorDict({key: obs}, batch_size=[obs.shape[0]]))[critic.out_keys[0]]
+        ((value - target.to(value.dtype)) ** 2).mean().backward()
+        optimizer.step()
 
 
 def evaluate_iteration(actor, cfg: DictConfig, optimum: int | None, state: TrainState) -> dict:
@@ -226,48 +275,12 @@ def run(cfg: DictConfig) -> float:
             t1 = time.perf_counter()
             metrics = {"iteration": it + 1}
             if online:
-                batch.set(
-                    ("collector", "mask"),
-                    torch.ones(batch.shape, dtype=torch.bool, device=batch.device),
-                )
-                for t in range(batch.shape[-1]):
-                    gpomdp.step(batch[:, t])
-                gradient = gpomdp.gradient()
-                metrics["train/reward_mean"] = float(batch["next", "reward"].mean())
+                gradient, metrics["train/reward_mean"] = online_gradient(batch, gpomdp)
             else:
-                batch.set(("collector", "mask"), first_episode_mask(batch["next", "done"]))
-                metrics.update(episode_stats(batch))
-                batch.set(
-                    ("collector", "iteration"), torch.full(batch.shape, it, device=batch.device)
-                )
-                replay.extend([batch])
-                outs = [loss(old) for old in chronological(replay)]
-                out = outs[-1]
-                gradient = (
-                    torch.cat([o["gradient"] for o in outs]) if len(outs) > 1 else out["gradient"]
-                )
-                if len(outs) > 1:
-                    gradient["coefficients"] /= len(outs)
-                metrics.update(
-                    {"train/entropy": float(out["entropy"]), "train/ess": float(out["ess"])}
-                )
-                total = sum(o["loss_objective"] for o in outs) / len(outs)
-                if "loss_critic" in out.keys():
-                    metrics["train/loss_critic"] = float(out["loss_critic"])
-                for opt in optimizers.values():
-                    opt.zero_grad()
-                if "policy" in optimizers:
-                    total.backward(retain_graph="critic" in optimizers)
-                    optimizers["policy"].step()
-                if "critic" in optimizers:
-                    for _ in range(cfg.critic.updates):
-                        optimizers["critic"].zero_grad()
-                        loss(batch)["loss_critic"].backward()
-                        optimizers["critic"].step()
-                elif isinstance(critic, KernelRidgeCritic):
-                    critic.fit(
-                        out["critic", "observation"], out["critic", "value_target"], generator
-                    )
+                gradient, out, batch_metrics = batch_gradient(batch, it, loss, replay, optimizers)
+                metrics.update(batch_metrics)
+                if critic is not None:
+                    fit_critic(critic, optimizers.get("critic"), out, cfg, generator)
             stats = update(function, gradient, it)
             if online:
                 gpomdp.restart()

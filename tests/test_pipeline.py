@@ -281,3 +281,22 @@ def test_default_training_reaches_the_goal(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["eval_steps_to_goal"] is not None, summary
     assert summary["optimal_steps"] == 102 and summary["eval_steps_to_goal"] >= 102
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["algorithm=online", "algorithm.update_every=20"],
+        ["critic=mlp"],
+        ["critic=kernel", "critic.advantage=gae"],
+        ["policy=semi_parametric", "algorithm.reuse_batches=1"],
+        ["compression=greedy", "compression.budget=100", "policy.backend=auto"],
+    ],
+    ids=["online", "mlp-critic", "kernel-critic-gae", "semi-parametric-reuse", "greedy-auto"],
+)
+def test_algorithm_variants_train(tmp_path, overrides):
+    run(compose_train([*TINY, "algorithm.iterations=2", f"run_dir={tmp_path}", *overrides]))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["iterations"] == 2 and summary["num_kernels"] > 0
+    history = load_checkpoint(tmp_path)["state"].history
+    assert all(torch.isfinite(torch.tensor(h["train/num_kernels"])) for h in history)
