@@ -237,7 +237,9 @@ def test_step_rules():
     assert StepSize("constant", eta=0.2)(5) == 0.2
     assert StepSize("decay", eta=1.0, decay_steps=10, decay_power=1)(10) == pytest.approx(0.5)
     assert StepSize("norm", delta=0.5)(0, gradient_norm=2.0) == pytest.approx(0.25)
-    assert StepSize("norm_decay", delta=0.5, decay_steps=4)(4, gradient_norm=2.0) == pytest.approx(0.125)
+    assert StepSize("norm_decay", delta=0.5, decay_steps=4)(4, gradient_norm=2.0) == pytest.approx(
+        0.125
+    )
     actor = make_actor()
     f = policy_of(actor).function
     out = FunctionalReinforceLoss(actor, gamma=1.0)(sample_chain(actor, 64))

@@ -1,0 +1,27 @@
+"""The reproduction pipeline end to end (slow: about a minute; run with `pytest -m slow`)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_quick_reproduction_writes_its_report(tmp_path):
+    cmd = [
+        sys.executable,
+        str(ROOT / "benchmarks" / "reproduce.py"),
+        "--quick",
+        "--out",
+        str(tmp_path),
+    ]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=1200, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-3000:]
+    report = (tmp_path / "README.md").read_text()
+    for section in ("Mountain Car, paper variant", "MountainCar-v0", "Portfolio"):
+        assert section in report
+    for figure in ("mountain_car.png", "portfolio_sharpe.png"):
+        assert (tmp_path / figure).stat().st_size > 0
