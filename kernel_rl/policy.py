@@ -225,6 +225,9 @@ class KernelPolicy(TensorDictModule):
         out_keys = ["loc", "scale"] if head == "gaussian" else ["logits"]
         module = _KernelHead(function, normalizer, head, parametric, init_log_std)
         super().__init__(module, in_keys=in_keys, out_keys=out_keys)
+        #: set by ``make_kernel_actor``: the action space, and what ``load_policy`` rebuilds from
+        self.action_space: ActionSpace | None = None
+        self.build_config: dict | None = None
 
     @property
     def function(self) -> RKHSFunction:
@@ -377,6 +380,10 @@ def predict(
     with set_exploration_type(mode):
         action = actor(td)["action"]
     space = policy.action_space
+    if space is None:
+        raise TypeError(
+            "predict needs an actor built by make_kernel_actor (it knows the action space)"
+        )
     if space.encoding == "one_hot":
         action = action.argmax(-1)
     action = action.cpu().numpy()

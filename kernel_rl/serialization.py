@@ -59,7 +59,7 @@ def safe_load(path: str | Path, map_location: str | torch.device | None = "cpu")
 def policy_record(actor: ProbabilisticActor) -> dict:
     """The plain dict that ``save_policy`` writes (also embedded in training checkpoints)."""
     policy = policy_of(actor)
-    config = getattr(policy, "build_config", None)
+    config = policy.build_config
     if config is None:
         raise TypeError("this actor was not built by make_kernel_actor; it cannot be saved")
     state = {k: v.detach().cpu() for k, v in actor.state_dict().items()}
