@@ -56,9 +56,12 @@ def test_every_config_composes_and_instantiates(group, option):
 
 
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
-def test_experiments_compose(experiment):
-    cfg = validate(compose_train([f"experiment={experiment}"]))
+@pytest.mark.parametrize("critic", ["none", "mlp", "kernel"])
+def test_experiments_compose(experiment, critic):
+    """Experiments leave the other groups swappable (a critic sets the baseline it needs)."""
+    cfg = validate(compose_train([f"experiment={experiment}", f"critic={critic}"]))
     assert cfg.algorithm.iterations >= 1
+    assert (cfg.algorithm.baseline == "critic") == (critic != "none")
 
 
 def train(tmp_path, *overrides, check=True, timeout=300):

@@ -14,7 +14,6 @@ kernel:
 algorithm:
   iterations: 7     # 7 x 32 x 200 = 44,800 env steps: inside the 50k budget of the target
   gamma: 0.99
-  baseline: mean
   step: norm
   delta: 5.0
 eval:

@@ -11,7 +11,6 @@ algorithm:
   iterations: 40
   gamma: 0.99
   returns: reward_to_go
-  baseline: mean
   step: norm
   delta: 5.0
 env:

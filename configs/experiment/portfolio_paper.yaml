@@ -16,7 +16,6 @@ algorithm:
   iterations: 40
   gamma: 1.0
   returns: total
-  baseline: mean
   step: norm
   delta: 2.0
 eval:
