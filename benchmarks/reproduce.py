@@ -274,10 +274,12 @@ def main() -> None:
         "",
         f"Made by `python benchmarks/reproduce.py{' --quick' if args.quick else ''}` on {time.strftime('%Y-%m-%d')} "
         f"({torch.get_num_threads()} CPU threads, {time.perf_counter() - start:.0f} s in all).",
+        "Wall seconds are training time (collection and updates) up to the first near-optimal greedy "
+        "evaluation, evaluations excluded; `—`: not reached within the budget.",
         "",
         f"## Mountain Car, paper variant (optimum {optimum} steps; near-optimal: <= {1.05 * optimum:.0f})",
         "",
-        "| seed | kernel: iteration (greedy) | env steps | wall s | iteration (stochastic mean) | final greedy steps | PPO: env steps | PPO wall s | PPO final greedy steps |",
+        "| seed | kernel: iteration (greedy) | env steps | train wall s | iteration (stochastic mean) | final greedy steps | PPO: env steps | PPO wall s | PPO final greedy steps |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for k, p in zip(mc, peer, strict=True):

@@ -11,14 +11,14 @@ env:
   max_steps: 400
   options:
     num_actions: 2
-    start: state_space
+    start: mixed
     back: penalty
     reward: paper
   eval_options:
     start: fixed
 kernel:
   name: rbf
-  lengthscale: 0.2
+  lengthscale: 0.1
   nu: 2.5
 policy:
   head: auto
@@ -32,14 +32,14 @@ policy:
 algorithm:
   name: batch
   iterations: 40
-  gamma: 0.99
+  gamma: 0.98
   returns: reward_to_go
   baseline: mean
   normalize_advantage: false
   entropy_coef: 0.0
   step: norm
   eta: 1.0
-  delta: 5.0
+  delta: 10.0
   decay_steps: 10.0
   decay_power: 1.0
   regularization: 0.0
