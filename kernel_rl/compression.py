@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from kernel_rl.kernel_sum.dense import dense_kernel_sum
+from kernel_rl.kernel_sum.dense import dense_kernel_sum, inner_product
 from kernel_rl.kernels import Kernel
 
 __all__ = ["Compressed", "project", "merge_duplicates", "RandomSubset", "GreedyBasis", "Compressor"]
@@ -73,7 +73,7 @@ def project(
         eps: ridge added to K' before the Cholesky solve.
     """
     g_basis = dense_kernel_sum(kernel, centres, coefficients, basis)  # g(y~) [B, A]
-    g_norm2 = (dense_kernel_sum(kernel, centres, coefficients, centres) * coefficients).sum()
+    g_norm2 = inner_product(kernel, centres, coefficients, centres, coefficients)
     k_bb = kernel.gram(basis, basis)
     alpha = torch.cholesky_solve(g_basis, _cholesky(k_bb, eps))
     res2 = g_norm2 - 2 * (alpha * g_basis).sum() + (alpha * (k_bb @ alpha)).sum()
@@ -141,8 +141,8 @@ class GreedyBasis(Compressor):
     def select(self, kernel: Kernel, centres: Tensor, coefficients: Tensor) -> Tensor:
         n = centres.shape[0]
         r = dense_kernel_sum(kernel, centres, coefficients, centres)  # residual at candidates
-        target = self.tol**2 * float((r * coefficients).sum())
-        res2 = float((r * coefficients).sum())
+        res2 = float((r * coefficients).sum())  # ||g - P g||^2, P = 0 so far
+        target = self.tol**2 * res2
         cond = kernel.diag(centres).clone()  # k(y,y) - ||P k(y,.)||^2
         steps = min(self.budget, n)
         basis_rows = centres.new_zeros(steps, n)  # orthonormal basis e_j evaluated at centres

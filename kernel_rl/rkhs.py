@@ -13,7 +13,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, dense_kernel_sum
+from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, dense_kernel_sum, inner_product
 from kernel_rl.kernel_sum.tree import KDTree, tree_supports
 from kernel_rl.kernels import Kernel
 
@@ -178,12 +178,19 @@ class RKHSFunction(nn.Module):
         self._changed()
 
     def inner(self, other: RKHSFunction) -> Tensor:
-        """<f, g>_H = sum_j b_j . f(c'_j), a scalar tensor."""
+        """<f, g>_H = sum_j b_j . f(c'_j), a scalar tensor; exact whatever the backend."""
         if not isinstance(other, RKHSFunction):
             raise TypeError(f"other must be an RKHSFunction, got {type(other).__name__}")
         if (other.input_dim, other.output_dim) != (self.input_dim, self.output_dim):
             raise ValueError("functions differ in input or output dimension")
-        return (self(other.active_centres) * other.active_coefficients).sum()
+        return inner_product(
+            self.kernel,
+            self.active_centres,
+            self.active_coefficients,
+            other.active_centres.to(self.centres),
+            other.active_coefficients.to(self.centres),
+            self.block,
+        )
 
     def norm(self) -> Tensor:
         """||f||_H = sqrt(a^T K a), a scalar tensor."""

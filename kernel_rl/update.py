@@ -13,7 +13,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from kernel_rl.compression import Compressor, merge_duplicates
-from kernel_rl.kernel_sum.dense import dense_kernel_sum
+from kernel_rl.kernel_sum.dense import inner_product
 from kernel_rl.rkhs import RKHSFunction
 
 __all__ = ["StepSize", "FunctionalUpdate", "rkhs_norm"]
@@ -21,11 +21,8 @@ __all__ = ["StepSize", "FunctionalUpdate", "rkhs_norm"]
 
 def rkhs_norm(function: RKHSFunction, centres: Tensor, coefficients: Tensor) -> float:
     """||sum_j b_j k(c_j, .)||_H for terms given as tensors (with ``function``'s kernel)."""
-    c = centres.to(function.centres)
-    b = coefficients.to(function.centres)
-    return float(
-        (dense_kernel_sum(function.kernel, c, b, c, function.block) * b).sum().clamp_min(0).sqrt()
-    )
+    c, b = centres.to(function.centres), coefficients.to(function.centres)
+    return float(inner_product(function.kernel, c, b, c, b, function.block).clamp_min(0).sqrt())
 
 
 class StepSize:

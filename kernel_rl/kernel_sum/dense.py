@@ -42,3 +42,17 @@ def dense_kernel_sum(
         for c0 in range(0, n, nb):
             acc.addmm_(kernel.gram(q, centres[c0 : c0 + nb]), coefficients[c0 : c0 + nb])
     return out
+
+
+def inner_product(
+    kernel: Kernel,
+    centres: Tensor,
+    coefficients: Tensor,
+    other_centres: Tensor,
+    other_coefficients: Tensor,
+    block: int = DEFAULT_BLOCK,
+) -> Tensor:
+    """<f, g>_H = sum_ij a_i . b_j k(c_i, c'_j), exactly, for f = (centres, coefficients) and
+    g = (other_centres, other_coefficients); a scalar tensor."""
+    values = dense_kernel_sum(kernel, centres, coefficients, other_centres, block)
+    return (values * other_coefficients).sum()
