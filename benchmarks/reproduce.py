@@ -67,6 +67,14 @@ def fmt(x, digits=1):
     return "—" if x is None else (f"{x:.{digits}f}" if isinstance(x, float) else str(x))
 
 
+def train_seed(out: Path, experiment: str, seed: int, overrides: list[str], plots: bool) -> Path:
+    """Train one seed of an experiment into ``out/runs/<experiment>/<seed>``; returns that dir."""
+    d = out / "runs" / experiment / str(seed)
+    common = [f"experiment={experiment}", f"seed={seed}", "logger.progress=false", f"plots={plots}"]
+    run(config([*common, f"run_dir={d}", *overrides]))
+    return d
+
+
 def summary_of(run_dir: Path) -> dict:
     return json.loads((run_dir / "summary.json").read_text())
 
@@ -80,20 +88,8 @@ def history_of(run_dir: Path) -> list[dict]:
 def mountain_car_paper(out: Path, seeds: list[int], extra: list[str]) -> list[dict]:
     rows = []
     for seed in seeds:
-        d = out / "runs" / "mountain_car_paper" / str(seed)
-        cfg = config(
-            [
-                "experiment=mountain_car_paper",
-                f"seed={seed}",
-                "eval.stochastic=true",
-                "eval.episodes=20",
-                "logger.progress=false",
-                f"plots={seed == seeds[0]}",
-                f"run_dir={d}",
-                *extra,
-            ]
-        )
-        run(cfg)
+        overrides = ["eval.stochastic=true", "eval.episodes=20", *extra]
+        d = train_seed(out, "mountain_car_paper", seed, overrides, plots=seed == seeds[0])
         s, h = summary_of(d), history_of(d)
         per_iter = h[0]["train/env_steps"]
         wall = np.cumsum([x["time/collect_s"] + x["time/update_s"] for x in h])
@@ -138,19 +134,7 @@ def ppo(out: Path, seeds: list[int], budget: int) -> list[dict]:
 def mountain_car_gym(out: Path, seeds: list[int], extra: list[str]) -> list[dict]:
     rows = []
     for seed in seeds:
-        d = out / "runs" / "mountain_car_gym" / str(seed)
-        run(
-            config(
-                [
-                    "experiment=mountain_car_gym",
-                    f"seed={seed}",
-                    "logger.progress=false",
-                    "plots=false",
-                    f"run_dir={d}",
-                    *extra,
-                ]
-            )
-        )
+        d = train_seed(out, "mountain_car_gym", seed, extra, plots=False)
         s = summary_of(d)
         actor = load_policy(s["checkpoint"])
         env = envs.make_env("MountainCar-v0", batch_size=100, seed=1000 + seed)
@@ -171,19 +155,7 @@ def mountain_car_gym(out: Path, seeds: list[int], extra: list[str]) -> list[dict
 def portfolio(out: Path, seeds: list[int], extra: list[str]) -> tuple[list[dict], dict]:
     rows, curves = [], {}
     for seed in seeds:
-        d = out / "runs" / "portfolio_paper" / str(seed)
-        run(
-            config(
-                [
-                    "experiment=portfolio_paper",
-                    f"seed={seed}",
-                    "logger.progress=false",
-                    f"plots={seed == seeds[0]}",
-                    f"run_dir={d}",
-                    *extra,
-                ]
-            )
-        )
+        d = train_seed(out, "portfolio_paper", seed, extra, plots=seed == seeds[0])
         h = [x for x in history_of(d) if "eval/sharpe" in x]
         for x in h:
             curves.setdefault(x["iteration"], []).append(x)
@@ -202,6 +174,16 @@ def portfolio(out: Path, seeds: list[int], extra: list[str]) -> tuple[list[dict]
     return rows, curves
 
 
+def _finish(fig, ax, xlabel: str, ylabel: str, title: str, path: Path) -> None:
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def plot_mountain_car(kernel_rows, ppo_rows, optimum, path: Path):
     fig, ax = plt.subplots(figsize=(7, 4))
     for rows, color, name in (
@@ -214,13 +196,8 @@ def plot_mountain_car(kernel_rows, ppo_rows, optimum, path: Path):
             ax.plot(x, y, color=color, alpha=0.6, lw=1, label=name if i == 0 else None)
     ax.axhline(optimum, color="k", ls="--", lw=1, label=f"optimum ({optimum})")
     ax.axhline(1.05 * optimum, color="k", ls=":", lw=1, label="1.05 x optimum")
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("greedy steps to the goal from (-0.5, 0)")
-    ax.set_title("Mountain Car (paper variant): greedy policy per iteration, all seeds")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    title = "Mountain Car (paper variant): greedy policy per iteration, all seeds"
+    _finish(fig, ax, "env steps", "greedy steps to the goal from (-0.5, 0)", title, path)
 
 
 def plot_portfolio(curves: dict, path: Path):
@@ -236,13 +213,8 @@ def plot_portfolio(curves: dict, path: Path):
         half = np.array([s[1] or 0.0 for s in stats])
         ax.plot(its, mean, color=color, label=name, marker="o", ms=3)
         ax.fill_between(its, mean - half, mean + half, color=color, alpha=0.2)
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("modified Sharpe ratio (held-out paths)")
-    ax.set_title("Portfolio (Figure 7): mean over seeds, 95% interval")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    title = "Portfolio (Figure 7): mean over seeds, 95% interval"
+    _finish(fig, ax, "iteration", "modified Sharpe ratio (held-out paths)", title, path)
 
 
 def main() -> None:
