@@ -18,16 +18,19 @@ from envs.base import BatchedTorchEnv
 from envs.gym_adapter import TorchEnvAsGym
 from envs.mountain_car import MountainCarEnv, optimal_steps
 from envs.portfolio import PortfolioEnv, fixed_level_baselines, modified_sharpe
+from envs.task import Task, task_of
 
 __all__ = [
     "BatchedTorchEnv",
     "MountainCarEnv",
     "PortfolioEnv",
+    "Task",
     "TorchEnvAsGym",
     "fixed_level_baselines",
     "make_env",
     "modified_sharpe",
     "optimal_steps",
+    "task_of",
 ]
 
 PROJECT_ENVS: dict[str, type[BatchedTorchEnv]] = {

@@ -22,8 +22,12 @@ import torch
 from torchrl.data import Bounded, Categorical, Composite
 
 from envs.base import BatchedTorchEnv
+from envs.task import Task
 
-__all__ = ["MountainCarEnv", "optimal_steps"]
+__all__ = ["MountainCarEnv", "MountainCarTask", "optimal_steps"]
+
+#: a greedy policy within this factor of the optimum counts as near-optimal (the paper's claim)
+NEAR_OPTIMAL = 1.05
 
 FORCE, GRAVITY, MAX_SPEED = 0.001, 0.0025, 0.07
 MIN_POSITION, MAX_POSITION, GOAL_POSITION = -1.2, 0.6, 0.5
@@ -142,6 +146,19 @@ class MountainCarEnv(BatchedTorchEnv):
     def _observe(self):
         return self._td(observation=torch.stack([self.x, self.v], -1).to(torch.float32))
 
+    def task(self) -> MountainCarTask:
+        """Goal rate and steps to the goal; from a fixed start, the optimum (within 200 steps)."""
+        optimum = None
+        if self.start == "fixed":
+            optimum = optimal_steps(self.start_state, self.num_actions, self.back, horizon=200)
+        return MountainCarTask(
+            deterministic=self.start == "fixed",
+            reference={} if optimum is None else {"optimal_steps": optimum},
+            plot_names=("position x", "velocity v"),
+            near_optimal_key="steps_to_goal" if optimum is not None else None,
+            near_optimal_limit=None if optimum is None else NEAR_OPTIMAL * optimum,
+        )
+
     def set_state(self, x: torch.Tensor, v: torch.Tensor) -> None:
         """Put every car at (x [B], v [B]) (for plots and tests); does not reset the step count."""
         self.x = (
@@ -154,6 +171,20 @@ class MountainCarEnv(BatchedTorchEnv):
             .expand(self.batch_size)
             .clone()
         )
+
+
+class MountainCarTask(Task):
+    """An episode reaches the goal when it terminates at x >= 0.5 (whatever the reward)."""
+
+    def metrics(self, rollout, mask, seed):
+        x = rollout["next", "observation"][..., 0].reshape(mask.shape)
+        term = rollout["next", "terminated"].reshape(mask.shape)
+        reached = (mask & term & (x >= GOAL_POSITION)).any(1)
+        lengths = mask.sum(1).double()
+        return {
+            "goal_rate": float(reached.double().mean()),
+            "steps_to_goal": float(lengths[reached].mean()) if reached.any() else None,
+        }
 
 
 @lru_cache(maxsize=32)

@@ -43,8 +43,9 @@ from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 
 from envs.base import BatchedTorchEnv
+from envs.task import Task
 
-__all__ = ["PortfolioEnv", "modified_sharpe", "fixed_level_baselines"]
+__all__ = ["PortfolioEnv", "PortfolioTask", "modified_sharpe", "fixed_level_baselines"]
 
 
 def modified_sharpe(
@@ -109,6 +110,12 @@ class PortfolioEnv(BatchedTorchEnv):
         if reward not in ("log", "sharpe"):
             raise ValueError(f"reward must be 'log' or 'sharpe', got {reward!r}")
         self.reward_kind = reward
+        self.options = {
+            "mu": mu, "v_hat": v_hat, "kappa": kappa, "sigma_v": sigma_v, "dt": dt,
+            "window": window, "levels": levels, "moves": tuple(moves),
+            "initial_volatility": initial_volatility, "returns_window": returns_window,
+            "reward": reward, "noise": noise,
+        }  # fmt: skip
         if returns_window < 0:
             raise ValueError(f"returns_window must be >= 0, got {returns_window}")
         self.mu, self.v_hat, self.kappa, self.sigma_v = mu, v_hat, kappa, sigma_v
@@ -127,6 +134,12 @@ class PortfolioEnv(BatchedTorchEnv):
         self.level = torch.zeros(self.batch_size, dtype=torch.long, device=self.device)
         self.returns = torch.zeros(
             *self.batch_size, self.returns_window, dtype=torch.float64, device=self.device
+        )
+
+    def task(self) -> PortfolioTask:
+        """The modified Sharpe ratio against buy-and-hold and the best fixed level."""
+        return PortfolioTask(
+            plot_dims=(1, 0), plot_names=("position A", "volatility v"), options=self.options
         )
 
     def _make_specs(self) -> None:
@@ -250,3 +263,33 @@ def fixed_level_baselines(num_paths: int, seed: int, **env_kwargs) -> dict[str, 
         "buy_and_hold": torch.tensor(probe.levels - 1),
         "best_fixed": sharpe_t.mean(1).argmax(),
     }
+
+
+class PortfolioTask(Task):
+    """Modified Sharpe and log wealth of the policy and of the fixed levels on the same paths
+    (the baselines are simulated once per (paths, seed) and cached)."""
+
+    def __init__(self, options: dict, **kwargs):
+        super().__init__(**kwargs)
+        self.options = options
+        self._baselines: dict[tuple[int, int], dict] = {}
+
+    def metrics(self, rollout, mask, seed):
+        n = mask.shape[0]
+        last = mask.sum(1) - 1
+        rows = torch.arange(n, device=mask.device)
+        lw = rollout["next", "log_wealth"].reshape(mask.shape)[rows, last].double()
+        vol = rollout["next", "mean_volatility"].reshape(mask.shape)[rows, last].double()
+        sharpe = modified_sharpe(lw, vol, self.options["v_hat"]).cpu()
+        if (n, seed) not in self._baselines:
+            self._baselines[(n, seed)] = fixed_level_baselines(n, seed, **self.options)
+        base = self._baselines[(n, seed)]
+        best = int(base["best_fixed"])
+        return {
+            "sharpe": float(sharpe.mean()),
+            "sharpe_se": float(sharpe.std() / n**0.5),
+            "log_wealth": float(lw.mean()),
+            "buy_and_hold_sharpe": float(base["sharpe"][int(base["buy_and_hold"])].mean()),
+            "best_fixed_sharpe": float(base["sharpe"][best].mean()),
+            "best_fixed_level": float(base["levels"][best]),
+        }

@@ -1,19 +1,41 @@
-"""Construction helpers: one function per component, from the (validated) run config."""
+"""Construction helpers: one function per component, from the (validated) run config, and
+``build`` that makes every part of a run once (``Parts``)."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from torch import nn
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import ListStorage, ReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.modules import MLP, ProbabilisticActor
+from torchrl.record.loggers import CSVLogger, Logger
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 import envs
 from kernel_rl.compression import Compressor, GreedyBasis, RandomSubset
+from kernel_rl.evaluation import Evaluator
 from kernel_rl.kernels import Kernel, LaplacianKernel, MaternKernel, RBFKernel
-from kernel_rl.objectives import FunctionalReinforceLoss, KernelRidgeCritic, make_mlp_critic
-from kernel_rl.policy import ActionSpace, ObservationNormalizer, make_kernel_actor, resolve_head
-from kernel_rl.update import FunctionalUpdate, StepSize
+from kernel_rl.objectives import (
+    FunctionalReinforceLoss,
+    KernelRidgeCritic,
+    OnlineGPOMDP,
+    make_mlp_critic,
+)
+from kernel_rl.objectives.score import HeadGeometry
+from kernel_rl.optim import Basis, FunctionalOptimizer, NaturalDirection, StepRule, VanillaDirection
+from kernel_rl.policy import (
+    ActionSpace,
+    ObservationNormalizer,
+    make_kernel_actor,
+    policy_of,
+    resolve_head,
+)
 
 
 def make_env(
@@ -56,8 +78,9 @@ def make_normalizer(cfg: DictConfig, env: EnvBase) -> ObservationNormalizer:
     )
 
 
-def make_kernel(cfg: DictConfig) -> Kernel:
-    ls = cfg.kernel.lengthscale
+def make_kernel(cfg: DictConfig, lengthscale=None) -> Kernel:
+    """The kernel group's kernel (with another lengthscale if given)."""
+    ls = cfg.kernel.lengthscale if lengthscale is None else lengthscale
     ls = list(ls) if isinstance(ls, ListConfig) else float(ls)
     if cfg.kernel.name == "rbf":
         return RBFKernel(ls)
@@ -102,7 +125,7 @@ def make_critic(cfg: DictConfig, env: EnvBase) -> nn.Module | None:
             cfg.device
         )
     if cfg.critic.name == "kernel":
-        kernel = RBFKernel(cfg.critic.lengthscale)
+        kernel = make_kernel(cfg, cfg.critic.lengthscale)
         return KernelRidgeCritic(
             kernel, d, cfg.critic.ridge, cfg.critic.budget, make_normalizer(cfg, env)
         ).to(cfg.device)
@@ -137,14 +160,129 @@ def make_compressor(cfg: DictConfig, budget: int, generator: torch.Generator) ->
     return None
 
 
-def make_update(cfg: DictConfig, generator: torch.Generator) -> FunctionalUpdate:
-    a, c = cfg.algorithm, cfg.compression
-    step = StepSize(
-        a.step, eta=a.eta, decay_steps=a.decay_steps, decay_power=a.decay_power, delta=a.delta
+def make_optimizer(
+    cfg: DictConfig, actor: ProbabilisticActor, generator: torch.Generator
+) -> FunctionalOptimizer:
+    """The functional optimizer of the policy's f, with its own generator."""
+    a = cfg.algorithm
+    direction = (
+        NaturalDirection(a.fisher_regularization)
+        if a.direction == "natural"
+        else VanillaDirection(cfg.compression.eps)
     )
-    gradient = (
-        None if c.gradient_budget is None else make_compressor(cfg, c.gradient_budget, generator)
+    step = StepRule(
+        a.step,
+        eta=a.eta,
+        delta=a.delta,
+        decay_steps=a.decay_steps,
+        decay_power=a.decay_power,
+        max_kl=a.max_kl,
     )
-    return FunctionalUpdate(
-        step, a.regularization, make_compressor(cfg, c.budget, generator), gradient
+    function = policy_of(actor).function
+    return FunctionalOptimizer(
+        function,
+        HeadGeometry(actor),
+        direction,
+        step,
+        Basis(a.basis, a.basis_size, generator),
+        a.regularization,
+        make_compressor(cfg, cfg.compression.budget, generator),
+        generator,
+    )
+
+
+def make_evaluator(cfg: DictConfig) -> Evaluator:
+    """The evaluation of ``eval.*`` on the evaluation env (``env.eval_name``/``eval_options``)."""
+    return Evaluator(
+        cfg, lambda n: make_env(cfg, evaluation=True, batch_size=n, seed=cfg.eval.seed)
+    )
+
+
+def make_logger(cfg: DictConfig, run_dir: Path) -> Logger:
+    if cfg.logger.name == "tensorboard":
+        from torchrl.record.loggers import TensorboardLogger
+
+        return TensorboardLogger("logs", log_dir=str(run_dir))
+    return CSVLogger("logs", log_dir=str(run_dir))
+
+
+def make_collector(cfg: DictConfig, env: EnvBase, actor, frames: int, reset_each: bool):
+    """A torchrl collector of ``frames`` steps per env copy set (``[B, T]`` batches)."""
+    common = dict(
+        total_frames=-1, reset_at_each_iter=reset_each, auto_register_policy_transforms=False
+    )
+    if cfg.collector.name == "multi_sync":
+        workers = cfg.collector.num_workers
+        return MultiSyncCollector(
+            [lambda: make_env(cfg)] * workers,
+            actor,
+            frames_per_batch=frames * workers,
+            cat_results="stack",
+            # workers read a private copy, refreshed by update_policy_weights_() after each update:
+            # the policy's fixed-capacity buffers make that in-place copy possible
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+            **common,
+        )
+    return Collector(env, actor, frames_per_batch=frames, **common)
+
+
+@dataclass
+class Parts:
+    """Everything a run is made of, built once by ``build``."""
+
+    env: EnvBase
+    actor: ProbabilisticActor
+    critic: nn.Module | None
+    loss: FunctionalReinforceLoss
+    optimizer: FunctionalOptimizer
+    optimizers: dict[str, torch.optim.Optimizer]  # the parametric part's and the MLP critic's
+    generator: torch.Generator  # the critic's basis draws
+    replay: ReplayBuffer
+    collector: Any
+    batches: Any  # iter(collector)
+    logger: Logger
+    evaluator: Evaluator
+    gpomdp: OnlineGPOMDP | None = None
+    started: float = 0.0
+    last_batch: Any = None
+    last_gradient: Any = None
+    extra: dict = field(default_factory=dict)
+
+
+def build(cfg: DictConfig, run_dir: Path) -> Parts:
+    """Build every part of a run from a validated config."""
+    import time
+
+    started = time.perf_counter()
+    a = cfg.algorithm
+    env = make_env(cfg)
+    actor = make_actor(cfg, env)
+    critic = make_critic(cfg, env)
+    optimizers: dict[str, torch.optim.Optimizer] = {}
+    if params := [p for p in actor.parameters() if p.requires_grad]:
+        optimizers["policy"] = torch.optim.Adam(params, lr=cfg.policy.parametric_lr)
+    if critic is not None and not isinstance(critic, KernelRidgeCritic):
+        optimizers["critic"] = torch.optim.Adam(critic.parameters(), lr=cfg.critic.lr)
+    online = a.name == "online"
+    steps = a.update_every if online else cfg.env.max_steps
+    frames = cfg.env.batch_size * steps
+    collector = make_collector(cfg, env, actor, frames, reset_each=not online)
+    function = policy_of(actor).function
+    return Parts(
+        env=env,
+        actor=actor,
+        critic=critic,
+        loss=make_loss(cfg, actor, critic),
+        optimizer=make_optimizer(cfg, actor, torch.Generator().manual_seed(cfg.seed)),
+        optimizers=optimizers,
+        generator=torch.Generator().manual_seed(cfg.seed + 1),
+        replay=ReplayBuffer(storage=ListStorage(a.reuse_batches + 1)),
+        collector=collector,
+        batches=iter(collector),
+        logger=make_logger(cfg, run_dir),
+        evaluator=make_evaluator(cfg),
+        gpomdp=OnlineGPOMDP(actor, cfg.env.batch_size, a.beta, frames + function.capacity)
+        if online
+        else None,
+        started=started,
     )

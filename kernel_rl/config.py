@@ -73,16 +73,26 @@ class PolicyConfig:
 
 @dataclass
 class AlgorithmConfig:
-    """``name``: batch (§3) | online (Algorithm 1). ``step``: constant | decay | norm | norm_decay."""
+    """``name``: batch (§3) | online (Algorithm 1). ``returns``: total | discounted_reward_to_go |
+    reward_to_go. ``episodes``: first (each collector row's first episode) | all (every complete
+    episode, and with a critic the truncated tail too). ``direction``: vanilla | natural;
+    ``basis``: samples (g itself, O(N^2)) | batch (``basis_size`` random visited points) | grid;
+    ``step``: constant | decay | norm | norm_decay | kl (``max_kl``)."""
 
     name: str = "batch"
     iterations: int = 30
     gamma: float = 0.99
     returns: str = "reward_to_go"
     baseline: str = "mean"
+    episodes: str = "all"
     normalize_advantage: bool = False
     entropy_coef: float = 0.0
+    direction: str = "vanilla"
+    basis: str = "samples"
+    basis_size: int = 500
+    fisher_regularization: float = 1e-3
     step: str = "norm"
+    max_kl: float = 0.1
     eta: float = 1.0
     delta: float = 5.0
     decay_steps: float = 10.0
@@ -97,7 +107,10 @@ class AlgorithmConfig:
 
 @dataclass
 class CriticConfig:
-    """``name``: none | mlp | kernel. ``advantage``: mc | gae."""
+    """``name``: none | mlp | kernel. ``advantage``: mc | gae. The kernel critic uses the kernel
+    group's kernel (``lengthscale``: its own lengthscale, None: the kernel's). ``sweeps``: fitted
+    TD(lambda) rounds per iteration (targets recomputed with the refitted critic); the MLP takes up
+    to ``updates`` Adam steps per round, stopping when its loss stops falling."""
 
     name: str = "none"
     advantage: str = "mc"
@@ -105,9 +118,10 @@ class CriticConfig:
     hidden: list[int] = field(default_factory=lambda: [64, 64])
     lr: float = 1e-3
     updates: int = 5
-    ridge: float = 1e-2
+    ridge: float = 1e-4
     budget: int = 500
-    lengthscale: float = 0.3
+    lengthscale: float | None = None
+    sweeps: int = 1
 
 
 @dataclass
@@ -118,7 +132,6 @@ class CompressionConfig:
     budget: int = 1500
     tol: float = 0.0
     eps: float = 1e-8
-    gradient_budget: int | None = None
 
 
 @dataclass
@@ -217,10 +230,20 @@ def validate(cfg: DictConfig) -> DictConfig:
     _positive("algorithm.iterations", a.iterations)
     if not 0 <= a.gamma <= 1:
         raise ValueError(f"algorithm.gamma must be in [0, 1], got {a.gamma}")
-    _choices("algorithm.returns", a.returns, ("total", "reward_to_go"))
+    _choices("algorithm.returns", a.returns, ("total", "discounted_reward_to_go", "reward_to_go"))
     _choices("algorithm.baseline", a.baseline, ("none", "mean", "critic"))
-    _choices("algorithm.step", a.step, ("constant", "decay", "norm", "norm_decay"))
-    for key in ("eta", "delta", "decay_steps", "importance_clip", "update_every"):
+    _choices("algorithm.episodes", a.episodes, ("first", "all"))
+    _choices("algorithm.direction", a.direction, ("vanilla", "natural"))
+    _choices("algorithm.basis", a.basis, ("samples", "batch", "grid"))
+    _choices("algorithm.step", a.step, ("constant", "decay", "norm", "norm_decay", "kl"))
+    if a.direction == "natural" and a.basis == "samples":
+        raise ValueError("algorithm.direction=natural needs algorithm.basis=batch or grid")
+    if a.name == "online" and (a.direction == "natural" or a.step == "kl"):
+        raise ValueError("algorithm=online supports direction=vanilla with a non-kl step only")
+    for key in (
+        "eta", "delta", "decay_steps", "importance_clip", "update_every", "basis_size",
+        "max_kl", "fisher_regularization",
+    ):  # fmt: skip
         _positive(f"algorithm.{key}", a[key])
     for key in ("regularization", "reuse_batches", "entropy_coef", "decay_power"):
         _positive(f"algorithm.{key}", a[key], strict=False)
@@ -231,8 +254,10 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choices("critic.advantage", x.advantage, ("mc", "gae"))
     if (a.baseline == "critic") != (x.name != "none"):
         raise ValueError("algorithm.baseline=critic and critic.name (mlp | kernel) go together")
-    for key in ("lr", "updates", "ridge", "budget", "lengthscale"):
+    for key in ("lr", "updates", "ridge", "budget", "sweeps"):
         _positive(f"critic.{key}", x[key])
+    if x.lengthscale is not None:
+        _positive("critic.lengthscale", x.lengthscale)
     _choices("compression.name", c.name, ("none", "random", "greedy"))
     _positive("compression.budget", c.budget)
     if c.name != "none" and c.budget > p.capacity:
@@ -240,8 +265,6 @@ def validate(cfg: DictConfig) -> DictConfig:
     if not 0 <= c.tol < 1:
         raise ValueError(f"compression.tol must be in [0, 1), got {c.tol}")
     _positive("compression.eps", c.eps, strict=False)
-    if c.gradient_budget is not None:
-        _positive("compression.gradient_budget", c.gradient_budget)
     _choices("collector.name", cfg.collector.name, ("sync", "multi_sync"))
     _positive("collector.num_workers", cfg.collector.num_workers)
     _choices("logger.name", cfg.logger.name, ("csv", "tensorboard"))

@@ -102,7 +102,8 @@ class StationaryKernel(Kernel):
         if not torch.isfinite(ls).all() or (ls <= 0).any():
             raise ValueError(f"lengthscale must be finite and > 0, got {ls.tolist()}")
         self.input_dim = int(ls.numel()) if ls.ndim == 1 else None
-        self.register_buffer("lengthscale", ls.to(torch.get_default_dtype()))
+        # kept in float64: scale_inputs casts to the query dtype, so float64 sums stay exact
+        self.register_buffer("lengthscale", ls)
 
     def scale_inputs(self, x: Tensor) -> Tensor:
         """x / lengthscale, in x's dtype: after it the kernel depends on Euclidean distance only."""

@@ -1,9 +1,9 @@
-"""The training loop: collect -> loss -> functional update (+ compression) -> log, checkpoint.
+"""The training loop: collect -> (critic) -> loss -> functional optimizer step -> log, checkpoint.
 
 ``run(cfg)`` is what ``train.py`` calls under Hydra; it also runs from Python on a config built
 from ``kernel_rl.config.TrainConfig``. Each iteration reseeds the env and torch from
 (seed, iteration) and the collector resets the env, so a run stopped after iteration k and
-resumed from its checkpoint ends with the same policy as an uninterrupted run.
+resumed from its checkpoint ends with the same policy as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -18,24 +18,17 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
-from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.data import ListStorage, ReplayBuffer
-from torchrl.record.loggers import CSVLogger, Logger
-from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
-import envs
 from kernel_rl import builders
+from kernel_rl.builders import Parts
 from kernel_rl.checkpoint import FILENAME, TrainState, load_checkpoint, save_checkpoint
 from kernel_rl.config import validate
-from kernel_rl.evaluate import evaluate_policy, first_episode_mask, optimum_for
-from kernel_rl.objectives import KernelRidgeCritic, OnlineGPOMDP
+from kernel_rl.evaluation import first_episode_mask
+from kernel_rl.objectives import KernelRidgeCritic
 from kernel_rl.plots import plot_learning_curve, plot_policy_slice
-from kernel_rl.policy import policy_of
 
-__all__ = ["run"]
-
-NEAR_OPTIMAL = 1.05
+__all__ = ["run", "train_iteration", "episodes_mask"]
 
 
 def output_dir(cfg: DictConfig) -> Path:
@@ -80,278 +73,228 @@ def graceful_stop():
             signal.signal(s, h)
 
 
-def make_logger(cfg: DictConfig, run_dir: Path) -> Logger:
-    if cfg.logger.name == "tensorboard":
-        from torchrl.record.loggers import TensorboardLogger
-
-        return TensorboardLogger("logs", log_dir=str(run_dir))
-    return CSVLogger("logs", log_dir=str(run_dir))
-
-
-def make_collector(cfg: DictConfig, env, actor, frames: int, reset_each: bool):
-    """A torchrl collector of ``frames`` steps per env copy set (``[B, T]`` batches)."""
-    common = dict(
-        total_frames=-1, reset_at_each_iter=reset_each, auto_register_policy_transforms=False
-    )
-    if cfg.collector.name == "multi_sync":
-        workers = cfg.collector.num_workers
-        return MultiSyncCollector(
-            [lambda: builders.make_env(cfg)] * workers,
-            actor,
-            frames_per_batch=frames * workers,
-            cat_results="stack",
-            # workers read a private copy, refreshed by update_policy_weights_() after each update:
-            # the policy's fixed-capacity buffers make that in-place copy possible
-            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
-            **common,
-        )
-    return Collector(env, actor, frames_per_batch=frames, **common)
+def episodes_mask(done: torch.Tensor, episodes: str, keep_tail: bool) -> torch.Tensor:
+    """[B, T] mask of the steps that feed the gradient: each row's first episode
+    (``episodes="first"``), or every complete episode (``"all"``), plus the row's unfinished
+    tail when ``keep_tail`` (a critic bootstraps it)."""
+    done = done.reshape(done.shape[0], done.shape[1])
+    if episodes == "first":
+        return first_episode_mask(done)
+    if keep_tail:
+        return torch.ones_like(done, dtype=torch.bool)
+    ended_later = done.flip(1).long().cumsum(1).flip(1) > 0  # a done at this step or later
+    return ended_later
 
 
-def chronological(replay: ReplayBuffer) -> list[TensorDictBase]:
+def chronological(replay) -> list[TensorDictBase]:
     """The stored batches, oldest first (the ring buffer's order depends on where it wrapped)."""
     return sorted(replay.storage, key=lambda b: int(b["collector", "iteration"].reshape(-1)[0]))
 
 
-def episode_stats(batch: TensorDictBase) -> dict[str, float]:
-    mask = batch["collector", "mask"]
-    reward = batch["next", "reward"].reshape(mask.shape)
-    return {
-        "train/return_mean": float(torch.where(mask, reward, 0).sum(-1).mean()),
-        "train/episode_length": float(mask.sum(-1).double().mean()),
-    }
+def fit_critic(parts: Parts, batch: TensorDictBase, cfg: DictConfig) -> dict[str, float]:
+    """Fitted TD(lambda) / MC: ``critic.sweeps`` rounds of (value targets with the current critic,
+    regression on them); the kernel critic is refitted exactly, the MLP takes Adam steps until its
+    loss stops falling (at most ``critic.updates``)."""
+    critic, loss = parts.critic, parts.loss
+    mse = float("nan")
+    for _ in range(cfg.critic.sweeps):
+        out = loss(batch)
+        obs, target = out["critic", "observation"], out["critic", "value_target"]
+        if isinstance(critic, KernelRidgeCritic):
+            mse = critic.fit(obs, target, parts.generator)
+            continue
+        mse = _fit_mlp(critic, parts.optimizers["critic"], obs, target, cfg.critic.updates)
+    return {"train/loss_critic": mse}
 
 
-def online_gradient(batch, gpomdp: OnlineGPOMDP) -> tuple:
-    """Algorithm 1 over the steps of ``batch`` [B, T]: (gradient terms, mean reward)."""
-    batch.set(("collector", "mask"), torch.ones(batch.shape, dtype=torch.bool, device=batch.device))
-    for t in range(batch.shape[-1]):
-        gpomdp.step(batch[:, t])
-    return gpomdp.gradient(), float(batch["next", "reward"].mean())
-
-
-def batch_gradient(batch, it: int, loss, replay: ReplayBuffer, optimizers: dict) -> tuple:
-    """The functional gradient of the current batch and the stored ones (importance-weighted,
-    averaged); steps the parametric part from the same surrogate.
-
-    Returns (gradient terms, the current batch's loss output, metrics)."""
-    batch.set(("collector", "mask"), first_episode_mask(batch["next", "done"]))
-    batch.set(("collector", "iteration"), torch.full(batch.shape, it, device=batch.device))
-    replay.extend([batch])
-    outs = [loss(old) for old in chronological(replay)]
-    out = outs[-1]
-    gradient = torch.cat([o["gradient"] for o in outs])
-    gradient["coefficients"] /= len(outs)
-    if "policy" in optimizers:
-        optimizers["policy"].zero_grad()
-        (sum(o["loss_objective"] for o in outs) / len(outs)).backward()
-        optimizers["policy"].step()
-    metrics = {
-        **episode_stats(batch),
-        "train/entropy": float(out["entropy"]),
-        "train/ess": float(out["ess"]),
-    }
-    if "loss_critic" in out.keys():
-        metrics["train/loss_critic"] = float(out["loss_critic"].detach())
-    return gradient, out, metrics
-
-
-def fit_critic(critic, optimizer, out: TensorDictBase, cfg: DictConfig, generator) -> None:
-    """Regress the critic on the loss's value targets: refit the kernel critic, or take
-    ``critic.updates`` Adam steps of the MLP's squared error."""
-    obs, target = out["critic", "observation"], out["critic", "value_target"]
-    if isinstance(critic, KernelRidgeCritic):
-        critic.fit(obs, target, generator)
-        return
+def _fit_mlp(critic, optimizer, obs, target, updates: int, patience: int = 5) -> float:
     key = critic.in_keys[0]
-    for _ in range(cfg.critic.updates):
+    best, stale = float("inf"), 0
+    td = TensorDict({key: obs}, batch_size=[obs.shape[0]])
+    for _ in range(updates):
         optimizer.zero_grad()
-        value = critic(TensorDict({key: obs}, batch_size=[obs.shape[0]]))[critic.out_keys[0]]
-        ((value - target.to(value.dtype)) ** 2).mean().backward()
+        value = critic(td.clone())[critic.out_keys[0]]
+        err = ((value - target.to(value.dtype)) ** 2).mean()
+        err.backward()
         optimizer.step()
+        stale = stale + 1 if float(err) > best * (1 - 1e-3) else 0
+        best = min(best, float(err))
+        if stale >= patience:
+            break
+    return best
 
 
-def evaluate_iteration(actor, cfg: DictConfig, optimum: int | None, state: TrainState) -> dict:
+def batch_step(parts: Parts, batch: TensorDictBase, it: int, cfg: DictConfig) -> dict:
+    """The batch algorithm's update from ``batch`` [B, T] (and the stored batches, importance-
+    weighted): critic fit, functional gradient, optimizer step, parametric step."""
+    a = cfg.algorithm
+    batch.set(
+        ("collector", "mask"),
+        episodes_mask(batch["next", "done"], a.episodes, parts.critic is not None),
+    )
+    batch.set(("collector", "iteration"), torch.full(batch.shape, it, device=batch.device))
+    parts.replay.extend([batch])
+    metrics = fit_critic(parts, batch, cfg) if parts.critic is not None else {}
+    outs = [parts.loss(old) for old in chronological(parts.replay)]
+    gradient = torch.cat([o["gradient"] for o in outs])
+    for key in ("coefficients", "weight", "scale"):
+        gradient[key] = gradient[key] / len(outs)
+    if "policy" in parts.optimizers:
+        parts.optimizers["policy"].zero_grad()
+        (sum(o["loss_objective"] for o in outs) / len(outs)).backward()
+        parts.optimizers["policy"].step()
+    stats = parts.optimizer.step(gradient)
+    parts.last_gradient = outs[-1]["gradient"]
+    mask = batch["collector", "mask"]
+    reward = torch.where(mask, batch["next", "reward"].reshape(mask.shape), 0)
+    episodes = max(1, int((batch["next", "done"].reshape(mask.shape) & mask).sum()))
+    return {
+        **metrics,
+        **{f"train/{k}": v for k, v in stats.items()},
+        "train/return_mean": float(reward.sum() / episodes),
+        "train/episodes": episodes,
+        "train/used_steps": int(mask.sum()),
+        "train/entropy": float(outs[-1]["entropy"]),
+        "train/ess": float(outs[-1]["ess"]),
+    }
+
+
+def online_step(parts: Parts, batch: TensorDictBase) -> dict:
+    """Algorithm 1 over the steps of ``batch`` [B, T], then a step along its estimate."""
+    for t in range(batch.shape[-1]):
+        parts.gpomdp.step(batch[:, t])
+    stats = parts.optimizer.step(parts.gpomdp.gradient())
+    parts.gpomdp.restart()
+    return {
+        **{f"train/{k}": v for k, v in stats.items()},
+        "train/reward_mean": float(batch["next", "reward"].mean()),
+    }
+
+
+def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
+    """One iteration: seed, collect, update, sync the collector, evaluate when due."""
+    it, online = state.iteration, cfg.algorithm.name == "online"
+    t0 = time.perf_counter()
+    if not online or it == 0:
+        s = iteration_seed(cfg.seed, it)
+        parts.collector.set_seed(s)  # every worker's env, from (seed, iteration)
+        torch.manual_seed(s)
+    batch = next(parts.batches)
+    batch = parts.last_batch = batch.reshape(-1, batch.shape[-1])  # [copies, T]
+    t1 = time.perf_counter()
+    metrics = online_step(parts, batch) if online else batch_step(parts, batch, it, cfg)
+    parts.collector.update_policy_weights_()
+    t2 = time.perf_counter()
+    state.iteration, state.env_steps = it + 1, state.env_steps + batch.numel()
+    metrics.update(
+        {"iteration": state.iteration, "train/env_steps": state.env_steps,
+         "time/collect_s": t1 - t0, "time/update_s": t2 - t1}
+    )  # fmt: skip
+    if state.iteration % cfg.eval.every == 0 or state.iteration == cfg.algorithm.iterations:
+        metrics.update(evaluate_iteration(parts, cfg, state))
+        metrics["time/eval_s"] = time.perf_counter() - t2
+    return metrics
+
+
+def evaluate_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
     """``eval/*`` metrics (greedy unless ``eval.greedy=false``) and, with ``eval.stochastic``,
-    ``eval_stochastic/*``; records the first iteration within 1.05x of the optimum."""
-    metrics = {}
+    ``eval_stochastic/*``; records the first near-optimal iteration (the task's notion)."""
+    task, metrics = parts.evaluator.task, {}
     modes = [("eval", cfg.eval.greedy)] + (
         [("eval_stochastic", False)] if cfg.eval.stochastic else []
     )
     for prefix, greedy in modes:
-        ev = evaluate_policy(actor, cfg, greedy=greedy)
+        ev = parts.evaluator(parts.actor, greedy=greedy)
         metrics.update({f"{prefix}/{k}": v for k, v in ev.items()})
-        steps = ev.get("steps_to_goal")
+        value = ev.get(task.near_optimal_key) if task.near_optimal_key else None
         near = (
-            optimum is not None
-            and steps is not None
-            and ev.get("goal_rate") == 1.0
-            and steps <= NEAR_OPTIMAL * optimum
+            value is not None
+            and ev.get("goal_rate", 1.0) == 1.0
+            and value <= task.near_optimal_limit
         )
         if near and state.near_optimal.get(prefix) is None:
             state.near_optimal[prefix] = state.iteration
     return metrics
 
 
+def checkpoint(parts: Parts, cfg: DictConfig, state: TrainState, wall0: float, path: Path) -> Path:
+    state.wall_time_s = wall0 + time.perf_counter() - parts.started
+    return save_checkpoint(
+        path, cfg=cfg, state=state, actor=parts.actor, critic=parts.critic,
+        optimizers={**parts.optimizers, "functional": parts.optimizer},
+        generator=parts.generator, replay=chronological(parts.replay),
+    )  # fmt: skip
+
+
+def restore(parts: Parts, cfg: DictConfig) -> TrainState:
+    """Load a checkpoint into the built parts; returns its train state."""
+    ckpt = load_checkpoint(cfg.resume, device=cfg.device)
+    parts.actor.load_state_dict(ckpt["policy"]["state_dict"])
+    if parts.critic is not None and ckpt["critic"] is not None:
+        parts.critic.load_state_dict(ckpt["critic"])
+    for name, opt in {**parts.optimizers, "functional": parts.optimizer}.items():
+        opt.load_state_dict(ckpt["optimizers"][name])
+    if ckpt["generator"] is not None:
+        parts.generator.set_state(ckpt["generator"])
+    for old in ckpt["replay"]:
+        parts.replay.extend([old.to(cfg.device)])
+    return ckpt["state"]
+
+
+def finish(
+    parts: Parts, cfg: DictConfig, state: TrainState, path: Path, interrupted: bool
+) -> float:
+    """Final evaluation, summary.json and the PNGs; returns the final evaluation return."""
+    final = parts.evaluator(parts.actor)
+    task, run_dir = parts.evaluator.task, path.parent
+    summary = {
+        "eval_return": final["return"], "eval_episode_length": final["episode_length"],
+        "iterations": state.iteration, "env_steps": state.env_steps,
+        "wall_time_s": state.wall_time_s, "num_kernels": parts.optimizer.function.num_kernels,
+        "checkpoint": str(path), "interrupted": interrupted, "eval": final, **task.reference,
+    }  # fmt: skip
+    if task.near_optimal_key is not None:
+        summary["eval_steps_to_goal"] = final.get("steps_to_goal")
+        summary["near_optimal_iteration"] = state.near_optimal.get("eval")
+        summary["near_optimal_iteration_stochastic"] = state.near_optimal.get("eval_stochastic")
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if cfg.plots:
+        title = f"{cfg.env.name}, seed {cfg.seed}"
+        plot_learning_curve(state.history, run_dir / "learning_curve.png", title)
+        if parts.last_batch is not None:
+            plot_policy_slice(
+                parts.actor, parts.last_batch, parts.last_gradient, run_dir,
+                task.plot_dims, task.plot_names,
+            )  # fmt: skip
+    return final["return"]
+
+
 def run(cfg: DictConfig) -> float:
     """Train a kernel policy as the config says; returns the final evaluation return."""
     cfg = validate(cfg)
     run_dir = output_dir(cfg)
-    start = time.perf_counter()
     torch.manual_seed(cfg.seed)
-    a = cfg.algorithm
-    env = builders.make_env(cfg)
-    actor = builders.make_actor(cfg, env)
-    function = policy_of(actor).function
-    critic = builders.make_critic(cfg, env)
-    loss = builders.make_loss(cfg, actor, critic)
-    generator = torch.Generator().manual_seed(cfg.seed)
-    update = builders.make_update(cfg, generator)
-    optimizers = {}
-    if params := [p for p in actor.parameters() if p.requires_grad]:
-        optimizers["policy"] = torch.optim.Adam(params, lr=cfg.policy.parametric_lr)
-    if critic is not None and not isinstance(critic, KernelRidgeCritic):
-        optimizers["critic"] = torch.optim.Adam(critic.parameters(), lr=cfg.critic.lr)
-    replay = ReplayBuffer(storage=ListStorage(a.reuse_batches + 1))
-    state = TrainState()
-    if cfg.resume:
-        ckpt = load_checkpoint(cfg.resume, device=cfg.device)
-        actor.load_state_dict(ckpt["policy"]["state_dict"])
-        if critic is not None and ckpt["critic"] is not None:
-            critic.load_state_dict(ckpt["critic"])
-        for name, opt in optimizers.items():
-            opt.load_state_dict(ckpt["optimizers"][name])
-        if ckpt["generator"] is not None:
-            generator.set_state(ckpt["generator"])
-        for old in ckpt["replay"]:
-            replay.extend([old.to(cfg.device)])
-        state = ckpt["state"]
+    parts = builders.build(cfg, run_dir)
+    state = restore(parts, cfg) if cfg.resume else TrainState()
     OmegaConf.save(cfg, run_dir / "config.yaml")
-    logger = make_logger(cfg, run_dir)
-    optimum = optimum_for(cfg)
-    online = a.name == "online"
-    steps = a.update_every if online else cfg.env.max_steps
-    collector = make_collector(cfg, env, actor, cfg.env.batch_size * steps, reset_each=not online)
-    gpomdp = (
-        OnlineGPOMDP(
-            actor, cfg.env.batch_size, a.beta, cfg.env.batch_size * steps + function.capacity
-        )
-        if online
-        else None
-    )
-    batch = out = None
+    path, wall0, interrupted = run_dir / FILENAME, state.wall_time_s, False
     bar = tqdm(
-        total=a.iterations, initial=state.iteration, disable=not cfg.logger.progress, desc="train"
-    )
-    ckpt_path = run_dir / FILENAME
-
-    wall_before = state.wall_time_s
-
-    def checkpoint() -> Path:
-        state.wall_time_s = wall_before + time.perf_counter() - start
-        return save_checkpoint(
-            ckpt_path,
-            cfg=cfg,
-            state=state,
-            actor=actor,
-            critic=critic,
-            optimizers=optimizers,
-            generator=generator,
-            replay=chronological(replay),
-        )
-
-    iterator = iter(collector)
-    interrupted = False
+        total=cfg.algorithm.iterations, initial=state.iteration,
+        disable=not cfg.logger.progress, desc="train",
+    )  # fmt: skip
     with graceful_stop() as stop:
-        while state.iteration < a.iterations:
-            it = state.iteration
-            t0 = time.perf_counter()
-            if not online or it == 0:
-                s = iteration_seed(cfg.seed, it)
-                collector.set_seed(s)  # every worker's env, from (seed, iteration)
-                torch.manual_seed(s)
-            batch = next(iterator)
-            batch = batch.reshape(-1, batch.shape[-1])  # [copies, T], whatever the collector
-            t1 = time.perf_counter()
-            metrics = {"iteration": it + 1}
-            if online:
-                gradient, metrics["train/reward_mean"] = online_gradient(batch, gpomdp)
-            else:
-                gradient, out, batch_metrics = batch_gradient(batch, it, loss, replay, optimizers)
-                metrics.update(batch_metrics)
-                if critic is not None:
-                    fit_critic(critic, optimizers.get("critic"), out, cfg, generator)
-            stats = update(function, gradient, it)
-            if online:
-                gpomdp.restart()
-            collector.update_policy_weights_()
-            t2 = time.perf_counter()
-            state.iteration, state.env_steps = it + 1, state.env_steps + batch.numel()
-            metrics.update({f"train/{k}": v for k, v in stats.items()})
-            metrics.update(
-                {
-                    "train/env_steps": state.env_steps,
-                    "time/collect_s": t1 - t0,
-                    "time/update_s": t2 - t1,
-                }
-            )
-            if (
-                optimum is not None
-                or state.iteration % cfg.eval.every == 0
-                or state.iteration == a.iterations
-            ):
-                metrics.update(evaluate_iteration(actor, cfg, optimum, state))
-                metrics["time/eval_s"] = time.perf_counter() - t2
+        while state.iteration < cfg.algorithm.iterations and not interrupted:
+            metrics = train_iteration(parts, cfg, state)
             state.history.append(metrics)
             for k, v in metrics.items():
                 if k != "iteration" and v is not None:
-                    logger.log_scalar(k, float(v), step=state.iteration)
+                    parts.logger.log_scalar(k, float(v), step=state.iteration)
+            ret = metrics.get("train/return_mean", metrics.get("train/reward_mean"))
             bar.update(1)
-            bar.set_postfix(
-                ret=f"{metrics.get('train/return_mean', metrics.get('train/reward_mean')):.3g}",
-                kernels=function.num_kernels,
-            )
+            bar.set_postfix(ret=f"{ret:.3g}", kernels=parts.optimizer.function.num_kernels)
             if state.iteration % cfg.checkpoint_every == 0:
-                checkpoint()
-            if stop["requested"]:
-                interrupted = True
-                break
+                checkpoint(parts, cfg, state, wall0, path)
+            interrupted = stop["requested"]
     bar.close()
-    collector.shutdown()
-    path = checkpoint()
-    final = evaluate_policy(actor, cfg)
-    summary = {
-        "eval_return": final["return"],
-        "eval_episode_length": final["episode_length"],
-        "iterations": state.iteration,
-        "env_steps": state.env_steps,
-        "wall_time_s": state.wall_time_s,
-        "num_kernels": function.num_kernels,
-        "checkpoint": str(path),
-        "interrupted": interrupted,
-        "eval": final,
-    }
-    if cfg.env.name == "mountain_car":
-        summary.update(
-            {
-                "eval_steps_to_goal": final.get("steps_to_goal"),
-                "optimal_steps": optimum,
-                "near_optimal_iteration": state.near_optimal.get("eval"),
-                "near_optimal_iteration_stochastic": state.near_optimal.get("eval_stochastic"),
-            }
-        )
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    if cfg.plots:
-        plot_learning_curve(
-            state.history, run_dir / "learning_curve.png", f"{cfg.env.name}, seed {cfg.seed}"
-        )
-        if batch is not None:
-            dims, names = (0, 1), None
-            if isinstance(env, envs.PortfolioEnv):
-                dims, names = (1, 0), ("position A", "volatility v")
-            elif isinstance(env, envs.MountainCarEnv):
-                names = ("position x", "velocity v")
-            plot_policy_slice(
-                actor, batch, None if out is None else out["gradient"], run_dir, dims, names
-            )
-    return final["return"]
+    parts.collector.shutdown()
+    return finish(parts, cfg, state, checkpoint(parts, cfg, state, wall0, path), interrupted)

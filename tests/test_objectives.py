@@ -16,11 +16,24 @@ from torchrl.data import Categorical
 from kernel_rl import RBFKernel, make_kernel_actor, policy_of
 from kernel_rl.compression import GreedyBasis, RandomSubset, project
 from kernel_rl.objectives import FunctionalReinforceLoss, OnlineGPOMDP
-from kernel_rl.update import FunctionalUpdate, StepSize
+from kernel_rl.objectives.score import HeadGeometry
+from kernel_rl.optim import Basis, FunctionalOptimizer, NaturalDirection, StepRule
 
 Y = torch.tensor([[0.0], [0.7], [-0.6]], dtype=torch.float64)  # y0, y1 (after a=0), y2 (after a=1)
 R = torch.tensor([[1.0, 0.0], [0.2, 0.6]], dtype=torch.float64)  # reward at y1 / y2 for a = 0, 1
 TEST_POINTS = torch.linspace(-1.5, 1.5, 13, dtype=torch.float64).unsqueeze(-1)
+
+
+def optimizer(actor, rule="constant", regularization=0.0, compressor=None, basis="samples", **kw):
+    """A FunctionalOptimizer of the actor's f with the given step rule."""
+    return FunctionalOptimizer(
+        policy_of(actor).function,
+        HeadGeometry(actor),
+        step=StepRule(rule, **kw),
+        basis=Basis(basis, 64),
+        regularization=regularization,
+        compressor=compressor,
+    )
 
 
 def make_actor():
@@ -108,7 +121,7 @@ def test_small_step_along_the_estimate_increases_J():
     actor = make_actor()
     before = J_of(actor)
     out = FunctionalReinforceLoss(actor, gamma=1.0, baseline="mean")(sample_chain(actor, 20_000))
-    FunctionalUpdate(StepSize("constant", eta=0.5))(policy_of(actor).function, out["gradient"], 0)
+    optimizer(actor, eta=0.5).step(out["gradient"])
     assert J_of(actor) > before + 1e-4
 
 
@@ -132,7 +145,7 @@ def test_shrinkage_is_the_gradient_of_the_norm_penalty():
     empty = TensorDict(
         {"centres": torch.zeros(0, 1), "coefficients": torch.zeros(0, 1)}, batch_size=[0]
     )
-    stats = FunctionalUpdate(StepSize("constant", eta=eta), regularization=lam)(f, empty, 0)
+    stats = optimizer(actor, eta=eta, regularization=lam).step(empty)
     assert stats["shrink"] == pytest.approx(1 - eta * lam)
     # (f_new - f) / eta = -lam f, the functional gradient of -lam/2 ||f||^2: check it on a direction h
     h = old.like().add_(torch.tensor([[0.1]]), torch.tensor([[1.0]]))
@@ -225,29 +238,135 @@ def test_budget_is_never_exceeded(compressor):
     actor = make_actor()
     f = policy_of(actor).function
     loss = FunctionalReinforceLoss(actor, gamma=1.0)
-    update = FunctionalUpdate(StepSize("constant", eta=0.3), 0.01, compressor=compressor)
+    opt = optimizer(actor, eta=0.3, regularization=0.01, compressor=compressor)
     ptr = f.centres.data_ptr()
-    for it in range(100):
-        update(f, loss(sample_chain(actor, 16))["gradient"], it)
+    for _ in range(100):
+        opt.step(loss(sample_chain(actor, 16))["gradient"])
         assert f.num_kernels <= 50
     assert f.centres.data_ptr() == ptr and f.capacity == 64
 
 
 def test_step_rules():
-    assert StepSize("constant", eta=0.2)(5) == 0.2
-    assert StepSize("decay", eta=1.0, decay_steps=10, decay_power=1)(10) == pytest.approx(0.5)
-    assert StepSize("norm", delta=0.5)(0, gradient_norm=2.0) == pytest.approx(0.25)
-    assert StepSize("norm_decay", delta=0.5, decay_steps=4)(4, gradient_norm=2.0) == pytest.approx(
+    assert StepRule("constant", eta=0.2).initial(5, 1.0, 1.0) == 0.2
+    assert StepRule("decay", eta=1.0, decay_steps=10, decay_power=1).initial(
+        10, 1.0, 1.0
+    ) == pytest.approx(0.5)
+    assert StepRule("norm", delta=0.5).initial(0, 2.0, 1.0) == pytest.approx(0.25)
+    assert StepRule("norm_decay", delta=0.5, decay_steps=4).initial(4, 2.0, 1.0) == pytest.approx(
         0.125
     )
+    assert StepRule("kl", max_kl=0.02).initial(0, 1.0, 4.0) == pytest.approx(0.1)
     actor = make_actor()
     f = policy_of(actor).function
     out = FunctionalReinforceLoss(actor, gamma=1.0)(sample_chain(actor, 64))
     g = f.like(capacity=256).add_(out["gradient", "centres"], out["gradient", "coefficients"])
     before = f.like().copy_(f)
-    FunctionalUpdate(StepSize("norm", delta=0.1))(f, out["gradient"], 0)
+    optimizer(actor, "norm", delta=0.1).step(out["gradient"])
     diff = f.like(capacity=128).copy_(f).add_(before.active_centres, -before.active_coefficients)
     assert float(diff.norm()) == pytest.approx(0.1, rel=1e-6) and float(g.norm()) > 0
+
+
+@pytest.mark.parametrize("rule", ["foo", "adam"])
+def test_bad_step_rule_is_refused(rule):
+    with pytest.raises(ValueError, match="step must be"):
+        StepRule(rule)
+
+
+@pytest.mark.parametrize("max_kl", [0.0, -1.0, float("nan"), float("inf")])
+def test_bad_max_kl_is_refused(max_kl):
+    with pytest.raises(ValueError, match="max_kl"):
+        StepRule("kl", max_kl=max_kl)
+
+
+def exact_natural_alpha(actor, basis, lam):
+    """alpha = (M + lam K_bb)^-1 K_bY dJ/df(Y), M = sum_s P(visit y_s) p_s (1 - p_s) phi_s phi_s^T."""
+    f = policy_of(actor).function
+    p = torch.sigmoid(f(Y)[:, 0])
+    visit = torch.stack([torch.ones((), dtype=p.dtype), 1 - p[0], p[0]])
+    phi = f.kernel(Y, basis)  # [3, B]
+    m = phi.T @ ((visit * p * (1 - p))[:, None] * phi)
+    fvals = f(Y)[:, 0].clone().requires_grad_(True)
+    (d,) = torch.autograd.grad(exact_J(fvals), fvals)
+    rhs = phi.T @ d
+    return torch.linalg.solve(m + lam * f.kernel(basis, basis), rhs)
+
+
+def test_natural_direction_matches_the_exact_natural_gradient():
+    """The Monte-Carlo natural direction in a basis (Fisher weights by autograd) against the exact
+    Fisher of the path distribution on the enumerable chain."""
+    torch.manual_seed(5)
+    actor = make_actor()
+    f = policy_of(actor).function
+    basis, lam = Y.clone(), 1e-2
+    loss = FunctionalReinforceLoss(actor, gamma=1.0, baseline="none")
+    geometry, natural = HeadGeometry(actor), NaturalDirection(lam)
+    estimates = []
+    for _ in range(20):
+        g = loss(sample_chain(actor, 4000))["gradient"]
+        fisher = geometry.fisher(g["values"])
+        estimates.append(
+            natural.solve(f.kernel, g["centres"], g["coefficients"], basis, fisher, g["scale"])[:, 0]
+        )
+    est = torch.stack(estimates)
+    mean, se = est.mean(0), est.std(0) / math.sqrt(len(est))
+    exact = exact_natural_alpha(actor, basis, lam)
+    assert ((mean - exact).abs() <= 4 * se + 1e-3 * exact.abs().max()).all(), (mean, exact, se)
+    # and the Fisher weights are p (1 - p) for the sigmoid head
+    p = torch.sigmoid(g["values"][:, 0])
+    torch.testing.assert_close(fisher[:, 0, 0], p * (1 - p))
+
+
+@pytest.mark.parametrize("max_kl", [0.01, 0.1])
+def test_kl_step_meets_its_trust_region_and_improves_the_surrogate(max_kl):
+    torch.manual_seed(6)
+    actor = make_actor()
+    geometry = HeadGeometry(actor)
+    g = FunctionalReinforceLoss(actor, gamma=1.0)(sample_chain(actor, 2000))["gradient"]
+    opt = FunctionalOptimizer(
+        policy_of(actor).function,
+        geometry,
+        NaturalDirection(1e-3),
+        StepRule("kl", max_kl=max_kl),
+        Basis("grid", 16),
+    )
+    stats = opt.step(g)
+    new_values = policy_of(actor).function(g["centres"])
+    kl = float(geometry.kl(g["values"], new_values).mean())
+    assert kl == pytest.approx(max_kl, rel=0.1) and stats["kl"] == pytest.approx(kl, rel=1e-4)
+    old_lp = geometry.log_prob(g["values"], g["action"])
+    new_lp = geometry.log_prob(new_values, g["action"])
+    assert float((g["weight"] * (new_lp - old_lp).exp()).sum()) >= float(g["weight"].sum())
+
+
+def test_optimizer_state_round_trip():
+    actor = make_actor()
+    opt = optimizer(actor, "norm", basis="batch", delta=0.1)
+    g = FunctionalReinforceLoss(actor, gamma=1.0)(sample_chain(actor, 64))["gradient"]
+    opt.step(g)
+    state = opt.state_dict()
+    a = opt.basis(g["centres"].double())
+    opt.load_state_dict(state)
+    torch.testing.assert_close(opt.basis(g["centres"].double()), a)
+    assert state["iteration"] == 1
+
+
+@pytest.mark.parametrize("gamma", [0.5, 0.9])
+def test_discounted_reward_to_go_is_the_gradient_of_the_discounted_return(gamma):
+    """J_gamma = E[sum_s gamma^s r_s] = gamma J on the chain (its reward comes at step 1): the
+    gamma^t G_t weights estimate its gradient; the common G_t weights do not."""
+    torch.manual_seed(7)
+    actor = make_actor()
+    kernel = policy_of(actor).function.kernel
+    exact = gamma * exact_gradient_at(actor, TEST_POINTS)
+    results = {}
+    for returns in ("discounted_reward_to_go", "reward_to_go"):
+        loss = FunctionalReinforceLoss(actor, gamma=gamma, returns=returns, baseline="none")
+        est = torch.stack(
+            [estimate_at(loss(sample_chain(actor, 4000)), kernel, TEST_POINTS) for _ in range(20)]
+        )
+        mean, se = est.mean(0), est.std(0) / math.sqrt(len(est))
+        results[returns] = ((mean - exact).abs() <= 4 * se + 2e-3).all()
+    assert results["discounted_reward_to_go"] and not results["reward_to_go"]
 
 
 def test_set_keys_round_trip_and_errors():
@@ -371,7 +490,7 @@ def test_critic_baseline_keeps_the_gradient_unbiased(kind):
 def test_kernel_critic_fits_returns():
     from kernel_rl.objectives import KernelRidgeCritic
 
-    critic = KernelRidgeCritic(RBFKernel(0.3), 1, ridge=1e-6, budget=100)
+    critic = KernelRidgeCritic(RBFKernel(0.3), 1, ridge=1e-8, budget=100)
     x = torch.linspace(-1, 1, 100).unsqueeze(-1)
     critic.fit(x, torch.sin(3 * x))
     out = critic(TensorDict({"observation": x}, [100]))["state_value"]

@@ -2,12 +2,32 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import torch
 from torch import Tensor
 
 from kernel_rl.kernels import Kernel
 
 #: default number of Gram entries held at once (2^20 float32 entries = 4 MiB per block).
 DEFAULT_BLOCK = 1 << 20
+
+
+@contextmanager
+def no_denormals() -> Iterator[None]:
+    """Flush denormal floats to zero inside the block (restored after).
+
+    Products of tiny kernel values (e.g. exp(-80) times a small coefficient or weight) are
+    denormal floats, on which x86 arithmetic is 20-50x slower: a denormal contributes less than
+    1e-37 (float32) to a sum, so flushing it changes no result that matters.
+    """
+    previous = torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if previous:  # supported: restore the default (off)
+            torch.set_flush_denormal(False)
 
 
 def dense_kernel_sum(
@@ -36,11 +56,12 @@ def dense_kernel_sum(
         return out
     qb = min(m, 2048, block)  # wide query blocks, so the centre loop streams over memory
     nb = max(1, block // qb)
-    for q0 in range(0, m, qb):
-        q = queries[q0 : q0 + qb]
-        acc = out[q0 : q0 + qb]
-        for c0 in range(0, n, nb):
-            acc.addmm_(kernel.gram(q, centres[c0 : c0 + nb]), coefficients[c0 : c0 + nb])
+    with no_denormals():
+        for q0 in range(0, m, qb):
+            q = queries[q0 : q0 + qb]
+            acc = out[q0 : q0 + qb]
+            for c0 in range(0, n, nb):
+                acc.addmm_(kernel.gram(q, centres[c0 : c0 + nb]), coefficients[c0 : c0 + nb])
     return out
 
 

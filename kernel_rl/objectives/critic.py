@@ -12,6 +12,7 @@ from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 from torchrl.modules import MLP, ValueOperator
 
+from kernel_rl.expansion import basis_moments, design_apply
 from kernel_rl.kernels import Kernel
 from kernel_rl.policy import ObservationNormalizer
 from kernel_rl.rkhs import RKHSFunction
@@ -49,8 +50,8 @@ class KernelRidgeCritic(TensorDictModule):
     """V(y) = sum_j alpha_j k(b_j, y) fitted by kernel ridge regression of returns on observations.
 
     ``fit`` uses the subset-of-regressors form on a random basis of at most ``budget`` samples:
-    alpha = (K_nb^T K_nb + ridge * K_bb)^{-1} K_nb^T target, which is exact kernel ridge
-    regression when every sample is in the basis.
+    alpha = (K_nb^T K_nb / N + ridge * K_bb)^{-1} K_nb^T target / N, which is exact kernel ridge
+    regression (with ridge N * ridge) when every sample is in the basis.
 
     Args:
         kernel: kernel on normalised observations.
@@ -85,15 +86,19 @@ class KernelRidgeCritic(TensorDictModule):
     @torch.no_grad()
     def fit(
         self, observation: Tensor, target: Tensor, generator: torch.Generator | None = None
-    ) -> None:
-        """Refit on observation [N, d] and target [N] or [N, 1]."""
+    ) -> float:
+        """Refit on observation [N, d] and target [N] or [N, 1]; returns the mean squared error
+        of the fit on these samples. Streams the design matrix (O(N budget) time, O(budget^2)
+        memory): see ``kernel_rl.expansion.basis_moments``."""
         z = self.module.normalizer(observation.reshape(-1, observation.shape[-1]).double())
         y = target.reshape(-1, 1).double()
         n = z.shape[0]
-        basis = z[torch.randperm(n, generator=generator, device=z.device)[: self.budget]]
+        basis = z[torch.randperm(n, generator=generator).to(z.device)[: self.budget]]
         k = self.function.kernel
-        knb, kbb = k.gram(z, basis), k.gram(basis, basis)
-        a = knb.T @ knb + self.ridge * kbb
+        ones = torch.ones(n, dtype=torch.float64, device=z.device)
+        m = basis_moments(k, z, basis, y, ones)  # float64: normal equations square the condition
+        a = m.gram[:, 0, :, 0] / n + self.ridge * k.gram(basis, basis)
         a.diagonal().add_(1e-10 * a.diagonal().mean())
-        alpha = torch.linalg.solve(a, knb.T @ y)
+        alpha = torch.linalg.solve(a, m.cross / n)
         self.function.assign_(basis, alpha)
+        return float(((design_apply(k, z, basis, alpha) - y) ** 2).mean())

@@ -18,7 +18,9 @@ from kernel_rl.objectives.critic import KernelRidgeCritic
 from kernel_rl.objectives.returns import Segments, discounted_returns
 from kernel_rl.objectives.score import functional_gradient, score_terms
 
-__all__ = ["FunctionalReinforceLoss"]
+__all__ = ["FunctionalReinforceLoss", "RETURNS"]
+
+RETURNS = ("total", "discounted_reward_to_go", "reward_to_go")
 
 
 class FunctionalReinforceLoss(LossModule):
@@ -29,9 +31,16 @@ class FunctionalReinforceLoss(LossModule):
 
         g = (1/n) sum_tau rho(tau) sum_t w_t  d log mu_f(u_t | y_t) / d f(y_t)  k(y_t, .)
 
-    where w_t is the total discounted return r(tau) = sum_s gamma^s r_s (``returns="total"``,
-    eq. 2) or the reward-to-go G_t = sum_{s>=t} gamma^{s-t} r_s (``returns="reward_to_go"``,
-    §2.3), minus a baseline b_t, and rho(tau) = prod_t mu_f(u_t|y_t) / mu_b(u_t|y_t) reweights
+    where w_t is one of (minus a baseline b_t)
+
+    - ``returns="total"``: the total discounted return r(tau) = sum_s gamma^s r_s (eq. 2);
+    - ``returns="discounted_reward_to_go"``: gamma^t G_t with G_t = sum_{s>=t} gamma^{s-t} r_s
+      (§2.3; t the step within the episode): unbiased for J = E[sum_s gamma^s r_s];
+    - ``returns="reward_to_go"``: G_t without the gamma^t, the common form; for gamma < 1 it is
+      not the gradient of J (it weights late steps as if each started an episode), but it is
+      what actor-critic methods use, and it is exact for gamma = 1;
+
+    and rho(tau) = prod_t mu_f(u_t|y_t) / mu_b(u_t|y_t) reweights
     trajectories collected by an older policy mu_b (§5; 1 when ``importance="none"``). The
     coefficient beta_t = rho w_t d log mu / d f(y_t) / n comes from autograd on the leaf f(y_t),
     so it serves every distribution (sigmoid: eq. 1; softmax; Gaussian).
@@ -45,13 +54,15 @@ class FunctionalReinforceLoss(LossModule):
     parametric part and the Gaussian log-std), ``loss_critic``, ``loss_entropy`` (minus the mean
     entropy, for logging), ``entropy``, ``num_trajectories``, ``return_mean`` (mean discounted r(tau)),
     ``ess`` (effective sample size of rho), and two sample tables:
-    ``gradient`` [N] with ``centres`` [N, d] and ``coefficients`` [N, A], and ``critic`` [N]
-    with ``observation`` and ``value_target`` [N, 1].
+    ``gradient`` [N] with ``centres`` [N, d], ``coefficients`` [N, A], ``values`` [N, A] (the
+    head's input f(y_t) + parametric part), ``action``, ``weight`` [N] (the surrogate's sample
+    weight rho w_t / n) and ``scale`` [N] (1 / n), which ``FunctionalOptimizer`` reads; and
+    ``critic`` [N] with ``observation`` and ``value_target`` [N, 1].
 
     Args:
         actor: a ``make_kernel_actor`` actor.
         gamma: discount.
-        returns: ``"total"`` or ``"reward_to_go"``.
+        returns: ``"total"``, ``"discounted_reward_to_go"`` or ``"reward_to_go"``.
         baseline: ``"none"``, ``"mean"`` or ``"critic"``.
         critic: the value module for ``baseline="critic"``.
         advantage: ``"mc"`` or ``"gae"`` (critic only).
@@ -95,7 +106,7 @@ class FunctionalReinforceLoss(LossModule):
         actor: ProbabilisticActor,
         *,
         gamma: float = 0.99,
-        returns: Literal["total", "reward_to_go"] = "reward_to_go",
+        returns: Literal["total", "discounted_reward_to_go", "reward_to_go"] = "reward_to_go",
         baseline: Literal["none", "mean", "critic"] = "mean",
         critic: TensorDictModule | None = None,
         advantage: Literal["mc", "gae"] = "mc",
@@ -107,8 +118,8 @@ class FunctionalReinforceLoss(LossModule):
     ):
         if not 0 <= gamma <= 1:
             raise ValueError(f"gamma must be in [0, 1], got {gamma}")
-        if returns not in ("total", "reward_to_go"):
-            raise ValueError(f"returns must be 'total' or 'reward_to_go', got {returns!r}")
+        if returns not in RETURNS:
+            raise ValueError(f"returns must be one of {RETURNS}, got {returns!r}")
         if baseline not in ("none", "mean", "critic"):
             raise ValueError(f"baseline must be none, mean or critic, got {baseline!r}")
         if (baseline == "critic") != (critic is not None):
@@ -117,7 +128,8 @@ class FunctionalReinforceLoss(LossModule):
             )
         if baseline == "critic" and returns == "total":
             raise ValueError(
-                "a critic baseline estimates the reward-to-go: use returns='reward_to_go'"
+                "a critic baseline estimates the reward-to-go: use returns='reward_to_go' or "
+                "'discounted_reward_to_go'"
             )
         if advantage not in ("mc", "gae") or (advantage == "gae" and critic is None):
             raise ValueError(f"advantage must be 'mc', or 'gae' with a critic; got {advantage!r}")
@@ -216,10 +228,7 @@ class FunctionalReinforceLoss(LossModule):
         rtg = discounted_returns(reward, done, self.gamma, bootstrap)
         flat_mask = mask.reshape(-1)
         total = rtg.reshape(-1)[seg.first]  # r(tau) = G_0 of each trajectory
-        if self.returns == "total":
-            weight = total[seg.traj]
-        else:
-            weight = rtg.reshape(-1)
+        weight = total[seg.traj] if self.returns == "total" else rtg.reshape(-1)
         value_target = rtg.reshape(-1)
 
         if self.baseline == "mean":
@@ -241,6 +250,8 @@ class FunctionalReinforceLoss(LossModule):
         if self.normalize_advantage:
             w = weight[flat_mask]
             weight = (weight - w.mean()) / w.std().clamp_min(1e-8)
+        if self.returns == "discounted_reward_to_go":
+            weight = weight * self.gamma ** seg.step.double()
 
         # only the valid samples from here on
         valid = flat_mask.nonzero().squeeze(-1)
@@ -277,7 +288,14 @@ class FunctionalReinforceLoss(LossModule):
             batch_size=[],
         )
         out["gradient"] = TensorDict(
-            {"centres": terms.centres, "coefficients": coefficients.detach()},
+            {
+                "centres": terms.centres,
+                "coefficients": coefficients.detach(),
+                "values": terms.total,
+                "action": action,
+                "weight": (w / n).detach(),
+                "scale": torch.full_like(w, 1.0 / n).detach(),
+            },
             batch_size=[valid.numel()],
         )
         out["critic"] = TensorDict(

@@ -26,12 +26,14 @@ class ScoreTerms:
     Attributes:
         centres: [N, d] normalised observations y_t (where gradient kernels are centred).
         values: [N, A_f] the leaf f(y_t) (requires grad).
+        total: [N, A_f] f(y_t) plus the parametric part, detached: what the head's link reads.
         log_prob: [N] log mu_f(u_t | y_t), differentiable in ``values`` and in parameters.
         entropy: [N] the policy's entropy at y_t (minus log_prob where it has no closed form).
     """
 
     centres: Tensor
     values: Tensor
+    total: Tensor
     log_prob: Tensor
     entropy: Tensor
 
@@ -50,7 +52,7 @@ def score_terms(actor: ProbabilisticActor, observation: Tensor, action: Tensor) 
         entropy = dist.entropy()
     except NotImplementedError:
         entropy = -log_prob
-    return ScoreTerms(z.detach(), leaf, log_prob, entropy)
+    return ScoreTerms(z.detach(), leaf, total.detach(), log_prob, entropy)
 
 
 def functional_gradient(objective: Tensor, terms: ScoreTerms, retain_graph: bool = True) -> Tensor:
@@ -61,3 +63,51 @@ def functional_gradient(objective: Tensor, terms: ScoreTerms, retain_graph: bool
     """
     (grad,) = torch.autograd.grad(objective, terms.values, retain_graph=retain_graph)
     return grad
+
+
+class HeadGeometry:
+    """The policy head's distribution as a function of the values f(y) alone: log-probabilities,
+    the exact KL between two sets of values, and the Fisher information in f.
+
+    With v = f(y) [N, A], ``kl(v_old, v_new)`` is KL(mu_old(. | y) || mu_new(. | y)) per sample
+    [N] (for the Gaussian head, of the pre-tanh Normal: a bijection leaves the KL unchanged), and
+    ``fisher(v)`` [N, A, A] is its Hessian in v_new at v_old (= E_u[s s^T] with the score
+    s = d log mu(u|y) / d f(y)): p(1 - p) for the sigmoid head, diag(p) - p p^T for softmax,
+    I / sigma^2 for the Gaussian mean. One autograd path serves the three heads.
+    """
+
+    def __init__(self, actor: ProbabilisticActor):
+        self.actor, self.policy = actor, policy_of(actor)
+
+    def _params(self, values: Tensor) -> dict[str, Tensor]:
+        return dict(zip(self.policy.out_keys, self.policy.link(values), strict=True))
+
+
+    def log_prob(self, values: Tensor, action: Tensor) -> Tensor:
+        """log mu(action | y) [N] for f(y) = values [N, A]."""
+        td = TensorDict(self._params(values), batch_size=[values.shape[0]])
+        return self.actor.build_dist_from_params(td).log_prob(action)
+
+    def kl(self, old: Tensor, new: Tensor) -> Tensor:
+        """KL(mu_old || mu_new) per sample, [N], from log-probabilities (finite even where a
+        probability underflows)."""
+        p, q = self._params(old), self._params(new)
+        if self.policy.head == "gaussian":
+            var_ratio = (p["scale"] / q["scale"]) ** 2
+            mean_term = ((p["loc"] - q["loc"]) / q["scale"]) ** 2
+            return (0.5 * (var_ratio + mean_term - 1 - var_ratio.log())).sum(-1)
+        log_p = torch.log_softmax(p["logits"], -1)
+        log_q = torch.log_softmax(q["logits"], -1)
+        return (log_p.exp() * (log_p - log_q)).sum(-1)
+
+    def fisher(self, values: Tensor) -> Tensor:
+        """The Fisher information of mu in f(y), [N, A, A] (the Hessian of the KL)."""
+        with torch.enable_grad():
+            old = values.detach()
+            new = old.clone().requires_grad_(True)
+            (grad,) = torch.autograd.grad(self.kl(old, new).sum(), new, create_graph=True)
+            rows = [
+                torch.autograd.grad(grad[:, a].sum(), new, retain_graph=True)[0]
+                for a in range(values.shape[-1])
+            ]
+        return torch.stack(rows, dim=1).detach()

@@ -1,0 +1,47 @@
+"""What evaluation, summaries and plots need to know of an env beyond its specs.
+
+``task_of(env)`` returns the env's own ``Task`` (the project's envs define ``task()``) or a generic
+one for any other env (gymnasium ids): the training code never asks which env it runs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+
+__all__ = ["Task", "task_of"]
+
+
+@dataclass
+class Task:
+    """An env's evaluation knowledge.
+
+    Attributes:
+        deterministic: reset and step are deterministic (a fixed start, no noise), so one greedy
+            episode tells all that ``eval.episodes`` identical ones would.
+        reference: reference figures of the task (e.g. ``{"optimal_steps": 102}``).
+        plot_dims, plot_names: the two observation coordinates of the policy heat-map.
+        near_optimal_key, near_optimal_limit: an ``evaluate`` metric and the bound at or below
+            which the policy counts as near-optimal (None: the task has no such notion).
+    """
+
+    deterministic: bool = False
+    reference: dict = field(default_factory=dict)
+    plot_dims: tuple[int, int] = (0, 1)
+    plot_names: tuple[str, str] | None = None
+    near_optimal_key: str | None = None
+    near_optimal_limit: float | None = None
+
+    def metrics(self, rollout: TensorDictBase, mask: torch.Tensor, seed: int) -> dict:
+        """Task metrics of a [B, T] evaluation rollout whose valid steps are ``mask``, run from
+        the env seeded with ``seed`` (beyond the return and length that every env has)."""
+        return {}
+
+
+def task_of(env: EnvBase) -> Task:
+    """The env's ``Task`` (``env.task()``), or the generic one."""
+    make = getattr(env, "task", None)
+    return make() if callable(make) else Task()

@@ -1,0 +1,135 @@
+"""Kernel expansions g = sum_j b_j k(c_j, .) and their products with a basis, at linear cost.
+
+``KernelExpansion`` is the value type of a functional gradient, a search direction or a
+compressed function: centres [N, d], coefficients [N, A] and the kernel. ``basis_moments``
+streams the design matrix Phi [N, B] (Phi_tb = k(y_t, c_b)) of N samples against a basis of B
+centres in blocks, so every product with it costs O(N B) kernel evaluations and O(block) memory,
+never O(N^2): this is what makes the updates of ``kernel_rl.optim`` linear in the batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from kernel_rl.compression import merge_duplicates
+from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, dense_kernel_sum, inner_product, no_denormals
+from kernel_rl.kernels import Kernel
+
+__all__ = ["KernelExpansion", "BasisMoments", "basis_moments", "design_apply"]
+
+
+@dataclass
+class KernelExpansion:
+    """g = sum_j coefficients[j] . k(centres[j], .): centres [N, d], coefficients [N, A]."""
+
+    kernel: Kernel
+    centres: Tensor
+    coefficients: Tensor
+
+    def __post_init__(self):
+        if self.centres.ndim != 2 or self.coefficients.ndim != 2:
+            raise ValueError("centres must be [N, d] and coefficients [N, A]")
+        if self.centres.shape[0] != self.coefficients.shape[0]:
+            raise ValueError(
+                f"{self.centres.shape[0]} centres but {self.coefficients.shape[0]} coefficients"
+            )
+
+    @property
+    def num_kernels(self) -> int:
+        return self.centres.shape[0]
+
+    def __call__(self, y: Tensor) -> Tensor:
+        """g(y): y [M, d] -> [M, A] (exact)."""
+        return dense_kernel_sum(self.kernel, self.centres, self.coefficients, y.to(self.centres))
+
+    def inner(self, other: KernelExpansion) -> Tensor:
+        """<g, h>_H, exact (O(N M) kernel evaluations)."""
+        return inner_product(
+            self.kernel,
+            self.centres,
+            self.coefficients,
+            other.centres.to(self.centres),
+            other.coefficients.to(self.centres),
+        )
+
+    def norm(self) -> float:
+        """||g||_H."""
+        return float(self.inner(self).clamp_min(0).sqrt())
+
+    def merge_duplicates(self) -> KernelExpansion:
+        """The same function with identical centres merged (lossless)."""
+        return KernelExpansion(self.kernel, *merge_duplicates(self.centres, self.coefficients))
+
+
+@dataclass
+class BasisMoments:
+    """Sums over N samples against a basis C [B, d], in float64.
+
+    Attributes:
+        cross: [B, A] sum_t Phi_tb b_t (= g(c_b) for g = sum_t b_t k(y_t, .)).
+        gram: [B, A, B, A] sum_t Phi_tb W_t[a, a'] Phi_tb' (None when no weights were given).
+    """
+
+    cross: Tensor
+    gram: Tensor | None
+
+
+def _blocks(n: int, b: int, block: int):
+    step = max(1, block // max(b, 1))
+    return range(0, n, step), step
+
+
+@torch.no_grad()
+def basis_moments(
+    kernel: Kernel,
+    samples: Tensor,
+    basis: Tensor,
+    coefficients: Tensor,
+    weights: Tensor | None = None,
+    block: int = DEFAULT_BLOCK,
+) -> BasisMoments:
+    """Phi^T b and (with weights W [N, A, A], or [N] for a scalar weight) Phi^T W Phi, streamed.
+
+    Computed in float64 (on 2 CPU cores also faster than float32 here: 0.7 s against 1.4 s for
+    N = 1e5, B = 625 with weights), with denormals flushed.
+
+    Args:
+        samples: y_t [N, d]. basis: c_b [B, d]. coefficients: b_t [N, A].
+        weights: per-sample weight matrices W_t [N, A, A], or [N] (the same weight on every
+            output, e.g. 1 for a least-squares fit), or None (no second moment).
+    """
+    n, a = coefficients.shape
+    nb = basis.shape[0]
+    basis_s, samples = basis.double(), samples.double()
+    cross = torch.zeros(nb, a, dtype=torch.float64, device=basis.device)
+    gram = None
+    if weights is not None:
+        gram = torch.zeros(nb, a, nb, a, dtype=torch.float64, device=basis.device)
+    starts, step = _blocks(n, nb, block)
+    with no_denormals():
+        for s in starts:
+            phi = kernel.gram(samples[s : s + step], basis_s)  # [n_s, B]
+            cross += phi.T @ coefficients[s : s + step].double()
+            if weights is None:
+                continue
+            w = weights[s : s + step].double()
+            if w.ndim == 1:
+                g = phi.T @ (w[:, None] * phi)
+                for i in range(a):
+                    gram[:, i, :, i] += g
+                continue
+            for i in range(a):
+                for j in range(a):
+                    gram[:, i, :, j] += phi.T @ (w[:, i, j, None] * phi)
+    return BasisMoments(cross, gram)
+
+
+@torch.no_grad()
+def design_apply(
+    kernel: Kernel, samples: Tensor, basis: Tensor, alpha: Tensor, block: int = DEFAULT_BLOCK
+) -> Tensor:
+    """Phi alpha = sum_b alpha_b k(c_b, y_t) at every sample: [N, A], float64, O(N B)."""
+    return dense_kernel_sum(kernel, basis.double(), alpha.double(), samples.double(), block)

@@ -1,0 +1,330 @@
+"""The functional optimizer: f <- c f + eta d, with a search direction d and a step rule.
+
+A batch gives the functional gradient g = sum_t beta_t k(y_t, .) (``FunctionalReinforceLoss``)
+at N visited points. The optimizer never touches g's N x N Gram matrix: it picks a basis of B
+centres (``Basis``) and works with the design matrix Phi_tb = k(y_t, c_b) only, so one update
+costs O(N B) kernel evaluations (plus O(B^3) for a B x B solve):
+
+- ``VanillaDirection``: d = the projection of g onto span{k(c_b, .)} (§3.1, compress first):
+  alpha = (K_CC + eps I)^-1 g(c), with g(c) = Phi^T beta.
+- ``NaturalDirection``: d = F^-1 g within the basis (the paper's §2.2 future work, Kakade's
+  natural gradient in H): with per-step Fisher weights W_t (``HeadGeometry.fisher``),
+  alpha = (Phi^T W Phi / n + lambda K_CC)^-1 Phi^T beta, n the number of trajectories.
+
+Step rules (the step length eta along d):
+
+- ``constant`` eta; ``decay`` eta / (1 + k / decay_steps) ** decay_power;
+- ``norm``: eta = delta / ||d||_H (a step of length delta in H); ``norm_decay``: delta decays;
+- ``kl``: a trust region, eta such that the batch's mean KL(mu_old || mu_new) = max_kl: the
+  closed form eta = sqrt(2 max_kl / mean_t dv_t^T W_t dv_t) of the quadratic model (dv = d(y_t)),
+  corrected on the exact KL of the batch by bisection, then halved until the importance-weighted
+  surrogate sum_t w_t mu_new(u_t|y_t) / mu_old(u_t|y_t) does not decrease.
+
+Norm regularisation -lambda/2 ||f||^2 shrinks the old coefficients by c = 1 - eta lambda (eq. 2).
+The new f (old kernels plus B basis kernels, duplicates merged) is compressed to its budget by the
+``compressor`` (the projection solved in float64), whose relative residual is reported.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor
+
+from kernel_rl.compression import Compressor, _cholesky, merge_duplicates
+from kernel_rl.expansion import KernelExpansion, basis_moments, design_apply
+from kernel_rl.objectives.score import HeadGeometry
+from kernel_rl.rkhs import RKHSFunction
+
+__all__ = [
+    "Basis",
+    "VanillaDirection",
+    "NaturalDirection",
+    "StepRule",
+    "FunctionalOptimizer",
+    "StepName",
+]
+
+StepName = Literal["constant", "decay", "norm", "norm_decay", "kl"]
+
+
+class Basis:
+    """The B centres the direction is solved on.
+
+    - ``"batch"``: a uniform random subset of the gradient's distinct centres (any d);
+    - ``"samples"``: g's own (distinct) centres, so the vanilla direction is g itself, exactly;
+      its norm costs O(N^2): the paper's unprojected update, for small batches only;
+    - ``"grid"``: a regular grid of ``round(size ** (1/d))`` points per dimension over the
+      normalised observation box [-1, 1]^d (d <= 3): the same centres every iteration, so f never
+      holds more than B kernels and needs no compression.
+    """
+
+    def __init__(
+        self,
+        kind: Literal["samples", "batch", "grid"] = "batch",
+        size: int = 500,
+        generator: torch.Generator | None = None,
+    ):
+        if kind not in ("samples", "batch", "grid"):
+            raise ValueError(f"basis must be samples, batch or grid, got {kind!r}")
+        if int(size) != size or size < 1:
+            raise ValueError(f"basis size must be a positive integer, got {size}")
+        self.kind, self.size, self.generator = kind, int(size), generator
+
+    def __call__(self, centres: Tensor) -> Tensor:
+        """[B, d] basis centres for a gradient with distinct centres [N, d]."""
+        d = centres.shape[1]
+        if self.kind == "grid":
+            if d > 3:
+                raise ValueError(f"basis=grid needs d <= 3, got d={d}: use basis=batch")
+            per = max(2, round(self.size ** (1 / d)))
+            axis = torch.linspace(-1, 1, per, dtype=centres.dtype, device=centres.device)
+            return torch.cartesian_prod(*[axis] * d).reshape(-1, d)
+        perm = torch.randperm(centres.shape[0], generator=self.generator)[: self.size]
+        return centres[perm.to(centres.device)]
+
+
+class VanillaDirection:
+    """The functional gradient, projected in H onto the basis (O(N B))."""
+
+    name = "vanilla"
+
+    def __init__(self, eps: float = 1e-8):
+        self.eps = float(eps)
+
+    def solve(self, kernel, samples, beta, basis, fisher, scale) -> Tensor:
+        """alpha [B, A] (float64)."""
+        moments = basis_moments(kernel, samples, basis, beta)
+        k_cc = kernel.gram(basis.double(), basis.double())
+        return torch.cholesky_solve(moments.cross, _cholesky(k_cc, self.eps))
+
+
+class NaturalDirection:
+    """F^-1 g in the basis: alpha = (Phi^T W Phi / n + lambda K_CC)^-1 Phi^T beta (O(N B A^2))."""
+
+    name = "natural"
+
+    def __init__(self, fisher_regularization: float = 1e-3):
+        if not (fisher_regularization > 0 and math.isfinite(fisher_regularization)):
+            raise ValueError(f"fisher_regularization must be > 0, got {fisher_regularization}")
+        self.fisher_regularization = float(fisher_regularization)
+
+    def solve(self, kernel, samples, beta, basis, fisher, scale) -> Tensor:
+        """alpha [B, A] (float64)."""
+        moments = basis_moments(kernel, samples, basis, beta, fisher * scale[:, None, None])
+        b, a = moments.cross.shape
+        k_cc = kernel.gram(basis.double(), basis.double())
+        m = moments.gram.reshape(b * a, b * a).clone()
+        m += self.fisher_regularization * torch.kron(k_cc, torch.eye(a, dtype=m.dtype))
+        alpha = torch.cholesky_solve(moments.cross.reshape(b * a, 1), _cholesky(m, 0.0))
+        return alpha.reshape(b, a)
+
+
+class StepRule:
+    """The step length eta along a direction (see the module docstring for the rules)."""
+
+    def __init__(
+        self,
+        rule: StepName = "norm",
+        eta: float = 1.0,
+        delta: float = 1.0,
+        decay_steps: float = 10.0,
+        decay_power: float = 1.0,
+        max_kl: float = 0.1,
+        line_search_steps: int = 10,
+    ):
+        if rule not in ("constant", "decay", "norm", "norm_decay", "kl"):
+            raise ValueError(f"step must be constant, decay, norm, norm_decay or kl, got {rule!r}")
+        for name, value in (
+            ("eta", eta),
+            ("delta", delta),
+            ("decay_steps", decay_steps),
+            ("max_kl", max_kl),
+        ):
+            if not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be finite and > 0, got {value}")
+        if not (decay_power >= 0 and math.isfinite(decay_power)):
+            raise ValueError(f"decay_power must be finite and >= 0, got {decay_power}")
+        self.rule, self.eta, self.delta = rule, float(eta), float(delta)
+        self.decay_steps, self.decay_power = float(decay_steps), float(decay_power)
+        self.max_kl, self.line_search_steps = float(max_kl), int(line_search_steps)
+
+    @property
+    def needs_fisher(self) -> bool:
+        return self.rule == "kl"
+
+    @property
+    def needs_norm(self) -> bool:
+        return self.rule.startswith("norm")
+
+    def initial(self, iteration: int, norm: float, fisher_quadratic: float) -> float:
+        """eta before any line search."""
+        decay = (1 + iteration / self.decay_steps) ** -self.decay_power
+        if self.rule == "constant":
+            return self.eta
+        if self.rule == "decay":
+            return self.eta * decay
+        if self.rule == "kl":
+            return math.sqrt(2 * self.max_kl / fisher_quadratic) if fisher_quadratic > 0 else 0.0
+        length = self.delta * (decay if self.rule == "norm_decay" else 1.0)
+        return length / norm if norm > 0 else 0.0
+
+    def __repr__(self) -> str:
+        return f"StepRule({self.rule!r}, eta={self.eta}, delta={self.delta}, max_kl={self.max_kl})"
+
+
+class FunctionalOptimizer:
+    """Gradient ascent on an ``RKHSFunction`` from functional gradients, in place.
+
+    Args:
+        function: the policy's f (its buffers are written in place).
+        geometry: the policy head's ``HeadGeometry`` (Fisher weights, exact KL, log-probs).
+        direction: ``VanillaDirection`` or ``NaturalDirection``.
+        step: the ``StepRule``.
+        basis: the ``Basis`` the direction is solved on.
+        regularization: lambda >= 0 of the norm penalty (c = 1 - eta lambda).
+        compressor: compresses the new f to its budget (None: f must have the capacity).
+        generator: the optimizer's own random generator (basis and compression draws); its state
+            is part of ``state_dict``.
+
+    ``step(gradient)`` reads a TensorDict [N] with ``centres`` [N, d], ``coefficients`` [N, A]
+    (beta_t) and, for the natural direction or the KL step, ``values`` [N, A] (f(y_t) + any parametric part), ``action``, ``weight`` [N] (the
+    surrogate's per-sample weight, for the KL line search) and ``scale`` [N] (1/n, the Fisher's
+    normalisation); ``FunctionalReinforceLoss`` writes all of them.
+    """
+
+    def __init__(
+        self,
+        function: RKHSFunction,
+        geometry: HeadGeometry,
+        direction: VanillaDirection | NaturalDirection | None = None,
+        step: StepRule | None = None,
+        basis: Basis | None = None,
+        regularization: float = 0.0,
+        compressor: Compressor | None = None,
+        generator: torch.Generator | None = None,
+    ):
+        if not (regularization >= 0 and math.isfinite(regularization)):
+            raise ValueError(f"regularization must be finite and >= 0, got {regularization}")
+        self.function, self.geometry = function, geometry
+        self.direction = direction or VanillaDirection()
+        self.step_rule = step or StepRule()
+        self.generator = generator if generator is not None else torch.Generator()
+        self.basis = basis or Basis(generator=self.generator)
+        if self.basis.generator is None:
+            self.basis.generator = self.generator
+        self.regularization = float(regularization)
+        self.compressor = compressor
+        self.iteration = 0
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        return {"iteration": self.iteration, "generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.iteration = int(state["iteration"])
+        self.generator.set_state(state["generator"])
+
+    # ------------------------------------------------------------------- step
+    @torch.no_grad()
+    def step(self, gradient: TensorDictBase) -> dict[str, float]:
+        """One update of f from a batch's gradient table; returns statistics."""
+        f, kernel = self.function, self.function.kernel
+        samples = gradient["centres"].to(f.centres.dtype)
+        beta = gradient["coefficients"].double()
+        natural = isinstance(self.direction, NaturalDirection)
+        fisher = values = scale = None
+        if natural or self.step_rule.needs_fisher:
+            values, scale = gradient["values"], gradient["scale"].double()
+            fisher = self.geometry.fisher(values).double()
+            values = values.double()
+        distinct, merged = merge_duplicates(samples.double(), beta)
+        if self.basis.kind == "samples":
+            if natural:
+                raise ValueError("direction=natural needs basis=batch or grid, not samples")
+            basis, alpha = distinct, merged
+        else:
+            # in f's dtype first, so that the same basis point merges with f's kernel exactly
+            basis = self.basis(distinct).to(f.centres.dtype).double()
+            alpha = self.direction.solve(kernel, samples, beta, basis, fisher, scale)
+        norm = KernelExpansion(kernel, basis, alpha).norm() if self.step_rule.needs_norm else 0.0
+        quad = float("nan")
+        dv = None
+        if fisher is not None:
+            dv = design_apply(kernel, samples, basis, alpha)  # d(y_t) [N, A]
+            quad = float(torch.einsum("na,nab,nb->n", dv, fisher, dv).mean())
+        stats = {"basis_size": float(basis.shape[0])}
+        if self.step_rule.needs_norm:
+            stats["direction_norm"] = norm
+        if not math.isfinite(norm) or (fisher is not None and not math.isfinite(quad)):
+            raise FloatingPointError(
+                f"non-finite direction at iteration {self.iteration}: ||d||_H={norm}, "
+                f"d^T F d={quad}"
+            )
+        eta = self.step_rule.initial(self.iteration, norm, quad)
+        if self.step_rule.rule == "kl" and eta > 0 and dv is not None:
+            eta, kl = self._trust_region(eta, values, dv, gradient)
+            stats["kl"] = kl
+        if fisher is not None:
+            stats["fisher_quadratic"] = quad
+        shrink = 1.0 - eta * self.regularization
+        if not 0 < shrink <= 1:
+            raise ValueError(
+                f"eta * regularization = {eta * self.regularization} must be < 1 "
+                f"(eta={eta}, regularization={self.regularization})"
+            )
+        centres = torch.cat([f.active_centres.double(), basis.double()])
+        coefficients = torch.cat([shrink * f.active_coefficients.double(), eta * alpha])
+        centres, coefficients = merge_duplicates(centres, coefficients)
+        if self.compressor is not None:
+            compressed = self.compressor(kernel, centres, coefficients)
+            centres, coefficients = compressed.centres, compressed.coefficients
+            stats["policy_residual"] = compressed.relative_residual
+        f.assign_(centres, coefficients)
+        self.iteration += 1
+        stats.update({"eta": eta, "shrink": shrink, "num_kernels": float(f.num_kernels)})
+        return stats
+
+    def _new_values(self, eta: float, values: Tensor, dv: Tensor) -> Tensor:
+        return (1 - eta * self.regularization) * values + eta * dv
+
+    def _trust_region(
+        self, eta: float, values: Tensor, dv: Tensor, gradient: TensorDictBase
+    ) -> tuple[float, float]:
+        """eta with mean KL = max_kl on the batch (bisection on the exact KL from the quadratic
+        model's eta), then halved until the importance-weighted surrogate does not decrease."""
+        g, target = self.geometry, self.step_rule.max_kl
+
+        def kl(e: float) -> float:
+            return float(g.kl(values, self._new_values(e, values, dv)).mean())
+
+        lo, hi = 0.0, eta
+        for _ in range(30):  # bracket: KL is increasing along the ray
+            if kl(hi) >= target:
+                break
+            lo, hi = hi, 2 * hi
+        for _ in range(40):
+            mid = (lo + hi) / 2
+            if kl(mid) > target:
+                hi = mid
+            else:
+                lo = mid
+        eta = lo if lo > 0 else hi
+        action, weight = gradient["action"], gradient["weight"].double()
+        old_lp = g.log_prob(values, action).double()
+
+        def surrogate(e: float) -> float:
+            new_lp = g.log_prob(self._new_values(e, values, dv), action).double()
+            return float((weight * (new_lp - old_lp).exp()).sum())
+
+        base = float(weight.sum())
+        for _ in range(self.step_rule.line_search_steps):
+            if surrogate(eta) >= base:
+                break
+            eta /= 2
+        else:
+            eta = 0.0
+        return eta, kl(eta)
