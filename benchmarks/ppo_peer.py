@@ -20,7 +20,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from kernel_rl import builders
-from kernel_rl.evaluate import evaluate_policy, optimum_for
+from kernel_rl.builders import make_evaluator
 from kernel_rl.policy import ObservationNormalizer
 
 
@@ -78,7 +78,8 @@ def train_ppo(cfg: DictConfig, env_steps: int, near: float = 1.05) -> dict:
         total_frames=env_steps,
         auto_register_policy_transforms=False,
     )
-    optimum = optimum_for(cfg)
+    evaluator = make_evaluator(cfg)
+    optimum = evaluator.task.reference.get("optimal_steps")
     history, first = [], None
     steps, start = 0, time.perf_counter()
     for batch in collector:
@@ -95,7 +96,7 @@ def train_ppo(cfg: DictConfig, env_steps: int, near: float = 1.05) -> dict:
                 optim.step()
         collector.update_policy_weights_()
         steps += batch.numel()
-        ev = evaluate_policy(actor, cfg, greedy=True)
+        ev = evaluator(actor, greedy=True)
         wall = time.perf_counter() - start
         history.append(
             {

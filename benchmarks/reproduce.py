@@ -1,17 +1,20 @@
 """Reproduce the paper's experiments (§4) and compare with TorchRL's PPO; writes ``reports/``.
 
-    python benchmarks/reproduce.py [--quick] [--seeds 10] [--out reports]
+    python benchmarks/reproduce.py [--quick] [--seeds 10] [--sections ablation,ppo,gym,portfolio]
 
-1. ``experiment=mountain_car_paper`` over the seeds: iterations and env steps until the greedy
-   policy, and the stochastic policy's mean, need at most 1.05x the reference optimum.
-2. PPO (``benchmarks/ppo_peer.py``) on the same env with the same env-step budget per seed.
+1. ``ablation``: ``experiment=mountain_car_paper`` with each learner of ``ABLATION`` over the
+   seeds: iterations, env steps and wall seconds until the greedy policy needs at most 1.05x the
+   reference optimum.
+2. ``ppo``: PPO (``benchmarks/ppo_peer.py``) on the same env, starts and batch, with the env-step
+   budget of the ablation's best learner.
 3. ``experiment=mountain_car_gym``: the checkpoint loaded with ``load_policy`` and run on
    gymnasium's own ``MountainCar-v0`` (``GymEnv``, 100 seeded resets, its 200-step limit).
 4. ``experiment=portfolio_paper``: the modified Sharpe ratio on held-out paths per iteration for
    the policy, buy-and-hold and the best fixed level (Figure 7), with 95% intervals over seeds,
    and the policy slice over position x volatility (Figures 4-6, from the first seed's run).
 
-Every figure and number in the report comes from this run.
+Every figure and number in the report comes from a run of this script; sections not run again are
+re-rendered from ``reports/reproduce.json`` under the date and command that measured them.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from ppo_peer import train_ppo  # noqa: E402
 import envs  # noqa: E402
 from kernel_rl import load_policy  # noqa: E402
 from kernel_rl.config import register_configs, validate  # noqa: E402
-from kernel_rl.evaluate import rollout_episodes  # noqa: E402
+from kernel_rl.evaluation import rollout_episodes  # noqa: E402
 from kernel_rl.train import run  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,9 +70,17 @@ def fmt(x, digits=1):
     return "—" if x is None else (f"{x:.{digits}f}" if isinstance(x, float) else str(x))
 
 
-def train_seed(out: Path, experiment: str, seed: int, overrides: list[str], plots: bool) -> Path:
-    """Train one seed of an experiment into ``out/runs/<experiment>/<seed>``; returns that dir."""
-    d = out / "runs" / experiment / str(seed)
+def train_seed(
+    out: Path,
+    name: str,
+    seed: int,
+    overrides: list[str],
+    plots: bool,
+    experiment: str | None = None,
+) -> Path:
+    """Train one seed of an experiment into ``out/runs/<name>/<seed>``; returns that dir."""
+    d = out / "runs" / name / str(seed)
+    experiment = experiment or name
     common = [f"experiment={experiment}", f"seed={seed}", "logger.progress=false", f"plots={plots}"]
     run(config([*common, f"run_dir={d}", *overrides]))
     return d
@@ -85,31 +96,92 @@ def history_of(run_dir: Path) -> list[dict]:
     return _t.load(run_dir / "checkpoint.pt", weights_only=True)["state"]["history"]
 
 
-def mountain_car_paper(out: Path, seeds: list[int], extra: list[str]) -> list[dict]:
+#: the ablation of the learner (issue [learn]): each row is experiment=mountain_car_paper with
+#: these overrides, over the seeds, until the first near-optimal greedy evaluation or the cap.
+ABLATION = {
+    "vanilla (the paper's update: g itself, RKHS-norm step, mean baseline, 32 cars)": (
+        ["critic=none", "env.batch_size=32", "algorithm.direction=vanilla",
+         "algorithm.basis=samples", "algorithm.step=norm", "algorithm.delta=10"], 40),
+    "wide batch (1024 cars; g projected on the 25 x 25 grid, norm step)": (
+        ["critic=none", "algorithm.direction=vanilla", "algorithm.basis=grid",
+         "algorithm.step=norm", "algorithm.delta=10"], 8),
+    "natural (wide batch, natural direction, norm step)": (
+        ["critic=none", "algorithm.step=norm", "algorithm.delta=10"], 8),
+    "natural + KL step (max_kl 0.5)": (["critic=none"], 8),
+    "natural + KL + kernel critic (GAE, fitted TD(lambda)): the defaults": ([], 8),
+}  # fmt: skip
+
+
+def ablation(out: Path, seeds: list[int], quick: bool) -> list[dict]:
     rows = []
-    for seed in seeds:
-        overrides = ["eval.stochastic=true", "eval.episodes=20", *extra]
-        d = train_seed(out, "mountain_car_paper", seed, overrides, plots=seed == seeds[0])
-        s, h = summary_of(d), history_of(d)
-        per_iter = h[0]["train/env_steps"]
-        wall = np.cumsum([x["time/collect_s"] + x["time/update_s"] for x in h])
-        it, it_s = s["near_optimal_iteration"], s["near_optimal_iteration_stochastic"]
-        rows.append(
-            {
-                "seed": seed,
-                "iterations": s["iterations"],
-                "near_optimal_iteration": it,
-                "env_steps_to_near_optimal": None if it is None else it * per_iter,
-                "wall_s_to_near_optimal": None if it is None else float(wall[it - 1]),
-                "near_optimal_iteration_stochastic": it_s,
-                "env_steps_to_near_optimal_stochastic": None if it_s is None else it_s * per_iter,
-                "final_greedy_steps": s["eval_steps_to_goal"],
-                "optimal_steps": s["optimal_steps"],
-                "curve": [(x["train/env_steps"], x.get("eval/steps_to_goal")) for x in h],
-                "env_steps_total": s["env_steps"],
-            }
-        )
+    for name, (overrides, cap) in ABLATION.items():
+        per_seed, cap = [], min(cap, 4) if quick else cap
+        for seed in seeds:
+            extra = [*overrides, f"algorithm.iterations={cap}"]
+            extra += ["eval.every=1", "eval.stop_near_optimal=true"]
+            d = train_seed(
+                out,
+                f"ablation/{len(rows)}",
+                seed,
+                extra,
+                plots=False,
+                experiment="mountain_car_paper",
+            )
+            s, h = summary_of(d), history_of(d)
+            it = s["near_optimal_iteration"]
+            wall = sum(x["time/collect_s"] + x["time/update_s"] for x in h)
+            per_seed.append(
+                {
+                    "seed": seed,
+                    "near_optimal_iteration": it,
+                    "env_steps": s["env_steps"],
+                    "train_wall_s": wall,
+                    "final_greedy_steps": s["eval_steps_to_goal"],
+                    "s_per_iteration": wall / len(h),
+                    "curve": [(x["train/env_steps"], x.get("eval/steps_to_goal")) for x in h],
+                }
+            )
+        rows.append({"name": name, "overrides": overrides, "cap": cap, "seeds": per_seed})
     return rows
+
+
+def ablation_lines(rows: list[dict], peer: list[dict] | None, optimum: int) -> list[str]:
+    lines = [
+        f"## Mountain Car ablation (paper variant; optimum {optimum} steps; near-optimal: <= "
+        f"{1.05 * optimum:.0f} greedy steps from (-0.5, 0))",
+        "",
+        "Each row is `experiment=mountain_car_paper` with the overrides shown, seeds "
+        f"{rows[0]['seeds'][0]['seed']}-{rows[0]['seeds'][-1]['seed']}, evaluated greedily after "
+        "every iteration and stopped at the first near-optimal evaluation (or the cap). "
+        "Env steps and train wall seconds (collection + update, evaluations excluded) are per "
+        "seed up to that point (or the cap); medians over the seeds that got there.",
+        "",
+        "| learner | near-optimal seeds | iterations (median) | iterations per seed | env steps (median) | train wall s (median) | s / iteration |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        got = [x for x in r["seeds"] if x["near_optimal_iteration"] is not None]
+        its = [x["near_optimal_iteration"] for x in got]
+        per = ", ".join(fmt(x["near_optimal_iteration"]) for x in r["seeds"])
+        lines.append(
+            f"| {r['name']} (cap {r['cap']}) | {len(got)}/{len(r['seeds'])} | "
+            f"{fmt(statistics.median(its) if its else None)} | {per} | "
+            f"{fmt(statistics.median([x['env_steps'] for x in got]) if got else None, 0)} | "
+            f"{fmt(statistics.median([x['train_wall_s'] for x in got]) if got else None)} | "
+            f"{statistics.mean(x['s_per_iteration'] for x in r['seeds']):.1f} |"
+        )
+    if peer:
+        got = [p for p in peer if p["env_steps_to_near_optimal"] is not None]
+        lines.append(
+            f"| PPO (torchrl ClipPPOLoss, same env, starts, batch and env-step budget {peer[0]['budget']}) | "
+            f"{len(got)}/{len(peer)} | — | — | "
+            f"{fmt(statistics.median([p['env_steps_to_near_optimal'] for p in got]) if got else None, 0)} | "
+            f"{fmt(statistics.median([p['wall_s_to_near_optimal'] for p in got]) if got else None)} | — |"
+        )
+    lines += ["", "Overrides per row:", ""]
+    lines += [f"- {r['name']}: `{' '.join(r['overrides']) or '(none)'}`" for r in rows]
+    lines += ["", "![ablation](mountain_car.png)", ""]
+    return lines
 
 
 def ppo(out: Path, seeds: list[int], budget: int) -> list[dict]:
@@ -121,6 +193,7 @@ def ppo(out: Path, seeds: list[int], budget: int) -> list[dict]:
         rows.append(
             {
                 "seed": seed,
+                "budget": budget,
                 "env_steps_to_near_optimal": first.get("env_steps"),
                 "wall_s_to_near_optimal": first.get("wall_s"),
                 "final_greedy_steps": res["history"][-1]["steps_to_goal"],
@@ -187,7 +260,7 @@ def _finish(fig, ax, xlabel: str, ylabel: str, title: str, path: Path) -> None:
 def plot_mountain_car(kernel_rows, ppo_rows, optimum, path: Path):
     fig, ax = plt.subplots(figsize=(7, 4))
     for rows, color, name in (
-        (kernel_rows, "C0", "kernel (this paper)"),
+        (kernel_rows, "C0", "kernel (natural + KL + critic)"),
         (ppo_rows, "C3", "PPO (torchrl)"),
     ):
         for i, r in enumerate(rows):
@@ -196,7 +269,7 @@ def plot_mountain_car(kernel_rows, ppo_rows, optimum, path: Path):
             ax.plot(x, y, color=color, alpha=0.6, lw=1, label=name if i == 0 else None)
     ax.axhline(optimum, color="k", ls="--", lw=1, label=f"optimum ({optimum})")
     ax.axhline(1.05 * optimum, color="k", ls=":", lw=1, label="1.05 x optimum")
-    title = "Mountain Car (paper variant): greedy policy per iteration, all seeds"
+    title = "Mountain Car (paper variant): greedy steps per iteration, best learner vs PPO"
     _finish(fig, ax, "env steps", "greedy steps to the goal from (-0.5, 0)", title, path)
 
 
@@ -217,96 +290,51 @@ def plot_portfolio(curves: dict, path: Path):
     _finish(fig, ax, "iteration", "modified Sharpe ratio (held-out paths)", title, path)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="2 seeds, short runs: a few minutes")
-    parser.add_argument("--seeds", type=int, default=10)
-    parser.add_argument("--out", default=str(ROOT / "reports"))
-    args = parser.parse_args()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    seeds = list(range(2 if args.quick else args.seeds))
-    short = ["algorithm.iterations=6"] if args.quick else []
-    start = time.perf_counter()
+SECTIONS = ("ablation", "ppo", "gym", "portfolio")
 
-    mc = mountain_car_paper(out, seeds, short)
-    budget = max(r["env_steps_total"] for r in mc)
-    peer = ppo(out, seeds, budget)
-    gym_rows = mountain_car_gym(out, seeds[: max(2, len(seeds) // 2)], short)
-    pf_seeds = seeds[: max(2 if args.quick else 5, 0)]
-    pf, curves = portfolio(
-        out, pf_seeds, (["algorithm.iterations=6", "eval.episodes=200"] if args.quick else [])
-    )
-    optimum = mc[0]["optimal_steps"]
-    plot_mountain_car(mc, peer, optimum, out / "mountain_car.png")
-    plot_portfolio(curves, out / "portfolio_sharpe.png")
 
+def load_previous(path: Path) -> dict:
+    """Sections of an earlier run (``reproduce.json``), to re-render those not run again."""
+    if not path.is_file():
+        return {}
+    old = json.loads(path.read_text())
+    if "sections" in old:
+        return old["sections"]
+    # the first reproduction's layout (one key per table, no dates): gym and portfolio rows
+    when = "2026-12-14, first reproduction (`python benchmarks/reproduce.py`, the learner of then)"
+    return {k: {"date": when, "data": old[k]} for k in ("gym", "portfolio") if k in old}
+
+
+def gym_lines(sec: dict) -> list[str]:
+    rows = sec["data"]
     lines = [
-        "# Reproduction report",
-        "",
-        f"Made by `python benchmarks/reproduce.py{' --quick' if args.quick else ''}` on {time.strftime('%Y-%m-%d')} "
-        f"({torch.get_num_threads()} CPU threads, {time.perf_counter() - start:.0f} s in all).",
-        "Wall seconds are training time (collection and updates) up to the first near-optimal greedy "
-        "evaluation, evaluations excluded; `—`: not reached within the budget.",
-        "",
-        f"## Mountain Car, paper variant (optimum {optimum} steps; near-optimal: <= {1.05 * optimum:.0f})",
-        "",
-        "| seed | kernel: iteration (greedy) | env steps | train wall s | iteration (stochastic mean) | final greedy steps | PPO: env steps | PPO wall s | PPO final greedy steps |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
-    ]
-    for k, p in zip(mc, peer, strict=True):
-        lines.append(
-            f"| {k['seed']} | {fmt(k['near_optimal_iteration'])} | {fmt(k['env_steps_to_near_optimal'])} | "
-            f"{fmt(k['wall_s_to_near_optimal'])} | {fmt(k['near_optimal_iteration_stochastic'])} | "
-            f"{fmt(k['final_greedy_steps'])} | {fmt(p['env_steps_to_near_optimal'])} | {fmt(p['wall_s_to_near_optimal'])} | "
-            f"{fmt(p['final_greedy_steps'])} |"
-        )
-
-    def med(rows, key):
-        xs = [r[key] for r in rows if r[key] is not None]
-        return (statistics.median(xs) if xs else None), len(xs)
-
-    for name, rows, key in (
-        ("kernel: iterations to near-optimal (greedy)", mc, "near_optimal_iteration"),
-        ("kernel: env steps to near-optimal (greedy)", mc, "env_steps_to_near_optimal"),
-        (
-            "kernel: iterations to near-optimal (stochastic mean)",
-            mc,
-            "near_optimal_iteration_stochastic",
-        ),
-        ("PPO: env steps to near-optimal (greedy)", peer, "env_steps_to_near_optimal"),
-        ("kernel: wall s to near-optimal", mc, "wall_s_to_near_optimal"),
-        ("PPO: wall s to near-optimal", peer, "wall_s_to_near_optimal"),
-    ):
-        m, n = med(rows, key)
-        mean, half = ci95([r[key] for r in rows])
-        lines.append(
-            f"- {name}: median {fmt(m)} over the {n}/{len(rows)} seeds that got there; mean {fmt(mean)} ± {fmt(half)} (95%)"
-        )
-    lines += [
-        f"- env-step budget per seed (both methods): {budget}",
-        "",
-        "![mountain car](mountain_car.png)",
-        "",
-    ]
-    lines += [
         "## Mountain Car on gymnasium's MountainCar-v0 (100 seeded resets, 200-step limit)",
+        "",
+        f"Measured: {sec['date']}. `experiment=mountain_car_gym` (the vanilla learner, not "
+        "re-tuned); trained on the batched clone with gymnasium's starts and rewards.",
         "",
         "| seed | env steps | mean return | success rate |",
         "| --- | --- | --- | --- |",
     ]
-    for r in gym_rows:
+    for r in rows:
         lines.append(
             f"| {r['seed']} | {r['env_steps']} | {r['gym_mean_return']:.1f} | {r['gym_success']:.2f} |"
         )
-    mean, half = ci95([r["gym_mean_return"] for r in gym_rows])
+    mean, half = ci95([r["gym_mean_return"] for r in rows])
     lines += [
         "",
         f"Mean return {fmt(mean)} ± {fmt(half)} (95%); target: >= -100 within 50k env steps.",
         "",
     ]
-    lines += [
+    return lines
+
+
+def portfolio_lines(sec: dict) -> list[str]:
+    pf = sec["data"]
+    lines = [
         "## Portfolio (modified Sharpe ratio on held-out paths, last iteration)",
+        "",
+        f"Measured: {sec['date']}.",
         "",
         "| seed | policy | ± s.e. | buy and hold | best fixed (level) | log wealth |",
         "| --- | --- | --- | --- | --- | --- |",
@@ -323,22 +351,80 @@ def main() -> None:
     ):
         mean, half = ci95([r[key] for r in pf])
         lines.append(f"- {name}: {mean:.3f} ± {fmt(half, 3)} (95% over seeds)")
-    lines += [
+    lines += ["", "![portfolio](portfolio_sharpe.png)", ""]
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="2 seeds, short runs: a few minutes")
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--ppo-seeds", type=int, default=None, help="PPO seeds (default: --seeds)")
+    parser.add_argument(
+        "--sections", default=",".join(SECTIONS),
+        help=f"comma-separated subset of {','.join(SECTIONS)} to run; the others are re-rendered "
+        "from the previous reproduce.json, with their own date",
+    )  # fmt: skip
+    parser.add_argument("--out", default=str(ROOT / "reports"))
+    args = parser.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    wanted = [x for x in args.sections.split(",") if x]
+    if bad := set(wanted) - set(SECTIONS):
+        parser.error(f"unknown sections {sorted(bad)}: choose from {SECTIONS}")
+    if "ppo" in wanted and "ablation" not in wanted:
+        parser.error("ppo takes its env-step budget from the ablation: run both")
+    seeds = list(range(2 if args.quick else args.seeds))
+    ppo_seeds = seeds[: args.ppo_seeds] if args.ppo_seeds else seeds
+    short = ["algorithm.iterations=4"] if args.quick else []
+    command = "python benchmarks/reproduce.py " + " ".join(sys.argv[1:])
+    today = f"{time.strftime('%Y-%m-%d')}, `{command.strip()}`"
+    sections = load_previous(out / "reproduce.json") if not args.quick else {}
+    start = time.perf_counter()
+
+    if "ablation" in wanted:
+        sections["ablation"] = {"date": today, "data": ablation(out, seeds, args.quick)}
+    if "ppo" in wanted:
+        best = sections["ablation"]["data"][-1]
+        budget = max(x["env_steps"] for x in best["seeds"]) if not args.quick else 1024 * 400 * 2
+        sections["ppo"] = {"date": today, "data": ppo(out, ppo_seeds, budget)}
+    if "gym" in wanted:
+        gym_seeds = seeds[: max(2, len(seeds) // 2)]
+        sections["gym"] = {"date": today, "data": mountain_car_gym(out, gym_seeds, short)}
+    if "portfolio" in wanted:
+        pf_seeds = seeds[: 2 if args.quick else 5]
+        quick_pf = ["algorithm.iterations=4", "eval.episodes=200"] if args.quick else []
+        pf, curves = portfolio(out, pf_seeds, quick_pf)
+        plot_portfolio(curves, out / "portfolio_sharpe.png")
+        sections["portfolio"] = {"date": today, "data": pf}
+
+    optimum = envs.optimal_steps()
+    lines = [
+        "# Reproduction report",
         "",
-        "![portfolio](portfolio_sharpe.png)",
-        "",
-        "Policy slices (position x volatility) and learning curves of the first seed: "
-        "`runs/portfolio_paper/0/policy.png`, `runs/mountain_car_paper/0/policy.png`.",
+        f"Made by `{command.strip()}` on {time.strftime('%Y-%m-%d')} "
+        f"({torch.get_num_threads()} CPU threads, {time.perf_counter() - start:.0f} s for the "
+        f"sections run: {', '.join(wanted)}); every section says when and by which command it "
+        "was measured.",
         "",
     ]
+    if "ablation" in sections:
+        sec = sections["ablation"]
+        peer = sections.get("ppo", {}).get("data")
+        best = sec["data"][-1]["seeds"]
+        plot_mountain_car(best, peer or [], optimum, out / "mountain_car.png")
+        lines += [
+            f"Ablation measured: {sec['date']}"
+            + (f"; PPO: {sections['ppo']['date']}" if peer else ""),
+            "",
+        ]
+        lines += ablation_lines(sec["data"], peer, optimum)
+    if "gym" in sections:
+        lines += gym_lines(sections["gym"])
+    if "portfolio" in sections:
+        lines += portfolio_lines(sections["portfolio"])
     (out / "README.md").write_text("\n".join(lines))
-    (out / "reproduce.json").write_text(
-        json.dumps(
-            {"mountain_car": mc, "ppo": peer, "gym": gym_rows, "portfolio": pf},
-            indent=1,
-            default=str,
-        )
-    )
+    (out / "reproduce.json").write_text(json.dumps({"sections": sections}, indent=1, default=str))
     print("\n".join(lines))
 
 

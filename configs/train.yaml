@@ -6,7 +6,7 @@ defaults:
   - kernel: rbf
   - policy: kernel
   - algorithm: batch
-  - critic: none
+  - critic: kernel
   - compression: random
   - collector: sync
   - logger: csv
@@ -23,6 +23,7 @@ eval:
   every: 5
   greedy: true
   stochastic: false   # also evaluate the stochastic policy (eval_stochastic/*)
+  stop_near_optimal: false  # end the run at the first near-optimal evaluation (the task says what that is)
   seed: 12345
 
 hydra:

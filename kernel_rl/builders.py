@@ -127,7 +127,12 @@ def make_critic(cfg: DictConfig, env: EnvBase) -> nn.Module | None:
     if cfg.critic.name == "kernel":
         kernel = make_kernel(cfg, cfg.critic.lengthscale)
         return KernelRidgeCritic(
-            kernel, d, cfg.critic.ridge, cfg.critic.budget, make_normalizer(cfg, env)
+            kernel,
+            d,
+            cfg.critic.ridge,
+            cfg.critic.budget,
+            make_normalizer(cfg, env),
+            max_samples=cfg.critic.max_samples,
         ).to(cfg.device)
     return None
 
@@ -166,7 +171,7 @@ def make_optimizer(
     """The functional optimizer of the policy's f, with its own generator."""
     a = cfg.algorithm
     direction = (
-        NaturalDirection(a.fisher_regularization)
+        NaturalDirection(a.fisher_regularization, a.fisher_samples)
         if a.direction == "natural"
         else VanillaDirection(cfg.compression.eps)
     )

@@ -76,7 +76,8 @@ class AlgorithmConfig:
     """``name``: batch (§3) | online (Algorithm 1). ``returns``: total | discounted_reward_to_go |
     reward_to_go. ``episodes``: first (each collector row's first episode) | all (every complete
     episode, and with a critic the truncated tail too). ``direction``: vanilla | natural;
-    ``basis``: samples (g itself, O(N^2)) | batch (``basis_size`` random visited points) | grid;
+    ``basis``: samples (g itself, O(N^2)) | batch (``basis_size`` random visited points) | grid |
+    auto (grid for d <= 3);
     ``step``: constant | decay | norm | norm_decay | kl (``max_kl``)."""
 
     name: str = "batch"
@@ -91,6 +92,7 @@ class AlgorithmConfig:
     basis: str = "samples"
     basis_size: int = 500
     fisher_regularization: float = 1e-3
+    fisher_samples: int | None = None
     step: str = "norm"
     max_kl: float = 0.1
     eta: float = 1.0
@@ -122,6 +124,7 @@ class CriticConfig:
     budget: int = 500
     lengthscale: float | None = None
     sweeps: int = 1
+    max_samples: int | None = None
 
 
 @dataclass
@@ -157,6 +160,7 @@ class EvalConfig:
     greedy: bool = True
     stochastic: bool = False
     seed: int = 12345
+    stop_near_optimal: bool = False
 
 
 @dataclass
@@ -234,7 +238,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choices("algorithm.baseline", a.baseline, ("none", "mean", "critic"))
     _choices("algorithm.episodes", a.episodes, ("first", "all"))
     _choices("algorithm.direction", a.direction, ("vanilla", "natural"))
-    _choices("algorithm.basis", a.basis, ("samples", "batch", "grid"))
+    _choices("algorithm.basis", a.basis, ("samples", "batch", "grid", "auto"))
     _choices("algorithm.step", a.step, ("constant", "decay", "norm", "norm_decay", "kl"))
     if a.direction == "natural" and a.basis == "samples":
         raise ValueError("algorithm.direction=natural needs algorithm.basis=batch or grid")
@@ -256,8 +260,13 @@ def validate(cfg: DictConfig) -> DictConfig:
         raise ValueError("algorithm.baseline=critic and critic.name (mlp | kernel) go together")
     for key in ("lr", "updates", "ridge", "budget", "sweeps"):
         _positive(f"critic.{key}", x[key])
-    if x.lengthscale is not None:
-        _positive("critic.lengthscale", x.lengthscale)
+    for key, value in (
+        ("critic.lengthscale", x.lengthscale),
+        ("critic.max_samples", x.max_samples),
+        ("algorithm.fisher_samples", a.fisher_samples),
+    ):
+        if value is not None:
+            _positive(key, value)
     _choices("compression.name", c.name, ("none", "random", "greedy"))
     _positive("compression.budget", c.budget)
     if c.name != "none" and c.budget > p.capacity:

@@ -64,12 +64,12 @@ class Basis:
 
     def __init__(
         self,
-        kind: Literal["samples", "batch", "grid"] = "batch",
+        kind: Literal["samples", "batch", "grid", "auto"] = "batch",
         size: int = 500,
         generator: torch.Generator | None = None,
     ):
-        if kind not in ("samples", "batch", "grid"):
-            raise ValueError(f"basis must be samples, batch or grid, got {kind!r}")
+        if kind not in ("samples", "batch", "grid", "auto"):
+            raise ValueError(f"basis must be samples, batch, grid or auto, got {kind!r}")
         if int(size) != size or size < 1:
             raise ValueError(f"basis size must be a positive integer, got {size}")
         self.kind, self.size, self.generator = kind, int(size), generator
@@ -77,7 +77,7 @@ class Basis:
     def __call__(self, centres: Tensor) -> Tensor:
         """[B, d] basis centres for a gradient with distinct centres [N, d]."""
         d = centres.shape[1]
-        if self.kind == "grid":
+        if self.kind == "grid" or (self.kind == "auto" and d <= 3):
             if d > 3:
                 raise ValueError(f"basis=grid needs d <= 3, got d={d}: use basis=batch")
             per = max(2, round(self.size ** (1 / d)))
@@ -103,23 +103,49 @@ class VanillaDirection:
 
 
 class NaturalDirection:
-    """F^-1 g in the basis: alpha = (Phi^T W Phi / n + lambda K_CC)^-1 Phi^T beta (O(N B A^2))."""
+    """F^-1 g in the basis: alpha = (Phi^T W Phi / n + lambda K_CC)^-1 Phi^T beta (O(N B A^2)).
+
+    With ``fisher_samples``, the Fisher term Phi^T W Phi (an average over steps) is estimated on
+    that many steps drawn uniformly (unbiased, rescaled); g's term Phi^T beta always uses them all.
+    """
 
     name = "natural"
 
-    def __init__(self, fisher_regularization: float = 1e-3):
+    def __init__(
+        self,
+        fisher_regularization: float = 1e-3,
+        fisher_samples: int | None = None,
+        generator: torch.Generator | None = None,
+    ):
         if not (fisher_regularization > 0 and math.isfinite(fisher_regularization)):
             raise ValueError(f"fisher_regularization must be > 0, got {fisher_regularization}")
+        if fisher_samples is not None and (
+            int(fisher_samples) != fisher_samples or fisher_samples < 1
+        ):
+            raise ValueError(f"fisher_samples must be a positive integer, got {fisher_samples}")
         self.fisher_regularization = float(fisher_regularization)
+        self.fisher_samples, self.generator = fisher_samples, generator
 
     def solve(self, kernel, samples, beta, basis, fisher, scale) -> Tensor:
         """alpha [B, A] (float64)."""
-        moments = basis_moments(kernel, samples, basis, beta, fisher * scale[:, None, None])
-        b, a = moments.cross.shape
+        weights = fisher * scale[:, None, None]
+        n = samples.shape[0]
+        if self.fisher_samples is None or n <= self.fisher_samples:
+            moments = basis_moments(kernel, samples, basis, beta, weights)
+            cross, gram = moments.cross, moments.gram
+        else:
+            idx = torch.randperm(n, generator=self.generator)[: self.fisher_samples]
+            idx = idx.to(samples.device)
+            cross = basis_moments(kernel, samples, basis, beta).cross
+            sub = basis_moments(
+                kernel, samples[idx], basis, beta[idx], weights[idx] * (n / idx.numel())
+            )
+            gram = sub.gram
+        b, a = cross.shape
         k_cc = kernel.gram(basis.double(), basis.double())
-        m = moments.gram.reshape(b * a, b * a).clone()
+        m = gram.reshape(b * a, b * a).clone()
         m += self.fisher_regularization * torch.kron(k_cc, torch.eye(a, dtype=m.dtype))
-        alpha = torch.cholesky_solve(moments.cross.reshape(b * a, 1), _cholesky(m, 0.0))
+        alpha = torch.cholesky_solve(cross.reshape(b * a, 1), _cholesky(m, 0.0))
         return alpha.reshape(b, a)
 
 
@@ -216,6 +242,8 @@ class FunctionalOptimizer:
         self.basis = basis or Basis(generator=self.generator)
         if self.basis.generator is None:
             self.basis.generator = self.generator
+        if isinstance(self.direction, NaturalDirection) and self.direction.generator is None:
+            self.direction.generator = self.generator
         self.regularization = float(regularization)
         self.compressor = compressor
         self.iteration = 0

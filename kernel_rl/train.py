@@ -294,7 +294,8 @@ def run(cfg: DictConfig) -> float:
             bar.set_postfix(ret=f"{ret:.3g}", kernels=parts.optimizer.function.num_kernels)
             if state.iteration % cfg.checkpoint_every == 0:
                 checkpoint(parts, cfg, state, wall0, path)
-            interrupted = stop["requested"]
+            done = cfg.eval.stop_near_optimal and state.near_optimal.get("eval") is not None
+            interrupted = stop["requested"] or done
     bar.close()
     parts.collector.shutdown()
     return finish(parts, cfg, state, checkpoint(parts, cfg, state, wall0, path), interrupted)

@@ -1,6 +1,7 @@
 """The training pipeline end to end: configs, train.py, multirun, resume, evaluation, errors."""
 
 import json
+import math
 import os
 import pickle
 import signal
@@ -50,9 +51,10 @@ def test_every_config_composes_and_instantiates(group, option):
     actor = builders.make_actor(cfg, env)
     critic = builders.make_critic(cfg, env)
     loss = builders.make_loss(cfg, actor, critic)
-    update = builders.make_update(cfg, torch.Generator().manual_seed(0))
+    optimizer = builders.make_optimizer(cfg, actor, torch.Generator().manual_seed(0))
     td = env.rollout(3, actor, break_when_any_done=False)
-    assert loss is not None and update is not None and td.shape == (2, 3)
+    assert td.shape == (2, 3)
+    assert optimizer.function is policy_of(actor).function and loss.actor is actor
 
 
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
@@ -90,9 +92,8 @@ def test_two_iterations_per_experiment_through_train_py(tmp_path, experiment):
     assert (tmp_path / "learning_curve.png").stat().st_size > 0
     assert (tmp_path / "policy.png").stat().st_size > 0
     assert (tmp_path / "logs" / "scalars").is_dir()
-    if "mountain_car" in experiment:
+    if experiment == "mountain_car_paper":  # a fixed start: the task knows its optimum
         assert {"eval_steps_to_goal", "optimal_steps", "near_optimal_iteration"} <= set(summary)
-    if experiment == "mountain_car_paper":
         assert summary["optimal_steps"] == 102
     load_policy(summary["checkpoint"])  # the checkpoint opens as a policy
 
@@ -204,6 +205,16 @@ INVALID = [
     ("algorithm.baseline=critic", "critic.name"),
     ("policy.head=tanh", "policy.head"),
     ("logger.name=wandb", "logger.name"),
+    ("algorithm.direction=foo", "algorithm.direction"),
+    ("algorithm.max_kl=0", "algorithm.max_kl"),
+    ("algorithm.max_kl=-0.1", "algorithm.max_kl"),
+    ("algorithm.basis=everything", "algorithm.basis"),
+    ("algorithm.basis_size=0", "algorithm.basis_size"),
+    ("algorithm.fisher_regularization=0", "algorithm.fisher_regularization"),
+    ("algorithm.episodes=some", "algorithm.episodes"),
+    ("algorithm.returns=discounted", "algorithm.returns"),
+    ("algorithm.direction=natural", "algorithm.basis"),
+    ("critic.sweeps=0", "critic.sweeps"),
 ]
 
 
@@ -286,20 +297,48 @@ def test_default_training_reaches_the_goal(tmp_path):
     assert summary["optimal_steps"] == 102 and summary["eval_steps_to_goal"] >= 102
 
 
-@pytest.mark.parametrize(
-    "overrides",
-    [
-        ["algorithm=online", "algorithm.update_every=20"],
-        ["critic=mlp"],
-        ["critic=kernel", "critic.advantage=gae"],
-        ["policy=semi_parametric", "algorithm.reuse_batches=1"],
-        ["compression=greedy", "compression.budget=100", "policy.backend=auto"],
+VARIANTS = {
+    "online": ["algorithm=online", "algorithm.update_every=20"],
+    "mlp-critic": ["critic=mlp"],
+    "kernel-critic-gae": ["critic=kernel", "critic.advantage=gae", "critic.sweeps=2"],
+    "semi-parametric-reuse": ["policy=semi_parametric", "algorithm.reuse_batches=1"],
+    "greedy-auto": ["compression=greedy", "compression.budget=100", "policy.backend=auto"],
+    "natural-kl-grid": [
+        "algorithm.direction=natural", "algorithm.basis=grid", "algorithm.basis_size=49",
+        "algorithm.step=kl", "algorithm.max_kl=0.05",
     ],
-    ids=["online", "mlp-critic", "kernel-critic-gae", "semi-parametric-reuse", "greedy-auto"],
-)
+    "vanilla-batch-basis": ["algorithm.basis=batch", "algorithm.basis_size=50"],
+    "first-episode-discounted": [
+        "algorithm.episodes=first", "algorithm.returns=discounted_reward_to_go",
+    ],
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("overrides", list(VARIANTS.values()), ids=list(VARIANTS))
 def test_algorithm_variants_train(tmp_path, overrides):
+    """Every variant trains 2 iterations and changes the policy by a finite, non-zero step."""
     run(compose_train([*TINY, "algorithm.iterations=2", f"run_dir={tmp_path}", *overrides]))
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["iterations"] == 2 and summary["num_kernels"] > 0
     history = load_checkpoint(tmp_path)["state"].history
-    assert all(torch.isfinite(torch.tensor(h["train/num_kernels"])) for h in history)
+    etas = [h["train/eta"] for h in history]
+    assert all(math.isfinite(e) and e > 0 for e in etas), etas
+    if "algorithm.step=kl" in overrides:
+        assert all(h["train/kl"] == pytest.approx(0.05, rel=0.1) for h in history)
+    f = policy_of(load_policy(summary["checkpoint"])).function
+    assert torch.isfinite(f.active_coefficients).all() and f.norm() > 0
+
+
+def test_every_complete_episode_feeds_the_gradient(tmp_path):
+    """With auto-reset, episodes=all uses every complete episode of a row, episodes=first only
+    the first one (the same batch: the collector is seeded from (seed, iteration))."""
+    used = {}
+    for episodes in ("first", "all"):
+        run(compose_train([
+            *TINY, "env.max_steps=200", "+env.options.max_steps=40", "algorithm.iterations=1",
+            f"algorithm.episodes={episodes}", f"run_dir={tmp_path / episodes}",
+        ]))  # fmt: skip
+        used[episodes] = load_checkpoint(tmp_path / episodes)["state"].history[0]
+    assert used["first"]["train/used_steps"] <= 4 * 40
+    assert used["all"]["train/used_steps"] >= 4 * 160
+    assert used["all"]["train/episodes"] >= 4 * 4

@@ -1,10 +1,20 @@
-# §3: batch functional REINFORCE, a fixed step in RKHS norm.
+# §3: batch functional policy gradient. The defaults are the best row of the ablation in
+# reports/README.md: the natural functional gradient (§2.2) solved on a basis of kernels, a KL
+# trust-region step, and (with the default critic=kernel) GAE advantages from a kernel value
+# function fitted on the batch (§5). The paper's own update is direction=vanilla basis=samples
+# step=norm critic=none.
 name: batch
-iterations: 30
-gamma: 0.99
+iterations: 8
+gamma: 0.98
 returns: reward_to_go
 baseline: mean
-step: norm
+episodes: all          # every complete episode of a collector row (first: only the first)
+direction: natural     # vanilla | natural
+basis: auto            # samples (g itself, O(N^2)) | batch (random visited points) | grid | auto
+basis_size: 625
+fisher_regularization: 1.0e-03
+step: kl               # constant | decay | norm | norm_decay | kl
+max_kl: 0.5
 delta: 5.0
 regularization: 0.0
 reuse_batches: 0

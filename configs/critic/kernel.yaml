@@ -1,10 +1,14 @@
 # @package _global_
-# kernel ridge regression of returns on observations as the baseline (sets algorithm.baseline=critic)
+# §5: a kernel value function (kernel ridge regression in the kernel group's RKHS) fitted on the
+# batch by fitted TD(lambda): `sweeps` rounds of GAE targets from the current fit, then a refit.
+# Its GAE advantages carry credit across the state space (sets algorithm.baseline=critic).
 critic:
   name: kernel
-  advantage: mc
+  advantage: gae
+  gae_lambda: 0.95
   ridge: 1.0e-04   # per sample: alpha = (K_nb^T K_nb / N + ridge K_bb)^-1 K_nb^T y / N
-  budget: 500
-  lengthscale: 0.3
+  budget: 625
+  lengthscale: null  # null: the kernel group's lengthscale
+  sweeps: 3
 algorithm:
   baseline: critic

@@ -1,11 +1,12 @@
-# The paper's Mountain Car (§4.1): 2 actions, -1 out of the back, +1 at the top. Training uses
-# exploring starts over the state space; evaluation starts at the standard point (-0.5, 0).
+# The paper's Mountain Car (§4.1): 2 actions, -1 out of the back, +1 at the top. Training: half
+# of the batch starts at the standard point (-0.5, 0), half anywhere in the state space (from the
+# fixed start alone a random policy meets no reward in 400 steps); evaluation: (-0.5, 0).
 name: mountain_car
-batch_size: 32
+batch_size: 256
 max_steps: 400
 options:
   num_actions: 2
-  start: state_space
+  start: mixed
   back: penalty
   reward: paper
 eval_options:

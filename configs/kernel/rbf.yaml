@@ -1,2 +1,2 @@
 name: rbf
-lengthscale: 0.2    # in normalised observation units (the obs box mapped to [-1, 1]^d)
+lengthscale: 0.1    # in normalised observation units (the obs box mapped to [-1, 1]^d)

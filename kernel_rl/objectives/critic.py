@@ -59,6 +59,7 @@ class KernelRidgeCritic(TensorDictModule):
         ridge: the regulariser lambda > 0.
         budget: basis size.
         normalizer: observation map (identity if None).
+        max_samples: fit on at most this many samples, drawn uniformly (None: all of them).
     """
 
     def __init__(
@@ -69,6 +70,7 @@ class KernelRidgeCritic(TensorDictModule):
         budget: int = 500,
         normalizer: ObservationNormalizer | None = None,
         in_key: str = "observation",
+        max_samples: int | None = None,
     ):
         if not ridge > 0:
             raise ValueError(f"ridge must be > 0, got {ridge}")
@@ -77,7 +79,7 @@ class KernelRidgeCritic(TensorDictModule):
         super().__init__(
             _KernelValue(function, normalizer), in_keys=[in_key], out_keys=["state_value"]
         )
-        self.ridge, self.budget = float(ridge), int(budget)
+        self.ridge, self.budget, self.max_samples = float(ridge), int(budget), max_samples
 
     @property
     def function(self) -> RKHSFunction:
@@ -92,6 +94,9 @@ class KernelRidgeCritic(TensorDictModule):
         memory): see ``kernel_rl.expansion.basis_moments``."""
         z = self.module.normalizer(observation.reshape(-1, observation.shape[-1]).double())
         y = target.reshape(-1, 1).double()
+        if self.max_samples is not None and z.shape[0] > self.max_samples:
+            keep = torch.randperm(z.shape[0], generator=generator)[: self.max_samples]
+            z, y = z[keep.to(z.device)], y[keep.to(z.device)]
         n = z.shape[0]
         basis = z[torch.randperm(n, generator=generator).to(z.device)[: self.budget]]
         k = self.function.kernel

@@ -82,7 +82,6 @@ class HeadGeometry:
     def _params(self, values: Tensor) -> dict[str, Tensor]:
         return dict(zip(self.policy.out_keys, self.policy.link(values), strict=True))
 
-
     def log_prob(self, values: Tensor, action: Tensor) -> Tensor:
         """log mu(action | y) [N] for f(y) = values [N, A]."""
         td = TensorDict(self._params(values), batch_size=[values.shape[0]])
