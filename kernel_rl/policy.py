@@ -5,7 +5,9 @@ parametric part, §5) -> distribution parameters. ``make_kernel_actor`` wraps it
 ``ProbabilisticActor`` for an action space:
 
 - ``sigmoid`` (two actions, the paper's policy): one function f, logits (0, f(y)), so that
-  mu(u=1 | y) = sigmoid(f(y));
+  mu(u=1 | y) = sigmoid(f(y)) = 1 / (1 + e^{-f(y)}). The paper writes mu(u=1 | y) = 1/(1 + e^{f(y)})
+  (eq. 1): the sign of f is flipped here, so its eq. 1 reads
+  d log mu(u_t | y_t) / d f = sign(u_t) (1 - mu(u_t | y_t)) k(y_t, .) with u in {-1, +1};
 - ``softmax`` (n actions): one function per action, mu(u | y) = exp f_u(y) / sum_a exp f_a(y);
 - ``gaussian`` (Box actions): the mean in the RKHS, a learned state-independent log-std, squashed
   into the action bounds by a tanh (torchrl's ``TanhNormal``).

@@ -4,6 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from envs import (
@@ -174,3 +175,27 @@ def test_mountain_car_mixed_start():
     env = MountainCarEnv(6, start="mixed", seed=0)
     obs = env.reset()["observation"]
     assert (obs[:3] == torch.tensor([-0.5, 0.0])).all() and not (obs[3:, 1] == 0).all()
+
+
+def test_mountain_car_task_counts_goals_by_termination_whatever_the_reward():
+    """With gymnasium's -1-per-step reward a goal is still a goal (terminated at x >= 0.5)."""
+    from envs import task_of
+
+    for reward in ("paper", "gym"):
+        env = MountainCarEnv(2, start="fixed", reward=reward, max_steps=300, seed=0)
+        task = task_of(env)
+        assert task.deterministic and task.reference == {"optimal_steps": 102}
+        # a bang-bang controller: push with the velocity (reaches the goal from (-0.5, 0))
+        td = env.reset()
+        steps = []
+        for _ in range(300):
+            v = td["observation"][:, 1]
+            td = env.step(td.set("action", (v >= 0).long()))
+            steps.append(td["next"].clone())
+            td = td["next"]
+        rollout = torch.stack(steps, 1)
+        rollout = TensorDict({"next": rollout}, batch_size=rollout.shape)
+        done = rollout["next", "done"].squeeze(-1)
+        mask = (done.long().cumsum(1) - done.long()) == 0
+        metrics = task.metrics(rollout, mask, seed=0)
+        assert metrics["goal_rate"] == 1.0 and metrics["steps_to_goal"] < 300

@@ -154,3 +154,22 @@ def test_large_evaluation_memory_bounded():
     extra_mib = float(out.stdout.strip().splitlines()[-1])
     assert extra_mib < 1024, f"evaluation took {extra_mib:.0f} MiB extra"
     assert resource  # the child measures its own peak RSS
+
+
+def test_float64_function_is_float64_accurate():
+    """Kernel parameters follow the function's dtype: a float64 sum matches a float64 double loop."""
+    import numpy as np
+
+    gen = torch.Generator().manual_seed(0)
+    c = torch.rand(50, 2, generator=gen, dtype=torch.float64)
+    a = torch.randn(50, 1, generator=gen, dtype=torch.float64)
+    y = torch.rand(20, 2, generator=gen, dtype=torch.float64)
+    f = RKHSFunction(RBFKernel(0.1), 2, 1, capacity=50, dtype=torch.float64).add_(c, a)
+    cn, an, yn = c.numpy(), a.numpy()[:, 0], y.numpy()
+    ref = np.array(
+        [
+            sum(an[i] * np.exp(-np.sum((cn[i] - yn[j]) ** 2) / (2 * 0.1**2)) for i in range(50))
+            for j in range(20)
+        ]
+    )
+    np.testing.assert_allclose(f(y)[:, 0].numpy(), ref, rtol=0, atol=1e-12)

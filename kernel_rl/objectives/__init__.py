@@ -4,10 +4,11 @@ from kernel_rl.objectives.critic import KernelRidgeCritic, make_mlp_critic
 from kernel_rl.objectives.gpomdp import OnlineGPOMDP
 from kernel_rl.objectives.reinforce import FunctionalReinforceLoss
 from kernel_rl.objectives.returns import Segments, discounted_returns
-from kernel_rl.objectives.score import ScoreTerms, functional_gradient, score_terms
+from kernel_rl.objectives.score import HeadGeometry, ScoreTerms, functional_gradient, score_terms
 
 __all__ = [
     "FunctionalReinforceLoss",
+    "HeadGeometry",
     "KernelRidgeCritic",
     "OnlineGPOMDP",
     "ScoreTerms",
