@@ -117,8 +117,9 @@ def _fit_mlp(critic, optimizer, obs, target, updates: int, patience: int = 5) ->
         err = ((value - target.to(value.dtype)) ** 2).mean()
         err.backward()
         optimizer.step()
-        stale = stale + 1 if float(err) > best * (1 - 1e-3) else 0
-        best = min(best, float(err))
+        value_err = float(err.detach())
+        stale = stale + 1 if value_err > best * (1 - 1e-3) else 0
+        best = min(best, value_err)
         if stale >= patience:
             break
     return best

@@ -202,7 +202,7 @@ INVALID = [
     ("env.batch_size=0", "env.batch_size"),
     ("device=tpu", "device"),
     ("seed=abc", "seed"),
-    ("algorithm.baseline=critic", "critic.name"),
+    ("critic.name=none", "critic.name"),
     ("policy.head=tanh", "policy.head"),
     ("logger.name=wandb", "logger.name"),
     ("algorithm.direction=foo", "algorithm.direction"),
@@ -213,7 +213,7 @@ INVALID = [
     ("algorithm.fisher_regularization=0", "algorithm.fisher_regularization"),
     ("algorithm.episodes=some", "algorithm.episodes"),
     ("algorithm.returns=discounted", "algorithm.returns"),
-    ("algorithm.direction=natural", "algorithm.basis"),
+    ("algorithm.basis=samples", "algorithm.basis"),
     ("critic.sweeps=0", "critic.sweeps"),
 ]
 
@@ -321,12 +321,13 @@ def test_algorithm_variants_train(tmp_path, overrides):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["iterations"] == 2 and summary["num_kernels"] > 0
     history = load_checkpoint(tmp_path)["state"].history
-    etas = [h["train/eta"] for h in history]
-    assert all(math.isfinite(e) and e > 0 for e in etas), etas
+    etas = [h["train/eta"] for h in history]  # 0 only where no reward was met yet (online)
+    assert all(math.isfinite(e) and e >= 0 for e in etas) and etas[-1] > 0, etas
     if "algorithm.step=kl" in overrides:
         assert all(h["train/kl"] == pytest.approx(0.05, rel=0.1) for h in history)
-    f = policy_of(load_policy(summary["checkpoint"])).function
-    assert torch.isfinite(f.active_coefficients).all() and f.norm() > 0
+    state = load_checkpoint(tmp_path)["policy"]["state_dict"]
+    coefficients = next(v for k, v in state.items() if k.endswith("function.coefficients"))
+    assert torch.isfinite(coefficients).all() and coefficients.abs().sum() > 0
 
 
 def test_every_complete_episode_feeds_the_gradient(tmp_path):
