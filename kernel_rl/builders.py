@@ -3,7 +3,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -251,13 +252,10 @@ class Parts:
     started: float = 0.0
     last_batch: Any = None
     last_gradient: Any = None
-    extra: dict = field(default_factory=dict)
 
 
 def build(cfg: DictConfig, run_dir: Path) -> Parts:
     """Build every part of a run from a validated config."""
-    import time
-
     started = time.perf_counter()
     a = cfg.algorithm
     env = make_env(cfg)

@@ -90,8 +90,6 @@ class Basis:
 class VanillaDirection:
     """The functional gradient, projected in H onto the basis (O(N B))."""
 
-    name = "vanilla"
-
     def __init__(self, eps: float = 1e-8):
         self.eps = float(eps)
 
@@ -108,8 +106,6 @@ class NaturalDirection:
     With ``fisher_samples``, the Fisher term Phi^T W Phi (an average over steps) is estimated on
     that many steps drawn uniformly (unbiased, rescaled); g's term Phi^T beta always uses them all.
     """
-
-    name = "natural"
 
     def __init__(
         self,

@@ -131,6 +131,8 @@ def test_tree_rejects_what_it_cannot_bound():
 def test_inner_products_are_exact_whatever_the_backend():
     c, a = torch.rand(2000, 2, dtype=torch.float64), torch.randn(2000, 1, dtype=torch.float64)
     exact = RKHSFunction(RBFKernel(0.2), 2, 1, capacity=2000, dtype=torch.float64).add_(c, a)
-    tree = RKHSFunction(RBFKernel(0.2), 2, 1, capacity=2000, backend="tree", atol=0.1, dtype=torch.float64)
+    tree = RKHSFunction(
+        RBFKernel(0.2), 2, 1, capacity=2000, backend="tree", atol=0.1, dtype=torch.float64
+    )
     tree.add_(c, a)
     torch.testing.assert_close(tree.norm(), exact.norm(), atol=1e-10, rtol=0)

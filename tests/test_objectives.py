@@ -305,7 +305,9 @@ def test_natural_direction_matches_the_exact_natural_gradient():
         g = loss(sample_chain(actor, 4000))["gradient"]
         fisher = geometry.fisher(g["values"])
         estimates.append(
-            natural.solve(f.kernel, g["centres"], g["coefficients"], basis, fisher, g["scale"])[:, 0]
+            natural.solve(f.kernel, g["centres"], g["coefficients"], basis, fisher, g["scale"])[
+                :, 0
+            ]
         )
     est = torch.stack(estimates)
     mean, se = est.mean(0), est.std(0) / math.sqrt(len(est))
