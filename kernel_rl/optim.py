@@ -74,10 +74,14 @@ class Basis:
             raise ValueError(f"basis size must be a positive integer, got {size}")
         self.kind, self.size, self.generator = kind, int(size), generator
 
+    def is_grid(self, d: int) -> bool:
+        """Whether the basis in dimension d is the grid (which does not depend on the points)."""
+        return self.kind == "grid" or (self.kind == "auto" and d <= 3)
+
     def __call__(self, centres: Tensor) -> Tensor:
         """[B, d] basis centres for a gradient with distinct centres [N, d]."""
         d = centres.shape[1]
-        if self.kind == "grid" or (self.kind == "auto" and d <= 3):
+        if self.is_grid(d):
             if d > 3:
                 raise ValueError(f"basis=grid needs d <= 3, got d={d}: use basis=batch")
             per = max(2, round(self.size ** (1 / d)))
@@ -265,14 +269,15 @@ class FunctionalOptimizer:
             values, scale = gradient["values"], gradient["scale"].double()
             fisher = self.geometry.fisher(values).double()
             values = values.double()
-        distinct, merged = merge_duplicates(samples.double(), beta)
         if self.basis.kind == "samples":
             if natural:
                 raise ValueError("direction=natural needs basis=batch or grid, not samples")
-            basis, alpha = distinct, merged
+            basis, alpha = merge_duplicates(samples.double(), beta)
         else:
+            # a grid ignores the points; a random basis draws from the distinct ones
+            points = samples if self.basis.is_grid(samples.shape[1]) else samples.unique(dim=0)
             # in f's dtype first, so that the same basis point merges with f's kernel exactly
-            basis = self.basis(distinct).to(f.centres.dtype).double()
+            basis = self.basis(points.double()).to(f.centres.dtype).double()
             alpha = self.direction.solve(kernel, samples, beta, basis, fisher, scale)
         norm = KernelExpansion(kernel, basis, alpha).norm() if self.step_rule.needs_norm else 0.0
         quad = float("nan")
