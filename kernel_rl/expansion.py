@@ -1,7 +1,7 @@
 """Kernel expansions g = sum_j b_j k(c_j, .) and their products with a basis, at linear cost.
 
-``KernelExpansion`` is the value type of a functional gradient, a search direction or a
-compressed function: centres [N, d], coefficients [N, A] and the kernel. ``basis_moments``
+``KernelExpansion`` is the value type of a search direction: centres [N, d], coefficients [N, A]
+and the kernel, with its exact RKHS inner product and norm. ``basis_moments``
 streams the design matrix Phi [N, B] (Phi_tb = k(y_t, c_b)) of N samples against a basis of B
 centres in blocks, so every product with it costs O(N B) kernel evaluations and O(block) memory,
 never O(N^2): this is what makes the updates of ``kernel_rl.optim`` linear in the batch.
@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from kernel_rl.compression import merge_duplicates
 from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, dense_kernel_sum, inner_product, no_denormals
 from kernel_rl.kernels import Kernel
 
@@ -41,10 +40,6 @@ class KernelExpansion:
     def num_kernels(self) -> int:
         return self.centres.shape[0]
 
-    def __call__(self, y: Tensor) -> Tensor:
-        """g(y): y [M, d] -> [M, A] (exact)."""
-        return dense_kernel_sum(self.kernel, self.centres, self.coefficients, y.to(self.centres))
-
     def inner(self, other: KernelExpansion) -> Tensor:
         """<g, h>_H, exact (O(N M) kernel evaluations)."""
         return inner_product(
@@ -58,10 +53,6 @@ class KernelExpansion:
     def norm(self) -> float:
         """||g||_H."""
         return float(self.inner(self).clamp_min(0).sqrt())
-
-    def merge_duplicates(self) -> KernelExpansion:
-        """The same function with identical centres merged (lossless)."""
-        return KernelExpansion(self.kernel, *merge_duplicates(self.centres, self.coefficients))
 
 
 @dataclass

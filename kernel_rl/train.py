@@ -98,8 +98,7 @@ def fit_critic(parts: Parts, batch: TensorDictBase, cfg: DictConfig) -> dict[str
     critic, loss = parts.critic, parts.loss
     mse = float("nan")
     for _ in range(cfg.critic.sweeps):
-        out = loss(batch)
-        obs, target = out["critic", "observation"], out["critic", "value_target"]
+        obs, target = loss.value_targets(batch)
         if isinstance(critic, KernelRidgeCritic):
             mse = critic.fit(obs, target, parts.generator)
             continue

@@ -524,3 +524,36 @@ def test_loss_works_under_no_grad():
     with torch.no_grad():
         out = FunctionalReinforceLoss(actor, gamma=1.0)(td)
     torch.testing.assert_close(out["gradient", "coefficients"], expected)
+
+
+def test_value_targets_equal_the_forward_critic_table():
+    torch.manual_seed(8)
+    from kernel_rl.objectives import KernelRidgeCritic
+
+    actor = make_actor()
+    critic = KernelRidgeCritic(RBFKernel(0.5), 1, ridge=1e-3, budget=8)
+    td = sample_chain(actor, 64)
+    critic.fit(td["observation"].reshape(-1, 1), torch.rand(128))
+    loss = FunctionalReinforceLoss(
+        actor, gamma=0.9, baseline="critic", critic=critic, advantage="gae"
+    )
+    obs, target = loss.value_targets(td)
+    out = loss(td)
+    torch.testing.assert_close(obs, out["critic", "observation"], rtol=0, atol=0)
+    torch.testing.assert_close(target, out["critic", "value_target"], rtol=0, atol=0)
+
+
+def test_subsampled_fisher_is_close_to_the_full_one():
+    """fisher_samples estimates the Fisher term on a uniform subsample (rescaled): on 8000 steps
+    of the chain, half of them give nearly the same natural direction."""
+    torch.manual_seed(9)
+    actor = make_actor()
+    f = policy_of(actor).function
+    g = FunctionalReinforceLoss(actor, gamma=1.0)(sample_chain(actor, 4000))["gradient"]
+    fisher = HeadGeometry(actor).fisher(g["values"])
+    args = (f.kernel, g["centres"], g["coefficients"], Y.clone(), fisher, g["scale"])
+    full = NaturalDirection(1e-2).solve(*args)
+    sub = NaturalDirection(1e-2, fisher_samples=4000, generator=torch.Generator().manual_seed(0))
+    half = sub.solve(*args)
+    assert float((half - full).norm() / full.norm()) < 0.1
+    assert not torch.equal(half, full)  # the subsample was used

@@ -203,55 +203,22 @@ class FunctionalReinforceLoss(LossModule):
         with torch.enable_grad():  # the coefficients come from autograd, whatever the caller's mode
             return self._forward(tensordict)
 
+    @torch.no_grad()
+    def value_targets(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """(observation [M, d], value_target [M, 1]) of the M valid samples, with the current
+        critic: what a critic regresses on (the same targets as ``out["critic"]`` of the forward,
+        without the policy's score terms)."""
+        x = self._read(tensordict)
+        t = self._weights(x)
+        valid = t["mask"].reshape(-1).nonzero().squeeze(-1)
+        obs = x["observation"].reshape(-1, x["observation"].shape[-1])[valid]
+        return obs, t["value_target"][valid].unsqueeze(-1).float()
+
     def _forward(self, tensordict: TensorDictBase) -> TensorDict:
         x = self._read(tensordict)
-        mask, done = x["mask"], x["done"] | ~x["mask"]
-        reward = torch.where(mask, x["reward"], 0.0).double()
-        seg = Segments.from_done(done)
-
-        values = next_values = None
-        if self.critic is not None:
-            obs_key, value_key = self.tensor_keys.observation, self.tensor_keys.value
-            nxt = self._get(x["td"], ("next", obs_key), "next observation, for the critic")
-            values = self.critic(x["td"].select(obs_key).clone())[value_key]
-            with torch.no_grad():
-                next_values = self.critic(x["td"].empty().set(obs_key, nxt))[value_key]
-            values, next_values = values.reshape(mask.shape), next_values.reshape(mask.shape)
-
-        ends_open = done & ~x["terminated"]
-        ends_open[:, -1] |= ~x["done"][:, -1]
-        bootstrap = (
-            None
-            if next_values is None
-            else torch.where(ends_open & mask, next_values.double(), 0.0)
-        )
-        rtg = discounted_returns(reward, done, self.gamma, bootstrap)
-        flat_mask = mask.reshape(-1)
-        total = rtg.reshape(-1)[seg.first]  # r(tau) = G_0 of each trajectory
-        weight = total[seg.traj] if self.returns == "total" else rtg.reshape(-1)
-        value_target = rtg.reshape(-1)
-
-        if self.baseline == "mean":
-            weight = weight - self._mean_baseline(weight, seg, flat_mask)
-        elif self.baseline == "critic":
-            if self.advantage == "gae":
-                adv, target = generalized_advantage_estimate(
-                    self.gamma,
-                    self.gae_lambda,
-                    values.detach().unsqueeze(-1).double(),
-                    next_values.unsqueeze(-1).double(),
-                    reward.unsqueeze(-1),
-                    done.unsqueeze(-1),
-                    x["terminated"].unsqueeze(-1),
-                )
-                weight, value_target = adv.reshape(-1), target.reshape(-1)
-            else:
-                weight = weight - values.detach().reshape(-1).double()
-        if self.normalize_advantage:
-            w = weight[flat_mask]
-            weight = (weight - w.mean()) / w.std().clamp_min(1e-8)
-        if self.returns == "discounted_reward_to_go":
-            weight = weight * self.gamma ** seg.step.double()
+        t = self._weights(x)
+        mask, seg, weight, value_target = t["mask"], t["seg"], t["weight"], t["value_target"]
+        values, total, flat_mask = t["values"], t["total"], mask.reshape(-1)
 
         # only the valid samples from here on
         valid = flat_mask.nonzero().squeeze(-1)
@@ -311,6 +278,62 @@ class FunctionalReinforceLoss(LossModule):
                 else err.mean().detach()
             )
         return out
+
+    def _weights(self, x: dict[str, Tensor]) -> dict:
+        """The per-sample weights w_t (returns minus baseline), value targets and critic values
+        of a read batch (flattened [R*T]), before any masking to the valid samples."""
+        mask, done = x["mask"], x["done"] | ~x["mask"]
+        reward = torch.where(mask, x["reward"], 0.0).double()
+        seg = Segments.from_done(done)
+
+        values = next_values = None
+        if self.critic is not None:
+            obs_key, value_key = self.tensor_keys.observation, self.tensor_keys.value
+            nxt = self._get(x["td"], ("next", obs_key), "next observation, for the critic")
+            values = self.critic(x["td"].select(obs_key).clone())[value_key]
+            with torch.no_grad():
+                next_values = self.critic(x["td"].empty().set(obs_key, nxt))[value_key]
+            values, next_values = values.reshape(mask.shape), next_values.reshape(mask.shape)
+
+        ends_open = done & ~x["terminated"]
+        ends_open[:, -1] |= ~x["done"][:, -1]
+        bootstrap = (
+            None
+            if next_values is None
+            else torch.where(ends_open & mask, next_values.double(), 0.0)
+        )
+        rtg = discounted_returns(reward, done, self.gamma, bootstrap)
+        flat_mask = mask.reshape(-1)
+        total = rtg.reshape(-1)[seg.first]  # r(tau) = G_0 of each trajectory
+        weight = total[seg.traj] if self.returns == "total" else rtg.reshape(-1)
+        value_target = rtg.reshape(-1)
+
+        if self.baseline == "mean":
+            weight = weight - self._mean_baseline(weight, seg, flat_mask)
+        elif self.baseline == "critic":
+            if self.advantage == "gae":
+                adv, target = generalized_advantage_estimate(
+                    self.gamma,
+                    self.gae_lambda,
+                    values.detach().unsqueeze(-1).double(),
+                    next_values.unsqueeze(-1).double(),
+                    reward.unsqueeze(-1),
+                    done.unsqueeze(-1),
+                    x["terminated"].unsqueeze(-1),
+                )
+                weight, value_target = adv.reshape(-1), target.reshape(-1)
+            else:
+                weight = weight - values.detach().reshape(-1).double()
+        if self.normalize_advantage:
+            w = weight[flat_mask]
+            weight = (weight - w.mean()) / w.std().clamp_min(1e-8)
+        if self.returns == "discounted_reward_to_go":
+            weight = weight * self.gamma ** seg.step.double()
+
+        return {
+            "mask": mask, "seg": seg, "weight": weight, "value_target": value_target,
+            "values": values, "total": total,
+        }  # fmt: skip
 
     # ---------------------------------------------------------------- helpers
     def _mean_baseline(self, weight: Tensor, seg: Segments, mask: Tensor) -> Tensor:
