@@ -33,24 +33,17 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from hydra import compose, initialize_config_dir  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from ppo_peer import train_ppo  # noqa: E402
 
 import envs  # noqa: E402
 from kernel_rl import load_policy  # noqa: E402
-from kernel_rl.config import register_configs, validate  # noqa: E402
+from kernel_rl.config import compose_config, validate  # noqa: E402
 from kernel_rl.evaluation import rollout_episodes  # noqa: E402
 from kernel_rl.train import run  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-register_configs()
-
-
-def config(overrides):
-    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
-        return compose("train", overrides=list(overrides))
 
 
 def ci95(xs):
@@ -82,7 +75,7 @@ def train_seed(
     d = out / "runs" / name / str(seed)
     experiment = experiment or name
     common = [f"experiment={experiment}", f"seed={seed}", "logger.progress=false", f"plots={plots}"]
-    run(config([*common, f"run_dir={d}", *overrides]))
+    run(compose_config([*common, f"run_dir={d}", *overrides]))
     return d
 
 
@@ -187,7 +180,9 @@ def ablation_lines(rows: list[dict], peer: list[dict] | None, optimum: int) -> l
 def ppo(out: Path, seeds: list[int], budget: int) -> list[dict]:
     rows = []
     for seed in seeds:
-        cfg = validate(config(["experiment=mountain_car_paper", f"seed={seed}", "eval.episodes=1"]))
+        cfg = validate(
+            compose_config(["experiment=mountain_car_paper", f"seed={seed}", "eval.episodes=1"])
+        )
         res = train_ppo(cfg, budget)
         first = res["near_optimal"] or {}
         rows.append(

@@ -25,8 +25,8 @@ from kernel_rl.kernels import Kernel, LaplacianKernel, MaternKernel, RBFKernel
 from kernel_rl.objectives import (
     FunctionalReinforceLoss,
     KernelRidgeCritic,
+    MLPCritic,
     OnlineGPOMDP,
-    make_mlp_critic,
 )
 from kernel_rl.objectives.score import HeadGeometry
 from kernel_rl.optim import Basis, FunctionalOptimizer, NaturalDirection, StepRule, VanillaDirection
@@ -122,9 +122,10 @@ def make_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
 def make_critic(cfg: DictConfig, env: EnvBase) -> nn.Module | None:
     d = observation_dim(env)
     if cfg.critic.name == "mlp":
-        return make_mlp_critic(d, tuple(cfg.critic.hidden), make_normalizer(cfg, env)).to(
-            cfg.device
-        )
+        return MLPCritic(
+            d, tuple(cfg.critic.hidden), make_normalizer(cfg, env), cfg.critic.lr,
+            cfg.critic.updates,
+        ).to(cfg.device)  # fmt: skip
     if cfg.critic.name == "kernel":
         kernel = make_kernel(cfg, cfg.critic.lengthscale)
         return KernelRidgeCritic(
@@ -264,8 +265,8 @@ def build(cfg: DictConfig, run_dir: Path) -> Parts:
     optimizers: dict[str, torch.optim.Optimizer] = {}
     if params := [p for p in actor.parameters() if p.requires_grad]:
         optimizers["policy"] = torch.optim.Adam(params, lr=cfg.policy.parametric_lr)
-    if critic is not None and not isinstance(critic, KernelRidgeCritic):
-        optimizers["critic"] = torch.optim.Adam(critic.parameters(), lr=cfg.critic.lr)
+    if isinstance(critic, MLPCritic):
+        optimizers["critic"] = critic.optimizer
     online = a.name == "online"
     steps = a.update_every if online else cfg.env.max_steps
     frames = cfg.env.batch_size * steps

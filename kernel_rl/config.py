@@ -8,9 +8,12 @@ training starts. The same dataclasses build a run from Python without Hydra:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
+from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
@@ -26,6 +29,8 @@ __all__ = [
     "EvalConfig",
     "TrainConfig",
     "EvaluateConfig",
+    "CONFIG_DIR",
+    "compose_config",
     "validate",
     "register_configs",
 ]
@@ -281,6 +286,17 @@ def validate(cfg: DictConfig) -> DictConfig:
     _positive("eval.every", cfg.eval.every)
     _positive("checkpoint_every", cfg.checkpoint_every)
     return cfg
+
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+
+
+def compose_config(overrides: Sequence[str] = (), name: str = "train") -> DictConfig:
+    """The config ``name`` of ``configs/`` with command-line style ``overrides``, composed
+    outside a Hydra app (tests, benchmarks, notebooks); ``run(compose_config([...]))`` trains."""
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return compose(name, overrides=list(overrides))
 
 
 def register_configs() -> None:

@@ -82,8 +82,9 @@ class RKHSFunction(nn.Module):
         self.block = int(block)
         self.backend, self.atol = backend, float(atol)
         self.last_backend: str | None = None
-        self._version = 0  # bumped by every change of the terms; the tree is rebuilt on a change
-        self._tree: tuple[int, KDTree] | None = None
+        # the tree and a copy of the terms it was built on: rebuilt whenever the terms differ,
+        # however they were written (our methods, load_state_dict, a collector's in-place sync)
+        self._tree: tuple[Tensor, Tensor, KDTree] | None = None
         self.register_buffer(
             "centres", torch.zeros(capacity, input_dim, dtype=dtype, device=device)
         )
@@ -163,19 +164,11 @@ class RKHSFunction(nn.Module):
         return "tree" if use_tree else "dense"
 
     def _kd_tree(self) -> KDTree:
-        if self._tree is None or self._tree[0] != self._version:
-            self._tree = (
-                self._version,
-                KDTree(self.kernel, self.active_centres, self.active_coefficients),
-            )
-        return self._tree[1]
-
-    def _changed(self) -> None:
-        self._version += 1
-
-    def _load_from_state_dict(self, *args, **kwargs):
-        super()._load_from_state_dict(*args, **kwargs)
-        self._changed()
+        c, a = self.active_centres, self.active_coefficients
+        t = self._tree
+        if t is None or t[0].shape != c.shape or not (torch.equal(t[0], c) and torch.equal(t[1], a)):
+            t = self._tree = (c.clone(), a.clone(), KDTree(self.kernel, c, a))
+        return t[2]
 
     def inner(self, other: RKHSFunction) -> Tensor:
         """<f, g>_H = sum_j b_j . f(c'_j), a scalar tensor; exact whatever the backend."""
@@ -223,7 +216,6 @@ class RKHSFunction(nn.Module):
         self.centres[n : n + m] = centres
         self.coefficients[n : n + m] = coefficients
         self.count.add_(m)
-        self._changed()
         return self
 
     @torch.no_grad()
@@ -244,22 +236,11 @@ class RKHSFunction(nn.Module):
         return self.assign_(other.active_centres, other.active_coefficients)
 
     @torch.no_grad()
-    def scale_(self, c: float | Tensor) -> RKHSFunction:
-        """f <- c f (the shrinkage of norm regularisation)."""
-        self.coefficients[: self.num_kernels] *= c
-        if self._tree is not None and self._tree[0] == self._version:
-            self._tree[1].scale_(float(c))  # the same tree, scaled weights: no rebuild
-            self._tree = (self._version + 1, self._tree[1])
-        self._changed()
-        return self
-
-    @torch.no_grad()
     def clear_(self) -> RKHSFunction:
         """f <- 0."""
         self.centres.zero_()
         self.coefficients.zero_()
         self.count.zero_()
-        self._changed()
         return self
 
     def extra_repr(self) -> str:

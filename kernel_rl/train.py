@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from kernel_rl import builders
@@ -25,7 +25,6 @@ from kernel_rl.builders import Parts
 from kernel_rl.checkpoint import FILENAME, TrainState, load_checkpoint, save_checkpoint
 from kernel_rl.config import validate
 from kernel_rl.evaluation import first_episode_mask
-from kernel_rl.objectives import KernelRidgeCritic
 from kernel_rl.plots import plot_learning_curve, plot_policy_slice
 
 __all__ = ["run", "train_iteration", "episodes_mask"]
@@ -93,35 +92,11 @@ def chronological(replay) -> list[TensorDictBase]:
 
 def fit_critic(parts: Parts, batch: TensorDictBase, cfg: DictConfig) -> dict[str, float]:
     """Fitted TD(lambda) / MC: ``critic.sweeps`` rounds of (value targets with the current critic,
-    regression on them); the kernel critic is refitted exactly, the MLP takes Adam steps until its
-    loss stops falling (at most ``critic.updates``)."""
-    critic, loss = parts.critic, parts.loss
+    regression on them)."""
     mse = float("nan")
     for _ in range(cfg.critic.sweeps):
-        obs, target = loss.value_targets(batch)
-        if isinstance(critic, KernelRidgeCritic):
-            mse = critic.fit(obs, target, parts.generator)
-            continue
-        mse = _fit_mlp(critic, parts.optimizers["critic"], obs, target, cfg.critic.updates)
+        mse = parts.critic.fit(*parts.loss.value_targets(batch), parts.generator)
     return {"train/loss_critic": mse}
-
-
-def _fit_mlp(critic, optimizer, obs, target, updates: int, patience: int = 5) -> float:
-    key = critic.in_keys[0]
-    best, stale = float("inf"), 0
-    td = TensorDict({key: obs}, batch_size=[obs.shape[0]])
-    for _ in range(updates):
-        optimizer.zero_grad()
-        value = critic(td.clone())[critic.out_keys[0]]
-        err = ((value - target.to(value.dtype)) ** 2).mean()
-        err.backward()
-        optimizer.step()
-        value_err = float(err.detach())
-        stale = stale + 1 if value_err > best * (1 - 1e-3) else 0
-        best = min(best, value_err)
-        if stale >= patience:
-            break
-    return best
 
 
 def batch_step(parts: Parts, batch: TensorDictBase, it: int, cfg: DictConfig) -> dict:
@@ -135,7 +110,7 @@ def batch_step(parts: Parts, batch: TensorDictBase, it: int, cfg: DictConfig) ->
     batch.set(("collector", "iteration"), torch.full(batch.shape, it, device=batch.device))
     parts.replay.extend([batch])
     metrics = fit_critic(parts, batch, cfg) if parts.critic is not None else {}
-    outs = [parts.loss(old) for old in chronological(parts.replay)]
+    outs = [parts.loss(parts.loss.value_estimator(old)) for old in chronological(parts.replay)]
     gradient = torch.cat([o["gradient"] for o in outs])
     for key in ("coefficients", "weight", "scale"):
         gradient[key] = gradient[key] / len(outs)

@@ -4,6 +4,17 @@ import pytest
 import torch
 from hypothesis import settings
 
+from kernel_rl.config import compose_config
+
+# test-size overrides: tiny batches, short episodes, quiet
+TEST_SIZE = (
+    "env.batch_size=4",
+    "env.max_steps=60",
+    "eval.episodes=2",
+    "logger.progress=false",
+    "plots=false",
+)
+
 settings.register_profile("ci", max_examples=30, deadline=None)
 settings.register_profile("thorough", max_examples=500, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
@@ -21,3 +32,21 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
+
+
+@pytest.fixture
+def test_size() -> list[str]:
+    """The test-size overrides, for ``train.py`` command lines."""
+    return list(TEST_SIZE)
+
+
+@pytest.fixture
+def train_cfg(tmp_path):
+    """``train_cfg(*overrides, run=".", test_size=True)``: the train config composed with the
+    test-size overrides (unless ``test_size=False``), its ``run_dir`` at ``tmp_path / run``."""
+
+    def make(*overrides: str, run: str = ".", test_size: bool = True):
+        size = TEST_SIZE if test_size else ()
+        return compose_config([*size, f"run_dir={tmp_path / run}", *overrides])
+
+    return make

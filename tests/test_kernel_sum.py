@@ -94,7 +94,7 @@ def test_function_backends_and_rebuild_on_change():
     exact = dense_kernel_sum(f.kernel, c, a, q)
     bound = 1e-6 * a.abs().sum() + 1e-12
     assert (f(q) - exact).abs().max() <= bound
-    f.scale_(0.5)  # the tree's weights are scaled, not rebuilt
+    f.coefficients.mul_(0.5)  # a write behind the function's back: the tree is rebuilt
     assert (f(q) - 0.5 * exact).abs().max() <= 0.5 * bound
     f.add_(
         torch.tensor([[0.5, 0.5]], dtype=torch.float64), torch.tensor([[10.0]], dtype=torch.float64)

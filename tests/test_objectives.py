@@ -469,12 +469,12 @@ def test_gpomdp_on_one_step_episodes_estimates_the_gradient():
 
 @pytest.mark.parametrize("kind", ["mlp", "kernel"])
 def test_critic_baseline_keeps_the_gradient_unbiased(kind):
-    from kernel_rl.objectives import KernelRidgeCritic, make_mlp_critic
+    from kernel_rl.objectives import KernelRidgeCritic, MLPCritic
 
     torch.manual_seed(7)
     actor = make_actor()
     if kind == "mlp":
-        critic = make_mlp_critic(1, hidden=(8,)).double()
+        critic = MLPCritic(1, hidden=(8,)).double()
     else:
         critic = KernelRidgeCritic(RBFKernel(0.5), 1, ridge=1e-3, budget=8)
         critic.fit(torch.tensor([[0.0], [0.7], [-0.6]]), torch.tensor([0.5, 0.4, 0.3]))
@@ -499,22 +499,23 @@ def test_kernel_critic_fits_returns():
     assert (out - torch.sin(3 * x)).abs().max() < 1e-3
 
 
-def test_gae_advantage_runs_with_a_critic():
-    from kernel_rl.objectives import make_mlp_critic
+def test_loss_reads_the_advantage_in_its_input_and_make_value_estimator_replaces_it():
+    from kernel_rl.objectives import MeanBaseline, Returns
 
     actor = make_actor()
-    loss = FunctionalReinforceLoss(
-        actor,
-        gamma=0.9,
-        baseline="critic",
-        critic=make_mlp_critic(1).double(),
-        advantage="gae",
-        normalize_advantage=True,
+    td = sample_chain(actor, 64)
+    loss = FunctionalReinforceLoss(actor, gamma=1.0, baseline="none")
+    base = loss(td.clone())["gradient", "coefficients"]
+    doubled = Returns(1.0)(td.clone())
+    doubled["advantage"] = 2 * doubled["advantage"]
+    torch.testing.assert_close(loss(doubled)["gradient", "coefficients"], 2 * base)
+    loss.make_value_estimator(MeanBaseline(1.0))
+    mean = FunctionalReinforceLoss(actor, gamma=1.0, baseline="mean")(td.clone())
+    torch.testing.assert_close(
+        loss(td.clone())["gradient", "coefficients"], mean["gradient", "coefficients"]
     )
-    out = loss(sample_chain(actor, 64))
-    assert (
-        torch.isfinite(out["gradient", "coefficients"]).all() and out["loss_critic"].requires_grad
-    )
+    with pytest.raises(ValueError, match="needs a critic"):
+        loss.make_value_estimator("gae")
 
 
 def test_loss_works_under_no_grad():

@@ -12,32 +12,18 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
 from kernel_rl import builders, load_policy, policy_of
 from kernel_rl.checkpoint import load_checkpoint
-from kernel_rl.config import register_configs, validate
+from kernel_rl.config import compose_config, validate
 from kernel_rl.train import run
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
 GROUPS = ["env", "kernel", "policy", "algorithm", "critic", "compression", "collector", "logger"]
 EXPERIMENTS = sorted(p.stem for p in (CONFIGS / "experiment").glob("*.yaml"))
-TINY = [
-    "env.batch_size=4",
-    "env.max_steps=60",
-    "eval.episodes=2",
-    "logger.progress=false",
-    "plots=false",
-]
-register_configs()
-
-
-def compose_train(overrides=()):
-    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        return compose("train", overrides=list(overrides))
 
 
 def options(group):
@@ -46,7 +32,7 @@ def options(group):
 
 @pytest.mark.parametrize("group, option", [(g, o) for g in GROUPS for o in options(g)])
 def test_every_config_composes_and_instantiates(group, option):
-    cfg = validate(compose_train([f"{group}={option}"]))
+    cfg = validate(compose_config([f"{group}={option}"]))
     env = builders.make_env(cfg, batch_size=2)
     actor = builders.make_actor(cfg, env)
     critic = builders.make_critic(cfg, env)
@@ -61,7 +47,7 @@ def test_every_config_composes_and_instantiates(group, option):
 @pytest.mark.parametrize("critic", ["none", "mlp", "kernel"])
 def test_experiments_compose(experiment, critic):
     """Experiments leave the other groups swappable (a critic sets the baseline it needs)."""
-    cfg = validate(compose_train([f"experiment={experiment}", f"critic={critic}"]))
+    cfg = validate(compose_config([f"experiment={experiment}", f"critic={critic}"]))
     assert cfg.algorithm.iterations >= 1
     assert (cfg.algorithm.baseline == "critic") == (critic != "none")
 
@@ -75,8 +61,8 @@ def train(tmp_path, *overrides, check=True, timeout=300):
 
 
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
-def test_two_iterations_per_experiment_through_train_py(tmp_path, experiment):
-    train(tmp_path, f"experiment={experiment}", "algorithm.iterations=2", *TINY, "plots=true")
+def test_two_iterations_per_experiment_through_train_py(tmp_path, experiment, test_size):
+    train(tmp_path, f"experiment={experiment}", "algorithm.iterations=2", *test_size, "plots=true")
     summary = json.loads((tmp_path / "summary.json").read_text())
     for key in (
         "eval_return",
@@ -98,14 +84,14 @@ def test_two_iterations_per_experiment_through_train_py(tmp_path, experiment):
     load_policy(summary["checkpoint"])  # the checkpoint opens as a policy
 
 
-def test_multirun_two_jobs(tmp_path):
+def test_multirun_two_jobs(tmp_path, test_size):
     cmd = [
         sys.executable,
         str(ROOT / "train.py"),
         "-m",
         "seed=0,1",
         "algorithm.iterations=1",
-        *TINY,
+        *test_size,
         f"hydra.sweep.dir={tmp_path}",
         "hydra/launcher=joblib_local",
     ]
@@ -123,20 +109,11 @@ def final_coefficients(checkpoint):
     return f.active_centres.clone(), f.active_coefficients.clone()
 
 
-def test_resumed_run_equals_uninterrupted(tmp_path):
-    base = TINY + ["compression.budget=150", "policy.capacity=300", "algorithm.reuse_batches=1"]
-    run(compose_train(base + ["algorithm.iterations=4", f"run_dir={tmp_path / 'full'}"]))
-    run(compose_train(base + ["algorithm.iterations=2", f"run_dir={tmp_path / 'half'}"]))
-    run(
-        compose_train(
-            base
-            + [
-                "algorithm.iterations=4",
-                f"run_dir={tmp_path / 'resumed'}",
-                f"resume={tmp_path / 'half'}",
-            ]
-        )
-    )
+def test_resumed_run_equals_uninterrupted(tmp_path, train_cfg):
+    base = ["compression.budget=150", "policy.capacity=300", "algorithm.reuse_batches=1"]
+    run(train_cfg(*base, "algorithm.iterations=4", run="full"))
+    run(train_cfg(*base, "algorithm.iterations=2", run="half"))
+    run(train_cfg(*base, "algorithm.iterations=4", f"resume={tmp_path / 'half'}", run="resumed"))
     a = final_coefficients(tmp_path / "full" / "checkpoint.pt")
     b = final_coefficients(tmp_path / "resumed" / "checkpoint.pt")
     assert a[0].shape[0] > 0
@@ -146,11 +123,11 @@ def test_resumed_run_equals_uninterrupted(tmp_path):
     assert state.iteration == 4 and len(state.history) == 4
 
 
-def test_sigterm_checkpoints_and_resumes(tmp_path):
+def test_sigterm_checkpoints_and_resumes(tmp_path, train_cfg, test_size):
     args = [
         f"hydra.run.dir={tmp_path / 'run'}",
         "algorithm.iterations=200",
-        *TINY,
+        *test_size,
         "checkpoint_every=1000",
     ]
     proc = subprocess.Popen(
@@ -171,17 +148,8 @@ def test_sigterm_checkpoints_and_resumes(tmp_path):
     assert summary["interrupted"] and 1 <= summary["iterations"] < 200
     k = summary["iterations"]
     # resuming the interrupted run to k+1 iterations equals an uninterrupted run of k+1
-    run(
-        compose_train(
-            [
-                *TINY,
-                f"algorithm.iterations={k + 1}",
-                f"run_dir={tmp_path / 'resumed'}",
-                f"resume={tmp_path / 'run'}",
-            ]
-        )
-    )
-    run(compose_train([*TINY, f"algorithm.iterations={k + 1}", f"run_dir={tmp_path / 'full'}"]))
+    run(train_cfg(f"algorithm.iterations={k + 1}", f"resume={tmp_path / 'run'}", run="resumed"))
+    run(train_cfg(f"algorithm.iterations={k + 1}", run="full"))
     a = final_coefficients(tmp_path / "full" / "checkpoint.pt")
     b = final_coefficients(tmp_path / "resumed" / "checkpoint.pt")
     torch.testing.assert_close(a[1], b[1], atol=0, rtol=0)
@@ -219,10 +187,10 @@ INVALID = [
 
 
 @pytest.mark.parametrize("override, key", INVALID)
-def test_invalid_config_rejected_naming_the_key(tmp_path, override, key):
+def test_invalid_config_rejected_naming_the_key(tmp_path, override, key, train_cfg):
     # a wrong type fails when Hydra composes onto the schema, a bad value in validate()
     with pytest.raises((ValueError, ConfigCompositionException), match=key.replace(".", r"\.")):
-        run(compose_train([override, f"run_dir={tmp_path}"]))
+        run(train_cfg(override, test_size=False))
     assert not (tmp_path / "checkpoint.pt").exists()
 
 
@@ -232,14 +200,14 @@ def test_invalid_config_through_train_py_fails_before_training(tmp_path):
     assert not (tmp_path / "checkpoint.pt").exists()
 
 
-def test_corrupt_or_truncated_checkpoint_gives_a_clear_error(tmp_path):
-    run(compose_train([*TINY, "algorithm.iterations=1", f"run_dir={tmp_path / 'ok'}"]))
+def test_corrupt_or_truncated_checkpoint_gives_a_clear_error(tmp_path, train_cfg):
+    run(train_cfg("algorithm.iterations=1", run="ok"))
     good = (tmp_path / "ok" / "checkpoint.pt").read_bytes()
     (tmp_path / "trunc.pt").write_bytes(good[: len(good) // 2])
     with pytest.raises(ValueError, match="truncated or corrupt"):
-        run(compose_train([*TINY, f"run_dir={tmp_path / 'r'}", f"resume={tmp_path / 'trunc.pt'}"]))
+        run(train_cfg(f"resume={tmp_path / 'trunc.pt'}", run="r"))
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
-        run(compose_train([*TINY, f"run_dir={tmp_path / 'r2'}", f"resume={tmp_path / 'missing'}"]))
+        run(train_cfg(f"resume={tmp_path / 'missing'}", run="r2"))
 
     class Evil:
         def __reduce__(self):
@@ -252,8 +220,8 @@ def test_corrupt_or_truncated_checkpoint_gives_a_clear_error(tmp_path):
         load_checkpoint(tmp_path / "evil.pt")
 
 
-def test_evaluate_cli(tmp_path):
-    run(compose_train([*TINY, "algorithm.iterations=1", f"run_dir={tmp_path / 'run'}"]))
+def test_evaluate_cli(tmp_path, train_cfg):
+    run(train_cfg("algorithm.iterations=1", run="run"))
     cmd = [
         sys.executable,
         "-m",
@@ -269,23 +237,46 @@ def test_evaluate_cli(tmp_path):
     assert {"return", "episode_length", "goal_rate"} <= set(metrics)
 
 
-def test_multi_process_collector_trains(tmp_path):
+def test_multi_process_collector_trains(tmp_path, train_cfg):
     """MultiSyncCollector workers get the updated policy through the in-place weight sync."""
-    run(
-        compose_train(
-            [*TINY, "collector=multi_sync", "algorithm.iterations=2", f"run_dir={tmp_path}"]
-        )
-    )
+    run(train_cfg("collector=multi_sync", "algorithm.iterations=2"))
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["iterations"] == 2 and summary["env_steps"] == 2 * 2 * 4 * 60
 
 
-def test_tensorboard_logger(tmp_path):
-    run(
-        compose_train(
-            [*TINY, "logger=tensorboard", "algorithm.iterations=1", f"run_dir={tmp_path}"]
-        )
-    )
+def test_tree_backed_workers_follow_the_weight_sync(train_cfg):
+    """A multi-process worker's policy with the kd-tree backend evaluates the synced terms,
+    not a tree cached before the in-place sync."""
+    cfg = validate(
+        train_cfg("collector=multi_sync", "collector.num_workers=1", "policy.backend=tree",
+                  "policy.atol=0")
+    )  # fmt: skip
+    env = builders.make_env(cfg)
+    actor = builders.make_actor(cfg, env)
+    f = policy_of(actor).function
+    g = torch.Generator().manual_seed(0)
+    terms = lambda: (
+        torch.rand(40, 2, generator=g) * 2 - 1,
+        torch.randn(40, f.output_dim, generator=g),
+    )  # noqa: E731
+    f.assign_(*terms())
+    collector = builders.make_collector(cfg, env, actor, frames=20, reset_each=True)
+    try:
+        batches = iter(collector)
+        next(batches)
+        f.assign_(*terms())  # same number of kernels, new values
+        collector.update_policy_weights_()
+        batch = next(batches).reshape(-1)
+    finally:
+        collector.shutdown()
+    f.backend = "dense"
+    with torch.no_grad():
+        expected = actor.get_dist(batch.select("observation")).log_prob(batch["action"])
+    torch.testing.assert_close(batch["action_log_prob"], expected, atol=1e-4, rtol=1e-4)
+
+
+def test_tensorboard_logger(tmp_path, train_cfg):
+    run(train_cfg("logger=tensorboard", "algorithm.iterations=1"))
     assert list((tmp_path / "logs").rglob("events.out.tfevents.*"))
 
 
@@ -315,9 +306,9 @@ VARIANTS = {
 
 
 @pytest.mark.parametrize("overrides", list(VARIANTS.values()), ids=list(VARIANTS))
-def test_algorithm_variants_train(tmp_path, overrides):
+def test_algorithm_variants_train(tmp_path, overrides, train_cfg):
     """Every variant trains 2 iterations and changes the policy by a finite, non-zero step."""
-    run(compose_train([*TINY, "algorithm.iterations=2", f"run_dir={tmp_path}", *overrides]))
+    run(train_cfg("algorithm.iterations=2", *overrides))
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["iterations"] == 2 and summary["num_kernels"] > 0
     history = load_checkpoint(tmp_path)["state"].history
@@ -330,15 +321,15 @@ def test_algorithm_variants_train(tmp_path, overrides):
     assert torch.isfinite(coefficients).all() and coefficients.abs().sum() > 0
 
 
-def test_every_complete_episode_feeds_the_gradient(tmp_path):
+def test_every_complete_episode_feeds_the_gradient(tmp_path, train_cfg):
     """With auto-reset, episodes=all uses every complete episode of a row, episodes=first only
     the first one (the same batch: the collector is seeded from (seed, iteration))."""
     used = {}
     for episodes in ("first", "all"):
-        run(compose_train([
-            *TINY, "env.max_steps=200", "+env.options.max_steps=40", "algorithm.iterations=1",
-            f"algorithm.episodes={episodes}", f"run_dir={tmp_path / episodes}",
-        ]))  # fmt: skip
+        run(train_cfg(
+            "env.max_steps=200", "+env.options.max_steps=40", "algorithm.iterations=1",
+            f"algorithm.episodes={episodes}", run=episodes,
+        ))  # fmt: skip
         used[episodes] = load_checkpoint(tmp_path / episodes)["state"].history[0]
     assert used["first"]["train/used_steps"] <= 4 * 40
     assert used["all"]["train/used_steps"] >= 4 * 160

@@ -80,15 +80,16 @@ def test_inner_is_bilinear_and_symmetric():
     torch.testing.assert_close(h.norm() ** 2, f.norm() ** 2 + 2 * f.inner(g) + g.norm() ** 2)
 
 
-def test_scale_add_assign_in_place():
+def test_add_assign_in_place():
     f = make(5, capacity=20)
     ptr = f.centres.data_ptr(), f.coefficients.data_ptr()
     y = torch.randn(3, 2, dtype=torch.float64)
     before = f(y)
-    f.scale_(0.5)
-    torch.testing.assert_close(f(y), 0.5 * before)
+    new_c, new_a = torch.randn(4, 2, dtype=torch.float64), torch.randn(4, 2, dtype=torch.float64)
+    f.add_(new_c, new_a)
+    torch.testing.assert_close(f(y), before + f.kernel(y, new_c) @ new_a)
     f.add_(torch.randn(4, 2, dtype=torch.float64), torch.randn(4, 2, dtype=torch.float64))
-    assert f.num_kernels == 9 and f.capacity == 20
+    assert f.num_kernels == 13 and f.capacity == 20
     f.assign_(torch.randn(2, 2), torch.randn(2, 2))
     assert f.num_kernels == 2
     assert (f.centres.data_ptr(), f.coefficients.data_ptr()) == ptr

@@ -280,15 +280,6 @@ class KDTree:
             self.depth = int(math.ceil(math.log2(max(2, self.n / leaf_size)))) + 2
         self.leaf_size = leaf_size
 
-    def scale_(self, c: float) -> KDTree:
-        """The tree of c f: the same boxes, scaled weights."""
-        if self.n:
-            wsum, wabs = self.nodes[6], self.nodes[7]
-            self.a *= c
-            wsum *= c
-            wabs *= abs(c)
-        return self
-
     @property
     def num_nodes(self) -> int:
         return 0 if not self.n else len(self.nodes[0])

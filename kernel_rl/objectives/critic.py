@@ -1,13 +1,14 @@
 """Critics for a value-function baseline (paper §5): an MLP and a kernel ridge regression.
 
-Both are TensorDict modules reading ``"observation"`` and writing ``"state_value"`` [..., 1].
-The MLP is trained by the loss's ``loss_critic`` term with an ordinary optimizer; the kernel
-critic has no parameters to step and is refitted with ``fit`` on the loss's value targets.
+Both are TensorDict modules reading ``"observation"`` and writing ``"state_value"`` [..., 1],
+and both regress on value targets with one method, ``fit(observation, target, generator)``: the
+MLP takes Adam steps until its loss stops falling, the kernel critic is refitted exactly.
 """
 
 from __future__ import annotations
 
 import torch
+from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 from torchrl.modules import MLP, ValueOperator
@@ -17,24 +18,62 @@ from kernel_rl.kernels import Kernel
 from kernel_rl.policy import ObservationNormalizer
 from kernel_rl.rkhs import RKHSFunction
 
-__all__ = ["make_mlp_critic", "KernelRidgeCritic"]
+__all__ = ["KernelRidgeCritic", "MLPCritic"]
 
 
-def make_mlp_critic(
-    observation_dim: int,
-    hidden: tuple[int, ...] = (64, 64),
-    normalizer: ObservationNormalizer | None = None,
-    in_key: str = "observation",
-) -> ValueOperator:
-    """A torchrl ``ValueOperator``: observation [..., d] -> state_value [..., 1] (tanh MLP)."""
-    mlp = MLP(
-        in_features=observation_dim,
-        out_features=1,
-        num_cells=list(hidden),
-        activation_class=nn.Tanh,
-    )
-    body = mlp if normalizer is None else nn.Sequential(normalizer, mlp)
-    return ValueOperator(body, in_keys=[in_key])
+class MLPCritic(ValueOperator):
+    """A torchrl ``ValueOperator``: observation [..., d] -> state_value [..., 1] (tanh MLP),
+    with its own Adam optimizer (``optimizer``, checkpointed by the training loop).
+
+    Args:
+        observation_dim: d.
+        hidden: hidden layer widths.
+        normalizer: observation map applied first (none if None).
+        lr: Adam's learning rate.
+        updates: most Adam steps per ``fit``.
+        patience: ``fit`` stops after this many steps without a 0.1% improvement.
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        hidden: tuple[int, ...] = (64, 64),
+        normalizer: ObservationNormalizer | None = None,
+        lr: float = 1e-3,
+        updates: int = 5,
+        patience: int = 5,
+        in_key: str = "observation",
+    ):
+        mlp = MLP(
+            in_features=observation_dim,
+            out_features=1,
+            num_cells=list(hidden),
+            activation_class=nn.Tanh,
+        )
+        body = mlp if normalizer is None else nn.Sequential(normalizer, mlp)
+        super().__init__(body, in_keys=[in_key])
+        self.updates, self.patience = int(updates), int(patience)
+        self.optimizer = torch.optim.Adam(self.parameters(), lr=lr)
+
+    def fit(
+        self, observation: Tensor, target: Tensor, generator: torch.Generator | None = None
+    ) -> float:
+        """Full-batch Adam steps on the mean squared error to target [N] or [N, 1] (at most
+        ``updates``, fewer when the loss stops falling); returns the best loss seen."""
+        td = TensorDict({self.in_keys[0]: observation}, batch_size=[observation.shape[0]])
+        best, stale = float("inf"), 0
+        for _ in range(self.updates):
+            self.optimizer.zero_grad()
+            value = self(td.clone())[self.out_keys[0]]
+            err = ((value - target.reshape(value.shape).to(value.dtype)) ** 2).mean()
+            err.backward()
+            self.optimizer.step()
+            current = float(err.detach())
+            stale = stale + 1 if current > best * (1 - 1e-3) else 0
+            best = min(best, current)
+            if stale >= self.patience:
+                break
+        return best
 
 
 class _KernelValue(nn.Module):
