@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import DictConfig, ListConfig, OmegaConf
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import ListStorage, ReplayBuffer
@@ -21,7 +22,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 import envs
 from kernel_rl.compression import Compressor, GreedyBasis, RandomSubset
 from kernel_rl.evaluation import Evaluator
-from kernel_rl.kernels import Kernel, LaplacianKernel, MaternKernel, RBFKernel
+from kernel_rl.kernels import Kernel
 from kernel_rl.objectives import (
     FunctionalReinforceLoss,
     KernelRidgeCritic,
@@ -53,8 +54,6 @@ def make_env(
         if cfg.env.eval_name is not None and cfg.env.eval_name != name:
             name, options = cfg.env.eval_name, {}
         options.update(OmegaConf.to_container(cfg.env.eval_options, resolve=True))
-    if name == "mountain_car":
-        options.setdefault("max_steps", cfg.env.max_steps)
     return envs.make_env(
         name,
         batch_size=batch_size or cfg.env.batch_size,
@@ -80,14 +79,9 @@ def make_normalizer(cfg: DictConfig, env: EnvBase) -> ObservationNormalizer:
 
 
 def make_kernel(cfg: DictConfig, lengthscale=None) -> Kernel:
-    """The kernel group's kernel (with another lengthscale if given)."""
-    ls = cfg.kernel.lengthscale if lengthscale is None else lengthscale
-    ls = list(ls) if isinstance(ls, ListConfig) else float(ls)
-    if cfg.kernel.name == "rbf":
-        return RBFKernel(ls)
-    if cfg.kernel.name == "laplacian":
-        return LaplacianKernel(ls)
-    return MaternKernel(ls, nu=cfg.kernel.nu)
+    """The kernel group's kernel, by ``_target_`` (with another lengthscale if given)."""
+    overrides = {} if lengthscale is None else {"lengthscale": lengthscale}
+    return instantiate(cfg.kernel, **overrides, _convert_="all")
 
 
 def make_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:

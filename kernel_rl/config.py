@@ -15,11 +15,14 @@ from typing import Any
 
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
+from hydra.utils import get_class, instantiate
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
+
+from kernel_rl.kernel_sum.tree import tree_supports
+from kernel_rl.kernels import Kernel
 
 __all__ = [
     "EnvConfig",
-    "KernelConfig",
     "PolicyConfig",
     "AlgorithmConfig",
     "CriticConfig",
@@ -51,13 +54,12 @@ class EnvConfig:
     eval_options: dict[str, Any] = field(default_factory=dict)
 
 
-@dataclass
-class KernelConfig:
-    """``name``: rbf | laplacian | matern; ``lengthscale`` in normalised observation units."""
-
-    name: str = "rbf"
-    lengthscale: Any = 0.2
-    nu: float = 2.5
+def kernel_schema() -> dict[str, Any]:
+    """The kernel group is open (each kernel class takes its own arguments): ``_target_`` names a
+    ``kernel_rl.kernels.Kernel`` subclass, Hydra's ``instantiate`` passes the other keys to it
+    (``lengthscale`` in normalised observation units). Defaults live in ``configs/kernel/*.yaml``;
+    this one (rbf.yaml's) serves configs built in Python."""
+    return {"_target_": "kernel_rl.kernels.RBFKernel", "lengthscale": 0.1}
 
 
 @dataclass
@@ -177,7 +179,7 @@ class TrainConfig:
     checkpoint_every: int = 10
     plots: bool = True
     env: EnvConfig = field(default_factory=EnvConfig)
-    kernel: KernelConfig = field(default_factory=KernelConfig)
+    kernel: Any = field(default_factory=kernel_schema)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     algorithm: AlgorithmConfig = field(default_factory=AlgorithmConfig)
     critic: CriticConfig = field(default_factory=CriticConfig)
@@ -204,6 +206,29 @@ def _positive(key: str, value: Any, strict: bool = True) -> None:
         raise ValueError(f"{key} must be {'>' if strict else '>='} 0, got {value!r}")
 
 
+def _kernel(k: DictConfig) -> Kernel:
+    """The kernel group's kernel, or a ValueError naming the key at fault."""
+    target = k.get("_target_")
+    try:
+        cls = get_class(str(target))
+    except Exception as err:
+        raise ValueError(f"kernel._target_={target!r} does not name an importable class") from err
+    if not (isinstance(cls, type) and issubclass(cls, Kernel)):
+        raise ValueError(f"kernel._target_={target!r} is not a kernel_rl.kernels.Kernel")
+    if "lengthscale" in k:
+        ls = list(k.lengthscale) if isinstance(k.lengthscale, ListConfig) else [k.lengthscale]
+        for v in ls:
+            if not isinstance(v, int | float) or isinstance(v, bool) or not v > 0:
+                raise ValueError(
+                    f"kernel.lengthscale must be a positive number or list of them, "
+                    f"got {k.lengthscale!r}"
+                )
+    try:
+        return instantiate(k, _convert_="all")
+    except Exception as err:  # Hydra wraps the constructor's error
+        raise ValueError(f"kernel ({target}): {err}") from err
+
+
 def validate(cfg: DictConfig) -> DictConfig:
     """Check every value against its schema and range; raises ``ValueError`` naming the key.
 
@@ -219,22 +244,15 @@ def validate(cfg: DictConfig) -> DictConfig:
         raise ValueError(f"device must be cpu or cuda[:n], got {cfg.device!r}")
     _positive("env.batch_size", cfg.env.batch_size)
     _positive("env.max_steps", cfg.env.max_steps)
-    _choices("kernel.name", k.name, ("rbf", "laplacian", "matern"))
-    ls = list(k.lengthscale) if isinstance(k.lengthscale, ListConfig) else [k.lengthscale]
-    for v in ls:
-        if not isinstance(v, int | float) or isinstance(v, bool) or not v > 0:
-            raise ValueError(
-                f"kernel.lengthscale must be a positive number or list of them, got {k.lengthscale!r}"
-            )
-    _choices("kernel.nu", k.nu, (1.5, 2.5))
+    kernel = _kernel(k)
     _choices("policy.head", p.head, ("auto", "sigmoid", "softmax", "gaussian"))
     _choices("policy.normalize", p.normalize, ("bounds", "none"))
     _positive("policy.capacity", p.capacity)
     _positive("policy.parametric_lr", p.parametric_lr)
     _choices("policy.backend", p.backend, ("dense", "tree", "auto"))
     _positive("policy.atol", p.atol, strict=False)
-    if p.backend == "tree" and cfg.kernel.name not in ("rbf", "laplacian", "matern"):
-        raise ValueError(f"policy.backend=tree needs a stationary kernel, got {cfg.kernel.name}")
+    if p.backend == "tree" and not tree_supports(kernel):
+        raise ValueError(f"policy.backend=tree cannot sum {kernel!r} (no compiled profile)")
     _choices("algorithm.name", a.name, ("batch", "online"))
     _positive("algorithm.iterations", a.iterations)
     if not 0 <= a.gamma <= 1:

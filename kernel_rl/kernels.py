@@ -3,7 +3,9 @@
 Every kernel is an ``nn.Module`` whose call ``k(x1 [N, d], x2 [M, d]) -> Gram [N, M]`` works on any
 device and dtype (the kernel's buffers follow ``.to()``). Stationary kernels are functions of the
 scaled distance r = ||(x - y) / lengthscale|| only, and decrease with r: ``k.profile(r)`` exposes
-that radial profile, which the fast kernel-sum backends bound node by node.
+that radial profile, which the fast kernel-sum backends bound node by node. A kernel declares
+what the kd-tree backend can do with it (``tree_terms``): adding a kernel is one class here and
+one YAML file in ``configs/kernel/`` (``_target_`` names the class).
 
 Kernels combine with ``+`` (sum), ``*`` (product) and ``c * k`` (positive scaling); all of these
 stay positive definite.
@@ -74,6 +76,11 @@ class Kernel(nn.Module):
         """A plain dict (JSON-able) from which ``kernel_from_config`` rebuilds this kernel."""
         raise NotImplementedError
 
+    def tree_terms(self) -> tuple[Tensor, str, float] | None:
+        """(lengthscale, radial profile name, output scale) when the kd-tree backend can sum this
+        kernel (``kernel_rl.kernel_sum.tree.PROFILES`` names the compiled profiles), else None."""
+        return None
+
     def __add__(self, other: Kernel) -> SumKernel:
         return SumKernel(self, other)
 
@@ -113,18 +120,17 @@ class StationaryKernel(Kernel):
         """k as a function of the scaled distance r >= 0 (any shape), non-increasing in r."""
         raise NotImplementedError
 
-    #: a subclass that defines ``profile_sq`` (a smooth function of r^2) gets the fast Gram path.
-    profile_sq = None
+    #: the name of this profile in the kd-tree's compiled set, or None (no tree support)
+    tree_profile: str | None = None
+
+    def tree_terms(self) -> tuple[Tensor, str, float] | None:
+        return None if self.tree_profile is None else (self.lengthscale, self.tree_profile, 1.0)
 
     def gram(self, x1: Tensor, x2: Tensor) -> Tensor:
+        # exact differences: sqrt of the matmul expansion of r^2 loses precision near r = 0,
+        # and these profiles are not smooth in r^2 (RBF, smooth in r^2, has its own fast path)
         z1, z2 = self.scale_inputs(x1), self.scale_inputs(x2)
-        if self.profile_sq is None:
-            # sqrt(r^2) amplifies the rounding of the matmul expansion near r = 0: take exact
-            # differences for profiles that are not smooth in r^2.
-            return self.profile(torch.cdist(z1, z2, compute_mode="donot_use_mm_for_euclid_dist"))
-        # ||a-b||^2 = |a|^2 + |b|^2 - 2 a.b, built in one buffer, then mapped in place.
-        r2 = torch.addmm(z1.pow(2).sum(-1, keepdim=True), z1, z2.T, alpha=-2.0)
-        return self.profile_sq(r2.add_(z2.pow(2).sum(-1)))
+        return self.profile(torch.cdist(z1, z2, compute_mode="donot_use_mm_for_euclid_dist"))
 
     def diag(self, x: Tensor) -> Tensor:
         return self.profile(x.new_zeros(x.shape[0]))
@@ -139,12 +145,10 @@ class StationaryKernel(Kernel):
 class RBFKernel(StationaryKernel):
     """Gaussian kernel k(x, y) = exp(-||x - y||^2 / (2 lengthscale^2))."""
 
+    tree_profile = "rbf"
+
     def profile(self, r: Tensor) -> Tensor:
         return neg_exp_(0.5 * r * r)
-
-    def profile_sq(self, r2: Tensor) -> Tensor:
-        """exp(-r^2 / 2) of the squared scaled distance, in place."""
-        return neg_exp_(r2.clamp_min_(0).mul_(0.5))
 
     def gram(self, x1: Tensor, x2: Tensor) -> Tensor:
         # -r^2 / 2 = a.b - |a|^2/2 - |b|^2/2 as one matmul of augmented points [a, -|a|^2/2, 1] and
@@ -158,6 +162,8 @@ class RBFKernel(StationaryKernel):
 
 class LaplacianKernel(StationaryKernel):
     """Laplacian kernel k(x, y) = exp(-||x - y|| / lengthscale)."""
+
+    tree_profile = "laplacian"
 
     def profile(self, r: Tensor) -> Tensor:
         return neg_exp_(r.clone())
@@ -174,6 +180,7 @@ class MaternKernel(StationaryKernel):
             raise ValueError(f"nu must be 1.5 or 2.5, got {nu}")
         super().__init__(lengthscale)
         self.nu = float(nu)
+        self.tree_profile = f"matern{int(nu * 10)}"
 
     def profile(self, r: Tensor) -> Tensor:
         if self.nu == 1.5:
@@ -245,6 +252,10 @@ class ScaleKernel(Kernel):
 
     def config(self) -> dict:
         return {"type": "ScaleKernel", "base": self.base.config(), "outputscale": self.outputscale}
+
+    def tree_terms(self) -> tuple[Tensor, str, float] | None:
+        terms = self.base.tree_terms()
+        return None if terms is None else (terms[0], terms[1], terms[2] * self.outputscale)
 
     def extra_repr(self) -> str:
         return f"outputscale={self.outputscale}"

@@ -166,7 +166,11 @@ class RKHSFunction(nn.Module):
     def _kd_tree(self) -> KDTree:
         c, a = self.active_centres, self.active_coefficients
         t = self._tree
-        if t is None or t[0].shape != c.shape or not (torch.equal(t[0], c) and torch.equal(t[1], a)):
+        if (
+            t is None
+            or t[0].shape != c.shape
+            or not (torch.equal(t[0], c) and torch.equal(t[1], a))
+        ):
             t = self._tree = (c.clone(), a.clone(), KDTree(self.kernel, c, a))
         return t[2]
 

@@ -158,7 +158,9 @@ def test_sigterm_checkpoints_and_resumes(tmp_path, train_cfg, test_size):
 INVALID = [
     ("kernel.lengthscale=-1", "kernel.lengthscale"),
     ("kernel.lengthscale=abc", "kernel.lengthscale"),
-    ("kernel.name=polynomial", "kernel.name"),
+    ("kernel._target_=kernel_rl.kernels.Polynomial", "kernel._target_"),
+    ("kernel._target_=torch.nn.Linear", "kernel._target_"),
+    ("+kernel.nu=0.5", "kernel_rl.kernels.RBFKernel"),  # RBF takes no nu
     ("algorithm.iterations=0", "algorithm.iterations"),
     ("algorithm.iterations=many", "algorithm.iterations"),
     ("algorithm.gamma=1.5", "algorithm.gamma"),
@@ -255,10 +257,10 @@ def test_tree_backed_workers_follow_the_weight_sync(train_cfg):
     actor = builders.make_actor(cfg, env)
     f = policy_of(actor).function
     g = torch.Generator().manual_seed(0)
-    terms = lambda: (
-        torch.rand(40, 2, generator=g) * 2 - 1,
-        torch.randn(40, f.output_dim, generator=g),
-    )  # noqa: E731
+
+    def terms():
+        return torch.rand(40, 2, generator=g) * 2 - 1, torch.randn(40, f.output_dim, generator=g)
+
     f.assign_(*terms())
     collector = builders.make_collector(cfg, env, actor, frames=20, reset_each=True)
     try:
@@ -327,7 +329,7 @@ def test_every_complete_episode_feeds_the_gradient(tmp_path, train_cfg):
     used = {}
     for episodes in ("first", "all"):
         run(train_cfg(
-            "env.max_steps=200", "+env.options.max_steps=40", "algorithm.iterations=1",
+            "env.max_steps=200", "env.options.max_steps=40", "algorithm.iterations=1",
             f"algorithm.episodes={episodes}", run=episodes,
         ))  # fmt: skip
         used[episodes] = load_checkpoint(tmp_path / episodes)["state"].history[0]

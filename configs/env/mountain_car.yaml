@@ -6,6 +6,7 @@ batch_size: 256
 max_steps: 400
 options:
   num_actions: 2
+  max_steps: ${env.max_steps}  # the episode's time limit (also the collector's horizon)
   start: mixed
   back: penalty
   reward: paper

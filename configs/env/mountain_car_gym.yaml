@@ -4,6 +4,7 @@ batch_size: 32
 max_steps: 200
 options:
   num_actions: 3
+  max_steps: ${env.max_steps}
   start: uniform
   back: wall
   reward: gym

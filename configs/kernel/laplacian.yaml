@@ -1,2 +1,2 @@
-name: laplacian
+_target_: kernel_rl.kernels.LaplacianKernel
 lengthscale: 0.3

@@ -1,2 +1,2 @@
-name: rbf
+_target_: kernel_rl.kernels.RBFKernel
 lengthscale: 0.1    # in normalised observation units (the obs box mapped to [-1, 1]^d)

@@ -27,44 +27,29 @@ import torch
 from numba import njit, prange
 from torch import Tensor
 
-from kernel_rl.kernels import (
-    Kernel,
-    LaplacianKernel,
-    MaternKernel,
-    RBFKernel,
-    ScaleKernel,
-    StationaryKernel,
-)
+from kernel_rl.kernels import Kernel
 
-__all__ = ["KDTree", "tree_supports"]
+__all__ = ["KDTree", "PROFILES", "tree_supports"]
 
-RBF, LAPLACE, MATERN15, MATERN25 = 0, 1, 2, 3
+#: the radial profiles compiled into the tree (``Kernel.tree_terms`` names one), as profile codes
+PROFILES = {"rbf": 0, "laplacian": 1, "matern15": 2, "matern25": 3}
 
 
-def _kernel_code(kernel: Kernel) -> tuple[StationaryKernel, int, float]:
-    """(stationary base kernel, profile code, output scale), or ValueError."""
-    scale = 1.0
-    while isinstance(kernel, ScaleKernel):
-        scale *= kernel.outputscale
-        kernel = kernel.base
-    if isinstance(kernel, RBFKernel):
-        return kernel, RBF, scale
-    if isinstance(kernel, LaplacianKernel):
-        return kernel, LAPLACE, scale
-    if isinstance(kernel, MaternKernel):
-        return kernel, MATERN15 if kernel.nu == 1.5 else MATERN25, scale
-    raise ValueError(
-        f"the tree backend needs a stationary kernel (RBF, Laplacian, Matérn, or a scaling of one), "
-        f"got {type(kernel).__name__}"
-    )
+def _kernel_code(kernel: Kernel) -> tuple[Tensor, int, float]:
+    """(lengthscale, profile code, output scale), or ValueError."""
+    terms = kernel.tree_terms()
+    if terms is None or terms[1] not in PROFILES:
+        raise ValueError(
+            f"the tree backend needs a kernel with a compiled radial profile ({sorted(PROFILES)}, "
+            f"or a scaling of one), got {type(kernel).__name__}"
+        )
+    return terms[0], PROFILES[terms[1]], terms[2]
 
 
 def tree_supports(kernel: Kernel) -> bool:
-    try:
-        _kernel_code(kernel)
-    except ValueError:
-        return False
-    return True
+    """Whether ``KDTree`` can sum this kernel."""
+    terms = kernel.tree_terms()
+    return terms is not None and terms[1] in PROFILES
 
 
 @njit(cache=True, inline="always")
@@ -261,10 +246,10 @@ class KDTree:
     """
 
     def __init__(self, kernel: Kernel, centres: Tensor, coefficients: Tensor, leaf_size: int = 32):
-        base, self.code, self.outscale = _kernel_code(kernel)
+        lengthscale, self.code, self.outscale = _kernel_code(kernel)
         if leaf_size < 1:
             raise ValueError(f"leaf_size must be >= 1, got {leaf_size}")
-        ls = base.lengthscale.detach().cpu().double().numpy()
+        ls = lengthscale.detach().cpu().double().numpy()
         self.inv_lengthscale = 1.0 / ls
         self.z = np.ascontiguousarray(
             centres.detach().cpu().double().numpy() * self.inv_lengthscale
