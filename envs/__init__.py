@@ -41,7 +41,7 @@ PROJECT_ENVS: dict[str, type[BatchedTorchEnv]] = {
 GYM_IDS = {"kernel_rl/MountainCar-v0": MountainCarEnv, "kernel_rl/Portfolio-v0": PortfolioEnv}
 for _id, _cls in GYM_IDS.items():
     if _id not in gym.registry:
-        gym.register(_id, entry_point=TorchEnvAsGym, kwargs={"env_cls": _cls})
+        gym.register(_id, entry_point="envs.gym_adapter:TorchEnvAsGym", kwargs={"env_cls": _cls})
 
 
 def make_env(

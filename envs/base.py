@@ -71,7 +71,10 @@ class BatchedTorchEnv(EnvBase):
 
     # -------------------------------------------------------------- EnvBase
     def _set_seed(self, seed: int | None) -> None:
-        self.rng.manual_seed(int(seed))
+        if seed is None:
+            self.rng.seed()  # a fresh random seed
+        else:
+            self.rng.manual_seed(int(seed))
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None if tensordict is None else tensordict.get("_reset", None)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from hydra.utils import instantiate
@@ -24,6 +24,7 @@ from kernel_rl.compression import Compressor, GreedyBasis, RandomSubset
 from kernel_rl.evaluation import Evaluator
 from kernel_rl.kernels import Kernel
 from kernel_rl.objectives import (
+    Critic,
     FunctionalReinforceLoss,
     KernelRidgeCritic,
     MLPCritic,
@@ -48,12 +49,12 @@ def make_env(
     seed: int | None = None,
 ) -> EnvBase:
     """The training env, or the evaluation env (``env.eval_name`` with ``env.eval_options``)."""
-    options = OmegaConf.to_container(cfg.env.options, resolve=True)
+    options = cast(dict[str, Any], OmegaConf.to_container(cfg.env.options, resolve=True))
     name = cfg.env.name
     if evaluation:
         if cfg.env.eval_name is not None and cfg.env.eval_name != name:
             name, options = cfg.env.eval_name, {}
-        options.update(OmegaConf.to_container(cfg.env.eval_options, resolve=True))
+        options.update(cast(dict, OmegaConf.to_container(cfg.env.eval_options, resolve=True)))
     return envs.make_env(
         name,
         batch_size=batch_size or cfg.env.batch_size,
@@ -113,7 +114,7 @@ def make_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
     )
 
 
-def make_critic(cfg: DictConfig, env: EnvBase) -> nn.Module | None:
+def make_critic(cfg: DictConfig, env: EnvBase) -> Critic | None:
     d = observation_dim(env)
     if cfg.critic.name == "mlp":
         return MLPCritic(
@@ -134,7 +135,7 @@ def make_critic(cfg: DictConfig, env: EnvBase) -> nn.Module | None:
 
 
 def make_loss(
-    cfg: DictConfig, actor: ProbabilisticActor, critic: nn.Module | None
+    cfg: DictConfig, actor: ProbabilisticActor, critic: Critic | None
 ) -> FunctionalReinforceLoss:
     a = cfg.algorithm
     return FunctionalReinforceLoss(
@@ -233,7 +234,7 @@ class Parts:
 
     env: EnvBase
     actor: ProbabilisticActor
-    critic: nn.Module | None
+    critic: Critic | None
     loss: FunctionalReinforceLoss
     optimizer: FunctionalOptimizer
     optimizers: dict[str, torch.optim.Optimizer]  # the parametric part's and the MLP critic's

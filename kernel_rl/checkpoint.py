@@ -8,8 +8,10 @@ env-step counters, the metric history and the run's config.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Protocol
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -21,6 +23,14 @@ __all__ = ["TrainState", "save_checkpoint", "load_checkpoint", "find_checkpoint"
 
 FORMAT = "kernel_rl.checkpoint/1"
 FILENAME = "checkpoint.pt"
+
+
+class Stateful(Protocol):
+    """What the checkpoint saves of an optimizer (torch's, or ``FunctionalOptimizer``)."""
+
+    def state_dict(self) -> Any: ...
+
+    def load_state_dict(self, state_dict: Any) -> Any: ...
 
 
 @dataclass
@@ -46,7 +56,7 @@ def save_checkpoint(
     state: TrainState,
     actor,
     critic=None,
-    optimizers: dict[str, torch.optim.Optimizer] | None = None,
+    optimizers: Mapping[str, Stateful] | None = None,
     generator: torch.Generator | None = None,
     replay: list[TensorDict] | None = None,
 ) -> Path:

@@ -146,7 +146,7 @@ class GreedyBasis(Compressor):
         cond = kernel.diag(centres).clone()  # k(y,y) - ||P k(y,.)||^2
         steps = min(self.budget, n)
         basis_rows = centres.new_zeros(steps, n)  # orthonormal basis e_j evaluated at centres
-        chosen = []
+        chosen: list[int] = []
         for s in range(steps):
             if res2 <= target:
                 break

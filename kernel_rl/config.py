@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
@@ -236,7 +236,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     """
     try:
         schema = EvaluateConfig if "checkpoint" in cfg else TrainConfig
-        cfg = OmegaConf.merge(OmegaConf.structured(schema), cfg)
+        cfg = cast(DictConfig, OmegaConf.merge(OmegaConf.structured(schema), cfg))
     except Exception as err:  # omegaconf's ValidationError names the full key
         raise ValueError(f"invalid config: {err}") from err
     a, c, k, p, x = cfg.algorithm, cfg.compression, cfg.kernel, cfg.policy, cfg.critic

@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from kernel_rl.builders import make_evaluator
@@ -25,7 +26,7 @@ def main(cfg: DictConfig) -> None:
     actor = load_policy(cfg.checkpoint, device=cfg.device)
     metrics = make_evaluator(cfg)(actor)
     print(json.dumps(metrics, indent=2))
-    out = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir) / "eval.json"
+    out = Path(HydraConfig.get().runtime.output_dir) / "eval.json"
     out.write_text(
         json.dumps({"checkpoint": cfg.checkpoint, "env": cfg.env.name, **metrics}, indent=2)
     )

@@ -104,7 +104,7 @@ def basis_moments(
         for s in starts:
             phi = kernel.gram(samples[s : s + step], basis_s)  # [n_s, B]
             cross += phi.T @ coefficients[s : s + step].double()
-            if weights is None:
+            if weights is None or gram is None:
                 continue
             w = weights[s : s + step].double()
             if w.ndim == 1:

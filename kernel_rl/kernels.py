@@ -99,6 +99,8 @@ class StationaryKernel(Kernel):
         lengthscale: a positive scalar, or one positive value per input dimension (shape [d]).
     """
 
+    lengthscale: Tensor
+
     def __init__(self, lengthscale: float | Tensor | list[float]):
         super().__init__()
         ls = torch.as_tensor(lengthscale, dtype=torch.float64)

@@ -141,6 +141,7 @@ class NaturalDirection:
                 kernel, samples[idx], basis, beta[idx], weights[idx] * (n / idx.numel())
             )
             gram = sub.gram
+        assert gram is not None  # weights were given
         b, a = cross.shape
         k_cc = kernel.gram(basis.double(), basis.double())
         m = gram.reshape(b * a, b * a).clone()
@@ -294,7 +295,7 @@ class FunctionalOptimizer:
                 f"d^T F d={quad}"
             )
         eta = self.step_rule.initial(self.iteration, norm, quad)
-        if self.step_rule.rule == "kl" and eta > 0 and dv is not None:
+        if self.step_rule.rule == "kl" and eta > 0 and dv is not None and values is not None:
             eta, kl = self._trust_region(eta, values, dv, gradient)
             stats["kl"] = kl
         if fisher is not None:

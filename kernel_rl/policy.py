@@ -16,19 +16,20 @@ parametric part, §5) -> distribution parameters. ``make_kernel_actor`` wraps it
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import InteractionType, TensorDictModule
+from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.data import Bounded, Categorical, OneHot, TensorSpec
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import OneHotCategorical, ProbabilisticActor, TanhNormal
 
 from kernel_rl.kernels import Kernel
-from kernel_rl.rkhs import RKHSFunction
+from kernel_rl.rkhs import Backend, RKHSFunction
 
 __all__ = [
     "ActionSpace",
@@ -112,6 +113,9 @@ class ObservationNormalizer(nn.Module):
 
     ``from_bounds`` maps a box [low, high] onto [-1, 1]^d; unbounded dimensions are left as they are.
     """
+
+    loc: Tensor
+    scale: Tensor
 
     def __init__(self, loc: Tensor, scale: Tensor):
         super().__init__()
@@ -224,7 +228,7 @@ class KernelPolicy(TensorDictModule):
         in_keys = list(in_keys or ["observation"])
         if len(in_keys) != 1:
             raise ValueError(f"KernelPolicy reads one observation key, got in_keys={in_keys}")
-        out_keys = ["loc", "scale"] if head == "gaussian" else ["logits"]
+        out_keys: list[NestedKey] = ["loc", "scale"] if head == "gaussian" else ["logits"]
         module = _KernelHead(function, normalizer, head, parametric, init_log_std)
         super().__init__(module, in_keys=in_keys, out_keys=out_keys)
         #: set by ``make_kernel_actor``: the action space, and what ``load_policy`` rebuilds from
@@ -232,28 +236,32 @@ class KernelPolicy(TensorDictModule):
         self.build_config: dict | None = None
 
     @property
+    def _head(self) -> _KernelHead:
+        return cast(_KernelHead, self.module)
+
+    @property
     def function(self) -> RKHSFunction:
-        return self.module.function
+        return self._head.function
 
     @property
     def head(self) -> Head:
-        return self.module.head
+        return self._head.head
 
     @property
     def parametric(self) -> nn.Module | None:
-        return self.module.parametric
+        return self._head.parametric
 
     def features(self, observation: Tensor) -> Tensor:
         """The normalised points y where kernels are centred, [..., d]."""
-        return self.module.features(observation)
+        return self._head.features(observation)
 
     def values(self, z: Tensor) -> tuple[Tensor, Tensor | None]:
         """(f(z) without grad, parametric(z) with grad or None), each [..., output_dim]."""
-        return self.module.values(z)
+        return self._head.values(z)
 
     def link(self, f: Tensor) -> tuple[Tensor, ...]:
         """Distribution parameters from f [..., output_dim], in ``out_keys`` order."""
-        return self.module.link(f)
+        return self._head.link(f)
 
 
 def policy_of(actor: ProbabilisticActor) -> KernelPolicy:
@@ -285,7 +293,7 @@ def make_kernel_actor(
     parametric: nn.Module | None = None,
     init_log_std: float = 0.0,
     observation_key: str = "observation",
-    backend: str = "dense",
+    backend: Backend = "dense",
     atol: float = 0.0,
     dtype: torch.dtype | None = None,
     device: torch.device | str | None = None,

@@ -20,6 +20,10 @@ from kernel_rl.kernels import Kernel
 __all__ = ["RKHSFunction"]
 
 
+#: how an RKHS function is summed
+Backend = Literal["dense", "tree", "auto"]
+
+
 class RKHSFunction(nn.Module):
     """f(y) = sum_i a_i k(c_i, y) held in fixed-capacity buffers.
 
@@ -42,6 +46,10 @@ class RKHSFunction(nn.Module):
         atol: the tree's error tolerance (0: exact).
     """
 
+    centres: Tensor
+    coefficients: Tensor
+    count: Tensor
+
     #: ``auto`` uses the tree from this many kernels and kernel evaluations on.
     AUTO_MIN_KERNELS, AUTO_MIN_EVALS = 20_000, 10**8
 
@@ -54,7 +62,7 @@ class RKHSFunction(nn.Module):
         block: int = DEFAULT_BLOCK,
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
-        backend: Literal["dense", "tree", "auto"] = "dense",
+        backend: Backend = "dense",
         atol: float = 0.0,
     ):
         super().__init__()

@@ -17,14 +17,15 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tqdm import tqdm
 
 from kernel_rl import builders
 from kernel_rl.builders import Parts
-from kernel_rl.checkpoint import FILENAME, TrainState, load_checkpoint, save_checkpoint
+from kernel_rl.checkpoint import FILENAME, Stateful, TrainState, load_checkpoint, save_checkpoint
 from kernel_rl.config import validate
 from kernel_rl.evaluation import first_episode_mask
+from kernel_rl.objectives import Critic
 from kernel_rl.plots import plot_learning_curve, plot_policy_slice
 
 __all__ = ["run", "train_iteration", "episodes_mask"]
@@ -90,13 +91,21 @@ def chronological(replay) -> list[TensorDictBase]:
     return sorted(replay.storage, key=lambda b: int(b["collector", "iteration"].reshape(-1)[0]))
 
 
-def fit_critic(parts: Parts, batch: TensorDictBase, cfg: DictConfig) -> dict[str, float]:
+def fit_critic(
+    parts: Parts, critic: Critic, batch: TensorDictBase, cfg: DictConfig
+) -> dict[str, float]:
     """Fitted TD(lambda) / MC: ``critic.sweeps`` rounds of (value targets with the current critic,
     regression on them)."""
     mse = float("nan")
     for _ in range(cfg.critic.sweeps):
-        mse = parts.critic.fit(*parts.loss.value_targets(batch), parts.generator)
+        obs, target = parts.loss.value_targets(batch)
+        mse = critic.fit(obs, target, parts.generator)
     return {"train/loss_critic": mse}
+
+
+def optimizers(parts: Parts) -> dict[str, Stateful]:
+    """Every optimizer of the run, by checkpoint name."""
+    return {**parts.optimizers, "functional": parts.optimizer}
 
 
 def batch_step(parts: Parts, batch: TensorDictBase, it: int, cfg: DictConfig) -> dict:
@@ -109,9 +118,9 @@ def batch_step(parts: Parts, batch: TensorDictBase, it: int, cfg: DictConfig) ->
     )
     batch.set(("collector", "iteration"), torch.full(batch.shape, it, device=batch.device))
     parts.replay.extend([batch])
-    metrics = fit_critic(parts, batch, cfg) if parts.critic is not None else {}
+    metrics = fit_critic(parts, parts.critic, batch, cfg) if parts.critic is not None else {}
     outs = [parts.loss(parts.loss.value_estimator(old)) for old in chronological(parts.replay)]
-    gradient = torch.cat([o["gradient"] for o in outs])
+    gradient = TensorDict.cat([o["gradient"] for o in outs])
     for key in ("coefficients", "weight", "scale"):
         gradient[key] = gradient[key] / len(outs)
     if "policy" in parts.optimizers:
@@ -136,10 +145,13 @@ def batch_step(parts: Parts, batch: TensorDictBase, it: int, cfg: DictConfig) ->
 
 def online_step(parts: Parts, batch: TensorDictBase) -> dict:
     """Algorithm 1 over the steps of ``batch`` [B, T], then a step along its estimate."""
+    gpomdp = parts.gpomdp
+    if gpomdp is None:
+        raise RuntimeError("online_step needs the parts of algorithm=online")
     for t in range(batch.shape[-1]):
-        parts.gpomdp.step(batch[:, t])
-    stats = parts.optimizer.step(parts.gpomdp.gradient())
-    parts.gpomdp.restart()
+        gpomdp.step(batch[:, t])
+    stats = parts.optimizer.step(gpomdp.gradient())
+    gpomdp.restart()
     return {
         **{f"train/{k}": v for k, v in stats.items()},
         "train/reward_mean": float(batch["next", "reward"].mean()),
@@ -196,7 +208,7 @@ def checkpoint(parts: Parts, cfg: DictConfig, state: TrainState, wall0: float, p
     state.wall_time_s = wall0 + time.perf_counter() - parts.started
     return save_checkpoint(
         path, cfg=cfg, state=state, actor=parts.actor, critic=parts.critic,
-        optimizers={**parts.optimizers, "functional": parts.optimizer},
+        optimizers=optimizers(parts),
         generator=parts.generator, replay=chronological(parts.replay),
     )  # fmt: skip
 
@@ -207,7 +219,7 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
     parts.actor.load_state_dict(ckpt["policy"]["state_dict"])
     if parts.critic is not None and ckpt["critic"] is not None:
         parts.critic.load_state_dict(ckpt["critic"])
-    for name, opt in {**parts.optimizers, "functional": parts.optimizer}.items():
+    for name, opt in optimizers(parts).items():
         opt.load_state_dict(ckpt["optimizers"][name])
     if ckpt["generator"] is not None:
         parts.generator.set_state(ckpt["generator"])

@@ -277,7 +277,7 @@ class KDTree:
         if self.n == 0 or m == 0:
             return queries.new_zeros(m, self.out_dim)
         zq = np.ascontiguousarray(queries.detach().cpu().double().numpy() * self.inv_lengthscale)
-        out = _query(
+        out = _query(  # type: ignore[call-arg]  # a numba dispatcher
             zq, self.z, self.a, *self.nodes, self.code, self.outscale, float(atol), self.depth + 64
         )
         return torch.from_numpy(out).to(device=queries.device, dtype=queries.dtype)

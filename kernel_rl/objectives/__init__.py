@@ -2,13 +2,14 @@
 critics."""
 
 from kernel_rl.objectives.advantage import CriticAdvantage, MeanBaseline, Returns
-from kernel_rl.objectives.critic import KernelRidgeCritic, MLPCritic
+from kernel_rl.objectives.critic import Critic, KernelRidgeCritic, MLPCritic
 from kernel_rl.objectives.gpomdp import OnlineGPOMDP
 from kernel_rl.objectives.reinforce import FunctionalReinforceLoss
 from kernel_rl.objectives.returns import Segments, discounted_returns
 from kernel_rl.objectives.score import HeadGeometry, ScoreTerms, functional_gradient, score_terms
 
 __all__ = [
+    "Critic",
     "CriticAdvantage",
     "FunctionalReinforceLoss",
     "HeadGeometry",

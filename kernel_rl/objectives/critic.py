@@ -7,6 +7,8 @@ MLP takes Adam steps until its loss stops falling, the kernel critic is refitted
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
@@ -18,7 +20,7 @@ from kernel_rl.kernels import Kernel
 from kernel_rl.policy import ObservationNormalizer
 from kernel_rl.rkhs import RKHSFunction
 
-__all__ = ["KernelRidgeCritic", "MLPCritic"]
+__all__ = ["Critic", "KernelRidgeCritic", "MLPCritic"]
 
 
 class MLPCritic(ValueOperator):
@@ -122,7 +124,7 @@ class KernelRidgeCritic(TensorDictModule):
 
     @property
     def function(self) -> RKHSFunction:
-        return self.module.function
+        return cast(_KernelValue, self.module).function
 
     @torch.no_grad()
     def fit(
@@ -131,7 +133,9 @@ class KernelRidgeCritic(TensorDictModule):
         """Refit on observation [N, d] and target [N] or [N, 1]; returns the mean squared error
         of the fit on these samples. Streams the design matrix (O(N budget) time, O(budget^2)
         memory): see ``kernel_rl.expansion.basis_moments``."""
-        z = self.module.normalizer(observation.reshape(-1, observation.shape[-1]).double())
+        z = cast(_KernelValue, self.module).normalizer(
+            observation.reshape(-1, observation.shape[-1]).double()
+        )
         y = target.reshape(-1, 1).double()
         if self.max_samples is not None and z.shape[0] > self.max_samples:
             keep = torch.randperm(z.shape[0], generator=generator)[: self.max_samples]
@@ -141,8 +145,13 @@ class KernelRidgeCritic(TensorDictModule):
         k = self.function.kernel
         ones = torch.ones(n, dtype=torch.float64, device=z.device)
         m = basis_moments(k, z, basis, y, ones)  # float64: normal equations square the condition
+        assert m.gram is not None  # weights were given
         a = m.gram[:, 0, :, 0] / n + self.ridge * k.gram(basis, basis)
         a.diagonal().add_(1e-10 * a.diagonal().mean())
         alpha = torch.linalg.solve(a, m.cross / n)
         self.function.assign_(basis, alpha)
         return float(((design_apply(k, z, basis, alpha) - y) ** 2).mean())
+
+
+#: a value module with ``fit(observation, target, generator) -> mse``
+Critic = MLPCritic | KernelRidgeCritic

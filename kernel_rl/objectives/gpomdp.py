@@ -49,10 +49,10 @@ class OnlineGPOMDP:
             raise ValueError("num_envs must be >= 1 and capacity >= num_envs")
         f = policy_of(actor).function
         self.actor, self.beta, self.num_envs, self.keys = actor, float(beta), int(num_envs), keys
-        like = dict(dtype=f.centres.dtype, device=f.centres.device)
-        self.centres = torch.zeros(capacity, f.input_dim, **like)
-        self.eligibility = torch.zeros(capacity, f.output_dim, **like)
-        self.delta = torch.zeros(capacity, f.output_dim, **like)
+        dtype, device = f.centres.dtype, f.centres.device
+        self.centres = torch.zeros(capacity, f.input_dim, dtype=dtype, device=device)
+        self.eligibility = torch.zeros(capacity, f.output_dim, dtype=dtype, device=device)
+        self.delta = torch.zeros(capacity, f.output_dim, dtype=dtype, device=device)
         self.env = torch.zeros(capacity, dtype=torch.long, device=f.centres.device)
         self.t = torch.zeros(num_envs, dtype=torch.long, device=f.centres.device)
         self.count = 0

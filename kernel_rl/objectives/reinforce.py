@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, cast
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -121,7 +121,7 @@ class FunctionalReinforceLoss(LossModule):
         if isinstance(value_type, nn.Module):
             self._value_estimator = value_type
         elif self.critic is not None:
-            kind = value_type or self.default_value_estimator
+            kind = cast(Literal["mc", "gae"], value_type or self.default_value_estimator)
             self._value_estimator = CriticAdvantage(self.critic, estimator=kind, **hyperparams)
         else:
             if value_type not in (None, "mc"):
@@ -130,11 +130,11 @@ class FunctionalReinforceLoss(LossModule):
             cls = MeanBaseline if self._baseline == "mean" else Returns
             self._value_estimator = cls(**hyperparams)
         self.value_type = value_type
-        self._value_estimator.keys = self.tensor_keys
+        self._forward_value_estimator_keys()
         return self
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        if self._value_estimator is not None:
+        if isinstance(self._value_estimator, Returns):  # ours share the loss's keys
             self._value_estimator.keys = self.tensor_keys
 
     # ---------------------------------------------------------------- forward
