@@ -1,4 +1,4 @@
-import resource
+import math
 import subprocess
 import sys
 
@@ -45,16 +45,22 @@ def test_batched_shape_and_empty():
     assert f(y).shape == (4, 5, 2)
 
 
+def rbf(x, y, h=0.5):
+    return math.exp(-sum((xi - yi) ** 2 for xi, yi in zip(x, y, strict=True)) / (2 * h * h))
+
+
 @given(n=st.integers(1, 15), seed=st.integers(0, 10_000))
 def test_reproducing_property(n, seed):
+    """<f, k(x, .) e_i> = f_i(x), both against the kernel formula summed by hand."""
     torch.manual_seed(seed)
     f = make(n)
     x = torch.randn(1, 2, dtype=torch.float64)
-    kx = make(0, capacity=1).add_(x, torch.eye(2, dtype=torch.float64)[:1])  # k(x,.) e_0
-    kx2 = make(0, capacity=1).add_(x, torch.eye(2, dtype=torch.float64)[1:])  # k(x,.) e_1
-    fx = f(x)[0]
-    torch.testing.assert_close(f.inner(kx), fx[0])
-    torch.testing.assert_close(f.inner(kx2), fx[1])
+    c, a = f.active_centres.tolist(), f.active_coefficients.tolist()
+    by_hand = [sum(a[j][i] * rbf(c[j], x[0].tolist()) for j in range(n)) for i in range(2)]
+    for i in range(2):
+        kx = make(0, capacity=1).add_(x, torch.eye(2, dtype=torch.float64)[i : i + 1])
+        assert float(f.inner(kx)) == pytest.approx(by_hand[i], rel=1e-10, abs=1e-12)
+        assert float(f(x)[0, i]) == pytest.approx(by_hand[i], rel=1e-10, abs=1e-12)
 
 
 @given(n=st.integers(1, 12), seed=st.integers(0, 10_000))
@@ -154,7 +160,6 @@ def test_large_evaluation_memory_bounded():
     )
     extra_mib = float(out.stdout.strip().splitlines()[-1])
     assert extra_mib < 1024, f"evaluation took {extra_mib:.0f} MiB extra"
-    assert resource  # the child measures its own peak RSS
 
 
 def test_float64_function_is_float64_accurate():
