@@ -108,6 +108,7 @@ def make_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
         normalizer=make_normalizer(cfg, env),
         parametric=parametric,
         init_log_std=cfg.policy.init_log_std,
+        mean_bound=cfg.policy.mean_bound,
         backend=cfg.policy.backend,
         atol=cfg.policy.atol,
         device=cfg.device,

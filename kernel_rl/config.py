@@ -66,12 +66,14 @@ def kernel_schema() -> dict[str, Any]:
 class PolicyConfig:
     """``head``: auto | sigmoid | softmax | gaussian; ``normalize``: bounds | none;
     ``parametric_hidden``: hidden sizes of an MLP added to f (empty: none); ``backend``:
-    dense | tree | auto kernel sums, ``atol`` the tree's tolerance (per unit of sum |a_i|)."""
+    dense | tree | auto kernel sums, ``atol`` the tree's tolerance (per unit of sum |a_i|);
+    ``mean_bound``: the Gaussian head's pre-tanh mean is c tanh(f / c) (null: f)."""
 
     head: str = "auto"
     capacity: int = 2000
     normalize: str = "bounds"
     init_log_std: float = 0.0
+    mean_bound: float | None = 3.0
     parametric_hidden: list[int] = field(default_factory=list)
     parametric_lr: float = 1e-3
     backend: str = "dense"
@@ -285,6 +287,7 @@ def validate(cfg: DictConfig) -> DictConfig:
         _positive(f"critic.{key}", x[key])
     for key, value in (
         ("critic.lengthscale", x.lengthscale),
+        ("policy.mean_bound", p.mean_bound),
         ("critic.max_samples", x.max_samples),
         ("algorithm.fisher_samples", a.fisher_samples),
     ):

@@ -15,6 +15,7 @@ parametric part, §5) -> distribution parameters. ``make_kernel_actor`` wraps it
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Literal, cast
 
@@ -156,8 +157,10 @@ class _KernelHead(nn.Module):
         head: Head,
         parametric: nn.Module | None,
         init_log_std: float,
+        mean_bound: float | None = None,
     ):
         super().__init__()
+        self.mean_bound = mean_bound
         self.function, self.normalizer, self.head, self.parametric = (
             function,
             normalizer,
@@ -182,7 +185,9 @@ class _KernelHead(nn.Module):
             return (torch.cat([torch.zeros_like(f), f], dim=-1),)
         if self.head == "softmax":
             return (f,)
-        return f, self.log_std.exp().to(f.dtype).expand_as(f)
+        c = self.mean_bound
+        loc = f if c is None else c * torch.tanh(f / c)
+        return loc, self.log_std.exp().to(f.dtype).expand_as(f)
 
     def forward(self, observation: Tensor) -> tuple[Tensor, ...]:
         fz, p = self.values(self.features(observation))
@@ -205,6 +210,9 @@ class KernelPolicy(TensorDictModule):
             [..., output_dim], added to f (the semi-parametric policy of §5).
         init_log_std: initial log standard deviation of the Gaussian head.
         in_keys: the observation key(s) (one key).
+        mean_bound: the Gaussian head's pre-tanh mean is c tanh(f / c) for this c > 0, so that f
+            cannot push the mean deep into the squashing tanh's flat tails (where every sample
+            lands on an action bound and the score vanishes); None: the mean is f.
     """
 
     def __init__(
@@ -215,7 +223,10 @@ class KernelPolicy(TensorDictModule):
         parametric: nn.Module | None = None,
         init_log_std: float = 0.0,
         in_keys: list | None = None,
+        mean_bound: float | None = None,
     ):
+        if mean_bound is not None and not (math.isfinite(mean_bound) and mean_bound > 0):
+            raise ValueError(f"mean_bound must be finite and > 0 (or None), got {mean_bound}")
         if head not in ("sigmoid", "softmax", "gaussian"):
             raise ValueError(f"head must be sigmoid, softmax or gaussian, got {head!r}")
         if head == "sigmoid" and function.output_dim != 1:
@@ -229,7 +240,7 @@ class KernelPolicy(TensorDictModule):
         if len(in_keys) != 1:
             raise ValueError(f"KernelPolicy reads one observation key, got in_keys={in_keys}")
         out_keys: list[NestedKey] = ["loc", "scale"] if head == "gaussian" else ["logits"]
-        module = _KernelHead(function, normalizer, head, parametric, init_log_std)
+        module = _KernelHead(function, normalizer, head, parametric, init_log_std, mean_bound)
         super().__init__(module, in_keys=in_keys, out_keys=out_keys)
         #: set by ``make_kernel_actor``: the action space, and what ``load_policy`` rebuilds from
         self.action_space: ActionSpace | None = None
@@ -292,6 +303,7 @@ def make_kernel_actor(
     normalizer: ObservationNormalizer | None = None,
     parametric: nn.Module | None = None,
     init_log_std: float = 0.0,
+    mean_bound: float | None = 3.0,
     observation_key: str = "observation",
     backend: Backend = "dense",
     atol: float = 0.0,
@@ -306,7 +318,8 @@ def make_kernel_actor(
         kernel: the kernel on normalised observations.
         capacity: the kernel budget of f.
         head: ``"auto"`` picks sigmoid for 2 actions, softmax for more, gaussian for a box.
-        normalizer, parametric, init_log_std, observation_key: see ``KernelPolicy``.
+        normalizer, parametric, init_log_std, mean_bound, observation_key: see
+            ``KernelPolicy`` (``mean_bound`` applies to the Gaussian head only).
         backend, atol: how f is evaluated (see ``RKHSFunction``).
 
     Returns:
@@ -328,7 +341,9 @@ def make_kernel_actor(
         backend=backend,
         atol=atol,
     )
-    policy = KernelPolicy(function, head, normalizer, parametric, init_log_std, [observation_key])
+    policy = KernelPolicy(
+        function, head, normalizer, parametric, init_log_std, [observation_key], mean_bound
+    )
     policy.action_space = space
     #: what ``load_policy`` needs to rebuild this actor, in plain values.
     policy.build_config = {
@@ -338,6 +353,7 @@ def make_kernel_actor(
         "capacity": int(capacity),
         "head": head,
         "init_log_std": float(init_log_std),
+        "mean_bound": None if mean_bound is None else float(mean_bound),
         "observation_key": observation_key,
         "backend": backend,
         "atol": float(atol),

@@ -98,6 +98,7 @@ def actor_from_record(
         head=c["head"],
         parametric=parametric if c["parametric"] else None,
         init_log_std=c["init_log_std"],
+        mean_bound=c.get("mean_bound"),  # absent in files written before it existed: unbounded
         observation_key=c["observation_key"],
         backend=c["backend"],
         atol=c["atol"],

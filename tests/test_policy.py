@@ -60,7 +60,8 @@ def by_hand(name, actor, obs, action):
         u = action.argmax(-1) if action.ndim == 2 else action
         return D.Categorical(logits=fz).log_prob(u)
     low, high = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 1.0])
-    base = D.Normal(fz, pol.module.log_std.exp().expand_as(fz))
+    c = pol.module.mean_bound  # the pre-tanh mean is c tanh(f / c)
+    base = D.Normal(c * torch.tanh(fz / c), pol.module.log_std.exp().expand_as(fz))
     squash = [D.TanhTransform(), D.AffineTransform((high + low) / 2, (high - low) / 2)]
     return D.TransformedDistribution(base, squash).log_prob(action).sum(-1)
 
@@ -76,8 +77,10 @@ def test_log_prob_matches_torch_distributions(name, parametric):
     action = td["action"]
     assert SPECS[name].is_in(action[0])
     expected = by_hand(name, actor, obs, action)
-    torch.testing.assert_close(td["action_log_prob"], expected, atol=1e-4, rtol=1e-4)
-    torch.testing.assert_close(actor.get_dist(td).log_prob(action), expected, atol=1e-4, rtol=1e-4)
+    # float32: near an action bound the tanh's log-Jacobian magnifies rounding
+    tol = 1e-3 if name == "gaussian" else 1e-4
+    torch.testing.assert_close(td["action_log_prob"], expected, atol=tol, rtol=tol)
+    torch.testing.assert_close(actor.get_dist(td).log_prob(action), expected, atol=tol, rtol=tol)
 
 
 def test_empty_policy_is_uniform_and_sigmoid_is_one_function():
@@ -153,3 +156,24 @@ def test_normalizer_from_bounds_maps_box_to_unit_cube():
     )
     z = n(torch.tensor([[-1.2, -0.07, 5.0], [0.6, 0.07, -3.0]]))
     torch.testing.assert_close(z, torch.tensor([[-1.0, -1.0, 5.0], [1.0, 1.0, -3.0]]))
+
+
+def test_gaussian_mean_bound_and_its_fisher():
+    """mean_bound c: the pre-tanh mean is c tanh(f / c) (so a large f cannot saturate the
+    squashing tanh), and the head's Fisher in f carries the chain rule: (1 - tanh^2(f/c))^2 / s^2."""
+    from kernel_rl.objectives import HeadGeometry
+
+    spec = Bounded(low=-2.0, high=2.0, shape=(1,))
+    actor = make_kernel_actor(spec, 1, RBFKernel(0.5), capacity=4, dtype=torch.float64)
+    policy = policy_of(actor)
+    f = torch.tensor([[-30.0], [0.0], [1.0], [30.0]], dtype=torch.float64)
+    loc, scale = policy.link(f)
+    torch.testing.assert_close(loc, 3.0 * torch.tanh(f / 3.0))
+    assert loc.abs().max() < 3.0
+    fisher = HeadGeometry(actor).fisher(f)[:, 0, 0]
+    expected = (1 - torch.tanh(f[:, 0] / 3.0) ** 2) ** 2 / scale[:, 0] ** 2
+    torch.testing.assert_close(fisher, expected)
+    unbounded = make_kernel_actor(spec, 1, RBFKernel(0.5), mean_bound=None, dtype=torch.float64)
+    torch.testing.assert_close(policy_of(unbounded).link(f)[0], f)
+    with pytest.raises(ValueError, match="mean_bound"):
+        make_kernel_actor(spec, 1, RBFKernel(0.5), mean_bound=0.0)

@@ -3,6 +3,7 @@ head: auto
 capacity: 2000
 normalize: bounds
 init_log_std: 0.0
+mean_bound: 3.0   # Gaussian head: pre-tanh mean c tanh(f / c), so f cannot saturate the tanh
 parametric_hidden: [32]
 parametric_lr: 0.001
 backend: dense     # dense | tree | auto (kernel sums, §3.2)
