@@ -27,6 +27,7 @@ __all__ = [
     "Task",
     "TorchEnvAsGym",
     "fixed_level_baselines",
+    "env_exists",
     "make_env",
     "modified_sharpe",
     "optimal_steps",
@@ -42,6 +43,11 @@ GYM_IDS = {"kernel_rl/MountainCar-v0": MountainCarEnv, "kernel_rl/Portfolio-v0":
 for _id, _cls in GYM_IDS.items():
     if _id not in gym.registry:
         gym.register(_id, entry_point="envs.gym_adapter:TorchEnvAsGym", kwargs={"env_cls": _cls})
+
+
+def env_exists(name: str) -> bool:
+    """Whether ``make_env`` knows ``name`` (a project env or a registered gymnasium id)."""
+    return name in PROJECT_ENVS or name in gym.registry
 
 
 def make_env(
@@ -64,7 +70,7 @@ def make_env(
     """
     if name in PROJECT_ENVS:
         return PROJECT_ENVS[name](batch_size=batch_size, device=device, seed=seed, **kwargs)
-    if name not in gym.registry:
+    if not env_exists(name):
         known = ", ".join(sorted(PROJECT_ENVS))
         raise ValueError(f"unknown env {name!r}: not one of {known} nor a gymnasium id")
     if batch_size > 1:

@@ -79,10 +79,18 @@ def make_normalizer(cfg: DictConfig, env: EnvBase) -> ObservationNormalizer:
     )
 
 
-def make_kernel(cfg: DictConfig, lengthscale=None) -> Kernel:
-    """The kernel group's kernel, by ``_target_`` (with another lengthscale if given)."""
+def make_kernel(cfg: DictConfig, lengthscale=None, observation_dim: int | None = None) -> Kernel:
+    """The kernel group's kernel, by ``_target_`` (with another lengthscale if given); with
+    ``observation_dim``, a per-dimension lengthscale must have that many values."""
     overrides = {} if lengthscale is None else {"lengthscale": lengthscale}
-    return instantiate(cfg.kernel, **overrides, _convert_="all")
+    kernel = instantiate(cfg.kernel, **overrides, _convert_="all")
+    if None not in (observation_dim, kernel.input_dim) and kernel.input_dim != observation_dim:
+        key = "kernel.lengthscale" if lengthscale is None else "critic.lengthscale"
+        raise ValueError(
+            f"{key} has {kernel.input_dim} values but the env's observations have "
+            f"d={observation_dim}: give one value, or {observation_dim}"
+        )
+    return kernel
 
 
 def make_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
@@ -102,7 +110,7 @@ def make_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
     return make_kernel_actor(
         single,
         d,
-        make_kernel(cfg),
+        make_kernel(cfg, observation_dim=d),
         capacity=cfg.policy.capacity,
         head=cfg.policy.head,
         normalizer=make_normalizer(cfg, env),
@@ -123,7 +131,7 @@ def make_critic(cfg: DictConfig, env: EnvBase) -> Critic | None:
             cfg.critic.updates,
         ).to(cfg.device)  # fmt: skip
     if cfg.critic.name == "kernel":
-        kernel = make_kernel(cfg, cfg.critic.lengthscale)
+        kernel = make_kernel(cfg, cfg.critic.lengthscale, observation_dim=d)
         return KernelRidgeCritic(
             kernel,
             d,

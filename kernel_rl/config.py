@@ -8,6 +8,7 @@ training starts. The same dataclasses build a run from Python without Hydra:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +19,7 @@ from hydra.core.config_store import ConfigStore
 from hydra.utils import get_class, instantiate
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
+from envs import env_exists
 from kernel_rl.kernel_sum.tree import tree_supports
 from kernel_rl.kernels import Kernel
 
@@ -203,9 +205,82 @@ def _choices(key: str, value: Any, allowed: tuple) -> None:
         raise ValueError(f"{key} must be one of {list(allowed)}, got {value!r}")
 
 
-def _positive(key: str, value: Any, strict: bool = True) -> None:
-    if value is None or (value <= 0 if strict else value < 0):
-        raise ValueError(f"{key} must be {'>' if strict else '>='} 0, got {value!r}")
+INF = math.inf
+#: the allowed range of every numeric key, (low, high, low included, high included); keys whose
+#: value may be null are checked only when set. Every number is also checked to be finite.
+RANGES: dict[str, tuple[float, float, bool, bool]] = {
+    "seed": (0, 2**31 - 1, True, True),
+    "checkpoint_every": (0, INF, False, False),
+    "env.batch_size": (0, INF, False, False),
+    "env.max_steps": (0, INF, False, False),
+    "policy.capacity": (0, INF, False, False),
+    "policy.init_log_std": (-20, 5, True, True),
+    "policy.mean_bound": (0, 100, False, True),
+    "policy.parametric_lr": (0, INF, False, False),
+    "policy.atol": (0, 1, True, False),
+    "algorithm.iterations": (0, INF, False, False),
+    "algorithm.gamma": (0, 1, True, True),
+    "algorithm.entropy_coef": (0, INF, True, False),
+    "algorithm.basis_size": (0, INF, False, False),
+    "algorithm.fisher_regularization": (0, INF, False, False),
+    "algorithm.fisher_samples": (0, INF, False, False),
+    "algorithm.max_kl": (0, INF, False, False),
+    "algorithm.eta": (0, INF, False, False),
+    "algorithm.delta": (0, INF, False, False),
+    "algorithm.decay_steps": (0, INF, False, False),
+    "algorithm.decay_power": (0, INF, True, False),
+    "algorithm.regularization": (0, INF, True, False),
+    "algorithm.reuse_batches": (0, INF, True, False),
+    "algorithm.importance_clip": (0, INF, False, False),
+    "algorithm.beta": (0, 1, True, False),
+    "algorithm.update_every": (0, INF, False, False),
+    "critic.gae_lambda": (0, 1, True, True),
+    "critic.lr": (0, INF, False, False),
+    "critic.updates": (0, INF, False, False),
+    "critic.ridge": (0, INF, False, False),
+    "critic.budget": (0, INF, False, False),
+    "critic.lengthscale": (1e-6, 1e6, True, True),
+    "critic.sweeps": (0, INF, False, False),
+    "critic.max_samples": (0, INF, False, False),
+    "compression.budget": (0, INF, False, False),
+    "compression.tol": (0, 1, True, False),
+    "compression.eps": (0, INF, True, False),
+    "collector.num_workers": (0, INF, False, False),
+    "eval.episodes": (0, INF, False, False),
+    "eval.every": (0, INF, False, False),
+    "eval.seed": (0, 2**31 - 1, True, True),
+}
+#: normalised observation units: below this a kernel sees only its own centre (and x / l overflows)
+LENGTHSCALE_RANGE = (1e-6, 1e6)
+
+
+def _range_text(lo: float, hi: float, lo_in: bool, hi_in: bool) -> str:
+    return f"{'[' if lo_in else '('}{lo:g}, {hi:g}{']' if hi_in else ')'}"
+
+
+def _in_range(key: str, value: Any, lo: float, hi: float, lo_in: bool, hi_in: bool) -> None:
+    text = _range_text(lo, hi, lo_in, hi_in)
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{key} must be a number in {text}, got {value!r}")
+    ok = (
+        math.isfinite(value)
+        and (value >= lo if lo_in else value > lo)
+        and (value <= hi if hi_in else value < hi)
+    )
+    if not ok:
+        raise ValueError(f"{key} must be finite and in {text}, got {value!r}")
+
+
+def _finite_leaves(node: Any, prefix: str = "") -> None:
+    """Every float in a plain container (free-form env options included) is finite."""
+    if isinstance(node, dict):
+        for key, value in node.items():
+            _finite_leaves(value, f"{prefix}.{key}" if prefix else str(key))
+    elif isinstance(node, list):
+        for i, value in enumerate(node):
+            _finite_leaves(value, f"{prefix}[{i}]")
+    elif isinstance(node, float) and not math.isfinite(node):
+        raise ValueError(f"{prefix} must be finite, got {node!r}")
 
 
 def _kernel(k: DictConfig) -> Kernel:
@@ -219,11 +294,13 @@ def _kernel(k: DictConfig) -> Kernel:
         raise ValueError(f"kernel._target_={target!r} is not a kernel_rl.kernels.Kernel")
     if "lengthscale" in k:
         ls = list(k.lengthscale) if isinstance(k.lengthscale, ListConfig) else [k.lengthscale]
+        lo, hi = LENGTHSCALE_RANGE
         for v in ls:
-            if not isinstance(v, int | float) or isinstance(v, bool) or not v > 0:
+            ok = isinstance(v, int | float) and not isinstance(v, bool)
+            if not (ok and math.isfinite(v) and lo <= v <= hi):
                 raise ValueError(
-                    f"kernel.lengthscale must be a positive number or list of them, "
-                    f"got {k.lengthscale!r}"
+                    f"kernel.lengthscale must be a number or a list of numbers in [{lo:g}, {hi:g}] "
+                    f"(normalised observation units), got {k.lengthscale!r}"
                 )
     try:
         return instantiate(k, _convert_="all")
@@ -231,10 +308,30 @@ def _kernel(k: DictConfig) -> Kernel:
         raise ValueError(f"kernel ({target}): {err}") from err
 
 
+def _device(device: str) -> None:
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ValueError(f"device must be cpu, cuda or cuda:<n>, got {device!r}") from err
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"device must be cpu, cuda or cuda:<n>, got {device!r}")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device={device}, but this torch build or machine has no CUDA")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(
+                f"device={device}, but only {torch.cuda.device_count()} CUDA device(s) exist"
+            )
+
+
 def validate(cfg: DictConfig) -> DictConfig:
     """Check every value against its schema and range; raises ``ValueError`` naming the key.
 
-    Returns the config merged onto the ``TrainConfig`` schema (so types are checked too).
+    Returns the config merged onto the ``TrainConfig`` schema (so types are checked too). Checks
+    run before any env or policy is built: numbers are finite and in ``RANGES``, choices are
+    known, the env names exist, and combinations the code cannot honour are refused.
     """
     try:
         schema = EvaluateConfig if "checkpoint" in cfg else TrainConfig
@@ -242,70 +339,48 @@ def validate(cfg: DictConfig) -> DictConfig:
     except Exception as err:  # omegaconf's ValidationError names the full key
         raise ValueError(f"invalid config: {err}") from err
     a, c, k, p, x = cfg.algorithm, cfg.compression, cfg.kernel, cfg.policy, cfg.critic
-    if not str(cfg.device).startswith(("cpu", "cuda")):
-        raise ValueError(f"device must be cpu or cuda[:n], got {cfg.device!r}")
-    _positive("env.batch_size", cfg.env.batch_size)
-    _positive("env.max_steps", cfg.env.max_steps)
+    _finite_leaves(OmegaConf.to_container(cfg, resolve=True, throw_on_missing=False))
+    for key, bounds in RANGES.items():
+        value = OmegaConf.select(cfg, key)
+        if value is not None:
+            _in_range(key, value, *bounds)
+    _device(str(cfg.device))
+    for key in ("env.name", "env.eval_name"):
+        name = OmegaConf.select(cfg, key)
+        if name is not None and not env_exists(name):
+            raise ValueError(f"{key}={name!r} is neither a project env nor a gymnasium id")
     kernel = _kernel(k)
     _choices("policy.head", p.head, ("auto", "sigmoid", "softmax", "gaussian"))
     _choices("policy.normalize", p.normalize, ("bounds", "none"))
-    _positive("policy.capacity", p.capacity)
-    _positive("policy.parametric_lr", p.parametric_lr)
     _choices("policy.backend", p.backend, ("dense", "tree", "auto"))
-    _positive("policy.atol", p.atol, strict=False)
     if p.backend == "tree" and not tree_supports(kernel):
         raise ValueError(f"policy.backend=tree cannot sum {kernel!r} (no compiled profile)")
     _choices("algorithm.name", a.name, ("batch", "online"))
-    _positive("algorithm.iterations", a.iterations)
-    if not 0 <= a.gamma <= 1:
-        raise ValueError(f"algorithm.gamma must be in [0, 1], got {a.gamma}")
     _choices("algorithm.returns", a.returns, ("total", "discounted_reward_to_go", "reward_to_go"))
     _choices("algorithm.baseline", a.baseline, ("none", "mean", "critic"))
     _choices("algorithm.episodes", a.episodes, ("first", "all"))
     _choices("algorithm.direction", a.direction, ("vanilla", "natural"))
     _choices("algorithm.basis", a.basis, ("samples", "batch", "grid", "auto"))
     _choices("algorithm.step", a.step, ("constant", "decay", "norm", "norm_decay", "kl"))
+    _choices("algorithm.importance", a.importance, ("none", "plain", "clip", "self_normalized"))
     if a.direction == "natural" and a.basis == "samples":
         raise ValueError("algorithm.direction=natural needs algorithm.basis=batch or grid")
     if a.name == "online" and (a.direction == "natural" or a.step == "kl"):
         raise ValueError("algorithm=online supports direction=vanilla with a non-kl step only")
-    for key in (
-        "eta", "delta", "decay_steps", "importance_clip", "update_every", "basis_size",
-        "max_kl", "fisher_regularization",
-    ):  # fmt: skip
-        _positive(f"algorithm.{key}", a[key])
-    for key in ("regularization", "reuse_batches", "entropy_coef", "decay_power"):
-        _positive(f"algorithm.{key}", a[key], strict=False)
-    _choices("algorithm.importance", a.importance, ("none", "plain", "clip", "self_normalized"))
-    if not 0 <= a.beta < 1:
-        raise ValueError(f"algorithm.beta must be in [0, 1), got {a.beta}")
     _choices("critic.name", x.name, ("none", "mlp", "kernel"))
     _choices("critic.advantage", x.advantage, ("mc", "gae"))
     if (a.baseline == "critic") != (x.name != "none"):
         raise ValueError("algorithm.baseline=critic and critic.name (mlp | kernel) go together")
-    for key in ("lr", "updates", "ridge", "budget", "sweeps"):
-        _positive(f"critic.{key}", x[key])
-    for key, value in (
-        ("critic.lengthscale", x.lengthscale),
-        ("policy.mean_bound", p.mean_bound),
-        ("critic.max_samples", x.max_samples),
-        ("algorithm.fisher_samples", a.fisher_samples),
-    ):
-        if value is not None:
-            _positive(key, value)
+    if a.name == "online" and x.name != "none":
+        raise ValueError(
+            f"critic={x.name} with algorithm=online: the online algorithm (Algorithm 1) has no "
+            "critic baseline; use algorithm=batch or critic=none"
+        )
     _choices("compression.name", c.name, ("none", "random", "greedy"))
-    _positive("compression.budget", c.budget)
     if c.name != "none" and c.budget > p.capacity:
         raise ValueError(f"compression.budget={c.budget} exceeds policy.capacity={p.capacity}")
-    if not 0 <= c.tol < 1:
-        raise ValueError(f"compression.tol must be in [0, 1), got {c.tol}")
-    _positive("compression.eps", c.eps, strict=False)
     _choices("collector.name", cfg.collector.name, ("sync", "multi_sync"))
-    _positive("collector.num_workers", cfg.collector.num_workers)
     _choices("logger.name", cfg.logger.name, ("csv", "tensorboard"))
-    _positive("eval.episodes", cfg.eval.episodes)
-    _positive("eval.every", cfg.eval.every)
-    _positive("checkpoint_every", cfg.checkpoint_every)
     return cfg
 
 

@@ -260,10 +260,13 @@ class FunctionalOptimizer:
     # ------------------------------------------------------------------- step
     @torch.no_grad()
     def step(self, gradient: TensorDictBase) -> dict[str, float]:
-        """One update of f from a batch's gradient table; returns statistics."""
+        """One update of f from a batch's gradient table; returns statistics. Raises
+        ``FloatingPointError`` (f unchanged) on a non-finite gradient, direction, step or
+        result: an update is never skipped silently."""
         f, kernel = self.function, self.function.kernel
         samples = gradient["centres"].to(f.centres.dtype)
         beta = gradient["coefficients"].double()
+        self._check_finite("functional-gradient coefficients", beta)
         natural = isinstance(self.direction, NaturalDirection)
         fisher = values = scale = None
         if natural or self.step_rule.needs_fisher:
@@ -300,6 +303,10 @@ class FunctionalOptimizer:
             stats["kl"] = kl
         if fisher is not None:
             stats["fisher_quadratic"] = quad
+        if not math.isfinite(eta):
+            raise FloatingPointError(
+                f"non-finite step size eta={eta} at iteration {self.iteration}"
+            )
         shrink = 1.0 - eta * self.regularization
         if not 0 < shrink <= 1:
             raise ValueError(
@@ -313,10 +320,18 @@ class FunctionalOptimizer:
             compressed = self.compressor(kernel, centres, coefficients)
             centres, coefficients = compressed.centres, compressed.coefficients
             stats["policy_residual"] = compressed.relative_residual
+        self._check_finite("updated coefficients of f", coefficients.to(f.coefficients.dtype))
         f.assign_(centres, coefficients)
         self.iteration += 1
         stats.update({"eta": eta, "shrink": shrink, "num_kernels": float(f.num_kernels)})
         return stats
+
+    def _check_finite(self, what: str, x: Tensor) -> None:
+        if not torch.isfinite(x).all():
+            bad = int((~torch.isfinite(x)).sum())
+            raise FloatingPointError(
+                f"{bad} non-finite {what} at iteration {self.iteration} (f left unchanged)"
+            )
 
     def _new_values(self, eta: float, values: Tensor, dv: Tensor) -> Tensor:
         return (1 - eta * self.regularization) * values + eta * dv

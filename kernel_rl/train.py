@@ -32,12 +32,16 @@ __all__ = ["run", "train_iteration", "episodes_mask"]
 
 
 def output_dir(cfg: DictConfig) -> Path:
-    """``run_dir`` if set, else Hydra's run dir (version_base 1.3 does not chdir), else a fresh
-    ``outputs/python/<time>-<pid>`` outside Hydra."""
+    """``run_dir`` if set (``run_dir/<job number>`` for each job of a ``-m`` sweep, so that
+    jobs never share a directory), else Hydra's run dir (version_base 1.3 does not chdir), else
+    a fresh ``outputs/python/<time>-<pid>`` outside Hydra."""
     from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
 
     if cfg.run_dir is not None:
         path = Path(cfg.run_dir)
+        if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
+            path = path / str(HydraConfig.get().job.num)
     elif HydraConfig.initialized():
         path = Path(HydraConfig.get().runtime.output_dir)
     else:
@@ -117,17 +121,19 @@ def batch_step(parts: Parts, batch: TensorDictBase, it: int, cfg: DictConfig) ->
         episodes_mask(batch["next", "done"], a.episodes, parts.critic is not None),
     )
     batch.set(("collector", "iteration"), torch.full(batch.shape, it, device=batch.device))
-    parts.replay.extend([batch])
     metrics = fit_critic(parts, parts.critic, batch, cfg) if parts.critic is not None else {}
-    outs = [parts.loss(parts.loss.value_estimator(old)) for old in chronological(parts.replay)]
+    stored = chronological(parts.replay)
+    batches = [*stored[max(0, len(stored) - a.reuse_batches) :], batch]
+    outs = [parts.loss(parts.loss.value_estimator(b)) for b in batches]
     gradient = TensorDict.cat([o["gradient"] for o in outs])
     for key in ("coefficients", "weight", "scale"):
         gradient[key] = gradient[key] / len(outs)
+    stats = parts.optimizer.step(gradient)  # raises, f unchanged, on a non-finite update
     if "policy" in parts.optimizers:
         parts.optimizers["policy"].zero_grad()
         (sum(o["loss_objective"] for o in outs) / len(outs)).backward()
         parts.optimizers["policy"].step()
-    stats = parts.optimizer.step(gradient)
+    parts.replay.extend([batch])  # only batches whose update went through are stored
     parts.last_gradient = outs[-1]["gradient"]
     mask = batch["collector", "mask"]
     reward = torch.where(mask, batch["next", "reward"].reshape(mask.shape), 0)
@@ -271,7 +277,11 @@ def run(cfg: DictConfig) -> float:
     )  # fmt: skip
     with graceful_stop() as stop:
         while state.iteration < cfg.algorithm.iterations and not interrupted:
-            metrics = train_iteration(parts, cfg, state)
+            try:
+                metrics = train_iteration(parts, cfg, state)
+            except FloatingPointError as err:  # f is unchanged: keep the last good state
+                saved = checkpoint(parts, cfg, state, wall0, path)
+                raise FloatingPointError(f"{err}; the last good state is in {saved}") from err
             state.history.append(metrics)
             for k, v in metrics.items():
                 if k != "iteration" and v is not None:

@@ -32,7 +32,9 @@ def options(group):
 
 @pytest.mark.parametrize("group, option", [(g, o) for g in GROUPS for o in options(g)])
 def test_every_config_composes_and_instantiates(group, option):
-    cfg = validate(compose_config([f"{group}={option}"]))
+    # the online algorithm has no critic baseline: the default critic=kernel is refused with it
+    extra = ["critic=none"] if (group, option) == ("algorithm", "online") else []
+    cfg = validate(compose_config([f"{group}={option}", *extra]))
     env = builders.make_env(cfg, batch_size=2)
     actor = builders.make_actor(cfg, env)
     critic = builders.make_critic(cfg, env)
@@ -84,7 +86,9 @@ def test_two_iterations_per_experiment_through_train_py(tmp_path, experiment, te
     load_policy(summary["checkpoint"])  # the checkpoint opens as a policy
 
 
-def test_multirun_two_jobs(tmp_path, test_size):
+@pytest.mark.parametrize("fixed_run_dir", [False, True])
+def test_multirun_two_jobs(tmp_path, test_size, fixed_run_dir):
+    """Both jobs' results survive, also with one run_dir for the sweep (run_dir/<job number>)."""
     cmd = [
         sys.executable,
         str(ROOT / "train.py"),
@@ -94,10 +98,11 @@ def test_multirun_two_jobs(tmp_path, test_size):
         *test_size,
         f"hydra.sweep.dir={tmp_path}",
         "hydra/launcher=joblib_local",
+        *([f"run_dir={tmp_path / 'fixed'}"] if fixed_run_dir else []),
     ]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-3000:]
-    summaries = sorted(tmp_path.glob("*/summary.json"))
+    summaries = sorted((tmp_path / "fixed" if fixed_run_dir else tmp_path).glob("*/summary.json"))
     assert len(summaries) == 2
     seeds = {OmegaConf.load(p.parent / "config.yaml").seed for p in summaries}
     assert seeds == {0, 1}
@@ -185,6 +190,24 @@ INVALID = [
     ("algorithm.returns=discounted", "algorithm.returns"),
     ("algorithm.basis=samples", "algorithm.basis"),
     ("critic.sweeps=0", "critic.sweeps"),
+    # finiteness and ranges (issue [reliable])
+    ("algorithm.delta=inf", "algorithm.delta"),
+    ("compression.eps=nan", "compression.eps"),
+    ("algorithm.regularization=nan", "algorithm.regularization"),
+    ("algorithm.decay_power=nan", "algorithm.decay_power"),
+    ("algorithm.entropy_coef=nan", "algorithm.entropy_coef"),
+    ("algorithm.entropy_coef=inf", "algorithm.entropy_coef"),
+    ("policy.init_log_std=nan", "policy.init_log_std"),
+    ("kernel.lengthscale=1e-30", "kernel.lengthscale"),
+    ("kernel.lengthscale=[0.1,nan]", "kernel.lengthscale"),
+    ("critic.lr=nan", "critic.lr"),
+    ("seed=-1", "seed"),
+    ("eval.seed=-1", "eval.seed"),
+    ("device=cudaX", "device"),
+    ("env.eval_name=nope", "env.eval_name"),
+    ("env.name=nope", "env.name"),
+    ("+env.options.dt=nan", "env.options.dt"),
+    ("critic=mlp algorithm=online", "algorithm=online"),
 ]
 
 
@@ -192,8 +215,19 @@ INVALID = [
 def test_invalid_config_rejected_naming_the_key(tmp_path, override, key, train_cfg):
     # a wrong type fails when Hydra composes onto the schema, a bad value in validate()
     with pytest.raises((ValueError, ConfigCompositionException), match=key.replace(".", r"\.")):
-        run(train_cfg(override, test_size=False))
+        run(train_cfg(*override.split(), test_size=False))
     assert not (tmp_path / "checkpoint.pt").exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks a CPU-only torch")
+def test_cuda_on_a_cpu_only_torch_is_refused(train_cfg):
+    with pytest.raises(ValueError, match="device=cuda, but this torch build"):
+        run(train_cfg("device=cuda"))
+
+
+def test_lengthscale_of_the_wrong_dimension_names_the_key(train_cfg):
+    with pytest.raises(ValueError, match=r"kernel\.lengthscale has 3 values .* d=2"):
+        run(train_cfg("kernel.lengthscale=[0.1,0.2,0.3]"))
 
 
 def test_invalid_config_through_train_py_fails_before_training(tmp_path):
@@ -291,7 +325,7 @@ def test_default_training_reaches_the_goal(tmp_path):
 
 
 VARIANTS = {
-    "online": ["algorithm=online", "algorithm.update_every=20"],
+    "online": ["algorithm=online", "critic=none", "algorithm.update_every=20"],
     "mlp-critic": ["critic=mlp"],
     "kernel-critic-gae": ["critic=kernel", "critic.advantage=gae", "critic.sweeps=2"],
     "semi-parametric-reuse": ["policy=semi_parametric", "algorithm.reuse_batches=1"],
@@ -336,3 +370,26 @@ def test_every_complete_episode_feeds_the_gradient(tmp_path, train_cfg):
     assert used["first"]["train/used_steps"] <= 4 * 40
     assert used["all"]["train/used_steps"] >= 4 * 160
     assert used["all"]["train/episodes"] >= 4 * 4
+
+
+def test_a_non_finite_update_raises_and_keeps_the_last_good_state(tmp_path, train_cfg, monkeypatch):
+    """A non-finite update is never skipped: the run stops naming the iteration, f untouched,
+    with the completed iterations checkpointed (and resumable)."""
+    from kernel_rl.optim import FunctionalOptimizer
+
+    step = FunctionalOptimizer.step
+
+    def poisoned(self, gradient):
+        if self.iteration == 1:
+            gradient = gradient.clone()
+            gradient["coefficients"][0] = float("nan")
+        return step(self, gradient)
+
+    monkeypatch.setattr(FunctionalOptimizer, "step", poisoned)
+    with pytest.raises(FloatingPointError, match="non-finite functional-gradient coefficients "
+                       "at iteration 1.*last good state"):  # fmt: skip
+        run(train_cfg("algorithm.iterations=3", "checkpoint_every=100"))
+    ckpt = load_checkpoint(tmp_path)
+    assert ckpt["state"].iteration == 1 and len(ckpt["replay"]) == 1
+    f = policy_of(load_policy(tmp_path / "checkpoint.pt")).function
+    assert torch.isfinite(f.active_coefficients).all() and f.num_kernels > 0

@@ -1,4 +1,5 @@
 # Algorithm 1: online GPOMDP with eligibility traces; the policy moves every `update_every` steps.
+# It has no critic baseline: use it with critic=none (`algorithm=online critic=none`).
 name: online
 iterations: 30
 gamma: 0.99
