@@ -19,7 +19,10 @@ from tensordict import TensorDict
 
 from kernel_rl.serialization import atomic_save, policy_record, safe_load
 
-__all__ = ["TrainState", "save_checkpoint", "load_checkpoint", "find_checkpoint"]
+__all__ = [
+    "RESUMABLE", "TrainState", "config_changes", "find_checkpoint", "load_checkpoint",
+    "save_checkpoint",
+]  # fmt: skip
 
 FORMAT = "kernel_rl.checkpoint/1"
 FILENAME = "checkpoint.pt"
@@ -80,6 +83,36 @@ def save_checkpoint(
         },
     }
     return atomic_save(record, path)
+
+
+#: keys a resumed run may change freely (the others need ``resume_allow_changes=true``)
+RESUMABLE = (
+    "algorithm.iterations", "logger", "eval", "checkpoint_every", "plots", "resume", "run_dir",
+    "resume_allow_changes", "device",
+)  # fmt: skip
+
+
+def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(node, dict):
+        out: dict[str, Any] = {}
+        for key, value in node.items():
+            out.update(_flatten(value, f"{prefix}.{key}" if prefix else str(key)))
+        return out
+    return {prefix: node}
+
+
+def config_changes(saved: dict, cfg: DictConfig) -> list[str]:
+    """``key: checkpoint value -> new value`` for every key outside ``RESUMABLE`` on which the
+    checkpoint's resolved config and ``cfg`` differ."""
+    old = _flatten(saved)
+    new = _flatten(OmegaConf.to_container(cfg, resolve=True, throw_on_missing=False))
+    free = tuple(RESUMABLE)
+    return [
+        f"{key}: {old.get(key, '<absent>')!r} -> {new.get(key, '<absent>')!r}"
+        for key in sorted(set(old) | set(new))
+        if not (key in free or key.startswith(tuple(f"{k}." for k in free)))
+        and old.get(key, "<absent>") != new.get(key, "<absent>")
+    ]
 
 
 def find_checkpoint(path: str | Path) -> Path:

@@ -180,6 +180,7 @@ class TrainConfig:
     device: str = "cpu"
     run_dir: str | None = None
     resume: str | None = None
+    resume_allow_changes: bool = False
     checkpoint_every: int = 10
     plots: bool = True
     env: EnvConfig = field(default_factory=EnvConfig)

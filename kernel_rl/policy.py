@@ -16,6 +16,7 @@ parametric part, §5) -> distribution parameters. ``make_kernel_actor`` wraps it
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, dataclass
 from typing import Literal, cast
 
@@ -112,13 +113,15 @@ class OneHotCategoricalArgmax(OneHotCategorical):
 class ObservationNormalizer(nn.Module):
     """A fixed affine map z = (y - loc) / scale, applied before the kernel.
 
-    ``from_bounds`` maps a box [low, high] onto [-1, 1]^d; unbounded dimensions are left as they are.
+    ``from_bounds`` maps a box [low, high] onto [-1, 1]^d; unbounded dimensions are left as they
+    are. ``bounded`` [d] marks the dimensions with a declared box (``outside`` tests against it).
     """
 
     loc: Tensor
     scale: Tensor
+    bounded: Tensor
 
-    def __init__(self, loc: Tensor, scale: Tensor):
+    def __init__(self, loc: Tensor, scale: Tensor, bounded: Tensor | None = None):
         super().__init__()
         loc, scale = torch.as_tensor(loc).flatten(), torch.as_tensor(scale).flatten()
         if loc.shape != scale.shape:
@@ -127,6 +130,18 @@ class ObservationNormalizer(nn.Module):
             raise ValueError("normaliser scale must be finite and > 0, loc finite")
         self.register_buffer("loc", loc.to(torch.get_default_dtype()))
         self.register_buffer("scale", scale.to(torch.get_default_dtype()))
+        mask = torch.zeros(loc.shape, dtype=torch.bool) if bounded is None else bounded.bool()
+        self.register_buffer("bounded", mask.flatten().to(loc.device))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # files written before ``bounded`` existed: no declared box
+        state_dict.setdefault(prefix + "bounded", torch.zeros_like(self.bounded))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def outside(self, y: Tensor, tol: float = 1e-6) -> Tensor:
+        """[...] whether y [..., d] lies outside the declared box in some dimension."""
+        z = self(y)
+        return (self.bounded & (z.abs() > 1 + tol)).any(-1)
 
     @classmethod
     def from_bounds(cls, low: Tensor, high: Tensor) -> ObservationNormalizer:
@@ -137,7 +152,7 @@ class ObservationNormalizer(nn.Module):
         bounded = torch.isfinite(loc) & torch.isfinite(scale) & (scale > 0) & (scale < 1e30)
         loc = torch.where(bounded, loc, torch.zeros_like(loc))
         scale = torch.where(bounded, scale, torch.ones_like(scale))
-        return cls(loc, scale)
+        return cls(loc, scale, bounded)
 
     @classmethod
     def identity(cls, dim: int) -> ObservationNormalizer:
@@ -245,6 +260,7 @@ class KernelPolicy(TensorDictModule):
         #: set by ``make_kernel_actor``: the action space, and what ``load_policy`` rebuilds from
         self.action_space: ActionSpace | None = None
         self.build_config: dict | None = None
+        self.warned_outside = False  # predict's once-per-policy warning
 
     @property
     def _head(self) -> _KernelHead:
@@ -257,6 +273,10 @@ class KernelPolicy(TensorDictModule):
     @property
     def head(self) -> Head:
         return self._head.head
+
+    @property
+    def normalizer(self) -> ObservationNormalizer:
+        return self._head.normalizer
 
     @property
     def parametric(self) -> nn.Module | None:
@@ -393,14 +413,24 @@ def predict(
 
     Returns an ``int`` for one observation and a discrete space, an int64 array [B] for a batch;
     a float array [n] (or [B, n]) for a box. ``deterministic`` takes the mode (greedy) action.
+    Raises ``ValueError`` on NaN or inf; warns once per policy on observations outside the env's
+    declared bounds.
     """
     policy = policy_of(actor)
     d = policy.function.input_dim
     obs = torch.as_tensor(np.asarray(observation), dtype=policy.function.centres.dtype)
     if obs.shape[-1:] != (d,) or obs.ndim > 2:
         raise ValueError(f"observation must have shape [{d}] or [B, {d}], got {tuple(obs.shape)}")
+    if not torch.isfinite(obs).all():
+        raise ValueError("observation contains NaN or inf")
     single = obs.ndim == 1
     obs = obs.reshape(-1, d).to(policy.function.centres.device)
+    if not policy.warned_outside and policy.normalizer.outside(obs).any():
+        policy.warned_outside = True
+        warnings.warn(
+            "observation outside the env's declared bounds: the policy extrapolates there",
+            stacklevel=2,
+        )
     td = TensorDict({policy.in_keys[0]: obs}, batch_size=[obs.shape[0]])
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     with set_exploration_type(mode):

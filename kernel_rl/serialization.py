@@ -8,7 +8,9 @@ to run code, and rebuilds the actor with ``make_kernel_actor``.
 from __future__ import annotations
 
 import os
+import pickletools
 import tempfile
+import zipfile
 from pathlib import Path
 
 import torch
@@ -23,16 +25,27 @@ __all__ = ["save_policy", "load_policy", "atomic_save", "safe_load"]
 FORMAT = "kernel_rl.policy/1"
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_save(obj: object, path: str | Path) -> Path:
-    """``torch.save`` to a temporary file in the same folder, then rename: never a partial file."""
+    """``torch.save`` to a temporary file in the same folder, then rename: never a partial file.
+    Temporary files left by an interrupted earlier save of the same path are removed first; the
+    file gets the mode of any other output (0666 less the umask)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    for stale in path.parent.glob(f".{path.name}.*.tmp"):
+        stale.unlink(missing_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
             torch.save(obj, fh)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -40,17 +53,55 @@ def atomic_save(obj: object, path: str | Path) -> Path:
     return path
 
 
+_REFUSALS = {
+    "code": "{path} holds Python objects that would run code when loaded; kernel_rl refuses to "
+    "load it (its files hold only plain values and tensors)",
+    "truncated": "{path} is truncated ({size} bytes; its end is missing)",
+}
+
+
+def _pickle_verdict(data: bytes) -> str:
+    """``"code"`` if a pickle would import or call anything, ``"truncated"`` if it ends early,
+    else ``"plain"``; from its opcodes alone (nothing is unpickled)."""
+    calls = {"GLOBAL", "STACK_GLOBAL", "INST", "OBJ", "REDUCE", "NEWOBJ", "NEWOBJ_EX"}
+    try:
+        for op, _, _ in pickletools.genops(data):
+            if op.name in calls:
+                return "code"
+    except Exception:  # pickletools raises ValueError on data that ends before STOP
+        return "truncated"
+    return "plain"
+
+
 def safe_load(path: str | Path, map_location: str | torch.device | None = "cpu") -> dict:
-    """``torch.load(weights_only=True)`` with a clear error for a missing, truncated or foreign file."""
+    """``torch.load(weights_only=True)``, with one clear sentence for each way a file can be
+    wrong: missing, empty, truncated, not a torch archive, not a kernel_rl file, or holding
+    objects that would run code when unpickled (refused, never loaded)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no such file: {path}")
+    size = path.stat().st_size
+    if size == 0:
+        raise ValueError(f"{path} is empty (0 bytes): an interrupted copy? It holds no data")
+    with path.open("rb") as fh:
+        head = fh.read(4)
+    zip_like, pickle_like = head == b"PK\x03\x04", head[:1] == b"\x80"
+    if not (zip_like or pickle_like):
+        raise ValueError(f"{path} is not a kernel_rl file (not a torch archive)")
+    if pickle_like:  # a bare pickle (kernel_rl writes torch's zip archives): read its opcodes
+        verdict = _pickle_verdict(path.read_bytes())
+        if verdict != "plain":
+            raise ValueError(_REFUSALS[verdict].format(path=path, size=size))
     try:
         obj = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # torch raises several types for a damaged or unsafe archive
-        raise ValueError(
-            f"{path} is not a readable kernel_rl file (truncated or corrupt?): {err}"
-        ) from err
+        text = str(err)
+        if "GLOBAL" in text or "Unsupported global" in text:
+            raise ValueError(_REFUSALS["code"].format(path=path, size=size)) from None
+        if (zip_like and not zipfile.is_zipfile(path)) or "truncated" in text:
+            raise ValueError(_REFUSALS["truncated"].format(path=path, size=size)) from None
+        first = text.splitlines()[0] if text else type(err).__name__
+        raise ValueError(f"{path} is not a readable kernel_rl file ({first})") from None
     if not isinstance(obj, dict) or "format" not in obj:
         raise ValueError(f"{path} is not a kernel_rl file (no 'format' entry)")
     return obj

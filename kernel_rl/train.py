@@ -22,7 +22,14 @@ from tqdm import tqdm
 
 from kernel_rl import builders
 from kernel_rl.builders import Parts
-from kernel_rl.checkpoint import FILENAME, Stateful, TrainState, load_checkpoint, save_checkpoint
+from kernel_rl.checkpoint import (
+    FILENAME,
+    Stateful,
+    TrainState,
+    config_changes,
+    load_checkpoint,
+    save_checkpoint,
+)  # fmt: skip
 from kernel_rl.config import validate
 from kernel_rl.evaluation import first_episode_mask
 from kernel_rl.objectives import Critic
@@ -219,14 +226,53 @@ def checkpoint(parts: Parts, cfg: DictConfig, state: TrainState, wall0: float, p
     )  # fmt: skip
 
 
+def _kernel_state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """The kernel buffers (lengthscales) of a module, as built from the config."""
+    return {k: v.clone() for k, v in module.state_dict().items() if ".kernel." in f".{k}"}
+
+
+def cut_logs(run_dir: Path, iteration: int) -> None:
+    """Drop the CSV log rows after ``iteration``: a run resumed in place logs them again (a run
+    killed after its last checkpoint had logged them once already)."""
+    for csv in (run_dir / "logs").rglob("*.csv"):
+        lines = csv.read_text().splitlines(keepends=True)
+        kept = [line for line in lines if float(line.split(",", 1)[0]) <= iteration]
+        if len(kept) != len(lines):
+            csv.write_text("".join(kept))
+
+
 def restore(parts: Parts, cfg: DictConfig) -> TrainState:
-    """Load a checkpoint into the built parts; returns its train state."""
+    """Load a checkpoint into the built parts; returns its train state. A config that differs
+    from the checkpoint's outside ``RESUMABLE`` is refused with the differences, unless
+    ``resume_allow_changes``: then the new values are used (the kernels' and the optimizers'
+    hyperparameters are set from the new config after loading)."""
     ckpt = load_checkpoint(cfg.resume, device=cfg.device)
-    parts.actor.load_state_dict(ckpt["policy"]["state_dict"])
-    if parts.critic is not None and ckpt["critic"] is not None:
-        parts.critic.load_state_dict(ckpt["critic"])
+    changes = config_changes(ckpt["config"], cfg)
+    if changes and not cfg.resume_allow_changes:
+        raise ValueError(
+            f"resume={cfg.resume}: the config differs from the checkpoint's in "
+            f"{'; '.join(changes)}. Resume with the checkpoint's values, or pass "
+            "resume_allow_changes=true to train on with the new ones"
+        )
+    kernels = [parts.actor, parts.critic]
+    fresh = [None if m is None else _kernel_state(m) for m in kernels]
+    try:
+        parts.actor.load_state_dict(ckpt["policy"]["state_dict"])
+        if parts.critic is not None and ckpt["critic"] is not None:
+            parts.critic.load_state_dict(ckpt["critic"])
+    except RuntimeError as err:
+        raise ValueError(
+            f"resume={cfg.resume}: the checkpoint's policy or critic does not fit this config "
+            f"(another env or policy shape): {str(err).splitlines()[-1].strip()}"
+        ) from None
+    for module, state in zip(kernels, fresh, strict=True):
+        if module is not None and state:  # the new config's kernel parameters
+            module.load_state_dict(state, strict=False)
     for name, opt in optimizers(parts).items():
+        lrs = [g["lr"] for g in getattr(opt, "param_groups", [])]
         opt.load_state_dict(ckpt["optimizers"][name])
+        for group, lr in zip(getattr(opt, "param_groups", []), lrs, strict=True):
+            group["lr"] = lr  # the configured learning rate, not the checkpoint's
     if ckpt["generator"] is not None:
         parts.generator.set_state(ckpt["generator"])
     for old in ckpt["replay"]:
@@ -269,6 +315,7 @@ def run(cfg: DictConfig) -> float:
     torch.manual_seed(cfg.seed)
     parts = builders.build(cfg, run_dir)
     state = restore(parts, cfg) if cfg.resume else TrainState()
+    cut_logs(run_dir, state.iteration)
     OmegaConf.save(cfg, run_dir / "config.yaml")
     path, wall0, interrupted = run_dir / FILENAME, state.wall_time_s, False
     bar = tqdm(

@@ -240,8 +240,14 @@ def test_corrupt_or_truncated_checkpoint_gives_a_clear_error(tmp_path, train_cfg
     run(train_cfg("algorithm.iterations=1", run="ok"))
     good = (tmp_path / "ok" / "checkpoint.pt").read_bytes()
     (tmp_path / "trunc.pt").write_bytes(good[: len(good) // 2])
-    with pytest.raises(ValueError, match="truncated or corrupt"):
+    with pytest.raises(ValueError, match=r"trunc\.pt is truncated"):
         run(train_cfg(f"resume={tmp_path / 'trunc.pt'}", run="r"))
+    (tmp_path / "empty.pt").write_bytes(b"")
+    with pytest.raises(ValueError, match="is empty"):
+        load_checkpoint(tmp_path / "empty.pt")
+    (tmp_path / "notes.pt").write_text("hello")
+    with pytest.raises(ValueError, match="not a kernel_rl file"):
+        load_checkpoint(tmp_path / "notes.pt")
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         run(train_cfg(f"resume={tmp_path / 'missing'}", run="r2"))
 
@@ -252,8 +258,9 @@ def test_corrupt_or_truncated_checkpoint_gives_a_clear_error(tmp_path, train_cfg
     (tmp_path / "evil.pt").write_bytes(
         pickle.dumps({"format": "kernel_rl.checkpoint/1", "x": Evil()})
     )
-    with pytest.raises(ValueError, match="not a readable"):
+    with pytest.raises(ValueError, match="would run code") as refused:
         load_checkpoint(tmp_path / "evil.pt")
+    assert "weights_only" not in str(refused.value)
 
 
 def test_evaluate_cli(tmp_path, train_cfg):
@@ -393,3 +400,35 @@ def test_a_non_finite_update_raises_and_keeps_the_last_good_state(tmp_path, trai
     assert ckpt["state"].iteration == 1 and len(ckpt["replay"]) == 1
     f = policy_of(load_policy(tmp_path / "checkpoint.pt")).function
     assert torch.isfinite(f.active_coefficients).all() and f.num_kernels > 0
+
+
+def test_resume_in_place_logs_each_iteration_once_and_cleans_temp_files(tmp_path, train_cfg):
+    run(train_cfg("algorithm.iterations=2"))
+    logs = sorted((tmp_path / "logs" / "scalars").rglob("*.csv"))
+    for csv in logs:  # as if killed after logging iteration 3, before its checkpoint
+        csv.write_text(csv.read_text() + "3,0.0\n")
+    (tmp_path / ".checkpoint.pt.killed.tmp").write_bytes(b"partial")  # an interrupted write
+    run(train_cfg("algorithm.iterations=4", f"resume={tmp_path}"))
+    steps = [int(line.split(",")[0]) for line in (tmp_path / "logs/scalars/train/eta.csv").open()]
+    assert steps == [1, 2, 3, 4]
+    assert not list(tmp_path.glob(".checkpoint.pt.*.tmp"))
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / "checkpoint.pt").stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+def test_resume_refuses_config_changes_unless_allowed_and_then_uses_them(tmp_path, train_cfg):
+    run(train_cfg("algorithm.iterations=1", run="a"))
+    with pytest.raises(
+        ValueError, match=r"kernel\.lengthscale: 0\.1 -> 0\.5.*resume_allow_changes"
+    ):
+        run(train_cfg("algorithm.iterations=2", "kernel.lengthscale=0.5",
+                      f"resume={tmp_path / 'a'}", run="b"))  # fmt: skip
+    run(train_cfg("algorithm.iterations=2", "kernel.lengthscale=0.5", "resume_allow_changes=true",
+                  f"resume={tmp_path / 'a'}", run="c"))  # fmt: skip
+    f = policy_of(load_policy(tmp_path / "c" / "checkpoint.pt")).function
+    assert f.kernel.lengthscale.item() == pytest.approx(0.5)
+    assert OmegaConf.load(tmp_path / "c" / "config.yaml").kernel.lengthscale == 0.5
+    with pytest.raises(ValueError, match="does not fit this config"):
+        run(train_cfg("env=pendulum", "resume_allow_changes=true", f"resume={tmp_path / 'a'}",
+                      run="d"))  # fmt: skip

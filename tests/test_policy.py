@@ -130,10 +130,11 @@ def test_load_never_unpickles_code(tmp_path):
     path = tmp_path / "evil.pt"
     with open(path, "wb") as fh:
         pickle.dump({"format": "kernel_rl.policy/1", "x": Evil()}, fh)
-    with pytest.raises(ValueError, match="not a readable"):
+    with pytest.raises(ValueError, match="would run code") as refused:
         load_policy(path)
+    assert "weights_only" not in str(refused.value)  # no advice to disable the guard
     (tmp_path / "trunc.pt").write_bytes((tmp_path / "evil.pt").read_bytes()[:10])
-    with pytest.raises(ValueError, match="truncated or corrupt"):
+    with pytest.raises(ValueError, match="is truncated"):
         load_policy(tmp_path / "trunc.pt")
 
 
@@ -177,3 +178,21 @@ def test_gaussian_mean_bound_and_its_fisher():
     torch.testing.assert_close(policy_of(unbounded).link(f)[0], f)
     with pytest.raises(ValueError, match="mean_bound"):
         make_kernel_actor(spec, 1, RBFKernel(0.5), mean_bound=0.0)
+
+
+def test_predict_refuses_non_finite_and_warns_once_outside_the_bounds():
+    import warnings
+
+    normalizer = ObservationNormalizer.from_bounds([-1.2, -0.07], [0.6, 0.07])
+    actor = make_kernel_actor(Categorical(3), 2, RBFKernel(0.5), normalizer=normalizer)
+    for bad in ([float("nan"), 0.0], [0.0, float("inf")]):
+        with pytest.raises(ValueError, match="NaN or inf"):
+            predict(actor, bad)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        predict(actor, [0.5, 0.06])  # inside: silent
+    with pytest.warns(UserWarning, match="outside the env's declared bounds"):
+        predict(actor, [5.0, 0.0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        predict(actor, [5.0, 0.0])  # once per policy
