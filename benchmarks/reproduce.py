@@ -101,13 +101,27 @@ ABLATION = {
     "natural (wide batch, natural direction, norm step)": (
         ["critic=none", "algorithm.step=norm", "algorithm.delta=10"], 8),
     "natural + KL step (max_kl 0.5)": (["critic=none"], 8),
+    "kernel critic alone (GAE, fitted TD(lambda); vanilla direction on the grid, norm step)": (
+        ["algorithm.direction=vanilla", "algorithm.basis=grid", "algorithm.step=norm",
+         "algorithm.delta=10"], 8),
     "natural + KL + kernel critic (GAE, fitted TD(lambda)): the defaults": ([], 8),
 }  # fmt: skip
 
 
-def ablation(out: Path, seeds: list[int], quick: bool) -> list[dict]:
-    rows = []
+def ablation(
+    out: Path, seeds: list[int], quick: bool, only: set[int] | None, previous: list[dict], date: str
+) -> list[dict]:
+    """The rows of ``ABLATION`` (those in ``only`` when given; the others from ``previous``)."""
+    rows: list[dict] = []
+    kept = {r["name"]: r for r in previous}
     for name, (overrides, cap) in ABLATION.items():
+        if only is not None and len(rows) not in only:
+            if name not in kept:
+                raise SystemExit(
+                    f"row {len(rows)} ({name}) was never measured: include it in --rows"
+                )
+            rows.append(kept[name])
+            continue
         per_seed, cap = [], min(cap, 4) if quick else cap
         for seed in seeds:
             extra = [*overrides, f"algorithm.iterations={cap}"]
@@ -134,7 +148,9 @@ def ablation(out: Path, seeds: list[int], quick: bool) -> list[dict]:
                     "curve": [(x["train/env_steps"], x.get("eval/steps_to_goal")) for x in h],
                 }
             )
-        rows.append({"name": name, "overrides": overrides, "cap": cap, "seeds": per_seed})
+        rows.append(
+            {"name": name, "overrides": overrides, "cap": cap, "seeds": per_seed, "date": date}
+        )
     return rows
 
 
@@ -172,7 +188,11 @@ def ablation_lines(rows: list[dict], peer: list[dict] | None, optimum: int) -> l
             f"{fmt(statistics.median([p['wall_s_to_near_optimal'] for p in got]) if got else None)} | — |"
         )
     lines += ["", "Overrides per row:", ""]
-    lines += [f"- {r['name']}: `{' '.join(r['overrides']) or '(none)'}`" for r in rows]
+    lines += [
+        f"- {r['name']}: `{' '.join(r['overrides']) or '(none)'}`"
+        + (f" (measured {r['date']})" if r.get("date") else "")
+        for r in rows
+    ]
     lines += ["", "![ablation](mountain_car.png)", ""]
     return lines
 
@@ -360,6 +380,11 @@ def main() -> None:
         help=f"comma-separated subset of {','.join(SECTIONS)} to run; the others are re-rendered "
         "from the previous reproduce.json, with their own date",
     )  # fmt: skip
+    parser.add_argument(
+        "--rows", default=None,
+        help="comma-separated ablation row indices to run (the others are kept from the "
+        "previous reproduce.json); default: all",
+    )  # fmt: skip
     parser.add_argument("--out", default=str(ROOT / "reports"))
     args = parser.parse_args()
     out = Path(args.out)
@@ -367,8 +392,6 @@ def main() -> None:
     wanted = [x for x in args.sections.split(",") if x]
     if bad := set(wanted) - set(SECTIONS):
         parser.error(f"unknown sections {sorted(bad)}: choose from {SECTIONS}")
-    if "ppo" in wanted and "ablation" not in wanted:
-        parser.error("ppo takes its env-step budget from the ablation: run both")
     seeds = list(range(2 if args.quick else args.seeds))
     ppo_seeds = seeds[: args.ppo_seeds] if args.ppo_seeds else seeds
     short = ["algorithm.iterations=4"] if args.quick else []
@@ -378,8 +401,14 @@ def main() -> None:
     start = time.perf_counter()
 
     if "ablation" in wanted:
-        sections["ablation"] = {"date": today, "data": ablation(out, seeds, args.quick)}
+        only = None if args.rows is None else {int(i) for i in args.rows.split(",")}
+        old = sections.get("ablation", {})
+        previous = [{"date": old.get("date"), **r} for r in old.get("data", [])]
+        data = ablation(out, seeds, args.quick, only, previous, today)
+        sections["ablation"] = {"date": today, "data": data}
     if "ppo" in wanted:
+        if "ablation" not in sections:
+            parser.error("ppo takes its env-step budget from the ablation: run it first")
         best = sections["ablation"]["data"][-1]
         budget = max(x["env_steps"] for x in best["seeds"]) if not args.quick else 1024 * 400 * 2
         sections["ppo"] = {"date": today, "data": ppo(out, ppo_seeds, budget)}

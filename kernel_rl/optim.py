@@ -212,7 +212,8 @@ class FunctionalOptimizer:
         direction: ``VanillaDirection`` or ``NaturalDirection``.
         step: the ``StepRule``.
         basis: the ``Basis`` the direction is solved on.
-        regularization: lambda >= 0 of the norm penalty (c = 1 - eta lambda).
+        regularization: lambda >= 0 of the norm penalty (c = 1 - eta lambda; eta is capped at
+            0.999 / lambda so that c stays > 0, reported as ``eta_capped``).
         compressor: compresses the new f to its budget (None: f must have the capacity).
         generator: the optimizer's own random generator (basis and compression draws); its state
             is part of ``state_dict``.
@@ -307,12 +308,10 @@ class FunctionalOptimizer:
             raise FloatingPointError(
                 f"non-finite step size eta={eta} at iteration {self.iteration}"
             )
+        if eta * self.regularization >= 1:  # 1 - eta lambda <= 0 would flip or erase f
+            eta = (1 - 1e-3) / self.regularization
+            stats["eta_capped"] = 1.0
         shrink = 1.0 - eta * self.regularization
-        if not 0 < shrink <= 1:
-            raise ValueError(
-                f"eta * regularization = {eta * self.regularization} must be < 1 "
-                f"(eta={eta}, regularization={self.regularization})"
-            )
         centres = torch.cat([f.active_centres.double(), basis.double()])
         coefficients = torch.cat([shrink * f.active_coefficients.double(), eta * alpha])
         centres, coefficients = merge_duplicates(centres, coefficients)

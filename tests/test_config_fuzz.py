@@ -1,0 +1,72 @@
+"""Every numeric config key, drawn at random (nan, inf, 0, negatives, huge): either validation
+refuses it naming the key, or a 1-iteration tiny run completes. Never a late failure."""
+
+import math
+
+import pytest
+from hydra.errors import ConfigCompositionException
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from omegaconf import OmegaConf
+
+from kernel_rl.config import RANGES, TrainConfig, compose_config, validate
+from kernel_rl.train import run
+
+TINY = ["env.batch_size=2", "env.max_steps=30", "eval.episodes=1", "logger.progress=false",
+        "plots=false", "algorithm.iterations=1", "eval.every=1"]  # fmt: skip
+SCHEMA = OmegaConf.structured(TrainConfig)
+KEYS = sorted([*RANGES, "kernel.lengthscale"])
+FLOATS = [math.nan, math.inf, -math.inf, -1.0, 0.0, 1e-12, 0.5, 1e12]
+INTS = [-1, 0, 1, 2, 10**12]
+
+
+OPTIONAL_INTS = {"algorithm.fisher_samples", "critic.max_samples"}  # default null
+
+
+def is_int(key: str) -> bool:
+    default = OmegaConf.select(SCHEMA, key)
+    return key in OPTIONAL_INTS or (isinstance(default, int) and not isinstance(default, bool))
+
+
+@st.composite
+def key_and_value(draw):
+    key = draw(st.sampled_from(KEYS))
+    return key, draw(st.sampled_from(INTS if is_int(key) else FLOATS))
+
+
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(case=key_and_value())
+def test_a_numeric_value_is_refused_naming_its_key_or_trains(case, tmp_path_factory):
+    key, value = case
+    run_dir = tmp_path_factory.mktemp("fuzz")
+    try:
+        cfg = validate(compose_config([*TINY, f"run_dir={run_dir}", f"{key}={value}"]))
+    except (ValueError, ConfigCompositionException) as err:
+        assert key in str(err) or key.split(".")[-1] in str(err), (key, value, str(err))
+        return
+    assert math.isfinite(run(cfg)) or cfg.env.name == "portfolio", (key, value)
+
+
+def test_every_numeric_key_has_a_range():
+    def numeric(node, prefix=""):
+        for k, v in node.items():
+            path = f"{prefix}{k}"
+            if isinstance(v, dict):
+                yield from numeric(v, f"{path}.")
+            elif isinstance(v, int | float) and not isinstance(v, bool) or path in OPTIONAL_INTS:
+                yield path
+
+    schema = OmegaConf.to_container(SCHEMA, throw_on_missing=False)
+    missing = [k for k in numeric(schema) if k not in RANGES and not k.startswith("kernel.")]
+    assert not missing, missing
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-1"])
+def test_env_options_are_checked_for_finiteness(value):
+    if value == "-1":  # a finite option is the env's to judge
+        validate(compose_config(["env.options.num_actions=2"]))
+        return
+    with pytest.raises(ValueError, match="env.options.start_noise"):
+        validate(compose_config([f"+env.options.start_noise={value}"]))
