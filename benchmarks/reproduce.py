@@ -257,6 +257,7 @@ def portfolio(out: Path, seeds: list[int], extra: list[str]) -> tuple[list[dict]
                 "best_fixed": last["eval/best_fixed_sharpe"],
                 "best_fixed_level": last["eval/best_fixed_level"],
                 "log_wealth": last["eval/log_wealth"],
+                "paired": summary_of(d).get("paired"),  # the final evaluation's paired gains
             }
         )
     return rows, curves
@@ -366,6 +367,25 @@ def portfolio_lines(sec: dict) -> list[str]:
     ):
         mean, half = ci95([r[key] for r in pf])
         lines.append(f"- {name}: {mean:.3f} ± {fmt(half, 3)} (95% over seeds)")
+    if all(r.get("paired") for r in pf):
+        lines += [
+            "",
+            "Paired gains of the policy over each reference, per held-out path (policy minus "
+            "reference on the same market path), final evaluation: the mean over seeds with its "
+            "95% interval over seeds, and the number of seeds whose own 95% interval over paths "
+            "lies above 0. `_constrained`: from the agent's start under its moves.",
+            "",
+            "| reference | Sharpe gain | seeds with ci_low > 0 | log-wealth gain | seeds with ci_low > 0 |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for name in pf[0]["paired"]:
+            cells = []
+            for gain in ("sharpe_gain", "log_wealth_gain"):
+                per = [r["paired"][name][gain] for r in pf]
+                mean, half = ci95([p["mean"] for p in per])
+                above = sum(p["ci_low"] > 0 for p in per)
+                cells += [f"{mean:+.4f} ± {fmt(half, 4)}", f"{above}/{len(per)}"]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += ["", "![portfolio](portfolio_sharpe.png)", ""]
     return lines
 

@@ -17,7 +17,7 @@ from torchrl.envs import EnvBase, GymEnv, GymWrapper
 from envs.base import BatchedTorchEnv
 from envs.gym_adapter import TorchEnvAsGym
 from envs.mountain_car import MountainCarEnv, optimal_steps
-from envs.portfolio import PortfolioEnv, fixed_level_baselines, modified_sharpe
+from envs.portfolio import PortfolioEnv, baselines, fixed_level_baselines, modified_sharpe, paired
 from envs.task import Task, task_of
 
 __all__ = [
@@ -26,7 +26,9 @@ __all__ = [
     "PortfolioEnv",
     "Task",
     "TorchEnvAsGym",
+    "baselines",
     "fixed_level_baselines",
+    "paired",
     "env_exists",
     "make_env",
     "modified_sharpe",

@@ -37,6 +37,7 @@ good luck, but not down-weight bad luck").
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from tensordict import TensorDictBase
@@ -45,7 +46,10 @@ from torchrl.data import Categorical, Composite, Unbounded
 from envs.base import BatchedTorchEnv
 from envs.task import Task
 
-__all__ = ["PortfolioEnv", "PortfolioTask", "modified_sharpe", "fixed_level_baselines"]
+__all__ = [
+    "PortfolioEnv", "PortfolioTask", "baselines", "fixed_level_baselines", "fixed_rule",
+    "merton_rule", "modified_sharpe", "paired", "simulate_rule",
+]  # fmt: skip
 
 
 def modified_sharpe(
@@ -65,7 +69,8 @@ class PortfolioEnv(BatchedTorchEnv):
         window: episode length in years (1/6: two months).
         levels: number of investment levels (11: 0.0, 0.1, ..., 1.0).
         moves: position changes an action can make, in levels (default -1, 0, +1).
-        initial_position: the starting fraction invested (rounded to a level).
+        initial_position: the starting fraction invested (rounded to a level); 1.0 by default,
+            where the capped Merton fraction min(mu / v, 1) sits most of the time.
         initial_volatility: v_0, or ``"stationary"`` for a draw after a one-year burn-in.
         returns_window: k recent stock returns added to the observation (0: none).
         reward: ``"log"`` (the per-step log growth, additive: Figure 5) or ``"sharpe"`` (the
@@ -86,7 +91,7 @@ class PortfolioEnv(BatchedTorchEnv):
         window: float = 1 / 6,
         levels: int = 11,
         moves: tuple[int, ...] = (-1, 0, 1),
-        initial_position: float = 0.5,
+        initial_position: float = 1.0,
         initial_volatility: float | str = "stationary",
         returns_window: int = 0,
         reward: str = "log",
@@ -113,8 +118,8 @@ class PortfolioEnv(BatchedTorchEnv):
         self.options = {
             "mu": mu, "v_hat": v_hat, "kappa": kappa, "sigma_v": sigma_v, "dt": dt,
             "window": window, "levels": levels, "moves": tuple(moves),
-            "initial_volatility": initial_volatility, "returns_window": returns_window,
-            "reward": reward, "noise": noise,
+            "initial_position": initial_position, "initial_volatility": initial_volatility,
+            "returns_window": returns_window, "reward": reward, "noise": noise,
         }  # fmt: skip
         if returns_window < 0:
             raise ValueError(f"returns_window must be >= 0, got {returns_window}")
@@ -225,11 +230,51 @@ class PortfolioEnv(BatchedTorchEnv):
         )
 
 
+#: a baseline rule: (volatility v [P], current level [P], number of levels L) -> target level [P]
+Rule = Callable[[torch.Tensor, torch.Tensor, int], torch.Tensor]
+
+
+def fixed_rule(fraction: float) -> Rule:
+    """Hold ``fraction`` of wealth in the stock (buy-and-hold: 1.0)."""
+    return lambda v, level, n: torch.full_like(level, round(fraction * (n - 1)))
+
+
+def merton_rule(mu: float) -> Rule:
+    """The log-utility (Merton) fraction mu / v capped at 1, on the nearest level."""
+    return lambda v, level, n: torch.round((mu / v).clamp(0, 1) * (n - 1)).long()
+
+
+@torch.no_grad()
+def simulate_rule(
+    rule: Rule, num_paths: int, seed: int, constrained: bool, **env_kwargs
+) -> dict[str, torch.Tensor]:
+    """Log wealth and modified Sharpe [P] of a rule on the env's paths for ``seed`` (the market
+    does not depend on actions, so every rule, and a policy evaluated with the same seed, sees
+    the same paths). ``constrained``: from the env's ``initial_position``, under the env's moves
+    (one level per step towards the target by default), like the agent; otherwise the rule sets
+    its level freely at every step, from its first step on."""
+    if not constrained:
+        levels = env_kwargs.get("levels", 11)
+        env_kwargs = {**env_kwargs, "moves": tuple(range(-(levels - 1), levels))}
+    env = PortfolioEnv(num_paths, seed=seed, **env_kwargs)
+    moves = env.moves
+    td = env.reset()
+    for _ in range(env.max_steps):
+        target = rule(env.v, env.level, env.levels)
+        wanted = (target - env.level).clamp(int(moves.min()), int(moves.max()))
+        # the available move nearest to the wanted one (moves are sorted, and include 0)
+        action = (moves.unsqueeze(0) - wanted.unsqueeze(-1)).abs().argmin(-1)
+        td = env.step(td.set("action", action))["next"]
+    lw = td["log_wealth"].squeeze(-1).double().cpu()
+    vol = td["mean_volatility"].squeeze(-1).double().cpu()
+    return {"log_wealth": lw, "sharpe": modified_sharpe(lw, vol, env.v_hat)}
+
+
 @torch.no_grad()
 def fixed_level_baselines(num_paths: int, seed: int, **env_kwargs) -> dict[str, torch.Tensor]:
     """Log wealth and modified Sharpe of every fixed investment level, on the same paths.
 
-    Each level l is held for the whole window (start at l, always "hold"); the market paths
+    Each level l is held for the whole window (at l from the start); the market paths
     do not depend on the actions, so every level sees the same ``num_paths`` paths for a seed.
 
     Returns:
@@ -237,37 +282,55 @@ def fixed_level_baselines(num_paths: int, seed: int, **env_kwargs) -> dict[str, 
         ``buy_and_hold`` (the level-1.0 row index), ``best_fixed`` (the level with the best mean
         modified Sharpe).
     """
-    env_kwargs.pop("initial_position", None)
-    probe = PortfolioEnv(1, **env_kwargs)
-    levels = torch.arange(probe.levels, dtype=torch.float64) / (probe.levels - 1)
-    hold = int((probe.moves == 0).nonzero()[0])
-    wealth, sharpe = [], []
-    for level in levels.tolist():
-        env = PortfolioEnv(num_paths, initial_position=level, seed=seed, **env_kwargs)
-        td = env.reset()
-        for _ in range(env.max_steps):
-            td = env.step(td.set("action", torch.full(env.batch_size, hold, device=env.device)))
-            td = td["next"]
-        wealth.append(td["log_wealth"].squeeze(-1).double().cpu())
-        sharpe.append(
-            modified_sharpe(td["log_wealth"], td["mean_volatility"], env.v_hat)
-            .squeeze(-1)
-            .double()
-            .cpu()
-        )
-    sharpe_t = torch.stack(sharpe)
+    n = env_kwargs.get("levels", 11)
+    levels = torch.arange(n, dtype=torch.float64) / (n - 1)
+    runs = [
+        simulate_rule(fixed_rule(float(x)), num_paths, seed, False, **env_kwargs) for x in levels
+    ]
+    sharpe = torch.stack([r["sharpe"] for r in runs])
     return {
         "levels": levels,
-        "log_wealth": torch.stack(wealth),
-        "sharpe": sharpe_t,
-        "buy_and_hold": torch.tensor(probe.levels - 1),
-        "best_fixed": sharpe_t.mean(1).argmax(),
+        "log_wealth": torch.stack([r["log_wealth"] for r in runs]),
+        "sharpe": sharpe,
+        "buy_and_hold": torch.tensor(n - 1),
+        "best_fixed": sharpe.mean(1).argmax(),
     }
 
 
+@torch.no_grad()
+def baselines(num_paths: int, seed: int, **env_kwargs) -> dict[str, dict[str, torch.Tensor]]:
+    """The reference strategies on the same paths: buy-and-hold, the best fixed level (by mean
+    modified Sharpe) and the capped Merton rule min(mu / v_t, 1), each free (at its level from
+    the start) and ``_constrained`` (from the agent's start, under the agent's moves). Each is
+    ``{"log_wealth": [P], "sharpe": [P]}`` (the best fixed level also has ``level``)."""
+    fixed = fixed_level_baselines(num_paths, seed, **env_kwargs)
+    best = int(fixed["best_fixed"])
+    level = float(fixed["levels"][best])
+    mu = env_kwargs.get("mu", 1.03)
+    out: dict[str, dict[str, torch.Tensor]] = {}
+    for name, rule in (
+        ("buy_and_hold", fixed_rule(1.0)), ("best_fixed", fixed_rule(level)),
+        ("merton", merton_rule(mu)),
+    ):  # fmt: skip
+        out[name] = simulate_rule(rule, num_paths, seed, False, **env_kwargs)
+        out[f"{name}_constrained"] = simulate_rule(rule, num_paths, seed, True, **env_kwargs)
+    for key in ("best_fixed", "best_fixed_constrained"):
+        out[key]["level"] = torch.tensor(level)
+    return out
+
+
+def paired(x: torch.Tensor, y: torch.Tensor) -> dict[str, float]:
+    """Mean of x - y over paired samples [P] with a 95% normal interval."""
+    d = (x - y).double()
+    mean = float(d.mean())
+    half = 1.96 * float(d.std()) / len(d) ** 0.5 if len(d) > 1 else float("nan")
+    return {"mean": mean, "ci_low": mean - half, "ci_high": mean + half}
+
+
 class PortfolioTask(Task):
-    """Modified Sharpe and log wealth of the policy and of the fixed levels on the same paths
-    (the baselines are simulated once per (paths, seed) and cached)."""
+    """Modified Sharpe and log wealth of the policy and of the reference strategies on the same
+    paths (``baselines``, simulated once per (paths, seed) and cached), and the policy's paired
+    gain over each: per path, policy minus baseline, with a 95% interval over the paths."""
 
     def __init__(self, options: dict, **kwargs):
         super().__init__(**kwargs)
@@ -278,18 +341,41 @@ class PortfolioTask(Task):
         n = mask.shape[0]
         last = mask.sum(1) - 1
         rows = torch.arange(n, device=mask.device)
-        lw = rollout["next", "log_wealth"].reshape(mask.shape)[rows, last].double()
-        vol = rollout["next", "mean_volatility"].reshape(mask.shape)[rows, last].double()
-        sharpe = modified_sharpe(lw, vol, self.options["v_hat"]).cpu()
+        lw = rollout["next", "log_wealth"].reshape(mask.shape)[rows, last].double().cpu()
+        vol = rollout["next", "mean_volatility"].reshape(mask.shape)[rows, last].double().cpu()
+        sharpe = modified_sharpe(lw, vol, self.options["v_hat"])
         if (n, seed) not in self._baselines:
-            self._baselines[(n, seed)] = fixed_level_baselines(n, seed, **self.options)
-        base = self._baselines[(n, seed)]
-        best = int(base["best_fixed"])
-        return {
+            self._baselines[(n, seed)] = baselines(n, seed, **self.options)
+        out = {
             "sharpe": float(sharpe.mean()),
             "sharpe_se": float(sharpe.std() / n**0.5),
             "log_wealth": float(lw.mean()),
-            "buy_and_hold_sharpe": float(base["sharpe"][int(base["buy_and_hold"])].mean()),
-            "best_fixed_sharpe": float(base["sharpe"][best].mean()),
-            "best_fixed_level": float(base["levels"][best]),
+            "best_fixed_level": float(self._baselines[(n, seed)]["best_fixed"]["level"]),
+        }
+        for name, base in self._baselines[(n, seed)].items():
+            out[f"{name}_sharpe"] = float(base["sharpe"].mean())
+            out[f"{name}_log_wealth"] = float(base["log_wealth"].mean())
+            for what, mine in (("sharpe", sharpe), ("log_wealth", lw)):
+                for stat, value in paired(mine, base[what]).items():
+                    out[f"paired/{name}/{what}_gain/{stat}"] = value
+        return out
+
+    def summary(self, metrics: dict) -> dict:
+        names = [k.removesuffix("_log_wealth") for k in metrics if k.endswith("_log_wealth")]
+        paired_out: dict = {}
+        for key, value in metrics.items():
+            if key.startswith("paired/"):
+                _, name, gain, stat = key.split("/")
+                paired_out.setdefault(name, {}).setdefault(gain, {})[stat] = value
+        return {
+            "sharpe": metrics["sharpe"],
+            "log_wealth": metrics["log_wealth"],
+            "baselines": {
+                name: {
+                    "sharpe": metrics[f"{name}_sharpe"],
+                    "log_wealth": metrics[f"{name}_log_wealth"],
+                }
+                for name in names
+            },
+            "paired": paired_out,
         }

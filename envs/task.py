@@ -37,7 +37,12 @@ class Task:
 
     def metrics(self, rollout: TensorDictBase, mask: torch.Tensor, seed: int) -> dict:
         """Task metrics of a [B, T] evaluation rollout whose valid steps are ``mask``, run from
-        the env seeded with ``seed`` (beyond the return and length that every env has)."""
+        the env seeded with ``seed`` (beyond the return and length that every env has): flat
+        scalars, logged as they are."""
+        return {}
+
+    def summary(self, metrics: dict) -> dict:
+        """Entries of a run's ``summary.json`` from its final ``metrics`` (structured)."""
         return {}
 
 

@@ -291,6 +291,7 @@ def finish(
         "iterations": state.iteration, "env_steps": state.env_steps,
         "wall_time_s": state.wall_time_s, "num_kernels": parts.optimizer.function.num_kernels,
         "checkpoint": str(path), "interrupted": interrupted, "eval": final, **task.reference,
+        **task.summary(final),
     }  # fmt: skip
     if task.near_optimal_key is not None:
         summary["eval_steps_to_goal"] = final.get("steps_to_goal")

@@ -10,11 +10,13 @@ from torchrl.envs.utils import check_env_specs
 from envs import (
     MountainCarEnv,
     PortfolioEnv,
+    baselines,
     fixed_level_baselines,
     make_env,
     modified_sharpe,
     optimal_steps,
 )
+from envs.portfolio import merton_rule
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -199,3 +201,49 @@ def test_mountain_car_task_counts_goals_by_termination_whatever_the_reward():
         mask = (done.long().cumsum(1) - done.long()) == 0
         metrics = task.metrics(rollout, mask, seed=0)
         assert metrics["goal_rate"] == 1.0 and metrics["steps_to_goal"] < 300
+
+
+def test_baselines_on_deterministic_paths_equal_their_closed_form():
+    """Noise off: v stays at v_hat, the stock's log return per step is (mu - v/2) dt, and a
+    fraction a earns log(1 + a (e^r - 1)) per step; Merton's min(mu / v, 1) is 1 here."""
+    kw = dict(noise=False, initial_position=0.5, initial_volatility=0.3)
+    out = baselines(8, seed=0, **kw)
+    env = PortfolioEnv(1, **kw)
+    r = (env.mu - env.v_hat / 2) * env.dt
+    growth = lambda a: math.log1p(a * math.expm1(r))  # noqa: E731
+    steps = env.max_steps
+
+    def one(x):  # every path is the same; the env reports float32
+        assert (x == x[0]).all()
+        return float(x[0])
+
+    assert one(out["buy_and_hold"]["log_wealth"]) == pytest.approx(steps * growth(1.0), rel=1e-6)
+    assert one(out["merton"]["log_wealth"]) == pytest.approx(steps * growth(1.0), rel=1e-6)
+    # constrained from 0.5: 0.6, 0.7, ..., 1.0 over the first five steps, then 1.0
+    ramp = sum(growth(min(1.0, 0.5 + 0.1 * (t + 1))) for t in range(steps))
+    assert one(out["buy_and_hold_constrained"]["log_wealth"]) == pytest.approx(ramp, rel=1e-6)
+    assert float(out["best_fixed"]["level"]) == 1.0  # a positive drift: all in
+
+
+def test_merton_rule_picks_the_capped_fraction_on_the_grid():
+    v = torch.tensor([0.5, 1.03, 2.06, 10.3], dtype=torch.float64)
+    target = merton_rule(1.03)(v, torch.zeros(4, dtype=torch.long), 11)
+    assert target.tolist() == [10, 10, 5, 1]
+
+
+def test_paired_gain_of_a_policy_with_itself_is_exactly_zero():
+    """A policy that buys one level per step from the agent's start is the constrained
+    buy-and-hold: on the evaluation's paths its paired gain is exactly 0."""
+    n, seed = 64, 3
+    env = PortfolioEnv(n, seed=seed, initial_position=0.5)
+    r = env.rollout(env.max_steps, lambda td: td.set("action", torch.full((n,), 2)))
+    mask = torch.ones(n, env.max_steps, dtype=torch.bool)
+    m = env.task().metrics(r, mask, seed)
+    for gain in ("sharpe_gain", "log_wealth_gain"):
+        for stat in ("mean", "ci_low", "ci_high"):
+            assert m[f"paired/buy_and_hold_constrained/{gain}/{stat}"] == 0.0
+    s = env.task().summary(m)
+    assert set(s) == {"sharpe", "log_wealth", "baselines", "paired"}
+    for name, gains in s["paired"].items():
+        for g in gains.values():
+            assert g["ci_low"] <= g["mean"] <= g["ci_high"], name

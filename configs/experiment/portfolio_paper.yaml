@@ -24,5 +24,5 @@ algorithm:
   step: norm
   delta: 2.0
 eval:
-  episodes: 1000
+  episodes: 10000   # held-out paths: the paired comparison needs them (issue [portfolio])
   every: 5
