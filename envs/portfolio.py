@@ -11,13 +11,24 @@ v as "(v_hat - v) S dt" and its noise as "v dB~"; we read them as the mean-rever
 multiplicative noise (the S in the drift is a garbled kappa: a drift proportional to the price
 would not be mean-reverting).
 
-The scheme: exact in S given v over the step, and a splitting in v that keeps it positive
-(the mean reversion solved exactly, then the multiplicative noise exactly):
+Two readings of the volatility noise are offered (``vol_noise``):
+
+- ``"multiplicative"`` (the default, as printed): sigma_v v dB~;
+- ``"sqrt"`` (Heston / CIR style): sigma_v sqrt(v) dB~.
+
+The scheme: exact in S given v over the step; in v, for ``multiplicative`` a splitting that keeps
+it positive (the mean reversion solved exactly, then the multiplicative noise exactly):
 
     log S' = log S + (mu - v / 2) dt + sqrt(v dt) Z,
-    v* = v_hat + (v - v_hat) exp(-kappa dt),   v' = v* exp(sigma_v sqrt(dt) Z~ - sigma_v^2 dt / 2).
+    v* = v_hat + (v - v_hat) exp(-kappa dt),   v' = v* exp(sigma_v sqrt(dt) Z~ - sigma_v^2 dt / 2);
 
-E[v_t] = v_hat + (v_0 - v_hat) exp(-kappa t) and E[S_t / S_0] = exp(mu t) hold exactly under it.
+for ``sqrt`` a log-normal draw matched to the CIR transition's exact conditional mean v* and
+variance s2 = v sigma_v^2 e (1 - e) / kappa + v_hat sigma_v^2 (1 - e)^2 / (2 kappa),
+e = exp(-kappa dt): v' = v* exp(w Z~ - w^2 / 2) with w^2 = log(1 + s2 / v*^2) (positive, and the
+first two conditional moments exact).
+
+Under both, E[v_t] = v_hat + (v_0 - v_hat) exp(-kappa t) and E[S_t / S_0] = exp(mu t) hold
+exactly.
 
 The investor holds a fraction A_t in {0, 0.1, ..., 1} of its wealth in the stock. Actions are
 small changes of the position (by default -0.1, 0, +0.1), which makes the problem sequential.
@@ -73,6 +84,8 @@ class PortfolioEnv(BatchedTorchEnv):
             where the capped Merton fraction min(mu / v, 1) sits most of the time.
         initial_volatility: v_0, or ``"stationary"`` for a draw after a one-year burn-in.
         returns_window: k recent stock returns added to the observation (0: none).
+        vol_noise: ``"multiplicative"`` or ``"sqrt"``: the reading of the volatility noise (see
+            the module docstring).
         reward: ``"log"`` (the per-step log growth, additive: Figure 5) or ``"sharpe"`` (the
             episode's modified Sharpe ratio, paid at its last step: a path-dependent reward
             that policy search optimises directly, Figure 4).
@@ -96,6 +109,7 @@ class PortfolioEnv(BatchedTorchEnv):
         returns_window: int = 0,
         reward: str = "log",
         noise: bool = True,
+        vol_noise: str = "multiplicative",
         device: str | torch.device = "cpu",
         seed: int | None = None,
     ):
@@ -112,6 +126,9 @@ class PortfolioEnv(BatchedTorchEnv):
             raise ValueError(
                 f"initial_volatility must be > 0 or 'stationary', got {initial_volatility}"
             )
+        if vol_noise not in ("multiplicative", "sqrt"):
+            raise ValueError(f"vol_noise must be 'multiplicative' or 'sqrt', got {vol_noise!r}")
+        self.vol_noise = vol_noise
         if reward not in ("log", "sharpe"):
             raise ValueError(f"reward must be 'log' or 'sharpe', got {reward!r}")
         self.reward_kind = reward
@@ -120,6 +137,7 @@ class PortfolioEnv(BatchedTorchEnv):
             "window": window, "levels": levels, "moves": tuple(moves),
             "initial_position": initial_position, "initial_volatility": initial_volatility,
             "returns_window": returns_window, "reward": reward, "noise": noise,
+            "vol_noise": vol_noise,
         }  # fmt: skip
         if returns_window < 0:
             raise ValueError(f"returns_window must be >= 0, got {returns_window}")
@@ -173,12 +191,17 @@ class PortfolioEnv(BatchedTorchEnv):
         log_return = (self.mu - v / 2) * dt + torch.sqrt(v * dt) * self._normal()
         # Lie splitting: the mean reversion solved exactly, then the multiplicative noise exactly.
         # Both keep v > 0, neither blows up for small v, and E[v] is propagated exactly.
-        v = self.v_hat + (v - self.v_hat) * math.exp(-self.kappa * dt)
-        if self.noise:
-            v = v * torch.exp(
-                self.sigma_v * math.sqrt(dt) * self._normal() - self.sigma_v**2 / 2 * dt
-            )
-        return log_return, v
+        e = math.exp(-self.kappa * dt)
+        mean = self.v_hat + (v - self.v_hat) * e
+        if not self.noise:
+            return log_return, mean
+        if self.vol_noise == "multiplicative":
+            w2 = torch.full_like(v, self.sigma_v**2 * dt)
+        else:  # the CIR transition's exact conditional variance, matched by a log-normal
+            s2 = self.sigma_v**2 * (v * e * (1 - e) / self.kappa
+                                    + self.v_hat * (1 - e) ** 2 / (2 * self.kappa))  # fmt: skip
+            w2 = torch.log1p(s2 / mean**2)
+        return log_return, mean * torch.exp(w2.sqrt() * self._normal() - w2 / 2)
 
     def _init_state(self, mask: torch.Tensor) -> None:
         v0 = torch.full_like(

@@ -78,10 +78,11 @@ def test_portfolio_without_noise_full_investment_is_the_stock():
     assert (env.log_price > 0).all()
 
 
-def test_portfolio_moments_match_the_sde():
+@pytest.mark.parametrize("vol_noise", ["multiplicative", "sqrt"])
+def test_portfolio_moments_match_the_sde(vol_noise):
     """E[v_t] = v_hat + (v_0 - v_hat) e^{-kappa t} and E[S_t / S_0] = e^{mu t}, at small dt."""
     n, dt, v0 = 20_000, 1 / 2520, 0.6
-    env = PortfolioEnv(n, dt=dt, window=0.1, initial_volatility=v0, seed=0)
+    env = PortfolioEnv(n, dt=dt, window=0.1, initial_volatility=v0, seed=0, vol_noise=vol_noise)
     env.reset()
     v, growth = [], []
     for _ in range(env.max_steps):
@@ -96,8 +97,11 @@ def test_portfolio_moments_match_the_sde():
     assert abs(growth.mean() - es) < 4 * se_s + 1e-3
 
 
-def test_portfolio_volatility_stays_positive():
-    env = PortfolioEnv(4096, sigma_v=8.0, kappa=30.0, dt=1 / 52, window=2.0, seed=3)
+@pytest.mark.parametrize("vol_noise", ["multiplicative", "sqrt"])
+def test_portfolio_volatility_stays_positive(vol_noise):
+    env = PortfolioEnv(
+        4096, sigma_v=8.0, kappa=30.0, dt=1 / 52, window=2.0, seed=3, vol_noise=vol_noise
+    )
     r = env.rollout(env.max_steps, break_when_any_done=False)
     assert (r["next", "observation"][..., 0] > 0).all()
     assert torch.isfinite(r["next", "reward"]).all()
@@ -247,3 +251,18 @@ def test_paired_gain_of_a_policy_with_itself_is_exactly_zero():
     for name, gains in s["paired"].items():
         for g in gains.values():
             assert g["ci_low"] <= g["mean"] <= g["ci_high"], name
+
+
+def test_sqrt_reading_matches_the_cir_conditional_variance():
+    """One step of the sqrt reading from v: mean v* and the CIR variance, exactly in law."""
+    n, dt, v = 200_000, 1 / 252, 0.2
+    env = PortfolioEnv(n, dt=dt, initial_volatility=v, seed=1, vol_noise="sqrt")
+    _, v1 = env._market_step(torch.full((n,), v, dtype=torch.float64))
+    e = math.exp(-env.kappa * dt)
+    mean = env.v_hat + (v - env.v_hat) * e
+    var = env.sigma_v**2 * (
+        v * e * (1 - e) / env.kappa + env.v_hat * (1 - e) ** 2 / (2 * env.kappa)
+    )
+    assert float(v1.min()) > 0
+    assert float(v1.mean()) == pytest.approx(mean, abs=4 * math.sqrt(var / n))
+    assert float(v1.var()) == pytest.approx(var, rel=0.05)

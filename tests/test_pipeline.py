@@ -83,7 +83,7 @@ def test_two_iterations_per_experiment_through_train_py(tmp_path, experiment, te
     if experiment == "mountain_car_paper":  # a fixed start: the task knows its optimum
         assert {"eval_steps_to_goal", "optimal_steps", "near_optimal_iteration"} <= set(summary)
         assert summary["optimal_steps"] == 102
-    if experiment == "portfolio_paper":  # paired gains over the references on the same paths
+    if experiment.startswith("portfolio"):  # paired gains over the references on the same paths
         assert {"sharpe", "log_wealth", "baselines", "paired"} <= set(summary)
         assert {"buy_and_hold", "best_fixed", "merton"} <= set(summary["baselines"])
         for gains in summary["paired"].values():
