@@ -34,19 +34,31 @@ def key_and_value(draw):
     return key, draw(st.sampled_from(INTS if is_int(key) else FLOATS))
 
 
+def check(key, value, run_dir) -> None:
+    try:
+        cfg = validate(compose_config([*TINY, f"run_dir={run_dir}", f"{key}={value}"]))
+    except (ValueError, ConfigCompositionException) as err:
+        assert key in str(err) or key.split(".")[-1] in str(err), (key, value, str(err))
+        return
+    assert math.isfinite(run(cfg)), (key, value)
+
+
 @settings(
     max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 @given(case=key_and_value())
 def test_a_numeric_value_is_refused_naming_its_key_or_trains(case, tmp_path_factory):
     key, value = case
-    run_dir = tmp_path_factory.mktemp("fuzz")
-    try:
-        cfg = validate(compose_config([*TINY, f"run_dir={run_dir}", f"{key}={value}"]))
-    except (ValueError, ConfigCompositionException) as err:
-        assert key in str(err) or key.split(".")[-1] in str(err), (key, value, str(err))
-        return
-    assert math.isfinite(run(cfg)) or cfg.env.name == "portfolio", (key, value)
+    check(key, value, tmp_path_factory.mktemp("fuzz"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "key, value", [(k, v) for k in KEYS for v in (INTS if is_int(k) else FLOATS)]
+)
+def test_the_whole_grid(key, value, tmp_path):
+    """Every key x every value of the strategy above (336 cases, a few minutes)."""
+    check(key, value, tmp_path)
 
 
 def test_every_numeric_key_has_a_range():
