@@ -15,6 +15,8 @@ reaching the top (discounted by the return's gamma^t), 0 otherwise. Gymnasium's 
 
 from __future__ import annotations
 
+import math
+
 from functools import lru_cache
 from typing import Literal
 
@@ -38,6 +40,14 @@ def _push(action: torch.Tensor, num_actions: int) -> torch.Tensor:
     """Action index -> push in {-1, 0, +1}."""
     a = action.to(torch.float64)
     return a - 1.0 if num_actions == 3 else 2.0 * a - 1.0
+
+
+def energy(x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """The car's mechanical energy in the discrete dynamics' units, scaled to 0 at the valley's
+    bottom at rest and 1 at the goal at rest: potential GRAVITY sin(3x) / 3 plus v^2 / 2."""
+    e = GRAVITY * torch.sin(3 * x) / 3 + v * v / 2
+    low, high = -GRAVITY / 3, GRAVITY * math.sin(3 * GOAL_POSITION) / 3
+    return (e - low) / (high - low)
 
 
 def _dynamics(x, v, push, back: str):
@@ -64,6 +74,11 @@ class MountainCarEnv(BatchedTorchEnv):
         start_state: (x, v) of the fixed start.
         back: ``"penalty"`` (leaving x < -1.2 ends the episode) or ``"wall"`` (gymnasium).
         reward: ``"paper"`` (+1 at the goal, -1 out of the back) or ``"gym"`` (-1 per step).
+        shaping: c >= 0 of a potential-based shaping term (Ng, Harada & Russell 1999) added to
+            the reward, c (gamma Phi(s') - Phi(s)) with Phi = ``energy`` and Phi = 0 after a
+            termination: it leaves the optimal policies of the discounted problem unchanged
+            (for ``shaping_gamma`` = the learner's gamma) and pays for pumping energy. 0: none.
+        shaping_gamma: the gamma of the shaping term.
         max_steps: horizon; the episode is truncated after it.
         device, seed: see ``BatchedTorchEnv``.
 
@@ -80,9 +95,17 @@ class MountainCarEnv(BatchedTorchEnv):
         back: Literal["penalty", "wall"] = "penalty",
         reward: Literal["paper", "gym"] = "paper",
         max_steps: int = 400,
+        shaping: float = 0.0,
+        shaping_gamma: float = 1.0,
         device: str | torch.device = "cpu",
         seed: int | None = None,
     ):
+        if not (math.isfinite(shaping) and shaping >= 0 and 0 <= shaping_gamma <= 1):
+            raise ValueError(
+                f"shaping must be finite and >= 0 and shaping_gamma in [0, 1], got "
+                f"{shaping}, {shaping_gamma}"
+            )
+        self.shaping, self.shaping_gamma = float(shaping), float(shaping_gamma)
         for name, value, allowed in (
             ("num_actions", num_actions, (2, 3)),
             ("start", start, ("fixed", "uniform", "state_space", "mixed")),
@@ -135,13 +158,18 @@ class MountainCarEnv(BatchedTorchEnv):
 
     def _transition(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         push = _push(action.reshape(self.batch_size), self.num_actions)
+        before = energy(self.x, self.v) if self.shaping else None
         self.x, self.v, out_back = _dynamics(self.x, self.v, push, self.back)
         at_goal = (self.x >= GOAL_POSITION) & (self.v >= 0)
         if self.reward_kind == "paper":
             reward = at_goal.double() - out_back.double()
         else:
             reward = -torch.ones_like(self.x)
-        return reward, at_goal | out_back
+        done = at_goal | out_back
+        if before is not None:
+            after = torch.where(done, 0.0, energy(self.x, self.v))
+            reward = reward + self.shaping * (self.shaping_gamma * after - before)
+        return reward, done
 
     def _observe(self):
         return self._td(observation=torch.stack([self.x, self.v], -1).to(torch.float32))

@@ -17,6 +17,7 @@ from envs import (
     optimal_steps,
 )
 from envs.portfolio import merton_rule
+from kernel_rl.evaluation import first_episode_mask
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -266,3 +267,24 @@ def test_sqrt_reading_matches_the_cir_conditional_variance():
     assert float(v1.min()) > 0
     assert float(v1.mean()) == pytest.approx(mean, abs=4 * math.sqrt(var / n))
     assert float(v1.var()) == pytest.approx(var, rel=0.05)
+
+
+def test_energy_shaping_is_potential_based():
+    """With gamma = 1 the shaped return of an episode is the raw return minus c Phi(s_0)
+    (Phi = 0 after a termination), so every policy's value moves by the same start-only term."""
+    from envs.mountain_car import energy
+
+    kw = dict(num_actions=3, start="uniform", back="wall", reward="gym", max_steps=300, seed=4)
+    raw, shaped = MountainCarEnv(64, **kw), MountainCarEnv(64, shaping=10.0, **kw)
+    policy = lambda td: td.set("action", (td["observation"][:, 1] > 0).long() * 2)  # noqa: E731
+    r0 = raw.rollout(300, policy, break_when_any_done=False)
+    r1 = shaped.rollout(300, policy, break_when_any_done=False)
+    mask = first_episode_mask(r0["next", "done"])
+    assert r0["next", "terminated"].reshape(64, -1).any(1).all()  # the energy pump gets there
+    g0 = torch.where(mask, r0["next", "reward"].squeeze(-1).double(), 0.0).sum(1)
+    g1 = torch.where(mask, r1["next", "reward"].squeeze(-1).double(), 0.0).sum(1)
+    obs = r0["observation"][:, 0].double()
+    torch.testing.assert_close(g1, g0 - 10.0 * energy(obs[:, 0], obs[:, 1]), atol=1e-4, rtol=0)
+    assert float(energy(torch.tensor(0.5), torch.tensor(0.0))) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="shaping"):
+        MountainCarEnv(1, shaping=-1.0)
