@@ -16,6 +16,8 @@ seed: 0
 device: cpu          # cpu | cuda | cuda:N
 run_dir: null        # where outputs go (null: Hydra's run dir)
 resume: null         # a run dir or a checkpoint file to continue from
+resume_allow_changes: false  # resume with config changes beyond iterations/logger/eval/... (listed)
+threads: null        # torch threads (null: all cores; under joblib, the cores shared among jobs)
 checkpoint_every: 10
 plots: true
 eval:

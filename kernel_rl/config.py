@@ -181,6 +181,7 @@ class TrainConfig:
     run_dir: str | None = None
     resume: str | None = None
     resume_allow_changes: bool = False
+    threads: int | None = None  # torch threads; None: all cores, or their share per parallel job
     checkpoint_every: int = 10
     plots: bool = True
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -214,6 +215,7 @@ INF = math.inf
 RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "seed": (0, 2**31 - 1, True, True),
     "checkpoint_every": (0, 1e9, False, True),
+    "threads": (0, 4096, False, True),
     "env.batch_size": (0, 2**20, False, True),
     "env.max_steps": (0, 1e7, False, True),
     "policy.capacity": (0, 1e8, False, True),

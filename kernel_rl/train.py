@@ -57,6 +57,23 @@ def output_dir(cfg: DictConfig) -> Path:
     return path
 
 
+def size_threads(cfg: DictConfig) -> int:
+    """Set torch's thread count: ``threads`` if given; inside a Hydra launcher that runs
+    ``n_jobs`` jobs at once on this machine (joblib), the cores divided among them (two 2-thread
+    jobs on 2 cores ran dense kernel sums ~30x slower); else torch's default. Returns it."""
+    from hydra.core.hydra_config import HydraConfig
+
+    n = cfg.threads
+    if n is None and HydraConfig.initialized():
+        jobs = HydraConfig.get().launcher.get("n_jobs")
+        cores = os.cpu_count() or 1
+        if jobs is not None:
+            n = max(1, cores // (cores if jobs < 0 else max(1, min(jobs, cores))))
+    if n is not None:
+        torch.set_num_threads(int(n))
+    return torch.get_num_threads()
+
+
 def iteration_seed(seed: int, iteration: int) -> int:
     return (seed * 1_000_003 + iteration) % (2**31)
 
@@ -290,6 +307,7 @@ def finish(
         "eval_return": final["return"], "eval_episode_length": final["episode_length"],
         "iterations": state.iteration, "env_steps": state.env_steps,
         "wall_time_s": state.wall_time_s, "num_kernels": parts.optimizer.function.num_kernels,
+        "threads": torch.get_num_threads(),
         "checkpoint": str(path), "interrupted": interrupted, "eval": final, **task.reference,
         **task.summary(final),
     }  # fmt: skip
@@ -312,6 +330,7 @@ def finish(
 def run(cfg: DictConfig) -> float:
     """Train a kernel policy as the config says; returns the final evaluation return."""
     cfg = validate(cfg)
+    size_threads(cfg)
     run_dir = output_dir(cfg)
     torch.manual_seed(cfg.seed)
     parts = builders.build(cfg, run_dir)

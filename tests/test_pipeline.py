@@ -112,6 +112,9 @@ def test_multirun_two_jobs(tmp_path, test_size, fixed_run_dir):
     assert len(summaries) == 2
     seeds = {OmegaConf.load(p.parent / "config.yaml").seed for p in summaries}
     assert seeds == {0, 1}
+    # two parallel jobs share the cores instead of oversubscribing them
+    threads = {json.loads(p.read_text())["threads"] for p in summaries}
+    assert threads == {max(1, (os.cpu_count() or 1) // 2)}
 
 
 def final_coefficients(checkpoint):
