@@ -3,6 +3,7 @@ device: cpu
 run_dir: /work/main/reports/runs/ablation/4/4
 resume: null
 resume_allow_changes: false
+threads: null
 checkpoint_every: 10
 plots: false
 env:
