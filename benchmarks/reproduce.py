@@ -326,8 +326,13 @@ def gym_lines(sec: dict) -> list[str]:
     lines = [
         "## Mountain Car on gymnasium's MountainCar-v0 (100 seeded resets, 200-step limit)",
         "",
-        f"Measured: {sec['date']}. `experiment=mountain_car_gym` (the vanilla learner, not "
-        "re-tuned); trained on the batched clone with gymnasium's starts and rewards.",
+        f"Measured: {sec['date']}. `experiment=mountain_car_gym` ("
+        + sec.get(
+            "learner",
+            "the vanilla learner of the first reproduction, not re-tuned; "
+            "trained on the batched clone with gymnasium's starts and rewards",
+        )
+        + "); evaluated greedily on gymnasium's own MountainCar-v0.",
         "",
         "| seed | env steps | mean return | success rate |",
         "| --- | --- | --- | --- |",
@@ -434,7 +439,13 @@ def main() -> None:
         sections["ppo"] = {"date": today, "data": ppo(out, ppo_seeds, budget)}
     if "gym" in wanted:
         gym_seeds = seeds[: max(2, len(seeds) // 2)]
-        sections["gym"] = {"date": today, "data": mountain_car_gym(out, gym_seeds, short)}
+        sections["gym"] = {
+            "date": today,
+            "data": mountain_car_gym(out, gym_seeds, short),
+            "learner": "natural direction, KL step max_kl 0.1, kernel critic; trained on the "
+            "batched clone with gymnasium's starts and rewards plus potential-based energy "
+            "shaping (c = 10, gamma 0.99); 30 iterations x 8 cars x 200 steps",
+        }
     if "portfolio" in wanted:
         pf_seeds = seeds[: 2 if args.quick else 5]
         quick_pf = ["algorithm.iterations=4", "eval.episodes=200"] if args.quick else []

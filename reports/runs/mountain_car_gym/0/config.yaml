@@ -2,41 +2,53 @@ seed: 0
 device: cpu
 run_dir: /work/main/reports/runs/mountain_car_gym/0
 resume: null
+resume_allow_changes: false
+threads: null
 checkpoint_every: 10
 plots: false
 env:
   name: mountain_car
   eval_name: MountainCar-v0
-  batch_size: 32
+  batch_size: 8
   max_steps: 200
   options:
     num_actions: 3
+    max_steps: ${env.max_steps}
     start: uniform
     back: wall
     reward: gym
+    shaping: 10.0
+    shaping_gamma: 0.99
   eval_options: {}
 kernel:
-  name: rbf
+  _target_: kernel_rl.kernels.RBFKernel
   lengthscale: 0.2
-  nu: 2.5
 policy:
   head: auto
   capacity: 2000
   normalize: bounds
   init_log_std: 0.0
+  mean_bound: 3.0
   parametric_hidden: []
   parametric_lr: 0.001
   backend: dense
   atol: 0.0001
 algorithm:
   name: batch
-  iterations: 7
+  iterations: 30
   gamma: 0.99
   returns: reward_to_go
-  baseline: mean
+  baseline: critic
+  episodes: all
   normalize_advantage: false
   entropy_coef: 0.0
-  step: norm
+  direction: natural
+  basis: auto
+  basis_size: 625
+  fisher_regularization: 0.001
+  fisher_samples: null
+  step: kl
+  max_kl: 0.1
   eta: 1.0
   delta: 5.0
   decay_steps: 10.0
@@ -48,23 +60,24 @@ algorithm:
   beta: 0.95
   update_every: 50
 critic:
-  name: none
-  advantage: mc
+  name: kernel
+  advantage: gae
   gae_lambda: 0.95
   hidden:
   - 64
   - 64
   lr: 0.001
   updates: 5
-  ridge: 0.01
-  budget: 500
-  lengthscale: 0.3
+  ridge: 0.0001
+  budget: 625
+  lengthscale: null
+  sweeps: 3
+  max_samples: null
 compression:
   name: random
   budget: 1500
   tol: 0.0
   eps: 1.0e-08
-  gradient_budget: null
 collector:
   name: sync
   num_workers: 2
@@ -77,3 +90,4 @@ eval:
   greedy: true
   stochastic: false
   seed: 12345
+  stop_near_optimal: false
