@@ -2,6 +2,8 @@ seed: 0
 device: cpu
 run_dir: /work/main/reports/runs/portfolio_paper/0
 resume: null
+resume_allow_changes: false
+threads: null
 checkpoint_every: 10
 plots: true
 env:
@@ -12,18 +14,18 @@ env:
   options:
     dt: 0.003968253968253968
     window: 0.16666666666666666
-    initial_position: 0.5
+    initial_position: 1.0
     reward: sharpe
   eval_options: {}
 kernel:
-  name: rbf
+  _target_: kernel_rl.kernels.RBFKernel
   lengthscale: 0.3
-  nu: 2.5
 policy:
   head: auto
   capacity: 2000
   normalize: none
   init_log_std: 0.0
+  mean_bound: 3.0
   parametric_hidden: []
   parametric_lr: 0.001
   backend: dense
@@ -34,9 +36,16 @@ algorithm:
   gamma: 1.0
   returns: total
   baseline: mean
+  episodes: all
   normalize_advantage: false
   entropy_coef: 0.0
+  direction: vanilla
+  basis: samples
+  basis_size: 625
+  fisher_regularization: 0.001
+  fisher_samples: null
   step: norm
+  max_kl: 0.5
   eta: 1.0
   delta: 2.0
   decay_steps: 10.0
@@ -56,15 +65,16 @@ critic:
   - 64
   lr: 0.001
   updates: 5
-  ridge: 0.01
+  ridge: 0.0001
   budget: 500
-  lengthscale: 0.3
+  lengthscale: null
+  sweeps: 1
+  max_samples: null
 compression:
   name: random
   budget: 1500
   tol: 0.0
   eps: 1.0e-08
-  gradient_budget: null
 collector:
   name: sync
   num_workers: 2
@@ -72,8 +82,9 @@ logger:
   name: csv
   progress: false
 eval:
-  episodes: 1000
+  episodes: 10000
   every: 5
   greedy: true
   stochastic: false
   seed: 12345
+  stop_near_optimal: false
