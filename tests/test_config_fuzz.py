@@ -57,7 +57,7 @@ def test_a_numeric_value_is_refused_naming_its_key_or_trains(case, tmp_path_fact
     "key, value", [(k, v) for k in KEYS for v in (INTS if is_int(k) else FLOATS)]
 )
 def test_the_whole_grid(key, value, tmp_path):
-    """Every key x every value of the strategy above (336 cases, a few minutes)."""
+    """Every key x every value of the strategy above (279 cases, about a minute)."""
     check(key, value, tmp_path)
 
 
