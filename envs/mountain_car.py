@@ -16,7 +16,6 @@ reaching the top (discounted by the return's gamma^t), 0 otherwise. Gymnasium's 
 from __future__ import annotations
 
 import math
-
 from functools import lru_cache
 from typing import Literal
 
