@@ -104,6 +104,8 @@ ABLATION = {
     "kernel critic alone (GAE, fitted TD(lambda); vanilla direction on the grid, norm step)": (
         ["algorithm.direction=vanilla", "algorithm.basis=grid", "algorithm.step=norm",
          "algorithm.delta=10"], 8),
+    "natural + KL + kernel critic + the previous batch reused, importance-weighted (§5)": (
+        ["algorithm.reuse_batches=1"], 8),
     "natural + KL + kernel critic (GAE, fitted TD(lambda)): the defaults": ([], 8),
 }  # fmt: skip
 

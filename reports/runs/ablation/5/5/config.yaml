@@ -1,7 +1,9 @@
 seed: 5
 device: cpu
-run_dir: /work/main/reports/runs/ablation/4/5
+run_dir: /work/main/reports/runs/ablation/5/5
 resume: null
+resume_allow_changes: false
+threads: null
 checkpoint_every: 10
 plots: false
 env:
@@ -11,20 +13,21 @@ env:
   max_steps: 400
   options:
     num_actions: 2
+    max_steps: ${env.max_steps}
     start: mixed
     back: penalty
     reward: paper
   eval_options:
     start: fixed
 kernel:
-  name: rbf
+  _target_: kernel_rl.kernels.RBFKernel
   lengthscale: 0.1
-  nu: 2.5
 policy:
   head: auto
   capacity: 2000
   normalize: bounds
   init_log_std: 0.0
+  mean_bound: 3.0
   parametric_hidden: []
   parametric_lr: 0.001
   backend: dense
@@ -50,7 +53,7 @@ algorithm:
   decay_steps: 10.0
   decay_power: 1.0
   regularization: 0.0
-  reuse_batches: 0
+  reuse_batches: 1
   importance: self_normalized
   importance_clip: 10.0
   beta: 0.95
