@@ -22,6 +22,7 @@ from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from envs import env_exists
 from kernel_rl.kernel_sum.tree import tree_supports
 from kernel_rl.kernels import Kernel
+from kernel_rl.objectives.advantage import RETURNS
 
 __all__ = [
     "EnvConfig",
@@ -208,6 +209,8 @@ def _choices(key: str, value: Any, allowed: tuple) -> None:
 
 
 INF = math.inf
+#: normalised observation units: below this a kernel sees only its own centre (and x / l overflows)
+LENGTHSCALE_RANGE = (1e-6, 1e6)
 #: the allowed range of every numeric key, (low, high, low included, high included); keys whose
 #: value may be null are checked only when set. Every number is also checked to be finite. Sizes
 #: are capped far above any run this machine class can hold, so that a typo (1e12 envs) fails
@@ -244,7 +247,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "critic.updates": (0, 1e6, False, True),
     "critic.ridge": (0, INF, False, False),
     "critic.budget": (0, 1e6, False, True),
-    "critic.lengthscale": (1e-6, 1e6, True, True),
+    "critic.lengthscale": (*LENGTHSCALE_RANGE, True, True),
     "critic.sweeps": (0, 100, False, True),
     "critic.max_samples": (0, 1e9, False, True),
     "compression.budget": (0, 1e8, False, True),
@@ -255,8 +258,6 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "eval.every": (0, 1e9, False, True),
     "eval.seed": (0, 2**31 - 1, True, True),
 }
-#: normalised observation units: below this a kernel sees only its own centre (and x / l overflows)
-LENGTHSCALE_RANGE = (1e-6, 1e6)
 
 
 def _range_text(lo: float, hi: float, lo_in: bool, hi_in: bool) -> str:
@@ -361,7 +362,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     if p.backend == "tree" and not tree_supports(kernel):
         raise ValueError(f"policy.backend=tree cannot sum {kernel!r} (no compiled profile)")
     _choices("algorithm.name", a.name, ("batch", "online"))
-    _choices("algorithm.returns", a.returns, ("total", "discounted_reward_to_go", "reward_to_go"))
+    _choices("algorithm.returns", a.returns, RETURNS)
     _choices("algorithm.baseline", a.baseline, ("none", "mean", "critic"))
     _choices("algorithm.episodes", a.episodes, ("first", "all"))
     _choices("algorithm.direction", a.direction, ("vanilla", "natural"))
