@@ -11,6 +11,7 @@ defaults:
   - collector: sync
   - logger: csv
   - experiment: null
+  - hparams_search: null   # an Optuna search space (with -m): hparams_search=mountain_car_optuna
 
 seed: 0
 device: cpu          # cpu | cuda | cuda:N

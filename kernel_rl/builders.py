@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -210,20 +212,64 @@ def make_evaluator(cfg: DictConfig) -> Evaluator:
 
 
 def make_logger(cfg: DictConfig, run_dir: Path) -> Logger:
-    if cfg.logger.name == "tensorboard":
+    """The ``logger`` group's torchrl logger, with the resolved config logged as its params
+    (flat dotted keys)."""
+    logger: Logger
+    if cfg.logger.name == "mlflow":
+        from torchrl.record.loggers.mlflow import MLFlowLogger
+
+        uri, artifacts = cfg.logger.tracking_uri, None
+        if uri is None:  # a store of the run's own, its artifacts beside it
+            uri = f"sqlite:///{(run_dir / 'mlflow.db').resolve()}"
+            artifacts = (run_dir / "mlartifacts").resolve().as_uri()
+        logger = MLFlowLogger(cfg.logger.experiment, uri, artifact_location=artifacts)
+    elif cfg.logger.name == "tensorboard":
         from torchrl.record.loggers import TensorboardLogger
 
-        return TensorboardLogger("logs", log_dir=str(run_dir))
-    return CSVLogger("logs", log_dir=str(run_dir))
+        logger = TensorboardLogger("logs", log_dir=str(run_dir))
+    else:
+        logger = CSVLogger("logs", log_dir=str(run_dir))
+    logger.log_hparams(flat_config(cfg))
+    return logger
+
+
+def flat_config(cfg: DictConfig) -> dict[str, str]:
+    """The resolved config as ``{"algorithm.gamma": "0.98", ...}`` (lists as their repr)."""
+    flat: dict[str, str] = {}
+
+    def visit(node: Any, prefix: str) -> None:
+        if isinstance(node, dict) and node:
+            for k, v in node.items():
+                visit(v, f"{prefix}{k}.")
+        else:
+            flat[prefix[:-1]] = str(node)
+
+    visit(OmegaConf.to_container(cfg, resolve=True), "")
+    return flat
+
+
+def close_logger(logger: Logger, artifacts: list[Path]) -> None:
+    """End the logger's run: with mlflow, ``artifacts`` (the files that exist) are logged and
+    the run is marked finished."""
+    if type(logger).__name__ == "MLFlowLogger":
+        import mlflow
+
+        for path in artifacts:
+            if path.is_file():
+                mlflow.log_artifact(str(path))
+        mlflow.end_run()
 
 
 def make_collector(cfg: DictConfig, env: EnvBase, actor, frames: int, reset_each: bool):
-    """A torchrl collector of ``frames`` steps per env copy set (``[B, T]`` batches)."""
+    """A torchrl collector of ``frames`` steps per env copy set: ``[B, T]`` batches, or
+    ``[workers, B, T]`` with ``collector=multi_sync | ray``."""
     common = dict(
         total_frames=-1, reset_at_each_iter=reset_each, auto_register_policy_transforms=False
     )
+    workers = cfg.collector.num_workers
+    if cfg.collector.name == "ray":
+        return make_ray_collector(cfg, actor, frames, reset_each)
     if cfg.collector.name == "multi_sync":
-        workers = cfg.collector.num_workers
         return MultiSyncCollector(
             [lambda: make_env(cfg)] * workers,
             actor,
@@ -235,6 +281,40 @@ def make_collector(cfg: DictConfig, env: EnvBase, actor, frames: int, reset_each
             **common,
         )
     return Collector(env, actor, frames_per_batch=frames, **common)
+
+
+def make_ray_collector(cfg: DictConfig, actor, frames: int, reset_each: bool):
+    """torchrl's ``RayCollector``: ``collector.num_workers`` remote ``Collector`` objects, each
+    of ``frames`` steps of its own ``env.batch_size`` copies, stacked into ``[workers, B, T]``. The
+    policy reaches them through Ray's weight sync (``update_policy_weights_``); the Ray instance
+    is the cluster at ``collector.ray_address``, or a local one torchrl starts and stops."""
+    from torchrl.collectors.distributed import RayCollector
+
+    c, workers = cfg.collector, cfg.collector.num_workers
+    init = {"address": c.ray_address, "include_dashboard": False, "log_to_driver": False}
+    if c.ray_address is None:
+        init["num_cpus"] = c.ray_num_cpus or os.cpu_count()
+    cuda = torch.device(cfg.device).type == "cuda"
+    collector = RayCollector(
+        [lambda: make_env(cfg)] * workers,
+        actor,
+        frames_per_batch=frames * workers,
+        total_frames=sys.maxsize,  # RayCollector has no "unbounded" (-1): the loop stops it
+        collector_class=Collector,
+        collector_kwargs={"auto_register_policy_transforms": False},
+        num_collectors=workers,
+        sync=True,
+        reset_at_each_iter=reset_each,
+        ray_init_config=init,
+        remote_configs={
+            "num_cpus": c.cpus_per_worker,
+            "num_gpus": 1 / workers if cuda else 0,
+            # each worker's torch uses the CPUs it reserved (Ray would set OMP_NUM_THREADS=1)
+            "runtime_env": {"env_vars": {"OMP_NUM_THREADS": str(c.cpus_per_worker)}},
+        },
+    )
+    collector.update_policy_weights_(actor)  # the workers' copies are the learner's from now on
+    return collector
 
 
 @dataclass

@@ -151,18 +151,29 @@ class CompressionConfig:
 
 @dataclass
 class CollectorConfig:
-    """``name``: sync (torchrl ``Collector``) | multi_sync (``MultiSyncCollector``)."""
+    """``name``: sync (torchrl ``Collector``) | multi_sync (``MultiSyncCollector``, one process
+    per worker) | ray (``RayCollector``: ``num_workers`` remote collectors of ``env.batch_size``
+    copies each, on the Ray instance at ``ray_address``, or a local one of ``ray_num_cpus`` CPUs
+    when null; each collector reserves ``cpus_per_worker`` CPUs and uses as many torch threads)."""
 
     name: str = "sync"
     num_workers: int = 2
+    ray_address: str | None = None
+    ray_num_cpus: int | None = None
+    cpus_per_worker: int = 1
 
 
 @dataclass
 class LoggerConfig:
-    """``name``: csv | tensorboard."""
+    """``name``: csv | tensorboard | mlflow (torchrl's ``MLFlowLogger``: the run's metrics, its
+    resolved config as params, checkpoint, summary and PNGs as artifacts, in the experiment
+    ``experiment`` of the tracking store ``tracking_uri``, by default
+    ``sqlite:///<run dir>/mlflow.db``)."""
 
     name: str = "csv"
     progress: bool = True
+    tracking_uri: str | None = None
+    experiment: str = "kernel_rl"
 
 
 @dataclass
@@ -254,6 +265,8 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "compression.tol": (0, 1, True, False),
     "compression.eps": (0, INF, True, False),
     "collector.num_workers": (0, 256, False, True),
+    "collector.ray_num_cpus": (0, 4096, False, True),
+    "collector.cpus_per_worker": (0, 4096, False, True),
     "eval.episodes": (0, 1e6, False, True),
     "eval.every": (0, 1e9, False, True),
     "eval.seed": (0, 2**31 - 1, True, True),
@@ -385,8 +398,13 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choices("compression.name", c.name, ("none", "random", "greedy"))
     if c.name != "none" and c.budget > p.capacity:
         raise ValueError(f"compression.budget={c.budget} exceeds policy.capacity={p.capacity}")
-    _choices("collector.name", cfg.collector.name, ("sync", "multi_sync"))
-    _choices("logger.name", cfg.logger.name, ("csv", "tensorboard"))
+    _choices("collector.name", cfg.collector.name, ("sync", "multi_sync", "ray"))
+    if cfg.collector.ray_address is not None and cfg.collector.ray_num_cpus is not None:
+        raise ValueError(
+            "collector.ray_num_cpus sizes a local Ray instance; with collector.ray_address the "
+            "cluster has its own CPUs: leave ray_num_cpus null"
+        )
+    _choices("logger.name", cfg.logger.name, ("csv", "tensorboard", "mlflow"))
     return cfg
 
 

@@ -58,17 +58,21 @@ def output_dir(cfg: DictConfig) -> Path:
 
 
 def size_threads(cfg: DictConfig) -> int:
-    """Set torch's thread count: ``threads`` if given; inside a Hydra launcher that runs
-    ``n_jobs`` jobs at once on this machine (joblib), the cores divided among them (two 2-thread
-    jobs on 2 cores ran dense kernel sums ~30x slower); else torch's default. Returns it."""
+    """Set torch's thread count: ``threads`` if given; else, inside a Hydra launcher that runs
+    several jobs at once, the job's share of the cores: ``n_jobs`` (joblib) divides them, and
+    ``cpus_per_task`` (submitit) or ``ray.remote.num_cpus`` (ray) is the share (two 2-thread jobs
+    on 2 cores ran dense kernel sums ~30x slower); else torch's default. Returns it."""
     from hydra.core.hydra_config import HydraConfig
 
     n = cfg.threads
     if n is None and HydraConfig.initialized():
-        jobs = HydraConfig.get().launcher.get("n_jobs")
+        launcher = HydraConfig.get().launcher
+        jobs = launcher.get("n_jobs")
         cores = os.cpu_count() or 1
         if jobs is not None:
             n = max(1, cores // (cores if jobs < 0 else max(1, min(jobs, cores))))
+        else:
+            n = launcher.get("cpus_per_task") or OmegaConf.select(launcher, "ray.remote.num_cpus")
     if n is not None:
         torch.set_num_threads(int(n))
     return torch.get_num_threads()
@@ -294,6 +298,7 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
         parts.generator.set_state(ckpt["generator"])
     for old in ckpt["replay"]:
         parts.replay.extend([old.to(cfg.device)])
+    parts.collector.update_policy_weights_()  # workers holding their own copy (ray) get it too
     return ckpt["state"]
 
 
@@ -316,14 +321,16 @@ def finish(
         summary["near_optimal_iteration"] = state.near_optimal.get("eval")
         summary["near_optimal_iteration_stochastic"] = state.near_optimal.get("eval_stochastic")
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    pngs: list[Path] = []
     if cfg.plots:
         title = f"{cfg.env.name}, seed {cfg.seed}"
-        plot_learning_curve(state.history, run_dir / "learning_curve.png", title)
+        pngs.append(plot_learning_curve(state.history, run_dir / "learning_curve.png", title))
         if parts.last_batch is not None:
-            plot_policy_slice(
+            pngs += plot_policy_slice(
                 parts.actor, parts.last_batch, parts.last_gradient, run_dir,
                 task.plot_dims, task.plot_names,
             )  # fmt: skip
+    builders.close_logger(parts.logger, [path, run_dir / "summary.json", *pngs])
     return final["return"]
 
 

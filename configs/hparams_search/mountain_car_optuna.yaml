@@ -1,0 +1,22 @@
+# @package _global_
+# Optuna search over the Mountain Car learner (hydra-optuna-sweeper, `pip install -e ".[distributed]"`):
+#   python train.py -m experiment=mountain_car_paper hparams_search=mountain_car_optuna hydra.sweeper.n_trials=20
+# Each trial is one run; train.py returns its final greedy evaluation return, which the sweep
+# maximises (with the paper's reward, gamma^(steps to the top): fewer steps is higher).
+# Hydra writes the best parameters and value to <sweep dir>/optimization_results.yaml.
+defaults:
+  - override /hydra/sweeper: optuna
+  - override /hydra/sweeper/sampler: tpe
+
+hydra:
+  sweeper:
+    direction: maximize
+    study_name: mountain_car
+    n_trials: 20
+    n_jobs: 1          # trials asked per batch (the launcher runs a batch's jobs)
+    sampler:
+      seed: 0
+    params:
+      kernel.lengthscale: tag(log, interval(0.03, 0.3))
+      algorithm.max_kl: tag(log, interval(0.05, 2.0))
+      algorithm.gamma: interval(0.95, 0.995)
