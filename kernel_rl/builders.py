@@ -121,6 +121,7 @@ def make_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
         mean_bound=cfg.policy.mean_bound,
         backend=cfg.policy.backend,
         atol=cfg.policy.atol,
+        tol=cfg.policy.tol,
         device=cfg.device,
     )
 

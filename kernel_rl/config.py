@@ -69,7 +69,8 @@ def kernel_schema() -> dict[str, Any]:
 class PolicyConfig:
     """``head``: auto | sigmoid | softmax | gaussian; ``normalize``: bounds | none;
     ``parametric_hidden``: hidden sizes of an MLP added to f (empty: none); ``backend``:
-    dense | tree | auto kernel sums, ``atol`` the tree's tolerance (per unit of sum |a_i|);
+    dense | tree | grid | auto kernel sums, within ``atol`` per unit of sum |a_i| or ``tol`` in
+    f's own units (one of them; see ``RKHSFunction``);
     ``mean_bound``: the Gaussian head's pre-tanh mean is c tanh(f / c) (null: f)."""
 
     head: str = "auto"
@@ -81,6 +82,7 @@ class PolicyConfig:
     parametric_lr: float = 1e-3
     backend: str = "dense"
     atol: float = 1e-4
+    tol: float = 0.0
 
 
 @dataclass
@@ -237,6 +239,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "policy.mean_bound": (0, 100, False, True),
     "policy.parametric_lr": (0, INF, False, False),
     "policy.atol": (0, 1, True, False),
+    "policy.tol": (0, INF, True, False),
     "algorithm.iterations": (0, 1e9, False, True),
     "algorithm.gamma": (0, 1, True, True),
     "algorithm.entropy_coef": (0, INF, True, False),
@@ -371,9 +374,13 @@ def validate(cfg: DictConfig) -> DictConfig:
     kernel = _kernel(k)
     _choices("policy.head", p.head, ("auto", "sigmoid", "softmax", "gaussian"))
     _choices("policy.normalize", p.normalize, ("bounds", "none"))
-    _choices("policy.backend", p.backend, ("dense", "tree", "auto"))
-    if p.backend == "tree" and not tree_supports(kernel):
-        raise ValueError(f"policy.backend=tree cannot sum {kernel!r} (no compiled profile)")
+    _choices("policy.backend", p.backend, ("dense", "tree", "grid", "auto"))
+    if p.backend in ("tree", "grid") and not tree_supports(kernel):
+        raise ValueError(f"policy.backend={p.backend} cannot sum {kernel!r} (no compiled profile)")
+    if p.atol > 0 and p.tol > 0:
+        raise ValueError(
+            f"policy.atol={p.atol} and policy.tol={p.tol}: give one tolerance (set the other to 0)"
+        )
     _choices("algorithm.name", a.name, ("batch", "online"))
     _choices("algorithm.returns", a.returns, RETURNS)
     _choices("algorithm.baseline", a.baseline, ("none", "mean", "critic"))

@@ -327,6 +327,7 @@ def make_kernel_actor(
     observation_key: str = "observation",
     backend: Backend = "dense",
     atol: float = 0.0,
+    tol: float = 0.0,
     dtype: torch.dtype | None = None,
     device: torch.device | str | None = None,
 ) -> ProbabilisticActor:
@@ -340,7 +341,7 @@ def make_kernel_actor(
         head: ``"auto"`` picks sigmoid for 2 actions, softmax for more, gaussian for a box.
         normalizer, parametric, init_log_std, mean_bound, observation_key: see
             ``KernelPolicy`` (``mean_bound`` applies to the Gaussian head only).
-        backend, atol: how f is evaluated (see ``RKHSFunction``).
+        backend, atol, tol: how f is evaluated (see ``RKHSFunction``).
 
     Returns:
         An actor writing ``"action"`` (in the spec's encoding) and ``"action_log_prob"``.
@@ -360,6 +361,7 @@ def make_kernel_actor(
         device=device,
         backend=backend,
         atol=atol,
+        tol=tol,
     )
     policy = KernelPolicy(
         function, head, normalizer, parametric, init_log_std, [observation_key], mean_bound
@@ -377,6 +379,7 @@ def make_kernel_actor(
         "observation_key": observation_key,
         "backend": backend,
         "atol": float(atol),
+        "tol": float(tol),
         "dtype": str(function.centres.dtype).removeprefix("torch."),
         "parametric": parametric is not None,
     }

@@ -7,21 +7,18 @@ function per output (per action for a softmax policy). The RKHS of such function
 
 from __future__ import annotations
 
-import math
-from typing import Literal
+from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
 
-from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, dense_kernel_sum, inner_product
-from kernel_rl.kernel_sum.tree import KDTree, tree_supports
+from kernel_rl.kernel_sum.backends import Backend, check_tolerance, make_sum, pick
+from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, inner_product
+from kernel_rl.kernel_sum.grid import MAX_DIM
+from kernel_rl.kernel_sum.tree import tree_supports
 from kernel_rl.kernels import Kernel
 
-__all__ = ["RKHSFunction"]
-
-
-#: how an RKHS function is summed
-Backend = Literal["dense", "tree", "auto"]
+__all__ = ["Backend", "RKHSFunction"]
 
 
 class RKHSFunction(nn.Module):
@@ -39,19 +36,19 @@ class RKHSFunction(nn.Module):
         capacity: the most kernels the function can hold.
         block: Gram entries materialised at a time during evaluation.
         dtype, device: of the buffers; queries are cast to this dtype.
-        backend: ``"dense"`` (exact, chunked, CPU or CUDA), ``"tree"`` (a kd-tree on the CPU,
-            within ``atol * sum_i |a_i|`` of f for every query and output; stationary kernels) or
-            ``"auto"`` (the tree for many kernels and queries on the CPU with ``atol > 0``, dense
-            otherwise; the repr says which it used last).
-        atol: the tree's error tolerance (0: exact).
+        backend: ``"dense"`` (exact, chunked, CPU or CUDA), ``"tree"`` (a kd-tree on the CPU),
+            ``"grid"`` (exact terms within a cutoff radius, none beyond; d <= 3, CPU or CUDA) or
+            ``"auto"`` (the grid for many kernels and queries on the CPU with a tolerance > 0,
+            dense otherwise; the repr says which it used last). The approximate backends need a
+            stationary kernel and keep the error contract below.
+        atol, tol: the error allowed, per unit of sum_i |a_i| (``atol``) or in f's own units
+            (``tol``); one of them, both 0 for exact sums. Every query and output of f is then
+            within max(tol, atol * sum_i |a_i|) of the exact sum.
     """
 
     centres: Tensor
     coefficients: Tensor
     count: Tensor
-
-    #: ``auto`` uses the tree from this many kernels and kernel evaluations on.
-    AUTO_MIN_KERNELS, AUTO_MIN_EVALS = 20_000, 10**8
 
     def __init__(
         self,
@@ -64,6 +61,7 @@ class RKHSFunction(nn.Module):
         device: torch.device | str | None = None,
         backend: Backend = "dense",
         atol: float = 0.0,
+        tol: float = 0.0,
     ):
         super().__init__()
         if not isinstance(kernel, Kernel):
@@ -77,22 +75,22 @@ class RKHSFunction(nn.Module):
             raise ValueError(f"block must be >= 1, got {block}")
         if kernel.input_dim is not None and kernel.input_dim != input_dim:
             raise ValueError(f"input_dim={input_dim} but the kernel has d={kernel.input_dim}")
-        if backend not in ("dense", "tree", "auto"):
-            raise ValueError(f"backend must be dense, tree or auto, got {backend!r}")
-        if not (atol >= 0 and math.isfinite(atol)):
-            raise ValueError(f"atol must be finite and >= 0, got {atol}")
-        if backend == "tree" and not tree_supports(kernel):
+        check_tolerance(backend, atol, tol)
+        if backend in ("tree", "grid") and not tree_supports(kernel):
             raise ValueError(
-                f"backend='tree' needs a stationary kernel, got {type(kernel).__name__}"
+                f"backend={backend!r} needs a stationary kernel, got {type(kernel).__name__}"
             )
+        if backend == "grid" and input_dim > MAX_DIM:
+            raise ValueError(f"backend='grid' serves d <= {MAX_DIM}, got input_dim={input_dim}")
         dtype = dtype or torch.get_default_dtype()
         self.kernel = kernel.to(device)
         self.block = int(block)
-        self.backend, self.atol = backend, float(atol)
+        self.backend, self.atol, self.tol = backend, float(atol), float(tol)
         self.last_backend: str | None = None
-        # the tree and a copy of the terms it was built on: rebuilt whenever the terms differ,
-        # however they were written (our methods, load_state_dict, a collector's in-place sync)
-        self._tree: tuple[Tensor, Tensor, KDTree] | None = None
+        # the last index (tree or grid) with its backend and a copy of the terms it was built on:
+        # rebuilt whenever the terms differ, however they were written (our methods,
+        # load_state_dict, a collector's in-place sync)
+        self._index: tuple[str, Tensor, Tensor, Callable[[Tensor], Tensor]] | None = None
         self.register_buffer(
             "centres", torch.zeros(capacity, input_dim, dtype=dtype, device=device)
         )
@@ -140,6 +138,7 @@ class RKHSFunction(nn.Module):
             device=self.centres.device,
             backend=self.backend,
             atol=self.atol,
+            tol=self.tol,
         )
 
     # ------------------------------------------------------------- evaluation
@@ -148,39 +147,22 @@ class RKHSFunction(nn.Module):
         if y.shape[-1] != self.input_dim:
             raise ValueError(f"y must have last dimension d={self.input_dim}, got {tuple(y.shape)}")
         flat = y.reshape(-1, self.input_dim).to(self.centres.dtype)
-        self.last_backend = self._pick(flat.shape[0])
-        if self.last_backend == "tree":
-            out = self._kd_tree()(flat, self.atol)
-        else:
-            out = dense_kernel_sum(
-                self.kernel, self.active_centres, self.active_coefficients, flat, self.block
-            )
-        return out.reshape(*y.shape[:-1], self.output_dim)
-
-    def _pick(self, num_queries: int) -> str:
-        if self.backend != "auto":
-            return self.backend
-        n = self.num_kernels
-        use_tree = (
-            self.atol > 0
-            and self.centres.device.type == "cpu"
-            and n >= self.AUTO_MIN_KERNELS
-            and n * num_queries >= self.AUTO_MIN_EVALS
-            and self.input_dim <= 3  # benchmarks/kernel_sum.py: dense wins beyond
-            and tree_supports(self.kernel)
-        )
-        return "tree" if use_tree else "dense"
-
-    def _kd_tree(self) -> KDTree:
         c, a = self.active_centres, self.active_coefficients
-        t = self._tree
-        if (
-            t is None
-            or t[0].shape != c.shape
-            or not (torch.equal(t[0], c) and torch.equal(t[1], a))
+        self.last_backend = name = pick(
+            self.backend, self.kernel, c.shape[0], flat.shape[0], self.input_dim,
+            c.device, self.atol > 0 or self.tol > 0,
+        )  # fmt: skip
+        if name == "dense":
+            return make_sum(name, self.kernel, c, a, 0.0, 0.0, self.block)(flat).reshape(
+                *y.shape[:-1], self.output_dim
+            )
+        t = self._index
+        if t is None or t[0] != name or t[1].shape != c.shape or not (
+            torch.equal(t[1], c) and torch.equal(t[2], a)
         ):
-            t = self._tree = (c.clone(), a.clone(), KDTree(self.kernel, c, a))
-        return t[2]
+            index = make_sum(name, self.kernel, c, a, self.atol, self.tol, self.block)
+            t = self._index = (name, c.clone(), a.clone(), index)
+        return t[3](flat).reshape(*y.shape[:-1], self.output_dim)
 
     def inner(self, other: RKHSFunction) -> Tensor:
         """<f, g>_H = sum_j b_j . f(c'_j), a scalar tensor; exact whatever the backend."""
@@ -264,5 +246,6 @@ class RKHSFunction(nn.Module):
                 if self.backend == "auto" and self.last_backend
                 else ""
             )
-            + (f", atol={self.atol}" if self.backend != "dense" else "")
+            + (f", atol={self.atol}" if self.backend != "dense" and self.atol else "")
+            + (f", tol={self.tol}" if self.backend != "dense" and self.tol else "")
         )

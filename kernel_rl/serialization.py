@@ -153,6 +153,7 @@ def actor_from_record(
         observation_key=c["observation_key"],
         backend=c["backend"],
         atol=c["atol"],
+        tol=c.get("tol", 0.0),  # absent in files written before it existed: exact in f units
         dtype=getattr(torch, c["dtype"]),
     )
     actor.load_state_dict(record["state_dict"])

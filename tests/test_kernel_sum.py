@@ -1,4 +1,5 @@
-"""The kd-tree backend: its error never exceeds atol * sum |a|; atol = 0 is dense."""
+"""The approximate backends (kd-tree, cutoff grid): their error never exceeds the bound they
+state (atol * sum |a|, or tol in f); a zero tolerance is the dense sum."""
 
 import pytest
 import torch
@@ -6,7 +7,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from kernel_rl import LaplacianKernel, MaternKernel, RBFKernel, RKHSFunction, SumKernel
-from kernel_rl.kernel_sum import KDTree, dense_kernel_sum
+from kernel_rl.kernel_sum import GridSum, KDTree, dense_kernel_sum, kernel_sum
 
 KERNELS = {
     "rbf": lambda: RBFKernel(0.3),
@@ -116,7 +117,15 @@ def test_auto_picks_and_says_which():
     assert f.last_backend == "dense" and "last: dense" in repr(f)
     f.add_(torch.rand(30_000, 2), torch.randn(30_000, 1))
     f(torch.rand(5000, 2))
-    assert f.last_backend == "tree" and "last: tree" in repr(f)
+    assert f.last_backend == "grid" and "last: grid" in repr(f)
+    exact = RKHSFunction(RBFKernel(0.1), 2, 1, capacity=40_000)
+    exact.load_state_dict(f.state_dict())
+    q = torch.rand(5000, 2)
+    assert (f(q) - exact(q)).abs().max() <= 1e-4 * f.active_coefficients.abs().sum() + 1e-3
+    g = RKHSFunction(RBFKernel(0.1), 2, 1, capacity=40_000, backend="auto")  # no tolerance
+    g.load_state_dict(f.state_dict())
+    g(q)
+    assert g.last_backend == "dense"
 
 
 def test_tree_rejects_what_it_cannot_bound():
@@ -136,3 +145,83 @@ def test_inner_products_are_exact_whatever_the_backend():
     )
     tree.add_(c, a)
     torch.testing.assert_close(tree.norm(), exact.norm(), atol=1e-10, rtol=0)
+
+
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 3000),
+    d=st.integers(1, 6),
+    outputs=st.integers(1, 3),
+    dtype=st.sampled_from([torch.float32, torch.float64]),
+    tol=st.sampled_from([0.0, 1e-6, 1e-3, 0.1, 1.0, 10.0]),
+    kernel=st.sampled_from(sorted(KERNELS)),
+    backend=st.sampled_from(["tree", "grid"]),
+)
+def test_tol_in_f_units_is_never_exceeded(seed, n, d, outputs, dtype, tol, kernel, backend):
+    """Signed weights on clustered centres (queries also in the gaps and outside the box):
+    |f_approx - f| <= tol for every query and output, on every kernel and d the backend serves."""
+    if backend == "grid" and d > 3:
+        d = 1 + d % 3  # the grid serves d <= 3 (refusing more is tested below)
+    gen = torch.Generator().manual_seed(seed)
+    k = KERNELS[kernel]()
+    c = points(gen, n, d, "clustered", dtype)
+    a = torch.randn(n, outputs, generator=gen, dtype=torch.float64).to(dtype)
+    q = torch.cat(
+        [points(gen, 150, d, "clustered", dtype), points(gen, 50, d, "uniform", dtype) * 2]
+    )
+    exact = dense_kernel_sum(k.double(), c.double(), a.double(), q.double())
+    approx = kernel_sum(k, c, a, q, backend=backend, tol=tol)
+    assert approx.dtype == dtype and approx.shape == (200, outputs)
+    bound = tol + ROUNDING[dtype] * a.double().abs().sum(0)
+    err = (approx.double() - exact).abs().max(0).values
+    assert (err <= bound).all(), (err, bound)
+
+
+@pytest.mark.parametrize("kernel", sorted(KERNELS))
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_grid_tol_zero_equals_dense(kernel, d):
+    k = KERNELS[kernel]().double()
+    gen = torch.Generator().manual_seed(d)
+    c = points(gen, 2000, d, "clustered", torch.float64)
+    a, q = (
+        torch.randn(2000, 2, generator=gen, dtype=torch.float64),
+        torch.randn(100, d, generator=gen, dtype=torch.float64),
+    )
+    torch.testing.assert_close(
+        GridSum(k, c, a, 0.0)(q), dense_kernel_sum(k, c, a, q), atol=1e-10, rtol=0
+    )
+
+
+def test_grid_cutoff_follows_the_tolerance():
+    """A larger tol gives a smaller radius and a larger (still bounded) error; far queries get
+    0 from a grid whose radius they are outside, as every term there is below tol."""
+    gen = torch.Generator().manual_seed(0)
+    c, a = (
+        torch.rand(5000, 2, generator=gen, dtype=torch.float64),
+        torch.randn(5000, 1, generator=gen, dtype=torch.float64),
+    )
+    q = torch.rand(300, 2, generator=gen, dtype=torch.float64)
+    k = RBFKernel(0.05).double()
+    exact = dense_kernel_sum(k, c, a, q)
+    grids = [GridSum(k, c, a, tol) for tol in (1e-8, 1e-2, 10.0)]
+    radii = [g.radius for g in grids]
+    assert radii == sorted(radii, reverse=True) and radii[-1] > 0
+    errors = [float((g(q) - exact).abs().max()) for g in grids]
+    assert errors[0] <= 1e-8 and errors[-1] <= 10.0 and errors[0] < errors[-1]
+    far = torch.full((3, 2), 5.0, dtype=torch.float64)
+    assert grids[1](far).abs().max() == 0 and dense_kernel_sum(k, c, a, far).abs().max() <= 1e-2
+
+
+def test_tolerances_are_validated():
+    with pytest.raises(ValueError, match="not both"):
+        RKHSFunction(RBFKernel(0.1), 2, 1, backend="grid", atol=1e-4, tol=1e-3)
+    with pytest.raises(ValueError, match="tol"):
+        RKHSFunction(RBFKernel(0.1), 2, 1, backend="grid", tol=float("nan"))
+    with pytest.raises(ValueError, match="d <= 3"):
+        RKHSFunction(RBFKernel(0.1), 4, 1, backend="grid", tol=1e-3)
+    with pytest.raises(ValueError, match="d <= 3"):
+        GridSum(RBFKernel(0.1), torch.rand(10, 4), torch.randn(10, 1), 1e-3)
+    with pytest.raises(ValueError, match="stationary"):
+        RKHSFunction(SumKernel(RBFKernel(0.1), RBFKernel(1.0)), 2, 1, backend="grid")
+    f = RKHSFunction(RBFKernel(0.1), 2, 1, backend="grid", tol=1e-3)
+    assert "tol=0.001" in repr(f) and f(torch.rand(4, 2)).abs().max() == 0  # empty: 0

@@ -5,5 +5,6 @@ normalize: bounds
 init_log_std: 0.0
 mean_bound: 3.0   # Gaussian head: pre-tanh mean c tanh(f / c), so f cannot saturate the tanh
 parametric_hidden: []
-backend: dense     # dense | tree | auto (kernel sums, §3.2)
-atol: 1.0e-04
+backend: dense     # dense | tree | grid | auto (kernel sums, §3.2)
+atol: 1.0e-04     # allowed error per unit of sum|a| (tree, grid, auto; dense is exact)
+tol: 0.0          # or: allowed absolute error in f (then set atol=0)

@@ -1,0 +1,99 @@
+"""One entry point for kernel sums f(y) = sum_i a_i k(c_i, y): the exact dense sum, the kd-tree
+and the cutoff grid behind one error contract, and ``auto``, which picks among them by the
+crossovers measured in ``benchmarks/kernel_sum.py``.
+
+The error contract: ``tol`` is an absolute error allowed in f (f's own units), ``atol`` the same
+per unit of sum_i |a_i| (the kd-tree's native form); give one of them (both 0: exact). For every
+query and output j the result is within max(tol, atol * sum_i |a_ij|) of the exact sum.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, dense_kernel_sum
+from kernel_rl.kernel_sum.grid import MAX_DIM, GridSum
+from kernel_rl.kernel_sum.tree import KDTree, tree_supports
+from kernel_rl.kernels import Kernel
+
+__all__ = ["AUTO_MIN_EVALS", "Backend", "check_tolerance", "kernel_sum", "make_sum", "pick"]
+
+#: how a kernel sum is computed
+Backend = Literal["dense", "tree", "grid", "auto"]
+BACKENDS = ("dense", "tree", "grid", "auto")
+
+#: ``auto`` takes the grid from this many kernel evaluations (N * M) on: below it, building the
+#: grid and its per-cell loop cost more than they save (benchmarks/kernel_sum.py, 2 cores)
+AUTO_MIN_EVALS = 10**8
+
+
+def check_tolerance(backend: str, atol: float, tol: float) -> None:
+    """ValueError unless ``backend`` is known and ``atol``, ``tol`` are finite, >= 0, not both > 0."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
+    for name, value in (("atol", atol), ("tol", tol)):
+        if not (value >= 0 and math.isfinite(value)):
+            raise ValueError(f"{name} must be finite and >= 0, got {value}")
+    if atol > 0 and tol > 0:
+        raise ValueError(f"give atol (per unit of sum|a|) or tol (in f), not both: {atol}, {tol}")
+
+
+def pick(backend: str, kernel: Kernel, n: int, m: int, d: int, device: torch.device,
+         approximate: bool) -> str:  # fmt: skip
+    """The backend that runs: ``backend`` itself unless ``"auto"``, which takes the grid for an
+    approximate sum (a tolerance > 0) of a stationary kernel on the CPU with d <= 3 and
+    N * M >= ``AUTO_MIN_EVALS``, and dense otherwise (the tree is never faster than the grid at
+    the same achieved error in these rows, and dense wins beyond d = 3)."""
+    if backend != "auto":
+        return backend
+    grid = (
+        approximate
+        and device.type == "cpu"
+        and d <= MAX_DIM
+        and n * m >= AUTO_MIN_EVALS
+        and tree_supports(kernel)
+    )
+    return "grid" if grid else "dense"
+
+
+def make_sum(
+    name: str, kernel: Kernel, centres: Tensor, coefficients: Tensor, atol: float, tol: float,
+    block: int = DEFAULT_BLOCK,
+) -> Callable[[Tensor], Tensor]:  # fmt: skip
+    """queries [M, d] -> [M, A] by the backend ``name`` (not ``auto``), its index built once
+    over ``centres`` [N, d] and ``coefficients`` [N, A]."""
+    if name == "dense":
+        return lambda q: dense_kernel_sum(kernel, centres, coefficients, q, block)
+    total = float(coefficients.abs().sum(0).max()) if coefficients.numel() else 0.0
+    if name == "tree":
+        tree = KDTree(kernel, centres, coefficients)
+        per_unit = atol if tol == 0 else (tol / total if total > 0 else 0.0)
+        return lambda q: tree(q, per_unit)
+    if name == "grid":
+        return GridSum(kernel, centres, coefficients, tol if tol > 0 else atol * total)
+    raise ValueError(f"no kernel-sum backend {name!r}")
+
+
+def kernel_sum(
+    kernel: Kernel,
+    centres: Tensor,
+    coefficients: Tensor,
+    queries: Tensor,
+    *,
+    backend: Backend = "auto",
+    atol: float = 0.0,
+    tol: float = 0.0,
+    block: int = DEFAULT_BLOCK,
+) -> Tensor:
+    """sum_i coefficients[i] k(centres[i], queries[j]) [M, A] within the error contract of the
+    module's docstring (exact with the defaults); centres [N, d], coefficients [N, A], queries
+    [M, d]. ``auto`` picks as ``pick`` says."""
+    check_tolerance(backend, atol, tol)
+    n, d = centres.shape
+    name = pick(backend, kernel, n, queries.shape[0], d, centres.device, atol > 0 or tol > 0)
+    return make_sum(name, kernel, centres, coefficients, atol, tol, block)(queries)
