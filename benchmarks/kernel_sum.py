@@ -1,20 +1,31 @@
-"""Kernel sums f(y) = sum_i a_i k(c_i, y): dense vs kd-tree vs scikit-learn's KernelDensity.
+"""Kernel sums f(y) = sum_i a_i k(c_i, y): speed quoted at the accuracy each backend achieves.
 
-For each N (centres, uniform in [-1, 1]^d), d and atol, with M queries, float32 inputs and the RBF
-kernel (lengthscale 0.05 for d=2, 0.1 for d=3, 0.3 for d=6), it measures in one run:
+A bound such as atol * sum |a| says little for signed, gradient-like coefficients that cancel
+(sum |a| is far above |f|), so every approximate backend is timed at the largest tolerance whose
+*achieved* error, relative to the RMS of the exact f, is <= each target (1e-3 and 1e-6):
+the achieved max and RMS errors are measured against a float64 dense sum on
+``--error-queries`` queries, and the tolerance that reached the target is printed with them.
 
-- ``dense_s``: the exact chunked torch sum (kernel_rl's ``dense`` backend);
-- ``tree_build_s`` / ``tree_query_s``: the kd-tree, signed coefficients a ~ N(0, 1), error bound
-  atol * sum |a|;
-- ``tree_pos_query_s``: the same tree query on positive weights |a| (the problem sklearn solves);
-- ``sklearn_s``: ``KernelDensity(kernel="gaussian", algorithm="kd_tree")`` on weights |a| with its
-  absolute tolerance set to the same guarantee (atol * sum|a| on f is atol * (2 pi h^2)^(-d/2) on
-  sklearn's normalised density), timed on ``--sklearn-queries`` queries and scaled to M (the
-  ``sklearn_queries`` column says how many it ran);
-- ``*_err``: the observed max error against a float64 dense sum, on ``--error-queries`` queries;
-  ``bound``: atol * sum |a| (signed) and ``bound_pos`` (positive weights).
+Backends, all timed in this run on the same data:
 
-    python benchmarks/kernel_sum.py [--quick] [--json PATH]
+- ``dense``: the exact chunked torch sum (the baseline, float32; ``dense32_err`` is its own
+  rounding error);
+- ``grid``: the cutoff grid (d <= 3), ``tol`` an absolute error in f;
+- ``tree``: the kd-tree, its ``atol * sum|a|`` expressed as the same ``tol``;
+- ``sklearn``: ``KernelDensity(kernel="gaussian", algorithm="kd_tree")`` with its ``atol`` set to
+  the same ``tol`` on f (positive weights only: a density), timed on ``--sklearn-queries``
+  queries and scaled to M;
+- ``keops``: PyKeOps' exact lazy-tensor reduction on the CPU (compiled with the system g++;
+  skipped with the reason when it does not install or compile).
+
+Each tolerance sweep stops at the first tolerance that reaches the finest target, or once the
+backend is slower than dense (a smaller tolerance would only be slower).
+
+Rows: N centres (uniform in [-1, 1]^d, or ``clustered``: 20 Gaussian blobs of width 0.1),
+signed (a ~ N(0, 1)) or positive (|a|) weights, RBF with lengthscale 0.05 (d = 1, 2), 0.1 (d = 3),
+0.3 (d = 6), M queries uniform in the box, float32 inputs.
+
+    python benchmarks/kernel_sum.py [--sizes 1e5,1e6] [--dims 1,2,3,6] [--json reports/kernel_sum.json]
 """
 
 from __future__ import annotations
@@ -23,112 +34,208 @@ import argparse
 import json
 import math
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
 
-from kernel_rl.kernel_sum import KDTree, dense_kernel_sum
+from kernel_rl.kernel_sum import GridSum, KDTree, dense_kernel_sum
 from kernel_rl.kernels import RBFKernel
 
-LENGTHSCALE = {2: 0.05, 3: 0.1, 6: 0.3}
+LENGTHSCALE = {1: 0.05, 2: 0.05, 3: 0.1, 6: 0.3}
+#: tolerances in units of RMS |f|, coarse to fine
+TOLS = [100, 30, 10, 3, 1, 0.3, 0.1, 3e-2, 1e-2, 3e-3, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 1e-6, 1e-7]
+TARGETS = (1e-3, 1e-6)
 
 
 def timed(fn, *args):
-    """(fn(*args), seconds)."""
     start = time.perf_counter()
     out = fn(*args)
     return out, time.perf_counter() - start
 
 
-def sklearn_sum(c, w, q, h, atol_f):
-    from sklearn.neighbors import KernelDensity
+def centres(n: int, d: int, layout: str, gen: torch.Generator) -> torch.Tensor:
+    if layout == "uniform":
+        return torch.rand(n, d, generator=gen) * 2 - 1
+    blobs = torch.rand(20, d, generator=gen) * 1.6 - 0.8
+    pick = torch.randint(0, 20, (n,), generator=gen)
+    return (blobs[pick] + 0.1 * torch.randn(n, d, generator=gen)).clamp(-1, 1)
 
-    d = c.shape[1]
-    norm = (2 * math.pi * h * h) ** (-d / 2)
-    kde = KernelDensity(
-        kernel="gaussian", bandwidth=h, algorithm="kd_tree", atol=atol_f * norm, rtol=0.0
+
+def sweep(
+    build: Callable[[float], tuple[Callable, float]],
+    q: torch.Tensor,
+    qe: torch.Tensor,
+    exact: torch.Tensor,
+    rms: float,
+    dense_s: float,
+    query_scale: float = 1.0,
+) -> dict:
+    """Per tolerance: achieved errors and seconds. ``build(tol)`` -> (sum, build seconds)."""
+    points = []
+    for rel in TOLS:
+        fn, build_s = build(rel * rms)
+        err = fn(qe).double()[:, 0] - exact
+        _, query_s = timed(fn, q)
+        query_s *= query_scale
+        points.append(
+            {
+                "tol": rel * rms,
+                "tol_over_rms_f": rel,
+                "rel_max": float(err.abs().max()) / rms,
+                "rel_rms": float(err.pow(2).mean().sqrt()) / rms,
+                "build_s": build_s,
+                "query_s": query_s,
+                "dense_over_query": dense_s / query_s,
+                "dense_over_build_query": dense_s / (build_s + query_s),
+            }
+        )
+        if points[-1]["rel_rms"] <= min(TARGETS) or query_s > dense_s:
+            break
+    out: dict = {"tols": points}
+    for target in TARGETS:
+        ok = [x for x in points if x["rel_rms"] <= target]
+        out[f"at_{target:g}"] = ok[0] if ok else None  # the largest tol that reaches it
+    return out
+
+
+def keops_sum(h: float):
+    """An exact PyKeOps RBF sum, or the reason it cannot run here."""
+    try:
+        from pykeops.torch import LazyTensor
+
+        def fn(c, a, q):
+            d2 = ((LazyTensor(q[:, None, :] / h) - LazyTensor(c[None, :, :] / h)) ** 2).sum(-1)
+            return ((-0.5 * d2).exp() * LazyTensor(a[None, :, :])).sum(1)
+
+        fn(torch.rand(10, 2), torch.rand(10, 1), torch.rand(3, 2))  # compiles now, or fails
+        return fn
+    except Exception as err:  # noqa: BLE001  (ImportError, a compiler error, ...): the reason
+        return f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"[:200]
+
+
+def row(n, d, layout, signed, m, error_queries, sklearn_queries, gen) -> dict:
+    h = LENGTHSCALE[d]
+    kernel = RBFKernel(h)
+    c = centres(n, d, layout, gen)
+    a = torch.randn(n, 1, generator=gen)
+    a = a if signed else a.abs()
+    q = torch.rand(m, d, generator=gen) * 2 - 1
+    qe = q[:error_queries]
+    dense, dense_s = timed(dense_kernel_sum, kernel, c, a, q)
+    exact = dense_kernel_sum(kernel.double(), c.double(), a.double(), qe.double())[:, 0]
+    rms = float(exact.pow(2).mean().sqrt())
+    dense_err = dense[:error_queries, 0].double() - exact
+    total = float(a.abs().sum())
+    out: dict = {
+        "N": n, "d": d, "layout": layout, "signed": signed, "queries": m, "lengthscale": h,
+        "dense_s": dense_s, "rms_f": rms, "sum_abs_a_over_rms_f": total / rms,
+        "dense_float32_rel_rms": float(dense_err.pow(2).mean().sqrt()) / rms,
+    }  # fmt: skip
+
+    def tree(tol):
+        t, build_s = timed(KDTree, kernel, c, a)
+        return (lambda x: t(x, tol / total)), build_s
+
+    def grid(tol):
+        return timed(GridSum, kernel, c, a, tol)
+
+    out["tree"] = sweep(tree, q, qe, exact, rms, dense_s)
+    out["grid"] = sweep(grid, q, qe, exact, rms, dense_s) if d <= 3 else "d > 3: not served"
+    if not signed:
+        from sklearn.neighbors import KernelDensity
+
+        norm = total * (2 * math.pi * h * h) ** (d / 2)  # f = norm * sklearn's density
+        qs = q[:sklearn_queries].numpy().astype(np.float64)
+
+        def sk(tol):
+            kde, build_s = timed(
+                lambda: KernelDensity(
+                    kernel="gaussian", bandwidth=h, algorithm="kd_tree", atol=tol / norm, rtol=0
+                ).fit(c.numpy(), sample_weight=a[:, 0].numpy())
+            )
+            return (lambda x: torch.from_numpy(
+                norm * np.exp(kde.score_samples(x.numpy().astype(np.float64)))
+            )[:, None]), build_s  # fmt: skip
+
+        out["sklearn"] = sweep(
+            sk, torch.from_numpy(qs), qe, exact, rms, dense_s, query_scale=m / len(qs)
+        )
+        out["sklearn"]["queries_timed"] = len(qs)
+    keops = keops_sum(h)
+    if isinstance(keops, str):
+        out["keops"] = f"skipped: {keops}"
+    else:
+        keops(c, a, q)  # compiled for this d: time the second call
+        values, keops_s = timed(keops, c, a, q)
+        err = values[:error_queries, 0].double() - exact
+        out["keops"] = {
+            "query_s": keops_s,
+            "dense_over_query": dense_s / keops_s,
+            "rel_rms": float(err.pow(2).mean().sqrt()) / rms,
+        }
+    return out
+
+
+def cell(result, target) -> str:
+    if isinstance(result, str):
+        return result
+    x = result[f"at_{target:g}"]
+    if x is None:
+        last = result["tols"][-1]
+        return (
+            f"not reached: stopped at tol {last['tol_over_rms_f']:g}rms, rel RMS "
+            f"{last['rel_rms']:.1e}, {last['dense_over_query']:.1f}x"
+        )
+    return (
+        f"tol {x['tol_over_rms_f']:g}rms: {x['rel_rms']:.1e}/{x['rel_max']:.1e} "
+        f"{x['dense_over_query']:.1f}x ({x['dense_over_build_query']:.1f}x w/ build)"
     )
-    (_, build) = timed(kde.fit, c.numpy(), None, w.numpy())
-    dens, query = timed(kde.score_samples, q.numpy())
-    dens = np.exp(dens)
-    return torch.from_numpy(dens) * float(w.sum()) / norm, build, query
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="a subset in under a minute")
+    parser.add_argument("--sizes", default="1e5,1e6")
+    parser.add_argument("--dims", default="1,2,3,6")
+    parser.add_argument("--layouts", default="uniform,clustered")
+    parser.add_argument("--weights", default="signed,positive")
     parser.add_argument("--queries", type=int, default=10_000)
-    parser.add_argument("--error-queries", type=int, default=500)
-    parser.add_argument("--sklearn-queries", type=int, default=500)
+    parser.add_argument("--error-queries", type=int, default=1000)
+    parser.add_argument("--sklearn-queries", type=int, default=1000)
     parser.add_argument("--json", help="also write the rows to this file")
     args = parser.parse_args()
-    sizes = [1_000, 10_000] if args.quick else [1_000, 10_000, 100_000, 1_000_000]
-    dims = [2] if args.quick else [2, 3, 6]
-    m = 2_000 if args.quick else args.queries
     warm = KDTree(RBFKernel(0.1), torch.rand(100, 2), torch.randn(100, 1))  # compile numba once
     warm(torch.rand(10, 2), 1e-3)
     rows = []
-    header = (
-        f"{'N':>8} {'d':>2} {'atol':>6} {'dense_s':>8} {'build_s':>8} {'tree_s':>8} {'tree+_s':>8} "
-        f"{'sklearn_s':>9} {'dense/tree':>10} {'skl/tree+':>9} {'tree_err':>9} {'bound':>9} "
-        f"{'tree+_err':>9} {'skl_err':>9} {'bound+':>9}"
+    print(
+        "per target achieved relative RMS error: the largest tol (in RMS |f|) reaching it, "
+        "achieved rel RMS / rel max, dense / query seconds"
     )
-    print(header)
-    for d in dims:
-        h = LENGTHSCALE[d]
-        kernel = RBFKernel(h)
-        for n in sizes:
-            gen = torch.Generator().manual_seed(n + d)
-            c = torch.rand(n, d, generator=gen) * 2 - 1
-            a = torch.randn(n, 1, generator=gen)
-            w = a.abs()
-            q = torch.rand(m, d, generator=gen) * 2 - 1
-            qe = q[: args.error_queries]
-            dense, dense_s = timed(dense_kernel_sum, kernel, c, a, q)
-            ref = dense_kernel_sum(kernel.double(), c.double(), a.double(), qe.double())
-            ref_pos = dense_kernel_sum(kernel.double(), c.double(), w.double(), qe.double())
-            tree, build_s = timed(KDTree, kernel, c, a)
-            tree_pos = KDTree(kernel, c, w)
-            for atol in (1e-3, 1e-6):
-                _, tree_s = timed(tree, q, atol)
-                _, tree_pos_s = timed(tree_pos, q, atol)
-                ks = min(args.sklearn_queries, m)
-                skl, _, skl_q = sklearn_sum(c.double(), w.double()[:, 0], qe[:ks].double(), h, atol)
-                row = {
-                    "N": n,
-                    "d": d,
-                    "atol": atol,
-                    "queries": m,
-                    "lengthscale": h,
-                    "dense_s": dense_s,
-                    "tree_build_s": build_s,
-                    "tree_query_s": tree_s,
-                    "tree_pos_query_s": tree_pos_s,
-                    "sklearn_s": skl_q * m / ks,
-                    "sklearn_queries": ks,
-                    "dense_over_tree": dense_s / (build_s + tree_s),
-                    "sklearn_over_tree_pos": (skl_q * m / ks) / tree_pos_s,
-                    "dense_err": float((dense[: len(qe)].double() - ref).abs().max()),
-                    "tree_err": float((tree(qe, atol).double() - ref).abs().max()),
-                    "bound": atol * float(a.abs().sum()),
-                    "tree_pos_err": float((tree_pos(qe, atol).double() - ref_pos).abs().max()),
-                    "sklearn_err": float((skl - ref_pos[:ks, 0]).abs().max()),
-                    "bound_pos": atol * float(w.sum()),
-                    "dense_gevals_per_s": n * m / dense_s / 1e9,
-                }
-                rows.append(row)
-                print(
-                    f"{n:>8} {d:>2} {atol:>6.0e} {dense_s:>8.3f} {build_s:>8.3f} {tree_s:>8.3f} "
-                    f"{tree_pos_s:>8.3f} {row['sklearn_s']:>9.2f} {row['dense_over_tree']:>10.1f} "
-                    f"{row['sklearn_over_tree_pos']:>9.1f} {row['tree_err']:>9.2e} {row['bound']:>9.2e} "
-                    f"{row['tree_pos_err']:>9.2e} {row['sklearn_err']:>9.2e} {row['bound_pos']:>9.2e}",
-                    flush=True,
-                )
-    best = max(r["dense_gevals_per_s"] for r in rows)
-    print(f"dense throughput: up to {best:.2f} G kernel evaluations/s (about 20 flops each)")
+    for d in [int(x) for x in args.dims.split(",")]:
+        for n in [int(float(x)) for x in args.sizes.split(",")]:
+            for layout in args.layouts.split(","):
+                for weights in args.weights.split(","):
+                    gen = torch.Generator().manual_seed(n + d)
+                    r = row(
+                        n, d, layout, weights == "signed", args.queries, args.error_queries,
+                        args.sklearn_queries, gen,
+                    )  # fmt: skip
+                    rows.append(r)
+                    keops = r["keops"]
+                    print(
+                        f"N={n:.0e} d={d} {layout} {weights}: dense {r['dense_s']:.2f} s "
+                        f"(float32 err {r['dense_float32_rel_rms']:.0e}), sum|a|/rms "
+                        f"{r['sum_abs_a_over_rms_f']:.3g}; keops "
+                        + (keops if isinstance(keops, str) else f"{keops['dense_over_query']:.1f}x")
+                    )
+                    for name in ("grid", "tree", "sklearn"):
+                        if name in r:
+                            print(f"   {name:8s}" + " | ".join(
+                                f"<= {t:g}: {cell(r[name], t)}" for t in TARGETS
+                            ), flush=True)  # fmt: skip
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"threads": torch.get_num_threads(), "rows": rows}, fh, indent=2)
+            json.dump({"threads": torch.get_num_threads(), "rows": rows}, fh, indent=1)
 
 
 if __name__ == "__main__":

@@ -11,6 +11,10 @@ compression of f + eta d back to B kernels. Learners timed:
 - ``natural``: the natural direction (Fisher from all N steps), KL step (exact KL line search);
 - ``samples`` (the paper's unprojected update, g itself with its O(N^2) norm), up to N = 3e4.
 
+Each learner also runs with its plain kernel sums (g at the basis, d at the samples, norms)
+through the cutoff grid (``+grid``: ``SumRule("auto", atol=1e-4)``, the grid where ``auto``
+takes it), beside the exact dense sums.
+
 Prints and writes each N's seconds and the fitted log-log slope per learner (the target for the
 linear-cost learners: <= 1.2).
 """
@@ -29,6 +33,7 @@ from torchrl.data import Categorical
 
 from kernel_rl import RBFKernel, make_kernel_actor, policy_of
 from kernel_rl.compression import RandomSubset
+from kernel_rl.expansion import SumRule
 from kernel_rl.objectives.score import HeadGeometry
 from kernel_rl.optim import Basis, FunctionalOptimizer, NaturalDirection, StepRule, VanillaDirection
 
@@ -66,6 +71,7 @@ def gradient(f, n: int, seed: int) -> TensorDict:
 
 
 def time_update(learner: str, n: int, seed: int = 0) -> float:
+    learner, _, sums = learner.partition("+")
     actor, f = make_policy(seed)
     gen = torch.Generator().manual_seed(seed)
     if learner == "natural":
@@ -76,6 +82,7 @@ def time_update(learner: str, n: int, seed: int = 0) -> float:
     opt = FunctionalOptimizer(
         f, HeadGeometry(actor), direction, step, Basis(basis, BASIS, gen),
         compressor=RandomSubset(B, generator=gen), generator=gen,
+        sums=SumRule("auto", 1e-4) if sums == "grid" else SumRule(),
     )  # fmt: skip
     g = gradient(f, n, seed)
     start = time.perf_counter()
@@ -101,6 +108,9 @@ def main() -> None:
         "vanilla": [10_000, 100_000, 1_000_000],
         "natural": [10_000, 100_000, 1_000_000],
         "samples": [3_000, 10_000, 30_000],
+        "vanilla+grid": [10_000, 100_000, 1_000_000],
+        "natural+grid": [10_000, 100_000, 1_000_000],
+        "samples+grid": [3_000, 10_000, 30_000, 100_000],
     }
     if args.quick:
         sizes = {k: [n for n in v if n <= 100_000] for k, v in sizes.items()}
@@ -111,7 +121,7 @@ def main() -> None:
         s = slope(ns, seconds)
         report["learners"][learner] = {"N": ns, "seconds": seconds, "slope": s}
         cells = ", ".join(f"N={n:.0e}: {t:.2f} s" for n, t in zip(ns, seconds, strict=True))
-        print(f"{learner:8s} {cells}; log-log slope {s:.2f}")
+        print(f"{learner:13s} {cells}; log-log slope {s:.2f}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
 

@@ -5,6 +5,8 @@ and the kernel, with its exact RKHS inner product and norm. ``basis_moments``
 streams the design matrix Phi [N, B] (Phi_tb = k(y_t, c_b)) of N samples against a basis of B
 centres in blocks, so every product with it costs O(N B) kernel evaluations and O(block) memory,
 never O(N^2): this is what makes the updates of ``kernel_rl.optim`` linear in the batch.
+Their plain kernel sums (g at the basis, a direction at the samples, a norm) run as a
+``SumRule`` says: exact and dense by default, or through another ``kernel_sum`` backend.
 """
 
 from __future__ import annotations
@@ -14,10 +16,37 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, dense_kernel_sum, inner_product, no_denormals
+from kernel_rl.kernel_sum.backends import Backend, check_tolerance, kernel_sum
+from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, no_denormals
 from kernel_rl.kernels import Kernel
 
-__all__ = ["KernelExpansion", "BasisMoments", "basis_moments", "design_apply"]
+__all__ = ["EXACT", "KernelExpansion", "BasisMoments", "SumRule", "basis_moments", "design_apply"]
+
+
+@dataclass(frozen=True)
+class SumRule:
+    """How an update's kernel sums run: ``kernel_sum`` with this ``backend`` and ``atol`` (per
+    unit of sum |b|; ``auto`` takes the cutoff grid where it is faster, see
+    ``kernel_rl.kernel_sum.backends``)."""
+
+    backend: Backend = "dense"
+    atol: float = 0.0
+
+    def __post_init__(self):
+        check_tolerance(self.backend, self.atol, 0.0)
+
+    def __call__(
+        self, kernel: Kernel, centres: Tensor, coefficients: Tensor, queries: Tensor, block: int
+    ) -> Tensor:
+        """sum_j coefficients[j] k(centres[j], queries[i]) [M, A], in float64."""
+        c, a, q = centres.double(), coefficients.double(), queries.double()
+        if self.backend == "dense" or self.atol == 0:
+            return kernel_sum(kernel, c, a, q, backend="dense", block=block)
+        return kernel_sum(kernel, c, a, q, backend=self.backend, atol=self.atol, block=block)
+
+
+#: exact dense sums
+EXACT = SumRule()
 
 
 @dataclass
@@ -40,19 +69,14 @@ class KernelExpansion:
     def num_kernels(self) -> int:
         return self.centres.shape[0]
 
-    def inner(self, other: KernelExpansion) -> Tensor:
-        """<g, h>_H, exact (O(N M) kernel evaluations)."""
-        return inner_product(
-            self.kernel,
-            self.centres,
-            self.coefficients,
-            other.centres.to(self.centres),
-            other.coefficients.to(self.centres),
-        )
+    def inner(self, other: KernelExpansion, sums: SumRule = EXACT) -> Tensor:
+        """<g, h>_H = sum_i h_i . g(c'_i) (O(N M) kernel evaluations when exact)."""
+        values = sums(self.kernel, self.centres, self.coefficients, other.centres, DEFAULT_BLOCK)
+        return (values * other.coefficients.double()).sum()
 
-    def norm(self) -> float:
+    def norm(self, sums: SumRule = EXACT) -> float:
         """||g||_H."""
-        return float(self.inner(self).clamp_min(0).sqrt())
+        return float(self.inner(self, sums).clamp_min(0).sqrt())
 
 
 @dataclass
@@ -81,6 +105,7 @@ def basis_moments(
     coefficients: Tensor,
     weights: Tensor | None = None,
     block: int = DEFAULT_BLOCK,
+    sums: SumRule = EXACT,
 ) -> BasisMoments:
     """Phi^T b and (with weights W [N, A, A], or [N] for a scalar weight) Phi^T W Phi, streamed.
 
@@ -91,21 +116,20 @@ def basis_moments(
         samples: y_t [N, d]. basis: c_b [B, d]. coefficients: b_t [N, A].
         weights: per-sample weight matrices W_t [N, A, A], or [N] (the same weight on every
             output, e.g. 1 for a least-squares fit), or None (no second moment).
+        sums: without weights, Phi^T b is the kernel sum g(c_b), run by this rule.
     """
+    if weights is None:
+        return BasisMoments(sums(kernel, samples, coefficients, basis, block), None)
     n, a = coefficients.shape
     nb = basis.shape[0]
     basis_s, samples = basis.double(), samples.double()
     cross = torch.zeros(nb, a, dtype=torch.float64, device=basis.device)
-    gram = None
-    if weights is not None:
-        gram = torch.zeros(nb, a, nb, a, dtype=torch.float64, device=basis.device)
+    gram = torch.zeros(nb, a, nb, a, dtype=torch.float64, device=basis.device)
     starts, step = _blocks(n, nb, block)
     with no_denormals():
         for s in starts:
             phi = kernel.gram(samples[s : s + step], basis_s)  # [n_s, B]
             cross += phi.T @ coefficients[s : s + step].double()
-            if weights is None or gram is None:
-                continue
             w = weights[s : s + step].double()
             if w.ndim == 1:
                 g = phi.T @ (w[:, None] * phi)
@@ -120,7 +144,12 @@ def basis_moments(
 
 @torch.no_grad()
 def design_apply(
-    kernel: Kernel, samples: Tensor, basis: Tensor, alpha: Tensor, block: int = DEFAULT_BLOCK
+    kernel: Kernel,
+    samples: Tensor,
+    basis: Tensor,
+    alpha: Tensor,
+    block: int = DEFAULT_BLOCK,
+    sums: SumRule = EXACT,
 ) -> Tensor:
     """Phi alpha = sum_b alpha_b k(c_b, y_t) at every sample: [N, A], float64, O(N B)."""
-    return dense_kernel_sum(kernel, basis.double(), alpha.double(), samples.double(), block)
+    return sums(kernel, basis, alpha, samples, block)

@@ -35,7 +35,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from kernel_rl.compression import Compressor, _cholesky, merge_duplicates
-from kernel_rl.expansion import KernelExpansion, basis_moments, design_apply
+from kernel_rl.expansion import EXACT, KernelExpansion, SumRule, basis_moments, design_apply
 from kernel_rl.objectives.score import HeadGeometry
 from kernel_rl.rkhs import RKHSFunction
 
@@ -97,9 +97,9 @@ class VanillaDirection:
     def __init__(self, eps: float = 1e-8):
         self.eps = float(eps)
 
-    def solve(self, kernel, samples, beta, basis, fisher, scale) -> Tensor:
-        """alpha [B, A] (float64)."""
-        moments = basis_moments(kernel, samples, basis, beta)
+    def solve(self, kernel, samples, beta, basis, fisher, scale, sums=EXACT) -> Tensor:
+        """alpha [B, A] (float64); g at the basis by the kernel sums of ``sums``."""
+        moments = basis_moments(kernel, samples, basis, beta, sums=sums)
         k_cc = kernel.gram(basis.double(), basis.double())
         return torch.cholesky_solve(moments.cross, _cholesky(k_cc, self.eps))
 
@@ -126,8 +126,8 @@ class NaturalDirection:
         self.fisher_regularization = float(fisher_regularization)
         self.fisher_samples, self.generator = fisher_samples, generator
 
-    def solve(self, kernel, samples, beta, basis, fisher, scale) -> Tensor:
-        """alpha [B, A] (float64)."""
+    def solve(self, kernel, samples, beta, basis, fisher, scale, sums=EXACT) -> Tensor:
+        """alpha [B, A] (float64); with ``fisher_samples``, g at the basis by ``sums``."""
         weights = fisher * scale[:, None, None]
         n = samples.shape[0]
         if self.fisher_samples is None or n <= self.fisher_samples:
@@ -136,7 +136,7 @@ class NaturalDirection:
         else:
             idx = torch.randperm(n, generator=self.generator)[: self.fisher_samples]
             idx = idx.to(samples.device)
-            cross = basis_moments(kernel, samples, basis, beta).cross
+            cross = basis_moments(kernel, samples, basis, beta, sums=sums).cross
             sub = basis_moments(
                 kernel, samples[idx], basis, beta[idx], weights[idx] * (n / idx.numel())
             )
@@ -217,6 +217,10 @@ class FunctionalOptimizer:
         compressor: compresses the new f to its budget (None: f must have the capacity).
         generator: the optimizer's own random generator (basis and compression draws); its state
             is part of ``state_dict``.
+        sums: how the update's plain kernel sums run (g at the basis, d at the samples, norms).
+            By default: exact, unless the function's backend is ``grid`` or ``auto``; then
+            ``auto`` within the function's ``atol`` (the cutoff grid where it is faster: its
+            achieved error is far below its bound, unlike the kd-tree's, which stays exact here).
 
     ``step(gradient)`` reads a TensorDict [N] with ``centres`` [N, d], ``coefficients`` [N, A]
     (beta_t) and, for the natural direction or the KL step, ``values`` [N, A] (f(y_t) + any parametric part), ``action``, ``weight`` [N] (the
@@ -234,6 +238,7 @@ class FunctionalOptimizer:
         regularization: float = 0.0,
         compressor: Compressor | None = None,
         generator: torch.Generator | None = None,
+        sums: SumRule | None = None,
     ):
         if not (regularization >= 0 and math.isfinite(regularization)):
             raise ValueError(f"regularization must be finite and >= 0, got {regularization}")
@@ -248,6 +253,9 @@ class FunctionalOptimizer:
             self.direction.generator = self.generator
         self.regularization = float(regularization)
         self.compressor = compressor
+        self.sums = sums or SumRule(
+            "auto" if function.backend in ("grid", "auto") else "dense", function.atol
+        )
         self.iteration = 0
 
     # ------------------------------------------------------------------ state
@@ -283,12 +291,16 @@ class FunctionalOptimizer:
             points = samples if self.basis.is_grid(samples.shape[1]) else samples.unique(dim=0)
             # in f's dtype first, so that the same basis point merges with f's kernel exactly
             basis = self.basis(points.double()).to(f.centres.dtype).double()
-            alpha = self.direction.solve(kernel, samples, beta, basis, fisher, scale)
-        norm = KernelExpansion(kernel, basis, alpha).norm() if self.step_rule.needs_norm else 0.0
+            alpha = self.direction.solve(kernel, samples, beta, basis, fisher, scale, self.sums)
+        norm = (
+            KernelExpansion(kernel, basis, alpha).norm(self.sums)
+            if self.step_rule.needs_norm
+            else 0.0
+        )
         quad = float("nan")
         dv = None
         if fisher is not None:
-            dv = design_apply(kernel, samples, basis, alpha)  # d(y_t) [N, A]
+            dv = design_apply(kernel, samples, basis, alpha, sums=self.sums)  # d(y_t) [N, A]
             quad = float(torch.einsum("na,nab,nb->n", dv, fisher, dv).mean())
         stats = {"basis_size": float(basis.shape[0])}
         if self.step_rule.needs_norm:

@@ -157,8 +157,11 @@ class RKHSFunction(nn.Module):
                 *y.shape[:-1], self.output_dim
             )
         t = self._index
-        if t is None or t[0] != name or t[1].shape != c.shape or not (
-            torch.equal(t[1], c) and torch.equal(t[2], a)
+        if (
+            t is None
+            or t[0] != name
+            or t[1].shape != c.shape
+            or not (torch.equal(t[1], c) and torch.equal(t[2], a))
         ):
             index = make_sum(name, self.kernel, c, a, self.atol, self.tol, self.block)
             t = self._index = (name, c.clone(), a.clone(), index)

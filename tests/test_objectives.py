@@ -558,3 +558,39 @@ def test_subsampled_fisher_is_close_to_the_full_one():
     half = sub.solve(*args)
     assert float((half - full).norm() / full.norm()) < 0.1
     assert not torch.equal(half, full)  # the subsample was used
+
+
+@pytest.mark.parametrize("basis, rule", [("grid", "norm"), ("samples", "norm"), ("batch", "kl")])
+def test_update_through_the_grid_sums_matches_the_exact_one(basis, rule):
+    """The update's plain kernel sums (g at the basis, d at the samples, norms) through the cutoff
+    grid give the exact update up to the grid's tolerance."""
+    from kernel_rl.expansion import SumRule
+
+    results = []
+    for sums in (SumRule(), SumRule("grid", 1e-8)):
+        actor = make_kernel_actor(
+            Categorical(2), 2, RBFKernel(0.1), capacity=4000, dtype=torch.float64
+        )
+        f = policy_of(actor).function
+        gen = torch.Generator().manual_seed(0)
+        n = 3000
+        y = torch.rand(n, 2, generator=gen, dtype=torch.float64) * 2 - 1
+        values = f(y)
+        p = torch.sigmoid(values[:, 0])
+        action = (torch.rand(n, generator=gen, dtype=torch.float64) < p).long()
+        adv = torch.randn(n, generator=gen, dtype=torch.float64)
+        g = TensorDict(
+            {"centres": y, "coefficients": (adv * (action - p))[:, None] / n, "values": values,
+             "action": action, "weight": adv / n, "scale": torch.full((n,), 1.0 / n)},
+            batch_size=[n],
+        )  # fmt: skip
+        direction = NaturalDirection(1e-3) if rule == "kl" else None
+        opt = FunctionalOptimizer(
+            f, HeadGeometry(actor), direction, StepRule(rule, delta=0.5, max_kl=0.01),
+            Basis(basis, 100, torch.Generator().manual_seed(1)), sums=sums,
+        )  # fmt: skip
+        stats = opt.step(g)
+        results.append((f(y), stats))
+    (exact, s0), (grid, s1) = results
+    torch.testing.assert_close(grid, exact, atol=1e-6 * exact.abs().max(), rtol=0)
+    assert s0["eta"] == pytest.approx(s1["eta"], rel=1e-5)
