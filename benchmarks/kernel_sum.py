@@ -18,14 +18,19 @@ Backends, all timed in this run on the same data:
 - ``keops``: PyKeOps' exact lazy-tensor reduction on the CPU (compiled with the system g++;
   skipped with the reason when it does not install or compile).
 
-Each tolerance sweep stops at the first tolerance that reaches the finest target, or once the
-backend is slower than dense (a smaller tolerance would only be slower).
+Each tolerance sweep stops at the first tolerance that reaches the finest target, once the
+backend is slower than dense (a smaller tolerance would only be slower), or once two finer
+tolerances no longer halve the error (the rounding floor of float32 inputs, ~1e-6 of RMS |f|).
 
 Rows: N centres (uniform in [-1, 1]^d, or ``clustered``: 20 Gaussian blobs of width 0.1),
 signed (a ~ N(0, 1)) or positive (|a|) weights, RBF with lengthscale 0.05 (d = 1, 2), 0.1 (d = 3),
 0.3 (d = 6), M queries uniform in the box, float32 inputs.
 
     python benchmarks/kernel_sum.py [--sizes 1e5,1e6] [--dims 1,2,3,6] [--json reports/kernel_sum.json]
+
+``--crossover`` instead times the grid (build + query, at the policy's default atol 1e-4)
+against dense for N = M in 1e3 .. 1e5 (d = 1, 2, 3; signed uniform centres): the smallest N * M at
+which the grid wins is what ``backend="auto"`` uses (``kernel_sum.backends.AUTO_MIN_EVALS``).
 """
 
 from __future__ import annotations
@@ -90,8 +95,13 @@ def sweep(
                 "dense_over_build_query": dense_s / (build_s + query_s),
             }
         )
-        if points[-1]["rel_rms"] <= min(TARGETS) or query_s > dense_s:
-            break
+        floor = (  # near float32 resolution, two finer tolerances no longer halve the error
+            len(points) > 2
+            and points[-1]["rel_rms"] < 1e-4
+            and points[-1]["rel_rms"] > 0.5 * points[-3]["rel_rms"]
+        )
+        if points[-1]["rel_rms"] <= min(TARGETS) or query_s > dense_s or floor:
+            break  # reached; slower than dense; or at the rounding floor of the inputs' dtype
     out: dict = {"tols": points}
     for target in TARGETS:
         ok = [x for x in points if x["rel_rms"] <= target]
@@ -165,8 +175,10 @@ def row(n, d, layout, signed, m, error_queries, sklearn_queries, gen) -> dict:
     keops = keops_sum(h)
     if isinstance(keops, str):
         out["keops"] = f"skipped: {keops}"
+    elif n > 100_000 and d != 2:
+        out["keops"] = "not timed: N > 1e5 off the d = 2 rows (slower than dense everywhere)"
     else:
-        keops(c, a, q)  # compiled for this d: time the second call
+        keops(c[:100], a[:100], q[:10])  # compiles for this d: then time one call
         values, keops_s = timed(keops, c, a, q)
         err = values[:error_queries, 0].double() - exact
         out["keops"] = {
@@ -175,6 +187,29 @@ def row(n, d, layout, signed, m, error_queries, sklearn_queries, gen) -> dict:
             "rel_rms": float(err.pow(2).mean().sqrt()) / rms,
         }
     return out
+
+
+def grid_sum(kernel, c, a, q, atol: float = 1e-4):
+    """Build and query a grid within atol * sum|a| (the policy's default atol)."""
+    return GridSum(kernel, c, a, atol * float(a.abs().sum()))(q)
+
+
+def crossover(path: str | None) -> None:
+    rows = []
+    for d in (1, 2, 3):
+        kernel = RBFKernel(LENGTHSCALE[d])
+        for n in (1_000, 3_000, 10_000, 30_000, 100_000):
+            gen = torch.Generator().manual_seed(n + d)
+            c, a = centres(n, d, "uniform", gen), torch.randn(n, 1, generator=gen)
+            q = torch.rand(n, d, generator=gen) * 2 - 1
+            _, dense_s = timed(dense_kernel_sum, kernel, c, a, q)
+            _, grid_s = timed(grid_sum, kernel, c, a, q)
+            rows.append({"d": d, "N": n, "M": n, "dense_s": dense_s, "grid_s": grid_s})
+            print(f"d={d} N=M={n:.0e} (N*M={n * n:.0e}): dense {dense_s:.3f} s, grid "
+                  f"{grid_s:.3f} s, dense/grid {dense_s / grid_s:.2f}x", flush=True)  # fmt: skip
+    if path:
+        with open(path, "w") as fh:
+            json.dump({"threads": torch.get_num_threads(), "rows": rows}, fh, indent=1)
 
 
 def cell(result, target) -> str:
@@ -196,14 +231,20 @@ def cell(result, target) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1e5,1e6")
+    parser.add_argument(
+        "--big-dims", default="1,2,3,6", help="the dims at which sizes above 1e5 run"
+    )
     parser.add_argument("--dims", default="1,2,3,6")
     parser.add_argument("--layouts", default="uniform,clustered")
     parser.add_argument("--weights", default="signed,positive")
     parser.add_argument("--queries", type=int, default=10_000)
     parser.add_argument("--error-queries", type=int, default=1000)
-    parser.add_argument("--sklearn-queries", type=int, default=1000)
+    parser.add_argument("--sklearn-queries", type=int, default=300)
     parser.add_argument("--json", help="also write the rows to this file")
+    parser.add_argument("--crossover", action="store_true", help="grid vs dense by N * M")
     args = parser.parse_args()
+    if args.crossover:
+        return crossover(args.json)
     warm = KDTree(RBFKernel(0.1), torch.rand(100, 2), torch.randn(100, 1))  # compile numba once
     warm(torch.rand(10, 2), 1e-3)
     rows = []
@@ -213,6 +254,8 @@ def main() -> None:
     )
     for d in [int(x) for x in args.dims.split(",")]:
         for n in [int(float(x)) for x in args.sizes.split(",")]:
+            if n > 100_000 and str(d) not in args.big_dims.split(","):
+                continue
             for layout in args.layouts.split(","):
                 for weights in args.weights.split(","):
                     gen = torch.Generator().manual_seed(n + d)

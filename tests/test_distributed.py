@@ -28,9 +28,17 @@ def sweep(tmp_path, *overrides, timeout=600):
     return sorted(tmp_path.glob("*/summary.json"))
 
 
-def test_ray_collector_workers_run_the_synced_policy(tmp_path, train_cfg):
+@pytest.mark.parametrize("backend", ["dense", "grid"])
+def test_ray_collector_workers_run_the_synced_policy(tmp_path, train_cfg, backend):
+    """After each update's sync every worker's f equals the learner's (with the grid backend,
+    a worker's cached index is rebuilt for the new terms, not reused stale)."""
     pytest.importorskip("ray")
-    cfg = validate(train_cfg("collector=ray", "collector.num_workers=2", "algorithm.iterations=2"))
+    cfg = validate(
+        train_cfg(
+            "collector=ray", "collector.num_workers=2", "algorithm.iterations=2",
+            f"policy.backend={backend}",
+        )
+    )  # fmt: skip
     parts = builders.build(cfg, tmp_path)
     try:
         state = TrainState()
