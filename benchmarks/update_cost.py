@@ -13,7 +13,9 @@ compression of f + eta d back to B kernels. Learners timed:
 
 Each learner also runs with its plain kernel sums (g at the basis, d at the samples, norms)
 through the cutoff grid (``+grid``: ``SumRule("auto", atol=1e-4)``, the grid where ``auto``
-takes it), beside the exact dense sums.
+takes it), beside the exact dense sums, with the error that achieves: the RMS difference of the
+updated f from the exactly updated one (same seed, same draws) on 2000 points of [-1, 1]^2,
+relative to the RMS of that f.
 
 Prints and writes each N's seconds and the fitted log-log slope per learner (the target for the
 linear-cost learners: <= 1.2).
@@ -70,7 +72,11 @@ def gradient(f, n: int, seed: int) -> TensorDict:
     )
 
 
-def time_update(learner: str, n: int, seed: int = 0) -> float:
+PROBE = torch.rand(2000, D, generator=torch.Generator().manual_seed(123)) * 2 - 1
+
+
+def time_update(learner: str, n: int, seed: int = 0) -> tuple[float, torch.Tensor]:
+    """(seconds of one update, the updated f at ``PROBE``)."""
     learner, _, sums = learner.partition("+")
     actor, f = make_policy(seed)
     gen = torch.Generator().manual_seed(seed)
@@ -87,7 +93,9 @@ def time_update(learner: str, n: int, seed: int = 0) -> float:
     g = gradient(f, n, seed)
     start = time.perf_counter()
     opt.step(g)
-    return time.perf_counter() - start
+    seconds = time.perf_counter() - start
+    with torch.no_grad():
+        return seconds, f(PROBE)
 
 
 def slope(ns: list[int], seconds: list[float]) -> float:
@@ -115,12 +123,30 @@ def main() -> None:
     if args.quick:
         sizes = {k: [n for n in v if n <= 100_000] for k, v in sizes.items()}
     report = {"B": B, "basis": BASIS, "d": D, "threads": torch.get_num_threads(), "learners": {}}
+    exact_f: dict[tuple[str, int], torch.Tensor] = {}
     for learner, ns in sizes.items():
         time_update(learner, ns[0])  # warm-up
-        seconds = [time_update(learner, n) for n in ns]
+        runs = [time_update(learner, n) for n in ns]
+        seconds = [t for t, _ in runs]
         s = slope(ns, seconds)
-        report["learners"][learner] = {"N": ns, "seconds": seconds, "slope": s}
+        row: dict = {"N": ns, "seconds": seconds, "slope": s}
+        base, _, sums = learner.partition("+")
+        errors = []
+        for n, (_, values) in zip(ns, runs, strict=True):
+            if not sums:
+                exact_f[base, n] = values
+            elif (base, n) in exact_f:  # the exact update of the same seed ran
+                ref = exact_f[base, n]
+                errors.append(float((values - ref).pow(2).mean().sqrt() / ref.pow(2).mean().sqrt()))
+            else:
+                errors.append(None)
         cells = ", ".join(f"N={n:.0e}: {t:.2f} s" for n, t in zip(ns, seconds, strict=True))
+        if sums:
+            row["rel_rms_vs_exact"] = errors
+            cells += " (rel. RMS vs exact: " + ", ".join(
+                "not run" if e is None else f"{e:.1e}" for e in errors
+            ) + ")"  # fmt: skip
+        report["learners"][learner] = row
         print(f"{learner:13s} {cells}; log-log slope {s:.2f}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))

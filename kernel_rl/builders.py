@@ -19,6 +19,7 @@ from torchrl.data import ListStorage, ReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.modules import MLP, ProbabilisticActor
 from torchrl.record.loggers import CSVLogger, Logger
+from torchrl.record.loggers.mlflow import MLFlowLogger  # mlflow itself is imported on use
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 import envs
@@ -217,8 +218,6 @@ def make_logger(cfg: DictConfig, run_dir: Path) -> Logger:
     (flat dotted keys)."""
     logger: Logger
     if cfg.logger.name == "mlflow":
-        from torchrl.record.loggers.mlflow import MLFlowLogger
-
         uri, artifacts = cfg.logger.tracking_uri, None
         if uri is None:  # a store of the run's own, its artifacts beside it
             uri = f"sqlite:///{(run_dir / 'mlflow.db').resolve()}"
@@ -252,7 +251,7 @@ def flat_config(cfg: DictConfig) -> dict[str, str]:
 def close_logger(logger: Logger, artifacts: list[Path]) -> None:
     """End the logger's run: with mlflow, ``artifacts`` (the files that exist) are logged and
     the run is marked finished."""
-    if type(logger).__name__ == "MLFlowLogger":
+    if isinstance(logger, MLFlowLogger):
         import mlflow
 
         for path in artifacts:
@@ -267,10 +266,10 @@ def make_collector(cfg: DictConfig, env: EnvBase, actor, frames: int, reset_each
     common = dict(
         total_frames=-1, reset_at_each_iter=reset_each, auto_register_policy_transforms=False
     )
-    workers = cfg.collector.num_workers
     if cfg.collector.name == "ray":
         return make_ray_collector(cfg, actor, frames, reset_each)
     if cfg.collector.name == "multi_sync":
+        workers = cfg.collector.num_workers
         return MultiSyncCollector(
             [lambda: make_env(cfg)] * workers,
             actor,

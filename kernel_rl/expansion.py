@@ -39,10 +39,9 @@ class SumRule:
         self, kernel: Kernel, centres: Tensor, coefficients: Tensor, queries: Tensor, block: int
     ) -> Tensor:
         """sum_j coefficients[j] k(centres[j], queries[i]) [M, A], in float64."""
+        backend = self.backend if self.atol > 0 else "dense"  # no index for an exact sum
         c, a, q = centres.double(), coefficients.double(), queries.double()
-        if self.backend == "dense" or self.atol == 0:
-            return kernel_sum(kernel, c, a, q, backend="dense", block=block)
-        return kernel_sum(kernel, c, a, q, backend=self.backend, atol=self.atol, block=block)
+        return kernel_sum(kernel, c, a, q, backend=backend, atol=self.atol, block=block)
 
 
 #: exact dense sums

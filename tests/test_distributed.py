@@ -78,25 +78,22 @@ def test_ray_collector_resumes_from_the_checkpoint_policy(tmp_path, train_cfg):
         parts.collector.shutdown()
 
 
-def test_submitit_local_two_jobs(tmp_path, test_size):
-    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
-    summaries = sweep(
-        tmp_path, "hydra/launcher=submitit_local", "hydra.launcher.cpus_per_task=1",
-        "seed=0,1", "algorithm.iterations=1", *test_size,
-    )  # fmt: skip
+@pytest.mark.parametrize(
+    "plugin, launcher",
+    [
+        # threads: the job's share is cpus_per_task (submitit) or ray.remote.num_cpus (ray)
+        ("hydra_submitit_launcher", ["hydra/launcher=submitit_local", "hydra.launcher.cpus_per_task=1"]),
+        ("hydra_ray_launcher", ["hydra/launcher=ray_local"]),
+    ],
+)  # fmt: skip
+def test_launcher_two_jobs(tmp_path, test_size, plugin, launcher):
+    pytest.importorskip(f"hydra_plugins.{plugin}")
+    summaries = sweep(tmp_path, *launcher, "seed=0,1", "algorithm.iterations=1", *test_size)
     assert [p.parent.name for p in summaries] == ["0", "1"]
     assert {OmegaConf.load(p.parent / "config.yaml").seed for p in summaries} == {0, 1}
-    assert {json.loads(p.read_text())["threads"] for p in summaries} == {1}  # cpus_per_task
-    assert (tmp_path / ".submitit").is_dir()
-
-
-def test_ray_launcher_two_jobs(tmp_path, test_size):
-    pytest.importorskip("hydra_plugins.hydra_ray_launcher")
-    summaries = sweep(
-        tmp_path, "hydra/launcher=ray_local", "seed=0,1", "algorithm.iterations=1", *test_size
-    )
-    assert [p.parent.name for p in summaries] == ["0", "1"]
-    assert {json.loads(p.read_text())["threads"] for p in summaries} == {1}  # ray.remote.num_cpus
+    assert {json.loads(p.read_text())["threads"] for p in summaries} == {1}
+    if plugin == "hydra_submitit_launcher":
+        assert (tmp_path / ".submitit").is_dir()
 
 
 def test_optuna_sweep_of_mountain_car(tmp_path, test_size):

@@ -21,7 +21,15 @@ from kernel_rl.kernel_sum.grid import MAX_DIM, GridSum
 from kernel_rl.kernel_sum.tree import KDTree, tree_supports
 from kernel_rl.kernels import Kernel
 
-__all__ = ["AUTO_MIN_EVALS", "Backend", "check_tolerance", "kernel_sum", "make_sum", "pick"]
+__all__ = [
+    "AUTO_MIN_EVALS",
+    "AUTO_MIN_KERNELS",
+    "Backend",
+    "check_tolerance",
+    "kernel_sum",
+    "make_sum",
+    "pick",
+]
 
 #: how a kernel sum is computed
 Backend = Literal["dense", "tree", "grid", "auto"]
@@ -33,6 +41,10 @@ BACKENDS = ("dense", "tree", "grid", "auto")
 #: d = 1: 0.88x at 9e6, 2.2x at 1e8; d = 2: 0.15x at 9e6, 1.1x at 1e8, 4.7x at 9e8;
 #: d = 3: 0.39x at 1e8, 2.1x at 9e8.
 AUTO_MIN_EVALS = {1: 10**8, 2: 10**8, 3: 3 * 10**8}
+#: ... and from this many centres on: with few centres and many queries (a 625-kernel direction
+#: at 1e6 samples) the grid's per-cell loop costs more than the dense sum (benchmarks/
+#: update_cost.py, natural+grid at N = 1e6: 22.1 s against 20.8 s dense before this floor)
+AUTO_MIN_KERNELS = 10_000
 
 
 def check_tolerance(backend: str, atol: float, tol: float) -> None:
@@ -50,7 +62,7 @@ def pick(backend: str, kernel: Kernel, n: int, m: int, d: int, device: torch.dev
          approximate: bool) -> str:  # fmt: skip
     """The backend that runs: ``backend`` itself unless ``"auto"``, which takes the grid for an
     approximate sum (a tolerance > 0) of a stationary kernel on the CPU with d <= 3 and
-    N * M >= ``AUTO_MIN_EVALS[d]``, and dense otherwise. At the same achieved error the grid is
+    N >= ``AUTO_MIN_KERNELS`` and N * M >= ``AUTO_MIN_EVALS[d]``, and dense otherwise. At the same achieved error the grid is
     2.3-2.6x faster than the tree at N = 1e6, d = 2, 3x at N = 1e5, d = 1, about even at
     N = 1e5, d = 2, and slower at d = 3 (1.5x against 2.9x over dense at relative RMS 1e-3):
     there ask for ``"tree"``.
@@ -61,6 +73,7 @@ def pick(backend: str, kernel: Kernel, n: int, m: int, d: int, device: torch.dev
         approximate
         and device.type == "cpu"
         and d <= MAX_DIM
+        and n >= AUTO_MIN_KERNELS
         and n * m >= AUTO_MIN_EVALS[d]
         and tree_supports(kernel)
     )
