@@ -9,9 +9,10 @@
    budget of the ablation's best learner.
 3. ``experiment=mountain_car_gym``: the checkpoint loaded with ``load_policy`` and run on
    gymnasium's own ``MountainCar-v0`` (``GymEnv``, 100 seeded resets, its 200-step limit).
-4. ``experiment=portfolio_paper``: the modified Sharpe ratio on held-out paths per iteration for
-   the policy, buy-and-hold and the best fixed level (Figure 7), with 95% intervals over seeds,
-   and the policy slice over position x volatility (Figures 4-6, from the first seed's run).
+4. ``portfolio``: ``experiment=portfolio_paper`` (modified Sharpe) and ``portfolio_log`` (log
+   utility) with each learner of ``portfolio_report.LEVERS``: paired gains over buy-and-hold, the
+   best fixed level and the capped Merton rule on the same held-out paths, the Merton ceiling
+   under each reading of the SDE, and Figures 4-7 (see ``benchmarks/portfolio_report.py``).
 
 Every figure and number in the report comes from a run of this script; sections not run again are
 re-rendered from ``reports/reproduce.json`` under the date and command that measured them.
@@ -21,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import sys
 import time
@@ -35,58 +35,16 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import portfolio_report  # noqa: E402
 from ppo_peer import train_ppo  # noqa: E402
+from runs import ci95, fmt, history_of, summary_of, train_seed  # noqa: E402
 
 import envs  # noqa: E402
 from kernel_rl import load_policy  # noqa: E402
 from kernel_rl.config import compose_config, validate  # noqa: E402
 from kernel_rl.evaluation import rollout_episodes  # noqa: E402
-from kernel_rl.train import run  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def ci95(xs):
-    """(mean, half-width of a 95% t-interval); t from a small table (normal beyond 30)."""
-    xs = [x for x in xs if x is not None]
-    if not xs:
-        return None, None
-    if len(xs) == 1:
-        return xs[0], None
-    t = {2: 12.71, 3: 4.30, 4: 3.18, 5: 2.78, 6: 2.57, 7: 2.45, 8: 2.36, 9: 2.31, 10: 2.26}.get(
-        len(xs), 1.96
-    )
-    return statistics.mean(xs), t * statistics.stdev(xs) / math.sqrt(len(xs))
-
-
-def fmt(x, digits=1):
-    return "—" if x is None else (f"{x:.{digits}f}" if isinstance(x, float) else str(x))
-
-
-def train_seed(
-    out: Path,
-    name: str,
-    seed: int,
-    overrides: list[str],
-    plots: bool,
-    experiment: str | None = None,
-) -> Path:
-    """Train one seed of an experiment into ``out/runs/<name>/<seed>``; returns that dir."""
-    d = out / "runs" / name / str(seed)
-    experiment = experiment or name
-    common = [f"experiment={experiment}", f"seed={seed}", "logger.progress=false", f"plots={plots}"]
-    run(compose_config([*common, f"run_dir={d}", *overrides]))
-    return d
-
-
-def summary_of(run_dir: Path) -> dict:
-    return json.loads((run_dir / "summary.json").read_text())
-
-
-def history_of(run_dir: Path) -> list[dict]:
-    import torch as _t
-
-    return _t.load(run_dir / "checkpoint.pt", weights_only=True)["state"]["history"]
 
 
 #: the ablation of the learner (issue [learn]): each row is experiment=mountain_car_paper with
@@ -242,29 +200,6 @@ def mountain_car_gym(out: Path, seeds: list[int], extra: list[str]) -> list[dict
     return rows
 
 
-def portfolio(out: Path, seeds: list[int], extra: list[str]) -> tuple[list[dict], dict]:
-    rows, curves = [], {}
-    for seed in seeds:
-        d = train_seed(out, "portfolio_paper", seed, extra, plots=seed == seeds[0])
-        h = [x for x in history_of(d) if "eval/sharpe" in x]
-        for x in h:
-            curves.setdefault(x["iteration"], []).append(x)
-        last = h[-1]
-        rows.append(
-            {
-                "seed": seed,
-                "sharpe": last["eval/sharpe"],
-                "sharpe_se": last["eval/sharpe_se"],
-                "buy_and_hold": last["eval/buy_and_hold_sharpe"],
-                "best_fixed": last["eval/best_fixed_sharpe"],
-                "best_fixed_level": last["eval/best_fixed_level"],
-                "log_wealth": last["eval/log_wealth"],
-                "paired": summary_of(d).get("paired"),  # the final evaluation's paired gains
-            }
-        )
-    return rows, curves
-
-
 def _finish(fig, ax, xlabel: str, ylabel: str, title: str, path: Path) -> None:
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
@@ -289,23 +224,6 @@ def plot_mountain_car(kernel_rows, ppo_rows, optimum, path: Path):
     ax.axhline(1.05 * optimum, color="k", ls=":", lw=1, label="1.05 x optimum")
     title = "Mountain Car (paper variant): greedy steps per iteration, best learner vs PPO"
     _finish(fig, ax, "env steps", "greedy steps to the goal from (-0.5, 0)", title, path)
-
-
-def plot_portfolio(curves: dict, path: Path):
-    its = sorted(curves)
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for key, name, color in (
-        ("eval/sharpe", "kernel policy", "C0"),
-        ("eval/buy_and_hold_sharpe", "buy and hold", "C1"),
-        ("eval/best_fixed_sharpe", "best fixed level", "C2"),
-    ):
-        stats = [ci95([x[key] for x in curves[i]]) for i in its]
-        mean = np.array([s[0] for s in stats])
-        half = np.array([s[1] or 0.0 for s in stats])
-        ax.plot(its, mean, color=color, label=name, marker="o", ms=3)
-        ax.fill_between(its, mean - half, mean + half, color=color, alpha=0.2)
-    title = "Portfolio (Figure 7): mean over seeds, 95% interval"
-    _finish(fig, ax, "iteration", "modified Sharpe ratio (held-out paths)", title, path)
 
 
 SECTIONS = ("ablation", "ppo", "gym", "portfolio")
@@ -349,51 +267,6 @@ def gym_lines(sec: dict) -> list[str]:
         f"Mean return {fmt(mean)} ± {fmt(half)} (95%); target: >= -100 within 50k env steps.",
         "",
     ]
-    return lines
-
-
-def portfolio_lines(sec: dict) -> list[str]:
-    pf = sec["data"]
-    lines = [
-        "## Portfolio (modified Sharpe ratio on held-out paths, last iteration)",
-        "",
-        f"Measured: {sec['date']}.",
-        "",
-        "| seed | policy | ± s.e. | buy and hold | best fixed (level) | log wealth |",
-        "| --- | --- | --- | --- | --- | --- |",
-    ]
-    for r in pf:
-        lines.append(
-            f"| {r['seed']} | {r['sharpe']:.3f} | {r['sharpe_se']:.3f} | {r['buy_and_hold']:.3f} | "
-            f"{r['best_fixed']:.3f} ({r['best_fixed_level']:.1f}) | {r['log_wealth']:.3f} |"
-        )
-    for key, name in (
-        ("sharpe", "policy"),
-        ("buy_and_hold", "buy and hold"),
-        ("best_fixed", "best fixed"),
-    ):
-        mean, half = ci95([r[key] for r in pf])
-        lines.append(f"- {name}: {mean:.3f} ± {fmt(half, 3)} (95% over seeds)")
-    if all(r.get("paired") for r in pf):
-        lines += [
-            "",
-            "Paired gains of the policy over each reference, per held-out path (policy minus "
-            "reference on the same market path), final evaluation: the mean over seeds with its "
-            "95% interval over seeds, and the number of seeds whose own 95% interval over paths "
-            "lies above 0. `_constrained`: from the agent's start under its moves.",
-            "",
-            "| reference | Sharpe gain | seeds with ci_low > 0 | log-wealth gain | seeds with ci_low > 0 |",
-            "| --- | --- | --- | --- | --- |",
-        ]
-        for name in pf[0]["paired"]:
-            cells = []
-            for gain in ("sharpe_gain", "log_wealth_gain"):
-                per = [r["paired"][name][gain] for r in pf]
-                mean, half = ci95([p["mean"] for p in per])
-                above = sum(p["ci_low"] > 0 for p in per)
-                cells += [f"{mean:+.4f} ± {fmt(half, 4)}", f"{above}/{len(per)}"]
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", "![portfolio](portfolio_sharpe.png)", ""]
     return lines
 
 
@@ -451,10 +324,9 @@ def main() -> None:
     if "portfolio" in wanted:
         pf_seeds = seeds[: 2 if args.quick else 5]
         quick_pf = ["algorithm.iterations=4", "eval.episodes=200"] if args.quick else []
-        pf, curves = portfolio(out, pf_seeds, quick_pf)
-        plot_portfolio(curves, out / "portfolio_sharpe.png")
-        sections["portfolio"] = {"date": today, "data": pf}
-
+        data = portfolio_report.measure(out, pf_seeds, quick_pf)
+        portfolio_report.figures(data, out, with_policies=True)
+        sections["portfolio"] = {"date": today, "data": data}
     optimum = envs.optimal_steps()
     lines = [
         "# Reproduction report",
@@ -478,8 +350,10 @@ def main() -> None:
         lines += ablation_lines(sec["data"], peer, optimum)
     if "gym" in sections:
         lines += gym_lines(sections["gym"])
-    if "portfolio" in sections:
-        lines += portfolio_lines(sections["portfolio"])
+    if "portfolio" in sections and "levers" in sections["portfolio"]["data"]:
+        if "portfolio" not in wanted:  # the curves again, from the stored data
+            portfolio_report.figures(sections["portfolio"]["data"], out, with_policies=False)
+        lines += portfolio_report.lines(sections["portfolio"])
     (out / "README.md").write_text("\n".join(lines))
     (out / "reproduce.json").write_text(json.dumps({"sections": sections}, indent=1, default=str))
     print("\n".join(lines))

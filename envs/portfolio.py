@@ -37,7 +37,11 @@ An episode is a two-month window (1/6 year; 42 trading days at dt = 1/252).
 
 Observation ``"observation"``: (v, A, fraction of time left) and optionally the last k stock log
 returns (divided by sqrt(dt)). Also written at every step: ``"log_wealth"`` and
-``"mean_volatility"`` (the mean of sqrt(v_t) over the episode so far), for the metrics below.
+``"mean_volatility"`` (the mean of sqrt(v_t) over the episode so far), for the metrics below, and
+``"reference_reward"``: the reward that buy-and-hold under the agent's rules (from the same start,
+moving up one step at a time) earned on the same market path over the last step (0 at a reset).
+The market does not depend on the actions, so it is an input-driven baseline
+(``algorithm.baseline=reference``) that removes the market's own noise from the gradient.
 
 The modified Sharpe ratio (§4.2): performance (log wealth) divided by the period's mean volatility
 when it is a gain; a net loss is divided by the long-run mean volatility sqrt(v_hat) instead, so
@@ -154,7 +158,9 @@ class PortfolioEnv(BatchedTorchEnv):
         self.moves = self.moves.to(self.device)
         zeros = torch.zeros(self.batch_size, dtype=torch.float64, device=self.device)
         self.v, self.log_price, self.log_wealth, self.vol_sum = (zeros.clone() for _ in range(4))
+        self.ref_log_wealth, self.ref_reward = zeros.clone(), zeros.clone()
         self.level = torch.zeros(self.batch_size, dtype=torch.long, device=self.device)
+        self.ref_level = self.level.clone()
         self.returns = torch.zeros(
             *self.batch_size, self.returns_window, dtype=torch.float64, device=self.device
         )
@@ -173,6 +179,7 @@ class PortfolioEnv(BatchedTorchEnv):
             observation=Unbounded(shape=(*bs, obs_dim), dtype=torch.float32, device=self.device),
             log_wealth=scalar,
             mean_volatility=scalar.clone(),
+            reference_reward=scalar.clone(),
             shape=bs,
         )
         self.action_spec = Categorical(len(self.moves), shape=bs, device=self.device)
@@ -219,6 +226,9 @@ class PortfolioEnv(BatchedTorchEnv):
         self.log_wealth = torch.where(mask, zero, self.log_wealth)
         self.vol_sum = torch.where(mask, zero, self.vol_sum)
         self.level = torch.where(mask, self.initial_level, self.level)
+        self.ref_level = torch.where(mask, self.initial_level, self.ref_level)
+        self.ref_log_wealth = torch.where(mask, zero, self.ref_log_wealth)
+        self.ref_reward = torch.where(mask, zero, self.ref_reward)
         self.returns = torch.where(mask.unsqueeze(-1), 0.0, self.returns)
 
     def _transition(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -228,6 +238,11 @@ class PortfolioEnv(BatchedTorchEnv):
         self.vol_sum = self.vol_sum + torch.sqrt(self.v)
         log_return, self.v = self._market_step(self.v)
         self.log_price = self.log_price + log_return
+        # the reference investor (buy-and-hold under the same moves) on the same path
+        self.ref_level = (self.ref_level + int(self.moves.max())).clamp(max=self.levels - 1)
+        ref_fraction = self.ref_level.to(torch.float64) / (self.levels - 1)
+        ref_growth = torch.log1p(ref_fraction * torch.expm1(log_return))
+        self.ref_log_wealth = self.ref_log_wealth + ref_growth
         log_growth = torch.log1p(fraction * torch.expm1(log_return))
         self.log_wealth = self.log_wealth + log_growth
         if self.returns_window:
@@ -235,8 +250,12 @@ class PortfolioEnv(BatchedTorchEnv):
             self.returns = torch.cat([self.returns[:, 1:], scaled], dim=-1)
         end = self.steps + 1 >= self.max_steps
         if self.reward_kind == "log":
+            self.ref_reward = ref_growth
             return log_growth, end
-        sharpe = modified_sharpe(self.log_wealth, self.vol_sum / (self.steps + 1), self.v_hat)
+        mean_vol = self.vol_sum / (self.steps + 1)
+        ref_sharpe = modified_sharpe(self.ref_log_wealth, mean_vol, self.v_hat)
+        self.ref_reward = torch.where(end, ref_sharpe, 0.0)
+        sharpe = modified_sharpe(self.log_wealth, mean_vol, self.v_hat)
         return torch.where(end, sharpe, 0.0), end
 
     def _observe(self) -> TensorDictBase:
@@ -250,6 +269,7 @@ class PortfolioEnv(BatchedTorchEnv):
             observation=obs.to(torch.float32),
             log_wealth=self.log_wealth.to(torch.float32).unsqueeze(-1),
             mean_volatility=mean_vol.to(torch.float32).unsqueeze(-1),
+            reference_reward=self.ref_reward.to(torch.float32).unsqueeze(-1),
         )
 
 

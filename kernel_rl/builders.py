@@ -344,6 +344,12 @@ def build(cfg: DictConfig, run_dir: Path) -> Parts:
     started = time.perf_counter()
     a = cfg.algorithm
     env = make_env(cfg)
+    if a.baseline == "reference" and "reference_reward" not in env.observation_spec.keys():
+        raise ValueError(
+            f"algorithm.baseline=reference needs an env that writes 'reference_reward' (a "
+            f"reference strategy's reward on the same exogenous inputs); env.name={cfg.env.name} "
+            "does not (the portfolio env does)"
+        )
     actor = make_actor(cfg, env)
     critic = make_critic(cfg, env)
     optimizers: dict[str, torch.optim.Optimizer] = {}

@@ -22,7 +22,7 @@ from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from envs import env_exists
 from kernel_rl.kernel_sum.tree import tree_supports
 from kernel_rl.kernels import Kernel
-from kernel_rl.objectives.advantage import RETURNS
+from kernel_rl.objectives.advantage import BASELINES, RETURNS
 
 __all__ = [
     "EnvConfig",
@@ -383,7 +383,7 @@ def validate(cfg: DictConfig) -> DictConfig:
         )
     _choices("algorithm.name", a.name, ("batch", "online"))
     _choices("algorithm.returns", a.returns, RETURNS)
-    _choices("algorithm.baseline", a.baseline, ("none", "mean", "critic"))
+    _choices("algorithm.baseline", a.baseline, BASELINES)
     _choices("algorithm.episodes", a.episodes, ("first", "all"))
     _choices("algorithm.direction", a.direction, ("vanilla", "natural"))
     _choices("algorithm.basis", a.basis, ("samples", "batch", "grid", "auto"))
@@ -391,6 +391,11 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choices("algorithm.importance", a.importance, ("none", "plain", "clip", "self_normalized"))
     if a.direction == "natural" and a.basis == "samples":
         raise ValueError("algorithm.direction=natural needs algorithm.basis=batch or grid")
+    if a.name == "online" and a.baseline != "none":
+        raise ValueError(
+            f"algorithm.baseline={a.baseline} with algorithm=online: Algorithm 1 weights its "
+            "eligibility traces by the raw reward; set algorithm.baseline=none"
+        )
     if a.name == "online" and (a.direction == "natural" or a.step == "kl"):
         raise ValueError("algorithm=online supports direction=vanilla with a non-kl step only")
     _choices("critic.name", x.name, ("none", "mlp", "kernel"))

@@ -16,7 +16,7 @@ from envs import (
     modified_sharpe,
     optimal_steps,
 )
-from envs.portfolio import merton_rule
+from envs.portfolio import fixed_rule, merton_rule, simulate_rule
 from kernel_rl.evaluation import first_episode_mask
 
 
@@ -252,6 +252,23 @@ def test_paired_gain_of_a_policy_with_itself_is_exactly_zero():
     for name, gains in s["paired"].items():
         for g in gains.values():
             assert g["ci_low"] <= g["mean"] <= g["ci_high"], name
+
+
+@pytest.mark.parametrize("reward", ["log", "sharpe"])
+def test_reference_reward_is_buy_and_hold_under_the_same_moves(reward):
+    """Whatever the agent does, ``reference_reward`` sums to what the constrained buy-and-hold
+    earns on the same path (log wealth, or its modified Sharpe paid at the last step)."""
+    n, seed = 32, 5
+    env = PortfolioEnv(n, seed=seed, initial_position=0.5, reward=reward)
+    g = torch.Generator().manual_seed(0)
+    r = env.rollout(
+        env.max_steps, lambda td: td.set("action", torch.randint(0, 3, (n,), generator=g))
+    )
+    earned = r["next", "reference_reward"].squeeze(-1).double().sum(1)
+    ref = simulate_rule(fixed_rule(1.0), n, seed, True, initial_position=0.5)
+    want = ref["log_wealth"] if reward == "log" else ref["sharpe"]
+    torch.testing.assert_close(earned, want, atol=1e-5, rtol=1e-4)
+    assert not torch.allclose(r["next", "reward"].squeeze(-1).double().sum(1), earned)
 
 
 def test_sqrt_reading_matches_the_cir_conditional_variance():

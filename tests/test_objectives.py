@@ -62,8 +62,10 @@ def exact_gradient_at(actor, points):
     return policy_of(actor).function.kernel(points, Y) @ d
 
 
-def sample_chain(actor, n, generator=None):
-    """n trajectories [n, 2] of the chain, sampled with the actor (a TensorDict like a collector's)."""
+def sample_chain(actor, n, generator=None, noise=0.0):
+    """n trajectories [n, 2] of the chain, sampled with the actor (a TensorDict like a collector's).
+    ``noise``: an exogenous N(0, noise^2) term xi added to the final reward (J is unchanged) and
+    written as ``("next", "reference_reward")``, what a reference strategy would earn from it."""
     f = policy_of(actor).function
     with torch.no_grad():
         p0 = torch.sigmoid(f(Y[:1])[0, 0]).expand(n)
@@ -76,7 +78,9 @@ def sample_chain(actor, n, generator=None):
     logp = torch.stack(
         [torch.where(a0 == 1, p0, 1 - p0).log(), torch.where(a1 == 1, p1, 1 - p1).log()], 1
     )
-    reward = torch.stack([torch.zeros(n, dtype=torch.float64), R[a0, a1]], 1)
+    xi = noise * torch.randn(n, dtype=torch.float64, generator=generator)
+    zero = torch.zeros(n, dtype=torch.float64)
+    reward = torch.stack([zero, R[a0, a1] + xi], 1)
     done = torch.tensor([False, True]).expand(n, 2)
     return TensorDict(
         {
@@ -86,6 +90,7 @@ def sample_chain(actor, n, generator=None):
             "next": {
                 "observation": torch.stack([y1, y1], 1),
                 "reward": reward.unsqueeze(-1),
+                "reference_reward": torch.stack([zero, xi], 1).unsqueeze(-1),
                 "done": done.unsqueeze(-1),
                 "terminated": done.unsqueeze(-1),
             },
@@ -114,6 +119,37 @@ def test_batch_gradient_matches_exact_functional_gradient(returns, baseline):
     mean, se = estimates.mean(0), estimates.std(0) / math.sqrt(len(estimates))
     exact = exact_gradient_at(actor, TEST_POINTS)
     assert ((mean - exact).abs() <= 4 * se + 2e-3).all(), (mean, exact, se)
+
+
+@pytest.mark.parametrize("returns", ["total", "reward_to_go"])
+def test_reference_baseline_is_unbiased_and_removes_exogenous_noise(returns):
+    """An input-driven baseline: the reward carries exogenous noise xi that the actions cannot
+    change; subtracting the reference's return (xi) keeps the estimate on the exact gradient and
+    cuts its spread far below the mean baseline's."""
+    torch.manual_seed(2)
+    actor = make_actor()
+    kernel = policy_of(actor).function.kernel
+    exact = exact_gradient_at(actor, TEST_POINTS)
+    spread = {}
+    for baseline in ("mean", "reference"):
+        loss = FunctionalReinforceLoss(actor, gamma=1.0, returns=returns, baseline=baseline)
+        estimates = torch.stack(
+            [estimate_at(loss(sample_chain(actor, 4000, noise=3.0)), kernel, TEST_POINTS)
+             for _ in range(20)]
+        )  # fmt: skip
+        mean, se = estimates.mean(0), estimates.std(0) / math.sqrt(len(estimates))
+        assert ((mean - exact).abs() <= 4 * se + 2e-3).all(), (baseline, mean, exact, se)
+        spread[baseline] = estimates.std(0).max()
+    assert spread["reference"] < 0.25 * spread["mean"], spread
+
+
+def test_reference_baseline_needs_the_reference_reward():
+    actor = make_actor()
+    batch = sample_chain(actor, 10)
+    del batch["next", "reference_reward"]
+    loss = FunctionalReinforceLoss(actor, gamma=1.0, baseline="reference")
+    with pytest.raises(KeyError, match="reference_reward"):
+        loss(batch)
 
 
 def test_small_step_along_the_estimate_increases_J():

@@ -217,6 +217,10 @@ INVALID = [
     ("env.name=nope", "env.name"),
     ("+env.options.dt=nan", "env.options.dt"),
     ("critic=mlp algorithm=online", "algorithm=online"),
+    ("algorithm.baseline=median", "algorithm.baseline"),
+    ("algorithm=online algorithm.baseline=mean", "algorithm.baseline"),
+    # the default env (Mountain Car) has no reference strategy to subtract
+    ("algorithm.baseline=reference critic=none", "algorithm.baseline=reference"),
 ]
 
 

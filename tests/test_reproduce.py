@@ -23,5 +23,8 @@ def test_quick_reproduction_writes_its_report(tmp_path):
     report = (tmp_path / "README.md").read_text()
     for section in ("Mountain Car, paper variant", "MountainCar-v0", "Portfolio"):
         assert section in report
-    for figure in ("mountain_car.png", "portfolio_sharpe.png"):
+    assert "Sharpe gain over B&H" in report and "The ceiling" in report
+    figures = ("mountain_car.png", "portfolio_sharpe.png", "portfolio_log.png",
+               "portfolio_policy.png", "portfolio_trajectories.png")  # fmt: skip
+    for figure in figures:
         assert (tmp_path / figure).stat().st_size > 0

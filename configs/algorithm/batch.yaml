@@ -7,7 +7,7 @@ name: batch
 iterations: 8
 gamma: 0.98
 returns: reward_to_go
-baseline: mean
+baseline: mean         # none | mean | reference (input-driven: minus the env's reference_reward returns) | critic
 episodes: all          # every complete episode of a collector row (first: only the first)
 direction: natural     # vanilla | natural
 basis: auto            # samples (g itself, O(N^2)) | batch (random visited points) | grid | auto

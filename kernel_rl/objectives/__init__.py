@@ -1,7 +1,12 @@
 """Functional-gradient objectives: advantage estimators, batch REINFORCE, online GPOMDP,
 critics."""
 
-from kernel_rl.objectives.advantage import CriticAdvantage, MeanBaseline, Returns
+from kernel_rl.objectives.advantage import (
+    CriticAdvantage,
+    MeanBaseline,
+    ReferenceBaseline,
+    Returns,
+)
 from kernel_rl.objectives.critic import Critic, KernelRidgeCritic, MLPCritic
 from kernel_rl.objectives.gpomdp import OnlineGPOMDP
 from kernel_rl.objectives.reinforce import FunctionalReinforceLoss
@@ -17,6 +22,7 @@ __all__ = [
     "MLPCritic",
     "MeanBaseline",
     "OnlineGPOMDP",
+    "ReferenceBaseline",
     "Returns",
     "ScoreTerms",
     "Segments",

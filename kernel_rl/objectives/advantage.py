@@ -16,6 +16,12 @@ The family (one class per idea):
   gamma^t G_t (``"discounted_reward_to_go"``: unbiased for J = E[sum_s gamma^s r_s]);
 - ``MeanBaseline``: the same minus the batch mean (of r(tau) over trajectories, or of G_t over
   the samples at the same step index);
+- ``ReferenceBaseline``: an input-driven baseline (Mao et al., 2019): the return G_t^ref that a
+  fixed reference strategy earned on the same exogenous inputs (the env's
+  ``("next", "reference_reward")``, e.g. buy-and-hold on the same market path), plus the batch
+  mean of G_t - G_t^ref. Unbiased when the reference depends only on inputs the actions cannot
+  change: then E[d log mu(u_t|y_t) G_t^ref] = 0, since u_t is drawn independently of the
+  future inputs;
 - ``CriticAdvantage``: G_t - V(y_t) (``estimator="mc"``) or GAE(gamma, lambda)
   (``estimator="gae"``, torchrl's ``generalized_advantage_estimate``), V a critic module.
 
@@ -37,15 +43,18 @@ from torchrl.objectives.value.functional import generalized_advantage_estimate
 from kernel_rl.objectives.returns import Segments, discounted_returns
 
 __all__ = [
+    "BASELINES",
     "RETURNS",
     "Batch",
     "CriticAdvantage",
     "Keys",
     "MeanBaseline",
+    "ReferenceBaseline",
     "Returns",
     "read_batch",
 ]
 
+BASELINES = ("none", "mean", "reference", "critic")
 RETURNS = ("total", "discounted_reward_to_go", "reward_to_go")
 ReturnKind = Literal["total", "discounted_reward_to_go", "reward_to_go"]
 
@@ -65,6 +74,7 @@ class Keys:
     advantage: NestedKey = "advantage"
     value_target: NestedKey = "value_target"
     returns: NestedKey = "return"
+    reference_reward: NestedKey = "reference_reward"
 
 
 @dataclass
@@ -201,6 +211,27 @@ class MeanBaseline(Returns):
         )
         cnt = torch.zeros_like(num).index_add_(0, seg.step, mask.to(num.dtype))
         return weight - (num / cnt.clamp_min(1))[seg.step], rtg
+
+
+class ReferenceBaseline(MeanBaseline):
+    """Returns minus a reference strategy's returns on the same inputs, then minus the batch
+    mean of that difference (as ``MeanBaseline``); see the module docstring. Reads
+    ``("next", "reference_reward")`` [..., T] (or [..., T, 1]) beside the reward."""
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        return [*super().in_keys, ("next", self.keys.reference_reward)]
+
+    def _advantage(self, b: Batch, weight: Tensor, rtg: Tensor) -> tuple[Tensor, Tensor]:
+        key = ("next", self.keys.reference_reward)
+        ref = _get(b.td, key, "the reference strategy's reward, for baseline='reference'")
+        if ref.numel() != b.mask.numel():
+            raise ValueError(f"{key!r} must have shape {tuple(b.shape)}, got {tuple(ref.shape)}")
+        ref = torch.where(b.mask, ref.reshape(b.shape).double(), 0.0)
+        g_ref = discounted_returns(ref, b.done, self.gamma, None).reshape(-1)
+        seg = b.segments
+        ref_weight = g_ref[seg.first][seg.traj] if self.returns == "total" else g_ref
+        return super()._advantage(b, weight - ref_weight, rtg)
 
 
 class CriticAdvantage(Returns):

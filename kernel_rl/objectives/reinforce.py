@@ -12,9 +12,11 @@ from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import LossModule
 
 from kernel_rl.objectives.advantage import (
+    BASELINES,
     CriticAdvantage,
     Keys,
     MeanBaseline,
+    ReferenceBaseline,
     ReturnKind,
     Returns,
     read_batch,
@@ -33,7 +35,7 @@ class FunctionalReinforceLoss(LossModule):
         g = (1/n) sum_tau rho(tau) sum_t w_t  d log mu_f(u_t | y_t) / d f(y_t)  k(y_t, .)
 
     where w_t is the batch's ``"advantage"`` (written by the value estimator, see
-    ``kernel_rl.objectives.advantage``: returns, minus a mean or critic baseline) and
+    ``kernel_rl.objectives.advantage``: returns, minus a mean, reference or critic baseline) and
     rho(tau) = prod_t mu_f(u_t|y_t) / mu_b(u_t|y_t) reweights trajectories collected by an older
     policy mu_b (§5; 1 when ``importance="none"``). The coefficient
     beta_t = rho w_t d log mu / d f(y_t) / n comes from autograd on the leaf f(y_t), so it serves
@@ -59,7 +61,8 @@ class FunctionalReinforceLoss(LossModule):
         actor: a ``make_kernel_actor`` actor.
         gamma: discount.
         returns: ``"total"``, ``"discounted_reward_to_go"`` or ``"reward_to_go"``.
-        baseline: ``"none"``, ``"mean"`` or ``"critic"``.
+        baseline: ``"none"``, ``"mean"``, ``"reference"`` (a reference strategy's return on
+            the same exogenous inputs, ``ReferenceBaseline``) or ``"critic"``.
         critic: the value module for ``baseline="critic"``.
         advantage: ``"mc"`` or ``"gae"`` (critic only).
         gae_lambda: GAE's lambda.
@@ -81,7 +84,7 @@ class FunctionalReinforceLoss(LossModule):
         *,
         gamma: float = 0.99,
         returns: ReturnKind = "reward_to_go",
-        baseline: Literal["none", "mean", "critic"] = "mean",
+        baseline: Literal["none", "mean", "reference", "critic"] = "mean",
         critic: TensorDictModule | None = None,
         advantage: Literal["mc", "gae"] = "mc",
         gae_lambda: float = 0.95,
@@ -90,8 +93,8 @@ class FunctionalReinforceLoss(LossModule):
         importance_clip: float = 10.0,
         entropy_coef: float = 0.0,
     ):
-        if baseline not in ("none", "mean", "critic"):
-            raise ValueError(f"baseline must be none, mean or critic, got {baseline!r}")
+        if baseline not in BASELINES:
+            raise ValueError(f"baseline must be one of {BASELINES}, got {baseline!r}")
         if (baseline == "critic") != (critic is not None):
             raise ValueError(
                 "baseline='critic' needs a critic, and a critic needs baseline='critic'"
@@ -127,7 +130,9 @@ class FunctionalReinforceLoss(LossModule):
             if value_type not in (None, "mc"):
                 raise ValueError(f"value_type {value_type!r} needs a critic; use 'mc'")
             hyperparams.pop("lmbda", None)
-            cls = MeanBaseline if self._baseline == "mean" else Returns
+            cls = {"mean": MeanBaseline, "reference": ReferenceBaseline}.get(
+                self._baseline, Returns
+            )
             self._value_estimator = cls(**hyperparams)
         self.value_type = value_type
         self._forward_value_estimator_keys()

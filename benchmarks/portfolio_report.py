@@ -1,0 +1,360 @@
+"""The portfolio experiment's section of the reproduction (paper §4.2, Figures 4-7).
+
+Every policy and reference is judged on the same held-out market paths (``eval.episodes`` paths
+from ``eval.seed``: the market does not depend on the actions), from the same start, so each
+comparison is a paired difference per path (``envs.portfolio.paired``). Measured here:
+
+- the ceiling: what the capped Merton rule min(mu / v_t, 1) gains over buy-and-hold on those
+  paths, free and under the agent's moves, under each reading of the SDE's volatility noise;
+- ``LEVERS``: each learner over the seeds, for both paper rewards (the modified Sharpe ratio of
+  ``experiment=portfolio_paper``, Figures 4 and 7; plain log utility, ``experiment=portfolio_log``,
+  Figure 5), with the final evaluation's paired gains;
+- the figures: ``portfolio_sharpe.png`` and ``portfolio_log.png`` (learning curves and paired
+  gains, Figure 7 and its log-utility twin), ``portfolio_policy.png`` (the greedy policy over
+  position x volatility, Figures 4 and 5) and ``portfolio_trajectories.png`` (positions over time
+  coloured by volatility, Figure 6).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from matplotlib.colors import LogNorm  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
+from runs import ci95, fmt, history_of, summary_of, train_seed  # noqa: E402
+
+from envs.portfolio import baselines, paired  # noqa: E402
+from kernel_rl import load_policy, policy_of  # noqa: E402
+from kernel_rl.builders import make_env  # noqa: E402
+from kernel_rl.config import compose_config  # noqa: E402
+from kernel_rl.evaluation import rollout_episodes  # noqa: E402
+
+#: the paper's two rewards: (experiment, the metric judged, the reference it must beat)
+REWARDS = {
+    "sharpe": ("portfolio_paper", "sharpe", "buy_and_hold_constrained"),
+    "log": ("portfolio_log", "log_wealth", "best_fixed"),
+}
+#: the reference every gain is also quoted against, and the ceiling
+BUY_AND_HOLD, CEILING = "buy_and_hold_constrained", "merton_constrained"
+
+#: the learners compared, each as overrides of the experiment; the last row is its defaults
+LEVERS = {
+    "mean baseline (the first reproduction's learner: vanilla g, RKHS-norm step)": [
+        "algorithm.baseline=mean"
+    ],
+    "reference baseline (buy-and-hold's return on the same path), vanilla g, norm step": [
+        "algorithm.baseline=reference", "algorithm.direction=vanilla", "algorithm.basis=samples",
+        "algorithm.step=norm", "algorithm.delta=2.0",
+    ],
+    "reference baseline + natural direction + KL step (the defaults)": [],
+}  # fmt: skip
+
+
+def _gain(final: dict, name: str, metric: str) -> dict:
+    """The final evaluation's paired gain over ``name``: {mean, ci_low, ci_high}."""
+    return {s: final[f"paired/{name}/{metric}_gain/{s}"] for s in ("mean", "ci_low", "ci_high")}
+
+
+def ceilings(overrides: list[str]) -> list[dict]:
+    """The capped Merton rule's paired gain over constrained buy-and-hold on the evaluation's
+    paths, free and constrained, under each reading of the volatility noise."""
+    cfg = compose_config(["experiment=portfolio_paper", *overrides])
+    options = dict(OmegaConf.to_container(cfg.env.options, resolve=True))  # type: ignore[arg-type]
+    rows = []
+    for reading in ("multiplicative", "sqrt"):
+        b = baselines(
+            int(cfg.eval.episodes), int(cfg.eval.seed), **{**options, "vol_noise": reading}
+        )
+        for name in ("merton", CEILING):
+            rows.append(
+                {
+                    "reading": reading,
+                    "rule": name,
+                    "paths": int(cfg.eval.episodes),
+                    **{
+                        f"{m}_gain": paired(b[name][m], b[BUY_AND_HOLD][m])
+                        for m in ("sharpe", "log_wealth")
+                    },
+                }
+            )
+    return rows
+
+
+def measure(out: Path, seeds: list[int], extra: list[str]) -> dict:
+    """Train every lever for both rewards over ``seeds``; the first seed of the defaults also
+    draws the policy figures (from its checkpoint, not kept in the report)."""
+    data: dict = {"ceilings": ceilings(extra), "levers": {}}
+    for reward, (experiment, _, _) in REWARDS.items():
+        rows = []
+        for i, (name, overrides) in enumerate(LEVERS.items()):
+            per_seed = []
+            for seed in seeds:
+                d = train_seed(out, f"portfolio/{reward}/{i}", seed, [*overrides, *extra],
+                               plots=False, experiment=experiment)  # fmt: skip
+                s = summary_of(d)
+                curve = [
+                    {"iteration": h["iteration"], "env_steps": h["train/env_steps"],
+                     **{k.removeprefix("eval/"): v for k, v in h.items() if k.startswith("eval/")}}
+                    for h in history_of(d) if "eval/sharpe" in h
+                ]  # fmt: skip
+                per_seed.append(
+                    {"seed": seed, "env_steps": s["env_steps"], "wall_s": s["wall_time_s"],
+                     "final": s["eval"], "curve": curve, "run_dir": str(d)}
+                )  # fmt: skip
+            rows.append({"name": name, "overrides": overrides, "seeds": per_seed})
+        data["levers"][reward] = rows
+    return data
+
+
+def _mean(xs: list[float]) -> float:
+    return float(np.mean(xs))
+
+
+def _over_seeds(values: list[float], digits: int = 4) -> str:
+    mean, half = ci95(values)
+    return f"{mean:+.{digits}f} ± {fmt(half, digits)}"
+
+
+def targets(data: dict) -> list[str]:
+    """The issue's targets on the defaults (the last lever row), met or not, with the numbers."""
+    lines = []
+    sharpe = data["levers"]["sharpe"][-1]["seeds"]
+    gains = [_gain(x["final"], BUY_AND_HOLD, "sharpe")["mean"] for x in sharpe]
+    ceiling = [
+        x["final"][f"{CEILING}_sharpe"] - x["final"][f"{BUY_AND_HOLD}_sharpe"] for x in sharpe
+    ]
+    mean, half = ci95(gains)
+    low = mean - (half or float("inf"))
+    share = mean / _mean(ceiling)
+    lines.append(
+        f"- Sharpe reward, {len(sharpe)} seeds: paired Sharpe gain over buy-and-hold (same start, "
+        f"same moves) {mean:+.4f}, 95% interval over seeds [{low:+.4f}, {mean + (half or 0):+.4f}]"
+        f" (target ci_low > 0: {'met' if low > 0 else 'not met'}); "
+        f"{share:.0%} of the constrained Merton rule's gain {_mean(ceiling):+.4f} "
+        f"(target >= 50%: {'met' if share >= 0.5 else 'not met'})."
+    )
+    log = data["levers"]["log"][-1]["seeds"]
+    gains = [_gain(x["final"], "best_fixed", "log_wealth")["mean"] for x in log]
+    mean, half = ci95(gains)
+    low = mean - (half or float("inf"))
+    ceiling = [
+        x["final"][f"{CEILING}_log_wealth"] - x["final"]["best_fixed_log_wealth"] for x in log
+    ]
+    lines.append(
+        f"- Log-utility reward, {len(log)} seeds: paired log-wealth gain over the best fixed "
+        f"level {mean:+.4f}, 95% interval over seeds [{low:+.4f}, {mean + (half or 0):+.4f}] "
+        f"(target ci_low > 0: {'met' if low > 0 else 'not met'}); the constrained Merton rule "
+        f"gains {_mean(ceiling):+.4f} there."
+    )
+    return lines
+
+
+def lines(sec: dict) -> list[str]:
+    """The report's portfolio section from a ``measure`` result (``sec["data"]``)."""
+    data = sec["data"]
+    first = data["levers"]["sharpe"][-1]["seeds"][0]["final"]
+    out = [
+        "## Portfolio (§4.2): paired gains on the same held-out paths",
+        "",
+        f"Measured: {sec['date']}. Every policy and reference is evaluated on the same "
+        f"{first['episodes']} held-out market paths (`eval.seed`), from the same start "
+        "(`env.options.initial_position` 1.0), so each gain is a paired difference per path. "
+        "Reading of the SDE: multiplicative volatility noise (`env.options.vol_noise`), "
+        "mu = 1.03, v_hat = 0.3 (the paper's values). `_constrained`: from the agent's start, "
+        "under its moves (one level per step).",
+        "",
+        "### The ceiling: the capped Merton rule min(mu / v, 1) over buy-and-hold",
+        "",
+        "| reading of the volatility noise | rule | paths | Sharpe gain [95% over paths] | "
+        "log-wealth gain [95% over paths] |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for c in data["ceilings"]:
+        cells = [
+            f"{g['mean']:+.4f} [{g['ci_low']:+.4f}, {g['ci_high']:+.4f}]"
+            for g in (c["sharpe_gain"], c["log_wealth_gain"])
+        ]
+        out.append(f"| {c['reading']} | {c['rule']} | {c['paths']} | " + " | ".join(cells) + " |")
+    for c in data["ceilings"]:
+        g = c["sharpe_gain"]
+        if c["rule"] == CEILING:
+            out += [
+                "",
+                f"Under the {c['reading']} reading the constrained Merton rule's Sharpe gain "
+                + (
+                    f"excludes 0 ({g['ci_low']:+.4f} to {g['ci_high']:+.4f}): a policy can beat "
+                    "buy-and-hold here, by about that much."
+                    if g["ci_low"] > 0
+                    else f"includes 0 ({g['ci_low']:+.4f} to {g['ci_high']:+.4f}): on these "
+                    "paths no policy can be shown to beat buy-and-hold by following it."
+                ),
+            ]
+    out += [
+        "",
+        "### Learners (final evaluation; mean over seeds ± 95% interval over seeds)",
+        "",
+        "| reward | learner | seeds | Sharpe | Sharpe gain over B&H | seeds with ci_low > 0 | "
+        "share of Merton's gain | log-wealth gain over best fixed | seeds with ci_low > 0 | "
+        "env steps | wall s (median) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for reward, rows in data["levers"].items():
+        for r in rows:
+            fin = [x["final"] for x in r["seeds"]]
+            sg = [_gain(f, BUY_AND_HOLD, "sharpe") for f in fin]
+            lg = [_gain(f, "best_fixed", "log_wealth") for f in fin]
+            ceiling = _mean([f[f"{CEILING}_sharpe"] - f[f"{BUY_AND_HOLD}_sharpe"] for f in fin])
+            share = _mean([g["mean"] for g in sg]) / ceiling
+            out.append(
+                f"| {reward} | {r['name']} | {len(fin)} | {_over_seeds([f['sharpe'] for f in fin], 3)} | "
+                f"{_over_seeds([g['mean'] for g in sg])} | {sum(g['ci_low'] > 0 for g in sg)}/{len(sg)} | "
+                f"{share:.0%} | {_over_seeds([g['mean'] for g in lg])} | "
+                f"{sum(g['ci_low'] > 0 for g in lg)}/{len(lg)} | {r['seeds'][0]['env_steps']} | "
+                f"{float(np.median([x['wall_s'] for x in r['seeds']])):.0f} |"
+            )
+    out += ["", "Targets (the defaults, last row of each reward):", "", *targets(data), ""]
+    out += ["Overrides per learner (on `experiment=portfolio_paper` / `portfolio_log`):", ""]
+    out += [f"- {name}: `{' '.join(o) or '(none)'}`" for name, o in LEVERS.items()]
+    out += ["", "Per seed, the defaults (final evaluation; [95% over paths]):", ""]
+    out += [
+        "| reward | seed | Sharpe | gain over B&H | gain over constrained Merton | log wealth | "
+        "log-wealth gain over best fixed |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for reward, rows in data["levers"].items():
+        for x in rows[-1]["seeds"]:
+            f = x["final"]
+            cells = [
+                f"{g['mean']:+.4f} [{g['ci_low']:+.4f}, {g['ci_high']:+.4f}]"
+                for g in (_gain(f, BUY_AND_HOLD, "sharpe"), _gain(f, CEILING, "sharpe"))
+            ]
+            lg = _gain(f, "best_fixed", "log_wealth")
+            out.append(
+                f"| {reward} | {x['seed']} | {f['sharpe']:.3f} | {cells[0]} | {cells[1]} | "
+                f"{f['log_wealth']:.4f} | {lg['mean']:+.4f} [{lg['ci_low']:+.4f}, {lg['ci_high']:+.4f}] |"
+            )
+    out += [
+        "",
+        "![Figure 7: Sharpe reward](portfolio_sharpe.png)",
+        "![Figure 7, log utility](portfolio_log.png)",
+        "![Figures 4 and 5: policies](portfolio_policy.png)",
+        "![Figure 6: trajectories](portfolio_trajectories.png)",
+        "",
+    ]
+    return out
+
+
+# ------------------------------------------------------------------------------------ figures
+def plot_curves(data: dict, reward: str, path: Path) -> None:
+    """Left: the judged metric per iteration (the defaults, mean ± 95% over seeds) beside the
+    references; right: each learner's paired gain over its reference, with Merton's gain."""
+    _, metric, reference = REWARDS[reward]
+    rows = data["levers"][reward]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4.2))
+
+    def band(ax, seeds, key, label, color, ls="-"):
+        its = [c["iteration"] for c in seeds[0]["curve"]]
+        stats = [ci95([s["curve"][i][key] for s in seeds]) for i in range(len(its))]
+        mean = np.array([m for m, _ in stats])
+        half = np.array([h or 0.0 for _, h in stats])
+        ax.plot(its, mean, color=color, ls=ls, marker="o", ms=3, label=label)
+        ax.fill_between(its, mean - half, mean + half, color=color, alpha=0.2)
+
+    best = rows[-1]["seeds"]
+    band(left, best, metric, "kernel policy (defaults)", "C0")
+    for key, label, color in (
+        (f"{BUY_AND_HOLD}_{metric}", "buy and hold", "C1"),
+        (f"best_fixed_{metric}", "best fixed level", "C2"),
+        (f"{CEILING}_{metric}", "Merton min(mu/v, 1), constrained", "k"),
+    ):
+        band(left, best, key, label, color, ls="--")
+    name = {"sharpe": "modified Sharpe ratio", "log_wealth": "log wealth"}[metric]
+    left.set(xlabel="iteration", ylabel=f"{name} (held-out paths)", title=f"{reward} reward")
+    left.legend(fontsize=8)
+    for i, r in enumerate(rows):
+        band(right, r["seeds"], f"paired/{reference}/{metric}_gain/mean", r["name"][:48], f"C{i}")
+    ceiling = np.mean(
+        [c[f"{CEILING}_{metric}"] - c[f"{reference}_{metric}"] for c in best[0]["curve"]]
+    )
+    right.axhline(ceiling, color="k", ls="--", lw=1, label="Merton (constrained) gain")
+    right.axhline(ceiling / 2, color="k", ls=":", lw=1, label="half of it")
+    right.axhline(0, color="grey", lw=0.8)
+    right.set(xlabel="iteration", ylabel=f"paired gain over {reference.removesuffix('_constrained')}",
+              title="paired gain, mean over seeds, 95% interval")  # fmt: skip
+    right.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _policy_and_env(run_dir: Path, paths: int):
+    cfg = OmegaConf.load(run_dir / "config.yaml")
+    actor = load_policy(run_dir / "checkpoint.pt")
+    return actor, make_env(cfg, evaluation=True, batch_size=paths, seed=int(cfg.eval.seed))
+
+
+@torch.no_grad()
+def plot_policies(data: dict, path: Path, time_left: float = 0.5) -> None:
+    """Figures 4 and 5: the greedy move of each reward's policy (first seed of the defaults)
+    over position x volatility at ``time_left``, with Merton's boundary v = mu / A (above it the
+    capped Merton rule sells)."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    a = np.linspace(0, 1, 11)
+    v = np.geomspace(0.03, 4.0, 120)
+    for ax, reward in zip(axes, REWARDS, strict=True):
+        actor, env = _policy_and_env(Path(data["levers"][reward][-1]["seeds"][0]["run_dir"]), 1)
+        A, V = np.meshgrid(a, v)
+        obs = torch.tensor(np.stack([V.ravel(), A.ravel(), np.full(A.size, time_left)], -1),
+                           dtype=torch.float32)  # fmt: skip
+        policy = policy_of(actor)
+        logits = dict(zip(policy.out_keys, policy.module(obs), strict=True))["logits"]
+        moves = env.moves.double() / (env.levels - 1)
+        greedy = moves[logits.argmax(-1)].reshape(V.shape).numpy()
+        im = ax.pcolormesh(A, V, greedy, cmap="RdBu", vmin=-0.1, vmax=0.1, shading="nearest")
+        ax.plot(a[1:], np.minimum(env.mu / a[1:], 4.0), "k--", lw=1.2, label="Merton: v = mu / A")
+        ax.set(yscale="log", xlabel="position A", ylabel="volatility v",
+               title=f"{reward} reward: greedy move, {time_left:.0%} of the window left")  # fmt: skip
+        ax.legend(fontsize=8, loc="lower left")
+        fig.colorbar(im, ax=ax, label="move of the position")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+@torch.no_grad()
+def plot_trajectories(data: dict, path: Path, paths: int = 4) -> None:
+    """Figure 6: the Sharpe policy's greedy positions over time on held-out paths (those with
+    the highest peak volatility), coloured by the volatility v_t."""
+    actor, env = _policy_and_env(Path(data["levers"]["sharpe"][-1]["seeds"][0]["run_dir"]), 256)
+    td = rollout_episodes(actor, env, env.max_steps, greedy=True)
+    obs = td["observation"].double()
+    vol, pos = obs[..., 0], obs[..., 1]
+    pick = vol.max(1).values.argsort(descending=True)[:paths]
+    fig, axes = plt.subplots(paths, 1, figsize=(8, 1.8 * paths), sharex=True)
+    norm = LogNorm(vmin=float(vol.min()), vmax=float(vol.max()))
+    t = np.arange(env.max_steps)
+    for ax, i in zip(np.atleast_1d(axes), pick.tolist(), strict=True):
+        ax.plot(t, pos[i], color="grey", lw=0.8)
+        sc = ax.scatter(t, pos[i], c=vol[i], cmap="viridis", norm=norm, s=14)
+        ax.axhline(1.0, color="C1", ls=":", lw=0.8)
+        ax.set(ylim=(-0.05, 1.05), ylabel="position")
+    np.atleast_1d(axes)[-1].set_xlabel("trading day")
+    fig.colorbar(sc, ax=axes, label="volatility v_t")
+    fig.suptitle("Sharpe policy on the held-out paths with the highest volatility (Figure 6)")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def figures(data: dict, out: Path, with_policies: bool) -> None:
+    """The curves (from ``data`` alone) and, when the checkpoints exist, the policy figures."""
+    plot_curves(data, "sharpe", out / "portfolio_sharpe.png")
+    plot_curves(data, "log", out / "portfolio_log.png")
+    if with_policies:
+        plot_policies(data, out / "portfolio_policy.png")
+        plot_trajectories(data, out / "portfolio_trajectories.png")

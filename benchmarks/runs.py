@@ -1,0 +1,55 @@
+"""What the reproduction's sections share: training one seed of an experiment into the report's
+run tree, reading its summary and history back, and 95% intervals over seeds."""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+from pathlib import Path
+
+import torch
+
+from kernel_rl.config import compose_config
+from kernel_rl.train import run
+
+
+def ci95(xs):
+    """(mean, half-width of a 95% t-interval); t from a small table (normal beyond 30)."""
+    xs = [x for x in xs if x is not None]
+    if not xs:
+        return None, None
+    if len(xs) == 1:
+        return xs[0], None
+    t = {2: 12.71, 3: 4.30, 4: 3.18, 5: 2.78, 6: 2.57, 7: 2.45, 8: 2.36, 9: 2.31, 10: 2.26}.get(
+        len(xs), 1.96
+    )
+    return statistics.mean(xs), t * statistics.stdev(xs) / math.sqrt(len(xs))
+
+
+def fmt(x, digits=1):
+    return "—" if x is None else (f"{x:.{digits}f}" if isinstance(x, float) else str(x))
+
+
+def train_seed(
+    out: Path,
+    name: str,
+    seed: int,
+    overrides: list[str],
+    plots: bool,
+    experiment: str | None = None,
+) -> Path:
+    """Train one seed of an experiment into ``out/runs/<name>/<seed>``; returns that dir."""
+    d = out / "runs" / name / str(seed)
+    experiment = experiment or name
+    common = [f"experiment={experiment}", f"seed={seed}", "logger.progress=false", f"plots={plots}"]
+    run(compose_config([*common, f"run_dir={d}", *overrides]))
+    return d
+
+
+def summary_of(run_dir: Path) -> dict:
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def history_of(run_dir: Path) -> list[dict]:
+    return torch.load(run_dir / "checkpoint.pt", weights_only=True)["state"]["history"]
