@@ -43,16 +43,23 @@ REWARDS = {
 #: the reference every gain is also quoted against, and the ceiling
 BUY_AND_HOLD, CEILING = "buy_and_hold_constrained", "merton_constrained"
 
-#: the learners compared, each as overrides of the experiment; the last row is its defaults
+#: the learners compared: overrides of the experiment and the rewards they run for; each row
+#: adds one lever to the one before (the fourth swaps the third's direction and step), and the
+#: last row is the experiments' defaults
 LEVERS = {
-    "mean baseline (the first reproduction's learner: vanilla g, RKHS-norm step)": [
-        "algorithm.baseline=mean"
-    ],
-    "reference baseline (buy-and-hold's return on the same path), vanilla g, norm step": [
-        "algorithm.baseline=reference", "algorithm.direction=vanilla", "algorithm.basis=samples",
-        "algorithm.step=norm", "algorithm.delta=2.0",
-    ],
-    "reference baseline + natural direction + KL step (the defaults)": [],
+    "the paper's update: mean baseline, g itself, RKHS-norm step, 128 paths (the first "
+    "reproduction's learner)": (
+        ["algorithm.baseline=mean", "algorithm.returns=total", "algorithm.basis=samples",
+         "algorithm.step=norm", "env.batch_size=128"], ("sharpe", "log")),
+    "+ reference baseline (buy-and-hold's return on the same market path)": (
+        ["algorithm.basis=samples", "algorithm.step=norm", "env.batch_size=128"], ("sharpe",)),
+    "+ decaying step (norm_decay)": (
+        ["algorithm.basis=samples", "env.batch_size=128"], ("sharpe",)),
+    "natural direction + KL step (max_kl 0.05) instead, 128 paths": (
+        ["algorithm.direction=natural", "algorithm.step=kl", "algorithm.max_kl=0.05",
+         "env.batch_size=128"], ("sharpe",)),
+    "+ wide batch at linear cost (512 paths, g projected onto 1000 visited points): the "
+    "defaults": ([], ("sharpe", "log")),
 }  # fmt: skip
 
 
@@ -92,7 +99,9 @@ def measure(out: Path, seeds: list[int], extra: list[str]) -> dict:
     data: dict = {"ceilings": ceilings(extra), "levers": {}}
     for reward, (experiment, _, _) in REWARDS.items():
         rows = []
-        for i, (name, overrides) in enumerate(LEVERS.items()):
+        for i, (name, (overrides, rewards)) in enumerate(LEVERS.items()):
+            if reward not in rewards:
+                continue
             per_seed = []
             for seed in seeds:
                 d = train_seed(out, f"portfolio/{reward}/{i}", seed, [*overrides, *extra],
@@ -220,7 +229,7 @@ def lines(sec: dict) -> list[str]:
             )
     out += ["", "Targets (the defaults, last row of each reward):", "", *targets(data), ""]
     out += ["Overrides per learner (on `experiment=portfolio_paper` / `portfolio_log`):", ""]
-    out += [f"- {name}: `{' '.join(o) or '(none)'}`" for name, o in LEVERS.items()]
+    out += [f"- {name}: `{' '.join(o) or '(none)'}`" for name, (o, _) in LEVERS.items()]
     out += ["", "Per seed, the defaults (final evaluation; [95% over paths]):", ""]
     out += [
         "| reward | seed | Sharpe | gain over B&H | gain over constrained Merton | log wealth | "

@@ -401,7 +401,11 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choices("critic.name", x.name, ("none", "mlp", "kernel"))
     _choices("critic.advantage", x.advantage, ("mc", "gae"))
     if (a.baseline == "critic") != (x.name != "none"):
-        raise ValueError("algorithm.baseline=critic and critic.name (mlp | kernel) go together")
+        raise ValueError(
+            f"algorithm.baseline={a.baseline} with critic={x.name}: algorithm.baseline=critic and "
+            "critic.name (mlp | kernel) go together (an experiment that picks another baseline, "
+            "e.g. portfolio_paper's reference, needs algorithm.baseline=critic with a critic)"
+        )
     if a.name == "online" and x.name != "none":
         raise ValueError(
             f"critic={x.name} with algorithm=online: the online algorithm (Algorithm 1) has no "

@@ -48,8 +48,14 @@ def test_every_config_composes_and_instantiates(group, option):
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
 @pytest.mark.parametrize("critic", ["none", "mlp", "kernel"])
 def test_experiments_compose(experiment, critic):
-    """Experiments leave the other groups swappable (a critic sets the baseline it needs)."""
-    cfg = validate(compose_config([f"experiment={experiment}", f"critic={critic}"]))
+    """Experiments leave the other groups swappable (a critic sets the baseline it needs; the
+    portfolio experiments pick the reference baseline, which a critic replaces by name)."""
+    overrides = [f"experiment={experiment}", f"critic={critic}"]
+    if experiment.startswith("portfolio") and critic != "none":
+        with pytest.raises(ValueError, match="algorithm.baseline=reference with critic="):
+            validate(compose_config(overrides))
+        overrides.append("algorithm.baseline=critic")
+    cfg = validate(compose_config(overrides))
     assert cfg.algorithm.iterations >= 1
     assert (cfg.algorithm.baseline == "critic") == (critic != "none")
 

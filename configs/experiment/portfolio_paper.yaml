@@ -1,14 +1,20 @@
 # @package _global_
 # §4.2: the stochastic-volatility portfolio, small position changes, the modified Sharpe ratio as
-# the (path-dependent) reward; learning curve against buy-and-hold and the best fixed level.
-# The learner of the first reproduction (kept so that its figures stand): the paper's vanilla
-# update, g itself with a step of fixed RKHS norm, and no critic (total returns).
+# the (path-dependent) reward; learning curve against buy-and-hold, the best fixed level and the
+# capped Merton rule, all on the same held-out paths (reports/README.md, "Portfolio").
+# The learner is the best row of that report's lever table: the paper's vanilla functional
+# gradient (no critic, total returns), with
+# - an input-driven baseline (algorithm.baseline=reference): each path's return minus what
+#   buy-and-hold under the same moves earned on the same market path (the env's
+#   reference_reward), which removes the market's own noise from the gradient;
+# - a wide batch at linear cost: 512 paths, g projected in H onto 1000 visited points;
+# - a decaying step: an RKHS-norm step delta / (1 + k / decay_steps).
 defaults:
   - override /env: portfolio
   - override /critic: none
 
 env:
-  batch_size: 128
+  batch_size: 512
   options:
     reward: sharpe
 policy:
@@ -19,9 +25,11 @@ algorithm:
   iterations: 40
   gamma: 1.0
   returns: total
+  baseline: reference
   direction: vanilla
-  basis: samples
-  step: norm
+  basis: batch
+  basis_size: 1000
+  step: norm_decay
   delta: 2.0
 eval:
   episodes: 10000   # held-out paths: the paired comparison needs them (issue [portfolio])
