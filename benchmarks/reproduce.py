@@ -323,7 +323,8 @@ def main() -> None:
         }
     if "portfolio" in wanted:
         pf_seeds = seeds[: 2 if args.quick else 5]
-        quick_pf = ["algorithm.iterations=4", "eval.episodes=200"] if args.quick else []
+        quick_pf = ["algorithm.iterations=3", "eval.episodes=200", "env.batch_size=64"]
+        quick_pf = quick_pf if args.quick else []
         data = portfolio_report.measure(out, pf_seeds, quick_pf)
         portfolio_report.figures(data, out, with_policies=True)
         sections["portfolio"] = {"date": today, "data": data}
