@@ -26,11 +26,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from matplotlib.colors import LogNorm  # noqa: E402
-from omegaconf import OmegaConf  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from runs import ci95, fmt, history_of, summary_of, train_seed  # noqa: E402
 
-from envs.portfolio import baselines, paired  # noqa: E402
-from kernel_rl import load_policy, policy_of  # noqa: E402
+from envs.portfolio import PortfolioEnv, baselines, paired  # noqa: E402
+from kernel_rl import load_policy, predict  # noqa: E402
 from kernel_rl.builders import make_env  # noqa: E402
 from kernel_rl.config import compose_config  # noqa: E402
 from kernel_rl.evaluation import rollout_episodes  # noqa: E402
@@ -68,10 +68,9 @@ def _gain(final: dict, name: str, metric: str) -> dict:
     return {s: final[f"paired/{name}/{metric}_gain/{s}"] for s in ("mean", "ci_low", "ci_high")}
 
 
-def ceilings(overrides: list[str]) -> list[dict]:
+def ceilings(cfg: DictConfig) -> list[dict]:
     """The capped Merton rule's paired gain over constrained buy-and-hold on the evaluation's
-    paths, free and constrained, under each reading of the volatility noise."""
-    cfg = compose_config(["experiment=portfolio_paper", *overrides])
+    paths (``cfg.eval``), free and constrained, under each reading of the volatility noise."""
     options = dict(OmegaConf.to_container(cfg.env.options, resolve=True))  # type: ignore[arg-type]
     rows = []
     for reading in ("multiplicative", "sqrt"):
@@ -96,7 +95,10 @@ def ceilings(overrides: list[str]) -> list[dict]:
 def measure(out: Path, seeds: list[int], extra: list[str]) -> dict:
     """Train every lever for both rewards over ``seeds``; the first seed of the defaults also
     draws the policy figures (from its checkpoint, not kept in the report)."""
-    data: dict = {"ceilings": ceilings(extra), "levers": {}}
+    cfg = compose_config(["experiment=portfolio_paper", *extra])
+    # every option of the env the runs used, its defaults included (mu, v_hat, vol_noise, ...)
+    options = PortfolioEnv(1, **OmegaConf.to_container(cfg.env.options, resolve=True)).options
+    data: dict = {"options": options, "ceilings": ceilings(cfg), "levers": {}}
     for reward, (experiment, _, _) in REWARDS.items():
         rows = []
         for i, (name, (overrides, rewards)) in enumerate(LEVERS.items()):
@@ -125,58 +127,59 @@ def _mean(xs: list[float]) -> float:
     return float(np.mean(xs))
 
 
+def _interval(g: dict) -> str:
+    """A paired gain as ``mean [ci_low, ci_high]``."""
+    return f"{g['mean']:+.4f} [{g['ci_low']:+.4f}, {g['ci_high']:+.4f}]"
+
+
+def _ceiling(final: dict, reference: str, metric: str) -> float:
+    """What the constrained Merton rule gains over ``reference`` on the final evaluation."""
+    return final[f"{CEILING}_{metric}"] - final[f"{reference}_{metric}"]
+
+
 def _over_seeds(values: list[float], digits: int = 4) -> str:
     mean, half = ci95(values)
     return f"{mean:+.{digits}f} ± {fmt(half, digits)}"
 
 
 def targets(data: dict) -> list[str]:
-    """The issue's targets on the defaults (the last lever row), met or not, with the numbers."""
-    lines = []
-    sharpe = data["levers"]["sharpe"][-1]["seeds"]
-    gains = [_gain(x["final"], BUY_AND_HOLD, "sharpe")["mean"] for x in sharpe]
-    ceiling = [
-        x["final"][f"{CEILING}_sharpe"] - x["final"][f"{BUY_AND_HOLD}_sharpe"] for x in sharpe
-    ]
-    mean, half = ci95(gains)
-    low = mean - (half or float("inf"))
-    share = mean / _mean(ceiling)
-    lines.append(
-        f"- Sharpe reward, {len(sharpe)} seeds: paired Sharpe gain over buy-and-hold (same start, "
-        f"same moves) {mean:+.4f}, 95% interval over seeds [{low:+.4f}, {mean + (half or 0):+.4f}]"
-        f" (target ci_low > 0: {'met' if low > 0 else 'not met'}); "
-        f"{share:.0%} of the constrained Merton rule's gain {_mean(ceiling):+.4f} "
-        f"(target >= 50%: {'met' if share >= 0.5 else 'not met'})."
-    )
-    log = data["levers"]["log"][-1]["seeds"]
-    gains = [_gain(x["final"], "best_fixed", "log_wealth")["mean"] for x in log]
-    mean, half = ci95(gains)
-    low = mean - (half or float("inf"))
-    ceiling = [
-        x["final"][f"{CEILING}_log_wealth"] - x["final"]["best_fixed_log_wealth"] for x in log
-    ]
-    lines.append(
-        f"- Log-utility reward, {len(log)} seeds: paired log-wealth gain over the best fixed "
-        f"level {mean:+.4f}, 95% interval over seeds [{low:+.4f}, {mean + (half or 0):+.4f}] "
-        f"(target ci_low > 0: {'met' if low > 0 else 'not met'}); the constrained Merton rule "
-        f"gains {_mean(ceiling):+.4f} there."
-    )
-    return lines
+    """The issue's targets on the defaults (the last lever row), met or not, with the numbers:
+    ci_low > 0 over seeds for both rewards, and >= 50% of Merton's gain for the Sharpe reward."""
+    out = []
+    for reward, what in (("sharpe", "Sharpe"), ("log", "log-wealth")):
+        _, metric, reference = REWARDS[reward]
+        seeds = data["levers"][reward][-1]["seeds"]
+        mean, half = ci95([_gain(x["final"], reference, metric)["mean"] for x in seeds])
+        low, high = mean - (half or float("inf")), mean + (half or float("inf"))
+        ceiling = _mean([_ceiling(x["final"], reference, metric) for x in seeds])
+        share = mean / ceiling
+        line = (
+            f"- {reward} reward, {len(seeds)} seeds: paired {what} gain over {reference} "
+            f"{mean:+.4f}, 95% interval over seeds [{low:+.4f}, {high:+.4f}] (target ci_low > 0: "
+            f"{'met' if low > 0 else 'not met'}); {share:.0%} of the constrained Merton rule's "
+            f"gain {ceiling:+.4f}"
+        )
+        out.append(
+            line + (f" (target >= 50%: {'met' if share >= 0.5 else 'not met'})." if reward ==
+                    "sharpe" else ".")
+        )  # fmt: skip
+    return out
 
 
 def lines(sec: dict) -> list[str]:
     """The report's portfolio section from a ``measure`` result (``sec["data"]``)."""
     data = sec["data"]
     first = data["levers"]["sharpe"][-1]["seeds"][0]["final"]
+    o = data["options"]
     out = [
         "## Portfolio (§4.2): paired gains on the same held-out paths",
         "",
         f"Measured: {sec['date']}. Every policy and reference is evaluated on the same "
         f"{first['episodes']} held-out market paths (`eval.seed`), from the same start "
-        "(`env.options.initial_position` 1.0), so each gain is a paired difference per path. "
-        "Reading of the SDE: multiplicative volatility noise (`env.options.vol_noise`), "
-        "mu = 1.03, v_hat = 0.3 (the paper's values). `_constrained`: from the agent's start, "
-        "under its moves (one level per step).",
+        f"(`env.options.initial_position` {o['initial_position']}), so each gain is a paired "
+        f"difference per path. Reading of the SDE: {o['vol_noise']} volatility noise "
+        f"(`env.options.vol_noise`), mu = {o['mu']}, v_hat = {o['v_hat']}. `_constrained`: from "
+        "the agent's start, under its moves (one level per step).",
         "",
         "### The ceiling: the capped Merton rule min(mu / v, 1) over buy-and-hold",
         "",
@@ -185,10 +188,7 @@ def lines(sec: dict) -> list[str]:
         "| --- | --- | --- | --- | --- |",
     ]
     for c in data["ceilings"]:
-        cells = [
-            f"{g['mean']:+.4f} [{g['ci_low']:+.4f}, {g['ci_high']:+.4f}]"
-            for g in (c["sharpe_gain"], c["log_wealth_gain"])
-        ]
+        cells = [_interval(c["sharpe_gain"]), _interval(c["log_wealth_gain"])]
         out.append(f"| {c['reading']} | {c['rule']} | {c['paths']} | " + " | ".join(cells) + " |")
     for c in data["ceilings"]:
         g = c["sharpe_gain"]
@@ -218,8 +218,9 @@ def lines(sec: dict) -> list[str]:
             fin = [x["final"] for x in r["seeds"]]
             sg = [_gain(f, BUY_AND_HOLD, "sharpe") for f in fin]
             lg = [_gain(f, "best_fixed", "log_wealth") for f in fin]
-            ceiling = _mean([f[f"{CEILING}_sharpe"] - f[f"{BUY_AND_HOLD}_sharpe"] for f in fin])
-            share = _mean([g["mean"] for g in sg]) / ceiling
+            share = _mean([g["mean"] for g in sg]) / _mean(
+                [_ceiling(f, BUY_AND_HOLD, "sharpe") for f in fin]
+            )
             out.append(
                 f"| {reward} | {r['name']} | {len(fin)} | {_over_seeds([f['sharpe'] for f in fin], 3)} | "
                 f"{_over_seeds([g['mean'] for g in sg])} | {sum(g['ci_low'] > 0 for g in sg)}/{len(sg)} | "
@@ -239,14 +240,11 @@ def lines(sec: dict) -> list[str]:
     for reward, rows in data["levers"].items():
         for x in rows[-1]["seeds"]:
             f = x["final"]
-            cells = [
-                f"{g['mean']:+.4f} [{g['ci_low']:+.4f}, {g['ci_high']:+.4f}]"
-                for g in (_gain(f, BUY_AND_HOLD, "sharpe"), _gain(f, CEILING, "sharpe"))
-            ]
-            lg = _gain(f, "best_fixed", "log_wealth")
             out.append(
-                f"| {reward} | {x['seed']} | {f['sharpe']:.3f} | {cells[0]} | {cells[1]} | "
-                f"{f['log_wealth']:.4f} | {lg['mean']:+.4f} [{lg['ci_low']:+.4f}, {lg['ci_high']:+.4f}] |"
+                f"| {reward} | {x['seed']} | {f['sharpe']:.3f} | "
+                f"{_interval(_gain(f, BUY_AND_HOLD, 'sharpe'))} | "
+                f"{_interval(_gain(f, CEILING, 'sharpe'))} | {f['log_wealth']:.4f} | "
+                f"{_interval(_gain(f, 'best_fixed', 'log_wealth'))} |"
             )
     out += [
         "",
@@ -288,9 +286,7 @@ def plot_curves(data: dict, reward: str, path: Path) -> None:
     left.legend(fontsize=8)
     for i, r in enumerate(rows):
         band(right, r["seeds"], f"paired/{reference}/{metric}_gain/mean", r["name"][:48], f"C{i}")
-    ceiling = np.mean(
-        [c[f"{CEILING}_{metric}"] - c[f"{reference}_{metric}"] for c in best[0]["curve"]]
-    )
+    ceiling = _mean([_ceiling(c, reference, metric) for c in best[0]["curve"]])
     right.axhline(ceiling, color="k", ls="--", lw=1, label="Merton (constrained) gain")
     right.axhline(ceiling / 2, color="k", ls=":", lw=1, label="half of it")
     right.axhline(0, color="grey", lw=0.8)
@@ -321,10 +317,8 @@ def plot_policies(data: dict, path: Path, time_left: float = 0.5) -> None:
         A, V = np.meshgrid(a, v)
         obs = torch.tensor(np.stack([V.ravel(), A.ravel(), np.full(A.size, time_left)], -1),
                            dtype=torch.float32)  # fmt: skip
-        policy = policy_of(actor)
-        logits = dict(zip(policy.out_keys, policy.module(obs), strict=True))["logits"]
         moves = env.moves.double() / (env.levels - 1)
-        greedy = moves[logits.argmax(-1)].reshape(V.shape).numpy()
+        greedy = moves[torch.as_tensor(predict(actor, obs))].reshape(V.shape).numpy()
         im = ax.pcolormesh(A, V, greedy, cmap="RdBu", vmin=-0.1, vmax=0.1, shading="nearest")
         ax.plot(a[1:], np.minimum(env.mu / a[1:], 4.0), "k--", lw=1.2, label="Merton: v = mu / A")
         ax.set(yscale="log", xlabel="position A", ylabel="volatility v",

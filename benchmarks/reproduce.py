@@ -333,9 +333,13 @@ def main() -> None:
         "# Reproduction report",
         "",
         f"Made by `{command.strip()}` on {time.strftime('%Y-%m-%d')} "
-        f"({torch.get_num_threads()} CPU threads, {time.perf_counter() - start:.0f} s for the "
-        f"sections run: {', '.join(wanted)}); every section says when and by which command it "
-        "was measured.",
+        + (
+            f"({torch.get_num_threads()} CPU threads, {time.perf_counter() - start:.0f} s for the "
+            f"sections run: {', '.join(wanted)})"
+            if wanted
+            else "(no section run: all re-rendered from reproduce.json)"
+        )
+        + "; every section says when and by which command it was measured.",
         "",
     ]
     if "ablation" in sections:

@@ -63,7 +63,7 @@ from envs.task import Task
 
 __all__ = [
     "PortfolioEnv", "PortfolioTask", "baselines", "fixed_level_baselines", "fixed_rule",
-    "merton_rule", "modified_sharpe", "paired", "simulate_rule",
+    "merton_rule", "modified_sharpe", "move_towards", "paired", "simulate_rule",
 ]  # fmt: skip
 
 
@@ -231,19 +231,25 @@ class PortfolioEnv(BatchedTorchEnv):
         self.ref_reward = torch.where(mask, zero, self.ref_reward)
         self.returns = torch.where(mask.unsqueeze(-1), 0.0, self.returns)
 
-    def _transition(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _moved(self, level: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         move = self.moves[action.reshape(self.batch_size).long()]
-        self.level = (self.level + move).clamp(0, self.levels - 1)
-        fraction = self.level.to(torch.float64) / (self.levels - 1)
+        return (level + move).clamp(0, self.levels - 1)
+
+    def _growth(self, level: torch.Tensor, log_return: torch.Tensor) -> torch.Tensor:
+        """log(1 + A (S'/S - 1)) per path, A the fraction at ``level``."""
+        return torch.log1p(level.to(torch.float64) / (self.levels - 1) * torch.expm1(log_return))
+
+    def _transition(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # the reference investor: buy-and-hold traded like any rule under the agent's moves
+        top = torch.full_like(self.ref_level, self.levels - 1)
+        self.ref_level = self._moved(self.ref_level, move_towards(self.ref_level, top, self.moves))
+        self.level = self._moved(self.level, action)
         self.vol_sum = self.vol_sum + torch.sqrt(self.v)
         log_return, self.v = self._market_step(self.v)
         self.log_price = self.log_price + log_return
-        # the reference investor (buy-and-hold under the same moves) on the same path
-        self.ref_level = (self.ref_level + int(self.moves.max())).clamp(max=self.levels - 1)
-        ref_fraction = self.ref_level.to(torch.float64) / (self.levels - 1)
-        ref_growth = torch.log1p(ref_fraction * torch.expm1(log_return))
+        ref_growth = self._growth(self.ref_level, log_return)
         self.ref_log_wealth = self.ref_log_wealth + ref_growth
-        log_growth = torch.log1p(fraction * torch.expm1(log_return))
+        log_growth = self._growth(self.level, log_return)
         self.log_wealth = self.log_wealth + log_growth
         if self.returns_window:
             scaled = (log_return / math.sqrt(self.dt)).unsqueeze(-1)
@@ -277,6 +283,13 @@ class PortfolioEnv(BatchedTorchEnv):
 Rule = Callable[[torch.Tensor, torch.Tensor, int], torch.Tensor]
 
 
+def move_towards(level: torch.Tensor, target: torch.Tensor, moves: torch.Tensor) -> torch.Tensor:
+    """The action [P] whose move (of the sorted ``moves``, which include 0) takes each level [P]
+    nearest to its target level [P]: how a rule trades under the agent's moves."""
+    wanted = (target - level).clamp(int(moves.min()), int(moves.max()))
+    return (moves.unsqueeze(0) - wanted.unsqueeze(-1)).abs().argmin(-1)
+
+
 def fixed_rule(fraction: float) -> Rule:
     """Hold ``fraction`` of wealth in the stock (buy-and-hold: 1.0)."""
     return lambda v, level, n: torch.full_like(level, round(fraction * (n - 1)))
@@ -300,13 +313,9 @@ def simulate_rule(
         levels = env_kwargs.get("levels", 11)
         env_kwargs = {**env_kwargs, "moves": tuple(range(-(levels - 1), levels))}
     env = PortfolioEnv(num_paths, seed=seed, **env_kwargs)
-    moves = env.moves
     td = env.reset()
     for _ in range(env.max_steps):
-        target = rule(env.v, env.level, env.levels)
-        wanted = (target - env.level).clamp(int(moves.min()), int(moves.max()))
-        # the available move nearest to the wanted one (moves are sorted, and include 0)
-        action = (moves.unsqueeze(0) - wanted.unsqueeze(-1)).abs().argmin(-1)
+        action = move_towards(env.level, rule(env.v, env.level, env.levels), env.moves)
         td = env.step(td.set("action", action))["next"]
     lw = td["log_wealth"].squeeze(-1).double().cpu()
     vol = td["mean_volatility"].squeeze(-1).double().cpu()

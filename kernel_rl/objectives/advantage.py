@@ -174,7 +174,7 @@ class Returns(nn.Module):
         g = discounted_returns(b.reward, b.done, self.gamma, self._bootstrap(b))
         seg, flat_mask = b.segments, b.mask.reshape(-1)
         rtg = g.reshape(-1)
-        weight = rtg[seg.first][seg.traj] if self.returns == "total" else rtg
+        weight = self._weight(seg, rtg)
         weight, value_target = self._advantage(b, weight, rtg)
         if self.normalize:
             w = weight[flat_mask]
@@ -185,6 +185,11 @@ class Returns(nn.Module):
         for key, value in zip(self.out_keys, (weight, value_target, rtg), strict=True):
             tensordict.set(key, torch.where(flat_mask, value, 0.0).reshape(shape))
         return tensordict
+
+    def _weight(self, seg: Segments, rtg: Tensor) -> Tensor:
+        """[R*T] the return each step is weighted by: its trajectory's r(tau) (``"total"``, the
+        reward-to-go at the trajectory's first step) or its own reward-to-go."""
+        return rtg[seg.first][seg.traj] if self.returns == "total" else rtg
 
     def _bootstrap(self, b: Batch) -> Tensor | None:
         """[R, T] values added (times gamma) where a trajectory is cut without terminating."""
@@ -229,9 +234,7 @@ class ReferenceBaseline(MeanBaseline):
             raise ValueError(f"{key!r} must have shape {tuple(b.shape)}, got {tuple(ref.shape)}")
         ref = torch.where(b.mask, ref.reshape(b.shape).double(), 0.0)
         g_ref = discounted_returns(ref, b.done, self.gamma, None).reshape(-1)
-        seg = b.segments
-        ref_weight = g_ref[seg.first][seg.traj] if self.returns == "total" else g_ref
-        return super()._advantage(b, weight - ref_weight, rtg)
+        return super()._advantage(b, weight - self._weight(b.segments, g_ref), rtg)
 
 
 class CriticAdvantage(Returns):
