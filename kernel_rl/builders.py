@@ -192,6 +192,8 @@ def make_optimizer(
         decay_steps=a.decay_steps,
         decay_power=a.decay_power,
         max_kl=a.max_kl,
+        kl_growth=a.kl_growth,
+        kl_span=a.kl_span,
     )
     function = policy_of(actor).function
     return FunctionalOptimizer(

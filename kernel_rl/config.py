@@ -23,6 +23,7 @@ from envs import env_exists
 from kernel_rl.kernel_sum.tree import tree_supports
 from kernel_rl.kernels import Kernel
 from kernel_rl.objectives.advantage import BASELINES, RETURNS
+from kernel_rl.optim import STEPS
 
 __all__ = [
     "EnvConfig",
@@ -92,7 +93,8 @@ class AlgorithmConfig:
     episode, and with a critic the truncated tail too). ``direction``: vanilla | natural;
     ``basis``: samples (g itself, O(N^2)) | batch (``basis_size`` random visited points) | grid |
     auto (grid for d <= 3);
-    ``step``: constant | decay | norm | norm_decay | kl (``max_kl``)."""
+    ``step``: constant | decay | norm | norm_decay | kl (``max_kl``) | kl_adaptive (radius from
+    ``max_kl``, grown or shrunk by ``kl_growth`` within ``kl_span``)."""
 
     name: str = "batch"
     iterations: int = 30
@@ -109,6 +111,8 @@ class AlgorithmConfig:
     fisher_samples: int | None = None
     step: str = "norm"
     max_kl: float = 0.1
+    kl_growth: float = 2.0
+    kl_span: float = 16.0
     eta: float = 1.0
     delta: float = 5.0
     decay_steps: float = 10.0
@@ -247,6 +251,8 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "algorithm.fisher_regularization": (0, INF, False, False),
     "algorithm.fisher_samples": (0, 1e9, False, True),
     "algorithm.max_kl": (0, 100, False, True),
+    "algorithm.kl_growth": (1, 100, True, True),
+    "algorithm.kl_span": (1, 1e6, True, True),
     "algorithm.eta": (0, INF, False, False),
     "algorithm.delta": (0, INF, False, False),
     "algorithm.decay_steps": (0, INF, False, False),
@@ -387,7 +393,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choices("algorithm.episodes", a.episodes, ("first", "all"))
     _choices("algorithm.direction", a.direction, ("vanilla", "natural"))
     _choices("algorithm.basis", a.basis, ("samples", "batch", "grid", "auto"))
-    _choices("algorithm.step", a.step, ("constant", "decay", "norm", "norm_decay", "kl"))
+    _choices("algorithm.step", a.step, STEPS)
     _choices("algorithm.importance", a.importance, ("none", "plain", "clip", "self_normalized"))
     if a.direction == "natural" and a.basis == "samples":
         raise ValueError("algorithm.direction=natural needs algorithm.basis=batch or grid")
@@ -396,7 +402,7 @@ def validate(cfg: DictConfig) -> DictConfig:
             f"algorithm.baseline={a.baseline} with algorithm=online: Algorithm 1 weights its "
             "eligibility traces by the raw reward; set algorithm.baseline=none"
         )
-    if a.name == "online" and (a.direction == "natural" or a.step == "kl"):
+    if a.name == "online" and (a.direction == "natural" or a.step.startswith("kl")):
         raise ValueError("algorithm=online supports direction=vanilla with a non-kl step only")
     _choices("critic.name", x.name, ("none", "mlp", "kernel"))
     _choices("critic.advantage", x.advantage, ("mc", "gae"))

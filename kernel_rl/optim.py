@@ -18,7 +18,14 @@ Step rules (the step length eta along d):
 - ``kl``: a trust region, eta such that the batch's mean KL(mu_old || mu_new) = max_kl: the
   closed form eta = sqrt(2 max_kl / mean_t dv_t^T W_t dv_t) of the quadratic model (dv = d(y_t)),
   corrected on the exact KL of the batch by bisection, then halved until the importance-weighted
-  surrogate sum_t w_t mu_new(u_t|y_t) / mu_old(u_t|y_t) does not decrease.
+  surrogate sum_t w_t mu_new(u_t|y_t) / mu_old(u_t|y_t) does not decrease;
+- ``kl_adaptive``: the same step within a radius r that the outcome of the last step adapts, as
+  a classical trust-region method does (Nocedal & Wright, Alg. 4.1, with the measured change of
+  the return standing in for its ratio of actual to predicted decrease). Before each step the
+  optimizer ``observe``s the returns of a fresh batch from the policy the last step made:
+  z = (mean_k - mean_{k-1}) / sqrt(se_k^2 + se_{k-1}^2); z > 1 (the step helped, beyond the
+  noise) grows r by ``kl_growth``, z < -1 (it hurt) shrinks r by it, else r stays; r starts at
+  ``max_kl`` and stays within [max_kl / kl_span, max_kl * kl_span].
 
 Norm regularisation -lambda/2 ||f||^2 shrinks the old coefficients by c = 1 - eta lambda (eq. 2).
 The new f (old kernels plus B basis kernels, duplicates merged) is compressed to its budget by the
@@ -46,9 +53,11 @@ __all__ = [
     "StepRule",
     "FunctionalOptimizer",
     "StepName",
+    "STEPS",
 ]
 
-StepName = Literal["constant", "decay", "norm", "norm_decay", "kl"]
+StepName = Literal["constant", "decay", "norm", "norm_decay", "kl", "kl_adaptive"]
+STEPS: tuple[str, ...] = ("constant", "decay", "norm", "norm_decay", "kl", "kl_adaptive")
 
 
 class Basis:
@@ -162,9 +171,11 @@ class StepRule:
         decay_power: float = 1.0,
         max_kl: float = 0.1,
         line_search_steps: int = 10,
+        kl_growth: float = 2.0,
+        kl_span: float = 16.0,
     ):
-        if rule not in ("constant", "decay", "norm", "norm_decay", "kl"):
-            raise ValueError(f"step must be constant, decay, norm, norm_decay or kl, got {rule!r}")
+        if rule not in STEPS:
+            raise ValueError(f"step must be one of {', '.join(STEPS)}, got {rule!r}")
         for name, value in (
             ("eta", eta),
             ("delta", delta),
@@ -175,13 +186,47 @@ class StepRule:
                 raise ValueError(f"{name} must be finite and > 0, got {value}")
         if not (decay_power >= 0 and math.isfinite(decay_power)):
             raise ValueError(f"decay_power must be finite and >= 0, got {decay_power}")
+        for name, value in (("kl_growth", kl_growth), ("kl_span", kl_span)):
+            if not (value >= 1 and math.isfinite(value)):
+                raise ValueError(f"{name} must be finite and >= 1, got {value}")
         self.rule, self.eta, self.delta = rule, float(eta), float(delta)
         self.decay_steps, self.decay_power = float(decay_steps), float(decay_power)
         self.max_kl, self.line_search_steps = float(max_kl), int(line_search_steps)
+        self.kl_growth, self.kl_span = float(kl_growth), float(kl_span)
+        self.radius = self.max_kl  # the trust region's KL radius (adapted by kl_adaptive)
+        self.last: tuple[float, float] | None = None  # (mean, standard error) last observed
 
     @property
     def needs_fisher(self) -> bool:
-        return self.rule == "kl"
+        return self.rule.startswith("kl")
+
+    def observe(self, returns: Tensor) -> dict[str, float]:
+        """Record the returns [n] of a fresh batch (one per episode, n >= 2) from the policy the
+        last step made; ``kl_adaptive`` adapts its radius from them (see the module docstring).
+        Returns the radius in force for the next step ({} for the other rules)."""
+        if self.rule != "kl_adaptive":
+            return {}
+        returns = returns.detach().double().flatten()
+        if returns.numel() < 2 or not torch.isfinite(returns).all():
+            raise ValueError(f"observe needs >= 2 finite returns, got {returns.tolist()[:5]}")
+        now = (float(returns.mean()), float(returns.std() / math.sqrt(returns.numel())))
+        if self.last is not None:
+            noise = math.hypot(now[1], self.last[1])
+            change = now[0] - self.last[0]
+            z = change / noise if noise > 0 else 2.0 * ((change > 0) - (change < 0))
+            if z > 1:
+                self.radius = min(self.radius * self.kl_growth, self.max_kl * self.kl_span)
+            elif z < -1:
+                self.radius = max(self.radius / self.kl_growth, self.max_kl / self.kl_span)
+        self.last = now
+        return {"max_kl": self.radius}
+
+    def state_dict(self) -> dict:
+        return {"radius": self.radius, "last": self.last}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.radius = float(state["radius"])
+        self.last = None if state["last"] is None else tuple(state["last"])
 
     @property
     def needs_norm(self) -> bool:
@@ -194,8 +239,8 @@ class StepRule:
             return self.eta
         if self.rule == "decay":
             return self.eta * decay
-        if self.rule == "kl":
-            return math.sqrt(2 * self.max_kl / fisher_quadratic) if fisher_quadratic > 0 else 0.0
+        if self.needs_fisher:
+            return math.sqrt(2 * self.radius / fisher_quadratic) if fisher_quadratic > 0 else 0.0
         length = self.delta * (decay if self.rule == "norm_decay" else 1.0)
         return length / norm if norm > 0 else 0.0
 
@@ -260,11 +305,21 @@ class FunctionalOptimizer:
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
-        return {"iteration": self.iteration, "generator": self.generator.get_state()}
+        return {
+            "iteration": self.iteration,
+            "generator": self.generator.get_state(),
+            "step_rule": self.step_rule.state_dict(),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.iteration = int(state["iteration"])
         self.generator.set_state(state["generator"])
+        if "step_rule" in state:  # files written before the adaptive trust region had none
+            self.step_rule.load_state_dict(state["step_rule"])
+
+    def observe(self, returns: Tensor) -> dict[str, float]:
+        """The step rule's ``observe``: returns [n] of a fresh batch from the current f."""
+        return self.step_rule.observe(returns)
 
     # ------------------------------------------------------------------- step
     @torch.no_grad()
@@ -311,7 +366,7 @@ class FunctionalOptimizer:
                 f"d^T F d={quad}"
             )
         eta = self.step_rule.initial(self.iteration, norm, quad)
-        if self.step_rule.rule == "kl" and eta > 0 and dv is not None and values is not None:
+        if self.step_rule.needs_fisher and eta > 0 and dv is not None and values is not None:
             eta, kl = self._trust_region(eta, values, dv, gradient)
             stats["kl"] = kl
         if fisher is not None:
@@ -350,9 +405,9 @@ class FunctionalOptimizer:
     def _trust_region(
         self, eta: float, values: Tensor, dv: Tensor, gradient: TensorDictBase
     ) -> tuple[float, float]:
-        """eta with mean KL = max_kl on the batch (bisection on the exact KL from the quadratic
+        """eta with mean KL = the radius on the batch (bisection on the exact KL from the quadratic
         model's eta), then halved until the importance-weighted surrogate does not decrease."""
-        g, target = self.geometry, self.step_rule.max_kl
+        g, target = self.geometry, self.step_rule.radius
 
         def kl(e: float) -> float:
             return float(g.kl(values, self._new_values(e, values, dv)).mean())

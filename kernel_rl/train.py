@@ -150,6 +150,9 @@ def batch_step(parts: Parts, batch: TensorDictBase, it: int, cfg: DictConfig) ->
     )
     batch.set(("collector", "iteration"), torch.full(batch.shape, it, device=batch.device))
     metrics = fit_critic(parts, parts.critic, batch, cfg) if parts.critic is not None else {}
+    first = first_episode_mask(batch["next", "done"])  # one episode per row: the start law's
+    returns = torch.where(first, batch["next", "reward"].reshape(first.shape), 0).sum(1)
+    metrics.update({f"train/{k}": v for k, v in parts.optimizer.observe(returns).items()})
     stored = chronological(parts.replay)
     batches = [*stored[max(0, len(stored) - a.reuse_batches) :], batch]
     outs = [parts.loss(parts.loss.value_estimator(b)) for b in batches]

@@ -314,6 +314,34 @@ def test_bad_max_kl_is_refused(max_kl):
         StepRule("kl", max_kl=max_kl)
 
 
+def test_adaptive_trust_region_follows_the_measured_change_of_the_return():
+    """kl_adaptive: the radius grows when the return rose beyond the noise, shrinks when it fell
+    beyond it, stays otherwise, within [max_kl / span, max_kl * span]; kl leaves it alone."""
+    rule = StepRule("kl_adaptive", max_kl=0.1, kl_growth=2.0, kl_span=4.0)
+    noise = torch.tensor([-1.0, 1.0] * 50)  # standard error 0.1005
+    assert rule.observe(noise)["max_kl"] == 0.1  # the first batch only sets the reference
+    assert rule.observe(noise + 0.1)["max_kl"] == 0.1  # z = 0.70: within the noise
+    assert rule.observe(noise + 0.4)["max_kl"] == pytest.approx(0.2)  # z = 2.1
+    assert rule.initial(0, 1.0, 4.0) == pytest.approx(math.sqrt(2 * 0.2 / 4.0))
+    for k in range(1, 5):
+        rule.observe(noise + 0.4 + k)
+    assert rule.radius == pytest.approx(0.4)  # capped at max_kl * span
+    for k in range(1, 7):
+        rule.observe(noise - k)
+    assert rule.radius == pytest.approx(0.025)  # floored at max_kl / span
+    state = rule.state_dict()
+    fresh = StepRule("kl_adaptive", max_kl=0.1, kl_growth=2.0, kl_span=4.0)
+    fresh.load_state_dict(state)
+    assert (fresh.radius, fresh.last) == (rule.radius, rule.last)
+    fixed = StepRule("kl", max_kl=0.1)
+    assert fixed.observe(noise) == {} and fixed.observe(noise + 10) == {} and fixed.radius == 0.1
+    with pytest.raises(ValueError, match="finite returns"):
+        rule.observe(torch.tensor([1.0]))
+    for bad in ({"kl_growth": 0.5}, {"kl_span": float("nan")}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            StepRule("kl_adaptive", **bad)
+
+
 def exact_natural_alpha(actor, basis, lam):
     """alpha = (M + lam K_bb)^-1 K_bY dJ/df(Y), M = sum_s P(visit y_s) p_s (1 - p_s) phi_s phi_s^T."""
     f = policy_of(actor).function
@@ -385,7 +413,7 @@ def test_optimizer_state_round_trip():
     a = opt.basis(g["centres"].double())
     opt.load_state_dict(state)
     torch.testing.assert_close(opt.basis(g["centres"].double()), a)
-    assert state["iteration"] == 1
+    assert state["iteration"] == 1 and state["step_rule"] == {"radius": 0.1, "last": None}
 
 
 @pytest.mark.parametrize("gamma", [0.5, 0.9])

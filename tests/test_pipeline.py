@@ -131,6 +131,7 @@ def final_coefficients(checkpoint):
 
 def test_resumed_run_equals_uninterrupted(tmp_path, train_cfg):
     base = ["compression.budget=150", "policy.capacity=300", "algorithm.reuse_batches=1"]
+    base.append("algorithm.step=kl_adaptive")  # its radius is part of the state
     run(train_cfg(*base, "algorithm.iterations=4", run="full"))
     run(train_cfg(*base, "algorithm.iterations=2", run="half"))
     run(train_cfg(*base, "algorithm.iterations=4", f"resume={tmp_path / 'half'}", run="resumed"))
@@ -141,6 +142,8 @@ def test_resumed_run_equals_uninterrupted(tmp_path, train_cfg):
     torch.testing.assert_close(a[1], b[1], atol=0, rtol=0)
     state = load_checkpoint(tmp_path / "resumed")["state"]
     assert state.iteration == 4 and len(state.history) == 4
+    full = load_checkpoint(tmp_path / "full")["state"].history
+    assert [h["train/max_kl"] for h in state.history] == [h["train/max_kl"] for h in full]
 
 
 def test_sigterm_checkpoints_and_resumes(tmp_path, train_cfg, test_size):
@@ -198,6 +201,9 @@ INVALID = [
     ("algorithm.direction=foo", "algorithm.direction"),
     ("algorithm.max_kl=0", "algorithm.max_kl"),
     ("algorithm.max_kl=-0.1", "algorithm.max_kl"),
+    ("algorithm.step=kl_adaptive algorithm.kl_growth=0.5", "algorithm.kl_growth"),
+    ("algorithm.kl_span=0", "algorithm.kl_span"),
+    ("algorithm.step=trust", "algorithm.step"),
     ("algorithm.basis=everything", "algorithm.basis"),
     ("algorithm.basis_size=0", "algorithm.basis_size"),
     ("algorithm.fisher_regularization=0", "algorithm.fisher_regularization"),
