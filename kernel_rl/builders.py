@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
@@ -23,6 +23,7 @@ from torchrl.record.loggers.mlflow import MLFlowLogger  # mlflow itself is impor
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 import envs
+from kernel_rl.checkpoint import PolicySnapshot
 from kernel_rl.compression import Compressor, GreedyBasis, RandomSubset
 from kernel_rl.evaluation import Evaluator
 from kernel_rl.kernels import Kernel
@@ -194,6 +195,7 @@ def make_optimizer(
         max_kl=a.max_kl,
         kl_growth=a.kl_growth,
         kl_span=a.kl_span,
+        reject_worse=a.reject_worse,
     )
     function = policy_of(actor).function
     return FunctionalOptimizer(
@@ -339,12 +341,14 @@ class Parts:
     started: float = 0.0
     last_batch: Any = None
     last_gradient: Any = None
+    snapshot: PolicySnapshot = field(default_factory=PolicySnapshot)  # of the last step's start
 
 
 def build(cfg: DictConfig, run_dir: Path) -> Parts:
     """Build every part of a run from a validated config."""
     started = time.perf_counter()
     a = cfg.algorithm
+    kept = max(a.reuse_batches, cfg.critic.stored_batches)  # batches the replay store holds
     env = make_env(cfg)
     if a.baseline == "reference" and "reference_reward" not in env.observation_spec.keys():
         raise ValueError(
@@ -372,7 +376,7 @@ def build(cfg: DictConfig, run_dir: Path) -> Parts:
         optimizer=make_optimizer(cfg, actor, torch.Generator().manual_seed(cfg.seed)),
         optimizers=optimizers,
         generator=torch.Generator().manual_seed(cfg.seed + 1),
-        replay=ReplayBuffer(storage=ListStorage(a.reuse_batches + 1)),
+        replay=ReplayBuffer(storage=ListStorage(kept + 1)),
         collector=collector,
         batches=iter(collector),
         logger=make_logger(cfg, run_dir),

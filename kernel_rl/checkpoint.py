@@ -20,7 +20,8 @@ from tensordict import TensorDict
 from kernel_rl.serialization import atomic_save, policy_record, safe_load
 
 __all__ = [
-    "RESUMABLE", "TrainState", "config_changes", "find_checkpoint", "load_checkpoint",
+    "RESUMABLE", "PolicySnapshot", "TrainState", "config_changes", "find_checkpoint",
+    "load_checkpoint",
     "save_checkpoint",
 ]  # fmt: skip
 
@@ -34,6 +35,28 @@ class Stateful(Protocol):
     def state_dict(self) -> Any: ...
 
     def load_state_dict(self, state_dict: Any) -> Any: ...
+
+
+class PolicySnapshot:
+    """The policy a step started from (its full state: f's buffers and any parameters), kept so
+    that a rejected step (``algorithm.reject_worse``) can be undone; part of the checkpoint."""
+
+    def __init__(self) -> None:
+        self.state: dict[str, torch.Tensor] | None = None
+
+    def save(self, module: torch.nn.Module) -> None:
+        self.state = {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+    def restore(self, module: torch.nn.Module) -> None:
+        if self.state is None:
+            raise RuntimeError("no policy snapshot to restore: no step was taken yet")
+        module.load_state_dict(self.state)
+
+    def state_dict(self) -> dict:
+        return {"state": self.state}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.state = state["state"]
 
 
 @dataclass

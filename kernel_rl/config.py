@@ -94,7 +94,8 @@ class AlgorithmConfig:
     ``basis``: samples (g itself, O(N^2)) | batch (``basis_size`` random visited points) | grid |
     auto (grid for d <= 3);
     ``step``: constant | decay | norm | norm_decay | kl (``max_kl``) | kl_adaptive (radius from
-    ``max_kl``, grown or shrunk by ``kl_growth`` within ``kl_span``)."""
+    ``max_kl``, grown or shrunk by ``kl_growth`` within ``kl_span``); ``reject_worse``: undo a
+    step after which the batch's return fell by more than one standard error."""
 
     name: str = "batch"
     iterations: int = 30
@@ -113,6 +114,7 @@ class AlgorithmConfig:
     max_kl: float = 0.1
     kl_growth: float = 2.0
     kl_span: float = 16.0
+    reject_worse: bool = False
     eta: float = 1.0
     delta: float = 5.0
     decay_steps: float = 10.0
@@ -129,7 +131,8 @@ class AlgorithmConfig:
 class CriticConfig:
     """``name``: none | mlp | kernel. ``advantage``: mc | gae. The kernel critic uses the kernel
     group's kernel (``lengthscale``: its own lengthscale, None: the kernel's). ``sweeps``: fitted
-    TD(lambda) rounds per iteration (targets recomputed with the refitted critic); the MLP takes up
+    TD(lambda) rounds per iteration (targets recomputed with the refitted critic), on the batch and
+    the last ``stored_batches`` stored ones; the MLP takes up
     to ``updates`` Adam steps per round, stopping when its loss stops falling."""
 
     name: str = "none"
@@ -142,6 +145,7 @@ class CriticConfig:
     budget: int = 500
     lengthscale: float | None = None
     sweeps: int = 1
+    stored_batches: int = 0
     max_samples: int | None = None
 
 
@@ -269,6 +273,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "critic.budget": (0, 1e6, False, True),
     "critic.lengthscale": (*LENGTHSCALE_RANGE, True, True),
     "critic.sweeps": (0, 100, False, True),
+    "critic.stored_batches": (0, 1000, True, True),
     "critic.max_samples": (0, 1e9, False, True),
     "compression.budget": (0, 1e8, False, True),
     "compression.tol": (0, 1, True, False),
@@ -402,6 +407,8 @@ def validate(cfg: DictConfig) -> DictConfig:
             f"algorithm.baseline={a.baseline} with algorithm=online: Algorithm 1 weights its "
             "eligibility traces by the raw reward; set algorithm.baseline=none"
         )
+    if a.name == "online" and a.reject_worse:
+        raise ValueError("algorithm.reject_worse needs algorithm=batch (online has no batches)")
     if a.name == "online" and (a.direction == "natural" or a.step.startswith("kl")):
         raise ValueError("algorithm=online supports direction=vanilla with a non-kl step only")
     _choices("critic.name", x.name, ("none", "mlp", "kernel"))

@@ -27,6 +27,10 @@ Step rules (the step length eta along d):
   noise) grows r by ``kl_growth``, z < -1 (it hurt) shrinks r by it, else r stays; r starts at
   ``max_kl`` and stays within [max_kl / kl_span, max_kl * kl_span].
 
+With ``reject_worse`` (any rule), a step after which the return fell beyond the noise (z < -1)
+is rejected, as a trust-region method rejects a step whose actual decrease is too small: the
+training loop restores the policy the step started from and the next batch is drawn from it again.
+
 Norm regularisation -lambda/2 ||f||^2 shrinks the old coefficients by c = 1 - eta lambda (eq. 2).
 The new f (old kernels plus B basis kernels, duplicates merged) is compressed to its budget by the
 ``compressor`` (the projection solved in float64), whose relative residual is reported.
@@ -173,6 +177,7 @@ class StepRule:
         line_search_steps: int = 10,
         kl_growth: float = 2.0,
         kl_span: float = 16.0,
+        reject_worse: bool = False,
     ):
         if rule not in STEPS:
             raise ValueError(f"step must be one of {', '.join(STEPS)}, got {rule!r}")
@@ -193,6 +198,7 @@ class StepRule:
         self.decay_steps, self.decay_power = float(decay_steps), float(decay_power)
         self.max_kl, self.line_search_steps = float(max_kl), int(line_search_steps)
         self.kl_growth, self.kl_span = float(kl_growth), float(kl_span)
+        self.reject_worse = bool(reject_worse)
         self.radius = self.max_kl  # the trust region's KL radius (adapted by kl_adaptive)
         self.last: tuple[float, float] | None = None  # (mean, standard error) last observed
 
@@ -200,26 +206,38 @@ class StepRule:
     def needs_fisher(self) -> bool:
         return self.rule.startswith("kl")
 
+    @property
+    def observes(self) -> bool:
+        """Whether ``observe`` acts (kl_adaptive or reject_worse)."""
+        return self.rule == "kl_adaptive" or self.reject_worse
+
     def observe(self, returns: Tensor) -> dict[str, float]:
-        """Record the returns [n] of a fresh batch (one per episode, n >= 2) from the policy the
-        last step made; ``kl_adaptive`` adapts its radius from them (see the module docstring).
-        Returns the radius in force for the next step ({} for the other rules)."""
-        if self.rule != "kl_adaptive":
+        """Judge the last step by the returns [n] of a fresh batch (one per episode, n >= 2) from
+        the policy it made, against those of the last accepted policy's batch:
+        z = (mean - mean_ref) / sqrt(se^2 + se_ref^2). ``kl_adaptive`` grows its radius when
+        z > 1 and shrinks it when z < -1; with ``reject_worse``, z < -1 rejects the step
+        (``rejected`` 1: the caller restores the policy it started from, and the reference stays).
+        Returns ``max_kl`` (the radius for the next step), ``return_z`` and ``rejected``; {} when
+        the rule neither adapts nor rejects."""
+        if not self.observes:
             return {}
         returns = returns.detach().double().flatten()
         if returns.numel() < 2 or not torch.isfinite(returns).all():
             raise ValueError(f"observe needs >= 2 finite returns, got {returns.tolist()[:5]}")
         now = (float(returns.mean()), float(returns.std() / math.sqrt(returns.numel())))
+        z = 0.0
         if self.last is not None:
             noise = math.hypot(now[1], self.last[1])
             change = now[0] - self.last[0]
             z = change / noise if noise > 0 else 2.0 * ((change > 0) - (change < 0))
-            if z > 1:
+            if self.rule == "kl_adaptive" and z > 1:
                 self.radius = min(self.radius * self.kl_growth, self.max_kl * self.kl_span)
-            elif z < -1:
+            elif self.rule == "kl_adaptive" and z < -1:
                 self.radius = max(self.radius / self.kl_growth, self.max_kl / self.kl_span)
-        self.last = now
-        return {"max_kl": self.radius}
+        rejected = self.reject_worse and z < -1
+        if not rejected:
+            self.last = now
+        return {"max_kl": self.radius, "return_z": z, "rejected": float(rejected)}
 
     def state_dict(self) -> dict:
         return {"radius": self.radius, "last": self.last}

@@ -127,17 +127,22 @@ def fit_critic(
     parts: Parts, critic: Critic, batch: TensorDictBase, cfg: DictConfig
 ) -> dict[str, float]:
     """Fitted TD(lambda) / MC: ``critic.sweeps`` rounds of (value targets with the current critic,
-    regression on them)."""
+    regression on them), on ``batch`` and the last ``critic.stored_batches`` stored ones (§5: the
+    value function refitted on this and the stored batches; their targets follow the old
+    policies' actions, a bias traded for the variance of one batch)."""
+    stored = chronological(parts.replay)
+    batches = [*stored[max(0, len(stored) - cfg.critic.stored_batches) :], batch]
     mse = float("nan")
     for _ in range(cfg.critic.sweeps):
-        obs, target = parts.loss.value_targets(batch)
+        pairs = [parts.loss.value_targets(b) for b in batches]
+        obs, target = (torch.cat(x) for x in zip(*pairs, strict=True))
         mse = critic.fit(obs, target, parts.generator)
     return {"train/loss_critic": mse}
 
 
 def optimizers(parts: Parts) -> dict[str, Stateful]:
-    """Every optimizer of the run, by checkpoint name."""
-    return {**parts.optimizers, "functional": parts.optimizer}
+    """Every optimizer of the run (and the policy snapshot), by checkpoint name."""
+    return {**parts.optimizers, "functional": parts.optimizer, "snapshot": parts.snapshot}
 
 
 def batch_step(parts: Parts, batch: TensorDictBase, it: int, cfg: DictConfig) -> dict:
@@ -152,7 +157,19 @@ def batch_step(parts: Parts, batch: TensorDictBase, it: int, cfg: DictConfig) ->
     metrics = fit_critic(parts, parts.critic, batch, cfg) if parts.critic is not None else {}
     first = first_episode_mask(batch["next", "done"])  # one episode per row: the start law's
     returns = torch.where(first, batch["next", "reward"].reshape(first.shape), 0).sum(1)
-    metrics.update({f"train/{k}": v for k, v in parts.optimizer.observe(returns).items()})
+    judged = parts.optimizer.observe(returns)
+    metrics.update({f"train/{k}": v for k, v in judged.items()})
+    mask = batch["collector", "mask"]
+    reward = torch.where(mask, batch["next", "reward"].reshape(mask.shape), 0)
+    episodes = max(1, int((batch["next", "done"].reshape(mask.shape) & mask).sum()))
+    metrics.update(
+        {"train/return_mean": float(reward.sum() / episodes), "train/episodes": episodes,
+         "train/used_steps": int(mask.sum())}
+    )  # fmt: skip
+    if judged.get("rejected"):  # the last step made things worse: undo it, draw again
+        parts.snapshot.restore(parts.actor)
+        return {**metrics, "train/eta": 0.0}
+    parts.snapshot.save(parts.actor)
     stored = chronological(parts.replay)
     batches = [*stored[max(0, len(stored) - a.reuse_batches) :], batch]
     outs = [parts.loss(parts.loss.value_estimator(b)) for b in batches]
@@ -166,15 +183,9 @@ def batch_step(parts: Parts, batch: TensorDictBase, it: int, cfg: DictConfig) ->
         parts.optimizers["policy"].step()
     parts.replay.extend([batch])  # only batches whose update went through are stored
     parts.last_gradient = outs[-1]["gradient"]
-    mask = batch["collector", "mask"]
-    reward = torch.where(mask, batch["next", "reward"].reshape(mask.shape), 0)
-    episodes = max(1, int((batch["next", "done"].reshape(mask.shape) & mask).sum()))
     return {
         **metrics,
         **{f"train/{k}": v for k, v in stats.items()},
-        "train/return_mean": float(reward.sum() / episodes),
-        "train/episodes": episodes,
-        "train/used_steps": int(mask.sum()),
         "train/entropy": float(outs[-1]["entropy"]),
         "train/ess": float(outs[-1]["ess"]),
     }
@@ -293,6 +304,8 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
         if module is not None and state:  # the new config's kernel parameters
             module.load_state_dict(state, strict=False)
     for name, opt in optimizers(parts).items():
+        if name == "snapshot" and name not in ckpt["optimizers"]:
+            continue  # files written before step rejection existed
         lrs = [g["lr"] for g in getattr(opt, "param_groups", [])]
         opt.load_state_dict(ckpt["optimizers"][name])
         for group, lr in zip(getattr(opt, "param_groups", []), lrs, strict=True):

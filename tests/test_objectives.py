@@ -335,6 +335,17 @@ def test_adaptive_trust_region_follows_the_measured_change_of_the_return():
     assert (fresh.radius, fresh.last) == (rule.radius, rule.last)
     fixed = StepRule("kl", max_kl=0.1)
     assert fixed.observe(noise) == {} and fixed.observe(noise + 10) == {} and fixed.radius == 0.1
+
+
+def test_reject_worse_rejects_a_significant_fall_and_keeps_the_reference():
+    rule = StepRule("kl", max_kl=0.1, reject_worse=True)
+    noise = torch.tensor([-1.0, 1.0] * 50)  # standard error 0.1005
+    assert rule.observe(noise + 5)["rejected"] == 0.0
+    assert rule.observe(noise + 4.9)["rejected"] == 0.0  # within the noise: accepted
+    out = rule.observe(noise + 4.5)  # z = -2.8 against the last accepted batch (4.9)
+    assert out["rejected"] == 1.0 and out["return_z"] == pytest.approx(-2.81, abs=0.01)
+    assert rule.last is not None and rule.last[0] == pytest.approx(4.9)  # the reference stays
+    assert rule.observe(noise + 4.85)["rejected"] == 0.0 and rule.radius == 0.1
     with pytest.raises(ValueError, match="finite returns"):
         rule.observe(torch.tensor([1.0]))
     for bad in ({"kl_growth": 0.5}, {"kl_span": float("nan")}):

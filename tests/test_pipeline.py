@@ -18,6 +18,8 @@ from omegaconf import OmegaConf
 from kernel_rl import builders, load_policy, policy_of
 from kernel_rl.checkpoint import load_checkpoint
 from kernel_rl.config import compose_config, validate
+from kernel_rl.objectives import KernelRidgeCritic
+from kernel_rl.optim import StepRule
 from kernel_rl.train import run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -387,6 +389,45 @@ def test_algorithm_variants_train(tmp_path, overrides, train_cfg):
     state = load_checkpoint(tmp_path)["policy"]["state_dict"]
     coefficients = next(v for k, v in state.items() if k.endswith("function.coefficients"))
     assert torch.isfinite(coefficients).all() and coefficients.abs().sum() > 0
+
+
+def test_a_rejected_step_restores_the_policy_it_started_from(tmp_path, train_cfg, monkeypatch):
+    """reject_worse: when the batch after a step is judged worse, the policy goes back exactly to
+    the one before that step (f and the Gaussian head's log-std), and no step is taken: the batch
+    of iteration 3 judges step 2, so the policy after 3 iterations is the one after 1."""
+    calls = []
+    judge = StepRule.observe
+
+    def observe(self, returns):
+        out = judge(self, returns)
+        calls.append(out)
+        return {**out, "rejected": 1.0} if len(calls) == 3 else out
+
+    monkeypatch.setattr(StepRule, "observe", observe)
+    overrides = ["env=pendulum", "env.max_steps=20", "algorithm.reject_worse=true"]
+    run(train_cfg(*overrides, "algorithm.iterations=1", run="one"))
+    calls.clear()
+    run(train_cfg(*overrides, "algorithm.iterations=3", run="three"))  # iteration 3 rejects
+    one, three = (load_checkpoint(tmp_path / r) for r in ("one", "three"))
+    for key, value in one["policy"]["state_dict"].items():
+        torch.testing.assert_close(three["policy"]["state_dict"][key], value, atol=0, rtol=0)
+    assert three["state"].history[-1]["train/eta"] == 0.0 and len(calls) == 3
+
+
+def test_the_critic_regresses_on_the_stored_batches_too(tmp_path, train_cfg, monkeypatch):
+    """critic.stored_batches=1: from the second iteration on, the kernel critic's regression
+    holds the stored batch's samples beside the new batch's (every step is valid: no terminal)."""
+    sizes = []
+    fit = KernelRidgeCritic.fit
+
+    def recording(self, obs, target, generator=None):
+        sizes.append(obs.shape[0])
+        return fit(self, obs, target, generator)
+
+    monkeypatch.setattr(KernelRidgeCritic, "fit", recording)
+    run(train_cfg("env=pendulum", "env.max_steps=20", "critic.sweeps=1",
+                  "critic.stored_batches=1", "algorithm.iterations=3"))  # fmt: skip
+    assert sizes == [4 * 20, 2 * 4 * 20, 2 * 4 * 20]
 
 
 def test_every_complete_episode_feeds_the_gradient(tmp_path, train_cfg):

@@ -10,5 +10,6 @@ critic:
   budget: 625
   lengthscale: null  # null: the kernel group's lengthscale
   sweeps: 3
+  stored_batches: 0  # also regress on the last k stored batches (their targets by the current fit)
 algorithm:
   baseline: critic
