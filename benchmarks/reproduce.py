@@ -65,7 +65,16 @@ ABLATION = {
     "natural + KL + kernel critic + the previous batch reused, importance-weighted (§5)": (
         ["algorithm.reuse_batches=1"], 8),
     "natural + KL + kernel critic (GAE, fitted TD(lambda)): the defaults": ([], 8),
+    "natural + adaptive trust region (kl_adaptive: the KL radius from 0.5, x2 up or down per rise "
+    "or fall of the return beyond one standard error) + kernel critic": (
+        ["algorithm.step=kl_adaptive"], 8),
 }  # fmt: skip
+
+
+def defaults_row(rows: list[dict]) -> dict:
+    """The ablation's row of the experiment's own defaults (the learner the PPO peer and the
+    figure are compared with)."""
+    return next(r for r in rows if r["name"].endswith("the defaults"))
 
 
 def ablation(
@@ -241,8 +250,10 @@ def load_previous(path: Path) -> dict:
     return {k: {"date": when, "data": old[k]} for k in ("gym", "portfolio") if k in old}
 
 
-def gym_lines(sec: dict) -> list[str]:
+def gym_lines(sec: dict, optimum: dict | None) -> list[str]:
+    """The gym section; ``optimum``: ``benchmarks/mountain_car_optimum.py``'s JSON, if made."""
     rows = sec["data"]
+    best = {r["seed"]: r["best_mean_return"] for r in optimum["seeds"]} if optimum else {}
     lines = [
         "## Mountain Car on gymnasium's MountainCar-v0 (100 seeded resets, 200-step limit)",
         "",
@@ -254,12 +265,13 @@ def gym_lines(sec: dict) -> list[str]:
         )
         + "); evaluated greedily on gymnasium's own MountainCar-v0.",
         "",
-        "| seed | env steps | mean return | success rate |",
-        "| --- | --- | --- | --- |",
+        "| seed | env steps | mean return | success rate | best mean return from the same starts |",
+        "| --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         lines.append(
-            f"| {r['seed']} | {r['env_steps']} | {r['gym_mean_return']:.1f} | {r['gym_success']:.2f} |"
+            f"| {r['seed']} | {r['env_steps']} | {r['gym_mean_return']:.1f} | "
+            f"{r['gym_success']:.2f} | {fmt(best.get(r['seed']), 2)} |"
         )
     mean, half = ci95([r["gym_mean_return"] for r in rows])
     lines += [
@@ -267,6 +279,41 @@ def gym_lines(sec: dict) -> list[str]:
         f"Mean return {fmt(mean)} ± {fmt(half)} (95%); target: >= -100 within 50k env steps.",
         "",
     ]
+    if optimum:
+        lines += [
+            f"The best mean return reachable from the same starts is {optimum['best_mean_return']:.2f} "
+            f"(`python benchmarks/mountain_car_optimum.py`: the fewest steps from each start by "
+            f"exhaustive search over bang-bang sequences with <= {optimum['switches']} switches on "
+            "gymnasium's dynamics; each is reached by a real action sequence): the target asks for "
+            f"a policy within {-100 - optimum['best_mean_return']:.1f} steps per episode of the "
+            f"optimum, this learner is {fmt(mean - optimum['best_mean_return'] if mean else None)} "
+            "steps short of it.",
+            "",
+        ]
+    return lines
+
+
+def control_lines(data: dict) -> list[str]:
+    """The Pendulum / Acrobot section from ``benchmarks/control_curves.py``'s JSON."""
+    lines = [
+        "## Pendulum-v1 and Acrobot-v1: learning curves",
+        "",
+        f"Measured by `python benchmarks/control_curves.py` ({data.get('date', 'date not stored')}"
+        f"): seeds {', '.join(map(str, data['seeds']))}, {data['iterations']} iterations of "
+        "`python train.py env=<env>` with the overrides shown, greedy evaluation every 2 "
+        "iterations (`eval.seed`). Returns are means over the seeds; the largest fall is how far "
+        "the seed-mean curve ever drops below its running best (0: non-decreasing).",
+        "",
+        "| env | variant | first evaluation | best | last | largest fall |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for env, variants in data["envs"].items():
+        for name, r in variants.items():
+            lines.append(
+                f"| {env} | {name} (`{' '.join(r['overrides']) or '(none)'}`) | {r['first']:.1f} | "
+                f"{r['best']:.1f} | {r['last']:.1f} | {r['largest_fall']:.1f} |"
+            )
+    lines += ["", *[f"![{env}](control_{env}.png)" for env in data["envs"]], ""]
     return lines
 
 
@@ -309,7 +356,7 @@ def main() -> None:
     if "ppo" in wanted:
         if "ablation" not in sections:
             parser.error("ppo takes its env-step budget from the ablation: run it first")
-        best = sections["ablation"]["data"][-1]
+        best = defaults_row(sections["ablation"]["data"])
         budget = max(x["env_steps"] for x in best["seeds"]) if not args.quick else 1024 * 400 * 2
         sections["ppo"] = {"date": today, "data": ppo(out, ppo_seeds, budget)}
     if "gym" in wanted:
@@ -345,7 +392,7 @@ def main() -> None:
     if "ablation" in sections:
         sec = sections["ablation"]
         peer = sections.get("ppo", {}).get("data")
-        best = sec["data"][-1]["seeds"]
+        best = defaults_row(sec["data"])["seeds"]
         plot_mountain_car(best, peer or [], optimum, out / "mountain_car.png")
         lines += [
             f"Ablation measured: {sec['date']}"
@@ -354,7 +401,12 @@ def main() -> None:
         ]
         lines += ablation_lines(sec["data"], peer, optimum)
     if "gym" in sections:
-        lines += gym_lines(sections["gym"])
+        optimum = out / "mountain_car_optimum.json"
+        lines += gym_lines(
+            sections["gym"], json.loads(optimum.read_text()) if optimum.is_file() else None
+        )
+    if (out / "control_curves.json").is_file():
+        lines += control_lines(json.loads((out / "control_curves.json").read_text()))
     if "portfolio" in sections and "levers" in sections["portfolio"]["data"]:
         if "portfolio" not in wanted:  # the curves again, from the stored data
             portfolio_report.figures(sections["portfolio"]["data"], out, with_policies=False)

@@ -39,10 +39,12 @@ def train_seed(
     plots: bool,
     experiment: str | None = None,
 ) -> Path:
-    """Train one seed of an experiment into ``out/runs/<name>/<seed>``; returns that dir."""
+    """Train one seed of an experiment (``name`` by default; "" for none) into
+    ``out/runs/<name>/<seed>``; returns that dir."""
     d = out / "runs" / name / str(seed)
-    experiment = experiment or name
-    common = [f"experiment={experiment}", f"seed={seed}", "logger.progress=false", f"plots={plots}"]
+    experiment = name if experiment is None else experiment
+    common = [f"seed={seed}", "logger.progress=false", f"plots={plots}"]
+    common += [f"experiment={experiment}"] if experiment else []
     run(compose_config([*common, f"run_dir={d}", *overrides]))
     return d
 

@@ -25,6 +25,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 import envs
 from kernel_rl.checkpoint import PolicySnapshot
 from kernel_rl.compression import Compressor, GreedyBasis, RandomSubset
+from kernel_rl.config import FILL, fill_lengthscale
 from kernel_rl.evaluation import Evaluator
 from kernel_rl.kernels import Kernel
 from kernel_rl.objectives import (
@@ -84,8 +85,14 @@ def make_normalizer(cfg: DictConfig, env: EnvBase) -> ObservationNormalizer:
 
 
 def make_kernel(cfg: DictConfig, lengthscale=None, observation_dim: int | None = None) -> Kernel:
-    """The kernel group's kernel, by ``_target_`` (with another lengthscale if given); with
-    ``observation_dim``, a per-dimension lengthscale must have that many values."""
+    """The kernel group's kernel, by ``_target_`` (with another lengthscale if given; ``fill``
+    resolved for ``observation_dim``); a per-dimension lengthscale must have d values."""
+    if lengthscale is None and cfg.kernel.get("lengthscale") == FILL:
+        lengthscale = FILL
+    if lengthscale == FILL:
+        if observation_dim is None:
+            raise ValueError("kernel.lengthscale=fill needs the observation dimension")
+        lengthscale = fill_lengthscale(cfg.algorithm.basis_size, observation_dim)
     overrides = {} if lengthscale is None else {"lengthscale": lengthscale}
     kernel = instantiate(cfg.kernel, **overrides, _convert_="all")
     if None not in (observation_dim, kernel.input_dim) and kernel.input_dim != observation_dim:

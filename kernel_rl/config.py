@@ -232,6 +232,17 @@ def _choices(key: str, value: Any, allowed: tuple) -> None:
 INF = math.inf
 #: normalised observation units: below this a kernel sees only its own centre (and x / l overflows)
 LENGTHSCALE_RANGE = (1e-6, 1e6)
+#: ``kernel.lengthscale: fill``: 1.25 times the spacing of ``algorithm.basis_size`` points filling
+#: the normalised box [-1, 1]^d, i.e. 2.5 / basis_size^(1/d) (0.1 for d = 2 and 625 points).
+FILL = "fill"
+
+
+def fill_lengthscale(basis_size: int, d: int) -> float:
+    """The ``fill`` lengthscale for a basis of ``basis_size`` kernels in d dimensions: wide
+    enough that neighbouring kernels of a basis spread over the box overlap, whatever d."""
+    return 2.5 / basis_size ** (1 / d)
+
+
 #: the allowed range of every numeric key, (low, high, low included, high included); keys whose
 #: value may be null are checked only when set. Every number is also checked to be finite. Sizes
 #: are capped far above any run this machine class can hold, so that a typo (1e12 envs) fails
@@ -325,6 +336,8 @@ def _kernel(k: DictConfig) -> Kernel:
         raise ValueError(f"kernel._target_={target!r} does not name an importable class") from err
     if not (isinstance(cls, type) and issubclass(cls, Kernel)):
         raise ValueError(f"kernel._target_={target!r} is not a kernel_rl.kernels.Kernel")
+    if k.get("lengthscale") == FILL:  # resolved once d is known (builders.make_kernel)
+        k = cast(DictConfig, OmegaConf.merge(k, {"lengthscale": 1.0}))
     if "lengthscale" in k:
         ls = list(k.lengthscale) if isinstance(k.lengthscale, ListConfig) else [k.lengthscale]
         lo, hi = LENGTHSCALE_RANGE

@@ -222,6 +222,7 @@ INVALID = [
     ("algorithm.entropy_coef=inf", "algorithm.entropy_coef"),
     ("policy.init_log_std=nan", "policy.init_log_std"),
     ("kernel.lengthscale=1e-30", "kernel.lengthscale"),
+    ("kernel.lengthscale=fil", "kernel.lengthscale"),
     ("kernel.lengthscale=[0.1,nan]", "kernel.lengthscale"),
     ("critic.lr=nan", "critic.lr"),
     ("seed=-1", "seed"),
@@ -247,6 +248,20 @@ def test_invalid_config_rejected_naming_the_key(tmp_path, override, key, train_c
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks a CPU-only torch")
+@pytest.mark.parametrize("d", [1, 2, 3, 6])
+def test_fill_lengthscale_follows_the_dimension(train_cfg, d):
+    """kernel.lengthscale=fill: 2.5 / basis_size^(1/d) (0.1 for d = 2 and 625 kernels), for the
+    policy's kernel and the critic's (null: the kernel group's); a number stays as given."""
+    cfg = validate(train_cfg("algorithm.basis_size=625"))
+    assert cfg.kernel.lengthscale == "fill"
+    kernel = builders.make_kernel(cfg, observation_dim=d)
+    assert float(kernel.lengthscale) == pytest.approx(2.5 / 625 ** (1 / d), rel=1e-6)
+    default = builders.make_kernel(validate(train_cfg()), observation_dim=2)
+    assert float(default.lengthscale) == pytest.approx(0.1, rel=1e-7)
+    given = validate(train_cfg("kernel.lengthscale=0.3"))
+    assert float(builders.make_kernel(given, observation_dim=d).lengthscale) == pytest.approx(0.3)
+
+
 def test_cuda_on_a_cpu_only_torch_is_refused(train_cfg):
     with pytest.raises(ValueError, match="device=cuda, but this torch build"):
         run(train_cfg("device=cuda"))
@@ -377,8 +392,10 @@ VARIANTS = {
 
 @pytest.mark.parametrize("overrides", list(VARIANTS.values()), ids=list(VARIANTS))
 def test_algorithm_variants_train(tmp_path, overrides, train_cfg):
-    """Every variant trains 2 iterations and changes the policy by a finite, non-zero step."""
-    run(train_cfg("algorithm.iterations=2", *overrides))
+    """Every variant trains 2 iterations and changes the policy by a finite, non-zero step (no
+    step rejection, which may leave a step at 0 by design)."""
+    reject = [] if "algorithm=online" in overrides else ["algorithm.reject_worse=false"]
+    run(train_cfg("algorithm.iterations=2", *reject, *overrides))
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["iterations"] == 2 and summary["num_kernels"] > 0
     history = load_checkpoint(tmp_path)["state"].history
@@ -486,7 +503,7 @@ def test_resume_in_place_logs_each_iteration_once_and_cleans_temp_files(tmp_path
 def test_resume_refuses_config_changes_unless_allowed_and_then_uses_them(tmp_path, train_cfg):
     run(train_cfg("algorithm.iterations=1", run="a"))
     with pytest.raises(
-        ValueError, match=r"kernel\.lengthscale: 0\.1 -> 0\.5.*resume_allow_changes"
+        ValueError, match=r"kernel\.lengthscale: 'fill' -> 0\.5.*resume_allow_changes"
     ):
         run(train_cfg("algorithm.iterations=2", "kernel.lengthscale=0.5",
                       f"resume={tmp_path / 'a'}", run="b"))  # fmt: skip

@@ -15,6 +15,7 @@ basis_size: 625
 fisher_regularization: 1.0e-03
 step: kl               # constant | decay | norm | norm_decay | kl
 max_kl: 0.5
+reject_worse: true     # undo a step after which the batch's return fell beyond its noise (z < -1)
 delta: 5.0
 regularization: 0.0
 reuse_batches: 0

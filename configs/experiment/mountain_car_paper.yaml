@@ -18,5 +18,6 @@ algorithm:
   iterations: 8
   gamma: 0.98
   returns: reward_to_go
+  reject_worse: false  # measured without step rejection (reports/README.md)
 eval:
   every: 1

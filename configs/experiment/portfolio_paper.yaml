@@ -31,6 +31,7 @@ algorithm:
   basis_size: 1000
   step: norm_decay
   delta: 2.0
+  reject_worse: false  # measured without step rejection (reports/README.md)
 eval:
   episodes: 10000   # held-out paths: the paired comparison needs them (issue [portfolio])
   every: 5

@@ -1,0 +1,101 @@
+"""Learning curves on Pendulum-v1 and Acrobot-v1: does the learner get better with more data?
+
+Each variant trains ``--iterations`` iterations per seed with the given overrides (defaults
+otherwise: ``python train.py env=<env>``), evaluating greedily every 2 iterations on the env's
+seeded evaluation episodes (``eval.seed``). Prints, per env and variant, the mean over seeds of
+the first, best and last evaluation and the largest fall of the seed-mean curve below its running
+best; writes the curves to ``--json`` and a PNG per env beside it.
+
+    python benchmarks/control_curves.py --seeds 0,1,2 --json reports/control_curves.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from runs import history_of, train_seed  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+ENVS = ("pendulum", "acrobot")
+VARIANTS = {
+    "lengthscale 0.1, no step rejection (the defaults before 2026-12-16)": [
+        "kernel.lengthscale=0.1", "algorithm.reject_worse=false"],
+    "fill lengthscale, no step rejection": ["algorithm.reject_worse=false"],
+    "fill lengthscale + step rejection: the defaults": [],
+}  # fmt: skip
+
+
+def curve(run_dir: Path) -> list[tuple[int, float]]:
+    """(iteration, greedy evaluation return) of a run."""
+    return [(h["iteration"], h["eval/return"]) for h in history_of(run_dir) if "eval/return" in h]
+
+
+def largest_fall(mean: np.ndarray) -> float:
+    """How far the curve ever falls below its running best (0 for a non-decreasing curve)."""
+    return float((np.maximum.accumulate(mean) - mean).max())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--iterations", type=int, default=20)
+    parser.add_argument("--envs", default=",".join(ENVS))
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--json", default=str(ROOT / "reports" / "control_curves.json"))
+    args = parser.parse_args()
+    out, seeds = Path(args.json), [int(s) for s in args.seeds.split(",")]
+    date = f"{time.strftime('%Y-%m-%d')}, `python benchmarks/control_curves.py {' '.join(sys.argv[1:])}`"
+    results: dict = {"date": date, "iterations": args.iterations, "seeds": seeds, "envs": {}}
+    for env in args.envs.split(","):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        results["envs"][env] = {}
+        for name, overrides in VARIANTS.items():
+            extra = [f"env={env}", f"algorithm.iterations={args.iterations}", "eval.every=2"]
+            extra.append(f"threads={args.threads}")
+            curves = []
+            for seed in seeds:
+                tag = f"control/{env}/{re.sub(r'[^A-Za-z0-9]+', '_', name)}"
+                d = train_seed(out.parent, tag, seed, [*extra, *overrides], False, "")
+                curves.append(curve(d))
+            its = [i for i, _ in curves[0]]
+            mean = np.array([[r for _, r in c] for c in curves]).mean(0)
+            row = {
+                "overrides": overrides,
+                "iterations": its,
+                "curves": [[r for _, r in c] for c in curves],
+                "first": float(mean[0]),
+                "best": float(mean.max()),
+                "last": float(mean[-1]),
+                "largest_fall": largest_fall(mean),
+            }
+            results["envs"][env][name] = row
+            ax.plot(its, mean, marker="o", label=name)
+            print(
+                f"{env:9s} {name:28s} first {row['first']:8.1f} best {row['best']:8.1f} "
+                f"last {row['last']:8.1f} largest fall {row['largest_fall']:7.1f}",
+                flush=True,
+            )
+        ax.set_xlabel("iteration")
+        ax.set_ylabel(f"greedy evaluation return (mean of {len(seeds)} seeds)")
+        ax.set_title(f"{env}: learning curves")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out.parent / f"control_{env}.png", dpi=100)
+        plt.close(fig)
+    out.write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()
