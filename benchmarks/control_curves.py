@@ -4,7 +4,7 @@ Each variant trains ``--iterations`` iterations per seed with the given override
 otherwise: ``python train.py env=<env>``), evaluating greedily every 2 iterations on the env's
 seeded evaluation episodes (``eval.seed``). Prints, per env and variant, the mean over seeds of
 the first, best and last evaluation and the largest fall of the seed-mean curve below its running
-best; writes the curves to ``--json`` and a PNG per env beside it.
+best; writes the curves to ``--json`` and a PNG per env beside it (``--replot``: only the PNGs).
 
     python benchmarks/control_curves.py --seeds 0,1,2 --json reports/control_curves.json
 """
@@ -47,6 +47,21 @@ def largest_fall(mean: np.ndarray) -> float:
     return float((np.maximum.accumulate(mean) - mean).max())
 
 
+def plot(results: dict, folder: Path) -> None:
+    """One PNG per env: each variant's seed-mean evaluation curve (``control_<env>.png``)."""
+    for env, variants in results["envs"].items():
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for name, row in variants.items():
+            ax.plot(row["iterations"], np.mean(row["curves"], 0), marker="o", label=name)
+        ax.set_xlabel("iteration")
+        ax.set_ylabel(f"greedy evaluation return (mean of {len(results['seeds'])} seeds)")
+        ax.set_title(f"{env}: learning curves")
+        ax.legend(fontsize=7, loc="lower right")
+        fig.tight_layout()
+        fig.savefig(folder / f"control_{env}.png", dpi=100)
+        plt.close(fig)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default="0,1,2")
@@ -54,12 +69,14 @@ def main() -> None:
     parser.add_argument("--envs", default=",".join(ENVS))
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     parser.add_argument("--json", default=str(ROOT / "reports" / "control_curves.json"))
+    parser.add_argument("--replot", action="store_true", help="only redraw the PNGs from --json")
     args = parser.parse_args()
     out, seeds = Path(args.json), [int(s) for s in args.seeds.split(",")]
+    if args.replot:
+        return plot(json.loads(out.read_text()), out.parent)
     date = f"{time.strftime('%Y-%m-%d')}, `python benchmarks/control_curves.py {' '.join(sys.argv[1:])}`"
     results: dict = {"date": date, "iterations": args.iterations, "seeds": seeds, "envs": {}}
     for env in args.envs.split(","):
-        fig, ax = plt.subplots(figsize=(6, 4))
         results["envs"][env] = {}
         for name, overrides in VARIANTS.items():
             extra = [f"env={env}", f"algorithm.iterations={args.iterations}", "eval.every=2"]
@@ -69,11 +86,10 @@ def main() -> None:
                 tag = f"control/{env}/{re.sub(r'[^A-Za-z0-9]+', '_', name)}"
                 d = train_seed(out.parent, tag, seed, [*extra, *overrides], False, "")
                 curves.append(curve(d))
-            its = [i for i, _ in curves[0]]
             mean = np.array([[r for _, r in c] for c in curves]).mean(0)
             row = {
                 "overrides": overrides,
-                "iterations": its,
+                "iterations": [i for i, _ in curves[0]],
                 "curves": [[r for _, r in c] for c in curves],
                 "first": float(mean[0]),
                 "best": float(mean.max()),
@@ -81,20 +97,13 @@ def main() -> None:
                 "largest_fall": largest_fall(mean),
             }
             results["envs"][env][name] = row
-            ax.plot(its, mean, marker="o", label=name)
             print(
                 f"{env:9s} {name:28s} first {row['first']:8.1f} best {row['best']:8.1f} "
                 f"last {row['last']:8.1f} largest fall {row['largest_fall']:7.1f}",
                 flush=True,
             )
-        ax.set_xlabel("iteration")
-        ax.set_ylabel(f"greedy evaluation return (mean of {len(seeds)} seeds)")
-        ax.set_title(f"{env}: learning curves")
-        ax.legend()
-        fig.tight_layout()
-        fig.savefig(out.parent / f"control_{env}.png", dpi=100)
-        plt.close(fig)
     out.write_text(json.dumps(results, indent=1))
+    plot(results, out.parent)
 
 
 if __name__ == "__main__":

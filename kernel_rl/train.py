@@ -147,7 +147,9 @@ def optimizers(parts: Parts) -> dict[str, Stateful]:
 
 def batch_step(parts: Parts, batch: TensorDictBase, it: int, cfg: DictConfig) -> dict:
     """The batch algorithm's update from ``batch`` [B, T] (and the stored batches, importance-
-    weighted): critic fit, functional gradient, optimizer step, parametric step."""
+    weighted): critic fit; the last step judged by this batch's first-episode returns (the
+    kl_adaptive radius; with reject_worse, a step that made things worse is undone and no new
+    one is taken); functional gradient, optimizer step, parametric step."""
     a = cfg.algorithm
     batch.set(
         ("collector", "mask"),
@@ -169,7 +171,8 @@ def batch_step(parts: Parts, batch: TensorDictBase, it: int, cfg: DictConfig) ->
     if judged.get("rejected"):  # the last step made things worse: undo it, draw again
         parts.snapshot.restore(parts.actor)
         return {**metrics, "train/eta": 0.0}
-    parts.snapshot.save(parts.actor)
+    if parts.optimizer.step_rule.reject_worse:
+        parts.snapshot.save(parts.actor)  # the policy this step starts from
     stored = chronological(parts.replay)
     batches = [*stored[max(0, len(stored) - a.reuse_batches) :], batch]
     outs = [parts.loss(parts.loss.value_estimator(b)) for b in batches]
