@@ -285,8 +285,8 @@ def gym_lines(sec: dict, optimum: dict | None) -> list[str]:
             f"(`python benchmarks/mountain_car_optimum.py`: the fewest steps from each start by "
             f"exhaustive search over bang-bang sequences with <= {optimum['switches']} switches on "
             "gymnasium's dynamics; each is reached by a real action sequence): the target asks for "
-            f"a policy within {-100 - optimum['best_mean_return']:.1f} steps per episode of the "
-            f"optimum, this learner is {fmt(mean - optimum['best_mean_return'] if mean else None)} "
+            f"a policy within {optimum['best_mean_return'] + 100:.1f} steps per episode of the "
+            f"optimum, this learner is {fmt(optimum['best_mean_return'] - mean if mean else None)} "
             "steps short of it.",
             "",
         ]
