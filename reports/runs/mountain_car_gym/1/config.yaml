@@ -33,6 +33,7 @@ policy:
   parametric_lr: 0.001
   backend: dense
   atol: 0.0001
+  tol: 0.0
 algorithm:
   name: batch
   iterations: 30
@@ -49,6 +50,9 @@ algorithm:
   fisher_samples: null
   step: kl
   max_kl: 0.1
+  kl_growth: 2.0
+  kl_span: 16.0
+  reject_worse: false
   eta: 1.0
   delta: 5.0
   decay_steps: 10.0
@@ -72,6 +76,7 @@ critic:
   budget: 625
   lengthscale: null
   sweeps: 3
+  stored_batches: 0
   max_samples: null
 compression:
   name: random
@@ -81,9 +86,14 @@ compression:
 collector:
   name: sync
   num_workers: 2
+  ray_address: null
+  ray_num_cpus: null
+  cpus_per_worker: 1
 logger:
   name: csv
   progress: false
+  tracking_uri: null
+  experiment: kernel_rl
 eval:
   episodes: 100
   every: 5
