@@ -39,7 +39,7 @@ The new f (old kernels plus B basis kernels, duplicates merged) is compressed to
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, get_args
 
 import torch
 from tensordict import TensorDictBase
@@ -61,7 +61,7 @@ __all__ = [
 ]
 
 StepName = Literal["constant", "decay", "norm", "norm_decay", "kl", "kl_adaptive"]
-STEPS: tuple[str, ...] = ("constant", "decay", "norm", "norm_decay", "kl", "kl_adaptive")
+STEPS: tuple[str, ...] = get_args(StepName)
 
 
 class Basis:
