@@ -234,11 +234,17 @@ def optimal_steps(
         raise ValueError(f"num_actions must be 2 or 3, got {num_actions}")
     best = None
     for k in range(max_switches + 1):
+        # to beat ``best`` the goal must come by step best - 1, so the actions of steps 0 ..
+        # best - 2 are all that matter: later switches need not be searched (exact, and ~16x
+        # fewer 3-switch sequences once a 2-switch one reaches the goal)
+        last = horizon if best is None else best - 1
         times = (
-            torch.combinations(torch.arange(1, horizon), r=k)
+            torch.combinations(torch.arange(1, last), r=k)
             if k
             else torch.empty(1, 0, dtype=torch.long)
         )
+        if len(times) == 0:
+            continue
         times = times.repeat(2, 1)
         first = torch.cat([torch.zeros(len(times) // 2), torch.ones(len(times) // 2)])  # 0: back
         x = torch.full((len(times),), float(start_state[0]), dtype=torch.float64)

@@ -574,6 +574,25 @@ def test_kernel_critic_fits_returns():
     assert (out - torch.sin(3 * x)).abs().max() < 1e-3
 
 
+def test_kernel_critic_refit_reuses_its_design_and_reports_the_true_error():
+    from kernel_rl.objectives import KernelRidgeCritic
+
+    x = torch.rand(500, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    first, second = torch.sin(3 * x[:, 0]), x[:, 1] ** 2 - x[:, 0]
+    swept = KernelRidgeCritic(RBFKernel(0.4), 2, ridge=1e-4, budget=40, max_samples=300)
+    refit = swept.fitter(x, torch.Generator().manual_seed(1))
+    refit(first)
+    mse = refit(second)  # the second call: no new basis, no new Gram
+    fresh = KernelRidgeCritic(RBFKernel(0.4), 2, ridge=1e-4, budget=40, max_samples=300)
+    assert fresh.fit(x, second, torch.Generator().manual_seed(1)) == pytest.approx(mse, rel=1e-9)
+    torch.testing.assert_close(swept.function.centres, fresh.function.centres, rtol=0, atol=0)
+    torch.testing.assert_close(swept.function.coefficients, fresh.function.coefficients)
+    keep = torch.randperm(500, generator=torch.Generator().manual_seed(1))[:300]
+    value = swept(TensorDict({"observation": x[keep]}, [300]))["state_value"].double()
+    direct = float(((value.squeeze(-1) - second[keep].double()) ** 2).mean())
+    assert mse == pytest.approx(direct, rel=1e-6) and mse > 1e-4  # an error it really made
+
+
 def test_loss_reads_the_advantage_in_its_input_and_make_value_estimator_replaces_it():
     from kernel_rl.objectives import MeanBaseline, Returns
 

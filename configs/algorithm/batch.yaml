@@ -13,7 +13,7 @@ direction: natural     # vanilla | natural
 basis: auto            # samples (g itself, O(N^2)) | batch (random visited points) | grid | auto
 basis_size: 625
 fisher_regularization: 1.0e-03
-step: kl               # constant | decay | norm | norm_decay | kl
+step: kl               # constant | decay | norm | norm_decay | kl | kl_adaptive
 max_kl: 0.5
 reject_worse: true     # undo a step after which the batch's return fell beyond its noise (z < -1)
 delta: 5.0

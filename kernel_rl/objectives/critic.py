@@ -3,10 +3,13 @@
 Both are TensorDict modules reading ``"observation"`` and writing ``"state_value"`` [..., 1],
 and both regress on value targets with one method, ``fit(observation, target, generator)``: the
 MLP takes Adam steps until its loss stops falling, the kernel critic is refitted exactly.
+``fitter(observation, generator)`` returns that fit for fixed observations as a function of the
+targets, which the kernel critic makes cheap after its first call.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import cast
 
 import torch
@@ -15,7 +18,7 @@ from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 from torchrl.modules import MLP, ValueOperator
 
-from kernel_rl.expansion import basis_moments, design_apply
+from kernel_rl.expansion import basis_moments
 from kernel_rl.kernels import Kernel
 from kernel_rl.policy import ObservationNormalizer
 from kernel_rl.rkhs import RKHSFunction
@@ -56,6 +59,12 @@ class MLPCritic(ValueOperator):
         super().__init__(body, in_keys=[in_key])
         self.updates, self.patience = int(updates), int(patience)
         self.optimizer = torch.optim.Adam(self.parameters(), lr=lr)
+
+    def fitter(
+        self, observation: Tensor, generator: torch.Generator | None = None
+    ) -> Callable[[Tensor], float]:
+        """``target -> fit(observation, target)``: the MLP has nothing to precompute."""
+        return lambda target: self.fit(observation, target, generator)
 
     def fit(
         self, observation: Tensor, target: Tensor, generator: torch.Generator | None = None
@@ -126,31 +135,63 @@ class KernelRidgeCritic(TensorDictModule):
     def function(self) -> RKHSFunction:
         return cast(_KernelValue, self.module).function
 
-    @torch.no_grad()
     def fit(
         self, observation: Tensor, target: Tensor, generator: torch.Generator | None = None
     ) -> float:
         """Refit on observation [N, d] and target [N] or [N, 1]; returns the mean squared error
-        of the fit on these samples. Streams the design matrix (O(N budget) time, O(budget^2)
-        memory): see ``kernel_rl.expansion.basis_moments``."""
+        of the fit on these samples (see ``fitter``)."""
+        return self.fitter(observation, generator)(target)
+
+    @torch.no_grad()
+    def fitter(
+        self, observation: Tensor, generator: torch.Generator | None = None
+    ) -> Callable[[Tensor], float]:
+        """A refit on fixed observations [N, d]: each call fits the critic to target [N] or
+        [N, 1] and returns the fit's mean squared error on the samples.
+
+        The basis is drawn and the normal equations are accumulated and factored at the first
+        call (O(N budget^2) time, O(budget^2) memory: ``kernel_rl.expansion.basis_moments``), in
+        float64 since they square the condition; later calls reuse them and cost O(N budget)
+        (K_nb^T target only; the error comes from the moments). Fitted TD(lambda) refits the same
+        observations on new targets each sweep, so its sweeps share one function space.
+        """
         z = cast(_KernelValue, self.module).normalizer(
             observation.reshape(-1, observation.shape[-1]).double()
         )
-        y = target.reshape(-1, 1).double()
+        keep = None
         if self.max_samples is not None and z.shape[0] > self.max_samples:
             keep = torch.randperm(z.shape[0], generator=generator)[: self.max_samples]
-            z, y = z[keep.to(z.device)], y[keep.to(z.device)]
+            keep = keep.to(z.device)
+            z = z[keep]
         n = z.shape[0]
         basis = z[torch.randperm(n, generator=generator).to(z.device)[: self.budget]]
         k = self.function.kernel
-        ones = torch.ones(n, dtype=torch.float64, device=z.device)
-        m = basis_moments(k, z, basis, y, ones)  # float64: normal equations square the condition
-        assert m.gram is not None  # weights were given
-        a = m.gram[:, 0, :, 0] / n + self.ridge * k.gram(basis, basis)
-        a.diagonal().add_(1e-10 * a.diagonal().mean())
-        alpha = torch.linalg.solve(a, m.cross / n)
-        self.function.assign_(basis, alpha)
-        return float(((design_apply(k, z, basis, alpha) - y) ** 2).mean())
+        normal: dict[str, Tensor] = {}  # the design's Gram K_nb^T K_nb and the factored system
+
+        @torch.no_grad()
+        def refit(target: Tensor) -> float:
+            y = target.reshape(-1, 1).double().to(z.device)
+            y = y if keep is None else y[keep]
+            if not normal:
+                ones = torch.ones(n, dtype=torch.float64, device=z.device)
+                m = basis_moments(k, z, basis, y, ones)
+                assert m.gram is not None  # weights were given
+                normal["gram"] = m.gram[:, 0, :, 0]
+                a = normal["gram"] / n + self.ridge * k.gram(basis, basis)
+                a.diagonal().add_(1e-10 * a.diagonal().mean())
+                normal["lu"], normal["pivots"] = torch.linalg.lu_factor(a)
+                cross = m.cross
+            else:
+                cross = basis_moments(k, z, basis, y).cross
+            alpha = torch.linalg.lu_solve(normal["lu"], normal["pivots"], cross / n)
+            self.function.assign_(basis, alpha)
+            # ||K_nb alpha - y||^2 = y^T y - 2 alpha^T K_nb^T y + alpha^T K_nb^T K_nb alpha
+            sse = (
+                (y * y).sum() - 2 * (alpha * cross).sum() + (alpha * (normal["gram"] @ alpha)).sum()
+            )
+            return float(sse.clamp_min(0) / n)
+
+        return refit
 
 
 #: a value module with ``fit(observation, target, generator) -> mse``
