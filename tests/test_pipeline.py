@@ -433,18 +433,26 @@ def test_a_rejected_step_restores_the_policy_it_started_from(tmp_path, train_cfg
 
 def test_the_critic_regresses_on_the_stored_batches_too(tmp_path, train_cfg, monkeypatch):
     """critic.stored_batches=1: from the second iteration on, the kernel critic's regression
-    holds the stored batch's samples beside the new batch's (every step is valid: no terminal)."""
-    sizes = []
-    fit = KernelRidgeCritic.fit
+    holds the stored batch's samples beside the new batch's (every step is valid: no terminal);
+    its two sweeps per iteration share one design (one ``fitter``, refitted twice)."""
+    sizes, refits = [], []
+    fitter = KernelRidgeCritic.fitter
 
-    def recording(self, obs, target, generator=None):
+    def recording(self, obs, generator=None):
         sizes.append(obs.shape[0])
-        return fit(self, obs, target, generator)
+        refit = fitter(self, obs, generator)
 
-    monkeypatch.setattr(KernelRidgeCritic, "fit", recording)
-    run(train_cfg("env=pendulum", "env.max_steps=20", "critic.sweeps=1",
+        def counted(target):
+            refits.append(target.shape[0])
+            return refit(target)
+
+        return counted
+
+    monkeypatch.setattr(KernelRidgeCritic, "fitter", recording)
+    run(train_cfg("env=pendulum", "env.max_steps=20", "critic.sweeps=2",
                   "critic.stored_batches=1", "algorithm.iterations=3"))  # fmt: skip
     assert sizes == [4 * 20, 2 * 4 * 20, 2 * 4 * 20]
+    assert refits == [n for n in sizes for _ in range(2)]
 
 
 def test_every_complete_episode_feeds_the_gradient(tmp_path, train_cfg):
