@@ -133,7 +133,9 @@ class CriticConfig:
     group's kernel (``lengthscale``: its own lengthscale, None: the kernel's). ``sweeps``: fitted
     TD(lambda) rounds per iteration (targets recomputed with the refitted critic), on the batch and
     the last ``stored_batches`` stored ones; the MLP takes up
-    to ``updates`` Adam steps per round, stopping when its loss stops falling."""
+    to ``updates`` Adam steps per round, stopping when its loss stops falling. ``shared_basis``:
+    the kernel critic's rounds share one random basis and one factored Gram (later rounds cost
+    O(N budget), not O(N budget^2)); by default each round draws its own basis."""
 
     name: str = "none"
     advantage: str = "mc"
@@ -146,6 +148,7 @@ class CriticConfig:
     lengthscale: float | None = None
     sweeps: int = 1
     stored_batches: int = 0
+    shared_basis: bool = False
     max_samples: int | None = None
 
 

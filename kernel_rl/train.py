@@ -127,16 +127,18 @@ def fit_critic(
     parts: Parts, critic: Critic, batch: TensorDictBase, cfg: DictConfig
 ) -> dict[str, float]:
     """Fitted TD(lambda) / MC: ``critic.sweeps`` rounds of (value targets with the current critic,
-    regression on them in one basis), on ``batch`` and the last ``critic.stored_batches`` stored
-    ones (§5: the value function refitted on this and the stored batches; their targets follow
-    the old policies' actions, a bias traded for the variance of one batch)."""
+    regression on them), on ``batch`` and the last ``critic.stored_batches`` stored ones (§5: the
+    value function refitted on this and the stored batches; their targets follow the old
+    policies' actions, a bias traded for the variance of one batch). Each round draws its own
+    basis, or with ``critic.shared_basis`` all rounds refit one design."""
     stored = chronological(parts.replay)
     batches = [*stored[max(0, len(stored) - cfg.critic.stored_batches) :], batch]
     mse, refit = float("nan"), None
     for _ in range(cfg.critic.sweeps):
         pairs = [parts.loss.value_targets(b) for b in batches]
         obs, target = (torch.cat(x) for x in zip(*pairs, strict=True))
-        refit = refit or critic.fitter(obs, parts.generator)  # the sweeps share one design
+        if refit is None or not cfg.critic.shared_basis:
+            refit = critic.fitter(obs, parts.generator)
         mse = refit(target)
     return {"train/loss_critic": mse}
 

@@ -431,10 +431,12 @@ def test_a_rejected_step_restores_the_policy_it_started_from(tmp_path, train_cfg
     assert three["state"].history[-1]["train/eta"] == 0.0 and len(calls) == 3
 
 
-def test_the_critic_regresses_on_the_stored_batches_too(tmp_path, train_cfg, monkeypatch):
+@pytest.mark.parametrize("shared", [False, True])
+def test_the_critic_regresses_on_the_stored_batches_too(tmp_path, train_cfg, monkeypatch, shared):
     """critic.stored_batches=1: from the second iteration on, the kernel critic's regression
     holds the stored batch's samples beside the new batch's (every step is valid: no terminal);
-    its two sweeps per iteration share one design (one ``fitter``, refitted twice)."""
+    its two sweeps per iteration each draw a design, or with critic.shared_basis share one
+    (one ``fitter``, refitted twice)."""
     sizes, refits = [], []
     fitter = KernelRidgeCritic.fitter
 
@@ -450,9 +452,11 @@ def test_the_critic_regresses_on_the_stored_batches_too(tmp_path, train_cfg, mon
 
     monkeypatch.setattr(KernelRidgeCritic, "fitter", recording)
     run(train_cfg("env=pendulum", "env.max_steps=20", "critic.sweeps=2",
-                  "critic.stored_batches=1", "algorithm.iterations=3"))  # fmt: skip
-    assert sizes == [4 * 20, 2 * 4 * 20, 2 * 4 * 20]
-    assert refits == [n for n in sizes for _ in range(2)]
+                  "critic.stored_batches=1", "algorithm.iterations=3",
+                  f"critic.shared_basis={shared}"))  # fmt: skip
+    per_iteration = [4 * 20, 2 * 4 * 20, 2 * 4 * 20]
+    assert refits == [n for n in per_iteration for _ in range(2)]
+    assert sizes == (per_iteration if shared else refits)
 
 
 def test_every_complete_episode_feeds_the_gradient(tmp_path, train_cfg):
