@@ -1,7 +1,9 @@
 seed: 9
 device: cpu
-run_dir: /work/main/reports/runs/ablation/4/9
+run_dir: /work/main/reports/runs/ablation/8/9
 resume: null
+resume_allow_changes: false
+threads: null
 checkpoint_every: 10
 plots: false
 env:
@@ -11,24 +13,26 @@ env:
   max_steps: 400
   options:
     num_actions: 2
+    max_steps: ${env.max_steps}
     start: mixed
     back: penalty
     reward: paper
   eval_options:
     start: fixed
 kernel:
-  name: rbf
+  _target_: kernel_rl.kernels.RBFKernel
   lengthscale: 0.1
-  nu: 2.5
 policy:
   head: auto
   capacity: 2000
   normalize: bounds
   init_log_std: 0.0
+  mean_bound: 3.0
   parametric_hidden: []
   parametric_lr: 0.001
   backend: dense
   atol: 0.0001
+  tol: 0.0
 algorithm:
   name: batch
   iterations: 8
@@ -45,6 +49,9 @@ algorithm:
   fisher_samples: null
   step: kl
   max_kl: 0.5
+  kl_growth: 2.0
+  kl_span: 16.0
+  reject_worse: false
   eta: 1.0
   delta: 5.0
   decay_steps: 10.0
@@ -68,6 +75,8 @@ critic:
   budget: 625
   lengthscale: null
   sweeps: 3
+  stored_batches: 0
+  shared_basis: false
   max_samples: null
 compression:
   name: random
@@ -77,9 +86,14 @@ compression:
 collector:
   name: sync
   num_workers: 2
+  ray_address: null
+  ray_num_cpus: null
+  cpus_per_worker: 1
 logger:
   name: csv
   progress: false
+  tracking_uri: null
+  experiment: kernel_rl
 eval:
   episodes: 10
   every: 1
