@@ -235,8 +235,8 @@ def optimal_steps(
     best = None
     for k in range(max_switches + 1):
         # to beat ``best`` the goal must come by step best - 1, so the actions of steps 0 ..
-        # best - 2 are all that matter: later switches need not be searched (exact, and ~16x
-        # fewer 3-switch sequences once a 2-switch one reaches the goal)
+        # best - 2 are all that matter: later switches need not be searched (exact; from (-0.5, 0),
+        # C(100, 3) instead of C(199, 3) 3-switch sequences, 8x fewer)
         last = horizon if best is None else best - 1
         times = (
             torch.combinations(torch.arange(1, last), r=k)

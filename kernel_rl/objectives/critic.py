@@ -152,8 +152,9 @@ class KernelRidgeCritic(TensorDictModule):
         The basis is drawn and the normal equations are accumulated and factored at the first
         call (O(N budget^2) time, O(budget^2) memory: ``kernel_rl.expansion.basis_moments``), in
         float64 since they square the condition; later calls reuse them and cost O(N budget)
-        (K_nb^T target only; the error comes from the moments). Fitted TD(lambda) refits the same
-        observations on new targets each sweep, so its sweeps share one function space.
+        (K_nb^T target only; the error comes from the moments). With ``critic.shared_basis`` the
+        training loop refits one fitter on every sweep's new targets; by default it draws a new
+        one per sweep.
         """
         z = cast(_KernelValue, self.module).normalizer(
             observation.reshape(-1, observation.shape[-1]).double()
@@ -194,5 +195,5 @@ class KernelRidgeCritic(TensorDictModule):
         return refit
 
 
-#: a value module with ``fit(observation, target, generator) -> mse``
+#: a value module with ``fit(observation, target, generator) -> mse`` and ``fitter``
 Critic = MLPCritic | KernelRidgeCritic
