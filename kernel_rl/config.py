@@ -425,6 +425,13 @@ def validate(cfg: DictConfig) -> DictConfig:
         )
     if a.name == "online" and a.reject_worse:
         raise ValueError("algorithm.reject_worse needs algorithm=batch (online has no batches)")
+    if a.name == "batch" and (a.reject_worse or a.step == "kl_adaptive") and cfg.env.batch_size < 2:
+        raise ValueError(
+            f"env.batch_size={cfg.env.batch_size} with algorithm.reject_worse={a.reject_worse}, "
+            f"algorithm.step={a.step}: judging a step compares the returns of >= 2 episodes per "
+            "batch; set env.batch_size >= 2, or algorithm.reject_worse=false and a step other "
+            "than kl_adaptive"
+        )
     if a.name == "online" and (a.direction == "natural" or a.step.startswith("kl")):
         raise ValueError("algorithm=online supports direction=vanilla with a non-kl step only")
     _choices("critic.name", x.name, ("none", "mlp", "kernel"))

@@ -43,7 +43,10 @@ class RKHSFunction(nn.Module):
             stationary kernel and keep the error contract below.
         atol, tol: the error allowed, per unit of sum_i |a_i| (``atol``) or in f's own units
             (``tol``); one of them, both 0 for exact sums. Every query and output of f is then
-            within max(tol, atol * sum_i |a_i|) of the exact sum.
+            within max(tol, atol * sum_i |a_i|) + rounding of the exact sum, the rounding of the
+            buffers' dtype being ``kernel_sum.backends.rounding_error`` (float32: up to
+            eps_32 (N + 4 (d + 4) (1 + R^2)) s sum_i |a_i|, R the largest scaled norm of a centre
+            or query, s the kernel's output scale; float64 for sums that must be tighter).
     """
 
     centres: Tensor

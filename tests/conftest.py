@@ -15,8 +15,13 @@ TEST_SIZE = (
     "plots=false",
 )
 
-settings.register_profile("ci", max_examples=30, deadline=None)
-settings.register_profile("thorough", max_examples=500, deadline=None)
+# Property tests: the default profile is derandomized (the same examples on every machine and run,
+# no example database), so the test command's verdict never depends on chance. To explore, run
+# HYPOTHESIS_PROFILE=random (fresh random examples, 100 per test) or =thorough (500); add what
+# they find with @example, so that the deterministic run keeps it.
+settings.register_profile("ci", max_examples=30, deadline=None, derandomize=True, database=None)
+settings.register_profile("random", max_examples=100, deadline=None, database=None)
+settings.register_profile("thorough", max_examples=500, deadline=None, database=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 

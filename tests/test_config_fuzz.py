@@ -5,7 +5,7 @@ import math
 
 import pytest
 from hydra.errors import ConfigCompositionException
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from omegaconf import OmegaConf
 
@@ -47,6 +47,8 @@ def check(key, value, run_dir) -> None:
     max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 @given(case=key_and_value())
+# found by the random profile: one env copy gives step rejection one return to judge by
+@example(case=("env.batch_size", 1))
 def test_a_numeric_value_is_refused_naming_its_key_or_trains(case, tmp_path_factory):
     key, value = case
     check(key, value, tmp_path_factory.mktemp("fuzz"))

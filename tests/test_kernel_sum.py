@@ -1,23 +1,25 @@
 """The approximate backends (kd-tree, cutoff grid): their error never exceeds the bound they
-state (atol * sum |a|, or tol in f); a zero tolerance is the dense sum."""
+state (atol * sum |a|, or tol in f, plus the dtype's ``rounding_error``); a zero tolerance is the
+dense sum."""
 
 import pytest
 import torch
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from kernel_rl import LaplacianKernel, MaternKernel, RBFKernel, RKHSFunction, SumKernel
 from kernel_rl.kernel_sum import GridSum, KDTree, dense_kernel_sum, kernel_sum
+from kernel_rl.kernel_sum.backends import rounding_error
 
+#: kernels by name, each built for the dimension d (the ARD one has a lengthscale per dimension)
 KERNELS = {
-    "rbf": lambda: RBFKernel(0.3),
-    "laplacian": lambda: LaplacianKernel(0.4),
-    "matern15": lambda: MaternKernel(0.3, 1.5),
-    "matern25": lambda: MaternKernel(0.2, 2.5),
-    "scaled": lambda: 3.0 * RBFKernel(0.25),
+    "rbf": lambda d: RBFKernel(0.3),
+    "laplacian": lambda d: LaplacianKernel(0.4),
+    "matern15": lambda d: MaternKernel(0.3, 1.5),
+    "matern25": lambda d: MaternKernel(0.2, 2.5),
+    "scaled": lambda d: 3.0 * RBFKernel(0.25),
+    "ard": lambda d: 2.0 * MaternKernel(torch.linspace(0.15, 0.45, d), 2.5),
 }
-#: float rounding on top of the bound: float64 sums, and the cast of the output to float32.
-ROUNDING = {torch.float64: 1e-12, torch.float32: 3e-7}
 
 
 def points(gen, n, d, layout, dtype):
@@ -40,21 +42,21 @@ def points(gen, n, d, layout, dtype):
 )
 def test_tree_error_never_exceeds_the_bound(seed, n, d, outputs, layout, dtype, atol, kernel):
     gen = torch.Generator().manual_seed(seed)
-    k = KERNELS[kernel]()
+    k = KERNELS[kernel](d)
     c = points(gen, n, d, layout, dtype)
     a = torch.randn(n, outputs, generator=gen, dtype=torch.float64).to(dtype)
     q = points(gen, 200, d, layout, dtype)
     exact = dense_kernel_sum(k.double(), c.double(), a.double(), q.double())
     tree = KDTree(k, c, a, leaf_size=8)(q, atol)
     assert tree.dtype == dtype and tree.shape == (200, outputs)
-    bound = (atol + ROUNDING[dtype]) * a.double().abs().sum(0)
+    bound = atol * a.double().abs().sum(0) + rounding_error(k, c, a, q)
     err = (tree.double() - exact).abs().max(0).values
     assert (err <= bound).all(), (err, bound)
 
 
 @pytest.mark.parametrize("kernel", sorted(KERNELS))
 def test_atol_zero_equals_dense(kernel):
-    k = KERNELS[kernel]().double()
+    k = KERNELS[kernel](3).double()
     c, a, q = (
         torch.randn(2000, 3, dtype=torch.float64),
         torch.randn(2000, 2, dtype=torch.float64),
@@ -157,13 +159,16 @@ def test_inner_products_are_exact_whatever_the_backend():
     kernel=st.sampled_from(sorted(KERNELS)),
     backend=st.sampled_from(["tree", "grid"]),
 )
+# found by the random profile: float32 rounding of a scaled kernel's dense sum (tol = 0)
+@example(seed=0, n=1, d=1, outputs=1, dtype=torch.float32, tol=0.0, kernel="scaled", backend="grid")
 def test_tol_in_f_units_is_never_exceeded(seed, n, d, outputs, dtype, tol, kernel, backend):
     """Signed weights on clustered centres (queries also in the gaps and outside the box):
-    |f_approx - f| <= tol for every query and output, on every kernel and d the backend serves."""
+    |f_approx - f| <= tol + rounding for every query and output, on every kernel and d the
+    backend serves."""
     if backend == "grid" and d > 3:
         d = 1 + d % 3  # the grid serves d <= 3 (refusing more is tested below)
     gen = torch.Generator().manual_seed(seed)
-    k = KERNELS[kernel]()
+    k = KERNELS[kernel](d)
     c = points(gen, n, d, "clustered", dtype)
     a = torch.randn(n, outputs, generator=gen, dtype=torch.float64).to(dtype)
     q = torch.cat(
@@ -172,7 +177,7 @@ def test_tol_in_f_units_is_never_exceeded(seed, n, d, outputs, dtype, tol, kerne
     exact = dense_kernel_sum(k.double(), c.double(), a.double(), q.double())
     approx = kernel_sum(k, c, a, q, backend=backend, tol=tol)
     assert approx.dtype == dtype and approx.shape == (200, outputs)
-    bound = tol + ROUNDING[dtype] * a.double().abs().sum(0)
+    bound = tol + rounding_error(k, c, a, q)
     err = (approx.double() - exact).abs().max(0).values
     assert (err <= bound).all(), (err, bound)
 
@@ -180,7 +185,7 @@ def test_tol_in_f_units_is_never_exceeded(seed, n, d, outputs, dtype, tol, kerne
 @pytest.mark.parametrize("kernel", sorted(KERNELS))
 @pytest.mark.parametrize("d", [1, 2, 3])
 def test_grid_tol_zero_equals_dense(kernel, d):
-    k = KERNELS[kernel]().double()
+    k = KERNELS[kernel](d).double()
     gen = torch.Generator().manual_seed(d)
     c = points(gen, 2000, d, "clustered", torch.float64)
     a, q = (
@@ -225,3 +230,18 @@ def test_tolerances_are_validated():
         RKHSFunction(SumKernel(RBFKernel(0.1), RBFKernel(1.0)), 2, 1, backend="grid")
     f = RKHSFunction(RBFKernel(0.1), 2, 1, backend="grid", tol=1e-3)
     assert "tol=0.001" in repr(f) and f(torch.rand(4, 2)).abs().max() == 0  # empty: 0
+
+
+def test_rounding_error_is_the_documented_formula():
+    """eps * (N + 4 (d + 4) (1 + R^2)) * s * sum_i |a_ij|, R over centres and queries."""
+    c = torch.tensor([[0.3, 0.0], [-0.15, 0.0]])
+    a = torch.tensor([[2.0, -1.0], [-1.0, 0.5]])
+    q = torch.tensor([[0.0, 0.6]])  # |q / 0.3|^2 = 4, the largest
+    k = 2.0 * RBFKernel(0.3)
+    eps = torch.finfo(torch.float32).eps
+    expected = eps * (2 + 4 * 6 * (1 + 4)) * 2.0 * torch.tensor([3.0, 1.5], dtype=torch.float64)
+    torch.testing.assert_close(rounding_error(k, c, a, q), expected)
+    f64 = rounding_error(k, c.double(), a.double(), q.double())
+    assert (f64 < 1e-12).all() and f64.dtype == torch.float64
+    with pytest.raises(ValueError, match="compiled radial profile"):
+        rounding_error(SumKernel(RBFKernel(0.1), RBFKernel(1.0)), c, a, q)

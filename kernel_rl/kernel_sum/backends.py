@@ -4,7 +4,15 @@ crossovers measured in ``benchmarks/kernel_sum.py``.
 
 The error contract: ``tol`` is an absolute error allowed in f (f's own units), ``atol`` the same
 per unit of sum_i |a_i| (the kd-tree's native form); give one of them (both 0: exact). For every
-query and output j the result is within max(tol, atol * sum_i |a_ij|) of the exact sum.
+query and output j the result is within
+
+    max(tol, atol * sum_i |a_ij|) + rounding_j
+
+of the exact sum of the same inputs, where ``rounding_j = rounding_error(...)[j]`` is the float
+rounding of the inputs' dtype (see ``rounding_error``): about 1e-13 of s * sum_i |a_ij| in float64,
+and in float32 up to eps_32 * (N + 4 (d + 4) (1 + R^2)) of it, which for N = 1e5 terms is 1e-2.
+Dense and grid sums compute in the inputs' dtype; the kd-tree computes in float64 and rounds its
+output once, so its rounding is far below the bound, which holds for every backend.
 """
 
 from __future__ import annotations
@@ -18,7 +26,7 @@ from torch import Tensor
 
 from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, dense_kernel_sum
 from kernel_rl.kernel_sum.grid import MAX_DIM, GridSum
-from kernel_rl.kernel_sum.tree import KDTree, tree_supports
+from kernel_rl.kernel_sum.tree import KDTree, _kernel_code, tree_supports
 from kernel_rl.kernels import Kernel
 
 __all__ = [
@@ -27,6 +35,7 @@ __all__ = [
     "Backend",
     "check_tolerance",
     "kernel_sum",
+    "rounding_error",
     "make_sum",
     "pick",
 ]
@@ -56,6 +65,37 @@ def check_tolerance(backend: str, atol: float, tol: float) -> None:
             raise ValueError(f"{name} must be finite and >= 0, got {value}")
     if atol > 0 and tol > 0:
         raise ValueError(f"give atol (per unit of sum|a|) or tol (in f), not both: {atol}, {tol}")
+
+
+def rounding_error(kernel: Kernel, centres: Tensor, coefficients: Tensor, queries: Tensor) -> Tensor:
+    """The rounding term of the error contract, per output [A] (float64):
+
+        eps * (N + 4 (d + 4) (1 + R^2)) * s * sum_i |a_ij|,
+
+    with eps the machine epsilon of the inputs' dtype, N the number of centres, d the dimension,
+    R the largest scaled norm |x / lengthscale| among the centres and queries, and s the kernel's
+    output scale (every k <= s). Where it comes from (u = eps / 2): the scaled inputs carry a
+    relative error of 2u; the RBF's exponent -r^2 / 2, formed as a.b - |a|^2/2 - |b|^2/2 by one
+    matmul, then errs by at most u (4 d + 12) R^2, and the other profiles' distances r (by
+    differences) by u (d + 6) (1 + R^2), magnified at most sqrt(5)-fold by log k; exp and the output
+    scale add a few u. So each term's relative error is below eps * 4 (d + 4) (1 + R^2), and a sum
+    of N products, in any order, adds at most gamma_N ~ N u of sum_i |k_i a_i| <= s sum_i |a_i|.
+    It is a worst case: typical errors are sqrt(N) times smaller.
+
+    Args:
+        kernel: a kernel the approximate backends serve (``tree_supports``).
+        centres: [N, d]; coefficients: [N, A]; queries: [M, d].
+    """
+    lengthscale, _, outscale = _kernel_code(kernel)
+    n, d = centres.shape
+    eps = torch.finfo(centres.dtype).eps
+    scale = lengthscale.to(torch.float64).expand(d)
+    r2 = max(
+        float((x.to(torch.float64) / scale).pow(2).sum(-1).max()) if x.numel() else 0.0
+        for x in (centres, queries)
+    )
+    total = coefficients.to(torch.float64).abs().sum(0)
+    return eps * (n + 4 * (d + 4) * (1 + r2)) * outscale * total
 
 
 def pick(backend: str, kernel: Kernel, n: int, m: int, d: int, device: torch.device,
@@ -88,7 +128,7 @@ def make_sum(
     over ``centres`` [N, d] and ``coefficients`` [N, A]."""
     if name == "dense":
         return lambda q: dense_kernel_sum(kernel, centres, coefficients, q, block)
-    total = float(coefficients.abs().sum(0).max()) if coefficients.numel() else 0.0
+    total = float(coefficients.abs().sum(0, dtype=torch.float64).max()) if coefficients.numel() else 0.0
     if name == "tree":
         tree = KDTree(kernel, centres, coefficients)
         per_unit = atol if tol == 0 else (tol / total if total > 0 else 0.0)
@@ -110,7 +150,8 @@ def kernel_sum(
     block: int = DEFAULT_BLOCK,
 ) -> Tensor:
     """sum_i coefficients[i] k(centres[i], queries[j]) [M, A] within the error contract of the
-    module's docstring (exact with the defaults); centres [N, d], coefficients [N, A], queries
+    module's docstring: max(tol, atol * sum_i |a_ij|) + ``rounding_error`` (with the defaults,
+    exact up to that rounding); centres [N, d], coefficients [N, A], queries
     [M, d]. ``auto`` picks as ``pick`` says."""
     check_tolerance(backend, atol, tol)
     n, d = centres.shape

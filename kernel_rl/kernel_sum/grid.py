@@ -11,8 +11,11 @@ contributes at most k(r) |a_i|. For every query and output j:
 
 with r the smallest radius at which k(r) * sum_i |a_ij| <= tol for every output (``tol`` is an
 absolute error in f's own units; ``tol = 0`` takes every centre: the dense sum). The near terms
-are computed exactly (the dense backend's Gram blocks, in the centres' dtype, CPU or CUDA), so
-the work is the number of (query, centre) pairs within about r, against N * M for dense.
+are computed by the dense backend's Gram blocks in the centres' dtype (CPU or CUDA), so on top
+of ``tol`` they carry that dtype's rounding, ``kernel_sum.backends.rounding_error``: negligible in
+float64, in float32 up to eps_32 (N + 4 (d + 4) (1 + R^2)) s sum_i |a_ij| (R: the largest scaled
+norm of a centre or query, s: the kernel's output scale); a ``tol`` below that floor buys nothing.
+The work is the number of (query, centre) pairs within about r, against N * M for dense.
 """
 
 from __future__ import annotations
@@ -59,7 +62,7 @@ class GridSum:
             tree backend knows (RBF, Laplacian, Matern 3/2, 5/2).
         centres: [N, d], d <= 3.
         coefficients: [N, A].
-        tol: the absolute error allowed in f, >= 0 (0: exact).
+        tol: the absolute error allowed in f, >= 0 (0: exact), on top of the dtype's rounding.
         cells_per_radius: cells across the cutoff radius (2: a query cell sums a block of
             5^d cells, about 2.5x (d = 2) the cutoff disc's area).
     """
@@ -82,7 +85,7 @@ class GridSum:
         self.kernel, self.tol = kernel, float(tol)
         self.n, self.d = centres.shape
         self.out_dim = coefficients.shape[1]
-        total = coefficients.abs().sum(0).max().item() if self.n else 0.0
+        total = coefficients.abs().sum(0, dtype=torch.float64).max().item() if self.n else 0.0
         #: the cutoff radius in lengthscales (inf: every centre is summed)
         self.radius = cutoff_radius(kernel, self.tol / total) if total > 0 else 0.0
         self.scale = lengthscale.to(centres).expand(self.d)  # z = c / scale

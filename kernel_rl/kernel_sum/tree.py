@@ -15,7 +15,9 @@ For every query and output j:
 
 ``atol = 0`` takes only nodes whose kernel values are all equal (in practice: exact sums).
 Build O(N log N) (median splits on the widest dimension, by quickselect); queries run in
-parallel over the CPU's cores (numba). Arithmetic is float64.
+parallel over the CPU's cores (numba). Arithmetic is float64 and the output is rounded once to
+the queries' dtype, so float32 inputs add at most eps_32 / 2 * |f(y)_j| <= eps_32 / 2 * s * sum_i
+|a_ij| (s: the kernel's output scale), within ``kernel_sum.backends.rounding_error``.
 """
 
 from __future__ import annotations
