@@ -28,6 +28,8 @@ eval:
   stochastic: false   # also evaluate the stochastic policy (eval_stochastic/*)
   stop_near_optimal: false  # end the run at the first near-optimal evaluation (the task says what that is)
   seed: 12345
+  objective: return   # what train.py returns (a sweeper's objective): return | discounted_return
+  gamma: null         # the discount of eval/discounted_return (null: algorithm.gamma)
 
 hydra:
   run:

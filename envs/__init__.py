@@ -30,6 +30,7 @@ __all__ = [
     "fixed_level_baselines",
     "paired",
     "env_exists",
+    "evaluation_options",
     "make_env",
     "modified_sharpe",
     "optimal_steps",
@@ -50,6 +51,13 @@ for _id, _cls in GYM_IDS.items():
 def env_exists(name: str) -> bool:
     """Whether ``make_env`` knows ``name`` (a project env or a registered gymnasium id)."""
     return name in PROJECT_ENVS or name in gym.registry
+
+
+def evaluation_options(name: str, options: dict[str, Any]) -> dict[str, Any]:
+    """A training env's options without those that shape training only (the env class's
+    ``training_only``, e.g. Mountain Car's reward shaping): the evaluation env's options."""
+    drop = PROJECT_ENVS[name].training_only if name in PROJECT_ENVS else ()
+    return {k: v for k, v in options.items() if k not in drop}
 
 
 def make_env(

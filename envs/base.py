@@ -31,6 +31,9 @@ class BatchedTorchEnv(EnvBase):
     """
 
     batch_locked = True
+    #: options that shape training only (e.g. a reward-shaping term): the evaluation env of a run
+    #: is built without them (``envs.evaluation_options``), so it is judged on the task's reward
+    training_only: tuple[str, ...] = ()
 
     def __init__(
         self,

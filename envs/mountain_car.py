@@ -77,13 +77,16 @@ class MountainCarEnv(BatchedTorchEnv):
             the reward, c (gamma Phi(s') - Phi(s)) with Phi = ``energy`` and Phi = 0 after a
             termination: it leaves the optimal policies of the discounted problem unchanged
             (for ``shaping_gamma`` = the learner's gamma) and pays for pumping energy. 0: none.
-        shaping_gamma: the gamma of the shaping term.
+        shaping_gamma: the gamma of the shaping term (the configs set it to ``algorithm.gamma``
+            unless ``env.options.shaping_gamma`` is given).
         max_steps: horizon; the episode is truncated after it.
         device, seed: see ``BatchedTorchEnv``.
 
     Observation ``"observation"`` [B, 2] = (position, velocity), float32. Action ``"action"`` [B]:
     an integer index (``Categorical``).
     """
+
+    training_only = ("shaping", "shaping_gamma")
 
     def __init__(
         self,

@@ -53,12 +53,14 @@ def make_env(
     batch_size: int | None = None,
     seed: int | None = None,
 ) -> EnvBase:
-    """The training env, or the evaluation env (``env.eval_name`` with ``env.eval_options``)."""
+    """The training env, or the evaluation env: ``env.eval_name`` (default: the training env
+    without its training-only options, e.g. reward shaping) with ``env.eval_options``."""
     options = cast(dict[str, Any], OmegaConf.to_container(cfg.env.options, resolve=True))
     name = cfg.env.name
     if evaluation:
         if cfg.env.eval_name is not None and cfg.env.eval_name != name:
             name, options = cfg.env.eval_name, {}
+        options = envs.evaluation_options(name, options)
         options.update(cast(dict, OmegaConf.to_container(cfg.env.eval_options, resolve=True)))
     return envs.make_env(
         name,

@@ -20,6 +20,7 @@ from hydra.utils import get_class, instantiate
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
 from envs import env_exists
+from kernel_rl.evaluation import OBJECTIVES
 from kernel_rl.kernel_sum.tree import tree_supports
 from kernel_rl.kernels import Kernel
 from kernel_rl.objectives.advantage import BASELINES, RETURNS
@@ -197,6 +198,8 @@ class EvalConfig:
     stochastic: bool = False
     seed: int = 12345
     stop_near_optimal: bool = False
+    objective: str = "return"  # the metric run() returns (a sweeper's objective): OBJECTIVES
+    gamma: float | None = None  # the discount of the discounted return (None: algorithm.gamma)
 
 
 @dataclass
@@ -298,6 +301,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "eval.episodes": (0, 1e6, False, True),
     "eval.every": (0, 1e9, False, True),
     "eval.seed": (0, 2**31 - 1, True, True),
+    "eval.gamma": (0, 1, True, True),
 }
 
 
@@ -457,6 +461,7 @@ def validate(cfg: DictConfig) -> DictConfig:
             "cluster has its own CPUs: leave ray_num_cpus null"
         )
     _choices("logger.name", cfg.logger.name, ("csv", "tensorboard", "mlflow"))
+    _choices("eval.objective", cfg.eval.objective, OBJECTIVES)
     return cfg
 
 

@@ -18,13 +18,25 @@ from torchrl.modules import ProbabilisticActor
 
 from envs import task_of
 
-__all__ = ["Evaluator", "first_episode_mask", "rollout_episodes"]
+__all__ = ["Evaluator", "OBJECTIVES", "discounted_return", "first_episode_mask", "rollout_episodes"]
+
+#: the evaluation metrics ``run()`` may return as its objective (``eval.objective``)
+OBJECTIVES = ("return", "discounted_return")
 
 
 def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
     """[B, T] mask of each row's first episode (its steps up to and including the first done)."""
     done = done.reshape(done.shape[0], done.shape[1]).long()
     return (done.cumsum(1) - done) == 0
+
+
+def discounted_return(reward: torch.Tensor, mask: torch.Tensor, gamma: float) -> torch.Tensor:
+    """sum_t gamma^t r_t over each row's ``mask``ed steps (its first episode): [B, T] -> [B].
+
+    Unlike the plain sum it ranks a faster success above a slower one: with Mountain Car's +1 at
+    the goal it is gamma^(steps to the goal - 1)."""
+    t = torch.arange(reward.shape[1], device=reward.device, dtype=torch.float64)
+    return (torch.where(mask, reward.double(), 0) * gamma**t).sum(1)
 
 
 @torch.no_grad()
@@ -45,8 +57,9 @@ class Evaluator:
     by ``python -m kernel_rl.evaluate``, gives the same figures) and runs ``eval.episodes``
     episodes in parallel, at most ``env.max_steps`` steps each; a greedy evaluation of a
     deterministic task (``Task.deterministic``, e.g. Mountain Car from its fixed start) runs one
-    episode, since every copy would repeat it. Returns the mean return and episode length plus the
-    task's own metrics (``envs.task_of(env).metrics``).
+    episode, since every copy would repeat it. Returns the mean return, discounted return (by
+    ``eval.gamma``, default ``algorithm.gamma``) and episode length plus the task's own metrics
+    (``envs.task_of(env).metrics``).
 
     Args:
         cfg: the run config (``eval.*``, ``env.max_steps``).
@@ -75,8 +88,10 @@ class Evaluator:
         td = rollout_episodes(actor, env, cfg.env.max_steps, greedy)
         mask = td["collector", "mask"]
         reward = td["next", "reward"].reshape(mask.shape)
+        gamma = cfg.algorithm.gamma if cfg.eval.gamma is None else cfg.eval.gamma
         out = {
             "return": float(torch.where(mask, reward, 0).sum(1).mean()),
+            "discounted_return": float(discounted_return(reward, mask, gamma).mean()),
             "episode_length": float(mask.sum(1).double().mean()),
             "episodes": n,
         }

@@ -305,3 +305,31 @@ def test_energy_shaping_is_potential_based():
     assert float(energy(torch.tensor(0.5), torch.tensor(0.0))) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="shaping"):
         MountainCarEnv(1, shaping=-1.0)
+
+
+def test_shaping_follows_the_learners_gamma_and_evaluation_is_unshaped():
+    """Configured shaping discounts by algorithm.gamma (0.99 here, with truncated episodes): the
+    shaped discounted return is the raw one plus c (gamma^T Phi(s_T) - Phi(s_0)), the telescoped
+    potential; the run's evaluation env has no shaping."""
+    from envs.mountain_car import energy
+    from kernel_rl.builders import make_env as build_env
+    from kernel_rl.config import compose_config
+    from kernel_rl.evaluation import discounted_return
+
+    over = ["env=mountain_car_gym", "env.max_steps=50", "algorithm.gamma=0.99", "seed=3"]
+    shaped = build_env(compose_config([*over, "env.options.shaping=10.0"]))
+    raw = build_env(compose_config(over))
+    assert shaped.shaping_gamma == 0.99 and raw.shaping == 0.0
+    assert build_env(compose_config([*over, "env.options.shaping=10.0"]), evaluation=True).shaping == 0
+    explicit = compose_config([*over, "env.options.shaping=10.0", "env.options.shaping_gamma=0.9"])
+    assert build_env(explicit).shaping_gamma == 0.9
+    policy = lambda td: td.set("action", (td["observation"][:, 1] > 0).long() * 2)  # noqa: E731
+    r0 = raw.rollout(50, policy, break_when_any_done=False)
+    r1 = shaped.rollout(50, policy, break_when_any_done=False)
+    assert r0["next", "truncated"][:, -1].all() and not r0["next", "terminated"].any()
+    mask = first_episode_mask(r0["next", "done"])
+    g0 = discounted_return(r0["next", "reward"].squeeze(-1), mask, 0.99)
+    g1 = discounted_return(r1["next", "reward"].squeeze(-1), mask, 0.99)
+    first, last = r0["observation"][:, 0].double(), r0["next", "observation"][:, -1].double()
+    potential = 0.99**50 * energy(last[:, 0], last[:, 1]) - energy(first[:, 0], first[:, 1])
+    torch.testing.assert_close(g1 - g0, 10.0 * potential, atol=1e-4, rtol=0)

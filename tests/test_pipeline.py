@@ -17,7 +17,7 @@ from omegaconf import OmegaConf
 
 from kernel_rl import builders, load_policy, policy_of
 from kernel_rl.checkpoint import load_checkpoint
-from kernel_rl.config import compose_config, validate
+from kernel_rl.config import CONFIG_DIR, compose_config, validate
 from kernel_rl.objectives import KernelRidgeCritic
 from kernel_rl.optim import StepRule
 from kernel_rl.train import run
@@ -230,6 +230,7 @@ INVALID = [
     ("device=cudaX", "device"),
     ("env.eval_name=nope", "env.eval_name"),
     ("env.name=nope", "env.name"),
+    ("env.batch_size=1", "env.batch_size"),  # step rejection needs >= 2 episodes per batch
     ("+env.options.dt=nan", "env.options.dt"),
     ("critic=mlp algorithm=online", "algorithm=online"),
     ("algorithm.baseline=median", "algorithm.baseline"),
@@ -527,3 +528,30 @@ def test_resume_refuses_config_changes_unless_allowed_and_then_uses_them(tmp_pat
     with pytest.raises(ValueError, match="does not fit this config"):
         run(train_cfg("env=pendulum", "resume_allow_changes=true", f"resume={tmp_path / 'a'}",
                       run="d"))  # fmt: skip
+
+
+def test_the_objective_ranks_a_faster_controller_higher(tmp_path, train_cfg):
+    """Two bang-bang controllers that both reach the top (124 and 125 steps) score the same
+    return (+1) but their discounted returns, the objective of the Optuna search, rank the faster
+    one higher; run() returns the configured objective."""
+    from tensordict.nn import TensorDictModule
+
+    cfg = validate(compose_config(["eval.objective=discounted_return"]))
+    evaluator = builders.make_evaluator(cfg)
+    scores = []
+    for threshold in (0.0, -0.003):  # push forward when v >= threshold
+        rule = lambda o, t=threshold: (o[..., 1] >= t).long()  # noqa: E731
+        ev = evaluator(TensorDictModule(rule, in_keys=["observation"], out_keys=["action"]))
+        scores.append(ev)
+    assert [s["return"] for s in scores] == [1.0, 1.0]
+    assert [s["steps_to_goal"] for s in scores] == [124, 125]
+    gamma = cfg.algorithm.gamma
+    assert scores[0]["discounted_return"] == pytest.approx(gamma**123)
+    assert scores[0]["discounted_return"] > scores[1]["discounted_return"]
+    optuna = OmegaConf.load(CONFIG_DIR / "hparams_search" / "mountain_car_optuna.yaml")
+    assert optuna.eval.objective == "discounted_return" and optuna.eval.gamma == 0.99
+    value = run(train_cfg("eval.objective=discounted_return", "algorithm.iterations=1"))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert value == summary["eval"]["discounted_return"]
+    with pytest.raises(ValueError, match="eval.objective"):
+        validate(compose_config(["eval.objective=steps"]))

@@ -6,7 +6,9 @@ batch_size: 256
 max_steps: 400
 options:
   num_actions: 2
-  max_steps: ${env.max_steps}  # the episode's time limit (also the collector's horizon)
+  max_steps: ${env.max_steps}
+  shaping: 0.0                       # c of the potential-based energy shaping (training only)
+  shaping_gamma: ${algorithm.gamma}  # the shaping's discount follows the learner's  # the episode's time limit (also the collector's horizon)
   start: mixed
   back: penalty
   reward: paper

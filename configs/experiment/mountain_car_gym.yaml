@@ -14,8 +14,7 @@ env:
   batch_size: 8
   max_steps: 200
   options:
-    shaping: 10.0
-    shaping_gamma: 0.99
+    shaping: 10.0  # its gamma is algorithm.gamma (0.99)
 kernel:
   lengthscale: 0.2
 algorithm:
