@@ -12,12 +12,14 @@ import json
 import os
 import signal
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
+from torchrl.modules import ProbabilisticActor
 from tqdm import tqdm
 
 from kernel_rl import builders
@@ -327,7 +329,8 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
 def finish(
     parts: Parts, cfg: DictConfig, state: TrainState, path: Path, interrupted: bool
 ) -> float:
-    """Final evaluation, summary.json and the PNGs; returns the final evaluation return."""
+    """Final evaluation, summary.json and the PNGs; returns the final evaluation's
+    ``eval.objective`` (the return, or the discounted return)."""
     final = parts.evaluator(parts.actor)
     task, run_dir = parts.evaluator.task, path.parent
     summary = {
@@ -353,11 +356,17 @@ def finish(
                 task.plot_dims, task.plot_names,
             )  # fmt: skip
     builders.close_logger(parts.logger, [path, run_dir / "summary.json", *pngs])
-    return final["return"]
+    return final[cfg.eval.objective]
 
 
-def run(cfg: DictConfig) -> float:
-    """Train a kernel policy as the config says; returns the final evaluation return."""
+def run(
+    cfg: DictConfig,
+    on_iteration: Callable[[ProbabilisticActor, TrainState], None] | None = None,
+) -> float:
+    """Train a kernel policy as the config says; returns the final evaluation's
+    ``eval.objective`` (default: its return). ``on_iteration(actor, state)``, if given, is
+    called after every iteration (its metrics logged, ``state.env_steps`` counted), e.g. by a
+    benchmark that evaluates the policy in its own loop; it must not change the actor."""
     cfg = validate(cfg)
     size_threads(cfg)
     run_dir = output_dir(cfg)
@@ -387,6 +396,8 @@ def run(cfg: DictConfig) -> float:
             bar.set_postfix(ret=f"{ret:.3g}", kernels=parts.optimizer.function.num_kernels)
             if state.iteration % cfg.checkpoint_every == 0:
                 checkpoint(parts, cfg, state, wall0, path)
+            if on_iteration is not None:
+                on_iteration(parts.actor, state)
             done = cfg.eval.stop_near_optimal and state.near_optimal.get("eval") is not None
             interrupted = stop["requested"] or done
     bar.close()

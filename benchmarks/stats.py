@@ -1,0 +1,91 @@
+"""Statistics over seeds for the benchmark suite: the mean and the interquartile mean (IQM) with
+95% stratified bootstrap intervals, as rliable computes them (Agarwal et al. 2021), and the
+verdict of one learner against another from their intervals.
+
+Scores are arrays [runs, tasks] (one column per task: a suite cell is one task, so one column).
+The stratified bootstrap resamples the runs with replacement within each task, recomputes the
+statistic, and takes the 2.5th and 97.5th percentiles of the resampled values (rliable's
+``StratifiedBootstrap`` with its default percentile interval). ``tests/test_suite.py`` checks
+these against rliable on fixed arrays.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Literal
+
+import numpy as np
+
+__all__ = ["Interval", "interval", "iqm", "mean", "verdict"]
+
+Statistic = Callable[[np.ndarray], float]
+
+
+def _scores(scores: np.ndarray | list) -> np.ndarray:
+    x = np.asarray(scores, dtype=np.float64)
+    x = x.reshape(-1, 1) if x.ndim == 1 else x
+    if x.ndim != 2 or x.shape[0] == 0:
+        raise ValueError(f"scores must be [runs] or [runs, tasks] with runs >= 1, got {x.shape}")
+    if not np.isfinite(x).all():
+        raise ValueError("scores must be finite")
+    return x
+
+
+def mean(scores: np.ndarray) -> float:
+    """The mean over runs and tasks."""
+    return float(np.mean(scores))
+
+
+def iqm(scores: np.ndarray) -> float:
+    """The interquartile mean: the mean of the scores (all runs and tasks together) left after
+    cutting int(0.25 n) from each end of the sorted n scores (``scipy.stats.trim_mean(x, 0.25)``,
+    rliable's ``aggregate_iqm``)."""
+    x = np.sort(np.asarray(scores, dtype=np.float64).ravel())
+    cut = int(0.25 * x.size)
+    return float(x[cut : x.size - cut].mean())
+
+
+class Interval(tuple):
+    """(estimate, low, high): a point estimate and its 95% interval."""
+
+    def __new__(cls, estimate: float, low: float, high: float):
+        return super().__new__(cls, (float(estimate), float(low), float(high)))
+
+    @property
+    def estimate(self) -> float:
+        return self[0]
+
+    @property
+    def low(self) -> float:
+        return self[1]
+
+    @property
+    def high(self) -> float:
+        return self[2]
+
+
+def interval(
+    scores: np.ndarray | list, statistic: Statistic = iqm, reps: int = 2000, seed: int = 0,
+    confidence: float = 0.95,
+) -> Interval:  # fmt: skip
+    """The statistic of ``scores`` [runs] or [runs, tasks] with its stratified bootstrap
+    percentile interval (``reps`` resamples of the runs within each task)."""
+    x = _scores(scores)
+    rng = np.random.default_rng(seed)
+    runs, tasks = x.shape
+    picks = rng.integers(0, runs, size=(reps, runs, tasks))  # run index per (resample, task)
+    resampled = np.take_along_axis(x[None].repeat(reps, 0), picks, axis=1)
+    values = np.array([statistic(r) for r in resampled])
+    tail = 100 * (1 - confidence) / 2
+    low, high = np.percentile(values, [tail, 100 - tail])
+    return Interval(statistic(x), low, high)
+
+
+def verdict(learner: Interval, peer: Interval) -> Literal["ahead", "tied", "behind"]:
+    """``ahead`` when the learner's interval lies wholly above the peer's, ``behind`` when wholly
+    below, ``tied`` when they overlap (higher is better)."""
+    if learner.low > peer.high:
+        return "ahead"
+    if learner.high < peer.low:
+        return "behind"
+    return "tied"

@@ -1,0 +1,533 @@
+"""The benchmark suite: kernel_rl against the learners a user would otherwise pick.
+
+Learners x tasks x seeds, each run trained once to its task's largest env-step budget and
+evaluated along the way by one loop shared by every learner (``evaluate``): the unmodified
+gymnasium env, deterministic actions, ``EPISODES`` episodes from reset seeds (``EVAL_SEEDS``)
+disjoint from every training and tuning seed. A cell (task, learner, budget) is each seed's mean
+evaluation return after the last update within the budget; over seeds it gets the mean and the
+interquartile mean with 95% stratified bootstrap intervals (``stats.py``), and kernel_rl's rows
+a verdict (ahead / tied / behind) against the best peer from the intervals.
+
+Learners:
+- ``kernel_rl``: the defaults, only the env chosen (``python train.py env=<group>``) and the
+  iterations set by the budget;
+- ``kernel_rl_tuned``: a per-task config where the repo has one (the paper's Mountain Car:
+  ``experiment=mountain_car_paper``, whose settings were chosen on seeds 0-9);
+- ``ppo``, and ``sac`` for continuous actions (to at most 50k env steps: ``MAX_BUDGET``):
+  Stable-Baselines3 with rl-zoo3's hyperparameters for the task, read from the installed rl-zoo3 (``zoo_hyperparams``; where it has no entry, a
+  borrowed one, named in the report). Observation normalisation (``normalize``) is applied to
+  the agent's evaluation with its training statistics.
+
+Each run is one process with one torch thread; ``--jobs`` runs at once (default: the cores).
+Finished runs are kept in ``<out>/suite.json`` and skipped when the suite is run again, so a
+stopped run resumes. Writes ``<out>/suite.md`` and ``<out>/suite_<task>.png`` (greedy return
+against env steps, mean and 95% band over seeds, every learner on one axis).
+
+    python benchmarks/suite.py                  # the full suite (hours; resumable)
+    python benchmarks/suite.py --quick          # 2 tasks, 2 seeds, 20k steps (reports/suite_quick)
+    python benchmarks/suite.py --report-only    # redraw suite.md and the PNGs from suite.json
+
+Needs ``pip install -e ".[bench]"`` (SB3, rl-zoo3, rliable, MuJoCo).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import stats  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: evaluation episodes per point of a curve, and their reset seeds (disjoint from every
+#: training seed: ``check_seeds``)
+EPISODES = 20
+EVAL_SEEDS = tuple(range(2_000_000_000, 2_000_000_000 + EPISODES))
+#: the suite's training seeds: held out from the seeds 0-9 that kernel_rl's settings were chosen on
+SEEDS = (100, 101, 102, 103, 104)
+BUDGETS = (20_000, 50_000, 150_000)
+#: points of a peer's curve between 0 and its largest budget (kernel_rl: one per iteration)
+CURVE_POINTS = 15
+#: the largest budget of a learner whose per-step cost makes the tasks' largest impractical: SAC
+#: takes a gradient step per env step (the report's run table gives its wall seconds)
+MAX_BUDGET = {"sac": 50_000}
+
+
+@dataclass(frozen=True)
+class Task:
+    """A suite task: kernel_rl's env group and the gymnasium id every learner is judged on.
+
+    Attributes:
+        env_group: ``configs/env/<env_group>.yaml``.
+        gym_id: the env SB3 trains on and every learner is evaluated on; ``train_kwargs`` /
+            ``eval_kwargs`` its options (empty: the unmodified gymnasium env).
+        continuous: a Box action space (SAC runs too).
+        budgets: env-step budgets of the cells; runs train to the largest.
+        zoo: the rl-zoo3 entry per algorithm where it is not ``gym_id`` (borrowed).
+    """
+
+    env_group: str
+    gym_id: str
+    continuous: bool
+    budgets: tuple[int, ...] = BUDGETS
+    train_kwargs: dict = field(default_factory=dict)
+    eval_kwargs: dict = field(default_factory=dict)
+    zoo: dict = field(default_factory=dict)
+
+
+def _paper_mountain_car() -> Task:
+    """The paper's Mountain Car through its gymnasium view, trained on the env config's options
+    (mixed starts) and evaluated on its evaluation options (the fixed start), unshaped."""
+    from omegaconf import OmegaConf
+
+    from envs import evaluation_options
+    from kernel_rl.config import compose_config
+
+    env = compose_config(["env=mountain_car"]).env
+    train = OmegaConf.to_container(env.options, resolve=True)
+    evaluation = {**evaluation_options("mountain_car", train), **env.eval_options}
+    return Task(
+        "mountain_car", "kernel_rl/MountainCar-v0", False, (*BUDGETS, 2_000_000),
+        train_kwargs=train, eval_kwargs=evaluation,
+        zoo={"ppo": "MountainCar-v0"},
+    )  # fmt: skip
+
+
+def tasks() -> dict[str, Task]:
+    """The suite's tasks by name."""
+    bullet = "InvertedDoublePendulumBulletEnv-v0"  # rl-zoo3 has no SAC entry for the MuJoCo pair
+    return {
+        "CartPole-v1": Task("cartpole", "CartPole-v1", False),
+        "Acrobot-v1": Task("acrobot", "Acrobot-v1", False),
+        "Pendulum-v1": Task("pendulum", "Pendulum-v1", True),
+        "MountainCarContinuous-v0": Task(
+            "mountain_car_continuous", "MountainCarContinuous-v0", True
+        ),
+        "InvertedPendulum-v5": Task(
+            "inverted_pendulum", "InvertedPendulum-v5", True,
+            zoo={"ppo": "InvertedPendulum-v2", "sac": bullet},
+        ),
+        "InvertedDoublePendulum-v5": Task(
+            "inverted_double_pendulum", "InvertedDoublePendulum-v5", True,
+            zoo={"ppo": "InvertedDoublePendulum-v2", "sac": bullet},
+        ),
+        "paper Mountain Car": _paper_mountain_car(),
+    }  # fmt: skip
+
+
+#: kernel_rl configs per task beyond the defaults, each tuned on training seeds 0-9 only
+TUNED = {"paper Mountain Car": ["experiment=mountain_car_paper"]}
+LEARNERS = ("kernel_rl", "kernel_rl_tuned", "ppo", "sac")
+PEERS = ("ppo", "sac")
+
+
+def learners_for(name: str, task: Task) -> list[str]:
+    """The learners that run on a task."""
+    out = ["kernel_rl"] + (["kernel_rl_tuned"] if name in TUNED else []) + ["ppo"]
+    return out + (["sac"] if task.continuous else [])
+
+
+# ---------------------------------------------------------------- the one evaluation loop
+Act = Callable[[np.ndarray], np.ndarray]
+
+
+def evaluate(act: Act, env_id: str, kwargs: dict | None = None, seeds=EVAL_SEEDS) -> list[float]:
+    """The undiscounted return of one episode per reset seed, all episodes stepped together:
+    ``act(observations [n, d]) -> actions [n, ...]`` is called on the episodes still running."""
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers the project's gymnasium ids)
+
+    episodes = [gym.make(env_id, **(kwargs or {})) for _ in seeds]
+    obs = [env.reset(seed=int(s))[0] for env, s in zip(episodes, seeds, strict=True)]
+    returns = np.zeros(len(episodes))
+    alive = list(range(len(episodes)))
+    while alive:
+        actions = act(np.stack([obs[i] for i in alive]))
+        still = []
+        for i, a in zip(alive, actions, strict=True):
+            obs[i], reward, terminated, truncated, _ = episodes[i].step(a)
+            returns[i] += float(reward)
+            if not (terminated or truncated):
+                still.append(i)
+        alive = still
+    for env in episodes:
+        env.close()
+    return returns.tolist()
+
+
+def check_seeds(train_seeds: set[int]) -> None:
+    """ValueError if an evaluation reset seed is also a training seed."""
+    shared = train_seeds & set(EVAL_SEEDS)
+    if shared:
+        raise ValueError(f"evaluation seeds {sorted(shared)} are also training seeds")
+
+
+# ---------------------------------------------------------------- learners
+def train_kernel_rl(task: Task, seed: int, budget: int, overrides: list[str]) -> dict:
+    """kernel_rl for the largest whole number of iterations within ``budget``; evaluated before
+    training and after every iteration."""
+    from kernel_rl import builders, predict
+    from kernel_rl.config import compose_config, validate
+    from kernel_rl.train import iteration_seed, run
+
+    base = [f"env={task.env_group}", *overrides]
+    probe = compose_config(base)
+    per_iteration = probe.env.batch_size * probe.env.max_steps
+    iterations = budget // per_iteration
+    if iterations < 1:
+        raise ValueError(f"{task.env_group}: one iteration ({per_iteration} steps) > {budget}")
+    check_seeds({iteration_seed(seed, i) + k for i in range(iterations)
+                 for k in range(probe.env.batch_size)})  # fmt: skip
+    curve, eval_s = [], 0.0
+
+    def record(actor, env_steps: int) -> None:
+        nonlocal eval_s
+        t0 = time.perf_counter()
+        returns = evaluate(lambda o: predict(actor, o), task.gym_id, task.eval_kwargs)
+        curve.append([env_steps, returns])
+        eval_s += time.perf_counter() - t0
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = validate(compose_config([
+            *base, f"seed={seed}", f"algorithm.iterations={iterations}", f"run_dir={tmp}",
+            "threads=1", "plots=false", "logger.progress=false", f"eval.every={iterations}",
+            "eval.stop_near_optimal=false", f"checkpoint_every={iterations}",
+        ]))  # fmt: skip
+        record(builders.make_actor(cfg, builders.make_env(cfg)), 0)  # f = 0: the start
+        eval_s, t0 = 0.0, time.perf_counter()
+        run(cfg, on_iteration=lambda actor, state: record(actor, state.env_steps))
+        wall = time.perf_counter() - t0 - eval_s
+    return {"curve": curve, "train_wall_s": wall, "config": " ".join(base),
+            "iterations": iterations}  # fmt: skip
+
+
+def zoo_hyperparams(algo: str, env_id: str, table: dict | None = None) -> dict:
+    """rl-zoo3's hyperparameters of ``algo`` for ``env_id`` (from the installed rl-zoo3's
+    ``hyperparams/<algo>.yml`` unless ``table`` is given), as SB3 constructor arguments plus
+    ``n_envs``, ``normalize`` (a dict of ``VecNormalize`` arguments, or None) and ``policy``.
+    ``lin_<x>`` values become linear schedules; ``policy_kwargs`` strings are evaluated with
+    ``nn`` = ``torch.nn``. Keys this reader does not implement (wrappers, frame stacks,
+    callbacks) raise ``ValueError``, never a silently different agent."""
+    if table is None:
+        import rl_zoo3
+        import yaml
+
+        path = Path(rl_zoo3.__file__).parent / "hyperparams" / f"{algo}.yml"
+        table = yaml.safe_load(path.read_text())
+    if env_id not in table:
+        raise ValueError(f"rl-zoo3 has no {algo} entry {env_id!r}")
+    hp = dict(table[env_id])
+    unsupported = {"env_wrapper", "frame_stack", "callback", "vec_env_wrapper", "env_kwargs"}
+    if unsupported & hp.keys():
+        raise ValueError(
+            f"{algo}/{env_id}: unsupported rl-zoo3 keys {sorted(unsupported & hp.keys())}"
+        )
+    hp.pop("n_timesteps", None)
+    out: dict[str, Any] = {"n_envs": int(hp.pop("n_envs", 1)), "policy": hp.pop("policy")}
+    normalize = hp.pop("normalize", False)
+    if isinstance(normalize, str):
+        normalize = eval(
+            normalize, {"__builtins__": {}}, {"dict": dict, "True": True, "False": False}
+        )  # noqa: S307
+    out["normalize"] = (
+        None if normalize is False
+        else {"norm_obs": True, "norm_reward": True, **({} if normalize is True else normalize)}
+    )  # fmt: skip
+    if out["normalize"] is not None and "gamma" in hp:
+        out["normalize"]["gamma"] = hp["gamma"]  # as rl-zoo3 does
+    if isinstance(hp.get("policy_kwargs"), str):
+        from torch import nn
+
+        hp["policy_kwargs"] = eval(
+            hp["policy_kwargs"], {"__builtins__": {}}, {"dict": dict, "nn": nn}
+        )  # noqa: S307
+    for key, value in hp.items():
+        if isinstance(value, str) and value.startswith("lin_"):
+            start = float(value[4:])
+            hp[key] = lambda progress, start=start: progress * start  # progress: 1 -> 0
+    return {**out, **hp}
+
+
+def train_sb3(algo: str, task: Task, seed: int, budget: int, env_id: str) -> dict:
+    """SB3 ``algo`` with rl-zoo3's hyperparameters of ``env_id`` for ``budget`` env steps,
+    evaluated at ``CURVE_POINTS`` evenly spaced env-step counts and at each of the task's
+    budgets (with its training observation statistics when it normalises)."""
+    import gymnasium as gym
+    import stable_baselines3 as sb3
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    import envs  # noqa: F401  (registers the project's gymnasium ids)
+
+    hp = zoo_hyperparams(algo, env_id)
+    n_envs, normalize, policy = hp.pop("n_envs"), hp.pop("normalize"), hp.pop("policy")
+    check_seeds(set(range(seed, seed + n_envs)))
+    venv = make_vec_env(
+        lambda: gym.make(task.gym_id, **task.train_kwargs), n_envs=n_envs, seed=seed
+    )
+    if normalize is not None:
+        venv = VecNormalize(venv, **normalize)
+    model = getattr(sb3, algo.upper())(policy, venv, seed=seed, device="cpu", verbose=0, **hp)
+    points = sorted({*np.linspace(0, budget, CURVE_POINTS + 1).astype(int).tolist(),
+                     *(b for b in task.budgets if b <= budget)})  # fmt: skip
+    curve, eval_s = [], 0.0
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        obs = venv.normalize_obs(obs) if normalize is not None else obs
+        return model.predict(obs, deterministic=True)[0]
+
+    def record(env_steps: int) -> None:
+        nonlocal eval_s
+        t0 = time.perf_counter()
+        curve.append([env_steps, evaluate(act, task.gym_id, task.eval_kwargs)])
+        eval_s += time.perf_counter() - t0
+
+    class Evaluate(BaseCallback):
+        def _on_step(self) -> bool:
+            while points and self.num_timesteps >= points[0]:
+                points.pop(0)
+                record(self.num_timesteps)
+            return True
+
+    record(points.pop(0))  # 0: the untrained agent
+    eval_s, t0 = 0.0, time.perf_counter()
+    model.learn(total_timesteps=budget, callback=Evaluate())
+    wall = time.perf_counter() - t0 - eval_s
+    borrowed = "" if env_id == task.gym_id else " (borrowed)"
+    return {"curve": curve, "train_wall_s": wall, "config": f"rl-zoo3 {algo}/{env_id}{borrowed}"}
+
+
+def run_job(job: dict) -> dict:
+    """One run (a process of its own, one torch thread): ``job`` names task, learner, seed and
+    budget; returns the run's record (curve, wall seconds, config)."""
+    import torch
+
+    torch.set_num_threads(1)
+    task = tasks()[job["task"]]
+    learner, seed, budget = job["learner"], job["seed"], job["budget"]
+    if learner.startswith("kernel_rl"):
+        overrides = TUNED[job["task"]] if learner == "kernel_rl_tuned" else []
+        out = train_kernel_rl(task, seed, budget, overrides)
+    else:
+        out = train_sb3(learner, task, seed, budget, task.zoo.get(learner, task.gym_id))
+    return {**job, **out, "env_steps": out["curve"][-1][0], "date": time.strftime("%Y-%m-%d")}
+
+
+def key(job: dict) -> str:
+    return f"{job['task']}|{job['learner']}|{job['seed']}"
+
+
+# ---------------------------------------------------------------- statistics and report
+def score_at(record: dict, budget: int) -> float | None:
+    """A run's mean evaluation return after its last update within ``budget`` env steps (None
+    if the run did not reach the budget's last update, e.g. a shorter run)."""
+    if record["budget"] < budget:
+        return None
+    within = [returns for steps, returns in record["curve"] if steps <= budget]
+    return float(np.mean(within[-1]))
+
+
+def cells(records: dict[str, dict], names: list[str]) -> dict:
+    """{task: {budget: {learner: {"scores", "mean", "iqm", "n"}}}} with 95% intervals."""
+    table: dict = {}
+    for name in names:
+        longest = max(r["budget"] for r in records.values() if r["task"] == name)
+        for budget in [b for b in tasks()[name].budgets if b <= longest]:
+            row = table.setdefault(name, {}).setdefault(budget, {})
+            for learner in LEARNERS:
+                scores = [s for r in records.values() if r["task"] == name
+                          and r["learner"] == learner
+                          for s in [score_at(r, budget)] if s is not None]  # fmt: skip
+                if scores:
+                    row[learner] = {
+                        "scores": scores, "n": len(scores),
+                        "mean": stats.interval(scores, stats.mean),
+                        "iqm": stats.interval(scores, stats.iqm),
+                    }  # fmt: skip
+            peers = [row[p] for p in PEERS if p in row]
+            if peers:
+                best = max(peers, key=lambda c: c["iqm"].estimate)
+                for learner in ("kernel_rl", "kernel_rl_tuned"):
+                    if learner in row:
+                        row[learner]["verdict"] = stats.verdict(row[learner]["iqm"], best["iqm"])
+    return table
+
+
+def _fmt(cell: dict | None) -> str:
+    if cell is None:
+        return "—"
+    i, m = cell["iqm"], cell["mean"]
+    verdict = f" **{cell['verdict']}**" if "verdict" in cell else ""
+    return f"{i.estimate:.1f} [{i.low:.1f}, {i.high:.1f}] (mean {m.estimate:.1f}, n={cell['n']}){verdict}"
+
+
+def report(records: dict[str, dict], meta: dict, out: Path) -> None:
+    """``suite.md`` (the table, per budget, and per-run costs) and one PNG per task."""
+    names = [n for n in tasks() if any(r["task"] == n for r in records.values())]
+    table = cells(records, names)
+    present = [l for l in LEARNERS if any(r["learner"] == l for r in records.values())]
+    lines = [
+        "# Benchmark suite: kernel_rl against Stable-Baselines3 (rl-zoo3 hyperparameters)", "",
+        f"Measured {meta['date']} on {meta['host']}; command `{meta['command']}`; "
+        f"wall time {meta['wall_s'] / 60:.1f} min for the runs of this invocation "
+        f"({meta['jobs']} at once, one torch thread each).", "",
+        f"Each cell: the interquartile mean over seeds of the greedy return (the mean of "
+        f"{EPISODES} deterministic episodes on the unmodified gymnasium env from reset seeds "
+        f"{EVAL_SEEDS[0]}-{EVAL_SEEDS[-1]}) after the last update within the budget, its 95% "
+        "stratified bootstrap interval, the mean and the number of seeds. kernel_rl's verdict "
+        "compares its interval with the best peer's (the highest IQM of PPO and SAC): ahead or "
+        "behind when the intervals do not overlap, tied when they do. Each run trains once to "
+        "its task's largest budget (schedules such as PPO's linear ones span that budget), SAC "
+        f"to at most {MAX_BUDGET['sac']:,} env steps (a gradient step per env step); a "
+        f"smaller budget reads its curve. Training seeds {', '.join(map(str, meta['seeds']))}; "
+        "kernel_rl's settings were chosen on seeds 0-9.", "",
+    ]  # fmt: skip
+    for budget in sorted({b for n in names for b in tasks()[n].budgets}):
+        rows = [n for n in names if budget in table.get(n, {})]
+        if not rows:
+            continue
+        lines += [f"## {budget:,} env steps", "", "| task | " + " | ".join(present) + " |",
+                  "|---" * (len(present) + 1) + "|"]  # fmt: skip
+        for n in rows:
+            lines.append(
+                f"| {n} | " + " | ".join(_fmt(table[n][budget].get(l)) for l in present) + " |"
+            )
+        lines.append("")
+    lines += ["## Runs", "", "| task | learner | config | seeds | env steps | train wall s (median) |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+    for n in names:
+        for learner in present:
+            rs = [r for r in records.values() if r["task"] == n and r["learner"] == learner]
+            if rs:
+                lines.append(
+                    f"| {n} | {learner} | {rs[0]['config'] or 'defaults'} | "
+                    f"{','.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))} | "
+                    f"{max(r['env_steps'] for r in rs):,} | "
+                    f"{float(np.median([r['train_wall_s'] for r in rs])):.0f} |"
+                )
+    lines += ["", "Curves: " + ", ".join(f"[{n}]({png_name(n)})" for n in names), ""]
+    (out / "suite.md").write_text("\n".join(lines))
+    for n in names:
+        plot_task(n, [r for r in records.values() if r["task"] == n], out / png_name(n))
+
+
+def png_name(task: str) -> str:
+    return "suite_" + "".join(c if c.isalnum() or c in "-_" else "_" for c in task) + ".png"
+
+
+def plot_task(name: str, records: list[dict], path: Path) -> None:
+    """Greedy return against env steps: the seed mean of each learner and its 95% bootstrap band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for learner in LEARNERS:
+        rs = [r for r in records if r["learner"] == learner]
+        if not rs:
+            continue
+        n = min(len(r["curve"]) for r in rs)
+        steps = [rs[0]["curve"][i][0] for i in range(n)]
+        per_seed = np.array([[np.mean(r["curve"][i][1]) for i in range(n)] for r in rs])
+        bands = [stats.interval(per_seed[:, i], stats.mean, reps=500) for i in range(n)]
+        ax.plot(
+            steps, [b.estimate for b in bands], marker=".", label=f"{learner} ({len(rs)} seeds)"
+        )
+        ax.fill_between(steps, [b.low for b in bands], [b.high for b in bands], alpha=0.2)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel(f"greedy return (mean of {EPISODES} episodes)")
+    ax.set_title(f"{name}: seed mean and 95% bootstrap band")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------- main
+def write_json(path: Path, data: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="CartPole-v1 and Pendulum-v1, 2 seeds, 20k steps")  # fmt: skip
+    parser.add_argument("--tasks", help="comma-separated task names (default: all)")
+    parser.add_argument("--learners", help=f"comma-separated, of {', '.join(LEARNERS)}")
+    parser.add_argument("--seeds", help="comma-separated training seeds")
+    parser.add_argument("--budget", type=int, help="train every run to this many env steps")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--out", help="folder of suite.json/md/PNGs (default reports/, "
+                        "reports/suite_quick with --quick)")  # fmt: skip
+    parser.add_argument("--report-only", action="store_true")
+    args = parser.parse_args(argv)
+    known = tasks()
+    names = args.tasks.split(",") if args.tasks else (
+        ["CartPole-v1", "Pendulum-v1"] if args.quick else list(known))  # fmt: skip
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        parser.error(f"unknown tasks {unknown}; known: {list(known)}")
+    seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else list(
+        SEEDS[:2] if args.quick else SEEDS)  # fmt: skip
+    budget_of = {n: args.budget or (BUDGETS[0] if args.quick else max(known[n].budgets))
+                 for n in names}  # fmt: skip
+    out = Path(args.out) if args.out else ROOT / "reports" / ("suite_quick" if args.quick else "")
+    out.mkdir(parents=True, exist_ok=True)
+    store = out / "suite.json"
+    data = json.loads(store.read_text()) if store.exists() else {"runs": {}}
+    command = "python benchmarks/suite.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    meta = {"date": time.strftime("%Y-%m-%d"), "command": command.strip(), "jobs": args.jobs,
+            "seeds": seeds, "host": f"{platform.node()} ({os.cpu_count()} cores, "
+            f"{platform.processor() or platform.machine()})"}  # fmt: skip
+    t0 = time.perf_counter()
+    if not args.report_only:
+        wanted = set(args.learners.split(",")) if args.learners else set(LEARNERS)
+        jobs = [{"task": n, "learner": l, "seed": s,
+                 "budget": min(budget_of[n], MAX_BUDGET.get(l, budget_of[n]))}
+                for n in names for l in learners_for(n, known[n]) if l in wanted
+                for s in seeds]  # fmt: skip
+        todo = [j for j in jobs if data["runs"].get(key(j), {}).get("budget", -1) < j["budget"]]
+        print(f"{len(jobs) - len(todo)} of {len(jobs)} runs already in {store}", flush=True)
+        # one thread per run, in every library a run may start (set before the workers spawn)
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+            os.environ[var] = "1"
+        with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn"),
+                                 max_tasks_per_child=1) as pool:  # fmt: skip
+            futures = {pool.submit(run_job, j): j for j in todo}
+            for done in as_completed(futures):
+                job = futures[done]
+                record = done.result()
+                data["runs"][key(job)] = record
+                write_json(store, data)
+                print(
+                    f"{key(job)}: return {np.mean(record['curve'][-1][1]):.1f} at "
+                    f"{record['env_steps']} steps, {record['train_wall_s']:.0f} s",
+                    flush=True,
+                )
+    meta["wall_s"] = time.perf_counter() - t0
+    runs = {k: r for k, r in data["runs"].items() if r["task"] in names and r["seed"] in seeds}
+    report(runs, meta, out)
+    print(f"wrote {out / 'suite.md'} ({meta['wall_s'] / 60:.1f} min)")
+
+
+if __name__ == "__main__":
+    main()

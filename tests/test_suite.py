@@ -1,0 +1,155 @@
+"""The benchmark suite's instruments: its statistics (against rliable on fixed arrays), its one
+evaluation loop (on policies whose returns are known), the rl-zoo3 reader, and the report;
+end to end with ``--quick`` (slow: needs ``pip install -e ".[bench]"``)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import stats  # noqa: E402
+import suite  # noqa: E402
+
+FIXED = {
+    "five": np.array([[3.0], [-1.0], [7.5], [2.0], [100.0]]),
+    "uneven": np.array([[0.1, 5.0], [0.4, 4.0], [0.2, 9.0], [0.9, 1.0], [0.3, 2.0], [0.5, 0.0]]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(FIXED))
+def test_statistics_match_rliable(name):
+    """Point estimates equal rliable's; the stratified bootstrap percentile intervals agree to
+    within the resampling noise of 20,000 replications."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    x = FIXED[name]
+    ours = {f.__name__: stats.interval(x, f, reps=20_000, seed=1) for f in (stats.iqm, stats.mean)}
+    theirs = {
+        "iqm": metrics.aggregate_iqm,
+        "mean": lambda s: float(np.mean(s)),
+    }
+    for fname, func in theirs.items():
+        point, ci = rly.get_interval_estimates(
+            {"a": x}, lambda s, f=func: np.array([f(s)]), reps=20_000,
+            random_state=np.random.RandomState(0),
+        )  # fmt: skip
+        assert ours[fname].estimate == pytest.approx(float(point["a"][0]), abs=1e-12)
+        spread = float(x.max() - x.min())
+        assert ours[fname].low == pytest.approx(float(ci["a"][0, 0]), abs=0.03 * spread)
+        assert ours[fname].high == pytest.approx(float(ci["a"][1, 0]), abs=0.03 * spread)
+
+
+def test_statistics_by_hand():
+    assert stats.iqm([1.0, 2.0, 3.0, 4.0, 100.0]) == 3.0  # int(0.25 * 5) = 1 cut from each end
+    assert stats.iqm([1.0, 2.0, 3.0]) == 2.0  # int(0.75) = 0: nothing cut
+    assert tuple(stats.interval([4.0, 4.0, 4.0])) == (4.0, 4.0, 4.0)
+    low, high = stats.Interval(1, 0, 2), stats.Interval(5, 3, 6)
+    assert stats.verdict(high, low) == "ahead" and stats.verdict(low, high) == "behind"
+    assert stats.verdict(low, stats.Interval(2, 1.5, 3)) == "tied"
+    with pytest.raises(ValueError, match="finite"):
+        stats.interval([1.0, float("nan")])
+    with pytest.raises(ValueError, match="runs >= 1"):
+        stats.interval([])
+
+
+def test_the_evaluation_loop_gives_known_returns():
+    """MountainCar-v0 pushed left never gets up: -200 (the time limit) for every reset seed; the
+    paper's Mountain Car from its fixed start under the bang-bang rule 'push with v >= 0' gets
+    +1 (124 steps); CartPole's batched episodes equal the same episodes run one by one."""
+    left = suite.evaluate(lambda o: np.zeros(len(o), dtype=np.int64), "MountainCar-v0")
+    assert left == [-200.0] * suite.EPISODES
+    paper = suite.tasks()["paper Mountain Car"]
+    bang = suite.evaluate(
+        lambda o: (o[:, 1] >= 0).astype(np.int64), paper.gym_id, paper.eval_kwargs, seeds=(1, 2)
+    )
+    assert bang == [1.0, 1.0]
+
+    def rule(o):
+        return (o[:, 2] > 0).astype(np.int64)
+
+    batched = suite.evaluate(rule, "CartPole-v1", seeds=(5, 6, 7))
+    one_by_one = []
+    for seed in (5, 6, 7):
+        env = gym.make("CartPole-v1")
+        obs, _ = env.reset(seed=seed)
+        total, done = 0.0, False
+        while not done:
+            obs, r, term, trunc, _ = env.step(int(rule(obs[None])[0]))
+            total, done = total + r, term or trunc
+        one_by_one.append(total)
+    assert batched == one_by_one and len(set(one_by_one)) > 1
+
+
+def test_evaluation_seeds_are_disjoint_from_training_seeds():
+    with pytest.raises(ValueError, match="also training seeds"):
+        suite.check_seeds({suite.EVAL_SEEDS[3], 7})
+    suite.check_seeds(set(range(100, 200)))
+
+
+def test_zoo_hyperparams_reader():
+    table = {
+        "T-v0": {"n_envs": 4, "n_timesteps": 1e6, "policy": "MlpPolicy", "normalize": "dict(norm_obs=True, norm_reward=False)",
+                 "gamma": 0.9, "learning_rate": "lin_0.001", "policy_kwargs": "dict(net_arch=[8], activation_fn=nn.ReLU)"},
+        "W-v0": {"policy": "MlpPolicy", "env_wrapper": ["x"]},
+    }  # fmt: skip
+    hp = suite.zoo_hyperparams("ppo", "T-v0", table)
+    assert hp["n_envs"] == 4 and hp["policy"] == "MlpPolicy" and "n_timesteps" not in hp
+    assert hp["normalize"] == {"norm_obs": True, "norm_reward": False, "gamma": 0.9}
+    assert hp["learning_rate"](1.0) == 0.001 and hp["learning_rate"](0.25) == 0.00025
+    from torch import nn
+
+    assert hp["policy_kwargs"] == {"net_arch": [8], "activation_fn": nn.ReLU}
+    with pytest.raises(ValueError, match="env_wrapper"):
+        suite.zoo_hyperparams("ppo", "W-v0", table)
+    with pytest.raises(ValueError, match="no ppo entry"):
+        suite.zoo_hyperparams("ppo", "X-v0", table)
+
+
+def _record(task, learner, seed, curve, budget):
+    return {"task": task, "learner": learner, "seed": seed, "budget": budget, "curve": curve,
+            "train_wall_s": 1.0, "env_steps": curve[-1][0], "config": ""}  # fmt: skip
+
+
+def test_cells_read_each_budget_off_the_curve_and_give_verdicts(tmp_path):
+    """A cell takes the last evaluation within its budget; a shorter run has no cell beyond its
+    budget; kernel_rl's verdict is against the best peer; the report and PNG are written."""
+    runs = {}
+    for seed in range(5):
+        kernel = [[0, [0.0]], [20_000, [100.0 + seed]], [50_000, [10.0]], [150_000, [10.0 + seed]]]
+        ppo = [[0, [0.0]], [10_000, [40.0]], [20_000, [50.0 + seed]], [150_000, [200.0 + seed]]]
+        sac = [[0, [0.0]], [20_000, [60.0 + seed]], [50_000, [70.0]]]
+        for learner, curve, budget in (("kernel_rl", kernel, 150_000), ("ppo", ppo, 150_000),
+                                       ("sac", sac, 50_000)):  # fmt: skip
+            runs[f"{learner}{seed}"] = _record("Pendulum-v1", learner, seed, curve, budget)
+    table = suite.cells(runs, ["Pendulum-v1"])["Pendulum-v1"]
+    assert table[20_000]["kernel_rl"]["scores"] == [100.0, 101.0, 102.0, 103.0, 104.0]
+    assert table[20_000]["kernel_rl"]["verdict"] == "ahead"  # vs SAC's 60-64
+    assert table[50_000]["kernel_rl"]["verdict"] == "behind"  # 10 vs SAC's 70
+    assert "sac" not in table[150_000] and table[150_000]["kernel_rl"]["verdict"] == "behind"
+    meta = {"date": "d", "host": "h", "command": "c", "wall_s": 60.0, "jobs": 2, "seeds": [0]}
+    suite.report(runs, meta, tmp_path)
+    text = (tmp_path / "suite.md").read_text()
+    assert "## 20,000 env steps" in text and "**ahead**" in text and "**behind**" in text
+    assert (tmp_path / "suite_Pendulum-v1.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_quick_suite_runs_and_reports(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "suite.py"), "--quick", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=1800,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    data = json.loads((tmp_path / "suite.json").read_text())
+    assert len(data["runs"]) == 10  # CartPole: kernel_rl, ppo; Pendulum: + sac; 2 seeds
+    text = (tmp_path / "suite.md").read_text()
+    assert "| CartPole-v1 |" in text and "| Pendulum-v1 |" in text
+    assert (tmp_path / "suite_Pendulum-v1.png").stat().st_size > 0
