@@ -134,8 +134,10 @@ class ObservationNormalizer(nn.Module):
         self.register_buffer("bounded", mask.flatten().to(loc.device))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        # files written before ``bounded`` existed: no declared box
-        state_dict.setdefault(prefix + "bounded", torch.zeros_like(self.bounded))
+        # a normaliser saved before ``bounded`` existed (its loc without it): no declared box.
+        # A partial load (e.g. only the kernels' buffers) leaves ``bounded`` as it is.
+        if prefix + "loc" in state_dict:
+            state_dict.setdefault(prefix + "bounded", torch.zeros_like(self.bounded))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def outside(self, y: Tensor, tol: float = 1e-6) -> Tensor:

@@ -142,7 +142,17 @@ def test_resumed_run_equals_uninterrupted(tmp_path, train_cfg):
     assert a[0].shape[0] > 0
     torch.testing.assert_close(a[0], b[0], atol=0, rtol=0)
     torch.testing.assert_close(a[1], b[1], atol=0, rtol=0)
-    state = load_checkpoint(tmp_path / "resumed")["state"]
+    full_ckpt, resumed_ckpt = (load_checkpoint(tmp_path / r) for r in ("full", "resumed"))
+    for part in ("policy", "critic"):  # every buffer, the normaliser's declared box included
+        a_state, b_state = full_ckpt[part], resumed_ckpt[part]
+        if part == "policy":
+            a_state, b_state = a_state["state_dict"], b_state["state_dict"]
+        assert a_state.keys() == b_state.keys()
+        for k in a_state:
+            torch.testing.assert_close(a_state[k], b_state[k], atol=0, rtol=0, msg=k)
+    bounded = [v for k, v in resumed_ckpt["policy"]["state_dict"].items() if "bounded" in k]
+    assert len(bounded) == 1 and bounded[0].all()  # Mountain Car's box: both dimensions
+    state = resumed_ckpt["state"]
     assert state.iteration == 4 and len(state.history) == 4
     full = load_checkpoint(tmp_path / "full")["state"].history
     assert [h["train/max_kl"] for h in state.history] == [h["train/max_kl"] for h in full]
