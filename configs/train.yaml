@@ -31,11 +31,11 @@ eval:
   objective: return   # what train.py returns (a sweeper's objective): return | discounted_return
   gamma: null         # the discount of eval/discounted_return (null: algorithm.gamma)
 
-hydra:
+hydra:  # a directory per process: runs started in the same second never share one
   run:
-    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}-${kernel_rl.pid:}
   sweep:
-    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}-${kernel_rl.pid:}
     subdir: ${hydra.job.num}
   job:
     chdir: false

@@ -9,6 +9,7 @@ training starts. The same dataclasses build a run from Python without Hydra:
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -477,6 +478,9 @@ def compose_config(overrides: Sequence[str] = (), name: str = "train") -> DictCo
 
 
 def register_configs() -> None:
-    """Register the schemas ``train_schema`` and ``evaluate_schema`` (first in the root configs)."""
+    """Register the schemas ``train_schema`` and ``evaluate_schema`` (first in the root configs)
+    and the ``kernel_rl.pid`` resolver (the process id, in the default run directories)."""
+    if not OmegaConf.has_resolver("kernel_rl.pid"):
+        OmegaConf.register_new_resolver("kernel_rl.pid", os.getpid)
     ConfigStore.instance().store(name="train_schema", node=TrainConfig)
     ConfigStore.instance().store(name="evaluate_schema", node=EvaluateConfig)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import tempfile
 import time
 from collections.abc import Callable
 from contextlib import contextmanager
@@ -40,10 +41,18 @@ from kernel_rl.plots import plot_learning_curve, plot_policy_slice
 __all__ = ["run", "train_iteration", "episodes_mask"]
 
 
+#: the files that mark a directory as holding a run
+RUN_FILES = (FILENAME, "summary.json", "config.yaml")
+
+
 def output_dir(cfg: DictConfig) -> Path:
-    """``run_dir`` if set (``run_dir/<job number>`` for each job of a ``-m`` sweep, so that
-    jobs never share a directory), else Hydra's run dir (version_base 1.3 does not chdir), else
-    a fresh ``outputs/python/<time>-<pid>`` outside Hydra."""
+    """The run's own directory, created and checked writable before anything is built:
+    ``run_dir`` if set (``run_dir/<job number>`` for each job of a ``-m`` sweep), else Hydra's
+    run dir (unique per process: time to the microsecond and the pid; version_base 1.3 does not
+    chdir), else a fresh ``outputs/python/<time>-<pid>`` outside Hydra.
+
+    A directory that already holds a run (``RUN_FILES``) is refused unless ``resume`` points at
+    it (the directory or its checkpoint): a run never overwrites another's files."""
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
 
@@ -54,9 +63,29 @@ def output_dir(cfg: DictConfig) -> Path:
     elif HydraConfig.initialized():
         path = Path(HydraConfig.get().runtime.output_dir)
     else:
-        path = Path("outputs") / "python" / f"{time.strftime('%Y-%m-%d_%H-%M-%S')}-{os.getpid()}"
-    path.mkdir(parents=True, exist_ok=True)
+        stamp = time.strftime("%Y-%m-%d_%H-%M-%S") + f"-{time.time_ns() % 10**9:09d}"
+        path = Path("outputs") / "python" / f"{stamp}-{os.getpid()}"
+    held = [name for name in RUN_FILES if (path / name).exists()]
+    if held and not _resumes(cfg.resume, path):
+        raise ValueError(
+            f"run_dir={path} already holds a run ({', '.join(held)}): pass resume={path} to "
+            "continue it, or choose another run_dir"
+        )
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as err:
+        raise ValueError(f"run_dir={path} is not a writable directory: {err}") from None
     return path
+
+
+def _resumes(resume: str | None, path: Path) -> bool:
+    """Whether ``resume`` names the run in ``path`` (the directory or its checkpoint file)."""
+    if resume is None:
+        return False
+    target = Path(resume).resolve()
+    return target in (path.resolve(), (path / FILENAME).resolve())
 
 
 def size_threads(cfg: DictConfig) -> int:

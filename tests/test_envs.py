@@ -320,7 +320,9 @@ def test_shaping_follows_the_learners_gamma_and_evaluation_is_unshaped():
     shaped = build_env(compose_config([*over, "env.options.shaping=10.0"]))
     raw = build_env(compose_config(over))
     assert shaped.shaping_gamma == 0.99 and raw.shaping == 0.0
-    assert build_env(compose_config([*over, "env.options.shaping=10.0"]), evaluation=True).shaping == 0
+    assert (
+        build_env(compose_config([*over, "env.options.shaping=10.0"]), evaluation=True).shaping == 0
+    )
     explicit = compose_config([*over, "env.options.shaping=10.0", "env.options.shaping_gamma=0.9"])
     assert build_env(explicit).shaping_gamma == 0.9
     policy = lambda td: td.set("action", (td["observation"][:, 1] > 0).long() * 2)  # noqa: E731

@@ -565,3 +565,33 @@ def test_the_objective_ranks_a_faster_controller_higher(tmp_path, train_cfg):
     assert value == summary["eval"]["discounted_return"]
     with pytest.raises(ValueError, match="eval.objective"):
         validate(compose_config(["eval.objective=steps"]))
+
+
+def test_a_run_owns_its_directory(tmp_path, train_cfg):
+    """A run_dir that holds a run is refused before anything is built (its files untouched)
+    unless resume= points at it; a run_dir that cannot be written is refused up front."""
+    run(train_cfg("algorithm.iterations=1"))
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
+    with pytest.raises(ValueError, match="already holds a run"):
+        run(train_cfg("algorithm.iterations=2"))
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()} == before
+    run(train_cfg("algorithm.iterations=2", f"resume={tmp_path / 'checkpoint.pt'}"))
+    assert load_checkpoint(tmp_path)["state"].iteration == 2
+    (tmp_path / "a_file").write_text("")
+    with pytest.raises(ValueError, match="not a writable directory"):
+        run(train_cfg(run="a_file/run"))
+
+
+def test_runs_started_together_get_their_own_directories(tmp_path, test_size):
+    """Hydra's default run directory is unique per process (microseconds and the pid)."""
+    cmd = [sys.executable, str(ROOT / "train.py"), "algorithm.iterations=1", *test_size]
+    procs = [
+        subprocess.Popen([*cmd, f"seed={s}"], cwd=tmp_path, stderr=subprocess.PIPE, text=True)
+        for s in (0, 1, 2)
+    ]
+    for p in procs:
+        assert p.wait(timeout=300) == 0, p.stderr.read()[-3000:] if p.stderr else ""
+    configs = sorted((tmp_path / "outputs").glob("*/*/config.yaml"))
+    assert len(configs) == 3
+    assert {OmegaConf.load(c).seed for c in configs} == {0, 1, 2}
+    assert all((c.parent / "checkpoint.pt").is_file() for c in configs)

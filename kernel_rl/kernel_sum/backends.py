@@ -67,7 +67,9 @@ def check_tolerance(backend: str, atol: float, tol: float) -> None:
         raise ValueError(f"give atol (per unit of sum|a|) or tol (in f), not both: {atol}, {tol}")
 
 
-def rounding_error(kernel: Kernel, centres: Tensor, coefficients: Tensor, queries: Tensor) -> Tensor:
+def rounding_error(
+    kernel: Kernel, centres: Tensor, coefficients: Tensor, queries: Tensor
+) -> Tensor:
     """The rounding term of the error contract, per output [A] (float64):
 
         eps * (N + 4 (d + 4) (1 + R^2)) * s * sum_i |a_ij|,
@@ -128,7 +130,9 @@ def make_sum(
     over ``centres`` [N, d] and ``coefficients`` [N, A]."""
     if name == "dense":
         return lambda q: dense_kernel_sum(kernel, centres, coefficients, q, block)
-    total = float(coefficients.abs().sum(0, dtype=torch.float64).max()) if coefficients.numel() else 0.0
+    total = (
+        float(coefficients.abs().sum(0, dtype=torch.float64).max()) if coefficients.numel() else 0.0
+    )
     if name == "tree":
         tree = KDTree(kernel, centres, coefficients)
         per_unit = atol if tol == 0 else (tol / total if total > 0 else 0.0)
