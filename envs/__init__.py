@@ -8,6 +8,9 @@ gymnasium (batch 1, numpy in and out).
 
 from __future__ import annotations
 
+import difflib
+import inspect
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -22,6 +25,7 @@ from envs.task import Task, task_of
 
 __all__ = [
     "BatchedTorchEnv",
+    "check_options",
     "MountainCarEnv",
     "PortfolioEnv",
     "Task",
@@ -51,6 +55,27 @@ for _id, _cls in GYM_IDS.items():
 def env_exists(name: str) -> bool:
     """Whether ``make_env`` knows ``name`` (a project env or a registered gymnasium id)."""
     return name in PROJECT_ENVS or name in gym.registry
+
+
+def check_options(name: str, options: Mapping[str, Any], key: str = "env.options") -> None:
+    """ValueError naming ``<key>.<option>`` for an option the project env ``name`` does not take
+    (with the closest names), one that ``make_env`` sets itself, or a non-boolean value for a
+    boolean option. A gymnasium id's options are checked by ``gymnasium.make`` when it is built."""
+    if name not in PROJECT_ENVS:
+        return
+    params = {
+        n: p for n, p in inspect.signature(PROJECT_ENVS[name].__init__).parameters.items()
+        if n != "self"
+    }  # fmt: skip
+    for option, value in options.items():
+        if option in ("batch_size", "device", "seed"):
+            raise ValueError(f"{key}.{option}: set by env.batch_size, device and seed instead")
+        if option not in params:
+            close = difflib.get_close_matches(option, list(params), n=3)
+            hint = f" (did you mean {', '.join(close)}?)" if close else ""
+            raise ValueError(f"{key}.{option}: {name} has no option {option!r}{hint}")
+        if isinstance(params[option].default, bool) and not isinstance(value, bool):
+            raise ValueError(f"{key}.{option}={value!r}: must be true or false")
 
 
 def evaluation_options(name: str, options: dict[str, Any]) -> dict[str, Any]:

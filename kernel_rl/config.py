@@ -8,10 +8,11 @@ training starts. The same dataclasses build a run from Python without Hydra:
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, is_dataclass
 from pathlib import Path
 from typing import Any, cast
 
@@ -20,7 +21,7 @@ from hydra.core.config_store import ConfigStore
 from hydra.utils import get_class, instantiate
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
-from envs import env_exists
+from envs import check_options, env_exists
 from kernel_rl.evaluation import OBJECTIVES
 from kernel_rl.kernel_sum.tree import tree_supports
 from kernel_rl.kernels import Kernel
@@ -323,6 +324,23 @@ def _in_range(key: str, value: Any, lo: float, hi: float, lo_in: bool, hi_in: bo
         raise ValueError(f"{key} must be finite and in {text}, got {value!r}")
 
 
+def _unknown_keys(cfg: DictConfig, schema: DictConfig, prefix: str = "") -> None:
+    """ValueError naming a key that no schema declares (e.g. a typo added with ``+``), with the
+    closest declared names; open nodes (``kernel``, ``env.options``) take any key."""
+    declared = list(schema.keys())
+    for key in cfg.keys():
+        path = f"{prefix}{key}"
+        if key not in declared:  # (``in schema`` is False for a MISSING value)
+            close = difflib.get_close_matches(str(key), [str(k) for k in declared], n=3)
+            hint = f" (did you mean {', '.join(prefix + str(c) for c in close)}?)" if close else ""
+            raise ValueError(f"unknown config key {path}{hint}")
+        sub, node = schema._get_node(key), cfg._get_node(key)
+        if isinstance(sub, DictConfig) and isinstance(node, DictConfig) and is_dataclass(
+            OmegaConf.get_type(sub)
+        ):
+            _unknown_keys(node, sub, f"{path}.")
+
+
 def _finite_leaves(node: Any, prefix: str = "") -> None:
     """Every float in a plain container (free-form env options included) is finite."""
     if isinstance(node, dict):
@@ -389,7 +407,9 @@ def validate(cfg: DictConfig) -> DictConfig:
     """
     try:
         schema = EvaluateConfig if "checkpoint" in cfg else TrainConfig
-        cfg = cast(DictConfig, OmegaConf.merge(OmegaConf.structured(schema), cfg))
+        structured = OmegaConf.structured(schema)
+        _unknown_keys(cfg, structured)
+        cfg = cast(DictConfig, OmegaConf.merge(structured, cfg))
     except Exception as err:  # omegaconf's ValidationError names the full key
         raise ValueError(f"invalid config: {err}") from err
     a, c, k, p, x = cfg.algorithm, cfg.compression, cfg.kernel, cfg.policy, cfg.critic
@@ -403,6 +423,8 @@ def validate(cfg: DictConfig) -> DictConfig:
         name = OmegaConf.select(cfg, key)
         if name is not None and not env_exists(name):
             raise ValueError(f"{key}={name!r} is neither a project env nor a gymnasium id")
+    check_options(cfg.env.name, cfg.env.options, "env.options")
+    check_options(cfg.env.eval_name or cfg.env.name, cfg.env.eval_options, "env.eval_options")
     kernel = _kernel(k)
     _choices("policy.head", p.head, ("auto", "sigmoid", "softmax", "gaussian"))
     _choices("policy.normalize", p.normalize, ("bounds", "none"))

@@ -82,5 +82,5 @@ def test_env_options_are_checked_for_finiteness(value):
     if value == "-1":  # a finite option is the env's to judge
         validate(compose_config(["env.options.num_actions=2"]))
         return
-    with pytest.raises(ValueError, match="env.options.start_noise"):
-        validate(compose_config([f"+env.options.start_noise={value}"]))
+    with pytest.raises(ValueError, match="env.options.dt"):
+        validate(compose_config(["env=portfolio", f"env.options.dt={value}"]))

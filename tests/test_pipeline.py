@@ -241,6 +241,11 @@ INVALID = [
     ("env.eval_name=nope", "env.eval_name"),
     ("env.name=nope", "env.name"),
     ("env.batch_size=1", "env.batch_size"),  # step rejection needs >= 2 episodes per batch
+    ("+algorithm.gama=0.9", "algorithm.gama"),  # unknown keys, e.g. a typo added with +
+    ("+critic.lrr=0.1", "critic.lrr"),
+    ("+env.options.bogus=1", "env.options.bogus"),  # an option the env does not take
+    ("+env.eval_options.strt=fixed", "env.eval_options.strt"),
+    ("env=portfolio +env.options.noise='false'", "env.options.noise"),  # a string, not a bool
     ("+env.options.dt=nan", "env.options.dt"),
     ("critic=mlp algorithm=online", "algorithm=online"),
     ("algorithm.baseline=median", "algorithm.baseline"),
