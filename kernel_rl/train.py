@@ -9,6 +9,7 @@ resumed from its checkpoint ends with the same policy as an uninterrupted one.
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import tempfile
@@ -16,6 +17,7 @@ import time
 from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -263,7 +265,9 @@ def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
          "time/collect_s": t1 - t0, "time/update_s": t2 - t1}
     )  # fmt: skip
     if state.iteration % cfg.eval.every == 0 or state.iteration == cfg.algorithm.iterations:
-        metrics.update(evaluate_iteration(parts, cfg, state))
+        evaluation = evaluate_iteration(parts, cfg, state)
+        check_finite(evaluation, f"the evaluation after iteration {state.iteration}")
+        metrics.update(evaluation)
         metrics["time/eval_s"] = time.perf_counter() - t2
     return metrics
 
@@ -355,13 +359,31 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
     return ckpt["state"]
 
 
+def check_finite(values: Any, where: str, key: str = "") -> None:
+    """FloatingPointError naming the first non-finite number in ``values`` (nested dicts and
+    lists; None is a missing value, not an error)."""
+    if isinstance(values, dict):
+        for k, v in values.items():
+            check_finite(v, where, f"{key}.{k}" if key else str(k))
+    elif isinstance(values, list | tuple):
+        for i, v in enumerate(values):
+            check_finite(v, where, f"{key}[{i}]")
+    elif isinstance(values, int | float) and not math.isfinite(values):
+        raise FloatingPointError(f"{where}: {key} = {values} is not finite")
+
+
 def finish(
-    parts: Parts, cfg: DictConfig, state: TrainState, path: Path, interrupted: bool
-) -> float:
+    parts: Parts, cfg: DictConfig, state: TrainState, path: Path, interrupted: bool,
+    stop: dict[str, bool],
+) -> float:  # fmt: skip
     """Final evaluation, summary.json and the PNGs; returns the final evaluation's
-    ``eval.objective`` (the return, or the discounted return)."""
+    ``eval.objective`` (the return, or the discounted return). A stop requested during the
+    evaluation (``stop``) is recorded as ``interrupted``; a non-finite figure raises
+    ``FloatingPointError`` (the checkpoint at ``path`` is the last good state) and writes no
+    summary."""
     final = parts.evaluator(parts.actor)
     task, run_dir = parts.evaluator.task, path.parent
+    interrupted = interrupted or stop["requested"]
     summary = {
         "eval_return": final["return"], "eval_episode_length": final["episode_length"],
         "iterations": state.iteration, "env_steps": state.env_steps,
@@ -374,6 +396,7 @@ def finish(
         summary["eval_steps_to_goal"] = final.get("steps_to_goal")
         summary["near_optimal_iteration"] = state.near_optimal.get("eval")
         summary["near_optimal_iteration_stochastic"] = state.near_optimal.get("eval_stochastic")
+    check_finite(summary, f"the final evaluation (the last good state is in {path})")
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     pngs: list[Path] = []
     if cfg.plots:
@@ -429,6 +452,7 @@ def run(
                 on_iteration(parts.actor, state)
             done = cfg.eval.stop_near_optimal and state.near_optimal.get("eval") is not None
             interrupted = stop["requested"] or done
-    bar.close()
-    parts.collector.shutdown()
-    return finish(parts, cfg, state, checkpoint(parts, cfg, state, wall0, path), interrupted)
+        bar.close()
+        parts.collector.shutdown()
+        saved = checkpoint(parts, cfg, state, wall0, path)
+        return finish(parts, cfg, state, saved, interrupted, stop)

@@ -600,3 +600,32 @@ def test_runs_started_together_get_their_own_directories(tmp_path, test_size):
     assert len(configs) == 3
     assert {OmegaConf.load(c).seed for c in configs} == {0, 1, 2}
     assert all((c.parent / "checkpoint.pt").is_file() for c in configs)
+
+
+def test_a_non_finite_evaluation_is_an_error_and_writes_no_summary(tmp_path, train_cfg):
+    """sigma_v = 1e6 makes the portfolio's Sharpe ratios inf: the run raises naming the figure,
+    keeps its checkpoint and writes no summary.json."""
+    cfg = train_cfg("env=portfolio", "+env.options.sigma_v=1e6", "algorithm.iterations=1")
+    with pytest.raises(FloatingPointError, match="not finite.*last good state"):
+        run(cfg)
+    assert (tmp_path / "checkpoint.pt").is_file() and not (tmp_path / "summary.json").exists()
+
+
+def test_sigterm_during_the_final_evaluation_still_writes_the_summary(
+    tmp_path, train_cfg, monkeypatch
+):
+    from kernel_rl.evaluation import Evaluator
+
+    calls, evaluate = [], Evaluator.__call__
+
+    def evaluate_then_signal(self, actor, greedy=None):
+        out = evaluate(self, actor, greedy)
+        calls.append(1)
+        if len(calls) == 2:  # the final evaluation (the first is the last iteration's)
+            os.kill(os.getpid(), signal.SIGTERM)
+        return out
+
+    monkeypatch.setattr(Evaluator, "__call__", evaluate_then_signal)
+    run(train_cfg("algorithm.iterations=1"))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert len(calls) == 2 and summary["interrupted"] is True
