@@ -327,11 +327,11 @@ def _in_range(key: str, value: Any, lo: float, hi: float, lo_in: bool, hi_in: bo
 def _unknown_keys(cfg: DictConfig, schema: DictConfig, prefix: str = "") -> None:
     """ValueError naming a key that no schema declares (e.g. a typo added with ``+``), with the
     closest declared names; open nodes (``kernel``, ``env.options``) take any key."""
-    declared = list(schema.keys())
-    for key in cfg.keys():
+    declared = [str(k) for k in schema.keys()]
+    for key in map(str, cfg.keys()):
         path = f"{prefix}{key}"
         if key not in declared:  # (``in schema`` is False for a MISSING value)
-            close = difflib.get_close_matches(str(key), [str(k) for k in declared], n=3)
+            close = difflib.get_close_matches(key, declared, n=3)
             hint = f" (did you mean {', '.join(prefix + str(c) for c in close)}?)" if close else ""
             raise ValueError(f"unknown config key {path}{hint}")
         sub, node = schema._get_node(key), cfg._get_node(key)
