@@ -122,12 +122,38 @@ def save_policy(actor: ProbabilisticActor, path: str | Path) -> Path:
     return atomic_save(policy_record(actor), path)
 
 
+def check_record(record: dict) -> None:
+    """ValueError, before anything is allocated, unless the record's capacity is in
+    ``policy.capacity``'s range, its kernel buffers have the shapes its config says, every
+    floating tensor is finite and the normaliser's scale is > 0."""
+    from kernel_rl.config import RANGES
+
+    c, state = record["config"], record["state_dict"]
+    capacity, d = c["capacity"], c["observation_dim"]
+    low, high = RANGES["policy.capacity"][:2]
+    if not (isinstance(capacity, int) and low < capacity <= high):
+        raise ValueError(f"the policy's capacity {capacity!r} is not an int in ({low}, {high:g}]")
+    for key, value in state.items():
+        if not isinstance(value, torch.Tensor):
+            raise ValueError(f"the policy's {key} is not a tensor")
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            raise ValueError(f"the policy's {key} holds NaN or inf")
+        if key.endswith("function.centres") and tuple(value.shape) != (capacity, d):
+            raise ValueError(
+                f"the policy's {key} has shape {tuple(value.shape)}, its config says "
+                f"[capacity, observation_dim] = [{capacity}, {d}]"
+            )
+        if key.endswith("normalizer.scale") and (value <= 0).any():
+            raise ValueError(f"the policy's {key} must be > 0")
+
+
 def actor_from_record(
     record: dict, parametric: nn.Module | None = None, device: str | torch.device | None = None
 ) -> ProbabilisticActor:
-    """Rebuild an actor from ``policy_record``'s dict."""
+    """Rebuild an actor from ``policy_record``'s dict (``check_record`` first)."""
     if record.get("format") != FORMAT:
         raise ValueError(f"unknown policy format {record.get('format')!r}, expected {FORMAT!r}")
+    check_record(record)
     c = record["config"]
     if c["parametric"] and parametric is None:
         raise ValueError(

@@ -196,3 +196,27 @@ def test_predict_refuses_non_finite_and_warns_once_outside_the_bounds():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         predict(actor, [5.0, 0.0])  # once per policy
+
+
+@pytest.mark.parametrize(
+    "corrupt, message",
+    [
+        (lambda r: r["config"].update(capacity=10**13), "capacity"),  # 80 TB before the fix
+        (lambda r: r["config"].update(capacity=7), "shape"),  # buffers and config disagree
+        (lambda r: r["state_dict"][_key(r, "coefficients")].fill_(float("nan")), "NaN or inf"),
+        (lambda r: r["state_dict"][_key(r, "normalizer.scale")].fill_(0.0), "> 0"),
+    ],
+)
+def test_a_corrupt_policy_file_is_refused_before_it_is_built(tmp_path, corrupt, message):
+    from kernel_rl.serialization import atomic_save, safe_load
+
+    path = save_policy(filled_actor("softmax"), tmp_path / "policy.pt")
+    record = safe_load(path)
+    corrupt(record)
+    atomic_save(record, path)
+    with pytest.raises(ValueError, match=message):
+        load_policy(path)
+
+
+def _key(record, suffix):
+    return next(k for k in record["state_dict"] if k.endswith(suffix))
