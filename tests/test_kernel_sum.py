@@ -245,3 +245,23 @@ def test_rounding_error_is_the_documented_formula():
     assert (f64 < 1e-12).all() and f64.dtype == torch.float64
     with pytest.raises(ValueError, match="compiled radial profile"):
         rounding_error(SumKernel(RBFKernel(0.1), RBFKernel(1.0)), c, a, q)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda c, a, q: (c, a.index_fill(0, torch.tensor([3]), float("nan")), q), "finite"),
+        (lambda c, a, q: (c, a, q.index_fill(0, torch.tensor([0]), float("inf"))), "finite"),
+        (lambda c, a, q: (c, a[:-1], q), r"\[N, d\], \[N, A\]"),
+        (lambda c, a, q: (c, a, q[:, :1]), r"\[M, d\]"),
+        (lambda c, a, q: (c, a.double(), q), "one dtype"),
+        (lambda c, a, q: (c.long(), a, q), "floating"),
+    ],
+)
+@pytest.mark.parametrize("backend", ["dense", "grid", "tree"])
+def test_kernel_sum_refuses_bad_inputs(change, message, backend):
+    c, a, q = torch.rand(50, 2), torch.randn(50, 1), torch.rand(5, 2)
+    with pytest.raises(ValueError, match=message):
+        kernel_sum(
+            RBFKernel(0.2), *change(c, a, q), backend=backend, tol=1e-3 * (backend != "dense")
+        )

@@ -33,6 +33,7 @@ __all__ = [
     "AUTO_MIN_EVALS",
     "AUTO_MIN_KERNELS",
     "Backend",
+    "check_terms",
     "check_tolerance",
     "kernel_sum",
     "rounding_error",
@@ -100,6 +101,30 @@ def rounding_error(
     return eps * (n + 4 * (d + 4) * (1 + r2)) * outscale * total
 
 
+def check_terms(centres: Tensor, coefficients: Tensor, queries: Tensor) -> None:
+    """ValueError unless centres [N, d], coefficients [N, A] and queries [M, d] are tensors of
+    one floating dtype and one device, and finite (a NaN weight would make the grid's cutoff,
+    and so every sum, silently wrong)."""
+    named = {"centres": centres, "coefficients": coefficients, "queries": queries}
+    for name, x in named.items():
+        if not isinstance(x, Tensor) or x.ndim != 2 or not x.is_floating_point():
+            shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
+            raise ValueError(f"{name} must be a 2-D floating tensor, got {shape}")
+    if coefficients.shape[0] != centres.shape[0] or queries.shape[1] != centres.shape[1]:
+        raise ValueError(
+            f"centres {tuple(centres.shape)}, coefficients {tuple(coefficients.shape)} and "
+            f"queries {tuple(queries.shape)} must be [N, d], [N, A] and [M, d]"
+        )
+    if len({x.dtype for x in named.values()}) > 1 or len({x.device for x in named.values()}) > 1:
+        raise ValueError(
+            "centres, coefficients and queries must share one dtype and device, got "
+            + ", ".join(f"{n} {x.dtype} on {x.device}" for n, x in named.items())
+        )
+    for name, x in named.items():
+        if not torch.isfinite(x).all():
+            raise ValueError(f"{name} must be finite (found NaN or inf)")
+
+
 def pick(backend: str, kernel: Kernel, n: int, m: int, d: int, device: torch.device,
          approximate: bool) -> str:  # fmt: skip
     """The backend that runs: ``backend`` itself unless ``"auto"``, which takes the grid for an
@@ -158,6 +183,7 @@ def kernel_sum(
     exact up to that rounding); centres [N, d], coefficients [N, A], queries
     [M, d]. ``auto`` picks as ``pick`` says."""
     check_tolerance(backend, atol, tol)
+    check_terms(centres, coefficients, queries)
     n, d = centres.shape
     name = pick(backend, kernel, n, queries.shape[0], d, centres.device, atol > 0 or tol > 0)
     return make_sum(name, kernel, centres, coefficients, atol, tol, block)(queries)
