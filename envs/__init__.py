@@ -25,6 +25,7 @@ from envs.task import Task, task_of
 
 __all__ = [
     "BatchedTorchEnv",
+    "check_env",
     "check_options",
     "MountainCarEnv",
     "PortfolioEnv",
@@ -76,6 +77,61 @@ def check_options(name: str, options: Mapping[str, Any], key: str = "env.options
             raise ValueError(f"{key}.{option}: {name} has no option {option!r}{hint}")
         if isinstance(params[option].default, bool) and not isinstance(value, bool):
             raise ValueError(f"{key}.{option}={value!r}: must be true or false")
+
+
+def _check_gym(name: str, options: Mapping[str, Any], key: str) -> None:
+    """ValueError naming ``key`` unless gymnasium builds ``name`` with ``options`` and it has a
+    1-D Box observation and a Discrete or 1-D Box action."""
+    try:
+        env = gym.make(name, **options)
+    except gym.error.DependencyNotInstalled as err:
+        raise ValueError(f"{key}: {name} needs a package that is not installed ({err})") from None
+    except Exception as err:  # the env's own message: e.g. an option it does not take
+        raise ValueError(f"{key}: gymnasium could not build {name}: {err}") from None
+    obs, act = env.observation_space, env.action_space
+    env.close()
+    if not (isinstance(obs, gym.spaces.Box) and len(obs.shape) == 1):
+        raise ValueError(
+            f"{name}'s observations are {obs}: kernel policies need a 1-D Box observation "
+            "(wrap the env, e.g. one-hot or flatten, or pick another)"
+        )
+    if not (isinstance(act, gym.spaces.Discrete)
+            or (isinstance(act, gym.spaces.Box) and len(act.shape) == 1)):  # fmt: skip
+        raise ValueError(f"{name}'s actions are {act}: supported are Discrete and 1-D Box actions")
+
+
+def _interface(env: EnvBase) -> tuple:
+    """(observation size, action space) of a built env, comparable across envs."""
+    space = env.action_spec.space
+    action = ("discrete", int(space.n)) if hasattr(space, "n") else (
+        "box", tuple(env.action_spec.shape[-1:]), space.low.flatten().tolist(),
+        space.high.flatten().tolist())  # fmt: skip
+    return int(env.observation_spec["observation"].shape[-1]), action
+
+
+def check_env(
+    name: str, options: Mapping[str, Any], eval_name: str, eval_options: Mapping[str, Any]
+) -> None:
+    """Check the training and evaluation envs before training: a project env's options
+    (``check_options``); a gymnasium id built once, with a 1-D Box observation and a Discrete or
+    1-D Box action; an evaluation env other than the training env with the same observation
+    size and action space. ValueError naming the ``env.*`` key otherwise."""
+    for n, o, key in (
+        (name, options, "env.options"),
+        (eval_name, eval_options, "env.eval_options"),
+    ):
+        if n in PROJECT_ENVS:
+            check_options(n, o, key)
+        else:
+            _check_gym(n, o, key)
+    if eval_name != name:
+        train, evaluation = (_interface(make_env(n, **o))
+                             for n, o in ((name, options), (eval_name, eval_options)))  # fmt: skip
+        if train != evaluation:
+            raise ValueError(
+                f"env.eval_name={eval_name} does not match env.name={name}: (observation size, "
+                f"action space) {evaluation} against {train}"
+            )
 
 
 def evaluation_options(name: str, options: dict[str, Any]) -> dict[str, Any]:

@@ -21,7 +21,7 @@ from hydra.core.config_store import ConfigStore
 from hydra.utils import get_class, instantiate
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
-from envs import check_options, env_exists
+from envs import check_env, env_exists, evaluation_options
 from kernel_rl.evaluation import OBJECTIVES
 from kernel_rl.kernel_sum.tree import tree_supports
 from kernel_rl.kernels import Kernel
@@ -335,8 +335,10 @@ def _unknown_keys(cfg: DictConfig, schema: DictConfig, prefix: str = "") -> None
             hint = f" (did you mean {', '.join(prefix + str(c) for c in close)}?)" if close else ""
             raise ValueError(f"unknown config key {path}{hint}")
         sub, node = schema._get_node(key), cfg._get_node(key)
-        if isinstance(sub, DictConfig) and isinstance(node, DictConfig) and is_dataclass(
-            OmegaConf.get_type(sub)
+        if (
+            isinstance(sub, DictConfig)
+            and isinstance(node, DictConfig)
+            and is_dataclass(OmegaConf.get_type(sub))
         ):
             _unknown_keys(node, sub, f"{path}.")
 
@@ -423,8 +425,11 @@ def validate(cfg: DictConfig) -> DictConfig:
         name = OmegaConf.select(cfg, key)
         if name is not None and not env_exists(name):
             raise ValueError(f"{key}={name!r} is neither a project env nor a gymnasium id")
-    check_options(cfg.env.name, cfg.env.options, "env.options")
-    check_options(cfg.env.eval_name or cfg.env.name, cfg.env.eval_options, "env.eval_options")
+    env = cast(dict, OmegaConf.to_container(cfg.env, resolve=True))
+    evaluation = env["eval_options"]
+    if env["eval_name"] in (None, env["name"]):  # the training env, its options overridden
+        evaluation = {**evaluation_options(env["name"], env["options"]), **evaluation}
+    check_env(env["name"], env["options"], env["eval_name"] or env["name"], evaluation)
     kernel = _kernel(k)
     _choices("policy.head", p.head, ("auto", "sigmoid", "softmax", "gaussian"))
     _choices("policy.normalize", p.normalize, ("bounds", "none"))

@@ -246,6 +246,10 @@ INVALID = [
     ("+env.options.bogus=1", "env.options.bogus"),  # an option the env does not take
     ("+env.eval_options.strt=fixed", "env.eval_options.strt"),
     ("env=portfolio +env.options.noise='false'", "env.options.noise"),  # a string, not a bool
+    # envs are checked before training: built by gymnasium, 1-D Box observations, train = eval
+    ("env=cartpole +env.options.bogus=1", "env.options: gymnasium could not build CartPole-v1"),
+    ("env=pendulum env.eval_name=CartPole-v1", "env.eval_name=CartPole-v1 does not match"),
+    ("env=cartpole env.name=FrozenLake-v1", "1-D Box observation"),
     ("+env.options.dt=nan", "env.options.dt"),
     ("critic=mlp algorithm=online", "algorithm=online"),
     ("algorithm.baseline=median", "algorithm.baseline"),
