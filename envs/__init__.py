@@ -113,7 +113,7 @@ def check_env(
     name: str, options: Mapping[str, Any], eval_name: str, eval_options: Mapping[str, Any]
 ) -> None:
     """Check the training and evaluation envs before training: a project env's options
-    (``check_options``); a gymnasium id built once, with a 1-D Box observation and a Discrete or
+    (``check_options``) and its own range checks (a batch-1 copy is built); a gymnasium id built once, with a 1-D Box observation and a Discrete or
     1-D Box action; an evaluation env other than the training env with the same observation
     size and action space. ValueError naming the ``env.*`` key otherwise."""
     for n, o, key in (
@@ -122,6 +122,10 @@ def check_env(
     ):
         if n in PROJECT_ENVS:
             check_options(n, o, key)
+            try:  # a batch-1 copy: the env's own range checks
+                make_env(n, **o)
+            except ValueError as err:
+                raise ValueError(f"{key}: {err}") from None
         else:
             _check_gym(n, o, key)
     if eval_name != name:

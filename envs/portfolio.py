@@ -122,6 +122,20 @@ class PortfolioEnv(BatchedTorchEnv):
                 raise ValueError(f"{name} must be > 0, got {value}")
         if sigma_v < 0:
             raise ValueError(f"sigma_v must be >= 0, got {sigma_v}")
+        # physical ranges: a step of at least 1e-5 years (the stationary draw's one-year burn-in
+        # is 1 / dt steps, the window window / dt); a volatility noise of at most 3 per step
+        # (10x the paper's 0.31; far beyond it, e.g. sigma_v = 1e6, the volatility overflows)
+        if dt < 1e-5 or window / dt > 1e5:
+            raise ValueError(
+                f"dt={dt} with window={window}: {1 / dt:.3g} burn-in and {window / dt:.3g} window "
+                "steps; dt must be >= 1e-5 years and window / dt <= 1e5"
+            )
+        if sigma_v * math.sqrt(dt) > 3:
+            raise ValueError(
+                f"sigma_v={sigma_v} with dt={dt}: sigma_v sqrt(dt) = {sigma_v * math.sqrt(dt):.3g} "
+                f"per step, at most 3 is supported; sigma_v must be <= {3 / math.sqrt(dt):.3g} "
+                "at this dt"
+            )
         if levels < 2 or not moves or 0 not in moves:
             raise ValueError("levels must be >= 2 and moves must include 0 (hold)")
         if not 0 <= initial_position <= 1:

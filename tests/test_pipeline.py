@@ -250,6 +250,8 @@ INVALID = [
     ("env=cartpole +env.options.bogus=1", "env.options: gymnasium could not build CartPole-v1"),
     ("env=pendulum env.eval_name=CartPole-v1", "env.eval_name=CartPole-v1 does not match"),
     ("env=cartpole env.name=FrozenLake-v1", "1-D Box observation"),
+    ("env=portfolio +env.options.sigma_v=1e6", "sigma_v sqrt"),  # physical ranges: inf Sharpe
+    ("env=portfolio env.options.dt=1e-9", "dt must be >= 1e-5"),  # a 1e9-step burn-in
     ("+env.options.dt=nan", "env.options.dt"),
     ("critic=mlp algorithm=online", "algorithm=online"),
     ("algorithm.baseline=median", "algorithm.baseline"),
@@ -606,12 +608,24 @@ def test_runs_started_together_get_their_own_directories(tmp_path, test_size):
     assert all((c.parent / "checkpoint.pt").is_file() for c in configs)
 
 
-def test_a_non_finite_evaluation_is_an_error_and_writes_no_summary(tmp_path, train_cfg):
-    """sigma_v = 1e6 makes the portfolio's Sharpe ratios inf: the run raises naming the figure,
-    keeps its checkpoint and writes no summary.json."""
-    cfg = train_cfg("env=portfolio", "+env.options.sigma_v=1e6", "algorithm.iterations=1")
-    with pytest.raises(FloatingPointError, match="not finite.*last good state"):
-        run(cfg)
+@pytest.mark.parametrize("bad_call", [1, 2])  # the last iteration's evaluation, the final one
+def test_a_non_finite_evaluation_is_an_error_and_writes_no_summary(
+    tmp_path, train_cfg, monkeypatch, bad_call
+):
+    """A non-finite figure raises naming it, keeps the checkpoint and writes no summary.json."""
+    from kernel_rl.evaluation import Evaluator
+
+    calls, evaluate = [], Evaluator.__call__
+
+    def evaluate_badly(self, actor, greedy=None):
+        calls.append(1)
+        out = evaluate(self, actor, greedy)
+        return {**out, "return": math.inf} if len(calls) == bad_call else out
+
+    monkeypatch.setattr(Evaluator, "__call__", evaluate_badly)
+    with pytest.raises(FloatingPointError) as err:
+        run(train_cfg("algorithm.iterations=1"))
+    assert "return = inf is not finite" in str(err.value) and "last good state" in str(err.value)
     assert (tmp_path / "checkpoint.pt").is_file() and not (tmp_path / "summary.json").exists()
 
 
