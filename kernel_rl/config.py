@@ -9,6 +9,7 @@ training starts. The same dataclasses build a run from Python without Hydra:
 from __future__ import annotations
 
 import difflib
+import importlib.util
 import math
 import os
 from collections.abc import Sequence
@@ -489,6 +490,15 @@ def validate(cfg: DictConfig) -> DictConfig:
             "cluster has its own CPUs: leave ray_num_cpus null"
         )
     _choices("logger.name", cfg.logger.name, ("csv", "tensorboard", "mlflow"))
+    for key, value, module, extra in (
+        ("collector.name", cfg.collector.name, "ray", "distributed"),
+        ("logger.name", cfg.logger.name, "mlflow", "distributed"),
+        ("logger.name", cfg.logger.name, "tensorboard", "tensorboard"),
+    ):
+        if value == module and importlib.util.find_spec(module) is None:
+            raise ValueError(
+                f"{key}={value} needs the {module} package: pip install -e \".[{extra}]\""
+            )
     _choices("eval.objective", cfg.eval.objective, OBJECTIVES)
     return cfg
 

@@ -1,5 +1,6 @@
 """The training pipeline end to end: configs, train.py, multirun, resume, evaluation, errors."""
 
+import importlib.util
 import json
 import math
 import os
@@ -36,6 +37,11 @@ def options(group):
 def test_every_config_composes_and_instantiates(group, option):
     # the online algorithm has no critic baseline: the default critic=kernel is refused with it
     extra = ["critic=none"] if (group, option) == ("algorithm", "online") else []
+    needs = {("collector", "ray"): "ray", ("logger", "mlflow"): "mlflow"}.get((group, option))
+    if needs is not None and importlib.util.find_spec(needs) is None:  # named, before training
+        with pytest.raises(ValueError, match=r'pip install -e "\.\[distributed\]"'):
+            validate(compose_config([f"{group}={option}"]))
+        return
     cfg = validate(compose_config([f"{group}={option}", *extra]))
     env = builders.make_env(cfg, batch_size=2)
     actor = builders.make_actor(cfg, env)
