@@ -192,10 +192,14 @@ def load_policy(
     """Load a policy written by ``save_policy`` (or a training checkpoint) without unpickling code.
 
     Args:
-        path: a policy file or a training checkpoint (which embeds the policy).
+        path: a policy file, a training checkpoint (which embeds the policy), or a run
+            directory (its checkpoint).
         parametric: the module structure of a semi-parametric policy, if it has one.
         device: where to put the actor.
     """
-    obj = safe_load(path)
+    from kernel_rl.checkpoint import FILENAME
+
+    path = Path(path)
+    obj = safe_load(path / FILENAME if path.is_dir() else path)
     record = obj.get("policy", obj)
     return actor_from_record(record, parametric, device)

@@ -333,13 +333,14 @@ def test_corrupt_or_truncated_checkpoint_gives_a_clear_error(tmp_path, train_cfg
     assert "weights_only" not in str(refused.value)
 
 
-def test_evaluate_cli(tmp_path, train_cfg):
+@pytest.mark.parametrize("target", ["run/checkpoint.pt", "run"])  # a file, or the run dir
+def test_evaluate_cli(tmp_path, train_cfg, target):
     run(train_cfg("algorithm.iterations=1", run="run"))
     cmd = [
         sys.executable,
         "-m",
         "kernel_rl.evaluate",
-        f"checkpoint={tmp_path / 'run' / 'checkpoint.pt'}",
+        f"checkpoint={tmp_path / target}",
         "env=mountain_car",
         "eval.episodes=3",
         f"hydra.run.dir={tmp_path / 'eval'}",
