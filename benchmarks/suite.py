@@ -498,7 +498,7 @@ def main(argv: list[str] | None = None) -> None:
     meta = {"date": time.strftime("%Y-%m-%d"), "command": command.strip(), "jobs": args.jobs,
             "seeds": seeds, "host": f"{platform.node()} ({os.cpu_count()} cores, "
             f"{platform.processor() or platform.machine()})"}  # fmt: skip
-    t0 = time.perf_counter()
+    t0, failed = time.perf_counter(), []
     if not args.report_only:
         wanted = set(args.learners.split(",")) if args.learners else set(LEARNERS)
         jobs = [{"task": n, "learner": l, "seed": s,
@@ -515,7 +515,12 @@ def main(argv: list[str] | None = None) -> None:
             futures = {pool.submit(run_job, j): j for j in todo}
             for done in as_completed(futures):
                 job = futures[done]
-                record = done.result()
+                try:
+                    record = done.result()
+                except Exception as err:  # the others go on; this run is tried again next time
+                    failed.append(key(job))
+                    print(f"{key(job)}: FAILED, {type(err).__name__}: {err}", flush=True)
+                    continue
                 data["runs"][key(job)] = record
                 write_json(store, data)
                 print(
@@ -527,6 +532,8 @@ def main(argv: list[str] | None = None) -> None:
     runs = {k: r for k, r in data["runs"].items() if r["task"] in names and r["seed"] in seeds}
     report(runs, meta, out)
     print(f"wrote {out / 'suite.md'} ({meta['wall_s'] / 60:.1f} min)")
+    if failed:
+        sys.exit(f"{len(failed)} runs failed: {', '.join(failed)}")
 
 
 if __name__ == "__main__":
