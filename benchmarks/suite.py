@@ -506,6 +506,9 @@ def main(argv: list[str] | None = None) -> None:
                 for n in names for l in learners_for(n, known[n]) if l in wanted
                 for s in seeds]  # fmt: skip
         todo = [j for j in jobs if data["runs"].get(key(j), {}).get("budget", -1) < j["budget"]]
+        # the cheap runs first, so that a stopped suite has the most cells: capped learners
+        # (SAC) last, then by budget
+        todo.sort(key=lambda j: (j["learner"] in MAX_BUDGET, j["budget"]))
         print(f"{len(jobs) - len(todo)} of {len(jobs)} runs already in {store}", flush=True)
         # one thread per run, in every library a run may start (set before the workers spawn)
         for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):

@@ -113,9 +113,10 @@ def check_env(
     name: str, options: Mapping[str, Any], eval_name: str, eval_options: Mapping[str, Any]
 ) -> None:
     """Check the training and evaluation envs before training: a project env's options
-    (``check_options``) and its own range checks (a batch-1 copy is built); a gymnasium id built once, with a 1-D Box observation and a Discrete or
-    1-D Box action; an evaluation env other than the training env with the same observation
-    size and action space. ValueError naming the ``env.*`` key otherwise."""
+    (``check_options``) and its own range checks (a batch-1 copy is built); a gymnasium id
+    built once, with a 1-D Box observation and a Discrete or 1-D Box action; an evaluation env
+    other than the training env with the same observation size and action space. ValueError
+    naming the ``env.*`` key otherwise."""
     for n, o, key in (
         (name, options, "env.options"),
         (eval_name, eval_options, "env.eval_options"),
