@@ -384,9 +384,13 @@ def report(records: dict[str, dict], meta: dict, out: Path) -> None:
     present = [l for l in LEARNERS if any(r["learner"] == l for r in records.values())]
     lines = [
         "# Benchmark suite: kernel_rl against Stable-Baselines3 (rl-zoo3 hyperparameters)", "",
-        f"Measured {meta['date']} on {meta['host']}; command `{meta['command']}`; "
-        f"wall time {meta['wall_s'] / 60:.1f} min for the runs of this invocation "
-        f"({meta['jobs']} at once, one torch thread each).", "",
+        f"Runs measured on {', '.join(sorted({r['date'] for r in records.values()}))}, one "
+        "torch thread each, by:", "",
+        *(f"- {i['date']}, `{i['command']}` on {i['host']}: {i['runs']} runs in "
+          + ("a wall time not recorded" if i["wall_s"] is None else f"{i['wall_s'] / 60:.1f} min")
+          + f", {i['jobs']} at once" for i in meta["invocations"]),
+        *([] if meta["invocations"] else ["- (invocations not recorded)"]), "",
+        f"{len(records)} runs in all; the table below has every cell they fill.", "",
         f"Each cell: the interquartile mean over seeds of the greedy return (the mean of "
         f"{EPISODES} deterministic episodes on the unmodified gymnasium env from reset seeds "
         f"{EVAL_SEEDS[0]}-{EVAL_SEEDS[-1]}) after the last update within the budget, its 95% "
@@ -495,11 +499,15 @@ def main(argv: list[str] | None = None) -> None:
     store = out / "suite.json"
     data = json.loads(store.read_text()) if store.exists() else {"runs": {}}
     command = "python benchmarks/suite.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    meta = {"date": time.strftime("%Y-%m-%d"), "command": command.strip(), "jobs": args.jobs,
-            "seeds": seeds, "host": f"{platform.node()} ({os.cpu_count()} cores, "
-            f"{platform.processor() or platform.machine()})"}  # fmt: skip
+    host = (
+        f"{platform.node()} ({os.cpu_count()} cores, {platform.processor() or platform.machine()})"
+    )
     t0, failed = time.perf_counter(), []
     if not args.report_only:
+        # this invocation, kept in suite.json with its wall time so far (a stopped run included)
+        invocation = {"date": time.strftime("%Y-%m-%d %H:%M"), "command": command.strip(),
+                      "host": host, "jobs": args.jobs, "runs": 0, "wall_s": 0.0}  # fmt: skip
+        data.setdefault("invocations", []).append(invocation)
         wanted = set(args.learners.split(",")) if args.learners else set(LEARNERS)
         jobs = [{"task": n, "learner": l, "seed": s,
                  "budget": min(budget_of[n], MAX_BUDGET.get(l, budget_of[n]))}
@@ -524,17 +532,18 @@ def main(argv: list[str] | None = None) -> None:
                     failed.append(key(job))
                     print(f"{key(job)}: FAILED, {type(err).__name__}: {err}", flush=True)
                     continue
-                data["runs"][key(job)] = record
+                data["runs"][key(job)] = {**record, "host": host}
+                invocation["runs"] += 1
+                invocation["wall_s"] = time.perf_counter() - t0
                 write_json(store, data)
                 print(
                     f"{key(job)}: return {np.mean(record['curve'][-1][1]):.1f} at "
                     f"{record['env_steps']} steps, {record['train_wall_s']:.0f} s",
                     flush=True,
                 )
-    meta["wall_s"] = time.perf_counter() - t0
     runs = {k: r for k, r in data["runs"].items() if r["task"] in names and r["seed"] in seeds}
-    report(runs, meta, out)
-    print(f"wrote {out / 'suite.md'} ({meta['wall_s'] / 60:.1f} min)")
+    report(runs, {"seeds": seeds, "invocations": data.get("invocations", [])}, out)
+    print(f"wrote {out / 'suite.md'} ({(time.perf_counter() - t0) / 60:.1f} min)")
     if failed:
         sys.exit(f"{len(failed)} runs failed: {', '.join(failed)}")
 

@@ -114,7 +114,7 @@ def test_zoo_hyperparams_reader():
 
 def _record(task, learner, seed, curve, budget):
     return {"task": task, "learner": learner, "seed": seed, "budget": budget, "curve": curve,
-            "train_wall_s": 1.0, "env_steps": curve[-1][0], "config": ""}  # fmt: skip
+            "train_wall_s": 1.0, "env_steps": curve[-1][0], "config": "", "date": "d"}  # fmt: skip
 
 
 def test_cells_read_each_budget_off_the_curve_and_give_verdicts(tmp_path):
@@ -133,10 +133,12 @@ def test_cells_read_each_budget_off_the_curve_and_give_verdicts(tmp_path):
     assert table[20_000]["kernel_rl"]["verdict"] == "ahead"  # vs SAC's 60-64
     assert table[50_000]["kernel_rl"]["verdict"] == "behind"  # 10 vs SAC's 70
     assert "sac" not in table[150_000] and table[150_000]["kernel_rl"]["verdict"] == "behind"
-    meta = {"date": "d", "host": "h", "command": "c", "wall_s": 60.0, "jobs": 2, "seeds": [0]}
+    invocation = {"date": "d", "host": "h", "command": "c", "wall_s": 60.0, "jobs": 2, "runs": 15}
+    meta = {"seeds": list(range(5)), "invocations": [invocation]}
     suite.report(runs, meta, tmp_path)
     text = (tmp_path / "suite.md").read_text()
     assert "## 20,000 env steps" in text and "**ahead**" in text and "**behind**" in text
+    assert "- d, `c` on h: 15 runs in 1.0 min, 2 at once" in text
     assert (tmp_path / "suite_Pendulum-v1.png").stat().st_size > 0
 
 
