@@ -12,7 +12,7 @@ these against rliable on fixed arrays.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -45,23 +45,12 @@ def iqm(scores: np.ndarray) -> float:
     return float(x[cut : x.size - cut].mean())
 
 
-class Interval(tuple):
-    """(estimate, low, high): a point estimate and its 95% interval."""
+class Interval(NamedTuple):
+    """A point estimate and its 95% interval."""
 
-    def __new__(cls, estimate: float, low: float, high: float):
-        return super().__new__(cls, (float(estimate), float(low), float(high)))
-
-    @property
-    def estimate(self) -> float:
-        return self[0]
-
-    @property
-    def low(self) -> float:
-        return self[1]
-
-    @property
-    def high(self) -> float:
-        return self[2]
+    estimate: float
+    low: float
+    high: float
 
 
 def interval(
@@ -78,7 +67,7 @@ def interval(
     values = np.array([statistic(r) for r in resampled])
     tail = 100 * (1 - confidence) / 2
     low, high = np.percentile(values, [tail, 100 - tail])
-    return Interval(statistic(x), low, high)
+    return Interval(statistic(x), float(low), float(high))
 
 
 def verdict(learner: Interval, peer: Interval) -> Literal["ahead", "tied", "behind"]:

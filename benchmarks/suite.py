@@ -33,6 +33,7 @@ Needs ``pip install -e ".[bench]"`` (SB3, rl-zoo3, rliable, MuJoCo).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -107,8 +108,9 @@ def _paper_mountain_car() -> Task:
     )  # fmt: skip
 
 
+@functools.cache
 def tasks() -> dict[str, Task]:
-    """The suite's tasks by name."""
+    """The suite's tasks by name (built once per process: the paper's task composes a config)."""
     bullet = "InvertedDoublePendulumBulletEnv-v0"  # rl-zoo3 has no SAC entry for the MuJoCo pair
     return {
         "CartPole-v1": Task("cartpole", "CartPole-v1", False),
