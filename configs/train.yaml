@@ -39,3 +39,6 @@ hydra:  # a directory per process: runs started in the same second never share o
     subdir: ${hydra.job.num}
   job:
     chdir: false
+  callbacks:  # every job of a multirun is validated before the first one starts
+    sweep_check:
+      _target_: kernel_rl.config.SweepCheck

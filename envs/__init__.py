@@ -35,6 +35,7 @@ __all__ = [
     "fixed_level_baselines",
     "paired",
     "env_exists",
+    "unknown_env",
     "evaluation_options",
     "make_env",
     "modified_sharpe",
@@ -51,6 +52,13 @@ GYM_IDS = {"kernel_rl/MountainCar-v0": MountainCarEnv, "kernel_rl/Portfolio-v0":
 for _id, _cls in GYM_IDS.items():
     if _id not in gym.registry:
         gym.register(_id, entry_point="envs.gym_adapter:TorchEnvAsGym", kwargs={"env_cls": _cls})
+
+
+def unknown_env(key: str, name: str) -> str:
+    """The refusal of an unknown env name, with the closest known names."""
+    close = difflib.get_close_matches(name, [*PROJECT_ENVS, *gym.registry], n=3)
+    hint = f" (did you mean {', '.join(close)}?)" if close else ""
+    return f"{key}={name!r} is neither a project env nor a gymnasium id{hint}"
 
 
 def env_exists(name: str) -> bool:
@@ -75,13 +83,38 @@ def check_options(name: str, options: Mapping[str, Any], key: str = "env.options
             close = difflib.get_close_matches(option, list(params), n=3)
             hint = f" (did you mean {', '.join(close)}?)" if close else ""
             raise ValueError(f"{key}.{option}: {name} has no option {option!r}{hint}")
-        if isinstance(params[option].default, bool) and not isinstance(value, bool):
-            raise ValueError(f"{key}.{option}={value!r}: must be true or false")
+        _check_type(f"{key}.{option}", value, params[option])
 
 
-def _check_gym(name: str, options: Mapping[str, Any], key: str) -> None:
-    """ValueError naming ``key`` unless gymnasium builds ``name`` with ``options`` and it has a
-    1-D Box observation and a Discrete or 1-D Box action."""
+def _check_type(key: str, value: Any, param: inspect.Parameter) -> None:
+    """ValueError naming ``key`` unless ``value`` has the kind of the option's default: a
+    boolean for a boolean, a number for a number, a list of numbers for a tuple (of the same
+    length, unless the annotation says ``...``); other options check their own values."""
+    default, hint = param.default, str(param.annotation)
+
+    def number(v: Any) -> bool:
+        return isinstance(v, int | float) and not isinstance(v, bool)
+
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ValueError(f"{key}={value!r}: must be true or false")
+    elif number(default) and hint in ("int", "float"):
+        if not number(value) or (hint == "int" and not isinstance(value, int)):
+            raise ValueError(
+                f"{key}={value!r}: must be {'an integer' if hint == 'int' else 'a number'}"
+            )
+    elif isinstance(default, tuple):
+        fixed = "..." not in hint
+        if not (isinstance(value, list | tuple) and all(number(v) for v in value)) or (
+            fixed and len(value) != len(default)
+        ):
+            size = f"{len(default)} numbers" if fixed else "numbers"
+            raise ValueError(f"{key}={value!r}: must be a list of {size}")
+
+
+def _check_gym(name: str, options: Mapping[str, Any], key: str) -> int:
+    """The observation size of gymnasium's ``name`` built with ``options``; ValueError naming
+    ``key`` unless it builds and has a 1-D Box observation and a Discrete or 1-D Box action."""
     try:
         env = gym.make(name, **options)
     except gym.error.DependencyNotInstalled as err:
@@ -89,7 +122,15 @@ def _check_gym(name: str, options: Mapping[str, Any], key: str) -> None:
     except Exception as err:  # the env's own message: e.g. an option it does not take
         raise ValueError(f"{key}: gymnasium could not build {name}: {err}") from None
     obs, act = env.observation_space, env.action_space
-    env.close()
+    try:  # an option of the wrong kind may fail only once the env runs
+        env.reset(seed=0)
+        env.step(act.sample())
+    except Exception as err:
+        raise ValueError(
+            f"{key}: {name} failed its first step with {dict(options)}: {err}"
+        ) from None
+    finally:
+        env.close()
     if not (isinstance(obs, gym.spaces.Box) and len(obs.shape) == 1):
         raise ValueError(
             f"{name}'s observations are {obs}: kernel policies need a 1-D Box observation "
@@ -98,6 +139,7 @@ def _check_gym(name: str, options: Mapping[str, Any], key: str) -> None:
     if not (isinstance(act, gym.spaces.Discrete)
             or (isinstance(act, gym.spaces.Box) and len(act.shape) == 1)):  # fmt: skip
         raise ValueError(f"{name}'s actions are {act}: supported are Discrete and 1-D Box actions")
+    return int(obs.shape[0])
 
 
 def _interface(env: EnvBase) -> tuple:
@@ -111,12 +153,14 @@ def _interface(env: EnvBase) -> tuple:
 
 def check_env(
     name: str, options: Mapping[str, Any], eval_name: str, eval_options: Mapping[str, Any]
-) -> None:
-    """Check the training and evaluation envs before training: a project env's options
-    (``check_options``) and its own range checks (a batch-1 copy is built); a gymnasium id
-    built once, with a 1-D Box observation and a Discrete or 1-D Box action; an evaluation env
-    other than the training env with the same observation size and action space. ValueError
-    naming the ``env.*`` key otherwise."""
+) -> int:
+    """Check the training and evaluation envs before training, and return the observation size.
+
+    Checked: a project env's options (``check_options``) and its own range checks (a batch-1
+    copy is built); a gymnasium id built once, with a 1-D Box observation and a Discrete or 1-D
+    Box action; an evaluation env other than the training env with the same observation size
+    and action space. ValueError naming the ``env.*`` key otherwise."""
+    sizes = []
     for n, o, key in (
         (name, options, "env.options"),
         (eval_name, eval_options, "env.eval_options"),
@@ -124,11 +168,11 @@ def check_env(
         if n in PROJECT_ENVS:
             check_options(n, o, key)
             try:  # a batch-1 copy: the env's own range checks
-                make_env(n, **o)
-            except ValueError as err:
+                sizes.append(_interface(make_env(n, **o))[0])
+            except (ValueError, TypeError) as err:
                 raise ValueError(f"{key}: {err}") from None
         else:
-            _check_gym(n, o, key)
+            sizes.append(_check_gym(n, o, key))
     if eval_name != name:
         train, evaluation = (_interface(make_env(n, **o))
                              for n, o in ((name, options), (eval_name, eval_options)))  # fmt: skip
@@ -137,6 +181,7 @@ def check_env(
                 f"env.eval_name={eval_name} does not match env.name={name}: (observation size, "
                 f"action space) {evaluation} against {train}"
             )
+    return sizes[0]
 
 
 def evaluation_options(name: str, options: dict[str, Any]) -> dict[str, Any]:
@@ -167,8 +212,7 @@ def make_env(
     if name in PROJECT_ENVS:
         return PROJECT_ENVS[name](batch_size=batch_size, device=device, seed=seed, **kwargs)
     if not env_exists(name):
-        known = ", ".join(sorted(PROJECT_ENVS))
-        raise ValueError(f"unknown env {name!r}: not one of {known} nor a gymnasium id")
+        raise ValueError(unknown_env("name", name))
     if batch_size > 1:
         # a synchronous gymnasium vector env (same-step autoreset): no worker processes
         vector = gym.vector.SyncVectorEnv(

@@ -140,7 +140,11 @@ class PortfolioEnv(BatchedTorchEnv):
             raise ValueError("levels must be >= 2 and moves must include 0 (hold)")
         if not 0 <= initial_position <= 1:
             raise ValueError(f"initial_position must be in [0, 1], got {initial_position}")
-        if initial_volatility != "stationary" and not float(initial_volatility) > 0:
+        if initial_volatility != "stationary" and not (
+            isinstance(initial_volatility, int | float)
+            and not isinstance(initial_volatility, bool)
+            and initial_volatility > 0
+        ):
             raise ValueError(
                 f"initial_volatility must be > 0 or 'stationary', got {initial_volatility}"
             )

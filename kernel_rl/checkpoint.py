@@ -17,7 +17,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
-from kernel_rl.serialization import atomic_save, policy_record, safe_load
+from kernel_rl.serialization import atomic_save, check_record, policy_record, safe_load
 
 __all__ = [
     "RESUMABLE", "PolicySnapshot", "TrainState", "config_changes", "find_checkpoint",
@@ -143,7 +143,10 @@ def find_checkpoint(path: str | Path) -> Path:
     path = Path(path)
     candidate = path / FILENAME if path.is_dir() else path
     if not candidate.is_file():
-        raise FileNotFoundError(f"no checkpoint at {candidate}")
+        raise FileNotFoundError(
+            f"no checkpoint at {candidate} (resume= and checkpoint= take a "
+            "checkpoint file or a run directory)"
+        )
     return candidate
 
 
@@ -154,6 +157,26 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> dic
         raise ValueError(
             f"{path} is not a kernel_rl training checkpoint (format {obj.get('format')!r})"
         )
+    check_record(obj["policy"])
+    for key, value in (obj.get("critic") or {}).items():
+        if not (isinstance(value, torch.Tensor) and torch.isfinite(value).all()):
+            raise ValueError(f"{path}: the critic's {key} is not a finite tensor")
     obj["replay"] = [TensorDict(r["data"], batch_size=r["batch_size"]) for r in obj["replay"]]
-    obj["state"] = TrainState(**obj["state"])
+    obj["state"] = train_state(obj["state"], path)
     return obj
+
+
+def train_state(saved: Any, path: str | Path) -> TrainState:
+    """The ``TrainState`` of a checkpoint's ``state`` entry; ValueError naming what is wrong."""
+    types: dict[str, type | tuple[type, ...]] = {
+        "iteration": int, "env_steps": int, "wall_time_s": (int, float), "history": list,
+        "near_optimal": dict,
+    }  # fmt: skip
+    if not (isinstance(saved, dict) and saved.keys() == types.keys()):
+        got = sorted(saved) if isinstance(saved, dict) else type(saved).__name__
+        raise ValueError(f"{path}: the checkpoint's state must have {sorted(types)}, got {got}")
+    for key, kind in types.items():
+        value = saved[key]
+        if not isinstance(value, kind) or (isinstance(value, int | float) and not value >= 0):
+            raise ValueError(f"{path}: the checkpoint's state {key}={value!r} is not valid")
+    return TrainState(**saved)

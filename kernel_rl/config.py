@@ -19,15 +19,17 @@ from typing import Any, cast
 
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
+from hydra.experimental.callback import Callback
 from hydra.utils import get_class, instantiate
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
-from envs import check_env, env_exists, evaluation_options
+from envs import check_env, env_exists, evaluation_options, unknown_env
 from kernel_rl.evaluation import OBJECTIVES
 from kernel_rl.kernel_sum.tree import tree_supports
 from kernel_rl.kernels import Kernel
 from kernel_rl.objectives.advantage import BASELINES, RETURNS
 from kernel_rl.optim import STEPS
+from kernel_rl.resources import check_device, check_memory
 
 __all__ = [
     "EnvConfig",
@@ -44,6 +46,7 @@ __all__ = [
     "compose_config",
     "validate",
     "register_configs",
+    "SweepCheck",
 ]
 
 
@@ -383,24 +386,6 @@ def _kernel(k: DictConfig) -> Kernel:
         raise ValueError(f"kernel ({target}): {err}") from err
 
 
-def _device(device: str) -> None:
-    import torch
-
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as err:
-        raise ValueError(f"device must be cpu, cuda or cuda:<n>, got {device!r}") from err
-    if dev.type not in ("cpu", "cuda"):
-        raise ValueError(f"device must be cpu, cuda or cuda:<n>, got {device!r}")
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError(f"device={device}, but this torch build or machine has no CUDA")
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise ValueError(
-                f"device={device}, but only {torch.cuda.device_count()} CUDA device(s) exist"
-            )
-
-
 def validate(cfg: DictConfig) -> DictConfig:
     """Check every value against its schema and range; raises ``ValueError`` naming the key.
 
@@ -421,16 +406,16 @@ def validate(cfg: DictConfig) -> DictConfig:
         value = OmegaConf.select(cfg, key)
         if value is not None:
             _in_range(key, value, *bounds)
-    _device(str(cfg.device))
+    check_device(str(cfg.device))
     for key in ("env.name", "env.eval_name"):
         name = OmegaConf.select(cfg, key)
         if name is not None and not env_exists(name):
-            raise ValueError(f"{key}={name!r} is neither a project env nor a gymnasium id")
+            raise ValueError(unknown_env(key, name))
     env = cast(dict, OmegaConf.to_container(cfg.env, resolve=True))
     evaluation = env["eval_options"]
     if env["eval_name"] in (None, env["name"]):  # the training env, its options overridden
         evaluation = {**evaluation_options(env["name"], env["options"]), **evaluation}
-    check_env(env["name"], env["options"], env["eval_name"] or env["name"], evaluation)
+    d = check_env(env["name"], env["options"], env["eval_name"] or env["name"], evaluation)
     kernel = _kernel(k)
     _choices("policy.head", p.head, ("auto", "sigmoid", "softmax", "gaussian"))
     _choices("policy.normalize", p.normalize, ("bounds", "none"))
@@ -497,10 +482,82 @@ def validate(cfg: DictConfig) -> DictConfig:
     ):
         if value == module and importlib.util.find_spec(module) is None:
             raise ValueError(
-                f"{key}={value} needs the {module} package: pip install -e \".[{extra}]\""
+                f'{key}={value} needs the {module} package: pip install -e ".[{extra}]"'
             )
     _choices("eval.objective", cfg.eval.objective, OBJECTIVES)
+    _sizes(cfg, d)
     return cfg
+
+
+#: bytes a collected step costs the learner, in float64 terms, per observation dimension and on
+#: top (observation, next observation and the gradient's centres; rewards, flags, log-probs and
+#: coefficients), and how many such copies the update holds at once besides the stored batches
+BYTES_PER_DIM, BYTES_PER_STEP, WORKING_COPIES = 3 * 8, 16 * 8, 4
+
+
+def _sizes(cfg: DictConfig, d: int) -> None:
+    """Refuse sizes the run cannot honour, now that the observation size d is known: a grid
+    basis beyond d = 3 or below its 2^d minimum; with ``compression=none``, a policy capacity
+    below the kernels the iterations add (f keeps every one); a batch (times the stored ones)
+    whose estimated memory exceeds half of this machine's."""
+    a, p = cfg.algorithm, cfg.policy
+    grid = a.basis == "grid" or (a.basis == "auto" and d <= 3)
+    if a.basis == "grid" and d > 3:
+        raise ValueError(
+            f"algorithm.basis=grid with a {d}-dimensional observation: a grid fills d <= 3; use "
+            "algorithm.basis=batch (or auto, which picks it)"
+        )
+    if grid and a.basis_size < 2**d:
+        raise ValueError(
+            f"algorithm.basis_size={a.basis_size}: a grid basis in d={d} has at least 2 points "
+            f"per dimension, {2**d} in all"
+        )
+    online = a.name == "online"
+    workers = 1 if cfg.collector.name == "sync" else cfg.collector.num_workers
+    frames = cfg.env.batch_size * (a.update_every if online else cfg.env.max_steps) * workers
+    if cfg.compression.name == "none":
+        if grid:  # the same centres every iteration
+            added, total = "the grid's", max(2, round(a.basis_size ** (1 / d))) ** d
+            hint = ""
+        else:
+            per_step = frames if a.basis == "samples" or online else min(a.basis_size, frames)
+            added, total = f"{a.iterations} iterations x {per_step}", a.iterations * per_step
+            hint = " (or a grid basis, whose centres stay put, for d <= 3)"
+        if total > p.capacity:
+            raise ValueError(
+                f"compression=none keeps every kernel: {added} kernels = {total} exceed "
+                f"policy.capacity={p.capacity}; raise policy.capacity, or use "
+                f"compression=random | greedy{hint}"
+            )
+    kept = max(a.reuse_batches, cfg.critic.stored_batches)
+    need = frames * (BYTES_PER_DIM * d + BYTES_PER_STEP) * (kept + 1 + WORKING_COPIES)
+    check_memory(
+        need,
+        f"env.batch_size x steps x workers = {frames} frames per batch (d={d}, with {kept} "
+        "stored batches; lower env.batch_size or env.max_steps)",
+    )
+
+
+class SweepCheck(Callback):
+    """Hydra callback (``hydra.callbacks`` in ``configs/train.yaml``): before a multirun
+    launches, every job's config is composed and validated, so that a bad value in a later job
+    is refused before the first one trains (the process exits with the job's error: Hydra
+    would only warn about an exception raised here). Sweeps whose values a sweeper draws (Optuna's
+    ``interval``) are left to the sweeper, whose search space the config declares."""
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        from hydra import compose
+        from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+
+        parsed = OverridesParser.create().parse_overrides(list(config.hydra.overrides.task))
+        if any(o.is_interval_sweep() for o in parsed):
+            return
+        for num, job in enumerate(BasicSweeper.split_arguments(parsed, None)[0]):
+            try:
+                validate(compose(config.hydra.job.config_name, overrides=list(job)))
+            except Exception as err:  # Hydra turns a callback's Exception into a warning
+                raise SystemExit(f"Error: sweep job {num} ({' '.join(job)}): {err}") from None
 
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"

@@ -17,6 +17,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor
 
 from envs import task_of
+from kernel_rl.policy import check_fits
 
 __all__ = ["Evaluator", "OBJECTIVES", "discounted_return", "first_episode_mask", "rollout_episodes"]
 
@@ -83,6 +84,7 @@ class Evaluator:
         greedy = cfg.eval.greedy if greedy is None else greedy
         n = 1 if greedy and self.task.deterministic else cfg.eval.episodes
         env = self._env(n)
+        check_fits(actor, env)
         env.set_seed(cfg.eval.seed)
         torch.manual_seed(cfg.eval.seed)
         td = rollout_episodes(actor, env, cfg.env.max_steps, greedy)

@@ -27,6 +27,7 @@ from tensordict.nn import InteractionType, TensorDictModule
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.data import Bounded, Categorical, OneHot, TensorSpec
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import OneHotCategorical, ProbabilisticActor, TanhNormal
 
@@ -35,6 +36,7 @@ from kernel_rl.rkhs import Backend, RKHSFunction
 
 __all__ = [
     "ActionSpace",
+    "check_fits",
     "ObservationNormalizer",
     "KernelPolicy",
     "make_kernel_actor",
@@ -164,6 +166,22 @@ class ObservationNormalizer(nn.Module):
         return (y - self.loc.to(y.dtype)) / self.scale.to(y.dtype)
 
 
+def _check_parametric(module: nn.Module, d: int, output_dim: int) -> None:
+    """ValueError unless ``module`` maps a [1, d] input to [1, output_dim] (f's outputs)."""
+    weight = next(module.parameters(), None)
+    z = torch.zeros(1, d) if weight is None else weight.new_zeros(1, d)
+    try:
+        with torch.no_grad():
+            shape = tuple(module(z).shape)
+    except Exception as err:
+        raise ValueError(f"parametric cannot map a [1, {d}] observation: {err}") from err
+    if shape != (1, output_dim):
+        raise ValueError(
+            f"parametric maps a [1, {d}] observation to {list(shape)}, the head needs "
+            f"[1, {output_dim}] (f's outputs)"
+        )
+
+
 class _KernelHead(nn.Module):
     """observation -> distribution parameters, through z = normalise(y) and f(z) (+ parametric(z))."""
 
@@ -248,6 +266,10 @@ class KernelPolicy(TensorDictModule):
             raise ValueError(f"head must be sigmoid, softmax or gaussian, got {head!r}")
         if head == "sigmoid" and function.output_dim != 1:
             raise ValueError(f"the sigmoid head needs output_dim=1, got {function.output_dim}")
+        if not math.isfinite(init_log_std):
+            raise ValueError(f"init_log_std must be finite, got {init_log_std}")
+        if parametric is not None:
+            _check_parametric(parametric, function.input_dim, function.output_dim)
         normalizer = normalizer or ObservationNormalizer.identity(function.input_dim)
         if normalizer.loc.numel() != function.input_dim:
             raise ValueError(
@@ -348,11 +370,16 @@ def make_kernel_actor(
     Returns:
         An actor writing ``"action"`` (in the spec's encoding) and ``"action_log_prob"``.
     """
-    space = (
-        action_space
-        if isinstance(action_space, ActionSpace)
-        else ActionSpace.from_spec(action_space)
-    )
+    if not (isinstance(observation_key, str) and observation_key):
+        raise ValueError(f"observation_key must be a non-empty str, got {observation_key!r}")
+    if isinstance(action_space, ActionSpace):
+        space = action_space
+    elif isinstance(action_space, TensorSpec):
+        space = ActionSpace.from_spec(action_space)
+    else:
+        raise TypeError(
+            f"action_space must be an ActionSpace or a torchrl TensorSpec, got {action_space!r}"
+        )
     head, output_dim = resolve_head(space, head)
     function = RKHSFunction(
         kernel,
@@ -410,6 +437,27 @@ def make_kernel_actor(
     return actor.to(device) if device is not None else actor
 
 
+def check_fits(actor: ProbabilisticActor, env: EnvBase) -> None:
+    """ValueError unless the actor (built by ``make_kernel_actor``) reads the env's observation
+    size and acts in its action space: a policy evaluated on another env is refused. An actor
+    holding no ``KernelPolicy`` (any other torchrl actor) is not checked."""
+    policy = next((m for m in actor.modules() if isinstance(m, KernelPolicy)), None)
+    if policy is None:
+        return
+    key = policy.in_keys[0]
+    if key not in env.observation_spec.keys(True):
+        raise ValueError(f"the env has no {key!r} observation for the policy to read")
+    d = int(env.observation_spec[key].shape[-1])
+    single = env.action_spec[(0,) * env.batch_dims] if env.batch_dims else env.action_spec
+    space = ActionSpace.from_spec(single)
+    mine = policy.action_space
+    if d != policy.function.input_dim or (mine is not None and mine != space):
+        raise ValueError(
+            f"the policy (observation size {policy.function.input_dim}, action space {mine}) "
+            f"does not fit the env (observation size {d}, action space {space})"
+        )
+
+
 @torch.no_grad()
 def predict(
     actor: ProbabilisticActor, observation: np.ndarray | Tensor, deterministic: bool = True
@@ -423,7 +471,12 @@ def predict(
     """
     policy = policy_of(actor)
     d = policy.function.input_dim
-    obs = torch.as_tensor(np.asarray(observation), dtype=policy.function.centres.dtype)
+    array = (
+        observation.cpu().numpy() if isinstance(observation, Tensor) else np.asarray(observation)
+    )
+    if array.dtype.kind not in "iuf":
+        raise ValueError(f"observation must be real numbers, got {array.dtype} ({array!r:.60})")
+    obs = torch.as_tensor(array, dtype=policy.function.centres.dtype)
     if obs.shape[-1:] != (d,) or obs.ndim > 2:
         raise ValueError(f"observation must have shape [{d}] or [B, {d}], got {tuple(obs.shape)}")
     if not torch.isfinite(obs).all():

@@ -7,6 +7,7 @@ function per output (per action for a softmax policy). The RKHS of such function
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable
 
 import torch
@@ -17,6 +18,7 @@ from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, inner_product
 from kernel_rl.kernel_sum.grid import MAX_DIM
 from kernel_rl.kernel_sum.tree import tree_supports
 from kernel_rl.kernels import Kernel
+from kernel_rl.resources import check_device, check_memory
 
 __all__ = ["Backend", "RKHSFunction"]
 
@@ -69,13 +71,19 @@ class RKHSFunction(nn.Module):
         super().__init__()
         if not isinstance(kernel, Kernel):
             raise TypeError(f"kernel must be a kernel_rl Kernel, got {type(kernel).__name__}")
-        for name, value in (("input_dim", input_dim), ("output_dim", output_dim)):
-            if int(value) != value or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value}")
-        if int(capacity) != capacity or capacity < 1:
-            raise ValueError(f"capacity must be a positive integer, got {capacity}")
-        if block < 1:
-            raise ValueError(f"block must be >= 1, got {block}")
+        for name, value in (
+            ("input_dim", input_dim), ("output_dim", output_dim), ("capacity", capacity),
+            ("block", block),
+        ):  # fmt: skip
+            ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+            if not (ok and value >= 1):
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        dtype = dtype or torch.get_default_dtype()
+        if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise TypeError(f"dtype must be a floating torch dtype, got {dtype!r}")
+        check_device(device)
+        itemsize = torch.empty((), dtype=dtype).element_size()
+        check_memory(capacity * (input_dim + output_dim) * itemsize, f"capacity={capacity} kernels")
         if kernel.input_dim is not None and kernel.input_dim != input_dim:
             raise ValueError(f"input_dim={input_dim} but the kernel has d={kernel.input_dim}")
         check_tolerance(backend, atol, tol)
@@ -85,7 +93,6 @@ class RKHSFunction(nn.Module):
             )
         if backend == "grid" and input_dim > MAX_DIM:
             raise ValueError(f"backend='grid' serves d <= {MAX_DIM}, got input_dim={input_dim}")
-        dtype = dtype or torch.get_default_dtype()
         self.kernel = kernel.to(device)
         self.block = int(block)
         self.backend, self.atol, self.tol = backend, float(atol), float(tol)
@@ -146,9 +153,19 @@ class RKHSFunction(nn.Module):
 
     # ------------------------------------------------------------- evaluation
     def forward(self, y: Tensor) -> Tensor:
-        """f(y): y [..., d] -> [..., A]; 0 for an empty function."""
-        if y.shape[-1] != self.input_dim:
+        """f(y): y [..., d] -> [..., A]; 0 for an empty function. y is a real tensor on f's
+        device, finite (ValueError or TypeError otherwise); FloatingPointError if the kernel
+        arithmetic overflows (|y| near the square root of the dtype's largest number)."""
+        if not isinstance(y, Tensor):
+            raise TypeError(f"y must be a torch.Tensor, got {type(y).__name__}")
+        if y.ndim == 0 or y.shape[-1] != self.input_dim:
             raise ValueError(f"y must have last dimension d={self.input_dim}, got {tuple(y.shape)}")
+        if y.is_complex() or y.dtype == torch.bool:
+            raise TypeError(f"y must be real numbers, got dtype {y.dtype}")
+        if y.device != self.centres.device:
+            raise ValueError(f"y is on {y.device}, f on {self.centres.device}")
+        if not torch.isfinite(y).all():
+            raise ValueError("y contains NaN or inf")
         flat = y.reshape(-1, self.input_dim).to(self.centres.dtype)
         c, a = self.active_centres, self.active_coefficients
         self.last_backend = name = pick(
@@ -156,19 +173,24 @@ class RKHSFunction(nn.Module):
             c.device, self.atol > 0 or self.tol > 0,
         )  # fmt: skip
         if name == "dense":
-            return make_sum(name, self.kernel, c, a, 0.0, 0.0, self.block)(flat).reshape(
-                *y.shape[:-1], self.output_dim
+            out = make_sum(name, self.kernel, c, a, 0.0, 0.0, self.block)(flat)
+        else:
+            t = self._index
+            if (
+                t is None
+                or t[0] != name
+                or t[1].shape != c.shape
+                or not (torch.equal(t[1], c) and torch.equal(t[2], a))
+            ):
+                index = make_sum(name, self.kernel, c, a, self.atol, self.tol, self.block)
+                t = self._index = (name, c.clone(), a.clone(), index)
+            out = t[3](flat)
+        if not torch.isfinite(out).all():  # finite terms and inputs: the arithmetic overflowed
+            raise FloatingPointError(
+                f"f(y) overflowed in {flat.dtype} (|y| up to {float(flat.abs().max()):.3g}): "
+                "inputs this large need float64 or normalised observations"
             )
-        t = self._index
-        if (
-            t is None
-            or t[0] != name
-            or t[1].shape != c.shape
-            or not (torch.equal(t[1], c) and torch.equal(t[2], a))
-        ):
-            index = make_sum(name, self.kernel, c, a, self.atol, self.tol, self.block)
-            t = self._index = (name, c.clone(), a.clone(), index)
-        return t[3](flat).reshape(*y.shape[:-1], self.output_dim)
+        return out.reshape(*y.shape[:-1], self.output_dim)
 
     def inner(self, other: RKHSFunction) -> Tensor:
         """<f, g>_H = sum_j b_j . f(c'_j), a scalar tensor; exact whatever the backend."""

@@ -7,6 +7,7 @@ to run code, and rebuilds the actor with ``make_kernel_actor``.
 
 from __future__ import annotations
 
+import math
 import os
 import pickletools
 import tempfile
@@ -122,17 +123,44 @@ def save_policy(actor: ProbabilisticActor, path: str | Path) -> Path:
     return atomic_save(policy_record(actor), path)
 
 
+_NUMBER = (int, float)
+#: the build-config keys of a policy record (``make_kernel_actor``'s arguments) with their types
+#: (keys absent in older files have defaults: ``actor_from_record``), and the buffers' dtypes
+CONFIG_TYPES: dict[str, tuple[type, ...]] = {
+    "action_space": (dict,), "observation_dim": (int,), "kernel": (dict,), "capacity": (int,),
+    "head": (str,), "init_log_std": _NUMBER, "observation_key": (str,), "backend": (str,),
+    "atol": _NUMBER, "dtype": (str,), "parametric": (bool,),
+}  # fmt: skip
+OPTIONAL_TYPES: dict[str, tuple[type, ...]] = {"mean_bound": (*_NUMBER, type(None)),
+                                               "tol": _NUMBER}  # fmt: skip
+DTYPES = ("float16", "bfloat16", "float32", "float64")
+
+
 def check_record(record: dict) -> None:
-    """ValueError, before anything is allocated, unless the record's capacity is in
-    ``policy.capacity``'s range, its kernel buffers have the shapes its config says, every
-    floating tensor is finite and the normaliser's scale is > 0."""
+    """ValueError, before anything is allocated, unless the record's config has every key, a
+    capacity in ``policy.capacity``'s range and a floating dtype, its kernel buffers have the
+    shapes its config says and a count within the capacity, every floating tensor is finite and
+    the normaliser's scale is > 0."""
     from kernel_rl.config import RANGES
 
-    c, state = record["config"], record["state_dict"]
+    c, state = record.get("config"), record.get("state_dict")
+    if not (isinstance(c, dict) and isinstance(state, dict)):
+        raise ValueError("the policy record needs a 'config' dict and a 'state_dict' dict")
+    if missing := [k for k in CONFIG_TYPES if k not in c]:
+        raise ValueError(f"the policy's config lacks {missing}")
+    for key, types in {**CONFIG_TYPES, **OPTIONAL_TYPES}.items():
+        value = c.get(key, 0.0)
+        wrong = not isinstance(value, types) or (bool not in types and isinstance(value, bool))
+        if wrong or (isinstance(value, float) and not math.isfinite(value)):
+            raise ValueError(f"the policy's config has {key}={value!r}, not a valid {key}")
     capacity, d = c["capacity"], c["observation_dim"]
     low, high = RANGES["policy.capacity"][:2]
     if not (isinstance(capacity, int) and low < capacity <= high):
         raise ValueError(f"the policy's capacity {capacity!r} is not an int in ({low}, {high:g}]")
+    if not (isinstance(d, int) and d >= 1):
+        raise ValueError(f"the policy's observation_dim {d!r} is not a positive int")
+    if c["dtype"] not in DTYPES:
+        raise ValueError(f"the policy's dtype {c['dtype']!r} is not one of {list(DTYPES)}")
     for key, value in state.items():
         if not isinstance(value, torch.Tensor):
             raise ValueError(f"the policy's {key} is not a tensor")
@@ -143,6 +171,13 @@ def check_record(record: dict) -> None:
                 f"the policy's {key} has shape {tuple(value.shape)}, its config says "
                 f"[capacity, observation_dim] = [{capacity}, {d}]"
             )
+        if key.endswith("function.coefficients") and value.shape[:1] != (capacity,):
+            raise ValueError(
+                f"the policy's {key} has shape {tuple(value.shape)}, its config says "
+                f"[capacity, outputs] = [{capacity}, ...]"
+            )
+        if key.endswith("function.count") and not (value.numel() == 1 and 0 <= value <= capacity):
+            raise ValueError(f"the policy's {key} {value.tolist()} is not in [0, {capacity}]")
         if key.endswith("normalizer.scale") and (value <= 0).any():
             raise ValueError(f"the policy's {key} must be > 0")
 
@@ -161,28 +196,42 @@ def actor_from_record(
             "parametric= (its weights are loaded from the file)"
         )
     space = c["action_space"]
-    space = ActionSpace(
-        space["encoding"],
-        space["n"],
-        None if space["low"] is None else tuple(space["low"]),
-        None if space["high"] is None else tuple(space["high"]),
-    )
-    actor = make_kernel_actor(
-        space,
-        c["observation_dim"],
-        kernel_from_config(c["kernel"]),
-        capacity=c["capacity"],
-        head=c["head"],
-        parametric=parametric if c["parametric"] else None,
-        init_log_std=c["init_log_std"],
-        mean_bound=c.get("mean_bound"),  # absent in files written before it existed: unbounded
-        observation_key=c["observation_key"],
-        backend=c["backend"],
-        atol=c["atol"],
-        tol=c.get("tol", 0.0),  # absent in files written before it existed: exact in f units
-        dtype=getattr(torch, c["dtype"]),
-    )
-    actor.load_state_dict(record["state_dict"])
+    try:
+        space = ActionSpace(
+            space["encoding"],
+            space["n"],
+            None if space["low"] is None else tuple(space["low"]),
+            None if space["high"] is None else tuple(space["high"]),
+        )
+    except (KeyError, TypeError) as err:
+        raise ValueError(f"the policy's action_space {space!r} is malformed ({err})") from None
+    try:
+        kernel = kernel_from_config(c["kernel"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"the policy's kernel {c['kernel']!r} is not valid: {err}") from None
+    try:
+        actor = make_kernel_actor(
+            space,
+            c["observation_dim"],
+            kernel,
+            capacity=c["capacity"],
+            head=c["head"],
+            parametric=parametric if c["parametric"] else None,
+            init_log_std=c["init_log_std"],
+            mean_bound=c.get("mean_bound"),  # absent in files written before it existed: unbounded
+            observation_key=c["observation_key"],
+            backend=c["backend"],
+            atol=c["atol"],
+            tol=c.get("tol", 0.0),  # absent in files written before it existed: exact in f units
+            dtype=getattr(torch, c["dtype"]),
+        )
+    except (TypeError, ValueError) as err:  # a value the actor's own checks refuse
+        raise ValueError(f"the policy's config cannot build an actor: {err}") from None
+    try:
+        actor.load_state_dict(record["state_dict"])
+    except RuntimeError as err:  # missing, unexpected or misshapen keys
+        lines = [ln.strip() for ln in str(err).splitlines()[1:] if ln.strip()]
+        raise ValueError(f"the policy's state does not fit its config: {' '.join(lines)}") from None
     return actor.to(device) if device is not None else actor
 
 

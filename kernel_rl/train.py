@@ -12,9 +12,9 @@ import json
 import math
 import os
 import signal
-import tempfile
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -26,6 +26,9 @@ from torchrl.modules import ProbabilisticActor
 from tqdm import tqdm
 
 from kernel_rl import builders
+
+if sys.platform != "win32":
+    import fcntl
 from kernel_rl.builders import Parts
 from kernel_rl.checkpoint import (
     FILENAME,
@@ -43,18 +46,22 @@ from kernel_rl.plots import plot_learning_curve, plot_policy_slice
 __all__ = ["run", "train_iteration", "episodes_mask"]
 
 
-#: the files that mark a directory as holding a run
+#: the files that mark a directory as holding a run, and the lock a running process holds
 RUN_FILES = (FILENAME, "summary.json", "config.yaml")
+LOCK = ".lock"
 
 
-def output_dir(cfg: DictConfig) -> Path:
-    """The run's own directory, created and checked writable before anything is built:
+@contextmanager
+def owned_dir(cfg: DictConfig) -> Iterator[Path]:
+    """The run's own directory, created, locked and checked before anything is built:
     ``run_dir`` if set (``run_dir/<job number>`` for each job of a ``-m`` sweep), else Hydra's
     run dir (unique per process: time to the microsecond and the pid; version_base 1.3 does not
     chdir), else a fresh ``outputs/python/<time>-<pid>`` outside Hydra.
 
-    A directory that already holds a run (``RUN_FILES``) is refused unless ``resume`` points at
-    it (the directory or its checkpoint): a run never overwrites another's files."""
+    The directory is locked (an exclusive ``flock`` on ``.lock``, released when the run ends or
+    its process dies) so that two processes never write into one; a directory that already
+    holds a run (``RUN_FILES``) is refused unless ``resume`` points at it (the directory or its
+    checkpoint): a run never overwrites another's files."""
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
 
@@ -67,19 +74,26 @@ def output_dir(cfg: DictConfig) -> Path:
     else:
         stamp = time.strftime("%Y-%m-%d_%H-%M-%S") + f"-{time.time_ns() % 10**9:09d}"
         path = Path("outputs") / "python" / f"{stamp}-{os.getpid()}"
-    held = [name for name in RUN_FILES if (path / name).exists()]
-    if held and not _resumes(cfg.resume, path):
-        raise ValueError(
-            f"run_dir={path} already holds a run ({', '.join(held)}): pass resume={path} to "
-            "continue it, or choose another run_dir"
-        )
     try:
         path.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=path):
-            pass
+        lock = open(path / LOCK, "a")  # noqa: SIM115 (held open for the run, closed below)
     except OSError as err:
         raise ValueError(f"run_dir={path} is not a writable directory: {err}") from None
-    return path
+    with lock:
+        if sys.platform != "win32":
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise ValueError(
+                    f"run_dir={path} is in use by another running process: choose another run_dir"
+                ) from None
+        held = [name for name in RUN_FILES if (path / name).exists()]
+        if held and not _resumes(cfg.resume, path):
+            raise ValueError(
+                f"run_dir={path} already holds a run ({', '.join(held)}): pass resume={path} "
+                "to continue it, or choose another run_dir"
+            )
+        yield path
 
 
 def _resumes(resume: str | None, path: Path) -> bool:
@@ -421,7 +435,15 @@ def run(
     benchmark that evaluates the policy in its own loop; it must not change the actor."""
     cfg = validate(cfg)
     size_threads(cfg)
-    run_dir = output_dir(cfg)
+    with owned_dir(cfg) as run_dir:
+        return _train(cfg, run_dir, on_iteration)
+
+
+def _train(
+    cfg: DictConfig,
+    run_dir: Path,
+    on_iteration: Callable[[ProbabilisticActor, TrainState], None] | None,
+) -> float:
     torch.manual_seed(cfg.seed)
     parts = builders.build(cfg, run_dir)
     state = restore(parts, cfg) if cfg.resume else TrainState()

@@ -172,7 +172,7 @@ def test_check_env_specs(name):
 def test_batched_gym_env_and_bad_name():
     env = make_env("CartPole-v1", batch_size=3, seed=0)
     assert env.batch_size == (3,)
-    with pytest.raises(ValueError, match="unknown env"):
+    with pytest.raises(ValueError, match="neither a project env nor a gymnasium id"):
         make_env("NoSuchEnv-v9")
     with pytest.raises(ValueError, match="num_actions"):
         make_env("mountain_car", num_actions=4)
