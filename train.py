@@ -6,10 +6,12 @@ Examples:
     python train.py -m kernel.lengthscale=0.1,0.2 seed=0,1,2
 """
 
+import sys
+
 import hydra
 from omegaconf import DictConfig
 
-from kernel_rl.config import register_configs
+from kernel_rl.config import check_plugins, register_configs
 from kernel_rl.train import run
 
 register_configs()
@@ -21,4 +23,8 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
+    try:
+        check_plugins(sys.argv[1:])
+    except ValueError as err:
+        sys.exit(f"Error: {err}")
     main()

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import importlib.util
 import json
 import os
 import platform
@@ -511,6 +512,10 @@ def main(argv: list[str] | None = None) -> None:
                       "host": host, "jobs": args.jobs, "runs": 0, "wall_s": 0.0}  # fmt: skip
         data.setdefault("invocations", []).append(invocation)
         wanted = set(args.learners.split(",")) if args.learners else set(LEARNERS)
+        missing = [m for m in ("stable_baselines3", "rl_zoo3", "rliable")
+                   if wanted & {"ppo", "sac"} and importlib.util.find_spec(m) is None]  # fmt: skip
+        if missing:
+            parser.error(f'the peers need {missing}: pip install -e ".[bench]"')
         jobs = [{"task": n, "learner": l, "seed": s,
                  "budget": min(budget_of[n], MAX_BUDGET.get(l, budget_of[n]))}
                 for n in names for l in learners_for(n, known[n]) if l in wanted

@@ -47,6 +47,7 @@ __all__ = [
     "validate",
     "register_configs",
     "SweepCheck",
+    "check_plugins",
 ]
 
 
@@ -536,6 +537,26 @@ def _sizes(cfg: DictConfig, d: int) -> None:
         f"env.batch_size x steps x workers = {frames} frames per batch (d={d}, with {kept} "
         "stored batches; lower env.batch_size or env.max_steps)",
     )
+
+
+#: command-line choices that need a Hydra plugin, with the module it installs and the extra
+PLUGINS = {
+    "hparams_search=": ("hydra_plugins.hydra_optuna_sweeper", "distributed"),
+    "hydra/launcher=ray_local": ("hydra_plugins.hydra_ray_launcher", "distributed"),
+    "hydra/launcher=slurm": ("hydra_plugins.hydra_submitit_launcher", "distributed"),
+}
+
+
+def check_plugins(argv: Sequence[str]) -> None:
+    """ValueError naming the extra to install when a command line picks a Hydra plugin that is
+    not installed (Hydra itself would only say that it cannot find the config group option)."""
+    for arg in argv:
+        for prefix, (module, extra) in PLUGINS.items():
+            if arg.lstrip("+~").startswith(prefix) and importlib.util.find_spec(module) is None:
+                raise ValueError(
+                    f"{arg} needs the {module.split('.')[-1]} Hydra plugin: "
+                    f'pip install -e ".[{extra}]"'
+                )
 
 
 class SweepCheck(Callback):

@@ -300,6 +300,17 @@ def test_lengthscale_of_the_wrong_dimension_names_the_key(train_cfg):
         run(train_cfg("kernel.lengthscale=[0.1,0.2,0.3]"))
 
 
+def test_a_missing_hydra_plugin_names_its_extra(monkeypatch):
+    from kernel_rl import config
+
+    monkeypatch.setattr(config.importlib.util, "find_spec", lambda name: None)
+    with pytest.raises(
+        ValueError, match=r'hydra_optuna_sweeper .*pip install -e "\.\[distributed\]"'
+    ):
+        config.check_plugins(["-m", "hparams_search=mountain_car_optuna"])
+    config.check_plugins(["seed=1", "hydra/launcher=joblib_local"])  # joblib: a core dependency
+
+
 def test_invalid_config_through_train_py_fails_before_training(tmp_path):
     out = train(tmp_path, "kernel.lengthscale=-0.5", check=False)
     assert out.returncode != 0 and "kernel.lengthscale" in out.stderr
