@@ -17,6 +17,7 @@ comparison is a paired difference per path (``envs.portfolio.paired``). Measured
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import matplotlib
@@ -42,6 +43,9 @@ REWARDS = {
 }
 #: the reference every gain is also quoted against, and the ceiling
 BUY_AND_HOLD, CEILING = "buy_and_hold_constrained", "merton_constrained"
+#: the reset seed of the reported evaluation paths: disjoint from the default ``eval.seed``
+#: (12345), whose paths the experiments' settings were chosen on
+REPORT_EVAL_SEED = 20_000_000
 
 #: the learners compared: overrides of the experiment and the rewards they run for; each row
 #: adds one lever to the one before (the fourth swaps the third's direction and step), and the
@@ -95,10 +99,12 @@ def ceilings(cfg: DictConfig) -> list[dict]:
 def measure(out: Path, seeds: list[int], extra: list[str]) -> dict:
     """Train every lever for both rewards over ``seeds``; the first seed of the defaults also
     draws the policy figures (from its checkpoint, not kept in the report)."""
+    extra = [f"eval.seed={REPORT_EVAL_SEED}", *extra]
     cfg = compose_config(["experiment=portfolio_paper", *extra])
     # every option of the env the runs used, its defaults included (mu, v_hat, vol_noise, ...)
     options = PortfolioEnv(1, **OmegaConf.to_container(cfg.env.options, resolve=True)).options
-    data: dict = {"options": options, "ceilings": ceilings(cfg), "levers": {}}
+    data: dict = {"options": options, "ceilings": ceilings(cfg), "levers": {},
+                  "eval_seed": REPORT_EVAL_SEED}  # fmt: skip
     for reward, (experiment, _, _) in REWARDS.items():
         rows = []
         for i, (name, (overrides, rewards)) in enumerate(LEVERS.items()):
@@ -142,6 +148,23 @@ def _over_seeds(values: list[float], digits: int = 4) -> str:
     return f"{mean:+.{digits}f} ± {fmt(half, digits)}"
 
 
+def seeds_and_paths(gains: list[dict]) -> tuple[float, float]:
+    """(mean, 95% half-width) of a paired gain over seeds that counts the noise of the shared
+    evaluation paths too. Each seed's gain carries its own 95% interval over the paths; the
+    paths are the same for every seed, so that noise does not average out over seeds: the
+    path half-width of the seed mean is at most the mean of the seeds' (the standard error of an
+    average is at most the average standard error), added in quadrature to the t-interval over
+    seeds (a conservative interval)."""
+    mean, between = ci95([g["mean"] for g in gains])
+    paths = float(np.mean([(g["ci_high"] - g["ci_low"]) / 2 for g in gains]))
+    return float(mean), math.hypot(between or 0.0, paths)
+
+
+def _over_seeds_and_paths(gains: list[dict]) -> str:
+    mean, half = seeds_and_paths(gains)
+    return f"{mean:+.4f} ± {half:.4f}"
+
+
 def targets(data: dict) -> list[str]:
     """The issue's targets on the defaults (the last lever row), met or not, with the numbers:
     ci_low > 0 over seeds for both rewards, and >= 50% of Merton's gain for the Sharpe reward."""
@@ -149,13 +172,14 @@ def targets(data: dict) -> list[str]:
     for reward, what in (("sharpe", "Sharpe"), ("log", "log-wealth")):
         _, metric, reference = REWARDS[reward]
         seeds = data["levers"][reward][-1]["seeds"]
-        mean, half = ci95([_gain(x["final"], reference, metric)["mean"] for x in seeds])
-        low, high = mean - (half or float("inf")), mean + (half or float("inf"))
+        mean, half = seeds_and_paths([_gain(x["final"], reference, metric) for x in seeds])
+        low, high = mean - half, mean + half
         ceiling = _mean([_ceiling(x["final"], reference, metric) for x in seeds])
         share = mean / ceiling
         line = (
             f"- {reward} reward, {len(seeds)} seeds: paired {what} gain over {reference} "
-            f"{mean:+.4f}, 95% interval over seeds [{low:+.4f}, {high:+.4f}] (target ci_low > 0: "
+            f"{mean:+.4f}, 95% interval over seeds and paths [{low:+.4f}, {high:+.4f}] (target "
+            "ci_low > 0: "
             f"{'met' if low > 0 else 'not met'}); {share:.0%} of the constrained Merton rule's "
             f"gain {ceiling:+.4f}"
         )
@@ -172,10 +196,16 @@ def lines(sec: dict) -> list[str]:
     first = data["levers"]["sharpe"][-1]["seeds"][0]["final"]
     o = data["options"]
     out = [
-        "## Portfolio (§4.2): paired gains on the same held-out paths",
+        "## Portfolio (§4.2): paired gains on the same evaluation paths",
         "",
         f"Measured: {sec['date']}. Every policy and reference is evaluated on the same "
-        f"{first['episodes']} held-out market paths (`eval.seed`), from the same start "
+        f"{first['episodes']} market paths (`eval.seed` "
+        + (
+            f"{data['eval_seed']}, disjoint from the default 12345 that settings were chosen on"
+            if "eval_seed" in data
+            else "12345: the paths the settings were chosen on"
+        )
+        + f"), from the same start "
         f"(`env.options.initial_position` {o['initial_position']}), so each gain is a paired "
         f"difference per path. Reading of the SDE: {o['vol_noise']} volatility noise "
         f"(`env.options.vol_noise`), mu = {o['mu']}, v_hat = {o['v_hat']}. `_constrained`: from "
@@ -206,7 +236,8 @@ def lines(sec: dict) -> list[str]:
             ]
     out += [
         "",
-        "### Learners (final evaluation; mean over seeds ± 95% interval over seeds)",
+        "### Learners (final evaluation; mean over seeds ± 95% interval: over seeds for the "
+        "Sharpe ratio, over seeds and the shared paths for the gains, `seeds_and_paths`)",
         "",
         "| reward | learner | seeds | Sharpe | Sharpe gain over B&H | seeds with ci_low > 0 | "
         "share of Merton's gain | log-wealth gain over best fixed | seeds with ci_low > 0 | "
@@ -223,8 +254,8 @@ def lines(sec: dict) -> list[str]:
             )
             out.append(
                 f"| {reward} | {r['name']} | {len(fin)} | {_over_seeds([f['sharpe'] for f in fin], 3)} | "
-                f"{_over_seeds([g['mean'] for g in sg])} | {sum(g['ci_low'] > 0 for g in sg)}/{len(sg)} | "
-                f"{share:.0%} | {_over_seeds([g['mean'] for g in lg])} | "
+                f"{_over_seeds_and_paths(sg)} | {sum(g['ci_low'] > 0 for g in sg)}/{len(sg)} | "
+                f"{share:.0%} | {_over_seeds_and_paths(lg)} | "
                 f"{sum(g['ci_low'] > 0 for g in lg)}/{len(lg)} | {r['seeds'][0]['env_steps']} | "
                 f"{float(np.median([x['wall_s'] for x in r['seeds']])):.0f} |"
             )

@@ -4,7 +4,7 @@
 
 1. ``ablation``: ``experiment=mountain_car_paper`` with each learner of ``ABLATION`` over the
    seeds: iterations, env steps and wall seconds until the greedy policy needs at most 1.05x the
-   reference optimum.
+   reference optimum, the greedy steps at the cap and whether the last 3 evaluations stay there.
 2. ``ppo``: PPO (``benchmarks/ppo_peer.py``) on the same env, starts and batch, with the env-step
    budget of the ablation's best learner.
 3. ``experiment=mountain_car_gym``: the checkpoint loaded with ``load_policy`` and run on
@@ -13,6 +13,14 @@
    utility) with each learner of ``portfolio_report.LEVERS``: paired gains over buy-and-hold, the
    best fixed level and the capped Merton rule on the same held-out paths, the Merton ceiling
    under each reading of the SDE, and Figures 4-7 (see ``benchmarks/portfolio_report.py``).
+
+Protocol: every setting (the rows, the configs' defaults) was chosen on seeds 0-9
+(``TRAINING_SEEDS``); every figure is measured on held-out seeds 100-109 (``REPORT_SEEDS``;
+``--seeds N`` takes the first N) and the portfolio on evaluation paths disjoint from those the
+settings were chosen on (``portfolio_report.REPORT_EVAL_SEED``). Ablation rows run to their cap
+and report the first near-optimal iteration, the greedy steps after the last iteration and the
+share of the last 3 evaluations that are near-optimal; portfolio intervals count the noise of the
+shared paths (``portfolio_report.seeds_and_paths``). Each row says which seeds it was measured on.
 
 Every figure and number in the report comes from a run of this script; sections not run again are
 re-rendered from ``reports/reproduce.json`` under the date and command that measured them.
@@ -45,6 +53,12 @@ from kernel_rl.config import compose_config, validate  # noqa: E402
 from kernel_rl.evaluation import rollout_episodes  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+#: every setting of the experiments (the ablation's rows, the configs' defaults) was chosen on
+#: seeds 0-9; every figure this script reports is measured on held-out seeds
+TRAINING_SEEDS = tuple(range(10))
+REPORT_SEEDS = tuple(range(100, 110))
+#: evaluations at the end of a run whose near-optimal share a row reports (does it stay there?)
+LAST = 3
 
 
 #: the ablation of the learner (issue [learn]): each row is experiment=mountain_car_paper with
@@ -96,8 +110,7 @@ def ablation(
             continue
         per_seed, cap = [], min(cap, 4) if quick else cap
         for seed in seeds:
-            extra = [*overrides, f"algorithm.iterations={cap}"]
-            extra += ["eval.every=1", "eval.stop_near_optimal=true"]
+            extra = [*overrides, f"algorithm.iterations={cap}", "eval.every=1"]
             d = train_seed(
                 out,
                 f"ablation/{len(rows)}",
@@ -106,24 +119,33 @@ def ablation(
                 plots=False,
                 experiment="mountain_car_paper",
             )
-            s, h = summary_of(d), history_of(d)
-            it = s["near_optimal_iteration"]
-            wall = sum(x["time/collect_s"] + x["time/update_s"] for x in h)
-            per_seed.append(
-                {
-                    "seed": seed,
-                    "near_optimal_iteration": it,
-                    "env_steps": s["env_steps"],
-                    "train_wall_s": wall,
-                    "final_greedy_steps": s["eval_steps_to_goal"],
-                    "s_per_iteration": wall / len(h),
-                    "curve": [(x["train/env_steps"], x.get("eval/steps_to_goal")) for x in h],
-                }
-            )
+            per_seed.append({"seed": seed, **seed_record(summary_of(d), history_of(d))})
         rows.append(
             {"name": name, "overrides": overrides, "cap": cap, "seeds": per_seed, "date": date}
         )
     return rows
+
+
+def seed_record(summary: dict, history: list[dict], optimum: int | None = None) -> dict:
+    """One seed of an ablation row, trained to its cap with a greedy evaluation per iteration:
+    the first near-optimal iteration with the env steps and train wall seconds up to it, the
+    greedy steps after the last iteration, and the share of the last ``LAST`` evaluations that
+    are near-optimal (<= 1.05 x the optimum)."""
+    limit = 1.05 * (envs.optimal_steps() if optimum is None else optimum)
+    it = summary["near_optimal_iteration"]
+    walls = [x["time/collect_s"] + x["time/update_s"] for x in history]
+    upto = history if it is None else history[:it]
+    steps = [x.get("eval/steps_to_goal") for x in history]
+    last = steps[-LAST:]
+    return {
+        "near_optimal_iteration": it,
+        "env_steps": upto[-1]["train/env_steps"],
+        "train_wall_s": sum(walls[: len(upto)]),
+        "final_greedy_steps": summary["eval_steps_to_goal"],
+        "last_near_optimal_share": sum(x is not None and x <= limit for x in last) / len(last),
+        "s_per_iteration": sum(walls) / len(history),
+        "curve": [(x["train/env_steps"], x.get("eval/steps_to_goal")) for x in history],
+    }
 
 
 def ablation_lines(rows: list[dict], peer: list[dict] | None, optimum: int) -> list[str]:
@@ -131,24 +153,36 @@ def ablation_lines(rows: list[dict], peer: list[dict] | None, optimum: int) -> l
         f"## Mountain Car ablation (paper variant; optimum {optimum} steps; near-optimal: <= "
         f"{1.05 * optimum:.0f} greedy steps from (-0.5, 0))",
         "",
-        "Each row is `experiment=mountain_car_paper` with the overrides shown, seeds "
-        f"{rows[0]['seeds'][0]['seed']}-{rows[0]['seeds'][-1]['seed']}, evaluated greedily after "
-        "every iteration and stopped at the first near-optimal evaluation (or the cap). "
-        "Env steps and train wall seconds (collection + update, evaluations excluded) are per "
-        "seed up to that point (or the cap); medians over the seeds that got there.",
+        "Each row is `experiment=mountain_car_paper` with the overrides shown, evaluated "
+        "greedily after every iteration. Env steps and train wall seconds (collection + update, "
+        "evaluations excluded) are per seed up to the first near-optimal evaluation (or the "
+        "cap); medians over the seeds that got there. Final: the greedy steps after the cap's "
+        f"last iteration (median; — when a seed's last policy misses the goal); last {LAST}: "
+        f"the share of each seed's last {LAST} evaluations that are near-optimal (mean over "
+        "seeds).",
         "",
-        "| learner | near-optimal seeds | iterations (median) | iterations per seed | env steps (median) | train wall s (median) | s / iteration |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| learner | seeds | near-optimal seeds | iterations (median) | iterations per seed | env steps (median) | train wall s (median) | final greedy steps (median) | last 3 near-optimal | s / iteration |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         got = [x for x in r["seeds"] if x["near_optimal_iteration"] is not None]
         its = [x["near_optimal_iteration"] for x in got]
         per = ", ".join(fmt(x["near_optimal_iteration"]) for x in r["seeds"])
+        # rows measured before runs went to their cap stopped at the first near-optimal
+        # evaluation: their last policy is not the cap's
+        capped = all("last_near_optimal_share" in x for x in r["seeds"])
+        finals = [x["final_greedy_steps"] for x in r["seeds"]] if capped else []
+        final = fmt(statistics.median(finals)) if finals and None not in finals else "—"
+        final = final if capped else "not measured"
+        shares = [x["last_near_optimal_share"] for x in r["seeds"]] if capped else []
+        held = f"{statistics.mean(shares):.0%}" if capped else "not measured"
         lines.append(
-            f"| {r['name']} (cap {r['cap']}) | {len(got)}/{len(r['seeds'])} | "
+            f"| {r['name']} (cap {r['cap']}) | {seed_range(r['seeds'])} | "
+            f"{len(got)}/{len(r['seeds'])} | "
             f"{fmt(statistics.median(its) if its else None)} | {per} | "
             f"{fmt(statistics.median([x['env_steps'] for x in got]) if got else None, 0)} | "
             f"{fmt(statistics.median([x['train_wall_s'] for x in got]) if got else None)} | "
+            f"{final} | {held} | "
             f"{statistics.mean(x['s_per_iteration'] for x in r['seeds']):.1f} |"
         )
     if peer:
@@ -167,6 +201,14 @@ def ablation_lines(rows: list[dict], peer: list[dict] | None, optimum: int) -> l
     ]
     lines += ["", "![ablation](mountain_car.png)", ""]
     return lines
+
+
+def seed_range(seeds: list[dict]) -> str:
+    """``first-last`` of a row's seeds, marked held out or training (where settings were chosen)."""
+    ids = [x["seed"] for x in seeds]
+    kind = "held out" if set(ids) <= set(REPORT_SEEDS) else (
+        "training" if set(ids) <= set(TRAINING_SEEDS) else "mixed")  # fmt: skip
+    return f"{ids[0]}-{ids[-1]} ({kind})"
 
 
 def ppo(out: Path, seeds: list[int], budget: int) -> list[dict]:
@@ -342,7 +384,9 @@ def main() -> None:
     wanted = [x for x in args.sections.split(",") if x]
     if bad := set(wanted) - set(SECTIONS):
         parser.error(f"unknown sections {sorted(bad)}: choose from {SECTIONS}")
-    seeds = list(range(2 if args.quick else args.seeds))
+    if not 1 <= args.seeds <= len(REPORT_SEEDS):
+        parser.error(f"--seeds must be in [1, {len(REPORT_SEEDS)}] (held-out seeds {REPORT_SEEDS})")
+    seeds = list(REPORT_SEEDS[: 2 if args.quick else args.seeds])
     ppo_seeds = seeds[: args.ppo_seeds] if args.ppo_seeds else seeds
     short = ["algorithm.iterations=4"] if args.quick else []
     command = "python benchmarks/reproduce.py " + " ".join(sys.argv[1:])

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import statistics
 from pathlib import Path
 
@@ -40,8 +41,10 @@ def train_seed(
     experiment: str | None = None,
 ) -> Path:
     """Train one seed of an experiment (``name`` by default; "" for none) into
-    ``out/runs/<name>/<seed>``; returns that dir."""
+    ``out/runs/<name>/<seed>``, replacing an earlier measurement there; returns that dir."""
     d = out / "runs" / name / str(seed)
+    if d.exists():  # the report's own run tree: a section measured again replaces its runs
+        shutil.rmtree(d)
     experiment = name if experiment is None else experiment
     common = [f"seed={seed}", "logger.progress=false", f"plots={plots}"]
     common += [f"experiment={experiment}"] if experiment else []

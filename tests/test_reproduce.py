@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,3 +51,66 @@ def test_the_report_quotes_the_gym_gap_and_the_control_curves():
     data = {"date": "d", "seeds": [0], "iterations": 4, "envs": {"pendulum": {"v": row}}}
     text = "\n".join(reproduce.control_lines(data))
     assert "| pendulum | v (`a=1`) | -500.0 | -200.0 | -250.0 | 50.0 |" in text
+
+
+def _benchmarks():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import portfolio_report
+    import reproduce
+
+    return reproduce, portfolio_report
+
+
+def test_a_seed_record_reports_the_first_near_optimal_the_final_and_the_last_3():
+    """Trained to the cap: the first near-optimal iteration with the env steps and wall up to it,
+    the greedy steps after the last iteration, and the near-optimal share of the last 3."""
+    reproduce, _ = _benchmarks()
+    steps = [200, 105, 110, 104, 150]  # optimum 100: near-optimal is <= 105
+    history = [{"train/env_steps": 1000 * (i + 1), "time/collect_s": 1.0, "time/update_s": 2.0,
+                "eval/steps_to_goal": s} for i, s in enumerate(steps)]  # fmt: skip
+    r = reproduce.seed_record(
+        {"near_optimal_iteration": 2, "eval_steps_to_goal": 150}, history, optimum=100
+    )
+    assert (r["near_optimal_iteration"], r["env_steps"], r["train_wall_s"]) == (2, 2000, 6.0)
+    assert r["final_greedy_steps"] == 150
+    assert r["last_near_optimal_share"] == 1 / 3  # 110, 104, 150
+    never = reproduce.seed_record(
+        {"near_optimal_iteration": None, "eval_steps_to_goal": None},
+        [{**h, "eval/steps_to_goal": None} for h in history], optimum=100,
+    )  # fmt: skip
+    assert never["env_steps"] == 5000 and never["last_near_optimal_share"] == 0
+
+
+def test_the_seeds_and_paths_interval_covers_a_bootstrap_over_both():
+    """Seeds sharing one set of evaluation paths: the interval of seeds_and_paths is at least as
+    wide as a two-level bootstrap (seeds, then the shared paths) of the same gains."""
+    _, portfolio_report = _benchmarks()
+    rng = np.random.default_rng(0)
+    seeds, paths = 5, 400
+    path_effect = rng.normal(0, 0.2, paths)  # shared by every seed
+    gains = np.array([0.05 + rng.normal(0, 0.02) + path_effect + rng.normal(0, 0.1, paths)
+                      for _ in range(seeds)])  # fmt: skip
+    per_seed = []
+    for g in gains:
+        half = 1.96 * g.std(ddof=1) / np.sqrt(paths)
+        per_seed.append({"mean": g.mean(), "ci_low": g.mean() - half, "ci_high": g.mean() + half})
+    mean, half = portfolio_report.seeds_and_paths(per_seed)
+    boot = []
+    for _ in range(2000):
+        s = rng.integers(0, seeds, seeds)
+        p = rng.integers(0, paths, paths)
+        boot.append(gains[s][:, p].mean())
+    low, high = np.quantile(boot, [0.025, 0.975])
+    assert mean == pytest.approx(gains.mean())
+    assert half >= (high - low) / 2
+    between = 2.78 * gains.mean(1).std(ddof=1) / np.sqrt(seeds)  # the t-interval alone
+    assert half > between  # the path noise is counted
+
+
+def test_the_reported_seeds_are_held_out():
+    reproduce, portfolio_report = _benchmarks()
+    assert not set(reproduce.REPORT_SEEDS) & set(reproduce.TRAINING_SEEDS)
+    assert portfolio_report.REPORT_EVAL_SEED != 12345  # the default eval.seed settings met
+    row = [{"seed": s} for s in reproduce.REPORT_SEEDS[:3]]
+    assert reproduce.seed_range(row) == "100-102 (held out)"
+    assert reproduce.seed_range([{"seed": 0}, {"seed": 9}]) == "0-9 (training)"
