@@ -596,6 +596,20 @@ def test_the_objective_ranks_a_faster_controller_higher(tmp_path, train_cfg):
         validate(compose_config(["eval.objective=steps"]))
 
 
+def test_a_running_process_holds_its_run_dir(tmp_path, train_cfg):
+    """While a run holds its directory's lock, another run there is refused, even before the
+    first has written a file; the lock goes with the run."""
+    from kernel_rl.train import owned_dir
+
+    cfg = validate(train_cfg("algorithm.iterations=1", run="busy"))
+    with owned_dir(cfg) as path:
+        assert list(path.iterdir()) == [path / ".lock"]
+        with pytest.raises(ValueError, match="in use by another running process"):
+            run(train_cfg("algorithm.iterations=1", run="busy"))
+    run(train_cfg("algorithm.iterations=1", run="busy"))  # released: the directory is free
+    assert (tmp_path / "busy" / "summary.json").is_file()
+
+
 def test_a_run_owns_its_directory(tmp_path, train_cfg):
     """A run_dir that holds a run is refused before anything is built (its files untouched)
     unless resume= points at it; a run_dir that cannot be written is refused up front."""
