@@ -147,6 +147,7 @@ def test_a_generated_policy_file_is_refused_or_predicts_a_valid_action(
     valid_action(policy)
 
 
+@pytest.mark.filterwarnings("ignore:observation outside the env's declared bounds")
 @settings(max_examples=60, deadline=None)
 @given(obs=hnp.arrays(
     dtype=st.sampled_from([np.float32, np.float64, np.int64, np.bool_, np.complex64]),
