@@ -187,8 +187,9 @@ class RKHSFunction(nn.Module):
             out = t[3](flat)
         if not torch.isfinite(out).all():  # finite terms and inputs: the arithmetic overflowed
             raise FloatingPointError(
-                f"f(y) overflowed in {flat.dtype} (|y| up to {float(flat.abs().max()):.3g}): "
-                "inputs this large need float64 or normalised observations"
+                f"f(y) is not finite for finite y and terms: the kernel arithmetic overflowed in "
+                f"{flat.dtype} (|y| up to {float(flat.abs().max()):.3g}, {self.kernel}); large "
+                "inputs need float64 or normalised observations"
             )
         return out.reshape(*y.shape[:-1], self.output_dim)
 

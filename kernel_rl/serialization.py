@@ -139,9 +139,9 @@ DTYPES = ("float16", "bfloat16", "float32", "float64")
 def check_record(record: dict) -> None:
     """ValueError, before anything is allocated, unless the record's config has every key, a
     capacity in ``policy.capacity``'s range and a floating dtype, its kernel buffers have the
-    shapes its config says and a count within the capacity, every floating tensor is finite and
-    the normaliser's scale is > 0."""
-    from kernel_rl.config import RANGES
+    shapes its config says and a count within the capacity, every floating tensor is finite,
+    the normaliser's scale is > 0 and every lengthscale in ``LENGTHSCALE_RANGE``."""
+    from kernel_rl.config import LENGTHSCALE_RANGE, RANGES
 
     c, state = record.get("config"), record.get("state_dict")
     if not (isinstance(c, dict) and isinstance(state, dict)):
@@ -180,6 +180,11 @@ def check_record(record: dict) -> None:
             raise ValueError(f"the policy's {key} {value.tolist()} is not in [0, {capacity}]")
         if key.endswith("normalizer.scale") and (value <= 0).any():
             raise ValueError(f"the policy's {key} must be > 0")
+        if (
+            key.endswith("lengthscale")
+            and not ((value >= LENGTHSCALE_RANGE[0]) & (value <= LENGTHSCALE_RANGE[1])).all()
+        ):
+            raise ValueError(f"the policy's {key} must be in {list(LENGTHSCALE_RANGE)}")
 
 
 def actor_from_record(

@@ -472,6 +472,10 @@ def file_cases() -> list[Case]:
         ),
         "normaliser scale 0": (set_in(STATE + "normalizer.scale", lambda t: t * 0), "scale"),
         "normaliser scale < 0": (set_in(STATE + "normalizer.scale", lambda t: -t), "scale"),
+        "a lengthscale buffer of 0": (
+            set_in(STATE + "function.kernel.lengthscale", lambda t: t * 0),
+            "lengthscale",
+        ),
         "normaliser loc NaN": (set_in(STATE + "normalizer.loc", lambda t: t * float("nan")), "loc"),
         "centres of the wrong shape": (
             set_in(STATE + "function.centres", lambda t: t[:, :1]),

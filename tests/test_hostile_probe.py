@@ -8,7 +8,7 @@ import hostile_probe as hp
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from omegaconf import open_dict
@@ -125,6 +125,8 @@ REPLACEMENTS = st.one_of(
 
 @SLOW_SETTINGS
 @given(path=st.sampled_from(RECORD_PATHS), replacement=REPLACEMENTS)
+# found by the random profile: a zero lengthscale buffer made every kernel value NaN
+@example(path=hp.STATE + "function.kernel.lengthscale", replacement=("scale", 0.0))
 def test_a_generated_policy_file_is_refused_or_predicts_a_valid_action(
     path, replacement, tmp_path_factory
 ):
