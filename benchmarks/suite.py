@@ -148,9 +148,12 @@ def learners_for(name: str, task: Task) -> list[str]:
 Act = Callable[[np.ndarray], np.ndarray]
 
 
-def evaluate(act: Act, env_id: str, kwargs: dict | None = None, seeds=EVAL_SEEDS) -> list[float]:
-    """The undiscounted return of one episode per reset seed, all episodes stepped together:
-    ``act(observations [n, d]) -> actions [n, ...]`` is called on the episodes still running."""
+def evaluate(
+    act: Act, env_id: str, kwargs: dict | None = None, seeds=EVAL_SEEDS, gamma: float = 1.0
+) -> list[float]:
+    """The return (discounted by ``gamma``; 1: the plain sum) of one episode per reset seed, all
+    episodes stepped together: ``act(observations [n, d]) -> actions [n, ...]`` is called on the
+    episodes still running."""
     import gymnasium as gym
 
     import envs  # noqa: F401  (registers the project's gymnasium ids)
@@ -158,16 +161,16 @@ def evaluate(act: Act, env_id: str, kwargs: dict | None = None, seeds=EVAL_SEEDS
     episodes = [gym.make(env_id, **(kwargs or {})) for _ in seeds]
     obs = [env.reset(seed=int(s))[0] for env, s in zip(episodes, seeds, strict=True)]
     returns = np.zeros(len(episodes))
-    alive = list(range(len(episodes)))
+    alive, discount = list(range(len(episodes))), 1.0
     while alive:
         actions = act(np.stack([obs[i] for i in alive]))
         still = []
         for i, a in zip(alive, actions, strict=True):
             obs[i], reward, terminated, truncated, _ = episodes[i].step(a)
-            returns[i] += float(reward)
+            returns[i] += discount * float(reward)
             if not (terminated or truncated):
                 still.append(i)
-        alive = still
+        alive, discount = still, discount * gamma
     for env in episodes:
         env.close()
     return returns.tolist()
@@ -266,10 +269,19 @@ def zoo_hyperparams(algo: str, env_id: str, table: dict | None = None) -> dict:
     return {**out, **hp}
 
 
-def train_sb3(algo: str, task: Task, seed: int, budget: int, env_id: str) -> dict:
-    """SB3 ``algo`` with rl-zoo3's hyperparameters of ``env_id`` for ``budget`` env steps,
-    evaluated at ``CURVE_POINTS`` evenly spaced env-step counts and at each of the task's
-    budgets (with its training observation statistics when it normalises)."""
+def train_sb3(
+    algo: str,
+    task: Task,
+    seed: int,
+    budget: int,
+    env_id: str,
+    overrides: dict | None = None,
+    eval_gamma: float = 1.0,
+) -> dict:
+    """SB3 ``algo`` with rl-zoo3's hyperparameters of ``env_id`` (with ``overrides`` on top) for
+    ``budget`` env steps, evaluated at ``CURVE_POINTS`` evenly spaced env-step counts and at each
+    of the task's budgets (with its training observation statistics when it normalises; returns
+    discounted by ``eval_gamma``)."""
     import gymnasium as gym
     import stable_baselines3 as sb3
     from stable_baselines3.common.callbacks import BaseCallback
@@ -278,7 +290,9 @@ def train_sb3(algo: str, task: Task, seed: int, budget: int, env_id: str) -> dic
 
     import envs  # noqa: F401  (registers the project's gymnasium ids)
 
-    hp = zoo_hyperparams(algo, env_id)
+    hp = {**zoo_hyperparams(algo, env_id), **(overrides or {})}
+    if hp["normalize"] is not None and "gamma" in (overrides or {}):
+        hp["normalize"] = {**hp["normalize"], "gamma": hp["gamma"]}  # as rl-zoo3 does
     n_envs, normalize, policy = hp.pop("n_envs"), hp.pop("normalize"), hp.pop("policy")
     check_seeds(set(range(seed, seed + n_envs)))
     venv = make_vec_env(
@@ -298,7 +312,7 @@ def train_sb3(algo: str, task: Task, seed: int, budget: int, env_id: str) -> dic
     def record(env_steps: int) -> None:
         nonlocal eval_s
         t0 = time.perf_counter()
-        curve.append([env_steps, evaluate(act, task.gym_id, task.eval_kwargs)])
+        curve.append([env_steps, evaluate(act, task.gym_id, task.eval_kwargs, gamma=eval_gamma)])
         eval_s += time.perf_counter() - t0
 
     class Evaluate(BaseCallback):

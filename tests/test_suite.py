@@ -62,7 +62,7 @@ def test_statistics_by_hand():
 def test_the_evaluation_loop_gives_known_returns():
     """MountainCar-v0 pushed left never gets up: -200 (the time limit) for every reset seed; the
     paper's Mountain Car from its fixed start under the bang-bang rule 'push with v >= 0' gets
-    +1 (124 steps); CartPole's batched episodes equal the same episodes run one by one."""
+    +1 (124 steps; 0.99^123 discounted at 0.99); CartPole's batched episodes equal the same episodes run one by one."""
     left = suite.evaluate(lambda o: np.zeros(len(o), dtype=np.int64), "MountainCar-v0")
     assert left == [-200.0] * suite.EPISODES
     paper = suite.tasks()["paper Mountain Car"]
@@ -70,6 +70,9 @@ def test_the_evaluation_loop_gives_known_returns():
         lambda o: (o[:, 1] >= 0).astype(np.int64), paper.gym_id, paper.eval_kwargs, seeds=(1, 2)
     )
     assert bang == [1.0, 1.0]
+    discounted = suite.evaluate(lambda o: (o[:, 1] >= 0).astype(np.int64), paper.gym_id,
+                                paper.eval_kwargs, seeds=(1,), gamma=0.99)  # fmt: skip
+    assert discounted == [pytest.approx(0.99**123)]  # the +1 comes at the 124th step
 
     def rule(o):
         return (o[:, 2] > 0).astype(np.int64)
@@ -155,3 +158,29 @@ def test_quick_suite_runs_and_reports(tmp_path):
     text = (tmp_path / "suite.md").read_text()
     assert "| CartPole-v1 |" in text and "| Pendulum-v1 |" in text
     assert (tmp_path / "suite_Pendulum-v1.png").stat().st_size > 0
+
+
+def test_the_ppo_sweep_picks_the_best_mean_and_reads_the_kernel_budget(tmp_path):
+    import ppo_sweep
+
+    def record(score):
+        return {"curve": [[0, [0.0]], [100, [score, score]]]}
+
+    names = list(ppo_sweep.SETTINGS)[:3]
+    runs = {f"{names[0]}|0": record(0.3), f"{names[0]}|1": record(0.3),
+            f"{names[1]}|0": record(0.9), f"{names[1]}|1": record(0.1),
+            f"{names[2]}|0": record(0.4)}  # fmt: skip
+    assert ppo_sweep.best_setting(runs, names, [0, 1]) is None  # names[2] lacks seed 1
+    runs[f"{names[2]}|1"] = record(0.4)
+    assert ppo_sweep.best_setting(runs, names, [0, 1]) == names[1]  # mean 0.5
+    assert ppo_sweep.steps_of(ppo_sweep.GAMMA**102) == "103" and ppo_sweep.steps_of(0.0) == "—"
+    rows = [{"name": "x: the defaults", "seeds": [
+        {"near_optimal_iteration": 5, "env_steps": 2048000},
+        {"near_optimal_iteration": 8, "env_steps": 3276800}]}]  # fmt: skip
+    path = tmp_path / "reproduce.json"
+    path.write_text(json.dumps({"sections": {"ablation": {"data": rows}}}))
+    assert ppo_sweep.kernel_budget(path) == 3276800
+    rows[0]["seeds"][0]["near_optimal_iteration"] = None
+    path.write_text(json.dumps({"sections": {"ablation": {"data": rows}}}))
+    with pytest.raises(ValueError, match="never got near-optimal"):
+        ppo_sweep.kernel_budget(path)
