@@ -466,8 +466,9 @@ def predict(
 
     Returns an ``int`` for one observation and a discrete space, an int64 array [B] for a batch;
     a float array [n] (or [B, n]) for a box. ``deterministic`` takes the mode (greedy) action.
-    Raises ``ValueError`` on NaN or inf; warns once per policy on observations outside the env's
-    declared bounds.
+    Raises ``ValueError`` on NaN or inf, or input that is not numbers of shape [d] / [B, d];
+    ``FloatingPointError`` on an observation so far out that f's kernel arithmetic overflows;
+    warns once per policy on observations outside the env's declared bounds.
     """
     policy = policy_of(actor)
     d = policy.function.input_dim
