@@ -6,7 +6,8 @@ epochs, clip, entropy, gamma, learning rate, parallel envs), trained on the pape
 Car (its gymnasium view, the suite's ``paper Mountain Car`` task: mixed starts for training, the
 fixed start for evaluation) for ``BUDGET`` env steps: the env steps the kernel learner
 (``experiment=mountain_car_paper``) needed on its slowest training seed to reach 1.05x the
-optimum (read from ``reports/reproduce.json``'s ablation, seeds 0-9). The suite's evaluation
+optimum (``suite.kernel_budget``: ``reports/reproduce.json``'s ablation, seeds 0-9), the
+suite's largest budget on this task. The suite's evaluation
 loop judges each (``suite.evaluate``: the unmodified env, deterministic actions), scored by the
 return discounted at ``GAMMA``: gamma^(steps to the top - 1) for a success, so a faster
 controller scores higher.
@@ -61,16 +62,6 @@ SETTINGS: dict[str, dict] = {
         "learning_rate": 1e-4, "n_steps": 128, "batch_size": 256},
     "wide (64 envs x 32 steps, minibatch 512)": {"n_envs": 64, "n_steps": 32, "batch_size": 512},
 }  # fmt: skip
-
-
-def kernel_budget(reproduce_json: Path) -> int:
-    """The env steps to near-optimal of the kernel learner's slowest training seed (the
-    ablation's defaults row of ``reproduce.json``); ValueError if a seed never got there."""
-    sections = json.loads(reproduce_json.read_text())["sections"]
-    row = next(r for r in sections["ablation"]["data"] if r["name"].endswith("the defaults"))
-    if any(x["near_optimal_iteration"] is None for x in row["seeds"]):
-        raise ValueError("a training seed of the kernel learner never got near-optimal")
-    return max(int(x["env_steps"]) for x in row["seeds"])
 
 
 def run_job(job: dict) -> dict:
@@ -162,7 +153,7 @@ def main(argv: list[str] | None = None) -> None:
     settings = list(SETTINGS)[:2] if args.quick else list(SETTINGS)
     seeds = list(TRAINING_SEEDS[:1] if args.quick else TRAINING_SEEDS)
     held = list(HELD_OUT_SEEDS[:1] if args.quick else HELD_OUT_SEEDS)
-    budget = 20_000 if args.quick else kernel_budget(ROOT / "reports" / "reproduce.json")
+    budget = 20_000 if args.quick else suite.kernel_budget()
     budget_is = ("--quick's budget" if args.quick else
                  "the kernel learner's slowest training seed to 1.05x the optimum")  # fmt: skip
     store = out / "ppo_sweep.json"

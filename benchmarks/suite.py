@@ -91,9 +91,22 @@ class Task:
     zoo: dict = field(default_factory=dict)
 
 
+def kernel_budget(reproduce_json: Path = ROOT / "reports" / "reproduce.json") -> int:
+    """The env steps to near-optimal of the kernel learner's slowest training seed on the
+    paper's Mountain Car (the ablation's defaults row of ``reproduce.json``, seeds 0-9): the
+    largest budget of that task, here and in ``ppo_sweep.py``. ValueError if a seed never got
+    there."""
+    sections = json.loads(reproduce_json.read_text())["sections"]
+    row = next(r for r in sections["ablation"]["data"] if r["name"].endswith("the defaults"))
+    if any(x["near_optimal_iteration"] is None for x in row["seeds"]):
+        raise ValueError("a training seed of the kernel learner never got near-optimal")
+    return max(int(x["env_steps"]) for x in row["seeds"])
+
+
 def _paper_mountain_car() -> Task:
     """The paper's Mountain Car through its gymnasium view, trained on the env config's options
-    (mixed starts) and evaluated on its evaluation options (the fixed start), unshaped."""
+    (mixed starts) and evaluated on its evaluation options (the fixed start), unshaped; its
+    largest budget is ``kernel_budget()``."""
     from omegaconf import OmegaConf
 
     from envs import evaluation_options
@@ -103,7 +116,7 @@ def _paper_mountain_car() -> Task:
     train = OmegaConf.to_container(env.options, resolve=True)
     evaluation = {**evaluation_options("mountain_car", train), **env.eval_options}
     return Task(
-        "mountain_car", "kernel_rl/MountainCar-v0", False, (*BUDGETS, 2_000_000),
+        "mountain_car", "kernel_rl/MountainCar-v0", False, (*BUDGETS, kernel_budget()),
         train_kwargs=train, eval_kwargs=evaluation,
         zoo={"ppo": "MountainCar-v0"},
     )  # fmt: skip

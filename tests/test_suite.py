@@ -160,7 +160,7 @@ def test_quick_suite_runs_and_reports(tmp_path):
     assert (tmp_path / "suite_Pendulum-v1.png").stat().st_size > 0
 
 
-def test_the_ppo_sweep_picks_the_best_mean_and_reads_the_kernel_budget(tmp_path):
+def test_the_ppo_sweep_picks_the_best_mean_and_the_kernel_budget_is_read(tmp_path):
     import ppo_sweep
 
     def record(score):
@@ -179,8 +179,8 @@ def test_the_ppo_sweep_picks_the_best_mean_and_reads_the_kernel_budget(tmp_path)
         {"near_optimal_iteration": 8, "env_steps": 3276800}]}]  # fmt: skip
     path = tmp_path / "reproduce.json"
     path.write_text(json.dumps({"sections": {"ablation": {"data": rows}}}))
-    assert ppo_sweep.kernel_budget(path) == 3276800
+    assert suite.kernel_budget(path) == 3276800
     rows[0]["seeds"][0]["near_optimal_iteration"] = None
     path.write_text(json.dumps({"sections": {"ablation": {"data": rows}}}))
     with pytest.raises(ValueError, match="never got near-optimal"):
-        ppo_sweep.kernel_budget(path)
+        suite.kernel_budget(path)
