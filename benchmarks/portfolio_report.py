@@ -54,13 +54,13 @@ LEVERS = {
     "the paper's update: mean baseline, g itself, RKHS-norm step, 128 paths (the first "
     "reproduction's learner)": (
         ["algorithm.baseline=mean", "algorithm.returns=total", "algorithm.basis=samples",
-         "algorithm.step=norm", "env.batch_size=128"], ("sharpe", "log")),
+         "algorithm/step=norm", "env.batch_size=128"], ("sharpe", "log")),
     "+ reference baseline (buy-and-hold's return on the same market path)": (
-        ["algorithm.basis=samples", "algorithm.step=norm", "env.batch_size=128"], ("sharpe",)),
+        ["algorithm.basis=samples", "algorithm/step=norm", "env.batch_size=128"], ("sharpe",)),
     "+ decaying step (norm_decay)": (
         ["algorithm.basis=samples", "env.batch_size=128"], ("sharpe",)),
     "natural direction + KL step (max_kl 0.05) instead, 128 paths": (
-        ["algorithm.direction=natural", "algorithm.step=kl", "algorithm.max_kl=0.05",
+        ["algorithm/direction=natural", "algorithm/step=kl", "algorithm.step.max_kl=0.05",
          "env.batch_size=128"], ("sharpe",)),
     "+ wide batch at linear cost (512 paths, g projected onto 1000 visited points): the "
     "defaults": ([], ("sharpe", "log")),

@@ -65,24 +65,24 @@ LAST = 3
 #: these overrides, over the seeds, until the first near-optimal greedy evaluation or the cap.
 ABLATION = {
     "vanilla (the paper's update: g itself, RKHS-norm step, mean baseline, 32 cars)": (
-        ["critic=none", "env.batch_size=32", "algorithm.direction=vanilla",
-         "algorithm.basis=samples", "algorithm.step=norm", "algorithm.delta=10"], 40),
+        ["critic=none", "env.batch_size=32", "algorithm/direction=vanilla",
+         "algorithm.basis=samples", "algorithm/step=norm", "algorithm.step.delta=10"], 40),
     "wide batch (1024 cars; g projected on the 25 x 25 grid, norm step)": (
-        ["critic=none", "algorithm.direction=vanilla", "algorithm.basis=grid",
-         "algorithm.step=norm", "algorithm.delta=10"], 8),
+        ["critic=none", "algorithm/direction=vanilla", "algorithm.basis=grid",
+         "algorithm/step=norm", "algorithm.step.delta=10"], 8),
     "natural (wide batch, natural direction, norm step)": (
-        ["critic=none", "algorithm.step=norm", "algorithm.delta=10"], 8),
+        ["critic=none", "algorithm/step=norm", "algorithm.step.delta=10"], 8),
     "natural + KL step (max_kl 0.5)": (["critic=none"], 8),
     "kernel critic alone (GAE, fitted TD(lambda); vanilla direction on the grid, norm step)": (
-        ["algorithm.direction=vanilla", "algorithm.basis=grid", "algorithm.step=norm",
-         "algorithm.delta=10", "critic.shared_basis=false"], 8),
+        ["algorithm/direction=vanilla", "algorithm.basis=grid", "algorithm/step=norm",
+         "algorithm.step.delta=10", "critic.shared_basis=false"], 8),
     "natural + KL + kernel critic + the previous batch reused, importance-weighted (§5)": (
         ["algorithm.reuse_batches=1", "critic.shared_basis=false"], 8),
     "natural + KL + kernel critic (GAE, fitted TD(lambda), its sweeps in one basis): the "
     "defaults": ([], 8),
     "natural + adaptive trust region (kl_adaptive: the KL radius from 0.5, x2 up or down per rise "
     "or fall of the return beyond one standard error) + kernel critic": (
-        ["algorithm.step=kl_adaptive", "critic.shared_basis=false"], 8),
+        ["algorithm/step=kl_adaptive", "critic.shared_basis=false"], 8),
     "natural + KL + kernel critic, a fresh critic basis per sweep (the defaults before "
     "2026-12-16)": (["critic.shared_basis=false"], 8),
 }  # fmt: skip

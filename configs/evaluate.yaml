@@ -3,6 +3,9 @@ defaults:
   - evaluate_schema
   - _self_
   - env: mountain_car
+  - kernel: rbf          # the groups a run's config has (the policy itself comes from the checkpoint)
+  - algorithm: batch
+  - critic: kernel
 
 checkpoint: ???
 seed: 0

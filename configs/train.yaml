@@ -12,6 +12,7 @@ defaults:
   - logger: csv
   - experiment: null
   - hparams_search: null   # an Optuna search space (with -m): hparams_search=mountain_car_optuna
+  - debug: null            # a small run for trying things: debug=tiny (the tests' size)
 
 seed: 0
 device: cpu          # cpu | cuda | cuda:N

@@ -17,7 +17,7 @@ import gymnasium as gym
 import torch
 from torchrl.envs import EnvBase, GymEnv, GymWrapper
 
-from envs.base import BatchedTorchEnv
+from envs.base import ENVS, BatchedTorchEnv
 from envs.gym_adapter import TorchEnvAsGym
 from envs.mountain_car import MountainCarEnv, optimal_steps
 from envs.portfolio import PortfolioEnv, baselines, fixed_level_baselines, modified_sharpe, paired
@@ -25,6 +25,8 @@ from envs.task import Task, task_of
 
 __all__ = [
     "BatchedTorchEnv",
+    "ENVS",
+    "project_env",
     "check_env",
     "check_options",
     "MountainCarEnv",
@@ -37,16 +39,19 @@ __all__ = [
     "env_exists",
     "unknown_env",
     "evaluation_options",
+    "with_horizon",
     "make_env",
     "modified_sharpe",
     "optimal_steps",
     "task_of",
 ]
 
-PROJECT_ENVS: dict[str, type[BatchedTorchEnv]] = {
-    "mountain_car": MountainCarEnv,
-    "portfolio": PortfolioEnv,
-}
+
+def project_env(name: str) -> type[BatchedTorchEnv] | None:
+    """The ``BatchedTorchEnv`` class registered as ``name`` (``ENVS``; a dotted name outside the
+    project is imported), or None for a gymnasium id."""
+    return ENVS.find(name)
+
 
 GYM_IDS = {"kernel_rl/MountainCar-v0": MountainCarEnv, "kernel_rl/Portfolio-v0": PortfolioEnv}
 for _id, _cls in GYM_IDS.items():
@@ -56,25 +61,25 @@ for _id, _cls in GYM_IDS.items():
 
 def unknown_env(key: str, name: str) -> str:
     """The refusal of an unknown env name, with the closest known names."""
-    close = difflib.get_close_matches(name, [*PROJECT_ENVS, *gym.registry], n=3)
+    close = difflib.get_close_matches(name, [*ENVS.names(), *gym.registry], n=3)
     hint = f" (did you mean {', '.join(close)}?)" if close else ""
     return f"{key}={name!r} is neither a project env nor a gymnasium id{hint}"
 
 
 def env_exists(name: str) -> bool:
     """Whether ``make_env`` knows ``name`` (a project env or a registered gymnasium id)."""
-    return name in PROJECT_ENVS or name in gym.registry
+    return project_env(name) is not None or name in gym.registry
 
 
 def check_options(name: str, options: Mapping[str, Any], key: str = "env.options") -> None:
     """ValueError naming ``<key>.<option>`` for an option the project env ``name`` does not take
     (with the closest names), one that ``make_env`` sets itself, or a non-boolean value for a
     boolean option. A gymnasium id's options are checked by ``gymnasium.make`` when it is built."""
-    if name not in PROJECT_ENVS:
+    cls = project_env(name)
+    if cls is None:
         return
     params = {
-        n: p for n, p in inspect.signature(PROJECT_ENVS[name].__init__).parameters.items()
-        if n != "self"
+        n: p for n, p in inspect.signature(cls.__init__).parameters.items() if n != "self"
     }  # fmt: skip
     for option, value in options.items():
         if option in ("batch_size", "device", "seed"):
@@ -165,7 +170,7 @@ def check_env(
         (name, options, "env.options"),
         (eval_name, eval_options, "env.eval_options"),
     ):
-        if n in PROJECT_ENVS:
+        if project_env(n) is not None:
             check_options(n, o, key)
             try:  # a batch-1 copy: the env's own range checks
                 sizes.append(_interface(make_env(n, **o))[0])
@@ -184,10 +189,22 @@ def check_env(
     return sizes[0]
 
 
+def with_horizon(name: str, options: Mapping[str, Any], max_steps: int) -> dict[str, Any]:
+    """``options`` with the episode limit ``max_steps`` (``env.max_steps``) of a project env that
+    takes one, unless they set their own; a gymnasium id keeps its registered time limit, and an
+    env whose horizon is its own (the portfolio's window) takes none."""
+    options = dict(options)
+    cls = project_env(name)
+    if cls is not None and "max_steps" in inspect.signature(cls.__init__).parameters:
+        options.setdefault("max_steps", max_steps)
+    return options
+
+
 def evaluation_options(name: str, options: dict[str, Any]) -> dict[str, Any]:
     """A training env's options without those that shape training only (the env class's
     ``training_only``, e.g. Mountain Car's reward shaping): the evaluation env's options."""
-    drop = PROJECT_ENVS[name].training_only if name in PROJECT_ENVS else ()
+    cls = project_env(name)
+    drop = cls.training_only if cls is not None else ()
     return {k: v for k, v in options.items() if k not in drop}
 
 
@@ -209,8 +226,9 @@ def make_env(
 
     Discrete gymnasium actions use integer (``Categorical``) encoding, like the project's envs.
     """
-    if name in PROJECT_ENVS:
-        return PROJECT_ENVS[name](batch_size=batch_size, device=device, seed=seed, **kwargs)
+    cls = project_env(name)
+    if cls is not None:
+        return cls(batch_size=batch_size, device=device, seed=seed, **kwargs)
     if not env_exists(name):
         raise ValueError(unknown_env("name", name))
     if batch_size > 1:

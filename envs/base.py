@@ -19,6 +19,11 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from kernel_rl.registry import Registry
+
+#: the project's envs (and any other ``BatchedTorchEnv`` that sets ``env_name``), by that name
+ENVS: Registry[BatchedTorchEnv] = Registry("env", attribute="env_name")
+
 
 class BatchedTorchEnv(EnvBase):
     """Base of the project's batched torch environments.
@@ -34,6 +39,14 @@ class BatchedTorchEnv(EnvBase):
     #: options that shape training only (e.g. a reward-shaping term): the evaluation env of a run
     #: is built without them (``envs.evaluation_options``), so it is judged on the task's reward
     training_only: tuple[str, ...] = ()
+    #: the name ``env.name`` picks the env by (a class that sets one registers itself in
+    #: ``ENVS``; outside this package, prefixed by its module: ``mypackage.envs.my_env``)
+    env_name: str | None = None
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "env_name" in cls.__dict__:
+            ENVS.add(cls)
 
     def __init__(
         self,

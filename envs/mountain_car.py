@@ -86,6 +86,7 @@ class MountainCarEnv(BatchedTorchEnv):
     an integer index (``Categorical``).
     """
 
+    env_name = "mountain_car"
     training_only = ("shaping", "shaping_gamma")
 
     def __init__(
@@ -187,6 +188,7 @@ class MountainCarEnv(BatchedTorchEnv):
             plot_names=("position x", "velocity v"),
             near_optimal_key="steps_to_goal" if optimum is not None else None,
             near_optimal_limit=None if optimum is None else NEAR_OPTIMAL * optimum,
+            success_key="goal_rate",
         )
 
     def set_state(self, x: torch.Tensor, v: torch.Tensor) -> None:
@@ -215,6 +217,12 @@ class MountainCarTask(Task):
             "goal_rate": float(reached.double().mean()),
             "steps_to_goal": float(lengths[reached].mean()) if reached.any() else None,
         }
+
+    def summary(self, metrics):
+        """The final greedy steps to the goal, beside the reference optimum (fixed start)."""
+        if self.near_optimal_key is None:
+            return {}
+        return {"eval_steps_to_goal": metrics.get("steps_to_goal")}
 
 
 @lru_cache(maxsize=32)

@@ -97,6 +97,8 @@ class PortfolioEnv(BatchedTorchEnv):
         device, seed: see ``BatchedTorchEnv``.
     """
 
+    env_name = "portfolio"
+
     def __init__(
         self,
         batch_size: int = 1,

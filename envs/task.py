@@ -26,6 +26,8 @@ class Task:
         plot_dims, plot_names: the two observation coordinates of the policy heat-map.
         near_optimal_key, near_optimal_limit: an ``evaluate`` metric and the bound at or below
             which the policy counts as near-optimal (None: the task has no such notion).
+        success_key: the metric of the share of episodes that succeed (e.g. ``goal_rate``): a
+            near-optimal evaluation needs every episode to (None: no such metric).
     """
 
     deterministic: bool = False
@@ -34,6 +36,17 @@ class Task:
     plot_names: tuple[str, str] | None = None
     near_optimal_key: str | None = None
     near_optimal_limit: float | None = None
+    success_key: str | None = None
+
+    def near_optimal(self, metrics: dict) -> bool:
+        """Whether an evaluation's ``metrics`` count as near-optimal: every episode succeeded
+        and ``near_optimal_key`` is at most ``near_optimal_limit``."""
+        if self.near_optimal_key is None or self.near_optimal_limit is None:
+            return False
+        value = metrics.get(self.near_optimal_key)
+        if self.success_key is not None and metrics.get(self.success_key) != 1.0:
+            return False
+        return value is not None and value <= self.near_optimal_limit
 
     def metrics(self, rollout: TensorDictBase, mask: torch.Tensor, seed: int) -> dict:
         """Task metrics of a [B, T] evaluation rollout whose valid steps are ``mask``, run from

@@ -28,15 +28,10 @@ from kernel_rl.compression import Compressor, GreedyBasis, RandomSubset
 from kernel_rl.config import FILL, fill_lengthscale
 from kernel_rl.evaluation import Evaluator
 from kernel_rl.kernels import Kernel
-from kernel_rl.objectives import (
-    Critic,
-    FunctionalReinforceLoss,
-    KernelRidgeCritic,
-    MLPCritic,
-    OnlineGPOMDP,
-)
+from kernel_rl.learners import LEARNERS, Learner
+from kernel_rl.objectives import Critic, FunctionalReinforceLoss, KernelRidgeCritic, MLPCritic
 from kernel_rl.objectives.score import HeadGeometry
-from kernel_rl.optim import Basis, FunctionalOptimizer, NaturalDirection, StepRule, VanillaDirection
+from kernel_rl.optim import FunctionalOptimizer, make_basis
 from kernel_rl.policy import (
     ActionSpace,
     ObservationNormalizer,
@@ -62,6 +57,7 @@ def make_env(
             name, options = cfg.env.eval_name, {}
         options = envs.evaluation_options(name, options)
         options.update(cast(dict, OmegaConf.to_container(cfg.env.eval_options, resolve=True)))
+    options = envs.with_horizon(name, options, cfg.env.max_steps)
     return envs.make_env(
         name,
         batch_size=batch_size or cfg.env.batch_size,
@@ -190,29 +186,13 @@ def make_optimizer(
 ) -> FunctionalOptimizer:
     """The functional optimizer of the policy's f, with its own generator."""
     a = cfg.algorithm
-    direction = (
-        NaturalDirection(a.fisher_regularization, a.fisher_samples)
-        if a.direction == "natural"
-        else VanillaDirection(cfg.compression.eps)
-    )
-    step = StepRule(
-        a.step,
-        eta=a.eta,
-        delta=a.delta,
-        decay_steps=a.decay_steps,
-        decay_power=a.decay_power,
-        max_kl=a.max_kl,
-        kl_growth=a.kl_growth,
-        kl_span=a.kl_span,
-        reject_worse=a.reject_worse,
-    )
     function = policy_of(actor).function
     return FunctionalOptimizer(
         function,
         HeadGeometry(actor),
-        direction,
-        step,
-        Basis(a.basis, a.basis_size, generator),
+        instantiate(a.direction, _convert_="all"),
+        instantiate(a.step, reject_worse=a.reject_worse, _convert_="all"),
+        make_basis(a.basis, a.basis_size, generator),
         a.regularization,
         make_compressor(cfg, cfg.compression.budget, generator),
         generator,
@@ -346,7 +326,7 @@ class Parts:
     batches: Any  # iter(collector)
     logger: Logger
     evaluator: Evaluator
-    gpomdp: OnlineGPOMDP | None = None
+    learner: Learner = field(init=False)  # the algorithm's update (made from the other parts)
     started: float = 0.0
     last_batch: Any = None
     last_gradient: Any = None
@@ -372,12 +352,10 @@ def build(cfg: DictConfig, run_dir: Path) -> Parts:
         optimizers["policy"] = torch.optim.Adam(params, lr=cfg.policy.parametric_lr)
     if isinstance(critic, MLPCritic):
         optimizers["critic"] = critic.optimizer
-    online = a.name == "online"
-    steps = a.update_every if online else cfg.env.max_steps
-    frames = cfg.env.batch_size * steps
-    collector = make_collector(cfg, env, actor, frames, reset_each=not online)
-    function = policy_of(actor).function
-    return Parts(
+    learner = LEARNERS.get(a.name)
+    frames = cfg.env.batch_size * learner.steps_per_batch(cfg)
+    collector = make_collector(cfg, env, actor, frames, reset_each=learner.reset_each_batch)
+    parts = Parts(
         env=env,
         actor=actor,
         critic=critic,
@@ -390,8 +368,7 @@ def build(cfg: DictConfig, run_dir: Path) -> Parts:
         batches=iter(collector),
         logger=make_logger(cfg, run_dir),
         evaluator=make_evaluator(cfg),
-        gpomdp=OnlineGPOMDP(actor, cfg.env.batch_size, a.beta, frames + function.capacity)
-        if online
-        else None,
         started=started,
     )
+    parts.learner = learner(cfg, parts)
+    return parts

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import difflib
 import importlib.util
+import inspect
 import math
 import os
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field, is_dataclass
 from pathlib import Path
@@ -23,12 +25,15 @@ from hydra.experimental.callback import Callback
 from hydra.utils import get_class, instantiate
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
-from envs import check_env, env_exists, evaluation_options, unknown_env
+from envs import check_env, env_exists, evaluation_options, unknown_env, with_horizon
 from kernel_rl.evaluation import OBJECTIVES
 from kernel_rl.kernel_sum.tree import tree_supports
 from kernel_rl.kernels import Kernel
+from kernel_rl.learners import LEARNERS
 from kernel_rl.objectives.advantage import BASELINES, RETURNS
-from kernel_rl.optim import STEPS
+from kernel_rl.objectives.critic import CRITICS
+from kernel_rl.optim import BASES, DIRECTIONS, STEP_RULES, Basis, Direction, StepRule, make_basis
+from kernel_rl.optim.bases import GRID_MAX_DIM, GridBasis
 from kernel_rl.resources import check_device, check_memory
 
 __all__ = [
@@ -55,8 +60,12 @@ __all__ = [
 class EnvConfig:
     """``name``: ``mountain_car``, ``portfolio`` or a gymnasium id; ``options``: the env's kwargs
     for training; ``eval_name`` / ``eval_options``: another env and option overrides for
-    evaluation; ``max_steps``: the steps per env copy in each collected batch (and the episode
-    limit of Mountain Car)."""
+    evaluation; ``max_steps``: the steps per env copy in each collected batch, and the episode
+    limit of a project env (unless its ``options.max_steps`` sets another).
+
+    An env group option (``configs/env/*.yaml``) replaces the env as a whole: the schema Hydra
+    composes on has no env defaults (``EnvConfig()``), while ``TrainConfig()`` holds the default
+    run's env (``mountain_car_env``)."""
 
     name: str = MISSING
     eval_name: str | None = None
@@ -66,12 +75,40 @@ class EnvConfig:
     eval_options: dict[str, Any] = field(default_factory=dict)
 
 
+def mountain_car_env() -> EnvConfig:
+    """The default run's env: ``configs/env/mountain_car.yaml``."""
+    return EnvConfig(
+        name="mountain_car",
+        batch_size=256,
+        max_steps=400,
+        options={
+            "num_actions": 2, "shaping": 0.0, "shaping_gamma": "${algorithm.gamma}",
+            "start": "mixed", "back": "penalty", "reward": "paper",
+        },
+        eval_options={"start": "fixed"},
+    )  # fmt: skip
+
+
 def kernel_schema() -> dict[str, Any]:
     """The kernel group is open (each kernel class takes its own arguments): ``_target_`` names a
     ``kernel_rl.kernels.Kernel`` subclass, Hydra's ``instantiate`` passes the other keys to it
-    (``lengthscale`` in normalised observation units). Defaults live in ``configs/kernel/*.yaml``;
-    this one (rbf.yaml's) serves configs built in Python."""
-    return {"_target_": "kernel_rl.kernels.RBFKernel", "lengthscale": 0.1}
+    (``lengthscale`` in normalised observation units, or ``fill``): ``configs/kernel/rbf.yaml``."""
+    return {"_target_": "kernel_rl.kernels.RBFKernel", "lengthscale": "fill"}
+
+
+def step_schema() -> dict[str, Any]:
+    """``algorithm.step``: a ``StepRule`` by ``_target_`` (``configs/algorithm/step/kl.yaml``)."""
+    return {"_target_": "kernel_rl.optim.KLStep", "max_kl": 0.5}
+
+
+def direction_schema() -> dict[str, Any]:
+    """``algorithm.direction``: a ``Direction`` by ``_target_``
+    (``configs/algorithm/direction/natural.yaml``)."""
+    return {
+        "_target_": "kernel_rl.optim.NaturalDirection",
+        "fisher_regularization": 1e-3,
+        "fisher_samples": None,
+    }
 
 
 @dataclass
@@ -98,40 +135,31 @@ class PolicyConfig:
 class AlgorithmConfig:
     """``name``: batch (§3) | online (Algorithm 1). ``returns``: total | discounted_reward_to_go |
     reward_to_go. ``episodes``: first (each collector row's first episode) | all (every complete
-    episode, and with a critic the truncated tail too). ``direction``: vanilla | natural;
-    ``basis``: samples (g itself, O(N^2)) | batch (``basis_size`` random visited points) | grid |
-    auto (grid for d <= 3);
-    ``step``: constant | decay | norm | norm_decay | kl (``max_kl``) | kl_adaptive (radius from
-    ``max_kl``, grown or shrunk by ``kl_growth`` within ``kl_span``); ``reject_worse``: undo a
-    step after which the batch's return fell by more than one standard error."""
+    episode, and with a critic the truncated tail too). ``direction``: a ``Direction``
+    (``algorithm/direction=vanilla | natural``); ``basis``: a registered ``Basis`` name (samples:
+    g itself, O(N^2) | batch: ``basis_size`` random visited points | grid | auto: grid for
+    d <= 3); ``step``: a ``StepRule`` (``algorithm/step=<name>``, its arguments under
+    ``algorithm.step``); ``reject_worse``: undo a step after which the batch's return fell by
+    more than one standard error. ``trace_decay``: the online algorithm's eligibility decay."""
 
     name: str = "batch"
-    iterations: int = 30
-    gamma: float = 0.99
+    iterations: int = 8
+    gamma: float = 0.98
     returns: str = "reward_to_go"
-    baseline: str = "mean"
+    baseline: str = "critic"
     episodes: str = "all"
     normalize_advantage: bool = False
     entropy_coef: float = 0.0
-    direction: str = "vanilla"
-    basis: str = "samples"
-    basis_size: int = 500
-    fisher_regularization: float = 1e-3
-    fisher_samples: int | None = None
-    step: str = "norm"
-    max_kl: float = 0.1
-    kl_growth: float = 2.0
-    kl_span: float = 16.0
-    reject_worse: bool = False
-    eta: float = 1.0
-    delta: float = 5.0
-    decay_steps: float = 10.0
-    decay_power: float = 1.0
+    direction: Any = field(default_factory=direction_schema)
+    basis: str = "auto"
+    basis_size: int = 625
+    step: Any = field(default_factory=step_schema)
+    reject_worse: bool = True
     regularization: float = 0.0
     reuse_batches: int = 0
     importance: str = "self_normalized"
     importance_clip: float = 10.0
-    beta: float = 0.95
+    trace_decay: float = 0.95
     update_every: int = 50
 
 
@@ -145,16 +173,16 @@ class CriticConfig:
     the kernel critic's rounds share one random basis and one factored Gram (later rounds cost
     O(N budget), not O(N budget^2)); by default each round draws its own basis."""
 
-    name: str = "none"
-    advantage: str = "mc"
+    name: str = "kernel"
+    advantage: str = "gae"
     gae_lambda: float = 0.95
     hidden: list[int] = field(default_factory=lambda: [64, 64])
     lr: float = 1e-3
     updates: int = 5
     ridge: float = 1e-4
-    budget: int = 500
+    budget: int = 625
     lengthscale: float | None = None
-    sweeps: int = 1
+    sweeps: int = 3
     stored_batches: int = 0
     shared_basis: bool = False
     max_samples: int | None = None
@@ -219,7 +247,7 @@ class TrainConfig:
     threads: int | None = None  # torch threads; None: all cores, or their share per parallel job
     checkpoint_every: int = 10
     plots: bool = True
-    env: EnvConfig = field(default_factory=EnvConfig)
+    env: EnvConfig = field(default_factory=mountain_car_env)
     kernel: Any = field(default_factory=kernel_schema)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     algorithm: AlgorithmConfig = field(default_factory=AlgorithmConfig)
@@ -276,19 +304,10 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "algorithm.gamma": (0, 1, True, True),
     "algorithm.entropy_coef": (0, INF, True, False),
     "algorithm.basis_size": (0, 1e6, False, True),
-    "algorithm.fisher_regularization": (0, INF, False, False),
-    "algorithm.fisher_samples": (0, 1e9, False, True),
-    "algorithm.max_kl": (0, 100, False, True),
-    "algorithm.kl_growth": (1, 100, True, True),
-    "algorithm.kl_span": (1, 1e6, True, True),
-    "algorithm.eta": (0, INF, False, False),
-    "algorithm.delta": (0, INF, False, False),
-    "algorithm.decay_steps": (0, INF, False, False),
-    "algorithm.decay_power": (0, INF, True, False),
     "algorithm.regularization": (0, INF, True, False),
     "algorithm.reuse_batches": (0, 1000, True, True),
     "algorithm.importance_clip": (0, INF, False, False),
-    "algorithm.beta": (0, 1, True, False),
+    "algorithm.trace_decay": (0, 1, True, False),
     "algorithm.update_every": (0, 1e9, False, True),
     "critic.gae_lambda": (0, 1, True, True),
     "critic.lr": (0, INF, False, False),
@@ -395,8 +414,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     known, the env names exist, and combinations the code cannot honour are refused.
     """
     try:
-        schema = EvaluateConfig if "checkpoint" in cfg else TrainConfig
-        structured = OmegaConf.structured(schema)
+        structured = schema(EvaluateConfig if "checkpoint" in cfg else TrainConfig)
         _unknown_keys(cfg, structured)
         cfg = cast(DictConfig, OmegaConf.merge(structured, cfg))
     except Exception as err:  # omegaconf's ValidationError names the full key
@@ -416,7 +434,13 @@ def validate(cfg: DictConfig) -> DictConfig:
     evaluation = env["eval_options"]
     if env["eval_name"] in (None, env["name"]):  # the training env, its options overridden
         evaluation = {**evaluation_options(env["name"], env["options"]), **evaluation}
-    d = check_env(env["name"], env["options"], env["eval_name"] or env["name"], evaluation)
+    eval_name = env["eval_name"] or env["name"]
+    d = check_env(
+        env["name"],
+        with_horizon(env["name"], env["options"], env["max_steps"]),
+        eval_name,
+        with_horizon(eval_name, evaluation, env["max_steps"]),
+    )
     kernel = _kernel(k)
     _choices("policy.head", p.head, ("auto", "sigmoid", "softmax", "gaussian"))
     _choices("policy.normalize", p.normalize, ("bounds", "none"))
@@ -427,33 +451,23 @@ def validate(cfg: DictConfig) -> DictConfig:
         raise ValueError(
             f"policy.atol={p.atol} and policy.tol={p.tol}: give one tolerance (set the other to 0)"
         )
-    _choices("algorithm.name", a.name, ("batch", "online"))
+    _choices("algorithm.name", a.name, LEARNERS.names())
     _choices("algorithm.returns", a.returns, RETURNS)
     _choices("algorithm.baseline", a.baseline, BASELINES)
     _choices("algorithm.episodes", a.episodes, ("first", "all"))
-    _choices("algorithm.direction", a.direction, ("vanilla", "natural"))
-    _choices("algorithm.basis", a.basis, ("samples", "batch", "grid", "auto"))
-    _choices("algorithm.step", a.step, STEPS)
+    direction = cast(Direction, _strategy("algorithm.direction", a.direction, DIRECTIONS))
+    step = cast(
+        StepRule, _strategy("algorithm.step", a.step, STEP_RULES, reject_worse=a.reject_worse)
+    )
+    _choices("algorithm.basis", a.basis, BASES.names())
+    basis = make_basis(a.basis, a.basis_size)
     _choices("algorithm.importance", a.importance, ("none", "plain", "clip", "self_normalized"))
-    if a.direction == "natural" and a.basis == "samples":
-        raise ValueError("algorithm.direction=natural needs algorithm.basis=batch or grid")
-    if a.name == "online" and a.baseline != "none":
+    if basis.own_centres and not direction.identity_on_samples:
         raise ValueError(
-            f"algorithm.baseline={a.baseline} with algorithm=online: Algorithm 1 weights its "
-            "eligibility traces by the raw reward; set algorithm.baseline=none"
+            f"algorithm.direction={direction.name} is solved on a basis: algorithm.basis="
+            f"{a.basis} is g's own centres; use algorithm.basis=batch, grid or auto"
         )
-    if a.name == "online" and a.reject_worse:
-        raise ValueError("algorithm.reject_worse needs algorithm=batch (online has no batches)")
-    if a.name == "batch" and (a.reject_worse or a.step == "kl_adaptive") and cfg.env.batch_size < 2:
-        raise ValueError(
-            f"env.batch_size={cfg.env.batch_size} with algorithm.reject_worse={a.reject_worse}, "
-            f"algorithm.step={a.step}: judging a step compares the returns of >= 2 episodes per "
-            "batch; set env.batch_size >= 2, or algorithm.reject_worse=false and a step other "
-            "than kl_adaptive"
-        )
-    if a.name == "online" and (a.direction == "natural" or a.step.startswith("kl")):
-        raise ValueError("algorithm=online supports direction=vanilla with a non-kl step only")
-    _choices("critic.name", x.name, ("none", "mlp", "kernel"))
+    _choices("critic.name", x.name, ("none", *CRITICS))
     _choices("critic.advantage", x.advantage, ("mc", "gae"))
     if (a.baseline == "critic") != (x.name != "none"):
         raise ValueError(
@@ -461,11 +475,7 @@ def validate(cfg: DictConfig) -> DictConfig:
             "critic.name (mlp | kernel) go together (an experiment that picks another baseline, "
             "e.g. portfolio_paper's reference, needs algorithm.baseline=critic with a critic)"
         )
-    if a.name == "online" and x.name != "none":
-        raise ValueError(
-            f"critic={x.name} with algorithm=online: the online algorithm (Algorithm 1) has no "
-            "critic baseline; use algorithm=batch or critic=none"
-        )
+    LEARNERS.get(a.name).check(cfg, direction, step)
     _choices("compression.name", c.name, ("none", "random", "greedy"))
     if c.name != "none" and c.budget > p.capacity:
         raise ValueError(f"compression.budget={c.budget} exceeds policy.capacity={p.capacity}")
@@ -486,8 +496,52 @@ def validate(cfg: DictConfig) -> DictConfig:
                 f'{key}={value} needs the {module} package: pip install -e ".[{extra}]"'
             )
     _choices("eval.objective", cfg.eval.objective, OBJECTIVES)
-    _sizes(cfg, d)
+    _sizes(cfg, d, basis)
     return cfg
+
+
+def schema(cls: type[TrainConfig] = TrainConfig) -> DictConfig:
+    """The structured schema a run's config is composed on and checked against: ``cls`` without
+    the defaults of the nodes that a group option replaces as a whole (the env, the kernel, the
+    step rule and the direction: merged onto another option's node, a default's keys would stay
+    behind)."""
+    bare = cls(env=EnvConfig(), kernel=MISSING)
+    bare.algorithm.step = bare.algorithm.direction = MISSING
+    return OmegaConf.structured(bare)
+
+
+def _strategy(key: str, node: Any, registry: Any, **extra: Any) -> Any:
+    """The object a ``_target_`` node builds (``algorithm.step``, ``algorithm.direction``), or a
+    ValueError naming ``key``: the node must name a class of ``registry``, and build."""
+    names = ", ".join(registry.names())
+    group = key.replace(".", "/")
+    if not isinstance(node, DictConfig) or "_target_" not in node:
+        raise ValueError(
+            f"{key}={node!r}: {key} is a config node, chosen with {group}=<name> ({names}), "
+            f"its arguments set with {key}.<argument>=..."
+        )
+    try:
+        cls = get_class(str(node._target_))
+    except Exception as err:
+        raise ValueError(f"{key}._target_={node._target_!r} is not an importable class") from err
+    if registry.name_of(cls) not in registry:
+        raise ValueError(f"{key}._target_={node._target_!r} is not a {registry.what} ({names})")
+    try:
+        return instantiate(node, **extra, _convert_="all")
+    except Exception as err:  # Hydra wraps the constructor's error
+        message = str(err.__cause__ or err)
+        unexpected = re.search(r"unexpected keyword argument '(\w+)'", message)
+        if unexpected:
+            takes = [p for p in inspect.signature(cls).parameters if p not in extra]
+            message = (
+                f"{key}.{unexpected[1]}: {cls.__name__} takes no argument {unexpected[1]!r} "
+                f"(it takes {', '.join(takes)})"
+            )
+        elif message.split(" ", 1)[0] in node:  # the constructor names its argument first
+            message = f"{key}.{message}"
+        else:
+            message = f"{key} ({node._target_}): {message}"
+        raise ValueError(message) from err
 
 
 #: bytes a collected step costs the learner, in float64 terms, per observation dimension and on
@@ -496,32 +550,31 @@ def validate(cfg: DictConfig) -> DictConfig:
 BYTES_PER_DIM, BYTES_PER_STEP, WORKING_COPIES = 3 * 8, 16 * 8, 4
 
 
-def _sizes(cfg: DictConfig, d: int) -> None:
+def _sizes(cfg: DictConfig, d: int, basis: Basis) -> None:
     """Refuse sizes the run cannot honour, now that the observation size d is known: a grid
     basis beyond d = 3 or below its 2^d minimum; with ``compression=none``, a policy capacity
     below the kernels the iterations add (f keeps every one); a batch (times the stored ones)
     whose estimated memory exceeds half of this machine's."""
     a, p = cfg.algorithm, cfg.policy
-    grid = a.basis == "grid" or (a.basis == "auto" and d <= 3)
-    if a.basis == "grid" and d > 3:
+    grid = basis.is_grid(d)
+    if grid and d > GRID_MAX_DIM:
         raise ValueError(
-            f"algorithm.basis=grid with a {d}-dimensional observation: a grid fills d <= 3; use "
-            "algorithm.basis=batch (or auto, which picks it)"
+            f"algorithm.basis={a.basis} with a {d}-dimensional observation: a grid fills "
+            f"d <= {GRID_MAX_DIM}; use algorithm.basis=batch (or auto, which picks it)"
         )
     if grid and a.basis_size < 2**d:
         raise ValueError(
             f"algorithm.basis_size={a.basis_size}: a grid basis in d={d} has at least 2 points "
             f"per dimension, {2**d} in all"
         )
-    online = a.name == "online"
     workers = 1 if cfg.collector.name == "sync" else cfg.collector.num_workers
-    frames = cfg.env.batch_size * (a.update_every if online else cfg.env.max_steps) * workers
+    frames = cfg.env.batch_size * LEARNERS.get(a.name).steps_per_batch(cfg) * workers
     if cfg.compression.name == "none":
         if grid:  # the same centres every iteration
-            added, total = "the grid's", max(2, round(a.basis_size ** (1 / d))) ** d
+            added, total = "the grid's", cast(GridBasis, basis).points_per_dim(d) ** d
             hint = ""
         else:
-            per_step = frames if a.basis == "samples" or online else min(a.basis_size, frames)
+            per_step = frames if basis.own_centres else min(a.basis_size, frames)
             added, total = f"{a.iterations} iterations x {per_step}", a.iterations * per_step
             hint = " (or a grid basis, whose centres stay put, for d <= 3)"
         if total > p.capacity:
@@ -597,5 +650,5 @@ def register_configs() -> None:
     and the ``kernel_rl.pid`` resolver (the process id, in the default run directories)."""
     if not OmegaConf.has_resolver("kernel_rl.pid"):
         OmegaConf.register_new_resolver("kernel_rl.pid", os.getpid)
-    ConfigStore.instance().store(name="train_schema", node=TrainConfig)
-    ConfigStore.instance().store(name="evaluate_schema", node=EvaluateConfig)
+    ConfigStore.instance().store(name="train_schema", node=schema(TrainConfig))
+    ConfigStore.instance().store(name="evaluate_schema", node=schema(EvaluateConfig))

@@ -4,7 +4,9 @@ Every kernel is an ``nn.Module`` whose call ``k(x1 [N, d], x2 [M, d]) -> Gram [N
 device and dtype (the kernel's buffers follow ``.to()``). Stationary kernels are functions of the
 scaled distance r = ||(x - y) / lengthscale|| only, and decrease with r: ``k.profile(r)`` exposes
 that radial profile, which the fast kernel-sum backends bound node by node. A kernel declares
-what the kd-tree backend can do with it (``tree_terms``): adding a kernel is one class here and
+what the kd-tree backend can do with it (``tree_terms``). Every kernel class registers itself
+(``KERNELS``) and names its constructor's arguments (``arguments``), so ``kernel_from_config``
+rebuilds any of them from a saved file: a new kernel is one class (here or in any module) and
 one YAML file in ``configs/kernel/`` (``_target_`` names the class).
 
 Kernels combine with ``+`` (sum), ``*`` (product) and ``c * k`` (positive scaling); all of these
@@ -14,9 +16,12 @@ stay positive definite.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import Tensor, nn
+
+from kernel_rl.registry import Registry
 
 __all__ = [
     "Kernel",
@@ -27,8 +32,11 @@ __all__ = [
     "SumKernel",
     "ProductKernel",
     "ScaleKernel",
+    "KERNELS",
     "kernel_from_config",
 ]
+
+KERNELS: Registry[Kernel] = Registry("kernel")
 
 
 def neg_exp_(x: Tensor) -> Tensor:
@@ -56,6 +64,10 @@ class Kernel(nn.Module):
     #: input dimension the kernel is tied to (a per-dimension lengthscale), or None for any d.
     input_dim: int | None = None
 
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        KERNELS.add(cls)
+
     def forward(self, x1: Tensor, x2: Tensor) -> Tensor:
         """Gram matrix ``K[i, j] = k(x1[i], x2[j])``: x1 [N, d], x2 [M, d] -> [N, M]."""
         _check_points(x1, "x1", self.input_dim)
@@ -72,9 +84,15 @@ class Kernel(nn.Module):
         """``k(x[i], x[i])`` for x [N, d] -> [N]."""
         raise NotImplementedError
 
-    def config(self) -> dict:
-        """A plain dict (JSON-able) from which ``kernel_from_config`` rebuilds this kernel."""
+    def arguments(self) -> dict[str, Any]:
+        """The constructor's arguments that rebuild this kernel: JSON-able values or kernels."""
         raise NotImplementedError
+
+    def config(self) -> dict:
+        """A plain dict (JSON-able) from which ``kernel_from_config`` rebuilds this kernel: its
+        registered ``type`` and its ``arguments`` (kernels among them as their own configs)."""
+        args = {k: v.config() if isinstance(v, Kernel) else v for k, v in self.arguments().items()}
+        return {"type": KERNELS.name_of(type(self)), **args}
 
     def tree_terms(self) -> tuple[Tensor, str, float] | None:
         """(lengthscale, radial profile name, output scale) when the kd-tree backend can sum this
@@ -137,8 +155,8 @@ class StationaryKernel(Kernel):
     def diag(self, x: Tensor) -> Tensor:
         return self.profile(x.new_zeros(x.shape[0]))
 
-    def config(self) -> dict:
-        return {"type": type(self).__name__, "lengthscale": self.lengthscale.tolist()}
+    def arguments(self) -> dict[str, Any]:
+        return {"lengthscale": self.lengthscale.tolist()}
 
     def extra_repr(self) -> str:
         return f"lengthscale={self.lengthscale.tolist()}"
@@ -191,8 +209,8 @@ class MaternKernel(StationaryKernel):
         s = math.sqrt(5.0) * r
         return (1.0 + s + s * s / 3.0) * neg_exp_(s.clone())
 
-    def config(self) -> dict:
-        return {**super().config(), "nu": self.nu}
+    def arguments(self) -> dict[str, Any]:
+        return {**super().arguments(), "nu": self.nu}
 
     def extra_repr(self) -> str:
         return f"{super().extra_repr()}, nu={self.nu}"
@@ -209,8 +227,8 @@ class _Combined(Kernel):
         self.k1, self.k2 = k1, k2
         self.input_dim = k1.input_dim if k1.input_dim is not None else k2.input_dim
 
-    def config(self) -> dict:
-        return {"type": type(self).__name__, "k1": self.k1.config(), "k2": self.k2.config()}
+    def arguments(self) -> dict[str, Any]:
+        return {"k1": self.k1, "k2": self.k2}
 
 
 class SumKernel(_Combined):
@@ -252,8 +270,8 @@ class ScaleKernel(Kernel):
     def diag(self, x: Tensor) -> Tensor:
         return self.base.diag(x) * self.outputscale
 
-    def config(self) -> dict:
-        return {"type": "ScaleKernel", "base": self.base.config(), "outputscale": self.outputscale}
+    def arguments(self) -> dict[str, Any]:
+        return {"base": self.base, "outputscale": self.outputscale}
 
     def tree_terms(self) -> tuple[Tensor, str, float] | None:
         terms = self.base.tree_terms()
@@ -264,15 +282,18 @@ class ScaleKernel(Kernel):
 
 
 def kernel_from_config(config: dict) -> Kernel:
-    """Rebuild a kernel from ``Kernel.config()`` (no code is unpickled)."""
-    kinds = {k.__name__: k for k in (RBFKernel, LaplacianKernel, MaternKernel)}
-    kind = config.get("type")
-    if kind in kinds:
-        extra = {"nu": config["nu"]} if kind == "MaternKernel" else {}
-        return kinds[kind](config["lengthscale"], **extra)
-    if kind in ("SumKernel", "ProductKernel"):
-        cls = SumKernel if kind == "SumKernel" else ProductKernel
-        return cls(kernel_from_config(config["k1"]), kernel_from_config(config["k2"]))
-    if kind == "ScaleKernel":
-        return ScaleKernel(kernel_from_config(config["base"]), config["outputscale"])
-    raise ValueError(f"unknown kernel type {kind!r} in kernel config")
+    """Rebuild a kernel from ``Kernel.config()``: the registered class of its ``type`` (a kernel
+    defined outside the project is imported by its module path), called with the other entries
+    (nested kernel configs rebuilt first). No code is unpickled."""
+    if not isinstance(config, dict) or not isinstance(config.get("type"), str):
+        raise ValueError(f"a kernel config is a dict with a 'type' name, got {config!r}")
+    cls = KERNELS.get(config["type"])
+    args = {
+        k: kernel_from_config(v) if isinstance(v, dict) and "type" in v else v
+        for k, v in config.items()
+        if k != "type"
+    }
+    try:
+        return cls(**args)
+    except TypeError as err:  # arguments the class does not take
+        raise ValueError(f"kernel config {config!r}: {err}") from None

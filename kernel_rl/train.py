@@ -1,7 +1,9 @@
-"""The training loop: collect -> (critic) -> loss -> functional optimizer step -> log, checkpoint.
+"""The training loop: collect a batch -> the learner's ``update`` -> the callbacks.
 
 ``run(cfg)`` is what ``train.py`` calls under Hydra; it also runs from Python on a config built
-from ``kernel_rl.config.TrainConfig``. Each iteration reseeds the env and torch from
+from ``kernel_rl.config.TrainConfig``. What an algorithm does with a batch is its learner's
+(``kernel_rl.learners``); evaluation, logging, progress, checkpoints and early stopping are
+callbacks (``kernel_rl.callbacks``). Each iteration reseeds the env and torch from
 (seed, iteration) and the collector resets the env, so a run stopped after iteration k and
 resumed from its checkpoint ends with the same policy as an uninterrupted one.
 """
@@ -9,27 +11,25 @@ resumed from its checkpoint ends with the same policy as an uninterrupted one.
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDict, TensorDictBase
 from torchrl.modules import ProbabilisticActor
-from tqdm import tqdm
 
 from kernel_rl import builders
 
 if sys.platform != "win32":
     import fcntl
 from kernel_rl.builders import Parts
+from kernel_rl.callbacks import check_finite, default_callbacks
 from kernel_rl.checkpoint import (
     FILENAME,
     Stateful,
@@ -39,11 +39,10 @@ from kernel_rl.checkpoint import (
     save_checkpoint,
 )  # fmt: skip
 from kernel_rl.config import validate
-from kernel_rl.evaluation import first_episode_mask
-from kernel_rl.objectives import Critic
+from kernel_rl.learners import chronological
 from kernel_rl.plots import plot_learning_curve, plot_policy_slice
 
-__all__ = ["run", "train_iteration", "episodes_mask"]
+__all__ = ["run", "train_iteration", "Loop"]
 
 
 #: the files that mark a directory as holding a run, and the lock a running process holds
@@ -152,125 +151,24 @@ def graceful_stop():
             signal.signal(s, h)
 
 
-def episodes_mask(done: torch.Tensor, episodes: str, keep_tail: bool) -> torch.Tensor:
-    """[B, T] mask of the steps that feed the gradient: each row's first episode
-    (``episodes="first"``), or every complete episode (``"all"``), plus the row's unfinished
-    tail when ``keep_tail`` (a critic bootstraps it)."""
-    done = done.reshape(done.shape[0], done.shape[1])
-    if episodes == "first":
-        return first_episode_mask(done)
-    if keep_tail:
-        return torch.ones_like(done, dtype=torch.bool)
-    ended_later = done.flip(1).long().cumsum(1).flip(1) > 0  # a done at this step or later
-    return ended_later
-
-
-def chronological(replay) -> list[TensorDictBase]:
-    """The stored batches, oldest first (the ring buffer's order depends on where it wrapped)."""
-    return sorted(replay.storage, key=lambda b: int(b["collector", "iteration"].reshape(-1)[0]))
-
-
-def fit_critic(
-    parts: Parts, critic: Critic, batch: TensorDictBase, cfg: DictConfig
-) -> dict[str, float]:
-    """Fitted TD(lambda) / MC: ``critic.sweeps`` rounds of (value targets with the current critic,
-    regression on them), on ``batch`` and the last ``critic.stored_batches`` stored ones (§5: the
-    value function refitted on this and the stored batches; their targets follow the old
-    policies' actions, a bias traded for the variance of one batch). Each round draws its own
-    basis, or with ``critic.shared_basis`` all rounds refit one design."""
-    stored = chronological(parts.replay)
-    batches = [*stored[max(0, len(stored) - cfg.critic.stored_batches) :], batch]
-    mse, refit = float("nan"), None
-    for _ in range(cfg.critic.sweeps):
-        pairs = [parts.loss.value_targets(b) for b in batches]
-        obs, target = (torch.cat(x) for x in zip(*pairs, strict=True))
-        if refit is None or not cfg.critic.shared_basis:
-            refit = critic.fitter(obs, parts.generator)
-        mse = refit(target)
-    return {"train/loss_critic": mse}
-
-
 def optimizers(parts: Parts) -> dict[str, Stateful]:
     """Every optimizer of the run (and the policy snapshot), by checkpoint name."""
     return {**parts.optimizers, "functional": parts.optimizer, "snapshot": parts.snapshot}
 
 
-def batch_step(parts: Parts, batch: TensorDictBase, it: int, cfg: DictConfig) -> dict:
-    """The batch algorithm's update from ``batch`` [B, T] (and the stored batches, importance-
-    weighted): critic fit; the last step judged by this batch's first-episode returns (the
-    kl_adaptive radius; with reject_worse, a step that made things worse is undone and no new
-    one is taken); functional gradient, optimizer step, parametric step."""
-    a = cfg.algorithm
-    batch.set(
-        ("collector", "mask"),
-        episodes_mask(batch["next", "done"], a.episodes, parts.critic is not None),
-    )
-    batch.set(("collector", "iteration"), torch.full(batch.shape, it, device=batch.device))
-    metrics = fit_critic(parts, parts.critic, batch, cfg) if parts.critic is not None else {}
-    first = first_episode_mask(batch["next", "done"])  # one episode per row: the start law's
-    returns = torch.where(first, batch["next", "reward"].reshape(first.shape), 0).sum(1)
-    judged = parts.optimizer.observe(returns)
-    metrics.update({f"train/{k}": v for k, v in judged.items()})
-    mask = batch["collector", "mask"]
-    reward = torch.where(mask, batch["next", "reward"].reshape(mask.shape), 0)
-    episodes = max(1, int((batch["next", "done"].reshape(mask.shape) & mask).sum()))
-    metrics.update(
-        {"train/return_mean": float(reward.sum() / episodes), "train/episodes": episodes,
-         "train/used_steps": int(mask.sum())}
-    )  # fmt: skip
-    if judged.get("rejected"):  # the last step made things worse: undo it, draw again
-        parts.snapshot.restore(parts.actor)
-        return {**metrics, "train/eta": 0.0}
-    if parts.optimizer.step_rule.reject_worse:
-        parts.snapshot.save(parts.actor)  # the policy this step starts from
-    stored = chronological(parts.replay)
-    batches = [*stored[max(0, len(stored) - a.reuse_batches) :], batch]
-    outs = [parts.loss(parts.loss.value_estimator(b)) for b in batches]
-    gradient = TensorDict.cat([o["gradient"] for o in outs])
-    for key in ("coefficients", "weight", "scale"):
-        gradient[key] = gradient[key] / len(outs)
-    stats = parts.optimizer.step(gradient)  # raises, f unchanged, on a non-finite update
-    if "policy" in parts.optimizers:
-        parts.optimizers["policy"].zero_grad()
-        (sum(o["loss_objective"] for o in outs) / len(outs)).backward()
-        parts.optimizers["policy"].step()
-    parts.replay.extend([batch])  # only batches whose update went through are stored
-    parts.last_gradient = outs[-1]["gradient"]
-    return {
-        **metrics,
-        **{f"train/{k}": v for k, v in stats.items()},
-        "train/entropy": float(outs[-1]["entropy"]),
-        "train/ess": float(outs[-1]["ess"]),
-    }
-
-
-def online_step(parts: Parts, batch: TensorDictBase) -> dict:
-    """Algorithm 1 over the steps of ``batch`` [B, T], then a step along its estimate."""
-    gpomdp = parts.gpomdp
-    if gpomdp is None:
-        raise RuntimeError("online_step needs the parts of algorithm=online")
-    for t in range(batch.shape[-1]):
-        gpomdp.step(batch[:, t])
-    stats = parts.optimizer.step(gpomdp.gradient())
-    gpomdp.restart()
-    return {
-        **{f"train/{k}": v for k, v in stats.items()},
-        "train/reward_mean": float(batch["next", "reward"].mean()),
-    }
-
-
 def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
-    """One iteration: seed, collect, update, sync the collector, evaluate when due."""
-    it, online = state.iteration, cfg.algorithm.name == "online"
+    """One iteration: seed (each batch of a learner that resets its envs; else the first),
+    collect, the learner's update, sync the collector's copy of the policy."""
+    it, learner = state.iteration, parts.learner
     t0 = time.perf_counter()
-    if not online or it == 0:
+    if learner.reset_each_batch or it == 0:
         s = iteration_seed(cfg.seed, it)
         parts.collector.set_seed(s)  # every worker's env, from (seed, iteration)
         torch.manual_seed(s)
     batch = next(parts.batches)
     batch = parts.last_batch = batch.reshape(-1, batch.shape[-1])  # [copies, T]
     t1 = time.perf_counter()
-    metrics = online_step(parts, batch) if online else batch_step(parts, batch, it, cfg)
+    metrics = learner.update(batch, it)
     parts.collector.update_policy_weights_()
     t2 = time.perf_counter()
     state.iteration, state.env_steps = it + 1, state.env_steps + batch.numel()
@@ -278,32 +176,6 @@ def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
         {"iteration": state.iteration, "train/env_steps": state.env_steps,
          "time/collect_s": t1 - t0, "time/update_s": t2 - t1}
     )  # fmt: skip
-    if state.iteration % cfg.eval.every == 0 or state.iteration == cfg.algorithm.iterations:
-        evaluation = evaluate_iteration(parts, cfg, state)
-        check_finite(evaluation, f"the evaluation after iteration {state.iteration}")
-        metrics.update(evaluation)
-        metrics["time/eval_s"] = time.perf_counter() - t2
-    return metrics
-
-
-def evaluate_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
-    """``eval/*`` metrics (greedy unless ``eval.greedy=false``) and, with ``eval.stochastic``,
-    ``eval_stochastic/*``; records the first near-optimal iteration (the task's notion)."""
-    task, metrics = parts.evaluator.task, {}
-    modes = [("eval", cfg.eval.greedy)] + (
-        [("eval_stochastic", False)] if cfg.eval.stochastic else []
-    )
-    for prefix, greedy in modes:
-        ev = parts.evaluator(parts.actor, greedy=greedy)
-        metrics.update({f"{prefix}/{k}": v for k, v in ev.items()})
-        value = ev.get(task.near_optimal_key) if task.near_optimal_key else None
-        near = (
-            value is not None
-            and ev.get("goal_rate", 1.0) == 1.0
-            and value <= task.near_optimal_limit
-        )
-        if near and state.near_optimal.get(prefix) is None:
-            state.near_optimal[prefix] = state.iteration
     return metrics
 
 
@@ -373,19 +245,6 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
     return ckpt["state"]
 
 
-def check_finite(values: Any, where: str, key: str = "") -> None:
-    """FloatingPointError naming the first non-finite number in ``values`` (nested dicts and
-    lists; None is a missing value, not an error)."""
-    if isinstance(values, dict):
-        for k, v in values.items():
-            check_finite(v, where, f"{key}.{k}" if key else str(k))
-    elif isinstance(values, list | tuple):
-        for i, v in enumerate(values):
-            check_finite(v, where, f"{key}[{i}]")
-    elif isinstance(values, int | float) and not math.isfinite(values):
-        raise FloatingPointError(f"{where}: {key} = {values} is not finite")
-
-
 def finish(
     parts: Parts, cfg: DictConfig, state: TrainState, path: Path, interrupted: bool,
     stop: dict[str, bool],
@@ -407,7 +266,6 @@ def finish(
         **task.summary(final),
     }  # fmt: skip
     if task.near_optimal_key is not None:
-        summary["eval_steps_to_goal"] = final.get("steps_to_goal")
         summary["near_optimal_iteration"] = state.near_optimal.get("eval")
         summary["near_optimal_iteration_stochastic"] = state.near_optimal.get("eval_stochastic")
     check_finite(summary, f"the final evaluation (the last good state is in {path})")
@@ -423,6 +281,22 @@ def finish(
             )  # fmt: skip
     builders.close_logger(parts.logger, [path, run_dir / "summary.json", *pngs])
     return final[cfg.eval.objective]
+
+
+@dataclass
+class Loop:
+    """What the callbacks see of a running loop: the config, the parts, the train state, where
+    the checkpoint goes (``save``), and ``stopped`` (a callback ends the run by setting it)."""
+
+    cfg: DictConfig
+    parts: Parts
+    state: TrainState
+    path: Path
+    wall0: float
+    stopped: bool = False
+
+    def save(self) -> Path:
+        return checkpoint(self.parts, self.cfg, self.state, self.wall0, self.path)
 
 
 def run(
@@ -449,32 +323,18 @@ def _train(
     state = restore(parts, cfg) if cfg.resume else TrainState()
     cut_logs(run_dir, state.iteration)
     OmegaConf.save(cfg, run_dir / "config.yaml")
-    path, wall0, interrupted = run_dir / FILENAME, state.wall_time_s, False
-    bar = tqdm(
-        total=cfg.algorithm.iterations, initial=state.iteration,
-        disable=not cfg.logger.progress, desc="train",
-    )  # fmt: skip
+    loop = Loop(cfg, parts, state, run_dir / FILENAME, state.wall_time_s)
+    callbacks = default_callbacks(cfg, state.iteration, on_iteration)
     with graceful_stop() as stop:
-        while state.iteration < cfg.algorithm.iterations and not interrupted:
+        while state.iteration < cfg.algorithm.iterations and not loop.stopped:
             try:
                 metrics = train_iteration(parts, cfg, state)
+                for callback in callbacks:
+                    callback.on_iteration(loop, metrics)
             except FloatingPointError as err:  # f is unchanged: keep the last good state
-                saved = checkpoint(parts, cfg, state, wall0, path)
-                raise FloatingPointError(f"{err}; the last good state is in {saved}") from err
-            state.history.append(metrics)
-            for k, v in metrics.items():
-                if k != "iteration" and v is not None:
-                    parts.logger.log_scalar(k, float(v), step=state.iteration)
-            ret = metrics.get("train/return_mean", metrics.get("train/reward_mean"))
-            bar.update(1)
-            bar.set_postfix(ret=f"{ret:.3g}", kernels=parts.optimizer.function.num_kernels)
-            if state.iteration % cfg.checkpoint_every == 0:
-                checkpoint(parts, cfg, state, wall0, path)
-            if on_iteration is not None:
-                on_iteration(parts.actor, state)
-            done = cfg.eval.stop_near_optimal and state.near_optimal.get("eval") is not None
-            interrupted = stop["requested"] or done
-        bar.close()
+                raise FloatingPointError(f"{err}; the last good state is in {loop.save()}") from err
+            loop.stopped = loop.stopped or stop["requested"]
+        for callback in callbacks:
+            callback.on_end(loop)
         parts.collector.shutdown()
-        saved = checkpoint(parts, cfg, state, wall0, path)
-        return finish(parts, cfg, state, saved, interrupted, stop)
+        return finish(parts, cfg, state, loop.save(), loop.stopped, stop)

@@ -6,14 +6,8 @@ from hypothesis import settings
 
 from kernel_rl.config import compose_config
 
-# test-size overrides: tiny batches, short episodes, quiet
-TEST_SIZE = (
-    "env.batch_size=4",
-    "env.max_steps=60",
-    "eval.episodes=2",
-    "logger.progress=false",
-    "plots=false",
-)
+# the test size: configs/debug/tiny.yaml (tiny batches, short episodes, quiet), as users get it
+TEST_SIZE = ("debug=tiny",)
 
 # Property tests: the default profile is derandomized (the same examples on every machine and run,
 # no example database), so the test command's verdict never depends on chance. To explore, run

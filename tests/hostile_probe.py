@@ -289,7 +289,7 @@ def config_cases() -> list[Case]:
             text = f"{key}={value:g}" if abs(value) < 1e15 else f"{key}={value:.0f}"
             cases.append(Case("config", text, train_run(text), re.escape(key)))
     for key in ("env.batch_size", "algorithm.gamma", "policy.capacity", "eval.episodes",
-                "algorithm.max_kl", "critic.ridge", "kernel.lengthscale", "seed"):  # fmt: skip
+                "algorithm.step.max_kl", "critic.ridge", "kernel.lengthscale", "seed"):  # fmt: skip
         cases.append(Case("config", f"{key}=abc", train_run(f"{key}=abc"),
                           re.escape(key.split(".")[-1])))  # fmt: skip
     for key in ("policy.head", "policy.normalize", "policy.backend", "algorithm.returns",
@@ -306,7 +306,7 @@ def config_cases() -> list[Case]:
         "+foo=1": r"unknown config key foo",
         "+env.bogus=1": r"env\.bogus",
         "+eval.every2=3": r"eval\.every2",
-        "algorithm.direction=natural algorithm.basis=samples": "direction=natural",
+        "algorithm/direction=natural algorithm.basis=samples": "direction=natural",
         "algorithm=online critic=mlp": "algorithm=online",
         "algorithm=online algorithm.baseline=none critic=none algorithm.reject_worse=true": "reject_worse",
         "algorithm.baseline=critic critic=none": "algorithm.baseline=critic",
@@ -316,7 +316,7 @@ def config_cases() -> list[Case]:
         "policy.backend=tree kernel=laplacian kernel._target_=kernel_rl.kernels.ScaledKernel": "kernel",
         "compression=none policy.capacity=100": "compression=none keeps every kernel",
         "compression=none algorithm.basis=batch policy.capacity=500 algorithm.iterations=10": "compression=none keeps every kernel",
-        "compression=none algorithm.basis=samples algorithm.direction=vanilla "
+        "compression=none algorithm.basis=samples algorithm/direction=vanilla "
         "policy.capacity=50": "compression=none keeps every kernel",
         "env=cartpole algorithm.basis=grid": "algorithm.basis=grid",
         "algorithm.basis=grid algorithm.basis_size=2": "algorithm.basis_size=2",

@@ -9,18 +9,22 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from omegaconf import OmegaConf
 
+from kernel_rl.checkpoint import load_checkpoint
 from kernel_rl.config import RANGES, TrainConfig, compose_config, validate
 from kernel_rl.train import run
 
 TINY = ["env.batch_size=2", "env.max_steps=30", "eval.episodes=1", "logger.progress=false",
         "plots=false", "algorithm.iterations=1", "eval.every=1"]  # fmt: skip
-SCHEMA = OmegaConf.structured(TrainConfig)
-KEYS = sorted([*RANGES, "kernel.lengthscale"])
+SCHEMA = OmegaConf.structured(TrainConfig())
+#: nodes checked by the class they build (its constructor), not by ``RANGES``
+OPEN = ("kernel.", "env.options.", "env.eval_options.", "algorithm.step.", "algorithm.direction.")
+KEYS = sorted([*RANGES, "kernel.lengthscale", "algorithm.step.max_kl",
+               "algorithm.direction.fisher_regularization", "algorithm.direction.fisher_samples"])  # fmt: skip
 FLOATS = [math.nan, math.inf, -math.inf, -1.0, 0.0, 1e-12, 0.5, 1e12]
 INTS = [-1, 0, 1, 2, 10**12]
 
 
-OPTIONAL_INTS = {"algorithm.fisher_samples", "critic.max_samples"}  # default null
+OPTIONAL_INTS = {"algorithm.direction.fisher_samples", "critic.max_samples"}  # default null
 
 
 def is_int(key: str) -> bool:
@@ -41,6 +45,10 @@ def check(key, value, run_dir) -> None:
         assert key in str(err) or key.split(".")[-1] in str(err), (key, value, str(err))
         return
     assert math.isfinite(run(cfg)), (key, value)
+    # the run trained with the value drawn, to the end
+    saved = load_checkpoint(run_dir)
+    assert OmegaConf.select(OmegaConf.create(saved["config"]), key) == value, (key, value)
+    assert saved["state"].iteration == 1 and (run_dir / "summary.json").is_file()
 
 
 @settings(
@@ -73,7 +81,7 @@ def test_every_numeric_key_has_a_range():
                 yield path
 
     schema = OmegaConf.to_container(SCHEMA, throw_on_missing=False)
-    missing = [k for k in numeric(schema) if k not in RANGES and not k.startswith("kernel.")]
+    missing = [k for k in numeric(schema) if k not in RANGES and not k.startswith(OPEN)]
     assert not missing, missing
 
 

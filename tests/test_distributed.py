@@ -104,7 +104,11 @@ def test_optuna_sweep_of_mountain_car(tmp_path, test_size):
     )  # fmt: skip
     assert len(summaries) == 3
     result = OmegaConf.load(tmp_path / "optimization_results.yaml")
-    assert set(result.best_params) == {"kernel.lengthscale", "algorithm.max_kl", "algorithm.gamma"}
+    assert set(result.best_params) == {
+        "kernel.lengthscale",
+        "algorithm.step.max_kl",
+        "algorithm.gamma",
+    }
     returns = [json.loads(p.read_text())["eval_return"] for p in summaries]
     assert result.best_value == max(returns)  # maximised: train.py returns eval_return
     lengthscales = {OmegaConf.load(p.parent / "config.yaml").kernel.lengthscale for p in summaries}

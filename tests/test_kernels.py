@@ -48,8 +48,10 @@ def pointwise(k, a, b):
         return math.exp(-r * r / 2)
     if isinstance(k, LaplacianKernel):
         return math.exp(-r)
-    s = math.sqrt(3 if k.nu == 1.5 else 5) * r
-    return (1 + s) * math.exp(-s) if k.nu == 1.5 else (1 + s + s * s / 3) * math.exp(-s)
+    if isinstance(k, MaternKernel):
+        s = math.sqrt(3 if k.nu == 1.5 else 5) * r
+        return (1 + s) * math.exp(-s) if k.nu == 1.5 else (1 + s + s * s / 3) * math.exp(-s)
+    raise TypeError(f"pointwise has no formula for {type(k).__name__}: add one")
 
 
 points = st.integers(1, 12).flatmap(

@@ -17,7 +17,16 @@ from kernel_rl import RBFKernel, make_kernel_actor, policy_of
 from kernel_rl.compression import GreedyBasis, RandomSubset, project
 from kernel_rl.objectives import FunctionalReinforceLoss, OnlineGPOMDP
 from kernel_rl.objectives.score import HeadGeometry
-from kernel_rl.optim import Basis, FunctionalOptimizer, NaturalDirection, StepRule
+from kernel_rl.optim import (
+    STEP_RULES,
+    AdaptiveKLStep,
+    FunctionalOptimizer,
+    GridBasis,
+    KLStep,
+    NaturalDirection,
+    NormStep,
+    make_basis,
+)
 
 Y = torch.tensor([[0.0], [0.7], [-0.6]], dtype=torch.float64)  # y0, y1 (after a=0), y2 (after a=1)
 R = torch.tensor([[1.0, 0.0], [0.2, 0.6]], dtype=torch.float64)  # reward at y1 / y2 for a = 0, 1
@@ -29,8 +38,8 @@ def optimizer(actor, rule="constant", regularization=0.0, compressor=None, basis
     return FunctionalOptimizer(
         policy_of(actor).function,
         HeadGeometry(actor),
-        step=StepRule(rule, **kw),
-        basis=Basis(basis, 64),
+        step=STEP_RULES.get(rule)(**kw),
+        basis=make_basis(basis, 64),
         regularization=regularization,
         compressor=compressor,
     )
@@ -161,7 +170,10 @@ def test_small_step_along_the_estimate_increases_J():
     assert J_of(actor) > before + 1e-4
 
 
-def test_directional_derivative_matches_finite_difference():
+def test_the_exact_gradient_oracle_matches_finite_differences():
+    """The oracle ``exact_gradient_at`` (the functional gradient of the chain's exact J, which
+    the estimator tests above compare the loss's estimates with) is checked here on its own:
+    its value at x is J's directional derivative along k(x, .), by finite differences."""
     actor = make_actor()
     f = policy_of(actor).function
     x = torch.tensor([[0.25]], dtype=torch.float64)
@@ -283,15 +295,22 @@ def test_budget_is_never_exceeded(compressor):
 
 
 def test_step_rules():
-    assert StepRule("constant", eta=0.2).initial(5, 1.0, 1.0) == 0.2
-    assert StepRule("decay", eta=1.0, decay_steps=10, decay_power=1).initial(
+    rule = STEP_RULES.get
+    assert rule("constant")(eta=0.2).initial(5, 1.0, 1.0) == 0.2
+    assert rule("decay")(eta=1.0, decay_steps=10, decay_power=1).initial(
         10, 1.0, 1.0
     ) == pytest.approx(0.5)
-    assert StepRule("norm", delta=0.5).initial(0, 2.0, 1.0) == pytest.approx(0.25)
-    assert StepRule("norm_decay", delta=0.5, decay_steps=4).initial(4, 2.0, 1.0) == pytest.approx(
-        0.125
-    )
-    assert StepRule("kl", max_kl=0.02).initial(0, 1.0, 4.0) == pytest.approx(0.1)
+    assert rule("norm")(delta=0.5).initial(0, 2.0, 1.0) == pytest.approx(0.25)
+    assert rule("norm_decay")(delta=0.5, decay_steps=4).initial(4, 2.0, 1.0) == pytest.approx(0.125)
+    assert rule("kl")(max_kl=0.02).initial(0, 1.0, 4.0) == pytest.approx(0.1)
+    own = [n for n in STEP_RULES.names() if "." not in n]  # (other tests register their own)
+    needs = {n: (c.needs_norm, c.needs_fisher, c.adapts) for n, c in zip(
+        own, map(STEP_RULES.get, own), strict=True)}  # fmt: skip
+    assert needs == {
+        "constant": (False, False, False), "decay": (False, False, False),
+        "norm": (True, False, False), "norm_decay": (True, False, False),
+        "kl": (False, True, False), "kl_adaptive": (False, True, True),
+    }  # fmt: skip
     actor = make_actor()
     f = policy_of(actor).function
     out = FunctionalReinforceLoss(actor, gamma=1.0)(sample_chain(actor, 64))
@@ -304,20 +323,20 @@ def test_step_rules():
 
 @pytest.mark.parametrize("rule", ["foo", "adam"])
 def test_bad_step_rule_is_refused(rule):
-    with pytest.raises(ValueError, match="step must be"):
-        StepRule(rule)
+    with pytest.raises(ValueError, match=f"unknown step rule '{rule}'.*known: constant"):
+        STEP_RULES.get(rule)
 
 
 @pytest.mark.parametrize("max_kl", [0.0, -1.0, float("nan"), float("inf")])
 def test_bad_max_kl_is_refused(max_kl):
     with pytest.raises(ValueError, match="max_kl"):
-        StepRule("kl", max_kl=max_kl)
+        KLStep(max_kl=max_kl)
 
 
 def test_adaptive_trust_region_follows_the_measured_change_of_the_return():
     """kl_adaptive: the radius grows when the return rose beyond the noise, shrinks when it fell
     beyond it, stays otherwise, within [max_kl / span, max_kl * span]; kl leaves it alone."""
-    rule = StepRule("kl_adaptive", max_kl=0.1, kl_growth=2.0, kl_span=4.0)
+    rule = AdaptiveKLStep(max_kl=0.1, kl_growth=2.0, kl_span=4.0)
     noise = torch.tensor([-1.0, 1.0] * 50)  # standard error 0.1005
     assert rule.observe(noise)["max_kl"] == 0.1  # the first batch only sets the reference
     assert rule.observe(noise + 0.1)["max_kl"] == 0.1  # z = 0.70: within the noise
@@ -330,15 +349,15 @@ def test_adaptive_trust_region_follows_the_measured_change_of_the_return():
         rule.observe(noise - k)
     assert rule.radius == pytest.approx(0.025)  # floored at max_kl / span
     state = rule.state_dict()
-    fresh = StepRule("kl_adaptive", max_kl=0.1, kl_growth=2.0, kl_span=4.0)
+    fresh = AdaptiveKLStep(max_kl=0.1, kl_growth=2.0, kl_span=4.0)
     fresh.load_state_dict(state)
     assert (fresh.radius, fresh.last) == (rule.radius, rule.last)
-    fixed = StepRule("kl", max_kl=0.1)
+    fixed = KLStep(max_kl=0.1)
     assert fixed.observe(noise) == {} and fixed.observe(noise + 10) == {} and fixed.radius == 0.1
 
 
 def test_reject_worse_rejects_a_significant_fall_and_keeps_the_reference():
-    rule = StepRule("kl", max_kl=0.1, reject_worse=True)
+    rule = KLStep(max_kl=0.1, reject_worse=True)
     noise = torch.tensor([-1.0, 1.0] * 50)  # standard error 0.1005
     assert rule.observe(noise + 5)["rejected"] == 0.0
     assert rule.observe(noise + 4.9)["rejected"] == 0.0  # within the noise: accepted
@@ -350,7 +369,7 @@ def test_reject_worse_rejects_a_significant_fall_and_keeps_the_reference():
         rule.observe(torch.tensor([1.0]))
     for bad in ({"kl_growth": 0.5}, {"kl_span": float("nan")}):
         with pytest.raises(ValueError, match=next(iter(bad))):
-            StepRule("kl_adaptive", **bad)
+            AdaptiveKLStep(**bad)
 
 
 def exact_natural_alpha(actor, basis, lam):
@@ -403,8 +422,8 @@ def test_kl_step_meets_its_trust_region_and_improves_the_surrogate(max_kl):
         policy_of(actor).function,
         geometry,
         NaturalDirection(1e-3),
-        StepRule("kl", max_kl=max_kl),
-        Basis("grid", 16),
+        KLStep(max_kl=max_kl),
+        GridBasis(16),
     )
     stats = opt.step(g)
     new_values = policy_of(actor).function(g["centres"])
@@ -424,7 +443,7 @@ def test_optimizer_state_round_trip():
     a = opt.basis(g["centres"].double())
     opt.load_state_dict(state)
     torch.testing.assert_close(opt.basis(g["centres"].double()), a)
-    assert state["iteration"] == 1 and state["step_rule"] == {"radius": 0.1, "last": None}
+    assert state["iteration"] == 1 and state["step_rule"] == {"last": None}
 
 
 @pytest.mark.parametrize("gamma", [0.5, 0.9])
@@ -680,8 +699,8 @@ def test_update_through_the_grid_sums_matches_the_exact_one(basis, rule):
         )  # fmt: skip
         direction = NaturalDirection(1e-3) if rule == "kl" else None
         opt = FunctionalOptimizer(
-            f, HeadGeometry(actor), direction, StepRule(rule, delta=0.5, max_kl=0.01),
-            Basis(basis, 100, torch.Generator().manual_seed(1)), sums=sums,
+            f, HeadGeometry(actor), direction, KLStep(0.01) if rule == "kl" else NormStep(0.5),
+            make_basis(basis, 100, torch.Generator().manual_seed(1)), sums=sums,
         )  # fmt: skip
         stats = opt.step(g)
         results.append((f(y), stats))

@@ -25,7 +25,8 @@ from kernel_rl.train import run
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
-GROUPS = ["env", "kernel", "policy", "algorithm", "critic", "compression", "collector", "logger"]
+GROUPS = ["env", "kernel", "policy", "algorithm", "algorithm/step", "algorithm/direction",
+          "critic", "compression", "collector", "logger", "debug"]  # fmt: skip
 EXPERIMENTS = sorted(p.stem for p in (CONFIGS / "experiment").glob("*.yaml"))
 
 
@@ -35,7 +36,8 @@ def options(group):
 
 @pytest.mark.parametrize("group, option", [(g, o) for g in GROUPS for o in options(g)])
 def test_every_config_composes_and_instantiates(group, option):
-    # the online algorithm has no critic baseline: the default critic=kernel is refused with it
+    # the online algorithm has no critic baseline: the default critic=kernel is refused with it;
+    # the step rules and directions are tried with the batch algorithm's other defaults
     extra = ["critic=none"] if (group, option) == ("algorithm", "online") else []
     needs = {("collector", "ray"): "ray", ("logger", "mlflow"): "mlflow"}.get((group, option))
     if needs is not None and importlib.util.find_spec(needs) is None:  # named, before training
@@ -139,7 +141,7 @@ def final_coefficients(checkpoint):
 
 def test_resumed_run_equals_uninterrupted(tmp_path, train_cfg):
     base = ["compression.budget=150", "policy.capacity=300", "algorithm.reuse_batches=1"]
-    base.append("algorithm.step=kl_adaptive")  # its radius is part of the state
+    base.append("algorithm/step=kl_adaptive")  # its radius is part of the state
     run(train_cfg(*base, "algorithm.iterations=4", run="full"))
     run(train_cfg(*base, "algorithm.iterations=2", run="half"))
     run(train_cfg(*base, "algorithm.iterations=4", f"resume={tmp_path / 'half'}", run="resumed"))
@@ -205,8 +207,8 @@ INVALID = [
     ("algorithm.iterations=0", "algorithm.iterations"),
     ("algorithm.iterations=many", "algorithm.iterations"),
     ("algorithm.gamma=1.5", "algorithm.gamma"),
-    ("algorithm.step=adam", "algorithm.step"),
-    ("algorithm.beta=1.0", "algorithm.beta"),
+    ("algorithm/step=adam", "algorithm/step"),
+    ("algorithm.trace_decay=1.0", "algorithm.trace_decay"),
     ("compression.budget=0", "compression.budget"),
     ("compression.budget=100000", "compression.budget"),
     ("compression.name=pca", "compression.name"),
@@ -216,24 +218,26 @@ INVALID = [
     ("critic.name=none", "critic.name"),
     ("policy.head=tanh", "policy.head"),
     ("logger.name=wandb", "logger.name"),
-    ("algorithm.direction=foo", "algorithm.direction"),
-    ("algorithm.max_kl=0", "algorithm.max_kl"),
-    ("algorithm.max_kl=-0.1", "algorithm.max_kl"),
-    ("algorithm.step=kl_adaptive algorithm.kl_growth=0.5", "algorithm.kl_growth"),
-    ("algorithm.kl_span=0", "algorithm.kl_span"),
-    ("algorithm.step=trust", "algorithm.step"),
+    ("algorithm/direction=foo", "algorithm/direction"),
+    ("algorithm.step.max_kl=0", "algorithm.step.max_kl"),
+    ("algorithm.step.max_kl=-0.1", "algorithm.step.max_kl"),
+    ("algorithm/step=kl_adaptive algorithm.step.kl_growth=0.5", "algorithm.step.kl_growth"),
+    ("algorithm/step=kl_adaptive algorithm.step.kl_span=0", "algorithm.step.kl_span"),
+    ("algorithm/step=trust", "algorithm/step"),
+    ("algorithm.step=norm", "algorithm/step=<name>"),  # the flat syntax of before
+    ("algorithm/step=constant +algorithm.step.delta=1", "algorithm.step.delta"),
     ("algorithm.basis=everything", "algorithm.basis"),
     ("algorithm.basis_size=0", "algorithm.basis_size"),
-    ("algorithm.fisher_regularization=0", "algorithm.fisher_regularization"),
+    ("algorithm.direction.fisher_regularization=0", "algorithm.direction.fisher_regularization"),
     ("algorithm.episodes=some", "algorithm.episodes"),
     ("algorithm.returns=discounted", "algorithm.returns"),
     ("algorithm.basis=samples", "algorithm.basis"),
     ("critic.sweeps=0", "critic.sweeps"),
     # finiteness and ranges (issue [reliable])
-    ("algorithm.delta=inf", "algorithm.delta"),
+    ("algorithm/step=norm algorithm.step.delta=inf", "algorithm.step.delta"),
     ("compression.eps=nan", "compression.eps"),
     ("algorithm.regularization=nan", "algorithm.regularization"),
-    ("algorithm.decay_power=nan", "algorithm.decay_power"),
+    ("algorithm/step=decay algorithm.step.decay_power=nan", "algorithm.step.decay_power"),
     ("algorithm.entropy_coef=nan", "algorithm.entropy_coef"),
     ("algorithm.entropy_coef=inf", "algorithm.entropy_coef"),
     ("policy.init_log_std=nan", "policy.init_log_std"),
@@ -405,12 +409,14 @@ def test_tensorboard_logger(tmp_path, train_cfg):
     assert list((tmp_path / "logs").rglob("events.out.tfevents.*"))
 
 
-def test_default_training_reaches_the_goal(tmp_path):
-    """`python train.py` as it is: the greedy policy reaches the goal from (-0.5, 0)."""
+def test_default_training_reaches_the_goal_near_optimally(tmp_path):
+    """`python train.py` as it is: the greedy policy reaches the goal from (-0.5, 0) within the
+    near-optimal bound, 1.05 x the optimal 102 steps (107), in the configured 8 iterations."""
     train(tmp_path, "logger.progress=false")
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["eval_steps_to_goal"] is not None, summary
-    assert summary["optimal_steps"] == 102 and summary["eval_steps_to_goal"] >= 102
+    assert summary["optimal_steps"] == 102 and summary["iterations"] == 8, summary
+    steps = summary["eval_steps_to_goal"]
+    assert steps is not None and 102 <= steps <= 107, summary
 
 
 VARIANTS = {
@@ -420,8 +426,8 @@ VARIANTS = {
     "semi-parametric-reuse": ["policy=semi_parametric", "algorithm.reuse_batches=1"],
     "greedy-auto": ["compression=greedy", "compression.budget=100", "policy.backend=auto"],
     "natural-kl-grid": [
-        "algorithm.direction=natural", "algorithm.basis=grid", "algorithm.basis_size=49",
-        "algorithm.step=kl", "algorithm.max_kl=0.05",
+        "algorithm/direction=natural", "algorithm.basis=grid", "algorithm.basis_size=49",
+        "algorithm/step=kl", "algorithm.step.max_kl=0.05",
     ],
     "vanilla-batch-basis": ["algorithm.basis=batch", "algorithm.basis_size=50"],
     "first-episode-discounted": [
@@ -441,7 +447,7 @@ def test_algorithm_variants_train(tmp_path, overrides, train_cfg):
     history = load_checkpoint(tmp_path)["state"].history
     etas = [h["train/eta"] for h in history]  # 0 only where no reward was met yet (online)
     assert all(math.isfinite(e) and e >= 0 for e in etas) and etas[-1] > 0, etas
-    if "algorithm.step=kl" in overrides:
+    if "algorithm/step=kl" in overrides:
         assert all(h["train/kl"] == pytest.approx(0.05, rel=0.1) for h in history)
     state = load_checkpoint(tmp_path)["policy"]["state_dict"]
     coefficients = next(v for k, v in state.items() if k.endswith("function.coefficients"))
@@ -505,7 +511,7 @@ def test_every_complete_episode_feeds_the_gradient(tmp_path, train_cfg):
     used = {}
     for episodes in ("first", "all"):
         run(train_cfg(
-            "env.max_steps=200", "env.options.max_steps=40", "algorithm.iterations=1",
+            "env.max_steps=200", "+env.options.max_steps=40", "algorithm.iterations=1",
             f"algorithm.episodes={episodes}", run=episodes,
         ))  # fmt: skip
         used[episodes] = load_checkpoint(tmp_path / episodes)["state"].history[0]
@@ -679,3 +685,13 @@ def test_sigterm_during_the_final_evaluation_still_writes_the_summary(
     run(train_cfg("algorithm.iterations=1"))
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert len(calls) == 2 and summary["interrupted"] is True
+
+
+def test_the_python_defaults_are_the_command_lines():
+    """``TrainConfig()`` (a run built in Python) is ``python train.py``'s composed config: one
+    set of defaults, whichever way a run is made."""
+    from kernel_rl.config import TrainConfig
+
+    composed = OmegaConf.to_container(compose_config([]), resolve=True)
+    python = OmegaConf.to_container(OmegaConf.structured(TrainConfig()), resolve=True)
+    assert python == composed

@@ -1,22 +1,22 @@
 # §3: batch functional policy gradient. The defaults are the best row of the ablation in
 # reports/README.md: the natural functional gradient (§2.2) solved on a basis of kernels, a KL
 # trust-region step, and (with the default critic=kernel) GAE advantages from a kernel value
-# function fitted on the batch (§5). The paper's own update is direction=vanilla basis=samples
-# step=norm critic=none.
+# function fitted on the batch (§5). The paper's own update is
+# algorithm/direction=vanilla algorithm.basis=samples algorithm/step=norm critic=none.
+defaults:
+  - direction: natural   # algorithm/direction=vanilla | natural
+  - step: kl             # algorithm/step=constant | decay | norm | norm_decay | kl | kl_adaptive
+  - _self_
+
 name: batch
 iterations: 8
 gamma: 0.98
 returns: reward_to_go
 baseline: mean         # none | mean | reference (input-driven: minus the env's reference_reward returns) | critic
 episodes: all          # every complete episode of a collector row (first: only the first)
-direction: natural     # vanilla | natural
 basis: auto            # samples (g itself, O(N^2)) | batch (random visited points) | grid | auto
 basis_size: 625
-fisher_regularization: 1.0e-03
-step: kl               # constant | decay | norm | norm_decay | kl | kl_adaptive
-max_kl: 0.5
 reject_worse: true     # undo a step after which the batch's return fell beyond its noise (z < -1)
-delta: 5.0
 regularization: 0.0
 reuse_batches: 0
 importance: self_normalized

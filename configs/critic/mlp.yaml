@@ -6,5 +6,6 @@ critic:
   hidden: [64, 64]
   lr: 0.001
   updates: 5
+  sweeps: 1
 algorithm:
   baseline: critic

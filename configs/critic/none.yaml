@@ -1,1 +1,2 @@
 name: none
+advantage: mc   # the Monte Carlo return minus algorithm.baseline

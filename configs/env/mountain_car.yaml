@@ -3,12 +3,11 @@
 # fixed start alone a random policy meets no reward in 400 steps); evaluation: (-0.5, 0).
 name: mountain_car
 batch_size: 256
-max_steps: 400
+max_steps: 400      # the episode's time limit and the collector's horizon
 options:
   num_actions: 2
-  max_steps: ${env.max_steps}
   shaping: 0.0                       # c of the potential-based energy shaping (training only)
-  shaping_gamma: ${algorithm.gamma}  # the shaping's discount follows the learner's  # the episode's time limit (also the collector's horizon)
+  shaping_gamma: ${algorithm.gamma}  # the shaping's discount follows the learner's
   start: mixed
   back: penalty
   reward: paper

@@ -4,7 +4,6 @@ batch_size: 32
 max_steps: 200
 options:
   num_actions: 3
-  max_steps: ${env.max_steps}
   shaping: 0.0                       # c of the potential-based energy shaping (training only)
   shaping_gamma: ${algorithm.gamma}  # the shaping's discount follows the learner's
   start: uniform

@@ -20,7 +20,8 @@ kernel:
 algorithm:
   iterations: 30
   gamma: 0.99
-  max_kl: 0.1
+  step:
+    max_kl: 0.1
   reject_worse: false  # measured without step rejection (reports/README.md)
 eval:
   episodes: 100

@@ -4,8 +4,7 @@
 # The learner is the default one (natural gradient on a 25 x 25 grid of kernels, KL step 0.5,
 # kernel critic with GAE) on a wide batch: 1024 cars x 400 steps per iteration, half of them from
 # (-0.5, 0), half from anywhere (see reports/README.md for the ablation that chose it). The
-# critic's fitted-TD sweeps share one basis (measured on one host: 10/10 seeds, median 5.0
-# iterations; with a fresh basis per sweep, the default elsewhere: 10/10, median 6.0).
+# critic's fitted-TD sweeps share one basis (chosen on training seeds: reports/README.md).
 defaults:
   - override /env: mountain_car
 

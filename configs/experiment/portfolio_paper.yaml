@@ -12,6 +12,8 @@
 defaults:
   - override /env: portfolio
   - override /critic: none
+  - override /algorithm/direction: vanilla
+  - override /algorithm/step: norm_decay
 
 env:
   batch_size: 512
@@ -26,11 +28,10 @@ algorithm:
   gamma: 1.0
   returns: total
   baseline: reference
-  direction: vanilla
   basis: batch
   basis_size: 1000
-  step: norm_decay
-  delta: 2.0
+  step:
+    delta: 2.0
   reject_worse: false  # measured without step rejection (reports/README.md)
 eval:
   episodes: 10000   # held-out paths: the paired comparison needs them (issue [portfolio])

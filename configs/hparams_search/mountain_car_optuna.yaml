@@ -24,5 +24,5 @@ hydra:
       seed: 0
     params:
       kernel.lengthscale: tag(log, interval(0.03, 0.3))
-      algorithm.max_kl: tag(log, interval(0.05, 2.0))
+      algorithm.step.max_kl: tag(log, interval(0.05, 2.0))
       algorithm.gamma: interval(0.95, 0.995)

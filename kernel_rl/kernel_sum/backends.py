@@ -46,10 +46,8 @@ Backend = Literal["dense", "tree", "grid", "auto"]
 BACKENDS = ("dense", "tree", "grid", "auto")
 
 #: ``auto`` takes the grid from this many kernel evaluations (N * M) on, per d: below it, building
-#: the grid and its per-cell loop cost more than they save. Measured crossover
-#: (``python benchmarks/kernel_sum.py --crossover``, 2 cores, 2026-12-16, dense / grid at N = M):
-#: d = 1: 0.88x at 9e6, 2.2x at 1e8; d = 2: 0.15x at 9e6, 1.1x at 1e8, 4.7x at 9e8;
-#: d = 3: 0.39x at 1e8, 2.1x at 9e8.
+#: the grid and its per-cell loop cost more than they save (the crossover that
+#: ``python benchmarks/kernel_sum.py --crossover`` measures; its figures: docs/measurements.md).
 AUTO_MIN_EVALS = {1: 10**8, 2: 10**8, 3: 3 * 10**8}
 #: ... and from this many centres on: with few centres and many queries (a 625-kernel direction
 #: at 1e6 samples) the grid's per-cell loop costs more than the dense sum (benchmarks/
@@ -129,11 +127,10 @@ def pick(backend: str, kernel: Kernel, n: int, m: int, d: int, device: torch.dev
          approximate: bool) -> str:  # fmt: skip
     """The backend that runs: ``backend`` itself unless ``"auto"``, which takes the grid for an
     approximate sum (a tolerance > 0) of a stationary kernel on the CPU with d <= 3 and
-    N >= ``AUTO_MIN_KERNELS`` and N * M >= ``AUTO_MIN_EVALS[d]``, and dense otherwise. At the same achieved error the grid is
-    2.3-2.6x faster than the tree at N = 1e6, d = 2, 3x at N = 1e5, d = 1, about even at
-    N = 1e5, d = 2, and slower at d = 3 (1.5x against 2.9x over dense at relative RMS 1e-3):
-    there ask for ``"tree"``.
-    Beyond d = 3 nothing here beats dense (benchmarks/kernel_sum.py)."""
+    N >= ``AUTO_MIN_KERNELS`` and N * M >= ``AUTO_MIN_EVALS[d]``, and dense otherwise. At the
+    same achieved error ``benchmarks/kernel_sum.py`` finds the grid faster than the tree for
+    d <= 2 at large N and slower at d = 3 (there ask for ``"tree"``), and nothing here faster
+    than dense beyond d = 3."""
     if backend != "auto":
         return backend
     grid = (

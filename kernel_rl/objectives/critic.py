@@ -23,7 +23,7 @@ from kernel_rl.kernels import Kernel
 from kernel_rl.policy import ObservationNormalizer
 from kernel_rl.rkhs import RKHSFunction
 
-__all__ = ["Critic", "KernelRidgeCritic", "MLPCritic"]
+__all__ = ["CRITICS", "Critic", "KernelRidgeCritic", "MLPCritic"]
 
 
 class MLPCritic(ValueOperator):
@@ -197,3 +197,10 @@ class KernelRidgeCritic(TensorDictModule):
 
 #: a value module with ``fit(observation, target, generator) -> mse`` and ``fitter``
 Critic = MLPCritic | KernelRidgeCritic
+
+
+#: the critics ``critic.name`` picks (``none``: no critic), by name
+CRITICS: dict[str, type[MLPCritic] | type[KernelRidgeCritic]] = {
+    "mlp": MLPCritic,
+    "kernel": KernelRidgeCritic,
+}

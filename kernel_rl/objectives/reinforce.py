@@ -181,6 +181,13 @@ class FunctionalReinforceLoss(LossModule):
         traj = seg.traj[valid]
         has_samples = seg.sum(flat_mask.double()) > 0
         n = int(has_samples.sum())
+        if n == 0:
+            raise ValueError(
+                "the batch holds no step that feeds the gradient: no episode ended within its "
+                "steps (algorithm.episodes=all uses complete episodes only, unless a critic "
+                "bootstraps the tail); raise env.max_steps, or use algorithm.episodes=first or "
+                "a critic"
+            )
 
         rho = torch.ones(seg.num_trajectories, dtype=torch.float64, device=obs.device)
         if self.importance != "none":

@@ -1,0 +1,3 @@
+# eta
+_target_: kernel_rl.optim.ConstantStep
+eta: 1.0

@@ -1,0 +1,158 @@
+"""Callbacks of the training loop: what happens around each update, one object per concern.
+
+After every iteration the loop (``kernel_rl.train``) calls each callback's ``on_iteration`` in
+turn with the iteration's metrics, which a callback may add to (the evaluation does), as
+Stable-Baselines3's callbacks and TorchRL's trainer hooks do. ``default_callbacks`` is a run's
+list: evaluate when due, record and log the metrics, show progress, checkpoint, a caller's own
+hook, and stop early at the first near-optimal evaluation when asked.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+from omegaconf import DictConfig
+from torchrl.modules import ProbabilisticActor
+from tqdm import tqdm
+
+from kernel_rl.checkpoint import TrainState
+
+if TYPE_CHECKING:
+    from kernel_rl.train import Loop
+
+__all__ = [
+    "Callback",
+    "Evaluation",
+    "MetricLog",
+    "Progress",
+    "Checkpointing",
+    "Hook",
+    "EarlyStop",
+    "default_callbacks",
+    "check_finite",
+]
+
+
+def check_finite(values: Any, where: str, key: str = "") -> None:
+    """FloatingPointError naming the first non-finite number in ``values`` (nested dicts and
+    lists; None is a missing value, not an error)."""
+    if isinstance(values, dict):
+        for k, v in values.items():
+            check_finite(v, where, f"{key}.{k}" if key else str(k))
+    elif isinstance(values, list | tuple):
+        for i, v in enumerate(values):
+            check_finite(v, where, f"{key}[{i}]")
+    elif isinstance(values, int | float) and not math.isfinite(values):
+        raise FloatingPointError(f"{where}: {key} = {values} is not finite")
+
+
+class Callback:
+    """A hook of the training loop."""
+
+    def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
+        """After iteration ``loop.state.iteration`` (already counted), with its metrics."""
+
+    def on_end(self, loop: Loop) -> None:
+        """When the loop ends (done, stopped or interrupted), before the final evaluation."""
+
+
+class Evaluation(Callback):
+    """Every ``eval.every`` iterations and after the last: ``eval/*`` metrics (greedy unless
+    ``eval.greedy=false``) and, with ``eval.stochastic``, ``eval_stochastic/*``; records the
+    first near-optimal iteration of each (the task's notion: ``Task.near_optimal``)."""
+
+    def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
+        cfg, state = loop.cfg, loop.state
+        if state.iteration % cfg.eval.every and state.iteration != cfg.algorithm.iterations:
+            return
+        t0 = time.perf_counter()
+        evaluator = loop.parts.evaluator
+        modes = [("eval", cfg.eval.greedy)] + (
+            [("eval_stochastic", False)] if cfg.eval.stochastic else []
+        )
+        evaluation = {}
+        for prefix, greedy in modes:
+            ev = evaluator(loop.parts.actor, greedy=greedy)
+            evaluation.update({f"{prefix}/{k}": v for k, v in ev.items()})
+            if evaluator.task.near_optimal(ev) and state.near_optimal.get(prefix) is None:
+                state.near_optimal[prefix] = state.iteration
+        check_finite(evaluation, f"the evaluation after iteration {state.iteration}")
+        metrics.update(evaluation)
+        metrics["time/eval_s"] = time.perf_counter() - t0
+
+
+class MetricLog(Callback):
+    """The metrics into the train state's history and the run's logger."""
+
+    def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
+        loop.state.history.append(metrics)
+        for k, v in metrics.items():
+            if k != "iteration" and v is not None:
+                loop.parts.logger.log_scalar(k, float(v), step=loop.state.iteration)
+
+
+class Progress(Callback):
+    """A tqdm bar of the iterations with the learner's progress metric and f's kernels."""
+
+    def __init__(self, cfg: DictConfig, start: int):
+        self.bar = tqdm(
+            total=cfg.algorithm.iterations, initial=start, disable=not cfg.logger.progress,
+            desc="train",
+        )  # fmt: skip
+
+    def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
+        ret = metrics.get(loop.parts.learner.progress_key, math.nan)
+        self.bar.update(1)
+        self.bar.set_postfix(ret=f"{ret:.3g}", kernels=loop.parts.optimizer.function.num_kernels)
+
+    def on_end(self, loop: Loop) -> None:
+        self.bar.close()
+
+
+class Checkpointing(Callback):
+    """A checkpoint every ``every`` iterations (and always at the end, by the loop)."""
+
+    def __init__(self, every: int):
+        self.every = every
+
+    def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
+        if loop.state.iteration % self.every == 0:
+            loop.save()
+
+
+class Hook(Callback):
+    """A caller's ``fn(actor, state)`` after every iteration (e.g. a benchmark's own
+    evaluation loop); it must not change the actor."""
+
+    def __init__(self, fn: Callable[[ProbabilisticActor, TrainState], None]):
+        self.fn = fn
+
+    def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
+        self.fn(loop.parts.actor, loop.state)
+
+
+class EarlyStop(Callback):
+    """Ends the run after the first near-optimal greedy evaluation (``eval.stop_near_optimal``)."""
+
+    def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
+        if loop.state.near_optimal.get("eval") is not None:
+            loop.stopped = True
+
+
+def default_callbacks(
+    cfg: DictConfig,
+    start: int,
+    on_iteration: Callable[[ProbabilisticActor, TrainState], None] | None = None,
+) -> list[Callback]:
+    """A run's callbacks, in the order they act on an iteration."""
+    callbacks: list[Callback] = [
+        Evaluation(), MetricLog(), Progress(cfg, start), Checkpointing(cfg.checkpoint_every),
+    ]  # fmt: skip
+    if on_iteration is not None:
+        callbacks.append(Hook(on_iteration))
+    if cfg.eval.stop_near_optimal:
+        callbacks.append(EarlyStop())
+    return callbacks

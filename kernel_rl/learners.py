@@ -1,0 +1,219 @@
+"""Learners: each algorithm behind one interface, ``update(batch, iteration) -> metrics``.
+
+The training loop (``kernel_rl.train``) only collects a batch, hands it to the run's learner and
+runs its callbacks; what an algorithm does with a batch is its learner's:
+
+- ``BatchLearner`` (``algorithm=batch``, §3): fit the critic, judge the last step by this
+  batch's returns (the adaptive trust region; with ``reject_worse``, undo a step that made things
+  worse), form the functional gradient of the batch (and of the stored batches,
+  importance-weighted), step f and any parametric part, store the batch;
+- ``OnlineLearner`` (``algorithm=online``, Algorithm 1): run GPOMDP's eligibility traces over
+  the batch's steps, then step f along the estimate; episodes carry over from batch to batch.
+
+A learner declares how its batches are collected (``steps_per_batch``, ``reset_each_batch``),
+the config rules of its algorithm (``check``) and the metric a progress bar shows
+(``progress_key``). Learners register under their ``name`` (``LEARNERS``: ``algorithm.name``).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDict, TensorDictBase
+
+from kernel_rl.evaluation import first_episode_mask
+from kernel_rl.objectives import Critic, OnlineGPOMDP
+from kernel_rl.optim import Direction, StepRule
+from kernel_rl.registry import Registry
+
+if TYPE_CHECKING:
+    from kernel_rl.builders import Parts
+
+__all__ = ["Learner", "BatchLearner", "OnlineLearner", "LEARNERS", "episodes_mask", "chronological"]
+
+LEARNERS: Registry[Learner] = Registry("algorithm")
+
+
+def episodes_mask(done: torch.Tensor, episodes: str, keep_tail: bool) -> torch.Tensor:
+    """[B, T] mask of the steps that feed the gradient: each row's first episode
+    (``episodes="first"``), or every complete episode (``"all"``), plus the row's unfinished
+    tail when ``keep_tail`` (a critic bootstraps it)."""
+    done = done.reshape(done.shape[0], done.shape[1])
+    if episodes == "first":
+        return first_episode_mask(done)
+    if keep_tail:
+        return torch.ones_like(done, dtype=torch.bool)
+    ended_later = done.flip(1).long().cumsum(1).flip(1) > 0  # a done at this step or later
+    return ended_later
+
+
+def chronological(replay) -> list[TensorDictBase]:
+    """The stored batches, oldest first (the ring buffer's order depends on where it wrapped)."""
+    return sorted(replay.storage, key=lambda b: int(b["collector", "iteration"].reshape(-1)[0]))
+
+
+class Learner:
+    """One algorithm's update from a collected batch [B, T] of the run's ``Parts``."""
+
+    name: ClassVar[str]
+    #: the collector resets every env copy at each batch (else episodes carry over)
+    reset_each_batch: ClassVar[bool] = True
+    #: the training metric a progress bar shows
+    progress_key: ClassVar[str] = "train/return_mean"
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        LEARNERS.add(cls)
+
+    def __init__(self, cfg: DictConfig, parts: Parts):
+        self.cfg, self.parts = cfg, parts
+
+    @classmethod
+    def steps_per_batch(cls, cfg: DictConfig) -> int:
+        """Steps per env copy in each collected batch."""
+        return int(cfg.env.max_steps)
+
+    @classmethod
+    def check(cls, cfg: DictConfig, direction: Direction, step: StepRule) -> None:
+        """ValueError naming the keys of a combination this algorithm cannot honour."""
+
+    def update(self, batch: TensorDictBase, iteration: int) -> dict[str, Any]:
+        """Learn from ``batch`` [B, T] (collected at ``iteration``); returns ``train/*``
+        metrics. Raises ``FloatingPointError`` with f unchanged on a non-finite update."""
+        raise NotImplementedError
+
+
+class BatchLearner(Learner):
+    """§3: the batch functional policy gradient (see the module docstring)."""
+
+    name = "batch"
+
+    @classmethod
+    def check(cls, cfg: DictConfig, direction: Direction, step: StepRule) -> None:
+        if step.observes and cfg.env.batch_size < 2:
+            raise ValueError(
+                f"env.batch_size={cfg.env.batch_size} with algorithm.reject_worse="
+                f"{cfg.algorithm.reject_worse}, algorithm.step={step.name}: judging a step "
+                "compares the returns of >= 2 episodes per batch; set env.batch_size >= 2, or "
+                "algorithm.reject_worse=false and a step that does not adapt"
+            )
+
+    def fit_critic(self, critic: Critic, batch: TensorDictBase) -> dict[str, float]:
+        """Fitted TD(lambda) / MC: ``critic.sweeps`` rounds of (value targets with the current
+        critic, regression on them), on ``batch`` and the last ``critic.stored_batches`` stored
+        ones (§5: the value function refitted on this and the stored batches; their targets
+        follow the old policies' actions, a bias traded for the variance of one batch). Each
+        round draws its own basis, or with ``critic.shared_basis`` all rounds refit one design."""
+        parts, c = self.parts, self.cfg.critic
+        stored = chronological(parts.replay)
+        batches = [*stored[max(0, len(stored) - c.stored_batches) :], batch]
+        mse, refit = float("nan"), None
+        for _ in range(c.sweeps):
+            pairs = [parts.loss.value_targets(b) for b in batches]
+            obs, target = (torch.cat(x) for x in zip(*pairs, strict=True))
+            if refit is None or not c.shared_basis:
+                refit = critic.fitter(obs, parts.generator)
+            mse = refit(target)
+        return {"train/loss_critic": mse}
+
+    def update(self, batch: TensorDictBase, iteration: int) -> dict[str, Any]:
+        parts, a = self.parts, self.cfg.algorithm
+        batch.set(
+            ("collector", "mask"),
+            episodes_mask(batch["next", "done"], a.episodes, parts.critic is not None),
+        )
+        batch.set(
+            ("collector", "iteration"), torch.full(batch.shape, iteration, device=batch.device)
+        )
+        metrics = self.fit_critic(parts.critic, batch) if parts.critic is not None else {}
+        first = first_episode_mask(batch["next", "done"])  # one episode per row: the start law's
+        returns = torch.where(first, batch["next", "reward"].reshape(first.shape), 0).sum(1)
+        judged = parts.optimizer.observe(returns)
+        metrics.update({f"train/{k}": v for k, v in judged.items()})
+        mask = batch["collector", "mask"]
+        reward = torch.where(mask, batch["next", "reward"].reshape(mask.shape), 0)
+        episodes = max(1, int((batch["next", "done"].reshape(mask.shape) & mask).sum()))
+        metrics.update(
+            {"train/return_mean": float(reward.sum() / episodes), "train/episodes": episodes,
+             "train/used_steps": int(mask.sum())}
+        )  # fmt: skip
+        if judged.get("rejected"):  # the last step made things worse: undo it, draw again
+            parts.snapshot.restore(parts.actor)
+            return {**metrics, "train/eta": 0.0}
+        if parts.optimizer.step_rule.reject_worse:
+            parts.snapshot.save(parts.actor)  # the policy this step starts from
+        stored = chronological(parts.replay)
+        batches = [*stored[max(0, len(stored) - a.reuse_batches) :], batch]
+        outs = [parts.loss(parts.loss.value_estimator(b)) for b in batches]
+        gradient = TensorDict.cat([o["gradient"] for o in outs])
+        for key in ("coefficients", "weight", "scale"):
+            gradient[key] = gradient[key] / len(outs)
+        stats = parts.optimizer.step(gradient)  # raises, f unchanged, on a non-finite update
+        if "policy" in parts.optimizers:
+            parts.optimizers["policy"].zero_grad()
+            (sum(o["loss_objective"] for o in outs) / len(outs)).backward()
+            parts.optimizers["policy"].step()
+        parts.replay.extend([batch])  # only batches whose update went through are stored
+        parts.last_gradient = outs[-1]["gradient"]
+        return {
+            **metrics,
+            **{f"train/{k}": v for k, v in stats.items()},
+            "train/entropy": float(outs[-1]["entropy"]),
+            "train/ess": float(outs[-1]["ess"]),
+        }
+
+
+class OnlineLearner(Learner):
+    """Algorithm 1: online GPOMDP with eligibility traces, a step every ``update_every`` steps."""
+
+    name = "online"
+    reset_each_batch = False
+    progress_key = "train/reward_mean"
+
+    def __init__(self, cfg: DictConfig, parts: Parts):
+        super().__init__(cfg, parts)
+        frames = cfg.env.batch_size * self.steps_per_batch(cfg)
+        self.gpomdp = OnlineGPOMDP(
+            parts.actor,
+            cfg.env.batch_size,
+            cfg.algorithm.trace_decay,
+            frames + parts.optimizer.function.capacity,
+        )
+
+    @classmethod
+    def steps_per_batch(cls, cfg: DictConfig) -> int:
+        return int(cfg.algorithm.update_every)
+
+    @classmethod
+    def check(cls, cfg: DictConfig, direction: Direction, step: StepRule) -> None:
+        a = cfg.algorithm
+        if a.baseline != "none":
+            raise ValueError(
+                f"algorithm.baseline={a.baseline} with algorithm=online: Algorithm 1 weights its "
+                "eligibility traces by the raw reward; set algorithm.baseline=none"
+            )
+        if a.reject_worse:
+            raise ValueError("algorithm.reject_worse needs algorithm=batch (online has no batches)")
+        if direction.needs_fisher or step.needs_fisher:
+            raise ValueError(
+                f"algorithm=online with algorithm.direction={direction.name}, algorithm.step="
+                f"{step.name}: Algorithm 1 has no Fisher term; use a direction and a step that "
+                "do not need it (vanilla; constant, decay, norm or norm_decay)"
+            )
+        if cfg.critic.name != "none":
+            raise ValueError(
+                f"critic={cfg.critic.name} with algorithm=online: the online algorithm "
+                "(Algorithm 1) has no critic baseline; use algorithm=batch or critic=none"
+            )
+
+    def update(self, batch: TensorDictBase, iteration: int) -> dict[str, Any]:
+        for t in range(batch.shape[-1]):
+            self.gpomdp.step(batch[:, t])
+        stats = self.parts.optimizer.step(self.gpomdp.gradient())
+        self.gpomdp.restart()
+        return {
+            **{f"train/{k}": v for k, v in stats.items()},
+            "train/reward_mean": float(batch["next", "reward"].mean()),
+        }

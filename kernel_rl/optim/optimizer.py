@@ -1,0 +1,228 @@
+"""The functional optimizer: f <- c f + eta d, with a search direction d and a step rule.
+
+A batch gives the functional gradient g = sum_t beta_t k(y_t, .) (``FunctionalReinforceLoss``)
+at N visited points. The optimizer never touches g's N x N Gram matrix: it picks a basis of B
+centres (``Basis``) and works with the design matrix Phi_tb = k(y_t, c_b) only, so one update
+costs O(N B) kernel evaluations (plus O(B^3) for a B x B solve).
+
+The direction (``directions``), the basis it is solved on (``bases``) and the step length
+(``steps``) are strategies that declare what they need; the optimizer computes only that.
+
+Norm regularisation -lambda/2 ||f||^2 shrinks the old coefficients by c = 1 - eta lambda (eq. 2).
+The new f (old kernels plus B basis kernels, duplicates merged) is compressed to its budget by the
+``compressor`` (the projection solved in float64), whose relative residual is reported.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor
+
+from kernel_rl.compression import Compressor, merge_duplicates
+from kernel_rl.expansion import KernelExpansion, SumRule, design_apply
+from kernel_rl.objectives.score import HeadGeometry
+from kernel_rl.optim.bases import Basis, RandomBasis
+from kernel_rl.optim.directions import Direction, VanillaDirection
+from kernel_rl.optim.steps import KLStep, NormStep, StepRule
+from kernel_rl.rkhs import RKHSFunction
+
+__all__ = ["FunctionalOptimizer"]
+
+
+class FunctionalOptimizer:
+    """Gradient ascent on an ``RKHSFunction`` from functional gradients, in place.
+
+    Args:
+        function: the policy's f (its buffers are written in place).
+        geometry: the policy head's ``HeadGeometry`` (Fisher weights, exact KL, log-probs).
+        direction: a ``Direction`` (default: vanilla).
+        step: a ``StepRule`` (default: ``NormStep``).
+        basis: the ``Basis`` the direction is solved on (default: 500 random visited points).
+        regularization: lambda >= 0 of the norm penalty (c = 1 - eta lambda; eta is capped at
+            0.999 / lambda so that c stays > 0, reported as ``eta_capped``).
+        compressor: compresses the new f to its budget (None: f must have the capacity).
+        generator: the optimizer's own random generator (basis and compression draws); its state
+            is part of ``state_dict``.
+        sums: how the update's plain kernel sums run (g at the basis, d at the samples, norms).
+            By default: exact, unless the function's backend is ``grid`` or ``auto``; then
+            ``auto`` within the function's ``atol`` (the cutoff grid where it is faster: its
+            achieved error is far below its bound, unlike the kd-tree's, which stays exact here).
+
+    ``step(gradient)`` reads a TensorDict [N] with ``centres`` [N, d], ``coefficients`` [N, A]
+    (beta_t) and, for the natural direction or the KL step, ``values`` [N, A] (f(y_t) + any parametric part), ``action``, ``weight`` [N] (the
+    surrogate's per-sample weight, for the KL line search) and ``scale`` [N] (1/n, the Fisher's
+    normalisation); ``FunctionalReinforceLoss`` writes all of them.
+    """
+
+    def __init__(
+        self,
+        function: RKHSFunction,
+        geometry: HeadGeometry,
+        direction: Direction | None = None,
+        step: StepRule | None = None,
+        basis: Basis | None = None,
+        regularization: float = 0.0,
+        compressor: Compressor | None = None,
+        generator: torch.Generator | None = None,
+        sums: SumRule | None = None,
+    ):
+        if not (regularization >= 0 and math.isfinite(regularization)):
+            raise ValueError(f"regularization must be finite and >= 0, got {regularization}")
+        self.function, self.geometry = function, geometry
+        self.direction = direction or VanillaDirection()
+        self.step_rule = step or NormStep()
+        self.generator = generator if generator is not None else torch.Generator()
+        self.basis = basis or RandomBasis(generator=self.generator)
+        if self.basis.own_centres and not self.direction.identity_on_samples:
+            raise ValueError(
+                f"{self.direction!r} is solved on a basis: use basis=batch or grid, not "
+                f"{self.basis.name}"
+            )
+        for strategy in (self.basis, self.direction):
+            if strategy.generator is None:
+                strategy.generator = self.generator
+        self.regularization = float(regularization)
+        self.compressor = compressor
+        self.sums = sums or SumRule(
+            "auto" if function.backend in ("grid", "auto") else "dense", function.atol
+        )
+        self.iteration = 0
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        return {
+            "iteration": self.iteration,
+            "generator": self.generator.get_state(),
+            "step_rule": self.step_rule.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.iteration = int(state["iteration"])
+        self.generator.set_state(state["generator"])
+        if "step_rule" in state:  # files written before the adaptive trust region had none
+            self.step_rule.load_state_dict(state["step_rule"])
+
+    def observe(self, returns: Tensor) -> dict[str, float]:
+        """The step rule's ``observe``: returns [n] of a fresh batch from the current f."""
+        return self.step_rule.observe(returns)
+
+    # ------------------------------------------------------------------- step
+    @torch.no_grad()
+    def step(self, gradient: TensorDictBase) -> dict[str, float]:
+        """One update of f from a batch's gradient table; returns statistics. Raises
+        ``FloatingPointError`` (f unchanged) on a non-finite gradient, direction, step or
+        result: an update is never skipped silently."""
+        f, kernel = self.function, self.function.kernel
+        samples = gradient["centres"].to(f.centres.dtype)
+        beta = gradient["coefficients"].double()
+        self._check_finite("functional-gradient coefficients", beta)
+        fisher = values = scale = None
+        if self.direction.needs_fisher or self.step_rule.needs_fisher:
+            values, scale = gradient["values"], gradient["scale"].double()
+            fisher = self.geometry.fisher(values).double()
+            values = values.double()
+        if self.basis.own_centres:  # the direction is g itself
+            basis, alpha = merge_duplicates(samples.double(), beta)
+        else:
+            # a grid ignores the points; a random basis draws from the distinct ones
+            points = samples if self.basis.is_grid(samples.shape[1]) else samples.unique(dim=0)
+            # in f's dtype first, so that the same basis point merges with f's kernel exactly
+            basis = self.basis(points.double()).to(f.centres.dtype).double()
+            alpha = self.direction.solve(kernel, samples, beta, basis, fisher, scale, self.sums)
+        norm = (
+            KernelExpansion(kernel, basis, alpha).norm(self.sums)
+            if self.step_rule.needs_norm
+            else 0.0
+        )
+        quad = float("nan")
+        dv = None
+        if fisher is not None:
+            dv = design_apply(kernel, samples, basis, alpha, sums=self.sums)  # d(y_t) [N, A]
+            quad = float(torch.einsum("na,nab,nb->n", dv, fisher, dv).mean())
+        stats = {"basis_size": float(basis.shape[0])}
+        if self.step_rule.needs_norm:
+            stats["direction_norm"] = norm
+        if not math.isfinite(norm) or (fisher is not None and not math.isfinite(quad)):
+            raise FloatingPointError(
+                f"non-finite direction at iteration {self.iteration}: ||d||_H={norm}, "
+                f"d^T F d={quad}"
+            )
+        eta = self.step_rule.initial(self.iteration, norm, quad)
+        if self.step_rule.needs_fisher and eta > 0 and dv is not None and values is not None:
+            eta, kl = self._trust_region(eta, values, dv, gradient)
+            stats["kl"] = kl
+        if fisher is not None:
+            stats["fisher_quadratic"] = quad
+        if not math.isfinite(eta):
+            raise FloatingPointError(
+                f"non-finite step size eta={eta} at iteration {self.iteration}"
+            )
+        if eta * self.regularization >= 1:  # 1 - eta lambda <= 0 would flip or erase f
+            eta = (1 - 1e-3) / self.regularization
+            stats["eta_capped"] = 1.0
+        shrink = 1.0 - eta * self.regularization
+        centres = torch.cat([f.active_centres.double(), basis.double()])
+        coefficients = torch.cat([shrink * f.active_coefficients.double(), eta * alpha])
+        centres, coefficients = merge_duplicates(centres, coefficients)
+        if self.compressor is not None:
+            compressed = self.compressor(kernel, centres, coefficients)
+            centres, coefficients = compressed.centres, compressed.coefficients
+            stats["policy_residual"] = compressed.relative_residual
+        self._check_finite("updated coefficients of f", coefficients.to(f.coefficients.dtype))
+        f.assign_(centres, coefficients)
+        self.iteration += 1
+        stats.update({"eta": eta, "shrink": shrink, "num_kernels": float(f.num_kernels)})
+        return stats
+
+    def _check_finite(self, what: str, x: Tensor) -> None:
+        if not torch.isfinite(x).all():
+            bad = int((~torch.isfinite(x)).sum())
+            raise FloatingPointError(
+                f"{bad} non-finite {what} at iteration {self.iteration} (f left unchanged)"
+            )
+
+    def _new_values(self, eta: float, values: Tensor, dv: Tensor) -> Tensor:
+        return (1 - eta * self.regularization) * values + eta * dv
+
+    def _trust_region(
+        self, eta: float, values: Tensor, dv: Tensor, gradient: TensorDictBase
+    ) -> tuple[float, float]:
+        """eta with mean KL = the radius on the batch (bisection on the exact KL from the quadratic
+        model's eta), then halved until the importance-weighted surrogate does not decrease."""
+        rule = self.step_rule
+        assert isinstance(rule, KLStep)  # the rules that need the Fisher term are trust regions
+        g, target = self.geometry, rule.radius
+
+        def kl(e: float) -> float:
+            return float(g.kl(values, self._new_values(e, values, dv)).mean())
+
+        lo, hi = 0.0, eta
+        for _ in range(30):  # bracket: KL is increasing along the ray
+            if kl(hi) >= target:
+                break
+            lo, hi = hi, 2 * hi
+        for _ in range(40):
+            mid = (lo + hi) / 2
+            if kl(mid) > target:
+                hi = mid
+            else:
+                lo = mid
+        eta = lo if lo > 0 else hi
+        action, weight = gradient["action"], gradient["weight"].double()
+        old_lp = g.log_prob(values, action).double()
+
+        def surrogate(e: float) -> float:
+            new_lp = g.log_prob(self._new_values(e, values, dv), action).double()
+            return float((weight * (new_lp - old_lp).exp()).sum())
+
+        base = float(weight.sum())
+        for _ in range(rule.line_search_steps):
+            if surrogate(eta) >= base:
+                break
+            eta /= 2
+        else:
+            eta = 0.0
+        return eta, kl(eta)

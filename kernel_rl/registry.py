@@ -1,0 +1,79 @@
+"""Classes that declare themselves: one declaration per option.
+
+A base class owns a ``Registry``; each concrete subclass adds itself when it is defined (its
+``__init_subclass__`` calls ``add``), under its ``name``. The choices a config accepts, the
+messages that list them and the rebuilding of saved objects (``kernel_from_config``) all read
+the registry, so a new kernel, step rule or env is one class (plus one YAML file) and nothing
+else to edit. Classes outside ``kernel_rl`` register under their import path
+(``mypackage.kernels.RQKernel``), so a file that names them can be read by a process that has
+not imported them yet: ``get`` imports the module, as Hydra's ``_target_`` does.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+from typing import Generic, TypeVar
+
+__all__ = ["Registry"]
+
+T = TypeVar("T")
+
+#: packages whose classes register under their short name
+OWN_PACKAGES = ("kernel_rl", "envs")
+
+
+class Registry(Generic[T]):
+    """Named subclasses of one base, in the order they were defined."""
+
+    def __init__(self, what: str, attribute: str = "name"):
+        self.what, self.attribute = what, attribute
+        self._classes: dict[str, type[T]] = {}
+
+    def name_of(self, cls: type) -> str:
+        """The name ``cls`` registers under: its own ``attribute`` (``name``) when it sets one,
+        else the class name; prefixed by its module when it lives outside the project."""
+        short = cls.__dict__.get(self.attribute, cls.__name__)
+        if cls.__module__.split(".")[0] in OWN_PACKAGES:
+            return short
+        return f"{cls.__module__}.{short}"
+
+    def add(self, cls: type[T]) -> type[T]:
+        """Register ``cls`` (a redefinition of the same name replaces the older class); private
+        helpers (a leading underscore) are not options."""
+        if cls.__name__.startswith("_"):
+            return cls
+        self._classes[self.name_of(cls)] = cls
+        return cls
+
+    def names(self) -> tuple[str, ...]:
+        return tuple(self._classes)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._classes
+
+    def find(self, name: str) -> type[T] | None:
+        """The class registered as ``name``, importing the module of a dotted name first; None
+        when there is none (or its module does not import)."""
+        if name not in self._classes and "." in name:
+            try:
+                importlib.import_module(name.rsplit(".", 1)[0])
+            except ImportError:
+                return None
+        return self._classes.get(name)
+
+    def get(self, name: str) -> type[T]:
+        """The class registered as ``name`` (``find``), or a ValueError naming the known ones
+        and the closest."""
+        if name not in self._classes and "." in name:
+            module = name.rsplit(".", 1)[0]
+            try:
+                importlib.import_module(module)
+            except ImportError as err:
+                raise ValueError(f"{self.what} {name!r}: cannot import {module}: {err}") from None
+        if name not in self._classes:
+            close = difflib.get_close_matches(name, list(self._classes), n=3)
+            hint = f" (did you mean {', '.join(close)}?)" if close else ""
+            known = ", ".join(self._classes)
+            raise ValueError(f"unknown {self.what} {name!r}{hint}; known: {known}")
+        return self._classes[name]
