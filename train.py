@@ -11,8 +11,8 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
-from kernel_rl.config import check_plugins, register_configs
-from kernel_rl.train import run
+from kernel_rl.run.config import check_plugins, register_configs
+from kernel_rl.run.loop import run
 
 register_configs()
 

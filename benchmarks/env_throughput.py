@@ -15,7 +15,7 @@ import time
 import torch
 from torchrl.envs import GymEnv
 
-from envs import make_env
+from kernel_rl.envs import make_env
 
 
 def steps_per_second(env, steps: int) -> float:

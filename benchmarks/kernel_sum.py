@@ -44,8 +44,8 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from kernel_rl.kernel_sum import GridSum, KDTree, dense_kernel_sum
-from kernel_rl.kernels import RBFKernel
+from kernel_rl.rkhs.kernel_sum import GridSum, KDTree, dense_kernel_sum
+from kernel_rl.rkhs.kernels import RBFKernel
 
 LENGTHSCALE = {1: 0.05, 2: 0.05, 3: 0.1, 6: 0.3}
 #: tolerances in units of RMS |f|, coarse to fine

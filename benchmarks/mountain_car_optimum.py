@@ -18,7 +18,7 @@ import json
 import time
 from pathlib import Path
 
-import envs
+from kernel_rl import envs
 
 LIMIT = 200  # MountainCar-v0's TimeLimit
 

@@ -19,9 +19,9 @@ from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from kernel_rl import builders
-from kernel_rl.builders import make_evaluator
 from kernel_rl.policy import ObservationNormalizer
+from kernel_rl.run import builders
+from kernel_rl.run.builders import make_evaluator
 
 
 class _Logits(nn.Module):

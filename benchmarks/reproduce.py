@@ -49,8 +49,8 @@ from runs import ci95, fmt, history_of, summary_of, train_seed  # noqa: E402
 
 import envs  # noqa: E402
 from kernel_rl import load_policy  # noqa: E402
-from kernel_rl.config import compose_config, validate  # noqa: E402
-from kernel_rl.evaluation import rollout_episodes  # noqa: E402
+from kernel_rl.run.config import compose_config, validate  # noqa: E402
+from kernel_rl.run.evaluation import rollout_episodes  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 #: every setting of the experiments (the ablation's rows, the configs' defaults) was chosen on

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import torch
 
-from kernel_rl.config import compose_config
-from kernel_rl.train import run
+from kernel_rl.run.config import compose_config
+from kernel_rl.run.loop import run
 
 
 def ci95(xs):

@@ -109,8 +109,8 @@ def _paper_mountain_car() -> Task:
     largest budget is ``kernel_budget()``."""
     from omegaconf import OmegaConf
 
-    from envs import evaluation_options
-    from kernel_rl.config import compose_config
+    from kernel_rl.envs import evaluation_options
+    from kernel_rl.run.config import compose_config
 
     env = compose_config(["env=mountain_car"]).env
     train = OmegaConf.to_container(env.options, resolve=True)
@@ -200,9 +200,10 @@ def check_seeds(train_seeds: set[int]) -> None:
 def train_kernel_rl(task: Task, seed: int, budget: int, overrides: list[str]) -> dict:
     """kernel_rl for the largest whole number of iterations within ``budget``; evaluated before
     training and after every iteration."""
-    from kernel_rl import builders, predict
-    from kernel_rl.config import compose_config, validate
-    from kernel_rl.train import iteration_seed, run
+    from kernel_rl import predict
+    from kernel_rl.run import builders
+    from kernel_rl.run.config import compose_config, validate
+    from kernel_rl.run.loop import iteration_seed, run
 
     base = [f"env={task.env_group}", *overrides]
     probe = compose_config(base)

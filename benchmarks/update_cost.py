@@ -34,10 +34,10 @@ from tensordict import TensorDict
 from torchrl.data import Categorical
 
 from kernel_rl import RBFKernel, make_kernel_actor, policy_of
-from kernel_rl.compression import RandomSubset
-from kernel_rl.expansion import SumRule
 from kernel_rl.objectives.score import HeadGeometry
 from kernel_rl.optim import Basis, FunctionalOptimizer, NaturalDirection, StepRule, VanillaDirection
+from kernel_rl.rkhs.compression import RandomSubset
+from kernel_rl.rkhs.expansion import SumRule
 
 B, BASIS, D = 2000, 625, 2
 

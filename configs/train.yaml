@@ -42,4 +42,4 @@ hydra:  # a directory per process: runs started in the same second never share o
     chdir: false
   callbacks:  # every job of a multirun is validated before the first one starts
     sweep_check:
-      _target_: kernel_rl.config.SweepCheck
+      _target_: kernel_rl.run.config.SweepCheck

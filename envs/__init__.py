@@ -17,11 +17,17 @@ import gymnasium as gym
 import torch
 from torchrl.envs import EnvBase, GymEnv, GymWrapper
 
-from envs.base import ENVS, BatchedTorchEnv
-from envs.gym_adapter import TorchEnvAsGym
-from envs.mountain_car import MountainCarEnv, optimal_steps
-from envs.portfolio import PortfolioEnv, baselines, fixed_level_baselines, modified_sharpe, paired
-from envs.task import Task, task_of
+from kernel_rl.envs.base import ENVS, BatchedTorchEnv
+from kernel_rl.envs.gym_adapter import TorchEnvAsGym
+from kernel_rl.envs.mountain_car import MountainCarEnv, optimal_steps
+from kernel_rl.envs.portfolio import (
+    PortfolioEnv,
+    baselines,
+    fixed_level_baselines,
+    modified_sharpe,
+    paired,
+)
+from kernel_rl.envs.task import Task, task_of
 
 __all__ = [
     "BatchedTorchEnv",
@@ -56,7 +62,9 @@ def project_env(name: str) -> type[BatchedTorchEnv] | None:
 GYM_IDS = {"kernel_rl/MountainCar-v0": MountainCarEnv, "kernel_rl/Portfolio-v0": PortfolioEnv}
 for _id, _cls in GYM_IDS.items():
     if _id not in gym.registry:
-        gym.register(_id, entry_point="envs.gym_adapter:TorchEnvAsGym", kwargs={"env_cls": _cls})
+        gym.register(
+            _id, entry_point="kernel_rl.envs.gym_adapter:TorchEnvAsGym", kwargs={"env_cls": _cls}
+        )
 
 
 def unknown_env(key: str, name: str) -> str:

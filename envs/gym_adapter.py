@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from envs.base import BatchedTorchEnv
+from kernel_rl.envs.base import BatchedTorchEnv
 
 
 class TorchEnvAsGym(gym.Env):

@@ -22,8 +22,8 @@ from typing import Literal
 import torch
 from torchrl.data import Bounded, Categorical, Composite
 
-from envs.base import BatchedTorchEnv
-from envs.task import Task
+from kernel_rl.envs.base import BatchedTorchEnv
+from kernel_rl.envs.task import Task
 
 __all__ = ["MountainCarEnv", "MountainCarTask", "optimal_steps"]
 

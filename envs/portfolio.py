@@ -58,8 +58,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 
-from envs.base import BatchedTorchEnv
-from envs.task import Task
+from kernel_rl.envs.base import BatchedTorchEnv
+from kernel_rl.envs.task import Task
 
 __all__ = [
     "PortfolioEnv", "PortfolioTask", "baselines", "fixed_level_baselines", "fixed_rule",

@@ -1,6 +1,16 @@
 """kernel_rl: non-parametric policy search in a Reproducing Kernel Hilbert Space."""
 
-from kernel_rl.kernels import (
+from kernel_rl.policy import (
+    ActionSpace,
+    KernelPolicy,
+    ObservationNormalizer,
+    make_kernel_actor,
+    policy_of,
+    predict,
+)
+from kernel_rl.policy_file import load_policy, save_policy
+from kernel_rl.rkhs.function import RKHSFunction
+from kernel_rl.rkhs.kernels import (
     Kernel,
     LaplacianKernel,
     MaternKernel,
@@ -11,16 +21,6 @@ from kernel_rl.kernels import (
     SumKernel,
     kernel_from_config,
 )
-from kernel_rl.policy import (
-    ActionSpace,
-    KernelPolicy,
-    ObservationNormalizer,
-    make_kernel_actor,
-    policy_of,
-    predict,
-)
-from kernel_rl.rkhs import RKHSFunction
-from kernel_rl.serialization import load_policy, save_policy
 
 __all__ = [
     "ActionSpace",

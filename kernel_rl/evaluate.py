@@ -15,9 +15,9 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from kernel_rl.builders import make_evaluator
-from kernel_rl.config import register_configs, validate
-from kernel_rl.serialization import load_policy
+from kernel_rl.policy_file import load_policy
+from kernel_rl.run.builders import make_evaluator
+from kernel_rl.run.config import register_configs, validate
 
 
 @hydra.main(version_base="1.3", config_path="../configs", config_name="evaluate")

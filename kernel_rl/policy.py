@@ -31,8 +31,8 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import OneHotCategorical, ProbabilisticActor, TanhNormal
 
-from kernel_rl.kernels import Kernel
-from kernel_rl.rkhs import Backend, RKHSFunction
+from kernel_rl.rkhs.function import Backend, RKHSFunction
+from kernel_rl.rkhs.kernels import Kernel
 
 __all__ = [
     "ActionSpace",

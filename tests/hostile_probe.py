@@ -54,7 +54,7 @@ REFUSALS = (ValueError, TypeError, FloatingPointError, FileNotFoundError, FileEx
             MissingConfigException)  # fmt: skip
 #: frames of the training loop: an error raised under one of them came after training started
 LOOP = {"train_iteration", "evaluate_iteration", "batch_step", "online_step", "finish"}
-LOCK_NAME = ".lock"  # kernel_rl.train.LOCK: a running process holds it
+LOCK_NAME = ".lock"  # kernel_rl.run.loop.LOCK: a running process holds it
 GROUPS = ("config", "env", "files", "api", "multirun", "signals")
 SLOW = ("multirun", "signals")  # subprocesses of train.py
 
@@ -113,8 +113,8 @@ def train_run(*overrides: str, run: str = "run", tiny: bool = True) -> Callable[
     """``run()`` on the composed config, its run dir in the case's folder."""
 
     def act(folder: Path) -> Any:
-        from kernel_rl.config import compose_config
-        from kernel_rl.train import run as train
+        from kernel_rl.run.config import compose_config
+        from kernel_rl.run.loop import run as train
 
         size = TINY if tiny else []
         return train(compose_config([*size, f"run_dir={folder / run}", *overrides]))
@@ -146,8 +146,8 @@ _BASE: dict[str, Path] = {}
 def base_run(env: str = "mountain_car") -> Path:
     """A finished tiny run (its checkpoint and config), trained once per process and env."""
     if env not in _BASE:
-        from kernel_rl.config import compose_config
-        from kernel_rl.train import run as train
+        from kernel_rl.run.config import compose_config
+        from kernel_rl.run.loop import run as train
 
         folder = Path(tempfile.mkdtemp(prefix=f"probe_base_{env}_"))
         train(compose_config([*TINY, f"env={env}", f"run_dir={folder}"]))
@@ -160,7 +160,7 @@ def tampered(change: Callable[[dict], Any], what: str = "policy") -> Callable[[P
     apply ``change`` to it, save it into the case folder and ``load_policy`` it."""
 
     def act(folder: Path) -> Any:
-        from kernel_rl.serialization import load_policy
+        from kernel_rl.policy_file import load_policy
 
         path = write_tampered(folder, change, what)
         return load_policy(path)
@@ -198,14 +198,14 @@ def api(fn: Callable[[], Any]) -> Callable[[Path], Any]:
 
 
 def actor(env: str = "mountain_car"):
-    from kernel_rl.serialization import load_policy
+    from kernel_rl.policy_file import load_policy
 
     return load_policy(base_run(env))
 
 
 def function(**kw):
-    from kernel_rl.kernels import RBFKernel
-    from kernel_rl.rkhs import RKHSFunction
+    from kernel_rl.rkhs.function import RKHSFunction
+    from kernel_rl.rkhs.kernels import RBFKernel
 
     return RKHSFunction(RBFKernel(0.5), **{"input_dim": 2, "output_dim": 1, **kw})
 
@@ -218,8 +218,8 @@ def filled(backend: str = "dense"):
 
 
 def kernel_sum_call(**kw):
-    from kernel_rl.kernel_sum import kernel_sum
-    from kernel_rl.kernels import RBFKernel
+    from kernel_rl.rkhs.kernel_sum import kernel_sum
+    from kernel_rl.rkhs.kernels import RBFKernel
 
     args = {"kernel": RBFKernel(0.5), "centres": torch.rand(50, 2),
             "coefficients": torch.randn(50, 1), "queries": torch.rand(7, 2), **kw}  # fmt: skip
@@ -227,8 +227,8 @@ def kernel_sum_call(**kw):
 
 
 def make_actor(**kw):
-    from kernel_rl.kernels import RBFKernel
     from kernel_rl.policy import ActionSpace, make_kernel_actor
+    from kernel_rl.rkhs.kernels import RBFKernel
 
     args = {"action_space": ActionSpace("categorical", 3), "observation_dim": 2,
             "kernel": RBFKernel(0.5), **kw}  # fmt: skip
@@ -280,7 +280,7 @@ def after_a_run(act: Callable[[Path], Any], run: str = "run", *first: str):
 
 # ------------------------------------------------------------------------------------ cases
 def config_cases() -> list[Case]:
-    from kernel_rl.config import RANGES
+    from kernel_rl.run.config import RANGES
 
     cases = []
     for key, (lo, hi, lo_in, hi_in) in RANGES.items():  # just outside each range
@@ -313,7 +313,7 @@ def config_cases() -> list[Case]:
         "algorithm.baseline=mean critic=mlp": "algorithm.baseline=mean",
         "compression.budget=3000": "compression.budget=3000 exceeds",
         "policy.backend=tree policy.atol=1e-3 policy.tol=1e-3": "give one tolerance",
-        "policy.backend=tree kernel=laplacian kernel._target_=kernel_rl.kernels.ScaledKernel": "kernel",
+        "policy.backend=tree kernel=laplacian kernel._target_=kernel_rl.rkhs.kernels.ScaledKernel": "kernel",
         "compression=none policy.capacity=100": "compression=none keeps every kernel",
         "compression=none algorithm.basis=batch policy.capacity=500 algorithm.iterations=10": "compression=none keeps every kernel",
         "compression=none algorithm.basis=samples algorithm/direction=vanilla "
@@ -325,8 +325,8 @@ def config_cases() -> list[Case]:
         "env.batch_size=1": "env.batch_size=1",
         "collector.ray_address=auto collector.ray_num_cpus=2": "ray_num_cpus",
         "kernel._target_=os.system": "kernel._target_",
-        "kernel._target_=torch.nn.Linear": "not a kernel_rl.kernels.Kernel",
-        "kernel._target_=kernel_rl.kernels.Nope": "kernel._target_",
+        "kernel._target_=torch.nn.Linear": "not a kernel_rl.rkhs.kernels.Kernel",
+        "kernel._target_=kernel_rl.rkhs.kernels.Nope": "kernel._target_",
         "kernel.lengthscale=[0.1,0.2,0.3]": r"kernel\.lengthscale has 3 values",
         "kernel.lengthscale=fil": "kernel.lengthscale",
         "kernel.lengthscale=-1": "kernel.lengthscale",
@@ -410,7 +410,7 @@ def env_cases() -> list[Case]:
 
 
 def file_cases() -> list[Case]:
-    from kernel_rl.serialization import load_policy
+    from kernel_rl.policy_file import load_policy
 
     def raw(data: Callable[[], bytes], name: str = "policy.pt") -> Callable[[Path], Any]:
         def act(folder: Path) -> Any:
@@ -513,8 +513,8 @@ def file_cases() -> list[Case]:
 
     def evaluate_on(env: str, *extra: str) -> Callable[[Path], Any]:
         def act(folder: Path) -> Any:
-            from kernel_rl.builders import make_evaluator
-            from kernel_rl.config import compose_config, validate
+            from kernel_rl.run.builders import make_evaluator
+            from kernel_rl.run.config import compose_config, validate
 
             cfg = validate(
                 compose_config(
@@ -639,8 +639,8 @@ def file_cases() -> list[Case]:
 
 
 def api_cases() -> list[Case]:
-    from kernel_rl.kernels import MaternKernel, RBFKernel
     from kernel_rl.policy import ActionSpace
+    from kernel_rl.rkhs.kernels import MaternKernel, RBFKernel
 
     obs = np.zeros(2, dtype=np.float32)
     c: dict[str, tuple[Callable[[], Any], str]] = {
@@ -670,7 +670,7 @@ def api_cases() -> list[Case]:
         "RKHSFunction: atol NaN": (lambda: function(backend="tree", atol=math.nan), "atol"),
         "RKHSFunction: atol -1": (lambda: function(backend="tree", atol=-1.0), "atol"),
         "RKHSFunction: a kernel that is not one": (
-            lambda: __import__("kernel_rl.rkhs").rkhs.RKHSFunction(torch.nn.Linear(2, 2), 2),
+            lambda: __import__("kernel_rl").RKHSFunction(torch.nn.Linear(2, 2), 2),
             "kernel",
         ),
         "RKHSFunction: dtype int64": (lambda: function(dtype=torch.int64), "dtype"),
@@ -960,7 +960,7 @@ def signal_cases() -> list[Case]:
         return act
 
     def resumable(folder: Path, code: Any) -> tuple[str, str] | None:
-        from kernel_rl.checkpoint import load_checkpoint
+        from kernel_rl.run.checkpoint import load_checkpoint
 
         run_dir = folder / "run"
         try:

@@ -9,9 +9,9 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from omegaconf import OmegaConf
 
-from kernel_rl.checkpoint import load_checkpoint
-from kernel_rl.config import RANGES, TrainConfig, compose_config, validate
-from kernel_rl.train import run
+from kernel_rl.run.checkpoint import load_checkpoint
+from kernel_rl.run.config import RANGES, TrainConfig, compose_config, validate
+from kernel_rl.run.loop import run
 
 TINY = ["env.batch_size=2", "env.max_steps=30", "eval.episodes=1", "logger.progress=false",
         "plots=false", "algorithm.iterations=1", "eval.every=1"]  # fmt: skip

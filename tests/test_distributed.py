@@ -12,10 +12,11 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from kernel_rl import builders, policy_of
-from kernel_rl.checkpoint import TrainState
-from kernel_rl.config import validate
-from kernel_rl.train import run, train_iteration
+from kernel_rl import policy_of
+from kernel_rl.run import builders
+from kernel_rl.run.checkpoint import TrainState
+from kernel_rl.run.config import validate
+from kernel_rl.run.loop import run, train_iteration
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -63,7 +64,7 @@ def test_ray_collector_resumes_from_the_checkpoint_policy(tmp_path, train_cfg):
     base = ["collector=ray", "compression.budget=150", "policy.capacity=300"]
     run(train_cfg(*base, "algorithm.iterations=1", run="half"))
     cfg = validate(train_cfg(*base, "algorithm.iterations=2", f"resume={tmp_path / 'half'}"))
-    from kernel_rl.train import restore
+    from kernel_rl.run.loop import restore
 
     parts = builders.build(cfg, tmp_path / "resumed")
     try:

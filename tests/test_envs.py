@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from envs import (
+from kernel_rl.envs import (
     MountainCarEnv,
     PortfolioEnv,
     baselines,
@@ -16,8 +16,8 @@ from envs import (
     modified_sharpe,
     optimal_steps,
 )
-from envs.portfolio import fixed_rule, merton_rule, simulate_rule
-from kernel_rl.evaluation import first_episode_mask
+from kernel_rl.envs.portfolio import fixed_rule, merton_rule, simulate_rule
+from kernel_rl.run.evaluation import first_episode_mask
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -66,6 +66,26 @@ def test_mountain_car_truncates_at_horizon():
 
 def test_reference_optimum_is_102_steps():
     assert optimal_steps((-0.5, 0.0), max_switches=3, horizon=120) == 102
+
+
+def test_the_optimum_is_below_a_closed_loop_controller_run_in_the_env_itself():
+    """Checked against the env's own step, not the search's simulation: pushing along the
+    velocity (forward from rest) reaches the goal, in no fewer steps than the optimum."""
+    env = MountainCarEnv(1, start="fixed", max_steps=300, seed=0)
+    td, steps = env.reset(), 0
+    while True:
+        forward = td["observation"][:, 1] >= 0
+        td, steps = env.step(td.set("action", forward.long())), steps + 1
+        if td["next", "done"].any():
+            break
+        td = td["next"]
+    assert td["next", "reward"].item() == 1.0 and steps >= 102, steps
+
+
+@pytest.mark.slow
+def test_one_more_switch_does_not_beat_the_optimum():
+    """The search's switch limit is not what makes 102 optimal (about a minute)."""
+    assert optimal_steps((-0.5, 0.0), max_switches=4, horizon=120) == 102
 
 
 def test_portfolio_without_noise_full_investment_is_the_stock():
@@ -186,7 +206,7 @@ def test_mountain_car_mixed_start():
 
 def test_mountain_car_task_counts_goals_by_termination_whatever_the_reward():
     """With gymnasium's -1-per-step reward a goal is still a goal (terminated at x >= 0.5)."""
-    from envs import task_of
+    from kernel_rl.envs import task_of
 
     for reward in ("paper", "gym"):
         env = MountainCarEnv(2, start="fixed", reward=reward, max_steps=300, seed=0)
@@ -289,7 +309,7 @@ def test_sqrt_reading_matches_the_cir_conditional_variance():
 def test_energy_shaping_is_potential_based():
     """With gamma = 1 the shaped return of an episode is the raw return minus c Phi(s_0)
     (Phi = 0 after a termination), so every policy's value moves by the same start-only term."""
-    from envs.mountain_car import energy
+    from kernel_rl.envs.mountain_car import energy
 
     kw = dict(num_actions=3, start="uniform", back="wall", reward="gym", max_steps=300, seed=4)
     raw, shaped = MountainCarEnv(64, **kw), MountainCarEnv(64, shaping=10.0, **kw)
@@ -311,10 +331,10 @@ def test_shaping_follows_the_learners_gamma_and_evaluation_is_unshaped():
     """Configured shaping discounts by algorithm.gamma (0.99 here, with truncated episodes): the
     shaped discounted return is the raw one plus c (gamma^T Phi(s_T) - Phi(s_0)), the telescoped
     potential; the run's evaluation env has no shaping."""
-    from envs.mountain_car import energy
-    from kernel_rl.builders import make_env as build_env
-    from kernel_rl.config import compose_config
-    from kernel_rl.evaluation import discounted_return
+    from kernel_rl.envs.mountain_car import energy
+    from kernel_rl.run.builders import make_env as build_env
+    from kernel_rl.run.config import compose_config
+    from kernel_rl.run.evaluation import discounted_return
 
     over = ["env=mountain_car_gym", "env.max_steps=50", "algorithm.gamma=0.99", "seed=3"]
     shaped = build_env(compose_config([*over, "env.options.shaping=10.0"]))

@@ -23,8 +23,8 @@ import math
 import torch
 from torchrl.data import Bounded, Categorical, Composite
 
-from envs import BatchedTorchEnv
-from kernel_rl.kernels import StationaryKernel
+from kernel_rl.envs import BatchedTorchEnv
+from kernel_rl.rkhs.kernels import StationaryKernel
 from kernel_rl.optim import StepRule
 
 
@@ -135,7 +135,7 @@ def test_a_kernel_an_env_and_a_step_rule_each_one_class_and_one_yaml(tmp_path, e
     assert done.returncode == 0, done.stderr[-3000:]
 
     from kernel_rl import load_policy, policy_of, predict
-    from kernel_rl.checkpoint import load_checkpoint
+    from kernel_rl.run.checkpoint import load_checkpoint
 
     saved = load_checkpoint(run_dir)
     assert saved["state"].iteration == 2
@@ -157,9 +157,9 @@ def test_a_kernel_an_env_and_a_step_rule_each_one_class_and_one_yaml(tmp_path, e
 def test_validation_lists_the_registered_options(extension):
     import kernel_rl_extension  # noqa: F401 (registers its classes)
 
-    from envs import env_exists
-    from kernel_rl.kernels import KERNELS
+    from kernel_rl.envs import env_exists
     from kernel_rl.optim import STEP_RULES
+    from kernel_rl.rkhs.kernels import KERNELS
 
     assert "kernel_rl_extension.RationalQuadraticKernel" in KERNELS.names()
     assert "kernel_rl_extension.inverse_sqrt" in STEP_RULES.names()

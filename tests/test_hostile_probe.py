@@ -13,9 +13,9 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from omegaconf import open_dict
 
-from kernel_rl.config import compose_config
-from kernel_rl.serialization import load_policy
-from kernel_rl.train import run
+from kernel_rl.policy_file import load_policy
+from kernel_rl.run.config import compose_config
+from kernel_rl.run.loop import run
 
 QUICK = hp.cases(tuple(g for g in hp.GROUPS if g not in hp.SLOW))
 SLOW = hp.cases(hp.SLOW)

@@ -8,8 +8,8 @@ from hypothesis import example, given
 from hypothesis import strategies as st
 
 from kernel_rl import LaplacianKernel, MaternKernel, RBFKernel, RKHSFunction, SumKernel
-from kernel_rl.kernel_sum import GridSum, KDTree, dense_kernel_sum, kernel_sum
-from kernel_rl.kernel_sum.backends import rounding_error
+from kernel_rl.rkhs.kernel_sum import GridSum, KDTree, dense_kernel_sum, kernel_sum
+from kernel_rl.rkhs.kernel_sum.backends import rounding_error
 
 #: kernels by name, each built for the dimension d (the ARD one has a lengthscale per dimension)
 KERNELS = {

@@ -5,7 +5,7 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from kernel_rl.kernels import (
+from kernel_rl.rkhs.kernels import (
     LaplacianKernel,
     MaternKernel,
     ProductKernel,

@@ -14,7 +14,6 @@ from tensordict import TensorDict
 from torchrl.data import Categorical
 
 from kernel_rl import RBFKernel, make_kernel_actor, policy_of
-from kernel_rl.compression import GreedyBasis, RandomSubset, project
 from kernel_rl.objectives import FunctionalReinforceLoss, OnlineGPOMDP
 from kernel_rl.objectives.score import HeadGeometry
 from kernel_rl.optim import (
@@ -27,6 +26,7 @@ from kernel_rl.optim import (
     NormStep,
     make_basis,
 )
+from kernel_rl.rkhs.compression import GreedyBasis, RandomSubset, project
 
 Y = torch.tensor([[0.0], [0.7], [-0.6]], dtype=torch.float64)  # y0, y1 (after a=0), y2 (after a=1)
 R = torch.tensor([[1.0, 0.0], [0.2, 0.6]], dtype=torch.float64)  # reward at y1 / y2 for a = 0, 1
@@ -677,7 +677,7 @@ def test_subsampled_fisher_is_close_to_the_full_one():
 def test_update_through_the_grid_sums_matches_the_exact_one(basis, rule):
     """The update's plain kernel sums (g at the basis, d at the samples, norms) through the cutoff
     grid give the exact update up to the grid's tolerance."""
-    from kernel_rl.expansion import SumRule
+    from kernel_rl.rkhs.expansion import SumRule
 
     results = []
     for sums in (SumRule(), SumRule("grid", 1e-8)):

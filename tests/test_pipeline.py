@@ -16,12 +16,13 @@ import torch
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
-from kernel_rl import builders, load_policy, policy_of
-from kernel_rl.checkpoint import load_checkpoint
-from kernel_rl.config import CONFIG_DIR, compose_config, validate
+from kernel_rl import load_policy, policy_of
 from kernel_rl.objectives import KernelRidgeCritic
 from kernel_rl.optim import StepRule
-from kernel_rl.train import run
+from kernel_rl.run import builders
+from kernel_rl.run.checkpoint import load_checkpoint
+from kernel_rl.run.config import CONFIG_DIR, compose_config, validate
+from kernel_rl.run.loop import run
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -201,9 +202,9 @@ def test_sigterm_checkpoints_and_resumes(tmp_path, train_cfg, test_size):
 INVALID = [
     ("kernel.lengthscale=-1", "kernel.lengthscale"),
     ("kernel.lengthscale=abc", "kernel.lengthscale"),
-    ("kernel._target_=kernel_rl.kernels.Polynomial", "kernel._target_"),
+    ("kernel._target_=kernel_rl.rkhs.kernels.Polynomial", "kernel._target_"),
     ("kernel._target_=torch.nn.Linear", "kernel._target_"),
-    ("+kernel.nu=0.5", "kernel_rl.kernels.RBFKernel"),  # RBF takes no nu
+    ("+kernel.nu=0.5", "kernel_rl.rkhs.kernels.RBFKernel"),  # RBF takes no nu
     ("algorithm.iterations=0", "algorithm.iterations"),
     ("algorithm.iterations=many", "algorithm.iterations"),
     ("algorithm.gamma=1.5", "algorithm.gamma"),
@@ -305,7 +306,7 @@ def test_lengthscale_of_the_wrong_dimension_names_the_key(train_cfg):
 
 
 def test_a_missing_hydra_plugin_names_its_extra(monkeypatch):
-    from kernel_rl import config
+    from kernel_rl.run import config
 
     monkeypatch.setattr(config.importlib.util, "find_spec", lambda name: None)
     with pytest.raises(
@@ -341,7 +342,7 @@ def test_corrupt_or_truncated_checkpoint_gives_a_clear_error(tmp_path, train_cfg
             return (os.system, ("echo pwned",))
 
     (tmp_path / "evil.pt").write_bytes(
-        pickle.dumps({"format": "kernel_rl.checkpoint/1", "x": Evil()})
+        pickle.dumps({"format": "kernel_rl.run.checkpoint/1", "x": Evil()})
     )
     with pytest.raises(ValueError, match="would run code") as refused:
         load_checkpoint(tmp_path / "evil.pt")
@@ -605,7 +606,7 @@ def test_the_objective_ranks_a_faster_controller_higher(tmp_path, train_cfg):
 def test_a_running_process_holds_its_run_dir(tmp_path, train_cfg):
     """While a run holds its directory's lock, another run there is refused, even before the
     first has written a file; the lock goes with the run."""
-    from kernel_rl.train import owned_dir
+    from kernel_rl.run.loop import owned_dir
 
     cfg = validate(train_cfg("algorithm.iterations=1", run="busy"))
     with owned_dir(cfg) as path:
@@ -651,7 +652,7 @@ def test_a_non_finite_evaluation_is_an_error_and_writes_no_summary(
     tmp_path, train_cfg, monkeypatch, bad_call
 ):
     """A non-finite figure raises naming it, keeps the checkpoint and writes no summary.json."""
-    from kernel_rl.evaluation import Evaluator
+    from kernel_rl.run.evaluation import Evaluator
 
     calls, evaluate = [], Evaluator.__call__
 
@@ -670,7 +671,7 @@ def test_a_non_finite_evaluation_is_an_error_and_writes_no_summary(
 def test_sigterm_during_the_final_evaluation_still_writes_the_summary(
     tmp_path, train_cfg, monkeypatch
 ):
-    from kernel_rl.evaluation import Evaluator
+    from kernel_rl.run.evaluation import Evaluator
 
     calls, evaluate = [], Evaluator.__call__
 
@@ -690,8 +691,19 @@ def test_sigterm_during_the_final_evaluation_still_writes_the_summary(
 def test_the_python_defaults_are_the_command_lines():
     """``TrainConfig()`` (a run built in Python) is ``python train.py``'s composed config: one
     set of defaults, whichever way a run is made."""
-    from kernel_rl.config import TrainConfig
+    from kernel_rl.run.config import TrainConfig
 
     composed = OmegaConf.to_container(compose_config([]), resolve=True)
     python = OmegaConf.to_container(OmegaConf.structured(TrainConfig()), resolve=True)
     assert python == composed
+
+
+def test_online_traces_carry_long_episodes_over_updates(tmp_path, train_cfg):
+    """Algorithm 1 keeps the kernels of each episode in progress across updates: with Mountain
+    Car's 400-step episodes and a step every 10, they outgrow one batch's steps (the traces
+    were sized by those and the policy's capacity, and filled up after about 26 updates)."""
+    run(train_cfg(
+        "algorithm=online", "critic=none", "env.batch_size=8", "env.max_steps=400",
+        "algorithm.update_every=10", "algorithm.iterations=40", "eval.every=40",
+    ))  # fmt: skip
+    assert load_checkpoint(tmp_path)["state"].iteration == 40

@@ -208,7 +208,7 @@ def test_predict_refuses_non_finite_and_warns_once_outside_the_bounds():
     ],
 )
 def test_a_corrupt_policy_file_is_refused_before_it_is_built(tmp_path, corrupt, message):
-    from kernel_rl.serialization import atomic_save, safe_load
+    from kernel_rl.policy_file import atomic_save, safe_load
 
     path = save_policy(filled_actor("softmax"), tmp_path / "policy.pt")
     record = safe_load(path)

@@ -1,2 +1,2 @@
-_target_: kernel_rl.kernels.LaplacianKernel
+_target_: kernel_rl.rkhs.kernels.LaplacianKernel
 lengthscale: 0.3

@@ -1,3 +1,3 @@
-_target_: kernel_rl.kernels.MaternKernel
+_target_: kernel_rl.rkhs.kernels.MaternKernel
 lengthscale: 0.3
 nu: 2.5

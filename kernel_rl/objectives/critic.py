@@ -18,10 +18,10 @@ from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 from torchrl.modules import MLP, ValueOperator
 
-from kernel_rl.expansion import basis_moments
-from kernel_rl.kernels import Kernel
 from kernel_rl.policy import ObservationNormalizer
-from kernel_rl.rkhs import RKHSFunction
+from kernel_rl.rkhs.expansion import basis_moments
+from kernel_rl.rkhs.function import RKHSFunction
+from kernel_rl.rkhs.kernels import Kernel
 
 __all__ = ["CRITICS", "Critic", "KernelRidgeCritic", "MLPCritic"]
 
@@ -150,7 +150,7 @@ class KernelRidgeCritic(TensorDictModule):
         [N, 1] and returns the fit's mean squared error on the samples.
 
         The basis is drawn and the normal equations are accumulated and factored at the first
-        call (O(N budget^2) time, O(budget^2) memory: ``kernel_rl.expansion.basis_moments``), in
+        call (O(N budget^2) time, O(budget^2) memory: ``kernel_rl.rkhs.expansion.basis_moments``), in
         float64 since they square the condition; later calls reuse them and cost O(N budget)
         (K_nb^T target only; the error comes from the moments). With ``critic.shared_basis`` the
         training loop refits one fitter on every sweep's new targets; by default it draws a new

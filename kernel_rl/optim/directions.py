@@ -20,10 +20,10 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from kernel_rl.compression import _cholesky
-from kernel_rl.expansion import EXACT, SumRule, basis_moments
-from kernel_rl.kernels import Kernel
 from kernel_rl.registry import Registry
+from kernel_rl.rkhs.compression import _cholesky
+from kernel_rl.rkhs.expansion import EXACT, SumRule, basis_moments
+from kernel_rl.rkhs.kernels import Kernel
 
 __all__ = ["Direction", "VanillaDirection", "NaturalDirection", "DIRECTIONS"]
 

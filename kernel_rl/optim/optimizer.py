@@ -21,13 +21,13 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
-from kernel_rl.compression import Compressor, merge_duplicates
-from kernel_rl.expansion import KernelExpansion, SumRule, design_apply
 from kernel_rl.objectives.score import HeadGeometry
 from kernel_rl.optim.bases import Basis, RandomBasis
 from kernel_rl.optim.directions import Direction, VanillaDirection
 from kernel_rl.optim.steps import KLStep, NormStep, StepRule
-from kernel_rl.rkhs import RKHSFunction
+from kernel_rl.rkhs.compression import Compressor, merge_duplicates
+from kernel_rl.rkhs.expansion import KernelExpansion, SumRule, design_apply
+from kernel_rl.rkhs.function import RKHSFunction
 
 __all__ = ["FunctionalOptimizer"]
 

@@ -96,7 +96,7 @@ class Kernel(nn.Module):
 
     def tree_terms(self) -> tuple[Tensor, str, float] | None:
         """(lengthscale, radial profile name, output scale) when the kd-tree backend can sum this
-        kernel (``kernel_rl.kernel_sum.tree.PROFILES`` names the compiled profiles), else None."""
+        kernel (``kernel_rl.rkhs.kernel_sum.tree.PROFILES`` names the compiled profiles), else None."""
         return None
 
     def __add__(self, other: Kernel) -> SumKernel:

@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from kernel_rl.kernel_sum.backends import Backend, check_tolerance, kernel_sum
-from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, no_denormals
-from kernel_rl.kernels import Kernel
+from kernel_rl.rkhs.kernel_sum.backends import Backend, check_tolerance, kernel_sum
+from kernel_rl.rkhs.kernel_sum.dense import DEFAULT_BLOCK, no_denormals
+from kernel_rl.rkhs.kernels import Kernel
 
 __all__ = ["EXACT", "KernelExpansion", "BasisMoments", "SumRule", "basis_moments", "design_apply"]
 
@@ -27,7 +27,7 @@ __all__ = ["EXACT", "KernelExpansion", "BasisMoments", "SumRule", "basis_moments
 class SumRule:
     """How an update's kernel sums run: ``kernel_sum`` with this ``backend`` and ``atol`` (per
     unit of sum |b|; ``auto`` takes the cutoff grid where it is faster, see
-    ``kernel_rl.kernel_sum.backends``)."""
+    ``kernel_rl.rkhs.kernel_sum.backends``)."""
 
     backend: Backend = "dense"
     atol: float = 0.0

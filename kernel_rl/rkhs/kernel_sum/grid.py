@@ -26,9 +26,9 @@ import math
 import torch
 from torch import Tensor
 
-from kernel_rl.kernel_sum.dense import dense_kernel_sum
-from kernel_rl.kernel_sum.tree import _kernel_code, _profile_sq
-from kernel_rl.kernels import Kernel
+from kernel_rl.rkhs.kernel_sum.dense import dense_kernel_sum
+from kernel_rl.rkhs.kernel_sum.tree import _kernel_code, _profile_sq
+from kernel_rl.rkhs.kernels import Kernel
 
 __all__ = ["GridSum", "cutoff_radius"]
 

@@ -8,7 +8,7 @@ from contextlib import contextmanager
 import torch
 from torch import Tensor
 
-from kernel_rl.kernels import Kernel
+from kernel_rl.rkhs.kernels import Kernel
 
 #: default number of Gram entries held at once (2^20 float32 entries = 4 MiB per block).
 DEFAULT_BLOCK = 1 << 20

@@ -24,10 +24,10 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, dense_kernel_sum
-from kernel_rl.kernel_sum.grid import MAX_DIM, GridSum
-from kernel_rl.kernel_sum.tree import KDTree, _kernel_code, tree_supports
-from kernel_rl.kernels import Kernel
+from kernel_rl.rkhs.kernel_sum.dense import DEFAULT_BLOCK, dense_kernel_sum
+from kernel_rl.rkhs.kernel_sum.grid import MAX_DIM, GridSum
+from kernel_rl.rkhs.kernel_sum.tree import KDTree, _kernel_code, tree_supports
+from kernel_rl.rkhs.kernels import Kernel
 
 __all__ = [
     "AUTO_MIN_EVALS",

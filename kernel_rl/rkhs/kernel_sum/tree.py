@@ -29,7 +29,7 @@ import torch
 from numba import njit, prange
 from torch import Tensor
 
-from kernel_rl.kernels import Kernel
+from kernel_rl.rkhs.kernels import Kernel
 
 __all__ = ["KDTree", "PROFILES", "tree_supports"]
 

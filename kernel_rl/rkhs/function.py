@@ -13,12 +13,12 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
-from kernel_rl.kernel_sum.backends import Backend, check_tolerance, make_sum, pick
-from kernel_rl.kernel_sum.dense import DEFAULT_BLOCK, inner_product
-from kernel_rl.kernel_sum.grid import MAX_DIM
-from kernel_rl.kernel_sum.tree import tree_supports
-from kernel_rl.kernels import Kernel
-from kernel_rl.resources import check_device, check_memory
+from kernel_rl.rkhs.kernel_sum.backends import Backend, check_tolerance, make_sum, pick
+from kernel_rl.rkhs.kernel_sum.dense import DEFAULT_BLOCK, inner_product
+from kernel_rl.rkhs.kernel_sum.grid import MAX_DIM
+from kernel_rl.rkhs.kernel_sum.tree import tree_supports
+from kernel_rl.rkhs.kernels import Kernel
+from kernel_rl.run.resources import check_device, check_memory
 
 __all__ = ["Backend", "RKHSFunction"]
 
@@ -234,7 +234,7 @@ class RKHSFunction(nn.Module):
         if n + m > self.capacity:
             raise ValueError(
                 f"adding {m} kernels to {n} exceeds capacity={self.capacity}: compress first "
-                "(kernel_rl.compression) or raise the capacity"
+                "(kernel_rl.rkhs.compression) or raise the capacity"
             )
         self.centres[n : n + m] = centres
         self.coefficients[n : n + m] = coefficients
@@ -248,7 +248,7 @@ class RKHSFunction(nn.Module):
         if centres.shape[0] > self.capacity:
             raise ValueError(
                 f"{centres.shape[0]} kernels exceed capacity={self.capacity}: compress first "
-                "(kernel_rl.compression) or raise the capacity"
+                "(kernel_rl.rkhs.compression) or raise the capacity"
             )
         self.clear_()
         return self.add_(centres, coefficients)

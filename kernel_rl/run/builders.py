@@ -22,13 +22,7 @@ from torchrl.record.loggers import CSVLogger, Logger
 from torchrl.record.loggers.mlflow import MLFlowLogger  # mlflow itself is imported on use
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
-import envs
-from kernel_rl.checkpoint import PolicySnapshot
-from kernel_rl.compression import Compressor, GreedyBasis, RandomSubset
-from kernel_rl.config import FILL, fill_lengthscale
-from kernel_rl.evaluation import Evaluator
-from kernel_rl.kernels import Kernel
-from kernel_rl.learners import LEARNERS, Learner
+from kernel_rl import envs
 from kernel_rl.objectives import Critic, FunctionalReinforceLoss, KernelRidgeCritic, MLPCritic
 from kernel_rl.objectives.score import HeadGeometry
 from kernel_rl.optim import FunctionalOptimizer, make_basis
@@ -39,6 +33,12 @@ from kernel_rl.policy import (
     policy_of,
     resolve_head,
 )
+from kernel_rl.rkhs.compression import Compressor, GreedyBasis, RandomSubset
+from kernel_rl.rkhs.kernels import Kernel
+from kernel_rl.run.checkpoint import PolicySnapshot
+from kernel_rl.run.config import FILL, fill_lengthscale
+from kernel_rl.run.evaluation import Evaluator
+from kernel_rl.run.learners import LEARNERS, Learner
 
 
 def make_env(

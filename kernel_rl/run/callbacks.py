@@ -1,6 +1,6 @@
 """Callbacks of the training loop: what happens around each update, one object per concern.
 
-After every iteration the loop (``kernel_rl.train``) calls each callback's ``on_iteration`` in
+After every iteration the loop (``kernel_rl.run.loop``) calls each callback's ``on_iteration`` in
 turn with the iteration's metrics, which a callback may add to (the evaluation does), as
 Stable-Baselines3's callbacks and TorchRL's trainer hooks do. ``default_callbacks`` is a run's
 list: evaluate when due, record and log the metrics, show progress, checkpoint, a caller's own
@@ -18,10 +18,10 @@ from omegaconf import DictConfig
 from torchrl.modules import ProbabilisticActor
 from tqdm import tqdm
 
-from kernel_rl.checkpoint import TrainState
+from kernel_rl.run.checkpoint import TrainState
 
 if TYPE_CHECKING:
-    from kernel_rl.train import Loop
+    from kernel_rl.run.loop import Loop
 
 __all__ = [
     "Callback",

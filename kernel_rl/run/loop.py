@@ -1,9 +1,9 @@
 """The training loop: collect a batch -> the learner's ``update`` -> the callbacks.
 
 ``run(cfg)`` is what ``train.py`` calls under Hydra; it also runs from Python on a config built
-from ``kernel_rl.config.TrainConfig``. What an algorithm does with a batch is its learner's
-(``kernel_rl.learners``); evaluation, logging, progress, checkpoints and early stopping are
-callbacks (``kernel_rl.callbacks``). Each iteration reseeds the env and torch from
+from ``kernel_rl.run.config.TrainConfig``. What an algorithm does with a batch is its learner's
+(``kernel_rl.run.learners``); evaluation, logging, progress, checkpoints and early stopping are
+callbacks (``kernel_rl.run.callbacks``). Each iteration reseeds the env and torch from
 (seed, iteration) and the collector resets the env, so a run stopped after iteration k and
 resumed from its checkpoint ends with the same policy as an uninterrupted one.
 """
@@ -24,13 +24,13 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.modules import ProbabilisticActor
 
-from kernel_rl import builders
+from kernel_rl.run import builders
 
 if sys.platform != "win32":
     import fcntl
-from kernel_rl.builders import Parts
-from kernel_rl.callbacks import check_finite, default_callbacks
-from kernel_rl.checkpoint import (
+from kernel_rl.run.builders import Parts
+from kernel_rl.run.callbacks import check_finite, default_callbacks
+from kernel_rl.run.checkpoint import (
     FILENAME,
     Stateful,
     TrainState,
@@ -38,9 +38,9 @@ from kernel_rl.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )  # fmt: skip
-from kernel_rl.config import validate
-from kernel_rl.learners import chronological
-from kernel_rl.plots import plot_learning_curve, plot_policy_slice
+from kernel_rl.run.config import validate
+from kernel_rl.run.learners import chronological
+from kernel_rl.run.plots import plot_learning_curve, plot_policy_slice
 
 __all__ = ["run", "train_iteration", "Loop"]
 

@@ -16,7 +16,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor
 
-from envs import task_of
+from kernel_rl.envs import task_of
 from kernel_rl.policy import check_fits
 
 __all__ = ["Evaluator", "OBJECTIVES", "discounted_return", "first_episode_mask", "rollout_episodes"]

@@ -25,16 +25,16 @@ from hydra.experimental.callback import Callback
 from hydra.utils import get_class, instantiate
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
-from envs import check_env, env_exists, evaluation_options, unknown_env, with_horizon
-from kernel_rl.evaluation import OBJECTIVES
-from kernel_rl.kernel_sum.tree import tree_supports
-from kernel_rl.kernels import Kernel
-from kernel_rl.learners import LEARNERS
+from kernel_rl.envs import check_env, env_exists, evaluation_options, unknown_env, with_horizon
 from kernel_rl.objectives.advantage import BASELINES, RETURNS
 from kernel_rl.objectives.critic import CRITICS
 from kernel_rl.optim import BASES, DIRECTIONS, STEP_RULES, Basis, Direction, StepRule, make_basis
 from kernel_rl.optim.bases import GRID_MAX_DIM, GridBasis
-from kernel_rl.resources import check_device, check_memory
+from kernel_rl.rkhs.kernel_sum.tree import tree_supports
+from kernel_rl.rkhs.kernels import Kernel
+from kernel_rl.run.evaluation import OBJECTIVES
+from kernel_rl.run.learners import LEARNERS
+from kernel_rl.run.resources import check_device, check_memory
 
 __all__ = [
     "EnvConfig",
@@ -91,9 +91,9 @@ def mountain_car_env() -> EnvConfig:
 
 def kernel_schema() -> dict[str, Any]:
     """The kernel group is open (each kernel class takes its own arguments): ``_target_`` names a
-    ``kernel_rl.kernels.Kernel`` subclass, Hydra's ``instantiate`` passes the other keys to it
+    ``kernel_rl.rkhs.kernels.Kernel`` subclass, Hydra's ``instantiate`` passes the other keys to it
     (``lengthscale`` in normalised observation units, or ``fill``): ``configs/kernel/rbf.yaml``."""
-    return {"_target_": "kernel_rl.kernels.RBFKernel", "lengthscale": "fill"}
+    return {"_target_": "kernel_rl.rkhs.kernels.RBFKernel", "lengthscale": "fill"}
 
 
 def step_schema() -> dict[str, Any]:
@@ -387,7 +387,7 @@ def _kernel(k: DictConfig) -> Kernel:
     except Exception as err:
         raise ValueError(f"kernel._target_={target!r} does not name an importable class") from err
     if not (isinstance(cls, type) and issubclass(cls, Kernel)):
-        raise ValueError(f"kernel._target_={target!r} is not a kernel_rl.kernels.Kernel")
+        raise ValueError(f"kernel._target_={target!r} is not a kernel_rl.rkhs.kernels.Kernel")
     if k.get("lengthscale") == FILL:  # resolved once d is known (builders.make_kernel)
         k = cast(DictConfig, OmegaConf.merge(k, {"lengthscale": 1.0}))
     if "lengthscale" in k:
@@ -634,7 +634,7 @@ class SweepCheck(Callback):
                 raise SystemExit(f"Error: sweep job {num} ({' '.join(job)}): {err}") from None
 
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
 
 def compose_config(overrides: Sequence[str] = (), name: str = "train") -> DictConfig:

@@ -21,8 +21,8 @@ import torch  # noqa: E402
 from tensordict import TensorDict, TensorDictBase  # noqa: E402
 from torchrl.modules import ProbabilisticActor  # noqa: E402
 
-from kernel_rl.kernel_sum.dense import dense_kernel_sum  # noqa: E402
 from kernel_rl.policy import policy_of  # noqa: E402
+from kernel_rl.rkhs.kernel_sum.dense import dense_kernel_sum  # noqa: E402
 
 __all__ = ["plot_learning_curve", "plot_policy_slice", "action_preference"]
 

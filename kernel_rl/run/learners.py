@@ -1,6 +1,6 @@
 """Learners: each algorithm behind one interface, ``update(batch, iteration) -> metrics``.
 
-The training loop (``kernel_rl.train``) only collects a batch, hands it to the run's learner and
+The training loop (``kernel_rl.run.loop``) only collects a batch, hands it to the run's learner and
 runs its callbacks; what an algorithm does with a batch is its learner's:
 
 - ``BatchLearner`` (``algorithm=batch``, §3): fit the critic, judge the last step by this
@@ -23,13 +23,13 @@ import torch
 from omegaconf import DictConfig
 from tensordict import TensorDict, TensorDictBase
 
-from kernel_rl.evaluation import first_episode_mask
 from kernel_rl.objectives import Critic, OnlineGPOMDP
 from kernel_rl.optim import Direction, StepRule
 from kernel_rl.registry import Registry
+from kernel_rl.run.evaluation import first_episode_mask
 
 if TYPE_CHECKING:
-    from kernel_rl.builders import Parts
+    from kernel_rl.run.builders import Parts
 
 __all__ = ["Learner", "BatchLearner", "OnlineLearner", "LEARNERS", "episodes_mask", "chronological"]
 
@@ -174,12 +174,11 @@ class OnlineLearner(Learner):
 
     def __init__(self, cfg: DictConfig, parts: Parts):
         super().__init__(cfg, parts)
-        frames = cfg.env.batch_size * self.steps_per_batch(cfg)
+        # the traces hold, per env copy, this batch's steps and those of its episode in progress
+        # (at most env.max_steps, the episode limit), carried over by ``restart``
+        capacity = cfg.env.batch_size * (self.steps_per_batch(cfg) + cfg.env.max_steps)
         self.gpomdp = OnlineGPOMDP(
-            parts.actor,
-            cfg.env.batch_size,
-            cfg.algorithm.trace_decay,
-            frames + parts.optimizer.function.capacity,
+            parts.actor, cfg.env.batch_size, cfg.algorithm.trace_decay, capacity
         )
 
     @classmethod

@@ -17,7 +17,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
-from kernel_rl.serialization import atomic_save, check_record, policy_record, safe_load
+from kernel_rl.policy_file import atomic_save, check_record, policy_record, safe_load
 
 __all__ = [
     "RESUMABLE", "PolicySnapshot", "TrainState", "config_changes", "find_checkpoint",
@@ -25,7 +25,7 @@ __all__ = [
     "save_checkpoint",
 ]  # fmt: skip
 
-FORMAT = "kernel_rl.checkpoint/1"
+FORMAT = "kernel_rl.run.checkpoint/1"
 FILENAME = "checkpoint.pt"
 
 

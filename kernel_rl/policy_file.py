@@ -18,8 +18,8 @@ import torch
 from torch import nn
 from torchrl.modules import ProbabilisticActor
 
-from kernel_rl.kernels import kernel_from_config
 from kernel_rl.policy import ActionSpace, make_kernel_actor, policy_of
+from kernel_rl.rkhs.kernels import kernel_from_config
 
 __all__ = ["save_policy", "load_policy", "atomic_save", "safe_load"]
 
@@ -141,7 +141,7 @@ def check_record(record: dict) -> None:
     capacity in ``policy.capacity``'s range and a floating dtype, its kernel buffers have the
     shapes its config says and a count within the capacity, every floating tensor is finite,
     the normaliser's scale is > 0 and every lengthscale in ``LENGTHSCALE_RANGE``."""
-    from kernel_rl.config import LENGTHSCALE_RANGE, RANGES
+    from kernel_rl.run.config import LENGTHSCALE_RANGE, RANGES
 
     c, state = record.get("config"), record.get("state_dict")
     if not (isinstance(c, dict) and isinstance(state, dict)):
@@ -251,7 +251,7 @@ def load_policy(
         parametric: the module structure of a semi-parametric policy, if it has one.
         device: where to put the actor.
     """
-    from kernel_rl.checkpoint import FILENAME
+    from kernel_rl.run.checkpoint import FILENAME
 
     path = Path(path)
     obj = safe_load(path / FILENAME if path.is_dir() else path)

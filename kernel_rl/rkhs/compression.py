@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from kernel_rl.kernel_sum.dense import dense_kernel_sum, inner_product
-from kernel_rl.kernels import Kernel
+from kernel_rl.rkhs.kernel_sum.dense import dense_kernel_sum, inner_product
+from kernel_rl.rkhs.kernels import Kernel
 
 __all__ = ["Compressed", "project", "merge_duplicates", "RandomSubset", "GreedyBasis", "Compressor"]
 
