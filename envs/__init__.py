@@ -1,7 +1,8 @@
 """The paper's environments as batched torch ``EnvBase`` classes, and one factory for any env.
 
 ``make_env("mountain_car", batch_size=64, ...)`` and ``make_env("portfolio", ...)`` build the
-project's envs; any other name is a gymnasium id, made through torchrl's ``GymEnv``. Importing
+project's envs; any other name is a gymnasium id, made through torchrl's ``GymWrapper`` around a
+synchronous gymnasium vector env (with a batch dimension, also for one copy). Importing
 this package also registers ``kernel_rl/MountainCar-v0`` and ``kernel_rl/Portfolio-v0`` with
 gymnasium (batch 1, numpy in and out).
 """
@@ -15,7 +16,7 @@ from typing import Any
 
 import gymnasium as gym
 import torch
-from torchrl.envs import EnvBase, GymEnv, GymWrapper
+from torchrl.envs import EnvBase, GymWrapper
 
 from kernel_rl.envs.base import ENVS, BatchedTorchEnv
 from kernel_rl.envs.gym_adapter import TorchEnvAsGym
@@ -133,7 +134,13 @@ def _check_gym(name: str, options: Mapping[str, Any], key: str) -> int:
     except gym.error.DependencyNotInstalled as err:
         raise ValueError(f"{key}: {name} needs a package that is not installed ({err})") from None
     except Exception as err:  # the env's own message: e.g. an option it does not take
-        raise ValueError(f"{key}: gymnasium could not build {name}: {err}") from None
+        hint = (
+            f" (an env group's options stay when only env.name changes: for {name} use "
+            f"env=gym env.name={name}, or the group of that env)"
+            if options
+            else ""
+        )
+        raise ValueError(f"{key}: gymnasium could not build {name}: {err}{hint}") from None
     obs, act = env.observation_space, env.action_space
     try:  # an option of the wrong kind may fail only once the env runs
         env.reset(seed=0)
@@ -239,15 +246,13 @@ def make_env(
         return cls(batch_size=batch_size, device=device, seed=seed, **kwargs)
     if not env_exists(name):
         raise ValueError(unknown_env("name", name))
-    if batch_size > 1:
-        # a synchronous gymnasium vector env (same-step autoreset): no worker processes
-        vector = gym.vector.SyncVectorEnv(
-            [lambda: gym.make(name, **kwargs) for _ in range(batch_size)],
-            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-        )
-        env = GymWrapper(vector, device=device, categorical_action_encoding=True)
-    else:
-        env = GymEnv(name, device=device, categorical_action_encoding=True, **kwargs)
+    # a synchronous gymnasium vector env (same-step autoreset; no worker processes), also for one
+    # copy: every env has the batch dimension that rollouts, masks and evaluation count along
+    vector = gym.vector.SyncVectorEnv(
+        [lambda: gym.make(name, **kwargs) for _ in range(batch_size)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    env = GymWrapper(vector, device=device, categorical_action_encoding=True)
     if seed is not None:
         env.set_seed(seed)
     return env

@@ -39,7 +39,8 @@ def options(group):
 def test_every_config_composes_and_instantiates(group, option):
     # the online algorithm has no critic baseline: the default critic=kernel is refused with it;
     # the step rules and directions are tried with the batch algorithm's other defaults
-    extra = ["critic=none"] if (group, option) == ("algorithm", "online") else []
+    extra = {("algorithm", "online"): ["critic=none"], ("env", "gym"): ["env.name=Acrobot-v1"]}
+    extra = extra.get((group, option), [])
     needs = {("collector", "ray"): "ray", ("logger", "mlflow"): "mlflow"}.get((group, option))
     if needs is not None and importlib.util.find_spec(needs) is None:  # named, before training
         with pytest.raises(ValueError, match=r'pip install -e "\.\[distributed\]"'):
@@ -707,3 +708,18 @@ def test_online_traces_carry_long_episodes_over_updates(tmp_path, train_cfg):
         "algorithm.update_every=10", "algorithm.iterations=40", "eval.every=40",
     ))  # fmt: skip
     assert load_checkpoint(tmp_path)["state"].iteration == 40
+
+
+@pytest.mark.parametrize("group, reward_per_step", [("cartpole", 1.0), ("acrobot", -1.0)])
+def test_one_evaluation_episode_on_a_gymnasium_env_is_one_whole_episode(
+    train_cfg, group, reward_per_step
+):
+    """``eval.episodes=1`` counts one episode, not each step of it as an episode (a single
+    gymnasium env had no batch dimension): the untrained greedy policy's return is its length
+    times the per-step reward (CartPole falls within a few dozen steps, Acrobot never swings up)."""
+    cfg = validate(train_cfg(f"env={group}", "eval.episodes=1", test_size=False))
+    env = builders.make_env(cfg, batch_size=1)
+    assert env.batch_size == (1,)
+    metrics = builders.make_evaluator(cfg)(builders.make_actor(cfg, env))
+    assert metrics["episodes"] == 1 and metrics["episode_length"] > 5, metrics
+    assert metrics["return"] == pytest.approx(reward_per_step * metrics["episode_length"]), metrics

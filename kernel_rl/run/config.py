@@ -426,6 +426,10 @@ def validate(cfg: DictConfig) -> DictConfig:
         if value is not None:
             _in_range(key, value, *bounds)
     check_device(str(cfg.device))
+    if OmegaConf.is_missing(cfg.env, "name"):
+        raise ValueError(
+            "env.name is missing: name the env (env=gym env.name=<gymnasium id>, or an env group)"
+        )
     for key in ("env.name", "env.eval_name"):
         name = OmegaConf.select(cfg, key)
         if name is not None and not env_exists(name):
