@@ -434,6 +434,32 @@ def test_kl_step_meets_its_trust_region_and_improves_the_surrogate(max_kl):
     assert float((g["weight"] * (new_lp - old_lp).exp()).sum()) >= float(g["weight"].sum())
 
 
+def test_the_trust_region_with_a_parametric_part_and_shrinkage_meets_its_kl():
+    """The KL model of a step shrinks f only (the update does not touch the MLP): the exact KL
+    of the new total values f_new + mlp is the reported one (it was 0.0542 against 0.0500)."""
+    from torchrl.modules import MLP
+
+    torch.manual_seed(3)
+    mlp = MLP(in_features=1, out_features=1, num_cells=[8]).double()
+    actor = make_kernel_actor(
+        Categorical(2), 1, RBFKernel(0.5), capacity=64, dtype=torch.float64, parametric=mlp
+    )
+    policy = policy_of(actor)
+    policy.function.add_(torch.tensor([[0.3], [-0.5]]), torch.tensor([[2.0], [-3.0]]))
+    geometry = HeadGeometry(actor)
+    g = FunctionalReinforceLoss(actor, gamma=1.0)(sample_chain(actor, 2000))["gradient"]
+    assert not torch.equal(g["values"], g["f_values"])  # the MLP's part is there
+    opt = FunctionalOptimizer(
+        policy.function, geometry, NaturalDirection(1e-3), KLStep(max_kl=0.05), GridBasis(16),
+        regularization=0.5,
+    )  # fmt: skip
+    stats = opt.step(g)
+    with torch.no_grad():
+        f_new, parametric = policy.values(g["centres"])
+        kl = float(geometry.kl(g["values"], f_new + parametric).mean())
+    assert stats["shrink"] < 1 and stats["kl"] == pytest.approx(kl, rel=1e-6), (stats, kl)
+
+
 def test_optimizer_state_round_trip():
     actor = make_actor()
     opt = optimizer(actor, "norm", basis="batch", delta=0.1)

@@ -217,6 +217,7 @@ class FunctionalReinforceLoss(LossModule):
                 "centres": terms.centres,
                 "coefficients": coefficients.detach(),
                 "values": terms.total,
+                "f_values": terms.values.detach(),
                 "action": action,
                 "weight": (w / n).detach(),
                 "scale": torch.full_like(w, 1.0 / n).detach(),

@@ -52,7 +52,8 @@ class FunctionalOptimizer:
             achieved error is far below its bound, unlike the kd-tree's, which stays exact here).
 
     ``step(gradient)`` reads a TensorDict [N] with ``centres`` [N, d], ``coefficients`` [N, A]
-    (beta_t) and, for the natural direction or the KL step, ``values`` [N, A] (f(y_t) + any parametric part), ``action``, ``weight`` [N] (the
+    (beta_t) and, for the natural direction or the KL step, ``values`` [N, A] (f(y_t) + any
+    parametric part), ``f_values`` [N, A] (f(y_t) alone; default: ``values``), ``action``, ``weight`` [N] (the
     surrogate's per-sample weight, for the KL line search) and ``scale`` [N] (1/n, the Fisher's
     normalisation); ``FunctionalReinforceLoss`` writes all of them.
     """
@@ -119,11 +120,13 @@ class FunctionalOptimizer:
         samples = gradient["centres"].to(f.centres.dtype)
         beta = gradient["coefficients"].double()
         self._check_finite("functional-gradient coefficients", beta)
-        fisher = values = scale = None
+        fisher = values = f_values = scale = None
         if self.direction.needs_fisher or self.step_rule.needs_fisher:
             values, scale = gradient["values"], gradient["scale"].double()
             fisher = self.geometry.fisher(values).double()
             values = values.double()
+            # f's own part of the values (without a parametric part): what the shrinkage scales
+            f_values = gradient.get("f_values", values).double()
         if self.basis.own_centres:  # the direction is g itself
             basis, alpha = merge_duplicates(samples.double(), beta)
         else:
@@ -152,7 +155,7 @@ class FunctionalOptimizer:
             )
         eta = self.step_rule.initial(self.iteration, norm, quad)
         if self.step_rule.needs_fisher and eta > 0 and dv is not None and values is not None:
-            eta, kl = self._trust_region(eta, values, dv, gradient)
+            eta, kl = self._trust_region(eta, values, f_values, dv, gradient)
             stats["kl"] = kl
         if fisher is not None:
             stats["fisher_quadratic"] = quad
@@ -184,11 +187,13 @@ class FunctionalOptimizer:
                 f"{bad} non-finite {what} at iteration {self.iteration} (f left unchanged)"
             )
 
-    def _new_values(self, eta: float, values: Tensor, dv: Tensor) -> Tensor:
-        return (1 - eta * self.regularization) * values + eta * dv
+    def _new_values(self, eta: float, values: Tensor, f_values: Tensor, dv: Tensor) -> Tensor:
+        """The values after the step: f shrinks by 1 - eta lambda and moves by eta d; a
+        parametric part (``values - f_values``) is not the functional step's."""
+        return values - eta * self.regularization * f_values + eta * dv
 
     def _trust_region(
-        self, eta: float, values: Tensor, dv: Tensor, gradient: TensorDictBase
+        self, eta: float, values: Tensor, f_values: Tensor, dv: Tensor, gradient: TensorDictBase
     ) -> tuple[float, float]:
         """eta with mean KL = the radius on the batch (bisection on the exact KL from the quadratic
         model's eta), then halved until the importance-weighted surrogate does not decrease."""
@@ -197,7 +202,7 @@ class FunctionalOptimizer:
         g, target = self.geometry, rule.radius
 
         def kl(e: float) -> float:
-            return float(g.kl(values, self._new_values(e, values, dv)).mean())
+            return float(g.kl(values, self._new_values(e, values, f_values, dv)).mean())
 
         lo, hi = 0.0, eta
         for _ in range(30):  # bracket: KL is increasing along the ray
@@ -215,7 +220,7 @@ class FunctionalOptimizer:
         old_lp = g.log_prob(values, action).double()
 
         def surrogate(e: float) -> float:
-            new_lp = g.log_prob(self._new_values(e, values, dv), action).double()
+            new_lp = g.log_prob(self._new_values(e, values, f_values, dv), action).double()
             return float((weight * (new_lp - old_lp).exp()).sum())
 
         base = float(weight.sum())
