@@ -154,7 +154,8 @@ class FunctionalOptimizer:
                 f"d^T F d={quad}"
             )
         eta = self.step_rule.initial(self.iteration, norm, quad)
-        if self.step_rule.needs_fisher and eta > 0 and dv is not None and values is not None:
+        if self.step_rule.needs_fisher and eta > 0 and dv is not None:
+            assert values is not None and f_values is not None  # read with the Fisher weights
             eta, kl = self._trust_region(eta, values, f_values, dv, gradient)
             stats["kl"] = kl
         if fisher is not None:
