@@ -116,14 +116,28 @@ class ObservationNormalizer(nn.Module):
     """A fixed affine map z = (y - loc) / scale, applied before the kernel.
 
     ``from_bounds`` maps a box [low, high] onto [-1, 1]^d; unbounded dimensions are left as they
-    are. ``bounded`` [d] marks the dimensions with a declared box (``outside`` tests against it).
+    are, or (``fit_unbounded=True``) are set once from data by ``fit_``: the mean maps to 0 and
+    ``DATA_SPREAD`` standard deviations to +-1, so that lengthscales are in units of the visited
+    spread there too. ``bounded`` [d] marks the dimensions with a declared box (``outside``
+    tests against it); ``to_fit`` [d] the dimensions ``fit_`` has yet to set (its statistics are
+    buffers: saved with the policy, used by ``predict``).
     """
+
+    #: standard deviations of the fitted data that map to +-1
+    DATA_SPREAD = 2.0
 
     loc: Tensor
     scale: Tensor
     bounded: Tensor
+    to_fit: Tensor
 
-    def __init__(self, loc: Tensor, scale: Tensor, bounded: Tensor | None = None):
+    def __init__(
+        self,
+        loc: Tensor,
+        scale: Tensor,
+        bounded: Tensor | None = None,
+        to_fit: Tensor | None = None,
+    ):
         super().__init__()
         loc, scale = torch.as_tensor(loc).flatten(), torch.as_tensor(scale).flatten()
         if loc.shape != scale.shape:
@@ -134,13 +148,36 @@ class ObservationNormalizer(nn.Module):
         self.register_buffer("scale", scale.to(torch.get_default_dtype()))
         mask = torch.zeros(loc.shape, dtype=torch.bool) if bounded is None else bounded.bool()
         self.register_buffer("bounded", mask.flatten().to(loc.device))
+        fit = torch.zeros(loc.shape, dtype=torch.bool) if to_fit is None else to_fit.bool()
+        self.register_buffer("to_fit", fit.flatten().to(loc.device))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        # a normaliser saved before ``bounded`` existed (its loc without it): no declared box.
-        # A partial load (e.g. only the kernels' buffers) leaves ``bounded`` as it is.
+        # a normaliser saved before ``bounded`` / ``to_fit`` existed (its loc without them): no
+        # declared box, nothing left to fit. A partial load (e.g. only the kernels' buffers)
+        # leaves them as they are.
         if prefix + "loc" in state_dict:
             state_dict.setdefault(prefix + "bounded", torch.zeros_like(self.bounded))
+            state_dict.setdefault(prefix + "to_fit", torch.zeros_like(self.to_fit))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    @torch.no_grad()
+    def fit_(self, y: Tensor) -> bool:
+        """Set the dimensions still ``to_fit`` from observations y [N, d] (their mean to 0,
+        ``DATA_SPREAD`` standard deviations to +-1; a constant dimension keeps scale 1), once:
+        later calls do nothing. Returns whether anything was set."""
+        if not bool(self.to_fit.any()):
+            return False
+        y = y.reshape(-1, self.loc.numel()).to(self.loc.dtype)
+        if y.shape[0] < 2 or not bool(y.isfinite().all()):
+            raise ValueError(
+                f"fitting the normaliser needs >= 2 finite observations, got {y.shape[0]}"
+            )
+        std = y.std(0) * self.DATA_SPREAD
+        scale = torch.where(std > 1e-12, std, torch.ones_like(std))
+        self.loc.copy_(torch.where(self.to_fit, y.mean(0), self.loc))
+        self.scale.copy_(torch.where(self.to_fit, scale, self.scale))
+        self.to_fit.zero_()
+        return True
 
     def outside(self, y: Tensor, tol: float = 1e-6) -> Tensor:
         """[...] whether y [..., d] lies outside the declared box in some dimension."""
@@ -148,7 +185,11 @@ class ObservationNormalizer(nn.Module):
         return (self.bounded & (z.abs() > 1 + tol)).any(-1)
 
     @classmethod
-    def from_bounds(cls, low: Tensor, high: Tensor) -> ObservationNormalizer:
+    def from_bounds(
+        cls, low: Tensor, high: Tensor, fit_unbounded: bool = False
+    ) -> ObservationNormalizer:
+        """The box [low, high] onto [-1, 1]^d; unbounded dimensions left as they are, or to be
+        set from data (``fit_``) with ``fit_unbounded``."""
         low = torch.as_tensor(low, dtype=torch.float64).flatten()
         high = torch.as_tensor(high, dtype=torch.float64).flatten()
         loc, scale = (high + low) / 2, (high - low) / 2
@@ -156,7 +197,7 @@ class ObservationNormalizer(nn.Module):
         bounded = torch.isfinite(loc) & torch.isfinite(scale) & (scale > 0) & (scale < 1e30)
         loc = torch.where(bounded, loc, torch.zeros_like(loc))
         scale = torch.where(bounded, scale, torch.ones_like(scale))
-        return cls(loc, scale, bounded)
+        return cls(loc, scale, bounded, ~bounded if fit_unbounded else None)
 
     @classmethod
     def identity(cls, dim: int) -> ObservationNormalizer:

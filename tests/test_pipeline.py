@@ -723,3 +723,21 @@ def test_one_evaluation_episode_on_a_gymnasium_env_is_one_whole_episode(
     metrics = builders.make_evaluator(cfg)(builders.make_actor(cfg, env))
     assert metrics["episodes"] == 1 and metrics["episode_length"] > 5, metrics
     assert metrics["return"] == pytest.approx(reward_per_step * metrics["episode_length"]), metrics
+
+
+def test_auto_normalisation_fits_the_unbounded_dimensions_on_the_first_batch(tmp_path, train_cfg):
+    """``policy.normalize=auto`` on CartPole (its velocities unbounded): after training, the
+    policy's and the kernel critic's normalisers hold the same first-batch statistics there and
+    the box's map elsewhere; the file keeps them."""
+    cfg = validate(train_cfg("env=cartpole", "policy.normalize=auto", "algorithm.iterations=2"))
+    parts = builders.build(cfg, tmp_path / "parts")
+    fresh = policy_of(parts.actor).normalizer
+    assert fresh.to_fit.tolist() == [False, True, False, True]
+    run(cfg)
+    saved = policy_of(load_policy(tmp_path)).normalizer
+    assert not saved.to_fit.any() and (saved.scale[[1, 3]] != 1).all()
+    torch.testing.assert_close(saved.loc[[0, 2]], fresh.loc[[0, 2]])
+    torch.testing.assert_close(saved.scale[[0, 2]], fresh.scale[[0, 2]])
+    critic = load_checkpoint(tmp_path)["critic"]
+    keys = [k for k in critic if k.endswith("normalizer.scale")]
+    assert keys and all(torch.equal(critic[k].to(saved.scale.dtype), saved.scale) for k in keys)

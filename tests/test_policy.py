@@ -159,6 +159,34 @@ def test_normalizer_from_bounds_maps_box_to_unit_cube():
     torch.testing.assert_close(z, torch.tensor([[-1.0, -1.0, 5.0], [1.0, 1.0, -3.0]]))
 
 
+def test_unbounded_dimensions_are_fitted_once_from_data_and_saved(tmp_path):
+    """``fit_unbounded``: the unbounded dimensions' mean maps to 0 and 2 standard deviations to
+    +-1; the box's dimensions keep their map; a second fit changes nothing; the statistics
+    travel with the policy file and ``predict`` uses them."""
+    low, high = torch.tensor([-1.0, -np.inf, -np.inf]), torch.tensor([1.0, np.inf, np.inf])
+    n = ObservationNormalizer.from_bounds(low, high, fit_unbounded=True)
+    assert n.to_fit.tolist() == [False, True, True]
+    y = torch.randn(5000, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    y[:, 1] = 3.0 + 10.0 * y[:, 1]
+    y[:, 2] = 7.0  # constant: scale 1
+    assert n.fit_(y) and not n.fit_(y * 100)  # once
+    z = n(y)
+    assert abs(float(z[:, 1].mean())) < 1e-6 and float(z[:, 1].std()) == pytest.approx(0.5)
+    torch.testing.assert_close(z[:, 0], y[:, 0].to(z.dtype))  # the box [-1, 1] maps to itself
+    assert float(n.scale[2]) == 1.0 and float(n.loc[2]) == pytest.approx(7.0)
+    actor = make_kernel_actor(Categorical(2), 3, RBFKernel(0.5), capacity=8, normalizer=n)
+    policy_of(actor).function.add_(
+        torch.tensor([[0.0, 0.5, 0.0], [0.0, -1.0, 0.0]]), torch.tensor([[3.0], [-3.0]])
+    )
+    save_policy(actor, tmp_path / "p.pt")
+    loaded = policy_of(load_policy(tmp_path / "p.pt")).normalizer
+    torch.testing.assert_close(loaded.loc, n.loc)
+    torch.testing.assert_close(loaded.scale, n.scale)
+    assert not loaded.to_fit.any()
+    obs = torch.tensor([[0.0, 8.0, 7.0], [0.0, -20.0, 7.0]])  # z_1 = 0.5 (the kernel) or -1.15
+    assert predict(load_policy(tmp_path / "p.pt"), obs).tolist() == [1, 0]
+
+
 def test_gaussian_mean_bound_and_its_fisher():
     """mean_bound c: the pre-tanh mean is c tanh(f / c) (so a large f cannot saturate the
     squashing tanh), and the head's Fisher in f carries the chain rule: (1 - tanh^2(f/c))^2 / s^2."""

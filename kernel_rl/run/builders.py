@@ -78,7 +78,9 @@ def make_normalizer(cfg: DictConfig, env: EnvBase) -> ObservationNormalizer:
         return ObservationNormalizer.identity(d)
     flat = (-1, d)
     return ObservationNormalizer.from_bounds(
-        spec.space.low.reshape(flat)[0].cpu(), spec.space.high.reshape(flat)[0].cpu()
+        spec.space.low.reshape(flat)[0].cpu(),
+        spec.space.high.reshape(flat)[0].cpu(),
+        fit_unbounded=cfg.policy.normalize == "auto",
     )
 
 

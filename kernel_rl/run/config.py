@@ -113,7 +113,9 @@ def direction_schema() -> dict[str, Any]:
 
 @dataclass
 class PolicyConfig:
-    """``head``: auto | sigmoid | softmax | gaussian; ``normalize``: bounds | none;
+    """``head``: auto | sigmoid | softmax | gaussian; ``normalize``: bounds (the observation box
+    onto [-1, 1]^d, unbounded dimensions raw) | auto (the same, unbounded dimensions from the
+    first batch's statistics: ``ObservationNormalizer.fit_``) | none;
     ``parametric_hidden``: hidden sizes of an MLP added to f (empty: none); ``backend``:
     dense | tree | grid | auto kernel sums, within ``atol`` per unit of sum |a_i| or ``tol`` in
     f's own units (one of them; see ``RKHSFunction``);
@@ -447,7 +449,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     )
     kernel = _kernel(k)
     _choices("policy.head", p.head, ("auto", "sigmoid", "softmax", "gaussian"))
-    _choices("policy.normalize", p.normalize, ("bounds", "none"))
+    _choices("policy.normalize", p.normalize, ("auto", "bounds", "none"))
     _choices("policy.backend", p.backend, ("dense", "tree", "grid", "auto"))
     if p.backend in ("tree", "grid") and not tree_supports(kernel):
         raise ValueError(f"policy.backend={p.backend} cannot sum {kernel!r} (no compiled profile)")

@@ -22,12 +22,14 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
 from torchrl.modules import ProbabilisticActor
 
 from kernel_rl.run import builders
 
 if sys.platform != "win32":
     import fcntl
+from kernel_rl.policy import ObservationNormalizer
 from kernel_rl.run.builders import Parts
 from kernel_rl.run.callbacks import check_finite, default_callbacks
 from kernel_rl.run.checkpoint import (
@@ -156,6 +158,18 @@ def optimizers(parts: Parts) -> dict[str, Stateful]:
     return {**parts.optimizers, "functional": parts.optimizer, "snapshot": parts.snapshot}
 
 
+def fit_normalizers(parts: Parts, batch: TensorDictBase) -> None:
+    """Set the observation normalisers' dimensions left to data (``policy.normalize=auto``:
+    the unbounded ones) from the first batch, before anything has read them: the initial f is
+    zero (and a parametric part starts at zero), so the batch did not depend on them. The
+    policy's and the critic's normalisers get the same statistics; they stay fixed after."""
+    modules = [parts.actor, *([parts.critic] if parts.critic is not None else [])]
+    for module in modules:
+        for norm in module.modules():
+            if isinstance(norm, ObservationNormalizer):
+                norm.fit_(batch["observation"])
+
+
 def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
     """One iteration: seed (each batch of a learner that resets its envs; else the first),
     collect, the learner's update, sync the collector's copy of the policy."""
@@ -167,6 +181,7 @@ def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
         torch.manual_seed(s)
     batch = next(parts.batches)
     batch = parts.last_batch = batch.reshape(-1, batch.shape[-1])  # [copies, T]
+    fit_normalizers(parts, batch)
     t1 = time.perf_counter()
     metrics = learner.update(batch, it)
     parts.collector.update_policy_weights_()
