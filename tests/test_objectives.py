@@ -333,25 +333,33 @@ def test_bad_max_kl_is_refused(max_kl):
         KLStep(max_kl=max_kl)
 
 
+def judge(rule, returns):
+    """``observe`` the batch drawn after a step (the optimizer tells the rule it stepped)."""
+    rule.step_taken()
+    return rule.observe(returns)
+
+
 def test_adaptive_trust_region_follows_the_measured_change_of_the_return():
     """kl_adaptive: the radius grows when the return rose beyond the noise, shrinks when it fell
     beyond it, stays otherwise, within [max_kl / span, max_kl * span]; kl leaves it alone."""
     rule = AdaptiveKLStep(max_kl=0.1, kl_growth=2.0, kl_span=4.0)
     noise = torch.tensor([-1.0, 1.0] * 50)  # standard error 0.1005
     assert rule.observe(noise)["max_kl"] == 0.1  # the first batch only sets the reference
-    assert rule.observe(noise + 0.1)["max_kl"] == 0.1  # z = 0.70: within the noise
-    assert rule.observe(noise + 0.4)["max_kl"] == pytest.approx(0.2)  # z = 2.1
+    assert judge(rule, noise + 0.1)["max_kl"] == 0.1  # z = 0.70: within the noise
+    assert judge(rule, noise + 0.4)["max_kl"] == pytest.approx(0.2)  # z = 2.1
     assert rule.initial(0, 1.0, 4.0) == pytest.approx(math.sqrt(2 * 0.2 / 4.0))
     for k in range(1, 5):
-        rule.observe(noise + 0.4 + k)
+        judge(rule, noise + 0.4 + k)
     assert rule.radius == pytest.approx(0.4)  # capped at max_kl * span
     for k in range(1, 7):
-        rule.observe(noise - k)
+        judge(rule, noise - k)
     assert rule.radius == pytest.approx(0.025)  # floored at max_kl / span
+    assert rule.observe(noise + 100)["return_z"] == 0.0  # no step since: nothing to judge
+    assert rule.radius == pytest.approx(0.025)
     state = rule.state_dict()
     fresh = AdaptiveKLStep(max_kl=0.1, kl_growth=2.0, kl_span=4.0)
     fresh.load_state_dict(state)
-    assert (fresh.radius, fresh.last) == (rule.radius, rule.last)
+    assert (fresh.radius, fresh.last, fresh.pending) == (rule.radius, rule.last, rule.pending)
     fixed = KLStep(max_kl=0.1)
     assert fixed.observe(noise) == {} and fixed.observe(noise + 10) == {} and fixed.radius == 0.1
 
@@ -360,16 +368,30 @@ def test_reject_worse_rejects_a_significant_fall_and_keeps_the_reference():
     rule = KLStep(max_kl=0.1, reject_worse=True)
     noise = torch.tensor([-1.0, 1.0] * 50)  # standard error 0.1005
     assert rule.observe(noise + 5)["rejected"] == 0.0
-    assert rule.observe(noise + 4.9)["rejected"] == 0.0  # within the noise: accepted
-    out = rule.observe(noise + 4.5)  # z = -2.8 against the last accepted batch (4.9)
+    assert judge(rule, noise + 4.9)["rejected"] == 0.0  # within the noise: accepted
+    out = judge(rule, noise + 4.5)  # z = -2.8 against the last accepted batch (4.9)
     assert out["rejected"] == 1.0 and out["return_z"] == pytest.approx(-2.81, abs=0.01)
     assert rule.last is not None and rule.last[0] == pytest.approx(4.9)  # the reference stays
-    assert rule.observe(noise + 4.85)["rejected"] == 0.0 and rule.radius == 0.1
+    assert judge(rule, noise + 4.85)["rejected"] == 0.0 and rule.radius == 0.1
     with pytest.raises(ValueError, match="finite returns"):
         rule.observe(torch.tensor([1.0]))
     for bad in ({"kl_growth": 0.5}, {"kl_span": float("nan")}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             AdaptiveKLStep(**bad)
+
+
+def test_the_batch_after_a_rejection_is_not_judged_but_becomes_the_reference():
+    """After a rejection the next batch comes from the restored policy: there is no step to
+    judge (comparing it with the reference of the same policy rejected ~16% of such batches, and
+    took no step), so it is accepted and becomes the reference, unselected."""
+    rule = KLStep(max_kl=0.1, reject_worse=True)
+    noise = torch.tensor([-1.0, 1.0] * 50)
+    rule.observe(noise + 5)
+    assert judge(rule, noise + 4.0)["rejected"] == 1.0
+    out = rule.observe(noise + 3.0)  # the restored policy's batch, far below the reference
+    assert out == {"max_kl": 0.1, "return_z": 0.0, "rejected": 0.0}
+    assert rule.last is not None and rule.last[0] == pytest.approx(3.0)
+    assert judge(rule, noise + 2.5)["rejected"] == 1.0  # the next step is judged against it
 
 
 def exact_natural_alpha(actor, basis, lam):
@@ -469,7 +491,7 @@ def test_optimizer_state_round_trip():
     a = opt.basis(g["centres"].double())
     opt.load_state_dict(state)
     torch.testing.assert_close(opt.basis(g["centres"].double()), a)
-    assert state["iteration"] == 1 and state["step_rule"] == {"last": None}
+    assert state["iteration"] == 1 and state["step_rule"] == {"last": None, "pending": True}
 
 
 @pytest.mark.parametrize("gamma", [0.5, 0.9])

@@ -177,6 +177,7 @@ class FunctionalOptimizer:
             stats["policy_residual"] = compressed.relative_residual
         self._check_finite("updated coefficients of f", coefficients.to(f.coefficients.dtype))
         f.assign_(centres, coefficients)
+        self.step_rule.step_taken()
         self.iteration += 1
         stats.update({"eta": eta, "shrink": shrink, "num_kernels": float(f.num_kernels)})
         return stats

@@ -22,6 +22,9 @@ quadratic d^T F d and the exact KL of the batch), ``adapts`` (it reads ``observe
 With ``reject_worse`` (any rule), a step after which the return fell beyond the noise (z < -1)
 is rejected, as a trust-region method rejects a step whose actual decrease is too small: the
 training loop restores the policy the step started from and the next batch is drawn from it again.
+Only a batch drawn after a step is judged: the batch after a rejection comes from the restored
+policy itself, so it is not judged but becomes the reference (a fresh estimate of that policy's
+return, not the batch that was kept for passing a test), and the next step is taken from it.
 """
 
 from __future__ import annotations
@@ -88,7 +91,12 @@ class StepRule:
         if not isinstance(reject_worse, bool):
             raise ValueError(f"reject_worse must be true or false, got {reject_worse!r}")
         self.reject_worse = reject_worse
-        self.last: tuple[float, float] | None = None  # (mean, standard error) last observed
+        self.last: tuple[float, float] | None = None  # (mean, standard error) of the reference
+        self.pending = False  # a step was taken since the reference: the next batch judges it
+
+    def step_taken(self) -> None:
+        """The optimizer took a step: the next ``observe`` judges it."""
+        self.pending = True
 
     def initial(self, iteration: int, norm: float, fisher_quadratic: float) -> float:
         """eta before any line search, at optimizer step ``iteration``, from ||d||_H (when
@@ -112,8 +120,9 @@ class StepRule:
         the policy it made, against those of the last accepted policy's batch:
         z = (mean - mean_ref) / sqrt(se^2 + se_ref^2); an ``adapts`` rule moves by z; with
         ``reject_worse``, z < -1 rejects the step (``rejected`` 1: the caller restores the policy
-        it started from, and the reference stays). Returns ``return_z``, ``rejected`` and the
-        rule's ``report``; {} when the rule neither adapts nor rejects."""
+        it started from, and the reference stays). A batch with no step to judge (the first, or
+        the one after a rejection) becomes the reference (z = 0). Returns ``return_z``,
+        ``rejected`` and the rule's ``report``; {} when the rule neither adapts nor rejects."""
         if not self.observes:
             return {}
         returns = returns.detach().double().flatten()
@@ -121,21 +130,24 @@ class StepRule:
             raise ValueError(f"observe needs >= 2 finite returns, got {returns.tolist()[:5]}")
         now = (float(returns.mean()), float(returns.std() / math.sqrt(returns.numel())))
         z = 0.0
-        if self.last is not None:
+        if self.last is not None and self.pending:
             noise = math.hypot(now[1], self.last[1])
             change = now[0] - self.last[0]
             z = change / noise if noise > 0 else 2.0 * ((change > 0) - (change < 0))
             self.adapt(z)
         rejected = self.reject_worse and z < -1
+        self.pending = False
         if not rejected:
             self.last = now
         return {**self.report(), "return_z": z, "rejected": float(rejected)}
 
     def state_dict(self) -> dict[str, Any]:
-        return {"last": self.last}
+        return {"last": self.last, "pending": self.pending}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.last = None if state["last"] is None else tuple(state["last"])
+        # files written before ``pending`` existed judged every batch after the first
+        self.pending = bool(state.get("pending", self.last is not None))
 
     def __repr__(self) -> str:
         args = ", ".join(f"{k}={v}" for k, v in vars(self).items() if k not in ("last",))

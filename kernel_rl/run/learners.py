@@ -3,10 +3,10 @@
 The training loop (``kernel_rl.run.loop``) only collects a batch, hands it to the run's learner and
 runs its callbacks; what an algorithm does with a batch is its learner's:
 
-- ``BatchLearner`` (``algorithm=batch``, §3): fit the critic, judge the last step by this
-  batch's returns (the adaptive trust region; with ``reject_worse``, undo a step that made things
-  worse), form the functional gradient of the batch (and of the stored batches,
-  importance-weighted), step f and any parametric part, store the batch;
+- ``BatchLearner`` (``algorithm=batch``, §3): judge the last step by this batch's returns (the
+  adaptive trust region; with ``reject_worse``, undo a step that made things worse, and stop
+  there), fit the critic, form the functional gradient of the batch (and of the stored
+  batches, importance-weighted), step f and any parametric part, store the batch;
 - ``OnlineLearner`` (``algorithm=online``, Algorithm 1): run GPOMDP's eligibility traces over
   the batch's steps, then step f along the estimate; episodes carry over from batch to batch.
 
@@ -86,7 +86,8 @@ class Learner:
 
 
 class BatchLearner(Learner):
-    """§3: the batch functional policy gradient (see the module docstring)."""
+    """§3: the batch functional policy gradient (see the module docstring): judge the last
+    step by this batch, then (unless rejected) fit the critic, step f and any parametric part."""
 
     name = "batch"
 
@@ -127,11 +128,11 @@ class BatchLearner(Learner):
         batch.set(
             ("collector", "iteration"), torch.full(batch.shape, iteration, device=batch.device)
         )
-        metrics = self.fit_critic(parts.critic, batch) if parts.critic is not None else {}
+        # the last step is judged first: a rejected policy's batch fits no critic
         first = first_episode_mask(batch["next", "done"])  # one episode per row: the start law's
         returns = torch.where(first, batch["next", "reward"].reshape(first.shape), 0).sum(1)
         judged = parts.optimizer.observe(returns)
-        metrics.update({f"train/{k}": v for k, v in judged.items()})
+        metrics = {f"train/{k}": v for k, v in judged.items()}
         mask = batch["collector", "mask"]
         reward = torch.where(mask, batch["next", "reward"].reshape(mask.shape), 0)
         episodes = max(1, int((batch["next", "done"].reshape(mask.shape) & mask).sum()))
@@ -142,6 +143,8 @@ class BatchLearner(Learner):
         if judged.get("rejected"):  # the last step made things worse: undo it, draw again
             parts.snapshot.restore(parts.actor)
             return {**metrics, "train/eta": 0.0}
+        if parts.critic is not None:
+            metrics.update(self.fit_critic(parts.critic, batch))
         if parts.optimizer.step_rule.reject_worse:
             parts.snapshot.save(parts.actor)  # the policy this step starts from
         stored = chronological(parts.replay)
