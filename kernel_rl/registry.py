@@ -55,16 +55,14 @@ class Registry(Generic[T]):
     def find(self, name: str) -> type[T] | None:
         """The class registered as ``name``, importing the module of a dotted name first; None
         when there is none (or its module does not import)."""
-        if name not in self._classes and "." in name:
-            try:
-                importlib.import_module(name.rsplit(".", 1)[0])
-            except ImportError:
-                return None
-        return self._classes.get(name)
+        try:
+            return self.get(name)
+        except ValueError:
+            return None
 
     def get(self, name: str) -> type[T]:
-        """The class registered as ``name`` (``find``), or a ValueError naming the known ones
-        and the closest."""
+        """The class registered as ``name``, importing the module of a dotted name first; a
+        ValueError naming the known ones and the closest otherwise."""
         if name not in self._classes and "." in name:
             module = name.rsplit(".", 1)[0]
             try:

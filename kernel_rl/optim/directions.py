@@ -15,11 +15,12 @@ under their ``name`` (``DIRECTIONS``); ``configs/algorithm/direction/*.yaml`` bu
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import torch
 from torch import Tensor
 
+from kernel_rl.optim.steps import is_number
 from kernel_rl.registry import Registry
 from kernel_rl.rkhs.compression import _cholesky
 from kernel_rl.rkhs.expansion import EXACT, SumRule, basis_moments
@@ -28,10 +29,6 @@ from kernel_rl.rkhs.kernels import Kernel
 __all__ = ["Direction", "VanillaDirection", "NaturalDirection", "DIRECTIONS"]
 
 DIRECTIONS: Registry[Direction] = Registry("direction")
-
-
-def _number(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 class Direction:
@@ -72,7 +69,7 @@ class VanillaDirection(Direction):
     identity_on_samples = True
 
     def __init__(self, eps: float = 1e-8):
-        if not (_number(eps) and eps >= 0 and math.isfinite(eps)):
+        if not (is_number(eps) and eps >= 0 and math.isfinite(eps)):
             raise ValueError(f"eps must be a finite number >= 0, got {eps!r}")
         self.eps = float(eps)
 
@@ -101,13 +98,13 @@ class NaturalDirection(Direction):
         fisher_samples: int | None = None,
         generator: torch.Generator | None = None,
     ):
-        if not (_number(fisher_regularization) and fisher_regularization > 0
+        if not (is_number(fisher_regularization) and fisher_regularization > 0
                 and math.isfinite(fisher_regularization)):  # fmt: skip
             raise ValueError(
                 f"fisher_regularization must be a finite number > 0, got {fisher_regularization!r}"
             )
         if fisher_samples is not None and not (
-            _number(fisher_samples)
+            is_number(fisher_samples)
             and math.isfinite(fisher_samples)
             and fisher_samples == int(fisher_samples) >= 1
         ):

@@ -50,19 +50,20 @@ __all__ = [
 STEP_RULES: Registry[StepRule] = Registry("step rule")
 
 
-def _number(value: Any) -> bool:
+def is_number(value: Any) -> bool:
+    """A real number (an int or a float, not a bool)."""
     return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def _positive(**values: float) -> None:
     for name, value in values.items():
-        if not (_number(value) and value > 0 and math.isfinite(value)):
+        if not (is_number(value) and value > 0 and math.isfinite(value)):
             raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
 
 
 def _at_least(low: float, **values: float) -> None:
     for name, value in values.items():
-        if not (_number(value) and value >= low and math.isfinite(value)):
+        if not (is_number(value) and value >= low and math.isfinite(value)):
             raise ValueError(f"{name} must be a finite number >= {low:g}, got {value!r}")
 
 
