@@ -75,16 +75,16 @@ ABLATION = {
     "natural + KL step (max_kl 0.5)": (["critic=none"], 8),
     "kernel critic alone (GAE, fitted TD(lambda); vanilla direction on the grid, norm step)": (
         ["algorithm/direction=vanilla", "algorithm.basis=grid", "algorithm/step=norm",
-         "algorithm.step.delta=10", "critic.shared_basis=false"], 8),
+         "algorithm.step.delta=10", "critic.basis=fresh"], 8),
     "natural + KL + kernel critic + the previous batch reused, importance-weighted (§5)": (
-        ["algorithm.reuse_batches=1", "critic.shared_basis=false"], 8),
+        ["algorithm.reuse_batches=1", "critic.basis=fresh"], 8),
     "natural + KL + kernel critic (GAE, fitted TD(lambda), its sweeps in one basis): the "
     "defaults": ([], 8),
     "natural + adaptive trust region (kl_adaptive: the KL radius from 0.5, x2 up or down per rise "
     "or fall of the return beyond one standard error) + kernel critic": (
-        ["algorithm/step=kl_adaptive", "critic.shared_basis=false"], 8),
+        ["algorithm/step=kl_adaptive", "critic.basis=fresh"], 8),
     "natural + KL + kernel critic, a fresh critic basis per sweep (the defaults before "
-    "2026-12-16)": (["critic.shared_basis=false"], 8),
+    "2026-12-16)": (["critic.basis=fresh"], 8),
 }  # fmt: skip
 
 

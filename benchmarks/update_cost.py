@@ -1,6 +1,18 @@
-"""Seconds for one full functional update against the number N of new kernels (issue [learn]).
+"""What one update costs: against its unavoidable arithmetic, by phase, and against N.
 
     python benchmarks/update_cost.py [--json reports/update_cost.json] [--quick]
+    python benchmarks/update_cost.py --roofline-only [overrides ...]
+
+**Roofline** (first): ``ITERATIONS`` iterations of the default training run (``python
+train.py``, or the config the overrides give), each iteration's seconds split into its phases
+(``time/*`` metrics: collect, critic, gradient, direction, step, compression, eval), and the
+update's seconds (everything but collection and evaluation) divided by the seconds of one float64
+``X.T @ X`` of the same N x B design (N visited steps per batch, B the basis size), timed in the
+same process: the update's unavoidable arithmetic is about that product (the critic's normal
+equations and the natural direction's Fisher term are each one). It also prints the dtype of the
+design's products (float32 on one thread or CUDA) and float32's error against float64 there.
+
+**Scaling** (then):
 
 One ``FunctionalOptimizer.step`` on a policy holding B = 2000 kernels (d = 2, RBF, lengthscale
 0.1), from a functional gradient of N new kernels with signed coefficients (like a real
@@ -35,11 +47,93 @@ from torchrl.data import Categorical
 
 from kernel_rl import RBFKernel, make_kernel_actor, policy_of
 from kernel_rl.objectives.score import HeadGeometry
-from kernel_rl.optim import Basis, FunctionalOptimizer, NaturalDirection, StepRule, VanillaDirection
+from kernel_rl.optim import (
+    FunctionalOptimizer,
+    KLStep,
+    NaturalDirection,
+    NormStep,
+    VanillaDirection,
+    make_basis,
+)
 from kernel_rl.rkhs.compression import RandomSubset
 from kernel_rl.rkhs.expansion import SumRule
 
 B, BASIS, D = 2000, 625, 2
+#: iterations of the default run the roofline times (the first update has a zero f)
+ITERATIONS = 3
+PHASES = ("collect", "critic", "gradient", "direction", "step", "compression", "parametric", "eval")
+
+
+def gram_seconds(n: int, b: int, repeats: int = 3) -> float:
+    """The fastest of ``repeats`` float64 ``X.T @ X`` of an n x b matrix."""
+    x = torch.randn(n, b, dtype=torch.float64)
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        x.T @ x
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def float32_gram_error(n: int, b: int, lengthscale: float, seed: int = 0) -> float:
+    """The relative error (Frobenius) of a held design's float32 Fisher-weighted Gram against
+    float64 products, at n samples and b basis points of [-1, 1]^2 (RBF)."""
+    from kernel_rl.rkhs.design import Design
+
+    g = torch.Generator().manual_seed(seed)
+    samples = torch.rand(n, 2, generator=g, dtype=torch.float64) * 2 - 1
+    basis = torch.rand(b, 2, generator=g, dtype=torch.float64) * 2 - 1
+    w = torch.rand(n, generator=g, dtype=torch.float64) * 0.25 / 256  # p(1 - p) / n
+    kernel = RBFKernel(lengthscale).double()
+    exact = Design(kernel, samples, basis, hold=False, products=torch.float64).gram(w)
+    fast = Design(kernel, samples, basis, hold=True, products=torch.float32).gram(w)
+    return float((fast - exact).norm() / exact.norm())
+
+
+def roofline(overrides: list[str]) -> dict:
+    """Times ``ITERATIONS`` iterations of the run the overrides configure (see the module
+    docstring); returns each iteration's phases, the Gram's seconds and the ratio."""
+    import tempfile
+
+    from kernel_rl.run.config import compose_config, validate
+    from kernel_rl.run.loop import run
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = validate(compose_config([
+            *overrides, f"algorithm.iterations={ITERATIONS}", f"run_dir={tmp}",
+            f"threads={torch.get_num_threads()}", "plots=false", "logger.progress=false",
+            "eval.stop_near_optimal=false",
+        ]))  # fmt: skip
+        states = []
+        run(cfg, on_iteration=lambda actor, state: states.append(state))
+    history = states[-1].history
+    n = int(cfg.env.batch_size) * int(cfg.env.max_steps)
+    b = int(history[-1]["train/basis_size"])
+    gram = gram_seconds(n, b)
+    rows = []
+    for h in history:
+        phases = {p: float(h.get(f"time/{p}_s", 0.0)) for p in PHASES}
+        update = float(h["time/update_s"])
+        rows.append({"iteration": h["iteration"], "update_s": update, "phases_s": phases,
+                     "ratio": update / gram})  # fmt: skip
+    from kernel_rl.rkhs.design import product_dtype
+
+    return {"overrides": overrides, "N": n, "B": b, "gram_s": gram, "iterations": rows,
+            "ratio_median": sorted(r["ratio"] for r in rows)[len(rows) // 2],
+            "products": str(product_dtype(torch.device(cfg.device))),
+            "float32_gram_rel_error": float32_gram_error(n, b, 0.1)}  # fmt: skip
+
+
+def print_roofline(r: dict) -> None:
+    print(f"roofline: {' '.join(r['overrides']) or 'python train.py'}; N = {r['N']:,}, "
+          f"B = {r['B']}; one float64 X.T @ X: {r['gram_s']:.2f} s", flush=True)  # fmt: skip
+    for row in r["iterations"]:
+        split = ", ".join(f"{p} {s:.2f}" for p, s in row["phases_s"].items() if s > 0)
+        print(f"  iteration {row['iteration']}: update {row['update_s']:.2f} s = "
+              f"{row['ratio']:.1f}x the Gram ({split} s)", flush=True)  # fmt: skip
+    print(f"  median update / Gram: {r['ratio_median']:.1f}x; design products in "
+          f"{r['products']} (float32's Gram against float64's at this N x B: relative error "
+          f"{r['float32_gram_rel_error']:.1e})", flush=True)  # fmt: skip
 
 
 def make_policy(seed: int):
@@ -81,12 +175,12 @@ def time_update(learner: str, n: int, seed: int = 0) -> tuple[float, torch.Tenso
     actor, f = make_policy(seed)
     gen = torch.Generator().manual_seed(seed)
     if learner == "natural":
-        direction, step, basis = NaturalDirection(1e-3), StepRule("kl", max_kl=0.1), "batch"
+        direction, step, basis = NaturalDirection(1e-3), KLStep(max_kl=0.1), "batch"
     else:
-        direction, step = VanillaDirection(), StepRule("norm", delta=1.0)
+        direction, step = VanillaDirection(), NormStep(delta=1.0)
         basis = "samples" if learner == "samples" else "batch"
     opt = FunctionalOptimizer(
-        f, HeadGeometry(actor), direction, step, Basis(basis, BASIS, gen),
+        f, HeadGeometry(actor), direction, step, make_basis(basis, BASIS, gen),
         compressor=RandomSubset(B, generator=gen), generator=gen,
         sums=SumRule("auto", 1e-4) if sums == "grid" else SumRule(),
     )  # fmt: skip
@@ -111,7 +205,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", default=None, help="write the figures to this file")
     parser.add_argument("--quick", action="store_true", help="N up to 1e5")
+    parser.add_argument("--roofline-only", action="store_true", help="skip the scaling table")
+    parser.add_argument("overrides", nargs="*", help="config overrides of the roofline's run")
     args = parser.parse_args()
+    report: dict = {"threads": torch.get_num_threads()}
+    report["roofline"] = roofline(args.overrides)
+    print_roofline(report["roofline"])
+    if args.roofline_only:
+        if args.json:
+            Path(args.json).write_text(json.dumps(report, indent=2))
+        return
     sizes = {
         "vanilla": [10_000, 100_000, 1_000_000],
         "natural": [10_000, 100_000, 1_000_000],
@@ -122,7 +225,7 @@ def main() -> None:
     }
     if args.quick:
         sizes = {k: [n for n in v if n <= 100_000] for k, v in sizes.items()}
-    report = {"B": B, "basis": BASIS, "d": D, "threads": torch.get_num_threads(), "learners": {}}
+    report.update({"B": B, "basis": BASIS, "d": D, "learners": {}})
     exact_f: dict[tuple[str, int], torch.Tensor] = {}
     for learner, ns in sizes.items():
         time_update(learner, ns[0])  # warm-up

@@ -27,6 +27,7 @@ from kernel_rl.optim import (
     make_basis,
 )
 from kernel_rl.rkhs.compression import GreedyBasis, RandomSubset, project
+from kernel_rl.rkhs.design import Design
 
 Y = torch.tensor([[0.0], [0.7], [-0.6]], dtype=torch.float64)  # y0, y1 (after a=0), y2 (after a=1)
 R = torch.tensor([[1.0, 0.0], [0.2, 0.6]], dtype=torch.float64)  # reward at y1 / y2 for a = 0, 1
@@ -420,11 +421,8 @@ def test_natural_direction_matches_the_exact_natural_gradient():
     for _ in range(20):
         g = loss(sample_chain(actor, 4000))["gradient"]
         fisher = geometry.fisher(g["values"])
-        estimates.append(
-            natural.solve(f.kernel, g["centres"], g["coefficients"], basis, fisher, g["scale"])[
-                :, 0
-            ]
-        )
+        design = Design(f.kernel, g["centres"], basis)
+        estimates.append(natural.solve(design, g["coefficients"], fisher, g["scale"])[:, 0])
     est = torch.stack(estimates)
     mean, se = est.mean(0), est.std(0) / math.sqrt(len(est))
     exact = exact_natural_alpha(actor, basis, lam)
@@ -454,6 +452,33 @@ def test_kl_step_meets_its_trust_region_and_improves_the_surrogate(max_kl):
     old_lp = geometry.log_prob(g["values"], g["action"])
     new_lp = geometry.log_prob(new_values, g["action"])
     assert float((g["weight"] * (new_lp - old_lp).exp()).sum()) >= float(g["weight"].sum())
+
+
+@pytest.mark.parametrize("max_kl", [0.01, 0.1])
+def test_the_trust_region_meets_its_radius_from_below_in_a_few_kl_evaluations(max_kl, monkeypatch):
+    """The step's exact KL is the radius to KL_RTOL, never above it, found by regula falsi in
+    at most 12 KL evaluations (bisection took about 45)."""
+    from kernel_rl.optim.optimizer import KL_RTOL
+
+    torch.manual_seed(6)
+    actor = make_actor()
+    geometry = HeadGeometry(actor)
+    g = FunctionalReinforceLoss(actor, gamma=1.0)(sample_chain(actor, 2000))["gradient"]
+    calls = []
+    kl = HeadGeometry.kl
+
+    def counted(self, old, new):
+        calls.append(1)
+        return kl(self, old, new)
+
+    monkeypatch.setattr(HeadGeometry, "kl", counted)
+    opt = FunctionalOptimizer(
+        policy_of(actor).function, geometry, NaturalDirection(1e-3),
+        KLStep(max_kl=max_kl), GridBasis(16),
+    )  # fmt: skip
+    stats = opt.step(g)
+    assert max_kl * (1 - KL_RTOL) <= stats["kl"] <= max_kl
+    assert len(calls) <= 12, len(calls)
 
 
 def test_the_trust_region_with_a_parametric_part_and_shrinkage_meets_its_kl():
@@ -713,7 +738,7 @@ def test_subsampled_fisher_is_close_to_the_full_one():
     f = policy_of(actor).function
     g = FunctionalReinforceLoss(actor, gamma=1.0)(sample_chain(actor, 4000))["gradient"]
     fisher = HeadGeometry(actor).fisher(g["values"])
-    args = (f.kernel, g["centres"], g["coefficients"], Y.clone(), fisher, g["scale"])
+    args = (Design(f.kernel, g["centres"], Y.clone()), g["coefficients"], fisher, g["scale"])
     full = NaturalDirection(1e-2).solve(*args)
     sub = NaturalDirection(1e-2, fisher_samples=4000, generator=torch.Generator().manual_seed(0))
     half = sub.solve(*args)

@@ -492,18 +492,18 @@ def test_a_rejected_step_restores_the_policy_it_started_from(tmp_path, train_cfg
     assert len(fits) == 2  # the rejected policy's batch fits no critic
 
 
-@pytest.mark.parametrize("shared", [False, True])
-def test_the_critic_regresses_on_the_stored_batches_too(tmp_path, train_cfg, monkeypatch, shared):
+@pytest.mark.parametrize("basis", ["fresh", "shared", "policy"])
+def test_the_critic_regresses_on_the_stored_batches_too(tmp_path, train_cfg, monkeypatch, basis):
     """critic.stored_batches=1: from the second iteration on, the kernel critic's regression
     holds the stored batch's samples beside the new batch's (every step is valid: no terminal);
-    its two sweeps per iteration each draw a design, or with critic.shared_basis share one
-    (one ``fitter``, refitted twice)."""
+    its two sweeps per iteration each draw a design (critic.basis=fresh), or share one (shared,
+    policy: one ``fitter``, refitted twice)."""
     sizes, refits = [], []
     fitter = KernelRidgeCritic.fitter
 
-    def recording(self, obs, generator=None):
+    def recording(self, obs, generator=None, design=None):
         sizes.append(obs.shape[0])
-        refit = fitter(self, obs, generator)
+        refit = fitter(self, obs, generator, design)
 
         def counted(target):
             refits.append(target.shape[0])
@@ -514,10 +514,45 @@ def test_the_critic_regresses_on_the_stored_batches_too(tmp_path, train_cfg, mon
     monkeypatch.setattr(KernelRidgeCritic, "fitter", recording)
     run(train_cfg("env=pendulum", "env.max_steps=20", "critic.sweeps=2",
                   "critic.stored_batches=1", "algorithm.iterations=3",
-                  f"critic.shared_basis={shared}"))  # fmt: skip
+                  f"critic.basis={basis}"))  # fmt: skip
     per_iteration = [4 * 20, 2 * 4 * 20, 2 * 4 * 20]
     assert refits == [n for n in per_iteration for _ in range(2)]
-    assert sizes == (per_iteration if shared else refits)
+    assert sizes == (refits if basis == "fresh" else per_iteration)
+
+
+@pytest.mark.parametrize("basis", ["fresh", "shared", "policy"])
+def test_one_design_per_iteration_with_the_policys_basis(tmp_path, train_cfg, monkeypatch, basis):
+    """critic.basis=policy: the critic's sweeps and the natural direction read one design per
+    iteration (the policy's grid), so its kernel design is evaluated once; the critic is fitted
+    on the policy's basis. A fresh basis builds one design per sweep plus the direction's, a
+    shared one two."""
+    from kernel_rl.rkhs import design as design_module
+
+    built = []
+    init = design_module.Design.__init__
+
+    def counting(self, kernel, samples, basis_, *args, **kwargs):
+        built.append(basis_.shape[0])
+        init(self, kernel, samples, basis_, *args, **kwargs)
+
+    monkeypatch.setattr(design_module.Design, "__init__", counting)
+    cfg = train_cfg("env.max_steps=30", "critic.sweeps=3", "algorithm.iterations=2",
+                    "algorithm.basis_size=49", "algorithm.reject_worse=false",
+                    f"critic.basis={basis}")  # fmt: skip
+    run(cfg)
+    per_iteration = {"fresh": 3 + 1, "shared": 1 + 1, "policy": 1}[basis]
+    assert len(built) == 2 * per_iteration
+    if basis == "policy":
+        assert built == [49, 49]  # the 7 x 7 grid of algorithm.basis=auto in d = 2
+        ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
+        grid = torch.cartesian_prod(*[torch.linspace(-1, 1, 7, dtype=torch.float64)] * 2)
+        critic_centres = ckpt["critic"]["module.function.centres"][:49]
+        torch.testing.assert_close(critic_centres.double(), grid, atol=1e-6, rtol=0)
+
+
+def test_the_old_shared_basis_key_is_refused_with_the_new_one(train_cfg):
+    with pytest.raises(ValueError, match="critic.basis=shared"):
+        validate(compose_config(["critic=kernel", "+critic.shared_basis=true"]))
 
 
 def test_every_complete_episode_feeds_the_gradient(tmp_path, train_cfg):
@@ -542,11 +577,11 @@ def test_a_non_finite_update_raises_and_keeps_the_last_good_state(tmp_path, trai
 
     step = FunctionalOptimizer.step
 
-    def poisoned(self, gradient):
+    def poisoned(self, gradient, design=None):
         if self.iteration == 1:
             gradient = gradient.clone()
             gradient["coefficients"][0] = float("nan")
-        return step(self, gradient)
+        return step(self, gradient, design)
 
     monkeypatch.setattr(FunctionalOptimizer, "step", poisoned)
     with pytest.raises(FloatingPointError, match="non-finite functional-gradient coefficients "
@@ -754,3 +789,33 @@ def test_auto_normalisation_fits_the_unbounded_dimensions_on_the_first_batch(tmp
     critic = load_checkpoint(tmp_path)["critic"]
     keys = [k for k in critic if k.endswith("normalizer.scale")]
     assert keys and all(torch.equal(critic[k].to(saved.scale.dtype), saved.scale) for k in keys)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("critic_basis", ["fresh", "policy"])
+def test_an_update_on_cuda_is_the_cpu_update_and_cuda_trains(tmp_path, train_cfg, critic_basis):
+    """The same batch through the same parts: the learner's update on CUDA gives the CPU's f
+    (the grid basis and the critic's draws are the same; the products differ by rounding), and
+    2 tiny iterations train end to end on the device."""
+    cfgs = {
+        dev: validate(train_cfg(f"device={dev}", "env=pendulum", "algorithm.reject_worse=false",
+                                f"critic.basis={critic_basis}", run=dev))
+        for dev in ("cpu", "cuda")
+    }  # fmt: skip
+    parts = {}
+    for dev, cfg in cfgs.items():
+        (tmp_path / dev).mkdir()
+        parts[dev] = builders.build(cfg, tmp_path / dev)
+    batch = next(parts["cpu"].batches)
+    batch = batch.reshape(-1, batch.shape[-1])
+    for dev, p in parts.items():
+        p.learner.update(batch.clone().to(dev), 0)
+        p.collector.shutdown()
+    probe = torch.rand(500, batch["observation"].shape[-1]) * 2 - 1  # normalised points
+    f_cpu = policy_of(parts["cpu"].actor).function(probe)
+    f_cuda = policy_of(parts["cuda"].actor).function(probe.cuda()).cpu()
+    scale = float(f_cpu.abs().max())
+    assert scale > 0
+    torch.testing.assert_close(f_cuda, f_cpu, atol=1e-3 * scale, rtol=1e-3)
+    cfg = train_cfg("device=cuda", "algorithm.iterations=2", run="trained")
+    assert math.isfinite(run(cfg))

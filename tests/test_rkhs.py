@@ -179,3 +179,78 @@ def test_float64_function_is_float64_accurate():
         ]
     )
     np.testing.assert_allclose(f(y)[:, 0].numpy(), ref, rtol=0, atol=1e-12)
+
+
+# ---------------------------------------------------------------- the design of an update
+def _design_data(seed: int, n: int, b: int, d: int = 2):
+    g = torch.Generator().manual_seed(seed)
+    samples = torch.rand(n, d, generator=g, dtype=torch.float64) * 2 - 1
+    basis = torch.rand(b, d, generator=g, dtype=torch.float64) * 2 - 1
+    return samples, basis, g
+
+
+@given(n=st.integers(1, 60), b=st.integers(1, 12), a=st.integers(1, 3),
+       seed=st.integers(0, 10_000), block=st.sampled_from([1, 7, 1 << 20]))  # fmt: skip
+def test_design_products_are_the_dense_ones_held_or_streamed(n, b, a, seed, block):
+    """Phi^T b, Phi alpha and Phi^T W Phi of a held (float32) and a streamed (float64) design
+    are the products of the dense float64 Phi, whatever the block size (the Gram's block
+    products are float32 in both)."""
+    from kernel_rl.rkhs.design import Design
+
+    samples, basis, g = _design_data(seed, n, b)
+    kernel = RBFKernel(0.4).double()
+    phi = kernel.gram(samples, basis)
+    coef = torch.randn(n, a, generator=g, dtype=torch.float64)
+    alpha = torch.randn(b, a, generator=g, dtype=torch.float64)
+    w = torch.rand(n, a, a, generator=g, dtype=torch.float64)
+    w = w @ w.transpose(1, 2)  # positive semi-definite per step
+    ref_gram = torch.einsum("nb,nij,nc->bicj", phi, w, phi)
+    for hold, tol in ((False, 1e-10), (True, 1e-5)):
+        design = Design(kernel, samples, basis, hold=hold, block=block)
+        for _ in range(2):  # a held design's second pass reads what the first stored
+            torch.testing.assert_close(design.cross(coef), phi.T @ coef, atol=tol, rtol=tol)
+            torch.testing.assert_close(design.apply(alpha), phi @ alpha, atol=tol, rtol=tol)
+            torch.testing.assert_close(design.gram(w), ref_gram, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(
+            design.gram()[:, 0, :, 0], phi.T @ phi, atol=1e-5, rtol=1e-5
+        )  # unit weights
+        scalar = design.gram(w[:, 0, 0])  # one weight per step: [B, 1, B, 1]
+        torch.testing.assert_close(
+            scalar[:, 0, :, 0], phi.T @ (w[:, 0, 0, None] * phi), atol=1e-5, rtol=1e-5
+        )
+
+
+def test_design_rows_matches_and_bad_shapes():
+    from kernel_rl.rkhs.design import Design
+
+    samples, basis, _ = _design_data(0, 50, 6)
+    kernel = RBFKernel(0.3).double()
+    design = Design(kernel, samples, basis, hold=True)
+    index = torch.tensor([3, 0, 49, 7])
+    sub = design.rows(index)
+    torch.testing.assert_close(
+        sub.apply(torch.ones(6, 1)), kernel.gram(samples[index], basis).sum(1, keepdim=True),
+        atol=1e-6, rtol=1e-6,
+    )  # fmt: skip
+    assert design.matches(RBFKernel(0.3), samples.float())  # float32 rounding of the same points
+    assert not design.matches(RBFKernel(0.31), samples)
+    assert not design.matches(LaplacianKernel(0.3), samples)
+    assert not design.matches(kernel, samples + 1e-3)
+    assert not design.matches(kernel, samples[:-1])
+    with pytest.raises(ValueError, match="share d"):
+        Design(kernel, samples, basis[:, :1])
+
+
+def test_design_float32_gram_is_within_1e_5_of_float64_at_scale():
+    """At a real update's scale (N = 20,000 steps, B = 400, lengthscale 0.1) the held design's
+    float32 block products, summed in float64, move the Gram by < 1e-5 relative."""
+    from kernel_rl.rkhs.design import Design
+
+    samples, basis, g = _design_data(1, 20_000, 400)
+    kernel = RBFKernel(0.1).double()
+    w = torch.rand(20_000, generator=g, dtype=torch.float64)
+    exact = Design(kernel, samples, basis, hold=False)
+    phi = torch.cat([p for _, p in exact.blocks()])
+    ref = phi.T @ (w[:, None] * phi)
+    held = Design(kernel, samples, basis, hold=True).gram(w)[:, 0, :, 0]
+    assert float((held - ref).norm() / ref.norm()) < 1e-5

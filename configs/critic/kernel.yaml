@@ -11,6 +11,6 @@ critic:
   lengthscale: null  # null: the kernel group's lengthscale
   sweeps: 3
   stored_batches: 0  # also regress on the last k stored batches (their targets by the current fit)
-  shared_basis: false  # true: the sweeps share one basis and Gram (a faster fit: benchmarks/critic_fit.py)
+  basis: fresh       # fresh (a random draw per sweep) | shared (one draw, one Gram for all sweeps) | policy (the policy's basis and design)
 algorithm:
   baseline: critic

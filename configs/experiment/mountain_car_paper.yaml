@@ -16,7 +16,7 @@ env:
 kernel:
   lengthscale: 0.1
 critic:
-  shared_basis: true
+  basis: shared
 algorithm:
   iterations: 8
   gamma: 0.98

@@ -19,7 +19,7 @@ from torch import Tensor, nn
 from torchrl.modules import MLP, ValueOperator
 
 from kernel_rl.policy import ObservationNormalizer
-from kernel_rl.rkhs.expansion import basis_moments
+from kernel_rl.rkhs.design import Design
 from kernel_rl.rkhs.function import RKHSFunction
 from kernel_rl.rkhs.kernels import Kernel
 
@@ -61,9 +61,13 @@ class MLPCritic(ValueOperator):
         self.optimizer = torch.optim.Adam(self.parameters(), lr=lr)
 
     def fitter(
-        self, observation: Tensor, generator: torch.Generator | None = None
+        self,
+        observation: Tensor,
+        generator: torch.Generator | None = None,
+        design: Design | None = None,
     ) -> Callable[[Tensor], float]:
-        """``target -> fit(observation, target)``: the MLP has nothing to precompute."""
+        """``target -> fit(observation, target)``: the MLP has nothing to precompute (and no
+        basis: ``design`` is not read)."""
         return lambda target: self.fit(observation, target, generator)
 
     def fit(
@@ -144,17 +148,22 @@ class KernelRidgeCritic(TensorDictModule):
 
     @torch.no_grad()
     def fitter(
-        self, observation: Tensor, generator: torch.Generator | None = None
+        self,
+        observation: Tensor,
+        generator: torch.Generator | None = None,
+        design: Design | None = None,
     ) -> Callable[[Tensor], float]:
         """A refit on fixed observations [N, d]: each call fits the critic to target [N] or
         [N, 1] and returns the fit's mean squared error on the samples.
 
-        The basis is drawn and the normal equations are accumulated and factored at the first
-        call (O(N budget^2) time, O(budget^2) memory: ``kernel_rl.rkhs.expansion.basis_moments``), in
-        float64 since they square the condition; later calls reuse them and cost O(N budget)
-        (K_nb^T target only; the error comes from the moments). With ``critic.shared_basis`` the
-        training loop refits one fitter on every sweep's new targets; by default it draws a new
-        one per sweep.
+        The basis is ``design``'s where given (the iteration's design, whose products are reused
+        where it is the design of these observations in this critic's kernel), else at most
+        ``budget`` observations drawn at random. The normal equations are accumulated and
+        factored at the first call (O(N B^2) time, O(B^2) memory: ``Design.gram``), the system
+        in float64 since it squares the condition; later calls reuse them and cost O(N B)
+        (Phi^T target only; the error comes from the moments). With ``critic.basis=shared`` or
+        ``policy`` the learner refits one fitter on every sweep's new targets; with ``fresh``
+        it draws a new one per sweep.
         """
         z = cast(_KernelValue, self.module).normalizer(
             observation.reshape(-1, observation.shape[-1]).double()
@@ -164,29 +173,31 @@ class KernelRidgeCritic(TensorDictModule):
             keep = torch.randperm(z.shape[0], generator=generator)[: self.max_samples]
             keep = keep.to(z.device)
             z = z[keep]
-        n = z.shape[0]
-        basis = z[torch.randperm(n, generator=generator).to(z.device)[: self.budget]]
         k = self.function.kernel
-        normal: dict[str, Tensor] = {}  # the design's Gram K_nb^T K_nb and the factored system
+        if design is not None and design.matches(k, z):
+            phi = design
+        else:
+            basis = (
+                design.basis if design is not None
+                else z[torch.randperm(z.shape[0], generator=generator).to(z.device)[: self.budget]]
+            )  # fmt: skip
+            phi = Design(k, z, basis)
+        n = z.shape[0]
+        normal: dict[str, Tensor] = {}  # the design's Gram Phi^T Phi and the factored system
 
         @torch.no_grad()
         def refit(target: Tensor) -> float:
             y = target.reshape(-1, 1).double().to(z.device)
             y = y if keep is None else y[keep]
             if not normal:
-                ones = torch.ones(n, dtype=torch.float64, device=z.device)
-                m = basis_moments(k, z, basis, y, ones)
-                assert m.gram is not None  # weights were given
-                normal["gram"] = m.gram[:, 0, :, 0]
-                a = normal["gram"] / n + self.ridge * k.gram(basis, basis)
+                normal["gram"] = phi.gram()[:, 0, :, 0]
+                a = normal["gram"] / n + self.ridge * k.gram(phi.basis, phi.basis)
                 a.diagonal().add_(1e-10 * a.diagonal().mean())
                 normal["lu"], normal["pivots"] = torch.linalg.lu_factor(a)
-                cross = m.cross
-            else:
-                cross = basis_moments(k, z, basis, y).cross
+            cross = phi.cross(y)
             alpha = torch.linalg.lu_solve(normal["lu"], normal["pivots"], cross / n)
-            self.function.assign_(basis, alpha)
-            # ||K_nb alpha - y||^2 = y^T y - 2 alpha^T K_nb^T y + alpha^T K_nb^T K_nb alpha
+            self.function.assign_(phi.basis, alpha)
+            # ||Phi alpha - y||^2 = y^T y - 2 alpha^T Phi^T y + alpha^T Phi^T Phi alpha
             sse = (
                 (y * y).sum() - 2 * (alpha * cross).sum() + (alpha * (normal["gram"] @ alpha)).sum()
             )

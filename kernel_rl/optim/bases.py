@@ -53,6 +53,10 @@ class Basis:
         """Whether the basis in dimension d is a grid (which does not depend on the points)."""
         return False
 
+    def count(self, d: int) -> int:
+        """The most centres this basis has in dimension d."""
+        return self.size
+
     def __call__(self, centres: Tensor) -> Tensor:
         """[B, d] basis centres for a gradient with distinct centres [N, d]."""
         raise NotImplementedError
@@ -90,6 +94,9 @@ class GridBasis(Basis):
 
     def points_per_dim(self, d: int) -> int:
         return max(2, round(self.size ** (1 / d)))
+
+    def count(self, d: int) -> int:
+        return self.points_per_dim(d) ** d if self.is_grid(d) else self.size
 
     def __call__(self, centres: Tensor) -> Tensor:
         d = centres.shape[1]

@@ -1,4 +1,5 @@
-"""Search directions in H, solved on a basis of B centres from the design Phi_tb = k(y_t, c_b).
+"""Search directions in H, solved on a basis of B centres from the design Phi_tb = k(y_t, c_b)
+(``kernel_rl.rkhs.design.Design``).
 
 - ``VanillaDirection`` (``vanilla``): d = the projection of g onto span{k(c_b, .)} (§3.1,
   compress first): alpha = (K_CC + eps I)^-1 g(c), with g(c) = Phi^T beta.
@@ -23,8 +24,8 @@ from torch import Tensor
 from kernel_rl.optim.steps import is_number
 from kernel_rl.registry import Registry
 from kernel_rl.rkhs.compression import _cholesky
-from kernel_rl.rkhs.expansion import EXACT, SumRule, basis_moments
-from kernel_rl.rkhs.kernels import Kernel
+from kernel_rl.rkhs.design import Design
+from kernel_rl.rkhs.expansion import EXACT, SumRule
 
 __all__ = ["Direction", "VanillaDirection", "NaturalDirection", "DIRECTIONS"]
 
@@ -48,17 +49,15 @@ class Direction:
 
     def solve(
         self,
-        kernel: Kernel,
-        samples: Tensor,
+        design: Design,
         beta: Tensor,
-        basis: Tensor,
         fisher: Tensor | None,
         scale: Tensor | None,
         sums: SumRule = EXACT,
     ) -> Tensor:
-        """alpha [B, A] (float64) for the gradient sum_t beta_t k(y_t, .) with samples [N, d],
-        beta [N, A], on ``basis`` [B, d]; ``fisher`` [N, A, A] and ``scale`` [N] (1/n) when
-        ``needs_fisher``; plain kernel sums by ``sums``."""
+        """alpha [B, A] (float64) for the gradient sum_t beta_t k(y_t, .), beta [N, A], on the
+        design's samples [N, d] and basis [B, d]; ``fisher`` [N, A, A] and ``scale`` [N] (1/n)
+        when ``needs_fisher``; the plain kernel sums of a design not held by ``sums``."""
         raise NotImplementedError
 
 
@@ -73,10 +72,9 @@ class VanillaDirection(Direction):
             raise ValueError(f"eps must be a finite number >= 0, got {eps!r}")
         self.eps = float(eps)
 
-    def solve(self, kernel, samples, beta, basis, fisher, scale, sums=EXACT) -> Tensor:
-        moments = basis_moments(kernel, samples, basis, beta, sums=sums)
-        k_cc = kernel.gram(basis.double(), basis.double())
-        return torch.cholesky_solve(moments.cross, _cholesky(k_cc, self.eps))
+    def solve(self, design, beta, fisher, scale, sums=EXACT) -> Tensor:
+        k_cc = design.kernel.gram(design.basis, design.basis)
+        return torch.cholesky_solve(design.cross(beta, sums), _cholesky(k_cc, self.eps))
 
     def __repr__(self) -> str:
         return f"VanillaDirection(eps={self.eps})"
@@ -112,25 +110,20 @@ class NaturalDirection(Direction):
         self.fisher_regularization = float(fisher_regularization)
         self.fisher_samples, self.generator = fisher_samples, generator
 
-    def solve(self, kernel, samples, beta, basis, fisher, scale, sums=EXACT) -> Tensor:
+    def solve(self, design, beta, fisher, scale, sums=EXACT) -> Tensor:
         if fisher is None or scale is None:
             raise ValueError("the natural direction needs the Fisher weights and their scale")
         weights = fisher * scale[:, None, None]
-        n = samples.shape[0]
+        n = design.shape[0]
+        cross = design.cross(beta, sums)
         if self.fisher_samples is None or n <= self.fisher_samples:
-            moments = basis_moments(kernel, samples, basis, beta, weights)
-            cross, gram = moments.cross, moments.gram
+            gram = design.gram(weights)
         else:
             idx = torch.randperm(n, generator=self.generator)[: self.fisher_samples]
-            idx = idx.to(samples.device)
-            cross = basis_moments(kernel, samples, basis, beta, sums=sums).cross
-            sub = basis_moments(
-                kernel, samples[idx], basis, beta[idx], weights[idx] * (n / idx.numel())
-            )
-            gram = sub.gram
-        assert gram is not None  # weights were given
+            idx = idx.to(weights.device)
+            gram = design.rows(idx).gram(weights[idx] * (n / idx.numel()))
         b, a = cross.shape
-        k_cc = kernel.gram(basis.double(), basis.double())
+        k_cc = design.kernel.gram(design.basis, design.basis)
         m = gram.reshape(b * a, b * a).clone()
         m += self.fisher_regularization * torch.kron(k_cc, torch.eye(a, dtype=m.dtype))
         alpha = torch.cholesky_solve(cross.reshape(b * a, 1), _cholesky(m, 0.0))

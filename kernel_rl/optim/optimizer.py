@@ -16,6 +16,7 @@ The new f (old kernels plus B basis kernels, duplicates merged) is compressed to
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDictBase
@@ -26,10 +27,29 @@ from kernel_rl.optim.bases import Basis, RandomBasis
 from kernel_rl.optim.directions import Direction, VanillaDirection
 from kernel_rl.optim.steps import KLStep, NormStep, StepRule
 from kernel_rl.rkhs.compression import Compressor, merge_duplicates
-from kernel_rl.rkhs.expansion import KernelExpansion, SumRule, design_apply
+from kernel_rl.rkhs.design import Design
+from kernel_rl.rkhs.expansion import KernelExpansion, SumRule
 from kernel_rl.rkhs.function import RKHSFunction
+from kernel_rl.timing import Stopwatch
 
-__all__ = ["FunctionalOptimizer"]
+__all__ = ["FunctionalOptimizer", "SolvedDirection"]
+
+#: the trust region's step meets the radius to this relative tolerance, from below
+KL_RTOL = 1e-3
+
+
+class SolvedDirection(NamedTuple):
+    """A direction on its basis: basis [B, d], alpha [B, A] (float64) and, where the direction
+    or the step needs the Fisher term, the Fisher weights [N, A, A], the values f(y_t) plus any
+    parametric part and f's own values [N, A] at the samples (else None)."""
+
+    basis: Tensor
+    alpha: Tensor
+    fisher: Tensor | None
+    values: Tensor | None
+    f_values: Tensor | None
+    #: the design it was solved on (None: the direction is g itself)
+    design: Design | None
 
 
 class FunctionalOptimizer:
@@ -91,6 +111,8 @@ class FunctionalOptimizer:
             "auto" if function.backend in ("grid", "auto") else "dense", function.atol
         )
         self.iteration = 0
+        #: seconds of the last step's phases: direction, step, compression
+        self.timings = Stopwatch()
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
@@ -112,10 +134,37 @@ class FunctionalOptimizer:
 
     # ------------------------------------------------------------------- step
     @torch.no_grad()
-    def step(self, gradient: TensorDictBase) -> dict[str, float]:
-        """One update of f from a batch's gradient table; returns statistics. Raises
-        ``FloatingPointError`` (f unchanged) on a non-finite gradient, direction, step or
-        result: an update is never skipped silently."""
+    def step(self, gradient: TensorDictBase, design: Design | None = None) -> dict[str, float]:
+        """One update of f from a batch's gradient table; returns statistics. ``design``: the
+        iteration's design (``design``), used where it is the design of the gradient's centres
+        (else its basis, in a design of the centres). Raises ``FloatingPointError`` (f
+        unchanged) on a non-finite gradient, direction, step or result: an update is never
+        skipped silently."""
+        f, kernel = self.function, self.function.kernel
+        watch = self.timings = Stopwatch(f.centres.device)
+        with watch("direction"):
+            d = self._direction(gradient, design)
+        with watch("step"):
+            eta, stats = self._step_length(gradient, d)
+        shrink = 1.0 - eta * self.regularization
+        centres = torch.cat([f.active_centres.double(), d.basis.double()])
+        coefficients = torch.cat([shrink * f.active_coefficients.double(), eta * d.alpha])
+        with watch("compression"):
+            centres, coefficients = merge_duplicates(centres, coefficients)
+            if self.compressor is not None:
+                compressed = self.compressor(kernel, centres, coefficients)
+                centres, coefficients = compressed.centres, compressed.coefficients
+                stats["policy_residual"] = compressed.relative_residual
+        self._check_finite("updated coefficients of f", coefficients.to(f.coefficients.dtype))
+        f.assign_(centres, coefficients)
+        self.step_rule.step_taken()
+        self.iteration += 1
+        stats.update({"eta": eta, "shrink": shrink, "num_kernels": float(f.num_kernels)})
+        return stats
+
+    def _direction(self, gradient: TensorDictBase, design: Design | None) -> SolvedDirection:
+        """The direction of this gradient table on the basis (see ``SolvedDirection``), from
+        ``design`` where it is the design of the gradient's centres."""
         f, kernel = self.function, self.function.kernel
         samples = gradient["centres"].to(f.centres.dtype)
         beta = gradient["coefficients"].double()
@@ -129,12 +178,30 @@ class FunctionalOptimizer:
             f_values = gradient.get("f_values", values).double()
         if self.basis.own_centres:  # the direction is g itself
             basis, alpha = merge_duplicates(samples.double(), beta)
-        else:
-            # a grid ignores the points; a random basis draws from the distinct ones
+            return SolvedDirection(basis, alpha, fisher, values, f_values, None)
+        if design is None or not design.matches(kernel, samples):
+            design = self.design(samples, None if design is None else design.basis)
+        alpha = self.direction.solve(design, beta, fisher, scale, self.sums)
+        return SolvedDirection(design.basis, alpha, fisher, values, f_values, design)
+
+    def design(self, samples: Tensor, basis: Tensor | None = None) -> Design:
+        """The design of ``samples`` [N, d] (f's inputs) on ``basis``, or on a basis drawn by the
+        basis rule (a grid ignores the points; a random basis draws from the distinct ones)."""
+        if self.basis.own_centres:
+            raise ValueError(f"basis={self.basis.name} has no design: the direction is g itself")
+        if basis is None:
             points = samples if self.basis.is_grid(samples.shape[1]) else samples.unique(dim=0)
             # in f's dtype first, so that the same basis point merges with f's kernel exactly
-            basis = self.basis(points.double()).to(f.centres.dtype).double()
-            alpha = self.direction.solve(kernel, samples, beta, basis, fisher, scale, self.sums)
+            basis = self.basis(points.double()).to(self.function.centres.dtype)
+        return Design(self.function.kernel, samples, basis)
+
+    def _step_length(
+        self, gradient: TensorDictBase, d: SolvedDirection
+    ) -> tuple[float, dict[str, float]]:
+        """(eta, statistics): the step rule's length along the direction, within the trust
+        region where it has one, capped so that the shrinkage 1 - eta lambda stays > 0."""
+        basis, alpha, fisher, values, f_values, design = d
+        kernel = self.function.kernel
         norm = (
             KernelExpansion(kernel, basis, alpha).norm(self.sums)
             if self.step_rule.needs_norm
@@ -143,7 +210,10 @@ class FunctionalOptimizer:
         quad = float("nan")
         dv = None
         if fisher is not None:
-            dv = design_apply(kernel, samples, basis, alpha, sums=self.sums)  # d(y_t) [N, A]
+            if design is None:  # basis=samples: d's kernels are the samples' (O(N^2) sums)
+                samples = gradient["centres"].to(basis.dtype)
+                design = Design(kernel, samples, basis, hold=False)
+            dv = design.apply(alpha, self.sums)  # d(y_t) [N, A]
             quad = float(torch.einsum("na,nab,nb->n", dv, fisher, dv).mean())
         stats = {"basis_size": float(basis.shape[0])}
         if self.step_rule.needs_norm:
@@ -167,20 +237,7 @@ class FunctionalOptimizer:
         if eta * self.regularization >= 1:  # 1 - eta lambda <= 0 would flip or erase f
             eta = (1 - 1e-3) / self.regularization
             stats["eta_capped"] = 1.0
-        shrink = 1.0 - eta * self.regularization
-        centres = torch.cat([f.active_centres.double(), basis.double()])
-        coefficients = torch.cat([shrink * f.active_coefficients.double(), eta * alpha])
-        centres, coefficients = merge_duplicates(centres, coefficients)
-        if self.compressor is not None:
-            compressed = self.compressor(kernel, centres, coefficients)
-            centres, coefficients = compressed.centres, compressed.coefficients
-            stats["policy_residual"] = compressed.relative_residual
-        self._check_finite("updated coefficients of f", coefficients.to(f.coefficients.dtype))
-        f.assign_(centres, coefficients)
-        self.step_rule.step_taken()
-        self.iteration += 1
-        stats.update({"eta": eta, "shrink": shrink, "num_kernels": float(f.num_kernels)})
-        return stats
+        return eta, stats
 
     def _check_finite(self, what: str, x: Tensor) -> None:
         if not torch.isfinite(x).all():
@@ -197,26 +254,39 @@ class FunctionalOptimizer:
     def _trust_region(
         self, eta: float, values: Tensor, f_values: Tensor, dv: Tensor, gradient: TensorDictBase
     ) -> tuple[float, float]:
-        """eta with mean KL = the radius on the batch (bisection on the exact KL from the quadratic
-        model's eta), then halved until the importance-weighted surrogate does not decrease."""
+        """eta with mean KL = the radius on the batch, to ``KL_RTOL`` and not above it (the root
+        of the exact KL along the ray, bracketed from the quadratic model's eta and found by the
+        Illinois variant of regula falsi: a handful of KL evaluations, not bisection's 40),
+        then halved until the importance-weighted surrogate does not decrease."""
         rule = self.step_rule
         assert isinstance(rule, KLStep)  # the rules that need the Fisher term are trust regions
         g, target = self.geometry, rule.radius
 
-        def kl(e: float) -> float:
-            return float(g.kl(values, self._new_values(e, values, f_values, dv)).mean())
+        def excess(e: float) -> float:
+            return float(g.kl(values, self._new_values(e, values, f_values, dv)).mean()) - target
 
-        lo, hi = 0.0, eta
+        lo, f_lo, hi = 0.0, -target, eta
         for _ in range(30):  # bracket: KL is increasing along the ray
-            if kl(hi) >= target:
+            f_hi = excess(hi)
+            if f_hi >= 0:
                 break
-            lo, hi = hi, 2 * hi
-        for _ in range(40):
-            mid = (lo + hi) / 2
-            if kl(mid) > target:
-                hi = mid
+            lo, f_lo, hi = hi, f_hi, 2 * hi
+        side = 0
+        for _ in range(60):
+            if -f_lo <= KL_RTOL * target or hi - lo <= 1e-12 * hi:
+                break
+            mid = hi - f_hi * (hi - lo) / (f_hi - f_lo)
+            if not lo < mid < hi:  # (rounding) fall back to bisection
+                mid = (lo + hi) / 2
+            f_mid = excess(mid)
+            if f_mid > 0:
+                hi, f_hi = mid, f_mid
+                f_lo = f_lo / 2 if side == 1 else f_lo  # Illinois: halve the stale end
+                side = 1
             else:
-                lo = mid
+                lo, f_lo = mid, f_mid
+                f_hi = f_hi / 2 if side == -1 else f_hi
+                side = -1
         eta = lo if lo > 0 else hi
         action, weight = gradient["action"], gradient["weight"].double()
         old_lp = g.log_prob(values, action).double()
@@ -232,4 +302,4 @@ class FunctionalOptimizer:
             eta /= 2
         else:
             eta = 0.0
-        return eta, kl(eta)
+        return eta, excess(eta) + target

@@ -4,7 +4,8 @@
 - ``function.RKHSFunction``: a policy's f = sum_i a_i k(c_i, .), fixed capacity, updated in
   place (its buffers are the policy's state);
 - ``expansion.KernelExpansion``: a transient sum of kernels (a gradient, a direction) with the
-  O(N B) design products of an update (``basis_moments``, ``design_apply``);
+  plain kernel sums of an update (``SumRule``);
+- ``design.Design``: the design matrix Phi of an update and every product with it;
 - ``compression``: basis selection and the least-squares projection in H (§3.1);
 - ``kernel_sum``: fast kernel sums (dense, cutoff grid, kd-tree) behind one error contract.
 """

@@ -144,11 +144,14 @@ def make_critic(cfg: DictConfig, env: EnvBase) -> Critic | None:
         ).to(cfg.device)  # fmt: skip
     if cfg.critic.name == "kernel":
         kernel = make_kernel(cfg, cfg.critic.lengthscale, observation_dim=d)
+        budget = cfg.critic.budget
+        if cfg.critic.basis == "policy":  # the policy's basis: its size
+            budget = make_basis(cfg.algorithm.basis, cfg.algorithm.basis_size).count(d)
         return KernelRidgeCritic(
             kernel,
             d,
             cfg.critic.ridge,
-            cfg.critic.budget,
+            budget,
             make_normalizer(cfg, env),
             max_samples=cfg.critic.max_samples,
         ).to(cfg.device)

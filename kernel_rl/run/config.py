@@ -171,9 +171,11 @@ class CriticConfig:
     group's kernel (``lengthscale``: its own lengthscale, None: the kernel's). ``sweeps``: fitted
     TD(lambda) rounds per iteration (targets recomputed with the refitted critic), on the batch and
     the last ``stored_batches`` stored ones; the MLP takes up
-    to ``updates`` Adam steps per round, stopping when its loss stops falling. ``shared_basis``:
-    the kernel critic's rounds share one random basis and one factored Gram (later rounds cost
-    O(N budget), not O(N budget^2)); by default each round draws its own basis."""
+    to ``updates`` Adam steps per round, stopping when its loss stops falling. ``basis``: the
+    kernel critic's basis: ``fresh`` (each round draws ``budget`` random samples), ``shared``
+    (the rounds share one such draw and one factored Gram: later rounds cost O(N B), not
+    O(N B^2)) or ``policy`` (the rounds share the policy's basis and the iteration's design,
+    which the direction reuses: ``budget`` is then the basis's size)."""
 
     name: str = "kernel"
     advantage: str = "gae"
@@ -186,7 +188,7 @@ class CriticConfig:
     lengthscale: float | None = None
     sweeps: int = 3
     stored_batches: int = 0
-    shared_basis: bool = False
+    basis: str = "fresh"
     max_samples: int | None = None
 
 
@@ -278,6 +280,10 @@ LENGTHSCALE_RANGE = (1e-6, 1e6)
 #: ``kernel.lengthscale: fill``: 1.25 times the spacing of ``algorithm.basis_size`` points filling
 #: the normalised box [-1, 1]^d, i.e. 2.5 / basis_size^(1/d) (0.1 for d = 2 and 625 points).
 FILL = "fill"
+
+
+#: the kernel critic's bases (``critic.basis``)
+CRITIC_BASES = ("fresh", "shared", "policy")
 
 
 def fill_lengthscale(basis_size: int, d: int) -> float:
@@ -415,6 +421,11 @@ def validate(cfg: DictConfig) -> DictConfig:
     run before any env or policy is built: numbers are finite and in ``RANGES``, choices are
     known, the env names exist, and combinations the code cannot honour are refused.
     """
+    if "shared_basis" in (cfg.get("critic") or {}):
+        raise ValueError(
+            "critic.shared_basis is now critic.basis: shared_basis=true is critic.basis=shared, "
+            "false is critic.basis=fresh (and critic.basis=policy shares the policy's design)"
+        )
     try:
         structured = schema(EvaluateConfig if "checkpoint" in cfg else TrainConfig)
         _unknown_keys(cfg, structured)
@@ -475,6 +486,13 @@ def validate(cfg: DictConfig) -> DictConfig:
         )
     _choices("critic.name", x.name, ("none", *CRITICS))
     _choices("critic.advantage", x.advantage, ("mc", "gae"))
+    _choices("critic.basis", x.basis, CRITIC_BASES)
+    if x.name == "kernel" and x.basis == "policy" and basis.own_centres:
+        raise ValueError(
+            f"critic.basis=policy with algorithm.basis={a.basis}: the policy's direction has no "
+            "basis of its own there (it is g itself); use critic.basis=fresh or shared, or "
+            "algorithm.basis=batch, grid or auto"
+        )
     if (a.baseline == "critic") != (x.name != "none"):
         raise ValueError(
             f"algorithm.baseline={a.baseline} with critic={x.name}: algorithm.baseline=critic and "

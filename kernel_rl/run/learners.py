@@ -6,7 +6,9 @@ runs its callbacks; what an algorithm does with a batch is its learner's:
 - ``BatchLearner`` (``algorithm=batch``, §3): judge the last step by this batch's returns (the
   adaptive trust region; with ``reject_worse``, undo a step that made things worse, and stop
   there), fit the critic, form the functional gradient of the batch (and of the stored
-  batches, importance-weighted), step f and any parametric part, store the batch;
+  batches, importance-weighted), step f and any parametric part, store the batch; the seconds
+  of each phase are ``time/<phase>_s`` metrics (critic, gradient, direction, step,
+  compression, parametric);
 - ``OnlineLearner`` (``algorithm=online``, Algorithm 1): run GPOMDP's eligibility traces over
   the batch's steps, then step f along the estimate; episodes carry over from batch to batch.
 
@@ -25,8 +27,11 @@ from tensordict import TensorDict, TensorDictBase
 
 from kernel_rl.objectives import Critic, OnlineGPOMDP
 from kernel_rl.optim import Direction, StepRule
+from kernel_rl.policy import policy_of
 from kernel_rl.registry import Registry
+from kernel_rl.rkhs.design import Design
 from kernel_rl.run.evaluation import first_episode_mask
+from kernel_rl.timing import Stopwatch
 
 if TYPE_CHECKING:
     from kernel_rl.run.builders import Parts
@@ -101,23 +106,30 @@ class BatchLearner(Learner):
                 "algorithm.reject_worse=false and a step that does not adapt"
             )
 
-    def fit_critic(self, critic: Critic, batch: TensorDictBase) -> dict[str, float]:
+    def fit_critic(self, critic: Critic, batch: TensorDictBase) -> tuple[dict, Design | None]:
         """Fitted TD(lambda) / MC: ``critic.sweeps`` rounds of (value targets with the current
         critic, regression on them), on ``batch`` and the last ``critic.stored_batches`` stored
         ones (§5: the value function refitted on this and the stored batches; their targets
         follow the old policies' actions, a bias traded for the variance of one batch). Each
-        round draws its own basis, or with ``critic.shared_basis`` all rounds refit one design."""
+        round draws its own basis (``critic.basis=fresh``), or all rounds refit one design: a
+        random draw (``shared``) or the policy's basis (``policy``: the iteration's design,
+        returned for the direction to reuse; else None)."""
         parts, c = self.parts, self.cfg.critic
         stored = chronological(parts.replay)
         batches = [*stored[max(0, len(stored) - c.stored_batches) :], batch]
-        mse, refit = float("nan"), None
+        mse, refit, design = float("nan"), None, None
         for _ in range(c.sweeps):
             pairs = [parts.loss.value_targets(b) for b in batches]
             obs, target = (torch.cat(x) for x in zip(*pairs, strict=True))
-            if refit is None or not c.shared_basis:
-                refit = critic.fitter(obs, parts.generator)
+            if refit is None or c.basis == "fresh":
+                if c.basis == "policy" and c.name == "kernel":
+                    policy = policy_of(parts.actor)
+                    design = parts.optimizer.design(
+                        policy.features(obs.to(policy.function.centres.dtype))
+                    )
+                refit = critic.fitter(obs, parts.generator, design)
             mse = refit(target)
-        return {"train/loss_critic": mse}
+        return {"train/loss_critic": mse}, design
 
     def update(self, batch: TensorDictBase, iteration: int) -> dict[str, Any]:
         parts, a = self.parts, self.cfg.algorithm
@@ -143,25 +155,33 @@ class BatchLearner(Learner):
         if judged.get("rejected"):  # the last step made things worse: undo it, draw again
             parts.snapshot.restore(parts.actor)
             return {**metrics, "train/eta": 0.0}
+        watch, design = Stopwatch(self.cfg.device), None
         if parts.critic is not None:
-            metrics.update(self.fit_critic(parts.critic, batch))
+            with watch("critic"):
+                fitted, design = self.fit_critic(parts.critic, batch)
+                metrics.update(fitted)
         if parts.optimizer.step_rule.reject_worse:
             parts.snapshot.save(parts.actor)  # the policy this step starts from
         stored = chronological(parts.replay)
         batches = [*stored[max(0, len(stored) - a.reuse_batches) :], batch]
-        outs = [parts.loss(parts.loss.value_estimator(b)) for b in batches]
-        gradient = TensorDict.cat([o["gradient"] for o in outs])
-        for key in ("coefficients", "weight", "scale"):
-            gradient[key] = gradient[key] / len(outs)
-        stats = parts.optimizer.step(gradient)  # raises, f unchanged, on a non-finite update
+        with watch("gradient"):
+            outs = [parts.loss(parts.loss.value_estimator(b)) for b in batches]
+            gradient = TensorDict.cat([o["gradient"] for o in outs])
+            for key in ("coefficients", "weight", "scale"):
+                gradient[key] = gradient[key] / len(outs)
+        # raises, f unchanged, on a non-finite update
+        stats = parts.optimizer.step(gradient, design)
         if "policy" in parts.optimizers:
-            parts.optimizers["policy"].zero_grad()
-            (sum(o["loss_objective"] for o in outs) / len(outs)).backward()
-            parts.optimizers["policy"].step()
+            with watch("parametric"):
+                parts.optimizers["policy"].zero_grad()
+                (sum(o["loss_objective"] for o in outs) / len(outs)).backward()
+                parts.optimizers["policy"].step()
         parts.replay.extend([batch])  # only batches whose update went through are stored
         parts.last_gradient = outs[-1]["gradient"]
         return {
             **metrics,
+            **watch.metrics(),
+            **parts.optimizer.timings.metrics(),
             **{f"train/{k}": v for k, v in stats.items()},
             "train/entropy": float(outs[-1]["entropy"]),
             "train/ess": float(outs[-1]["ess"]),
