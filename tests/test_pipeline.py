@@ -501,9 +501,9 @@ def test_the_critic_regresses_on_the_stored_batches_too(tmp_path, train_cfg, mon
     sizes, refits = [], []
     fitter = KernelRidgeCritic.fitter
 
-    def recording(self, obs, generator=None, design=None):
+    def recording(self, obs, generator=None, design=None, hold=None):
         sizes.append(obs.shape[0])
-        refit = fitter(self, obs, generator, design)
+        refit = fitter(self, obs, generator, design, hold)
 
         def counted(target):
             refits.append(target.shape[0])

@@ -192,9 +192,8 @@ def _design_data(seed: int, n: int, b: int, d: int = 2):
 @given(n=st.integers(1, 60), b=st.integers(1, 12), a=st.integers(1, 3),
        seed=st.integers(0, 10_000), block=st.sampled_from([1, 7, 1 << 20]))  # fmt: skip
 def test_design_products_are_the_dense_ones_held_or_streamed(n, b, a, seed, block):
-    """Phi^T b, Phi alpha and Phi^T W Phi of a held (float32) and a streamed (float64) design
-    are the products of the dense float64 Phi, whatever the block size (the Gram's block
-    products are float32 in both)."""
+    """Phi^T b, Phi alpha and Phi^T W Phi of a held float32 and a streamed float64 design are
+    the products of the dense float64 Phi, whatever the block size."""
     from kernel_rl.rkhs.design import Design
 
     samples, basis, g = _design_data(seed, n, b)
@@ -205,18 +204,21 @@ def test_design_products_are_the_dense_ones_held_or_streamed(n, b, a, seed, bloc
     w = torch.rand(n, a, a, generator=g, dtype=torch.float64)
     w = w @ w.transpose(1, 2)  # positive semi-definite per step
     ref_gram = torch.einsum("nb,nij,nc->bicj", phi, w, phi)
-    for hold, tol in ((False, 1e-10), (True, 1e-5)):
-        design = Design(kernel, samples, basis, hold=hold, block=block)
+    for hold, products, tol in ((False, torch.float64, 1e-10), (True, torch.float32, 1e-5)):
+        design = Design(kernel, samples, basis, hold=hold, block=block, products=products)
         for _ in range(2):  # a held design's second pass reads what the first stored
             torch.testing.assert_close(design.cross(coef), phi.T @ coef, atol=tol, rtol=tol)
             torch.testing.assert_close(design.apply(alpha), phi @ alpha, atol=tol, rtol=tol)
-            torch.testing.assert_close(design.gram(w), ref_gram, atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(design.gram(w), ref_gram, atol=tol, rtol=tol)
+            cross, gram = design.moments(coef, w)  # both in one pass
+            torch.testing.assert_close(cross, phi.T @ coef, atol=tol, rtol=tol)
+            torch.testing.assert_close(gram, ref_gram, atol=tol, rtol=tol)
         torch.testing.assert_close(
-            design.gram()[:, 0, :, 0], phi.T @ phi, atol=1e-5, rtol=1e-5
+            design.gram()[:, 0, :, 0], phi.T @ phi, atol=tol, rtol=tol
         )  # unit weights
         scalar = design.gram(w[:, 0, 0])  # one weight per step: [B, 1, B, 1]
         torch.testing.assert_close(
-            scalar[:, 0, :, 0], phi.T @ (w[:, 0, 0, None] * phi), atol=1e-5, rtol=1e-5
+            scalar[:, 0, :, 0], phi.T @ (w[:, 0, 0, None] * phi), atol=tol, rtol=tol
         )
 
 
@@ -225,7 +227,7 @@ def test_design_rows_matches_and_bad_shapes():
 
     samples, basis, _ = _design_data(0, 50, 6)
     kernel = RBFKernel(0.3).double()
-    design = Design(kernel, samples, basis, hold=True)
+    design = Design(kernel, samples, basis, hold=True, products=torch.float32)
     index = torch.tensor([3, 0, 49, 7])
     sub = design.rows(index)
     torch.testing.assert_close(
@@ -249,8 +251,29 @@ def test_design_float32_gram_is_within_1e_5_of_float64_at_scale():
     samples, basis, g = _design_data(1, 20_000, 400)
     kernel = RBFKernel(0.1).double()
     w = torch.rand(20_000, generator=g, dtype=torch.float64)
-    exact = Design(kernel, samples, basis, hold=False)
+    exact = Design(kernel, samples, basis, hold=False, products=torch.float64)
     phi = torch.cat([p for _, p in exact.blocks()])
     ref = phi.T @ (w[:, None] * phi)
-    held = Design(kernel, samples, basis, hold=True).gram(w)[:, 0, :, 0]
+    held = Design(kernel, samples, basis, hold=True, products=torch.float32).gram(w)[:, 0, :, 0]
     assert float((held - ref).norm() / ref.norm()) < 1e-5
+
+
+def test_design_products_are_float32_only_where_denormals_are_flushed():
+    """torch.set_flush_denormal sets the calling thread only: float32 products on one CPU thread,
+    float64 on more (a held Phi in the same dtype); an explicit dtype is honoured, others refused."""
+    from kernel_rl.rkhs.design import Design, product_dtype
+
+    threads = torch.get_num_threads()
+    samples, basis, _ = _design_data(0, 10, 3)
+    try:
+        torch.set_num_threads(1)
+        assert product_dtype(torch.device("cpu")) == torch.float32
+        assert Design(RBFKernel(0.3), samples, basis, hold=True)._phi.dtype == torch.float32
+        torch.set_num_threads(2)
+        assert product_dtype(torch.device("cpu")) == torch.float64
+        assert Design(RBFKernel(0.3), samples, basis, hold=True)._phi.dtype == torch.float64
+    finally:
+        torch.set_num_threads(threads)
+    assert product_dtype(torch.device("cuda")) == torch.float32
+    with pytest.raises(ValueError, match="products"):
+        Design(RBFKernel(0.3), samples, basis, products=torch.float16)

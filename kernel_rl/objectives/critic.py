@@ -65,9 +65,10 @@ class MLPCritic(ValueOperator):
         observation: Tensor,
         generator: torch.Generator | None = None,
         design: Design | None = None,
+        hold: bool | None = None,
     ) -> Callable[[Tensor], float]:
         """``target -> fit(observation, target)``: the MLP has nothing to precompute (and no
-        basis: ``design`` is not read)."""
+        basis: ``design`` and ``hold`` are not read)."""
         return lambda target: self.fit(observation, target, generator)
 
     def fit(
@@ -144,7 +145,7 @@ class KernelRidgeCritic(TensorDictModule):
     ) -> float:
         """Refit on observation [N, d] and target [N] or [N, 1]; returns the mean squared error
         of the fit on these samples (see ``fitter``)."""
-        return self.fitter(observation, generator)(target)
+        return self.fitter(observation, generator, hold=False)(target)
 
     @torch.no_grad()
     def fitter(
@@ -152,9 +153,12 @@ class KernelRidgeCritic(TensorDictModule):
         observation: Tensor,
         generator: torch.Generator | None = None,
         design: Design | None = None,
+        hold: bool | None = None,
     ) -> Callable[[Tensor], float]:
         """A refit on fixed observations [N, d]: each call fits the critic to target [N] or
-        [N, 1] and returns the fit's mean squared error on the samples.
+        [N, 1] and returns the fit's mean squared error on the samples. ``hold``: whether its
+        own design keeps Phi in memory (``Design``; False for a fit used once, which a held
+        Phi only slows).
 
         The basis is ``design``'s where given (the iteration's design, whose products are reused
         where it is the design of these observations in this critic's kernel), else at most
@@ -181,7 +185,7 @@ class KernelRidgeCritic(TensorDictModule):
                 design.basis if design is not None
                 else z[torch.randperm(z.shape[0], generator=generator).to(z.device)[: self.budget]]
             )  # fmt: skip
-            phi = Design(k, z, basis)
+            phi = Design(k, z, basis, hold=hold)
         n = z.shape[0]
         normal: dict[str, Tensor] = {}  # the design's Gram Phi^T Phi and the factored system
 
@@ -189,12 +193,15 @@ class KernelRidgeCritic(TensorDictModule):
         def refit(target: Tensor) -> float:
             y = target.reshape(-1, 1).double().to(z.device)
             y = y if keep is None else y[keep]
-            if not normal:
-                normal["gram"] = phi.gram()[:, 0, :, 0]
+            if not normal:  # the first fit: Phi^T y and Phi^T Phi in one pass
+                cross, gram = phi.moments(y)
+                normal["gram"] = gram[:, 0, :, 0]
                 a = normal["gram"] / n + self.ridge * k.gram(phi.basis, phi.basis)
                 a.diagonal().add_(1e-10 * a.diagonal().mean())
                 normal["lu"], normal["pivots"] = torch.linalg.lu_factor(a)
-            cross = phi.cross(y)
+            else:
+                cross = phi.cross(y)
+            assert cross is not None
             alpha = torch.linalg.lu_solve(normal["lu"], normal["pivots"], cross / n)
             self.function.assign_(phi.basis, alpha)
             # ||Phi alpha - y||^2 = y^T y - 2 alpha^T Phi^T y + alpha^T Phi^T Phi alpha

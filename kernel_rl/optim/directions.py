@@ -115,10 +115,11 @@ class NaturalDirection(Direction):
             raise ValueError("the natural direction needs the Fisher weights and their scale")
         weights = fisher * scale[:, None, None]
         n = design.shape[0]
-        cross = design.cross(beta, sums)
         if self.fisher_samples is None or n <= self.fisher_samples:
-            gram = design.gram(weights)
+            cross, gram = design.moments(beta, weights)  # one pass
+            assert cross is not None
         else:
+            cross = design.cross(beta, sums)
             idx = torch.randperm(n, generator=self.generator)[: self.fisher_samples]
             idx = idx.to(weights.device)
             gram = design.rows(idx).gram(weights[idx] * (n / idx.numel()))

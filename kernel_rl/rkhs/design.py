@@ -5,10 +5,10 @@ its Phi^T W Phi (the Fisher term), a critic's normal equations Phi^T Phi and Phi
 direction's values Phi alpha at the samples. One ``Design`` per iteration serves them all: the
 critic's sweeps, the direction and the step read the same Phi, evaluated once.
 
-Phi is held in float32 when it fits (``HOLD_BYTES``: 256 MiB at N = 102,400, B = 625), filled by
-the first product; then each later product is one pass of matrix products (the products of a
-block of rows in float32 where that is fast, ``product_dtype``, summed over the blocks in
-float64). A design too large to hold is streamed: each product evaluates its blocks again (in
+Phi is held when it fits (``HOLD_BYTES``; 256 MiB in float32 at N = 102,400, B = 625), filled by
+the first product; then each later product is one pass of matrix products. Products and the held
+Phi are float32 where that is fast (``product_dtype``: CUDA, one CPU thread), else float64, the
+products of each block of rows summed over the blocks in float64. A design too large to hold is streamed: each product evaluates its blocks again (in
 float64), at O(block) memory, so an update never needs O(N B) memory, let alone O(N^2). The
 float32 Gram is within about 1e-6 of float64's, relative.
 """
@@ -26,7 +26,7 @@ from kernel_rl.rkhs.kernels import Kernel
 
 __all__ = ["Design", "HOLD_BYTES", "product_dtype"]
 
-#: the largest design held in memory (float32), at most an eighth of the machine's
+#: the largest design held in memory, at most an eighth of the machine's
 HOLD_BYTES = 2 * 2**30
 
 
@@ -34,8 +34,9 @@ def product_dtype(device: torch.device) -> torch.dtype:
     """float32 where its products are fast: on CUDA, and on one CPU thread, whose denormals
     ``no_denormals`` flushes. ``torch.set_flush_denormal`` sets only the calling thread: on more
     CPU threads the others compute float32 products of tiny kernel values at denormal speed (a
-    float32 product of 20,000 x 600 such values: 0.13 s on one thread, 1.0 s on two), so there
-    the products are float64, whose range no kernel value leaves."""
+    float32 X^T X of 20,000 x 600 such values: 0.10 s on one flushed thread, 0.54 s on two,
+    against 0.07 s for normal values), so there the products are float64, whose range no kernel
+    value leaves."""
     if device.type == "cuda" or torch.get_num_threads() == 1:
         return torch.float32
     return torch.float64
@@ -54,8 +55,8 @@ class Design:
         kernel: k.
         samples: y_t [N, d].
         basis: c_b [B, d].
-        hold: keep Phi in memory (float32); None: when it takes at most ``HOLD_BYTES`` (and an
-            eighth of the physical memory).
+        hold: keep Phi in memory (in ``products``' dtype); None: when it takes at most
+            ``HOLD_BYTES`` (and an eighth of the physical memory).
         block: entries of Phi per streamed block.
         products: the dtype of the block products (None: ``product_dtype`` of the device).
     """
@@ -77,19 +78,20 @@ class Design:
         self.kernel, self.samples, self.basis = kernel, samples.double(), basis.double()
         n, b = self.shape
         self.rows_per_block = max(1, block // max(b, 1))
-        if hold is None:
-            hold = n * b * 4 <= _hold_limit()
-        #: Phi in float32, filled by the first pass over the rows (None: not held)
-        self._phi: Tensor | None = None
-        if hold:
-            self._phi = torch.empty(n, b, dtype=torch.float32, device=self.samples.device)
-        self._filled = 0  # rows of the held Phi evaluated so far
-        self.held = hold
-        #: the dtype of the products: float32 where denormals are flushed on every thread that
-        #: computes them (CUDA; a single CPU thread), else float64 (see ``product_dtype``)
+        #: the dtype of the products (and of a held Phi): float32 where denormals are flushed on
+        #: every thread that computes them (CUDA; a single CPU thread), else float64
         self.product_dtype = products or product_dtype(self.samples.device)
         if self.product_dtype not in (torch.float32, torch.float64):
             raise ValueError(f"products must be torch.float32 or float64, got {products}")
+        size = torch.empty((), dtype=self.product_dtype).element_size()
+        if hold is None:
+            hold = n * b * size <= _hold_limit()
+        #: Phi, filled by the first pass over the rows (None: not held)
+        self._phi: Tensor | None = None
+        if hold:
+            self._phi = torch.empty(n, b, dtype=self.product_dtype, device=self.samples.device)
+        self._filled = 0  # rows of the held Phi evaluated so far
+        self.held = hold
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -97,8 +99,8 @@ class Design:
         return self.samples.shape[0], self.basis.shape[0]
 
     def blocks(self) -> Iterator[tuple[slice, Tensor]]:
-        """(rows, Phi[rows]) over the samples, with denormals flushed: float32 views of the held
-        Phi, else float64 blocks evaluated now (a held Phi is filled by its first pass)."""
+        """(rows, Phi[rows]) over the samples, with denormals flushed: views of the held Phi, else
+        float64 blocks evaluated now (a held Phi is filled by its first pass)."""
         n, step = self.shape[0], self.rows_per_block
         with no_denormals():
             for s in range(0, n, step):
@@ -162,20 +164,34 @@ class Design:
         """sum_t Phi_tb W_t[a, a'] Phi_tb' [B, A, B, A] (float64) for weight matrices W [N, A, A],
         or [N] (the same weight on every output: [B, 1, B, 1]), or None (unit weights: Phi^T
         Phi, [B, 1, B, 1]); the block products in ``product_dtype``, summed in float64."""
+        return self.moments(None, weights)[1]
+
+    def moments(
+        self, coefficients: Tensor | None, weights: Tensor | None = None
+    ) -> tuple[Tensor | None, Tensor]:
+        """(Phi^T b [B, A] or None without coefficients, ``gram(weights)``) in one pass over the
+        rows: a streamed design evaluates its kernel once for both."""
         w = None if weights is None else weights.double()
         a = 1 if w is None or w.ndim == 1 else w.shape[1]
         nb = self.shape[1]
-        out = torch.zeros(nb, a, nb, a, dtype=torch.float64, device=self.samples.device)
+        device = self.samples.device
+        gram = torch.zeros(nb, a, nb, a, dtype=torch.float64, device=device)
+        b = None if coefficients is None else coefficients.double()
+        cross = (
+            None if b is None else torch.zeros(nb, b.shape[1], dtype=torch.float64, device=device)
+        )
         for rows, phi in self.blocks():
             phi = phi.to(self.product_dtype)
+            if cross is not None and b is not None:
+                cross += (phi.T @ b[rows].to(phi.dtype)).double()
             if w is None:
-                out[:, 0, :, 0] += phi.T @ phi
+                gram[:, 0, :, 0] += phi.T @ phi
                 continue
             wr = w[rows].to(phi.dtype)
             if w.ndim == 1:
-                out[:, 0, :, 0] += phi.T @ (wr[:, None] * phi)
+                gram[:, 0, :, 0] += phi.T @ (wr[:, None] * phi)
                 continue
             for i in range(a):
                 for j in range(a):
-                    out[:, i, :, j] += phi.T @ (wr[:, i, j, None] * phi)
-        return out
+                    gram[:, i, :, j] += phi.T @ (wr[:, i, j, None] * phi)
+        return cross, gram

@@ -127,7 +127,8 @@ class BatchLearner(Learner):
                     design = parts.optimizer.design(
                         policy.features(obs.to(policy.function.centres.dtype))
                     )
-                refit = critic.fitter(obs, parts.generator, design)
+                # a fresh basis is fitted once: its design is streamed, not held
+                refit = critic.fitter(obs, parts.generator, design, hold=c.basis != "fresh")
             mse = refit(target)
         return {"train/loss_critic": mse}, design
 
