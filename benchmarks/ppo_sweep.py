@@ -26,7 +26,6 @@ Each run is one process with one torch thread, ``--jobs`` at once; finished runs
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -157,12 +156,14 @@ def main(argv: list[str] | None = None) -> None:
     budget_is = ("--quick's budget" if args.quick else
                  "the kernel learner's slowest training seed to 1.05x the optimum")  # fmt: skip
     store = out / "ppo_sweep.json"
-    data = json.loads(store.read_text()) if store.exists() else {"runs": {}, "invocations": []}
     command = "python benchmarks/ppo_sweep.py " + " ".join(
         argv if argv is not None else sys.argv[1:]
     )
-    data["invocations"].append({"date": time.strftime("%Y-%m-%d %H:%M"), "command": command.strip(),
-                                "host": f"{platform.node()} ({os.cpu_count()} cores)"})  # fmt: skip
+    with suite.locked(store) as data:
+        data.setdefault("invocations", []).append(
+            {"date": time.strftime("%Y-%m-%d %H:%M"), "command": command.strip(),
+             "host": f"{platform.node()} ({os.cpu_count()} cores)", "commit": suite.code_commit()}
+        )  # fmt: skip
 
     def pending(names: list[str], ss: list[int]) -> list[dict]:
         return [{"setting": n, "seed": s, "budget": budget} for n in names for s in ss
@@ -173,12 +174,12 @@ def main(argv: list[str] | None = None) -> None:
             futures = {pool.submit(run_job, j): j for j in jobs}
             for f in as_completed(futures):
                 r = f.result()
+                with suite.locked(store) as stored:
+                    stored["runs"][f"{r['setting']}|{r['seed']}"] = r
                 data["runs"][f"{r['setting']}|{r['seed']}"] = r
-                suite.write_json(store, data)
                 print(f"{r['setting']} seed {r['seed']}: {final_score(r):.3f} "
                       f"({r['train_wall_s']:.0f} s)", flush=True)  # fmt: skip
 
-    suite.write_json(store, data)
     launch(pending(settings, seeds))
     best = best_setting(data["runs"], settings, seeds)
     if best is not None:

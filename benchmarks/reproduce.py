@@ -47,8 +47,7 @@ import portfolio_report  # noqa: E402
 from ppo_peer import train_ppo  # noqa: E402
 from runs import ci95, fmt, history_of, summary_of, train_seed  # noqa: E402
 
-import envs  # noqa: E402
-from kernel_rl import load_policy  # noqa: E402
+from kernel_rl import envs, load_policy  # noqa: E402
 from kernel_rl.run.config import compose_config, validate  # noqa: E402
 from kernel_rl.run.evaluation import rollout_episodes  # noqa: E402
 

@@ -19,9 +19,11 @@ Learners:
   the agent's evaluation with its training statistics.
 
 Each run is one process with one torch thread; ``--jobs`` runs at once (default: the cores).
-Finished runs are kept in ``<out>/suite.json`` and skipped when the suite is run again, so a
-stopped run resumes. Writes ``<out>/suite.md`` and ``<out>/suite_<task>.png`` (greedy return
-against env steps, mean and 95% band over seeds, every learner on one axis).
+Finished runs are kept in ``<out>/suite.json``, each with the commit of the code it ran, and
+skipped when the suite is run again, so a stopped run resumes; ``--rerun-stale`` also re-runs
+those measured at another commit. Suites sharing one store merge their runs (``locked``).
+Writes ``<out>/suite.md`` and ``<out>/suite_<task>.png`` (greedy return against env steps, mean
+and 95% band over seeds, every learner on one axis).
 
     python benchmarks/suite.py                  # the full suite (hours; resumable)
     python benchmarks/suite.py --quick          # 2 tasks, 2 seeds, 20k steps (reports/suite_quick)
@@ -41,8 +43,9 @@ import platform
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -169,7 +172,7 @@ def evaluate(
     episodes still running."""
     import gymnasium as gym
 
-    import envs  # noqa: F401  (registers the project's gymnasium ids)
+    import kernel_rl.envs  # noqa: F401  (registers the project's gymnasium ids)
 
     episodes = [gym.make(env_id, **(kwargs or {})) for _ in seeds]
     obs = [env.reset(seed=int(s))[0] for env, s in zip(episodes, seeds, strict=True)]
@@ -302,7 +305,7 @@ def train_sb3(
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
-    import envs  # noqa: F401  (registers the project's gymnasium ids)
+    import kernel_rl.envs  # noqa: F401  (registers the project's gymnasium ids)
 
     hp = {**zoo_hyperparams(algo, env_id), **(overrides or {})}
     if hp["normalize"] is not None and "gamma" in (overrides or {}):
@@ -444,8 +447,9 @@ def report(records: dict[str, dict], meta: dict, out: Path) -> None:
                 f"| {n} | " + " | ".join(_fmt(table[n][budget].get(l)) for l in present) + " |"
             )
         lines.append("")
-    lines += ["## Runs", "", "| task | learner | config | seeds | env steps | train wall s (median) |",
-              "|---|---|---|---|---|---|"]  # fmt: skip
+    lines += ["## Runs", "",
+              "| task | learner | config | seeds | env steps | train wall s (median) | code |",
+              "|---|---|---|---|---|---|---|"]  # fmt: skip
     for n in names:
         for learner in present:
             rs = [r for r in records.values() if r["task"] == n and r["learner"] == learner]
@@ -454,7 +458,9 @@ def report(records: dict[str, dict], meta: dict, out: Path) -> None:
                     f"| {n} | {learner} | {rs[0]['config'] or 'defaults'} | "
                     f"{','.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))} | "
                     f"{max(r['env_steps'] for r in rs):,} | "
-                    f"{float(np.median([r['train_wall_s'] for r in rs])):.0f} |"
+                    f"{float(np.median([r['train_wall_s'] for r in rs])):.0f} | "
+                    + ", ".join(sorted({r.get("commit", "not recorded") for r in rs}))
+                    + " |"
                 )
     lines += ["", "Curves: " + ", ".join(f"[{n}]({png_name(n)})" for n in names), ""]
     (out / "suite.md").write_text("\n".join(lines))
@@ -496,10 +502,44 @@ def plot_task(name: str, records: list[dict], path: Path) -> None:
 
 
 # ---------------------------------------------------------------- main
-def write_json(path: Path, data: dict) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
+def code_commit(root: Path = ROOT) -> str:
+    """The commit the code under ``root`` is at (``+dirty`` with uncommitted changes to tracked
+    files; ``unknown`` outside git): what a run was measured with."""
+    import subprocess
+
+    def git(*cmd: str) -> str:
+        done = subprocess.run(["git", "-C", str(root), *cmd], capture_output=True, text=True)
+        return done.stdout.strip() if done.returncode == 0 else ""
+
+    head = git("rev-parse", "--short=12", "HEAD")
+    if not head:
+        return "unknown"
+    return head + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
+
+
+@contextmanager
+def locked(path: Path) -> Iterator[dict]:
+    """The store at ``path`` (``{"runs": {}}`` if absent), read under an exclusive lock and
+    written back atomically when the block ends: two suites sharing a store (e.g. SAC on one
+    core, kernel_rl on the other) merge their runs, neither overwrites the other's."""
+    import fcntl
+
+    with open(path.with_suffix(".json.lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        data = json.loads(path.read_text()) if path.exists() else {"runs": {}}
+        yield data
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(data, indent=1))
+        os.replace(tmp, path)
+
+
+def stale(record: dict | None, job: dict, commit: str, rerun_stale: bool) -> bool:
+    """Whether ``job`` must run: no record, a record of a smaller budget, or (with
+    ``rerun_stale``) a record measured at another commit than ``commit`` (or before runs
+    recorded theirs). A stale record stays in the store until its new run replaces it."""
+    if record is None or record.get("budget", -1) < job["budget"]:
+        return True
+    return rerun_stale and record.get("commit") != commit
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -514,6 +554,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", help="folder of suite.json/md/PNGs (default reports/, "
                         "reports/suite_quick with --quick)")  # fmt: skip
     parser.add_argument("--report-only", action="store_true")
+    parser.add_argument("--rerun-stale", action="store_true",
+                        help="also re-run the selected runs measured at another commit")  # fmt: skip
     args = parser.parse_args(argv)
     known = tasks()
     names = args.tasks.split(",") if args.tasks else (
@@ -528,7 +570,9 @@ def main(argv: list[str] | None = None) -> None:
     out = Path(args.out) if args.out else ROOT / "reports" / ("suite_quick" if args.quick else "")
     out.mkdir(parents=True, exist_ok=True)
     store = out / "suite.json"
-    data = json.loads(store.read_text()) if store.exists() else {"runs": {}}
+    with locked(store) as data:
+        pass
+    commit = code_commit()
     command = "python benchmarks/suite.py " + " ".join(argv if argv is not None else sys.argv[1:])
     host = (
         f"{platform.node()} ({os.cpu_count()} cores, {platform.processor() or platform.machine()})"
@@ -537,8 +581,11 @@ def main(argv: list[str] | None = None) -> None:
     if not args.report_only:
         # this invocation, kept in suite.json with its wall time so far (a stopped run included)
         invocation = {"date": time.strftime("%Y-%m-%d %H:%M"), "command": command.strip(),
-                      "host": host, "jobs": args.jobs, "runs": 0, "wall_s": 0.0}  # fmt: skip
-        data.setdefault("invocations", []).append(invocation)
+                      "host": host, "jobs": args.jobs, "runs": 0, "wall_s": 0.0,
+                      "commit": commit}  # fmt: skip
+        with locked(store) as data:
+            data.setdefault("invocations", []).append(invocation)
+            number = len(data["invocations"]) - 1
         wanted = set(args.learners.split(",")) if args.learners else set(LEARNERS)
         missing = [m for m in ("stable_baselines3", "rl_zoo3", "rliable")
                    if wanted & {"ppo", "sac"} and importlib.util.find_spec(m) is None]  # fmt: skip
@@ -548,7 +595,7 @@ def main(argv: list[str] | None = None) -> None:
                  "budget": min(budget_of[n], MAX_BUDGET.get(l, budget_of[n]))}
                 for n in names for l in learners_for(n, known[n]) if l in wanted
                 for s in seeds]  # fmt: skip
-        todo = [j for j in jobs if data["runs"].get(key(j), {}).get("budget", -1) < j["budget"]]
+        todo = [j for j in jobs if stale(data["runs"].get(key(j)), j, commit, args.rerun_stale)]
         # the cheap runs first, so that a stopped suite has the most cells: capped learners
         # (SAC) last, then by budget
         todo.sort(key=lambda j: (j["learner"] in MAX_BUDGET, j["budget"]))
@@ -567,15 +614,18 @@ def main(argv: list[str] | None = None) -> None:
                     failed.append(key(job))
                     print(f"{key(job)}: FAILED, {type(err).__name__}: {err}", flush=True)
                     continue
-                data["runs"][key(job)] = {**record, "host": host}
                 invocation["runs"] += 1
                 invocation["wall_s"] = time.perf_counter() - t0
-                write_json(store, data)
+                with locked(store) as data:  # merged with what other suites wrote meanwhile
+                    data["runs"][key(job)] = {**record, "host": host, "commit": commit}
+                    data["invocations"][number] = invocation
                 print(
                     f"{key(job)}: return {np.mean(record['curve'][-1][1]):.1f} at "
                     f"{record['env_steps']} steps, {record['train_wall_s']:.0f} s",
                     flush=True,
                 )
+    with locked(store) as data:
+        pass
     runs = {k: r for k, r in data["runs"].items() if r["task"] in names and r["seed"] in seeds}
     report(runs, {"seeds": seeds, "invocations": data.get("invocations", [])}, out)
     print(f"wrote {out / 'suite.md'} ({(time.perf_counter() - t0) / 60:.1f} min)")

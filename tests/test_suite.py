@@ -184,3 +184,44 @@ def test_the_ppo_sweep_picks_the_best_mean_and_the_kernel_budget_is_read(tmp_pat
     path.write_text(json.dumps({"sections": {"ablation": {"data": rows}}}))
     with pytest.raises(ValueError, match="never got near-optimal"):
         suite.kernel_budget(path)
+
+
+def test_suites_sharing_a_store_merge_and_stale_runs_rerun(tmp_path):
+    """Two writers of one store (each holding an old copy) keep both runs; a run measured at
+    another commit, or before runs recorded theirs, is stale only with --rerun-stale; a smaller
+    budget always is."""
+    store = tmp_path / "suite.json"
+    with suite.locked(store) as data:
+        data["runs"]["a"] = {"budget": 10, "commit": "abc"}
+    with suite.locked(store) as first:  # a suite's view ...
+        first["runs"]["b"] = {"budget": 10}
+    with suite.locked(store) as second:  # ... and another's, read after it
+        second["runs"]["c"] = {"budget": 10, "commit": "abc"}
+    assert sorted(json.loads(store.read_text())["runs"]) == ["a", "b", "c"]
+    runs = json.loads(store.read_text())["runs"]
+    job = {"budget": 10}
+    assert not suite.stale(runs["a"], job, "abc", rerun_stale=True)
+    assert suite.stale(runs["a"], job, "def", rerun_stale=True)
+    assert not suite.stale(runs["a"], job, "def", rerun_stale=False)
+    assert suite.stale(runs["b"], job, "abc", rerun_stale=True)  # no commit recorded
+    assert suite.stale(runs["a"], {"budget": 20}, "abc", rerun_stale=False)
+    assert suite.stale(None, job, "abc", rerun_stale=False)
+    commit = suite.code_commit()
+    assert commit == "unknown" or len(commit.split("+")[0]) == 12
+
+
+def test_the_benchmarks_import_as_a_user_runs_them(tmp_path):
+    """From outside the repo (only the installed package on the path, as ``python
+    benchmarks/suite.py`` runs): the suite's evaluation loop registers the project's ids, and
+    reproduce.py imports (both imported a top-level ``envs`` that only the repo root provides)."""
+    code = (
+        f"import sys; sys.path.insert(0, {str(ROOT / 'benchmarks')!r}); import numpy as np; "
+        "import suite; r = suite.evaluate(lambda o: np.zeros(len(o), dtype=np.int64), "
+        "'kernel_rl/MountainCar-v0', seeds=(7,)); print(r)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), "--help"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
