@@ -28,6 +28,11 @@ signed (a ~ N(0, 1)) or positive (|a|) weights, RBF with lengthscale 0.05 (d = 1
 
     python benchmarks/kernel_sum.py [--sizes 1e5,1e6] [--dims 1,2,3,6] [--json reports/kernel_sum.json]
 
+``--accuracy 1e-3`` instead asks ``kernel_sum(..., rtol=1e-3)`` for that accuracy on uniform,
+clustered and a real functional gradient's centres (N from ``--sizes``, M = 4000 and
+``--queries``): the achieved relative RMS error on every query and the speed against dense, on
+queries and with the probes and build (``kernel_rl.rkhs.kernel_sum.accuracy``).
+
 ``--crossover`` instead times the grid (build + query, at the policy's default atol 1e-4)
 against dense for N = M in 1e3 .. 1e5 (d = 1, 2, 3; signed uniform centres): the smallest N * M at
 which the grid wins is what ``backend="auto"`` uses (``kernel_sum.backends.AUTO_MIN_EVALS``).
@@ -36,10 +41,12 @@ which the grid wins is what ``backend="auto"`` uses (``kernel_sum.backends.AUTO_
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -228,6 +235,74 @@ def cell(result, target) -> str:
     )
 
 
+def gradient_expansion(n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A real functional gradient's centres [n, 2] and coefficients [n, 1]: the batches of the
+    default training run (``python train.py``'s config, the policy at f = 0), one iteration's
+    gradient after another until n terms (float32)."""
+    import tempfile
+
+    from kernel_rl.run import builders
+    from kernel_rl.run.config import compose_config, validate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = validate(compose_config([f"run_dir={tmp}", "logger.progress=false", "critic=none",
+                                       "algorithm.baseline=mean"]))  # fmt: skip
+        parts = builders.build(cfg, Path(tmp))
+        cs, cf = [], []
+        while sum(len(c) for c in cs) < n:
+            batch = next(parts.batches)
+            g = parts.loss(batch.reshape(-1, batch.shape[-1]))["gradient"]
+            keep = g["coefficients"].abs().sum(1) > 0
+            cs.append(g["centres"][keep].float())
+            cf.append(g["coefficients"][keep].float())
+        parts.collector.shutdown()
+    return torch.cat(cs)[:n], torch.cat(cf)[:n]
+
+
+def accuracy(n: int, query_counts: list[int], rtol: float, path: str | None) -> None:
+    """``kernel_sum(..., rtol=rtol)`` (grid backend) on three centre distributions: uniform and
+    clustered signed (N centres in [-1, 1]^2) and a real functional gradient's (the default run's
+    batches); its achieved relative RMS error against the float64 dense sum on every query, and
+    its speed against the float32 dense sum, on queries and with its probes and build."""
+    from kernel_rl.rkhs.kernel_sum import kernel_sum
+    from kernel_rl.rkhs.kernel_sum.accuracy import tolerance_for
+    from kernel_rl.rkhs.kernel_sum.backends import make_sum
+
+    kernel = RBFKernel(LENGTHSCALE[2])
+    rows = []
+    gen = torch.Generator().manual_seed(7)
+    sets = {
+        "uniform": (centres(n, 2, "uniform", gen), torch.randn(n, 1, generator=gen)),
+        "clustered": (centres(n, 2, "clustered", gen), torch.randn(n, 1, generator=gen)),
+        "gradient": gradient_expansion(min(n, 102_400)),
+    }
+    for name, (c, a) in sets.items():
+        for m in query_counts:
+            q = torch.rand(m, 2, generator=gen) * 2 - 1
+            exact64 = dense_kernel_sum(kernel.double(), c.double(), a.double(), q.double())
+            dense, dense_s = timed(dense_kernel_sum, kernel, c, a, q)
+            fast, total_s = timed(functools.partial(kernel_sum, backend="grid", rtol=rtol),
+                                  kernel, c, a, q)  # fmt: skip
+            build = functools.partial(make_sum, "grid", kernel, c, a, 0.0)
+            met = tolerance_for(kernel, c, a, q, rtol, build)
+            assert met.built is not None
+            _, query_s = timed(met.built, q)
+            err = float((fast.double() - exact64).pow(2).mean().sqrt()
+                        / exact64.pow(2).mean().sqrt())  # fmt: skip
+            row = {"centres": name, "N": int(c.shape[0]), "M": m, "rtol": rtol,
+                   "achieved_rel_rms": err, "tol_over_bound": met.tol / met.bound_tol,
+                   "dense_s": dense_s, "query_s": query_s, "with_probes_and_build_s": total_s,
+                   "speedup_query": dense_s / query_s, "speedup_total": dense_s / total_s}  # fmt: skip
+            rows.append(row)
+            print(f"{name:9s} N={row['N']:.1e} M={m}: achieved rel RMS {err:.1e} (asked "
+                  f"{rtol:g}; tol {met.tol / met.bound_tol:.0f}x the bound's), dense {dense_s:.2f} s,"
+                  f" {row['speedup_query']:.1f}x on queries, {row['speedup_total']:.1f}x with "
+                  "probes and build", flush=True)  # fmt: skip
+    if path:
+        with open(path, "w") as fh:
+            json.dump({"threads": torch.get_num_threads(), "rows": rows}, fh, indent=1)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1e5,1e6")
@@ -242,9 +317,15 @@ def main() -> None:
     parser.add_argument("--sklearn-queries", type=int, default=300)
     parser.add_argument("--json", help="also write the rows to this file")
     parser.add_argument("--crossover", action="store_true", help="grid vs dense by N * M")
+    parser.add_argument("--accuracy", type=float, metavar="RTOL",
+                        help="kernel_sum(rtol=RTOL) on three centre distributions at the first "
+                        "of --sizes, M = 4000 and --queries")  # fmt: skip
     args = parser.parse_args()
     if args.crossover:
         return crossover(args.json)
+    if args.accuracy:
+        n = int(float(args.sizes.split(",")[0]))
+        return accuracy(n, [4000, args.queries], args.accuracy, args.json)
     warm = KDTree(RBFKernel(0.1), torch.rand(100, 2), torch.randn(100, 1))  # compile numba once
     warm(torch.rand(10, 2), 1e-3)
     rows = []

@@ -265,3 +265,65 @@ def test_kernel_sum_refuses_bad_inputs(change, message, backend):
         kernel_sum(
             RBFKernel(0.2), *change(c, a, q), backend=backend, tol=1e-3 * (backend != "dense")
         )
+
+
+# ---------------------------------------------------------------- an accuracy, not a tolerance
+def _clustered_signed(seed: int, n: int, m: int, dtype=torch.float64):
+    """Centres in 20 Gaussian clusters of width 0.15 in [-1, 1]^2 with signed coefficients
+    (f cancels: the per-query bound is far above the achieved error), uniform queries."""
+    g = torch.Generator().manual_seed(seed)
+    means = torch.rand(20, 2, generator=g, dtype=dtype) * 2 - 1
+    centres = means[torch.randint(20, (n,), generator=g)]
+    centres = centres + 0.15 * torch.randn(n, 2, generator=g, dtype=dtype)
+    coefficients = torch.randn(n, 1, generator=g, dtype=dtype)
+    queries = torch.rand(m, 2, generator=g, dtype=dtype) * 2 - 1
+    return centres, coefficients, queries
+
+
+def _rel_rms(x, ref):
+    return float((x - ref).pow(2).mean().sqrt() / ref.pow(2).mean().sqrt())
+
+
+@pytest.mark.parametrize("backend", ["grid", "tree"])
+@pytest.mark.parametrize("rtol", [1e-2, 1e-3])
+def test_rtol_meets_the_asked_relative_rms_error_and_is_looser_than_the_bound(backend, rtol):
+    """kernel_sum(rtol=...) achieves the relative RMS error asked for on all the queries (not
+    only the probes), at a tolerance looser than the bound's rtol * RMS(f)."""
+    from kernel_rl.rkhs.kernel_sum.accuracy import tolerance_for
+    from kernel_rl.rkhs.kernel_sum.backends import make_sum
+
+    kernel = RBFKernel(0.05).double()
+    centres, coefficients, queries = _clustered_signed(0, 20_000, 2000)
+    exact = dense_kernel_sum(kernel, centres, coefficients, queries)
+    fast = kernel_sum(kernel, centres, coefficients, queries, backend=backend, rtol=rtol)
+    assert _rel_rms(fast, exact) <= rtol
+    met = tolerance_for(kernel, centres, coefficients, queries, rtol,
+                        lambda t: make_sum(backend, kernel, centres, coefficients, 0.0, t))  # fmt: skip
+    assert met.tol > met.bound_tol and met.error <= rtol / 2 and met.probes == 64
+
+
+@given(n=st.integers(1, 200), m=st.integers(1, 64), seed=st.integers(0, 10_000),
+       rtol=st.sampled_from([1e-1, 1e-3, 1e-6]))  # fmt: skip
+def test_rtol_is_met_on_every_query_when_the_probes_are_all_of_them(n, m, seed, rtol):
+    """With at most 64 queries the probes are all of them: the achieved relative RMS error is
+    within rtol (float64: rounding far below it), whatever the data."""
+    kernel = RBFKernel(0.2).double()
+    centres, coefficients, queries = _clustered_signed(seed, n, m)
+    exact = dense_kernel_sum(kernel, centres, coefficients, queries)
+    fast = kernel_sum(kernel, centres, coefficients, queries, backend="grid", rtol=rtol)
+    if float(exact.abs().max()) > 0:
+        assert _rel_rms(fast, exact) <= rtol * (1 + 1e-9) + 1e-12
+
+
+def test_rtol_edge_cases_and_bad_input():
+    kernel = RBFKernel(0.2).double()
+    centres, coefficients, queries = _clustered_signed(1, 50, 10)
+    zero = kernel_sum(kernel, centres, 0 * coefficients, queries, backend="grid", rtol=1e-3)
+    assert torch.equal(zero, torch.zeros_like(zero))
+    exact = kernel_sum(kernel, centres, coefficients, queries, backend="dense", rtol=1e-3)
+    torch.testing.assert_close(exact, dense_kernel_sum(kernel, centres, coefficients, queries))
+    for bad in (-1e-3, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="rtol"):
+            kernel_sum(kernel, centres, coefficients, queries, backend="grid", rtol=bad)
+    with pytest.raises(ValueError, match="one of atol, tol and rtol"):
+        kernel_sum(kernel, centres, coefficients, queries, backend="grid", tol=1e-3, rtol=1e-3)

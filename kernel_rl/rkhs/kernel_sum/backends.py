@@ -173,14 +173,35 @@ def kernel_sum(
     backend: Backend = "auto",
     atol: float = 0.0,
     tol: float = 0.0,
+    rtol: float = 0.0,
     block: int = DEFAULT_BLOCK,
 ) -> Tensor:
     """sum_i coefficients[i] k(centres[i], queries[j]) [M, A] within the error contract of the
     module's docstring: max(tol, atol * sum_i |a_ij|) + ``rounding_error`` (with the defaults,
     exact up to that rounding); centres [N, d], coefficients [N, A], queries
-    [M, d]. ``auto`` picks as ``pick`` says."""
+    [M, d]. ``auto`` picks as ``pick`` says.
+
+    ``rtol`` asks for an accuracy instead of a tolerance: a relative RMS error over the queries
+    of at most ``rtol`` (against the RMS of f), met on the data at hand by the loosest tolerance
+    that achieves it on a sample of exactly computed queries (``accuracy.tolerance_for``; the
+    bound's tolerance rtol * RMS(f) where nothing looser does). Give one of atol, tol, rtol."""
     check_tolerance(backend, atol, tol)
+    if not (rtol >= 0 and math.isfinite(rtol)):
+        raise ValueError(f"rtol must be finite and >= 0, got {rtol}")
+    if rtol > 0 and (atol > 0 or tol > 0):
+        raise ValueError(f"give one of atol, tol and rtol, got {atol}, {tol}, {rtol}")
     check_terms(centres, coefficients, queries)
     n, d = centres.shape
-    name = pick(backend, kernel, n, queries.shape[0], d, centres.device, atol > 0 or tol > 0)
+    approximate = atol > 0 or tol > 0 or rtol > 0
+    name = pick(backend, kernel, n, queries.shape[0], d, centres.device, approximate)
+    if rtol > 0 and name != "dense":
+        from kernel_rl.rkhs.kernel_sum.accuracy import tolerance_for
+
+        def build(t: float) -> Callable[[Tensor], Tensor]:
+            return make_sum(name, kernel, centres, coefficients, 0.0, t, block)
+
+        met = tolerance_for(kernel, centres, coefficients, queries, rtol, build)
+        if met.built is not None:
+            return met.built(queries)
+        name = "dense"
     return make_sum(name, kernel, centres, coefficients, atol, tol, block)(queries)
