@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from kernel_rl.rkhs.kernel_sum.dense import dense_kernel_sum
 from kernel_rl.rkhs.kernel_sum.grid import cutoff_radius
 from kernel_rl.rkhs.kernel_sum.tree import _kernel_code
 from kernel_rl.rkhs.kernels import Kernel
@@ -36,6 +37,8 @@ __all__ = ["PROBES", "SAFETY", "Accuracy", "tolerance_for"]
 PROBES = 64
 #: the probes' error must be this far inside rtol (their estimate of the other queries' error)
 SAFETY = 2.0
+#: centres the left-out terms are estimated from (a uniform sample, rescaled)
+ESTIMATE_CENTRES = 50_000
 #: rungs above the estimate's choice that the probes also try (the estimate is conservative)
 LOOSER = 2
 #: rungs of the ladder: k(r) = 4^-1 .. 4^-RUNGS of the kernel's scale (down to ~1e-18)
@@ -101,7 +104,13 @@ def tolerance_for(
     # the ladder: tolerances total * k(r) for radii where k falls 4x per rung (loosest first)
     tols = [total * outscale * 4.0**-j for j in range(1, RUNGS + 1)]
     radii = [cutoff_radius(kernel, t / total) for t in tols]
-    exact, beyond = _probe_terms(kernel, centres, coefficients, q, lengthscale, radii)
+    exact = dense_kernel_sum(kernel, centres, coefficients, q).double()
+    # the left-out terms from a uniform sample of the centres, rescaled (they steer the ladder
+    # only: the probes' check decides)
+    n = centres.shape[0]
+    sample = torch.randperm(n, generator=gen)[:ESTIMATE_CENTRES].to(centres.device)
+    beyond = _beyond(kernel, centres[sample], coefficients[sample], q, lengthscale, radii)
+    beyond *= n / sample.numel()
     rms = _rms(exact)
     if rms == 0:
         return Accuracy(0.0, 0.0, 0.0, int(q.shape[0]))
@@ -122,7 +131,7 @@ def tolerance_for(
     raise AssertionError("unreachable: the ladder ends at the bound's tolerance")
 
 
-def _probe_terms(
+def _beyond(
     kernel: Kernel,
     centres: Tensor,
     coefficients: Tensor,
@@ -130,11 +139,10 @@ def _probe_terms(
     lengthscale: Tensor,
     radii: list[float],
     block: int = 1 << 22,
-) -> tuple[Tensor, Tensor]:
-    """(the exact sum at the probes q [P, A], float64, and the sum of the terms beyond each of
-    ``radii`` [K] (in lengthscales) [K, P, A]), in one pass over blocks of centres."""
+) -> Tensor:
+    """The sum of the terms beyond each of ``radii`` [K] (in lengthscales) at the probes q:
+    [K, P, A], float64, in one pass over blocks of centres."""
     p, a = q.shape[0], coefficients.shape[1]
-    exact = torch.zeros(p, a, dtype=torch.float64, device=q.device)
     edges = torch.tensor(sorted(radii), dtype=torch.float64, device=q.device)
     bins = torch.zeros(p, len(radii) + 1, a, dtype=torch.float64, device=q.device)
     step = max(1, block // max(p, 1))
@@ -142,7 +150,6 @@ def _probe_terms(
     for s in range(0, centres.shape[0], step):
         c, w = centres[s : s + step], coefficients[s : s + step].double()
         k = kernel.gram(q, c).double()  # [P, n]
-        exact += k @ w
         dist = torch.cdist(zq, (c / lengthscale).double())  # [P, n] in lengthscales
         # bin i holds the terms with edges[i - 1] < dist <= edges[i] (bin K: beyond them all)
         index = torch.bucketize(dist, edges)
@@ -154,4 +161,4 @@ def _probe_terms(
     beyond = torch.empty(len(radii), p, a, dtype=torch.float64, device=q.device)
     for rank, i in enumerate(order):
         beyond[i] = by_edge[:, rank]
-    return exact, beyond
+    return beyond
