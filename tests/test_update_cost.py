@@ -1,0 +1,31 @@
+"""benchmarks/update_cost.py runs on the current API (it broke silently when the step rules
+became classes): its scaling and roofline sections at a tiny size, and the figures they print."""
+
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import update_cost  # noqa: E402
+
+
+def test_each_learner_of_the_scaling_table_updates():
+    for learner in ("vanilla", "natural", "samples", "vanilla+grid", "natural+grid"):
+        seconds, values = update_cost.time_update(learner, 300)
+        assert seconds > 0 and values.shape == (len(update_cost.PROBE), 1)
+        assert torch.isfinite(values).all()
+
+
+def test_the_roofline_splits_each_update_and_divides_it_by_one_gram(tmp_path):
+    r = update_cost.roofline(["debug=tiny"])
+    assert r["N"] == 4 * 60 and r["B"] > 0 and r["gram_s"] > 0
+    assert len(r["iterations"]) == update_cost.ITERATIONS
+    for row in r["iterations"]:
+        assert row["ratio"] == row["update_s"] / r["gram_s"]
+        phases = row["phases_s"]
+        assert phases["critic"] > 0 and phases["direction"] > 0 and phases["collect"] > 0
+        inside = sum(phases[p] for p in ("critic", "gradient", "direction", "step", "compression"))
+        assert inside <= row["update_s"] * 1.01
+    assert 0 <= r["float32_gram_rel_error"] < 1e-5
