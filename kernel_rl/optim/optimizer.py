@@ -3,7 +3,10 @@
 A batch gives the functional gradient g = sum_t beta_t k(y_t, .) (``FunctionalReinforceLoss``)
 at N visited points. The optimizer never touches g's N x N Gram matrix: it picks a basis of B
 centres (``Basis``) and works with the design matrix Phi_tb = k(y_t, c_b) only, so one update
-costs O(N B) kernel evaluations (plus O(B^3) for a B x B solve).
+costs O(N B) kernel evaluations (plus O(B^3) for a B x B solve). The design is one
+``kernel_rl.rkhs.design.Design`` per step: the direction's products and the step's d(y_t) read
+it, and a learner may hand in the iteration's design (the critic's, with ``critic.basis=policy``).
+The seconds of each phase are ``timings`` (direction, step, compression).
 
 The direction (``directions``), the basis it is solved on (``bases``) and the step length
 (``steps``) are strategies that declare what they need; the optimizer computes only that.
