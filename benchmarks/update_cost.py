@@ -9,8 +9,8 @@ train.py``, or the config the overrides give), each iteration's seconds split in
 update's seconds (everything but collection and evaluation) divided by the seconds of one float64
 ``X.T @ X`` of the same N x B design (N visited steps per batch, B the basis size), timed in the
 same process: the update's unavoidable arithmetic is about that product (the critic's normal
-equations and the natural direction's Fisher term are each one). It also prints the dtype of the
-design's products (float32 on one thread or CUDA) and float32's error against float64 there.
+equations and the natural direction's Fisher term are each one). It also prints the error of the
+design's float32 Gram against float64's there.
 
 **Scaling** (then):
 
@@ -116,11 +116,8 @@ def roofline(overrides: list[str]) -> dict:
         update = float(h["time/update_s"])
         rows.append({"iteration": h["iteration"], "update_s": update, "phases_s": phases,
                      "ratio": update / gram})  # fmt: skip
-    from kernel_rl.rkhs.design import product_dtype
-
     return {"overrides": overrides, "N": n, "B": b, "gram_s": gram, "iterations": rows,
             "ratio_median": sorted(r["ratio"] for r in rows)[len(rows) // 2],
-            "products": str(product_dtype(torch.device(cfg.device))),
             "float32_gram_rel_error": float32_gram_error(n, b, 0.1)}  # fmt: skip
 
 
@@ -131,9 +128,9 @@ def print_roofline(r: dict) -> None:
         split = ", ".join(f"{p} {s:.2f}" for p, s in row["phases_s"].items() if s > 0)
         print(f"  iteration {row['iteration']}: update {row['update_s']:.2f} s = "
               f"{row['ratio']:.1f}x the Gram ({split} s)", flush=True)  # fmt: skip
-    print(f"  median update / Gram: {r['ratio_median']:.1f}x; design products in "
-          f"{r['products']} (float32's Gram against float64's at this N x B: relative error "
-          f"{r['float32_gram_rel_error']:.1e})", flush=True)  # fmt: skip
+    print(f"  median update / Gram: {r['ratio_median']:.1f}x; the design's float32 Gram against "
+          f"float64's at this N x B: relative error {r['float32_gram_rel_error']:.1e}",
+          flush=True)  # fmt: skip
 
 
 def make_policy(seed: int):

@@ -258,22 +258,28 @@ def test_design_float32_gram_is_within_1e_5_of_float64_at_scale():
     assert float((held - ref).norm() / ref.norm()) < 1e-5
 
 
-def test_design_products_are_float32_only_where_denormals_are_flushed():
-    """torch.set_flush_denormal sets the calling thread only: float32 products on one CPU thread,
-    float64 on more (a held Phi in the same dtype); an explicit dtype is honoured, others refused."""
-    from kernel_rl.rkhs.design import Design, product_dtype
+def test_design_float32_factors_are_floored_so_no_product_is_denormal():
+    """On more than one CPU thread safe32 zeroes every |value| < 2^-63, so a product of two
+    factors is 0 or normal (a denormal costs 30x on a thread whose denormals
+    torch.set_flush_denormal did not reach); a held Phi holds such factors; float16 is refused."""
+    from kernel_rl.rkhs.design import FLOOR, Design, safe32
 
     threads = torch.get_num_threads()
-    samples, basis, _ = _design_data(0, 10, 3)
+    torch.set_num_threads(2)  # the floor is for threads that torch.set_flush_denormal misses
     try:
-        torch.set_num_threads(1)
-        assert product_dtype(torch.device("cpu")) == torch.float32
-        assert Design(RBFKernel(0.3), samples, basis, hold=True)._phi.dtype == torch.float32
-        torch.set_num_threads(2)
-        assert product_dtype(torch.device("cpu")) == torch.float64
-        assert Design(RBFKernel(0.3), samples, basis, hold=True)._phi.dtype == torch.float64
+        x = torch.tensor([1e-30, -1e-25, 2.0**-64, 2.0**-62, 0.5, -3.0], dtype=torch.float64)
+        y = safe32(x)
+        samples, basis, _ = _design_data(0, 10, 3)
+        far = torch.cat([basis, basis + 50.0])  # kernels beyond float32's range at the samples
+        held = Design(RBFKernel(0.3), samples, far, hold=True)
+        held.gram()
     finally:
         torch.set_num_threads(threads)
-    assert product_dtype(torch.device("cuda")) == torch.float32
+    assert y.dtype == torch.float32
+    assert y.tolist()[:3] == [0.0, 0.0, 0.0] and y[3] == 2.0**-62 and y[4] == 0.5 and y[5] == -3
+    nonzero = y[y != 0].abs()
+    assert float((nonzero[:, None] * nonzero[None]).min()) >= torch.finfo(torch.float32).tiny
+    phi = held._phi
+    assert phi.dtype == torch.float32 and bool(((phi == 0) | (phi.abs() >= FLOOR)).all())
     with pytest.raises(ValueError, match="products"):
         Design(RBFKernel(0.3), samples, basis, products=torch.float16)

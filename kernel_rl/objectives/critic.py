@@ -163,8 +163,9 @@ class KernelRidgeCritic(TensorDictModule):
         The basis is ``design``'s where given (the iteration's design, whose products are reused
         where it is the design of these observations in this critic's kernel), else at most
         ``budget`` observations drawn at random. The normal equations are accumulated and
-        factored at the first call (O(N B^2) time, O(B^2) memory: ``Design.gram``), the system
-        in float64 since it squares the condition; later calls reuse them and cost O(N B)
+        factored at the first call (O(N B^2) time, O(B^2) memory: ``Design.moments``), products
+        and system in float64 since they square the condition (a float32 Gram moved a
+        near-interpolating fit by 8e-3); later calls reuse them and cost O(N B)
         (Phi^T target only; the error comes from the moments). With ``critic.basis=shared`` or
         ``policy`` the learner refits one fitter on every sweep's new targets; with ``fresh``
         it draws a new one per sweep.
@@ -185,7 +186,7 @@ class KernelRidgeCritic(TensorDictModule):
                 design.basis if design is not None
                 else z[torch.randperm(z.shape[0], generator=generator).to(z.device)[: self.budget]]
             )  # fmt: skip
-            phi = Design(k, z, basis, hold=hold)
+            phi = Design(k, z, basis, hold=hold, products=torch.float64)
         n = z.shape[0]
         normal: dict[str, Tensor] = {}  # the design's Gram Phi^T Phi and the factored system
 
@@ -194,7 +195,7 @@ class KernelRidgeCritic(TensorDictModule):
             y = target.reshape(-1, 1).double().to(z.device)
             y = y if keep is None else y[keep]
             if not normal:  # the first fit: Phi^T y and Phi^T Phi in one pass
-                cross, gram = phi.moments(y)
+                cross, gram = phi.moments(y, products=torch.float64)  # it squares the condition
                 normal["gram"] = gram[:, 0, :, 0]
                 a = normal["gram"] / n + self.ridge * k.gram(phi.basis, phi.basis)
                 a.diagonal().add_(1e-10 * a.diagonal().mean())

@@ -6,9 +6,10 @@ direction's values Phi alpha at the samples. One ``Design`` per iteration serves
 critic's sweeps, the direction and the step read the same Phi, evaluated once.
 
 Phi is held when it fits (``HOLD_BYTES``; 256 MiB in float32 at N = 102,400, B = 625), filled by
-the first product; then each later product is one pass of matrix products. Products and the held
-Phi are float32 where that is fast (``product_dtype``: CUDA, one CPU thread), else float64, the
-products of each block of rows summed over the blocks in float64. A design too large to hold is streamed: each product evaluates its blocks again (in
+the first product; then each later product is one pass of matrix products. The Gram's products
+(the O(N B^2) work) are float32, of factors floored so that no product is denormal (``safe32``:
+on more than one CPU thread a denormal would cost 30x), summed over the blocks in float64; the
+O(N B) products Phi^T b and Phi alpha are float64. A design too large to hold is streamed: each product evaluates its blocks again (in
 float64), at O(block) memory, so an update never needs O(N B) memory, let alone O(N^2). The
 float32 Gram is within about 1e-6 of float64's, relative.
 """
@@ -24,22 +25,29 @@ from kernel_rl.rkhs.expansion import SumRule
 from kernel_rl.rkhs.kernel_sum.dense import DEFAULT_BLOCK, no_denormals
 from kernel_rl.rkhs.kernels import Kernel
 
-__all__ = ["Design", "HOLD_BYTES", "product_dtype"]
+__all__ = ["Design", "FLOOR", "HOLD_BYTES", "safe32"]
 
 #: the largest design held in memory, at most an eighth of the machine's
 HOLD_BYTES = 2 * 2**30
 
 
-def product_dtype(device: torch.device) -> torch.dtype:
-    """float32 where its products are fast: on CUDA, and on one CPU thread, whose denormals
-    ``no_denormals`` flushes. ``torch.set_flush_denormal`` sets only the calling thread: on more
-    CPU threads the others compute float32 products of tiny kernel values at denormal speed (a
-    float32 X^T X of 20,000 x 600 such values: 0.10 s on one flushed thread, 0.54 s on two,
-    against 0.07 s for normal values), so there the products are float64, whose range no kernel
-    value leaves."""
-    if device.type == "cuda" or torch.get_num_threads() == 1:
-        return torch.float32
-    return torch.float64
+#: values below this magnitude are 0 in float32 factors: a product of two factors is then 0 or
+#: at least 2^-126, float32's smallest normal number, never a denormal
+FLOOR = 2.0**-63
+
+
+def safe32(x: Tensor) -> Tensor:
+    """x in float32, with every |value| < ``FLOOR`` set to 0 where denormals are not flushed.
+
+    ``torch.set_flush_denormal`` (``no_denormals``) sets only the calling thread: on more CPU
+    threads the others compute float32 products of tiny kernel values at denormal speed (a
+    float32 X^T X of 102,400 x 625 RBF values took over 9 s on two threads, 0.27 s with this
+    floor, against 1.0 s in float64). On one CPU thread, and on CUDA, a plain cast (the floor's
+    passes cost more than they save there). The floor moves a Gram entry by at most
+    N 2^-63 |max factor|."""
+    if x.device.type == "cuda" or torch.get_num_threads() == 1:
+        return x.float()
+    return x.masked_fill(x.abs() < FLOOR, 0.0).float()
 
 
 def _hold_limit() -> int:
@@ -58,7 +66,8 @@ class Design:
         hold: keep Phi in memory (in ``products``' dtype); None: when it takes at most
             ``HOLD_BYTES`` (and an eighth of the physical memory).
         block: entries of Phi per streamed block.
-        products: the dtype of the block products (None: ``product_dtype`` of the device).
+        products: the dtype of the Gram's block products and of a held Phi: float32 (of floored
+            factors, ``safe32``) or float64.
     """
 
     def __init__(
@@ -68,7 +77,7 @@ class Design:
         basis: Tensor,
         hold: bool | None = None,
         block: int = DEFAULT_BLOCK,
-        products: torch.dtype | None = None,
+        products: torch.dtype = torch.float32,
     ):
         if samples.ndim != 2 or basis.ndim != 2 or samples.shape[1] != basis.shape[1]:
             raise ValueError(
@@ -78,9 +87,7 @@ class Design:
         self.kernel, self.samples, self.basis = kernel, samples.double(), basis.double()
         n, b = self.shape
         self.rows_per_block = max(1, block // max(b, 1))
-        #: the dtype of the products (and of a held Phi): float32 where denormals are flushed on
-        #: every thread that computes them (CUDA; a single CPU thread), else float64
-        self.product_dtype = products or product_dtype(self.samples.device)
+        self.product_dtype = products
         if self.product_dtype not in (torch.float32, torch.float64):
             raise ValueError(f"products must be torch.float32 or float64, got {products}")
         size = torch.empty((), dtype=self.product_dtype).element_size()
@@ -109,8 +116,8 @@ class Design:
                     yield rows, self._phi[rows]
                     continue
                 phi = self.kernel.gram(self.samples[rows], self.basis)
-                if self._phi is not None:  # (converted with denormals flushed: tiny values: 0)
-                    self._phi[rows] = phi
+                if self._phi is not None:
+                    self._phi[rows] = safe32(phi) if self._phi.dtype == torch.float32 else phi
                     self._filled = rows.stop
                     phi = self._phi[rows]
                 yield rows, phi
@@ -144,8 +151,7 @@ class Design:
         b = coefficients.double()
         out = torch.zeros(self.shape[1], b.shape[1], dtype=torch.float64, device=b.device)
         for rows, phi in self.blocks():
-            phi = phi.to(self.product_dtype)
-            out += (phi.T @ b[rows].to(phi.dtype)).double()
+            out += phi.double().T @ b[rows]
         return out
 
     def apply(self, alpha: Tensor, sums: SumRule | None = None) -> Tensor:
@@ -156,21 +162,26 @@ class Design:
         a = alpha.double()
         out = torch.empty(self.shape[0], a.shape[1], dtype=torch.float64, device=a.device)
         for rows, phi in self.blocks():
-            phi = phi.to(self.product_dtype)
-            out[rows] = (phi @ a.to(phi.dtype)).double()
+            out[rows] = phi.double() @ a
         return out
 
-    def gram(self, weights: Tensor | None = None) -> Tensor:
+    def gram(self, weights: Tensor | None = None, products: torch.dtype | None = None) -> Tensor:
         """sum_t Phi_tb W_t[a, a'] Phi_tb' [B, A, B, A] (float64) for weight matrices W [N, A, A],
         or [N] (the same weight on every output: [B, 1, B, 1]), or None (unit weights: Phi^T
-        Phi, [B, 1, B, 1]); the block products in ``product_dtype``, summed in float64."""
-        return self.moments(None, weights)[1]
+        Phi, [B, 1, B, 1]); the block products in ``products`` (None: the design's dtype;
+        float32: of factors floored by ``safe32``), summed in float64."""
+        return self.moments(None, weights, products)[1]
 
     def moments(
-        self, coefficients: Tensor | None, weights: Tensor | None = None
+        self,
+        coefficients: Tensor | None,
+        weights: Tensor | None = None,
+        products: torch.dtype | None = None,
     ) -> tuple[Tensor | None, Tensor]:
         """(Phi^T b [B, A] or None without coefficients, ``gram(weights)``) in one pass over the
-        rows: a streamed design evaluates its kernel once for both."""
+        rows: a streamed design evaluates its kernel once for both. ``products``: this call's
+        dtype of the Gram's products (None: the design's), e.g. float64 for a system whose
+        condition the Gram squares with little regularisation."""
         w = None if weights is None else weights.double()
         a = 1 if w is None or w.ndim == 1 else w.shape[1]
         nb = self.shape[1]
@@ -180,18 +191,26 @@ class Design:
         cross = (
             None if b is None else torch.zeros(nb, b.shape[1], dtype=torch.float64, device=device)
         )
+        fast = (products or self.product_dtype) == torch.float32
         for rows, phi in self.blocks():
-            phi = phi.to(self.product_dtype)
+            phi64 = phi.double()
             if cross is not None and b is not None:
-                cross += (phi.T @ b[rows].to(phi.dtype)).double()
+                cross += phi64.T @ b[rows]
+            left = (phi if phi.dtype == torch.float32 else safe32(phi64)) if fast else phi64
             if w is None:
-                gram[:, 0, :, 0] += phi.T @ phi
+                gram[:, 0, :, 0] += left.T @ left
                 continue
-            wr = w[rows].to(phi.dtype)
+            wr = w[rows]
+            if w.ndim == 1 and fast and bool((wr >= 0).all()):
+                u = safe32(wr.sqrt()[:, None] * phi64)  # Phi^T W Phi = (W^1/2 Phi)^T (W^1/2 Phi)
+                gram[:, 0, :, 0] += u.T @ u
+                continue
             if w.ndim == 1:
-                gram[:, 0, :, 0] += phi.T @ (wr[:, None] * phi)
+                right = wr[:, None] * phi64
+                gram[:, 0, :, 0] += left.T @ (safe32(right) if fast else right)
                 continue
             for i in range(a):
                 for j in range(a):
-                    gram[:, i, :, j] += phi.T @ (wr[:, i, j, None] * phi)
+                    right = wr[:, i, j, None] * phi64
+                    gram[:, i, :, j] += left.T @ (safe32(right) if fast else right)
         return cross, gram
