@@ -25,16 +25,26 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-#: (iterations, eval.every) per env group: about 48k, 96k and 144k env steps
-SCHEDULE = {"cartpole": (18, 6), "default": (9, 3)}
+#: the env steps each run is evaluated at (about: whole iterations of the env group's batch)
+BUDGETS = (48_000, 96_000, 144_000)
+
+
+def schedule(env: str) -> tuple[int, int]:
+    """(iterations, eval.every) of a run on the env group ``configs/env/<env>.yaml``: evaluated
+    about every ``BUDGETS[0]`` env steps (at least every iteration), ``len(BUDGETS)`` times."""
+    from kernel_rl.run.config import compose_config
+
+    cfg = compose_config([f"env={env}"])
+    every = max(1, BUDGETS[0] // (int(cfg.env.batch_size) * int(cfg.env.max_steps)))
+    return every * len(BUDGETS), every
 
 
 def run_one(out: Path, env: str, name: str, overrides: list[str], seed: int) -> Path:
     """Train one run (unless its checkpoint exists); returns its directory."""
-    run_dir = out / f"{env}-{name}-{seed}"
+    its, every = schedule(env)
+    run_dir = out / f"{env}-{name}-{seed}-{its}it"
     if (run_dir / "summary.json").is_file():
         return run_dir
-    its, every = SCHEDULE.get(env, SCHEDULE["default"])
     cmd = [
         sys.executable, str(ROOT / "train.py"), f"env={env}", *overrides, f"seed={seed}",
         f"algorithm.iterations={its}", f"eval.every={every}", "eval.episodes=20", "threads=1",
