@@ -533,6 +533,12 @@ def locked(path: Path) -> Iterator[dict]:
         os.replace(tmp, path)
 
 
+def load_store(path: Path) -> dict:
+    """The store at ``path`` (``{"runs": {}}`` if absent), read without a lock: writers replace it
+    atomically (``locked``), so a read sees one whole version."""
+    return json.loads(path.read_text()) if path.exists() else {"runs": {}}
+
+
 def stale(record: dict | None, job: dict, commit: str, rerun_stale: bool) -> bool:
     """Whether ``job`` must run: no record, a record of a smaller budget, or (with
     ``rerun_stale``) a record measured at another commit than ``commit`` (or before runs
@@ -570,8 +576,7 @@ def main(argv: list[str] | None = None) -> None:
     out = Path(args.out) if args.out else ROOT / "reports" / ("suite_quick" if args.quick else "")
     out.mkdir(parents=True, exist_ok=True)
     store = out / "suite.json"
-    with locked(store) as data:
-        pass
+    data = load_store(store)
     commit = code_commit()
     command = "python benchmarks/suite.py " + " ".join(argv if argv is not None else sys.argv[1:])
     host = (
@@ -624,8 +629,7 @@ def main(argv: list[str] | None = None) -> None:
                     f"{record['env_steps']} steps, {record['train_wall_s']:.0f} s",
                     flush=True,
                 )
-    with locked(store) as data:
-        pass
+    data = load_store(store)
     runs = {k: r for k, r in data["runs"].items() if r["task"] in names and r["seed"] in seeds}
     report(runs, {"seeds": seeds, "invocations": data.get("invocations", [])}, out)
     print(f"wrote {out / 'suite.md'} ({(time.perf_counter() - t0) / 60:.1f} min)")

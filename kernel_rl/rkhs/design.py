@@ -9,9 +9,11 @@ Phi is held when it fits (``HOLD_BYTES``; 256 MiB in float32 at N = 102,400, B =
 the first product; then each later product is one pass of matrix products. The Gram's products
 (the O(N B^2) work) are float32, of factors floored so that no product is denormal (``safe32``:
 on more than one CPU thread a denormal would cost 30x), summed over the blocks in float64; the
-O(N B) products Phi^T b and Phi alpha are float64. A design too large to hold is streamed: each product evaluates its blocks again (in
-float64), at O(block) memory, so an update never needs O(N B) memory, let alone O(N^2). The
-float32 Gram is within about 1e-6 of float64's, relative.
+O(N B) products Phi^T b and Phi alpha are float64. A design too large to hold is streamed: each
+product evaluates its blocks again (in float64), at O(block) memory, so an update never needs
+O(N B) memory, let alone O(N^2). The float32 Fisher-weighted Gram is within 3.6e-8 of float64's
+(relative, Frobenius) at N = 102,400, B = 625 on uniform samples of [-1, 1]^2, RBF lengthscale
+0.1 (``benchmarks/update_cost.py``); the tests hold it within 1e-5.
 """
 
 from __future__ import annotations
@@ -98,7 +100,11 @@ class Design:
         if hold:
             self._phi = torch.empty(n, b, dtype=self.product_dtype, device=self.samples.device)
         self._filled = 0  # rows of the held Phi evaluated so far
-        self.held = hold
+
+    @property
+    def held(self) -> bool:
+        """Whether Phi is kept in memory."""
+        return self._phi is not None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -130,7 +136,7 @@ class Design:
         if self._phi is not None:
             for _ in self.blocks():  # fill it
                 pass
-            sub._phi, sub._filled, sub.held = self._phi[index], sub.shape[0], True
+            sub._phi, sub._filled = self._phi[index], sub.shape[0]
         return sub
 
     def matches(self, kernel: Kernel, samples: Tensor) -> bool:

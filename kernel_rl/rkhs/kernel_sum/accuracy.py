@@ -5,11 +5,15 @@ which for signed, cancelling coefficients lies far above the achieved error, by 
 depends on the data: a user cannot know which ``tol`` gives a relative RMS error of 1e-3.
 ``tolerance_for`` finds one from the data:
 
-1. the exact sum at ``probes`` queries drawn from the queries gives f's RMS, and, in the same
-   pass, for a ladder of cutoff radii, the error of leaving out the centres beyond each radius
-   (each probe's terms bucketed by their distance);
-2. the loosest tolerance of the ladder whose estimated error is within ``rtol / SAFETY`` is built
-   and checked on the probes; it is tightened 4x until the probes' error is within ``rtol``.
+1. the exact (dense) sum at ``probes`` queries drawn from the queries gives f's RMS; for a
+   ladder of cutoff radii (where the kernel falls 4x per rung), the error of leaving out the
+   centres beyond each radius is estimated at the probes from ``ESTIMATE_CENTRES`` of the
+   centres (each probe's terms bucketed by distance, rescaled);
+2. from ``LOOSER`` rungs above the loosest tolerance whose estimated error is within
+   ``rtol / SAFETY`` (the estimate leaves out every centre beyond the radius, where a sum keeps
+   whole cells: it is conservative), each tolerance is built and checked on the probes, rung by
+   rung, until the probes' error is within ``rtol / SAFETY`` (the margin covers the probes'
+   estimate of the other queries' error).
 
 The ladder ends at the bound's own tolerance, ``rtol * RMS(f)``, which every query meets without
 an estimate (each is within it). Errors are relative to the probes' RMS of f, an estimate of the
@@ -105,15 +109,15 @@ def tolerance_for(
     tols = [total * outscale * 4.0**-j for j in range(1, RUNGS + 1)]
     radii = [cutoff_radius(kernel, t / total) for t in tols]
     exact = dense_kernel_sum(kernel, centres, coefficients, q).double()
+    rms = _rms(exact)
+    if rms == 0:
+        return Accuracy(0.0, 0.0, 0.0, int(q.shape[0]))
     # the left-out terms from a uniform sample of the centres, rescaled (they steer the ladder
     # only: the probes' check decides)
     n = centres.shape[0]
     sample = torch.randperm(n, generator=gen)[:ESTIMATE_CENTRES].to(centres.device)
     beyond = _beyond(kernel, centres[sample], coefficients[sample], q, lengthscale, radii)
     beyond *= n / sample.numel()
-    rms = _rms(exact)
-    if rms == 0:
-        return Accuracy(0.0, 0.0, 0.0, int(q.shape[0]))
     bound_tol = rtol * rms
     # the loosest rung whose left-out terms are well within rtol, and every tighter one down to
     # the bound's tolerance (which every query meets)
@@ -140,10 +144,12 @@ def _beyond(
     radii: list[float],
     block: int = 1 << 22,
 ) -> Tensor:
-    """The sum of the terms beyond each of ``radii`` [K] (in lengthscales) at the probes q:
-    [K, P, A], float64, in one pass over blocks of centres."""
+    """The sum of the terms beyond each of ``radii`` [K] (in lengthscales, non-decreasing: the
+    ladder's) at the probes q: [K, P, A], float64, in one pass over blocks of centres."""
     p, a = q.shape[0], coefficients.shape[1]
-    edges = torch.tensor(sorted(radii), dtype=torch.float64, device=q.device)
+    edges = torch.tensor(radii, dtype=torch.float64, device=q.device)
+    if bool((edges.diff() < 0).any()):
+        raise ValueError("radii must be non-decreasing")
     bins = torch.zeros(p, len(radii) + 1, a, dtype=torch.float64, device=q.device)
     step = max(1, block // max(p, 1))
     zq = (q / lengthscale).double()
@@ -155,10 +161,5 @@ def _beyond(
         index = torch.bucketize(dist, edges)
         terms = k[:, :, None] * w[None]  # [P, n, A]
         bins.scatter_add_(1, index[:, :, None].expand(-1, -1, a), terms)
-    # the terms beyond edges[i] are bins i + 1 .. K: suffix sums, then in the radii's order
-    by_edge = bins.flip(1).cumsum(1).flip(1)[:, 1:]  # [P, K, A]
-    order = sorted(range(len(radii)), key=lambda i: radii[i])
-    beyond = torch.empty(len(radii), p, a, dtype=torch.float64, device=q.device)
-    for rank, i in enumerate(order):
-        beyond[i] = by_edge[:, rank]
-    return beyond
+    # the terms beyond edges[i] are bins i + 1 .. K: suffix sums
+    return bins.flip(1).cumsum(1).flip(1)[:, 1:].transpose(0, 1)  # [K, P, A]
