@@ -281,6 +281,60 @@ def test_reweighted_old_data_matches_on_policy_in_expectation(mode):
     assert ((mean - exact).abs() <= 4 * se + 5e-3).all(), (mean, exact)
 
 
+def test_per_step_ratios_weigh_each_step_by_its_own_ratio():
+    """importance=per_step: each sample's coefficient and surrogate weight are the on-policy
+    ones times its own mu_new(u_t|y_t) / mu_old(u_t|y_t), not its trajectory's product."""
+    torch.manual_seed(3)
+    old, new = make_actor(), make_actor()
+    policy_of(new).function.add_(torch.tensor([[0.0]]), torch.tensor([[0.7]]))
+    td = sample_chain(old, 300)
+    per_step = FunctionalReinforceLoss(new, gamma=1.0, baseline="none", importance="per_step")(td)
+    none = FunctionalReinforceLoss(new, gamma=1.0, baseline="none")(td)
+    g = per_step["gradient"]
+    geometry = HeadGeometry(new)
+    values_old = policy_of(old).function(g["centres"])
+    ratio = (
+        geometry.log_prob(g["values"], g["action"]) - geometry.log_prob(values_old, g["action"])
+    ).exp()
+    assert not torch.allclose(ratio, torch.ones_like(ratio))
+    torch.testing.assert_close(
+        g["coefficients"][:, 0], ratio * none["gradient", "coefficients"][:, 0]
+    )
+    torch.testing.assert_close(g["weight"], ratio * none["gradient", "weight"])
+    assert float(per_step["ess"]) == pytest.approx(
+        float(ratio.sum() ** 2 / (ratio**2).sum()), rel=1e-5
+    )
+
+
+def test_an_anchor_bounds_the_total_kl_of_several_steps():
+    """Steps on one batch with an anchor (the values the first started from): each step's KL is
+    within its own radius and the KL from the anchor within the total one, which the last
+    steps meet from below; a step that starts at the total radius is not taken."""
+    from kernel_rl.optim.optimizer import KL_RTOL
+
+    torch.manual_seed(6)
+    actor = make_actor()
+    f, geometry = policy_of(actor).function, HeadGeometry(actor)
+    batch = sample_chain(actor, 2000)
+    loss = FunctionalReinforceLoss(actor, gamma=1.0, importance="per_step")
+    opt = FunctionalOptimizer(
+        f, geometry, NaturalDirection(1e-3), KLStep(max_kl=0.05), GridBasis(16)
+    )
+    anchor = None
+    for _ in range(5):
+        g = loss(batch)["gradient"]
+        anchor = anchor if anchor is not None else (g["values"].double(), 0.08)
+        stats = opt.step(g, anchor=anchor if opt.iteration else None)
+        total = float(geometry.kl(anchor[0], f(g["centres"]).double()).mean())
+        assert stats["kl"] <= 0.05 and total <= 0.08, (stats, total)
+        if "anchor_kl" in stats:
+            assert stats["anchor_kl"] == pytest.approx(total, rel=1e-6)
+    assert 0.08 * (1 - KL_RTOL) <= total  # the last steps stopped at the total radius
+    assert stats["eta"] == 0.0
+    with pytest.raises(ValueError, match="needs a KL step rule"):
+        optimizer(actor, "norm", delta=0.1).step(g, anchor=anchor)
+
+
 @pytest.mark.parametrize("compressor", [RandomSubset(50), GreedyBasis(50)])
 def test_budget_is_never_exceeded(compressor):
     torch.manual_seed(4)

@@ -439,10 +439,23 @@ VARIANTS = {
         "algorithm/step=kl", "algorithm.step.max_kl=0.05",
     ],
     "vanilla-batch-basis": ["algorithm.basis=batch", "algorithm.basis_size=50"],
+    "epochs": ["algorithm.epochs=3", "algorithm.importance=per_step", "algorithm.max_total_kl=0.6"],
     "first-episode-discounted": [
         "algorithm.episodes=first", "algorithm.returns=discounted_reward_to_go",
     ],
 }  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["algorithm.epochs=2"],
+        ["algorithm.epochs=2", "algorithm.importance=per_step", "algorithm/step=norm"],
+    ],
+)
+def test_epochs_need_a_kl_step_and_per_step_ratios(overrides):
+    with pytest.raises(ValueError, match="algorithm.epochs=2 with algorithm.step="):
+        validate(compose_config(overrides))
 
 
 @pytest.mark.parametrize("overrides", list(VARIANTS.values()), ids=list(VARIANTS))
@@ -458,6 +471,9 @@ def test_algorithm_variants_train(tmp_path, overrides, train_cfg):
     assert all(math.isfinite(e) and e >= 0 for e in etas) and etas[-1] > 0, etas
     if "algorithm/step=kl" in overrides:
         assert all(h["train/kl"] == pytest.approx(0.05, rel=0.1) for h in history)
+    if "algorithm.epochs=3" in overrides:  # a second step per batch, up to the total radius
+        assert all(2 <= h["train/epochs"] <= 3 for h in history), history
+        assert all(h["train/anchor_kl"] <= 0.6 for h in history), history
     state = load_checkpoint(tmp_path)["policy"]["state_dict"]
     coefficients = next(v for k, v in state.items() if k.endswith("function.coefficients"))
     assert torch.isfinite(coefficients).all() and coefficients.abs().sum() > 0

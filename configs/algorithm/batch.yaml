@@ -19,4 +19,6 @@ basis_size: 625
 reject_worse: true     # undo a step after which the batch's return fell beyond its noise (z < -1)
 regularization: 0.0
 reuse_batches: 0
-importance: self_normalized
+importance: self_normalized  # none | plain | clip | self_normalized (per trajectory) | per_step
+epochs: 1              # trust-region steps per batch (> 1: a KL step and importance=per_step)
+max_total_kl: 1.0      # the epochs' mean KL from the policy the batch's first step started from

@@ -9,7 +9,7 @@ from kernel_rl.objectives.advantage import (
 )
 from kernel_rl.objectives.critic import Critic, KernelRidgeCritic, MLPCritic
 from kernel_rl.objectives.gpomdp import OnlineGPOMDP
-from kernel_rl.objectives.reinforce import FunctionalReinforceLoss
+from kernel_rl.objectives.reinforce import IMPORTANCE, FunctionalReinforceLoss
 from kernel_rl.objectives.returns import Segments, discounted_returns
 from kernel_rl.objectives.score import HeadGeometry, ScoreTerms, functional_gradient, score_terms
 
@@ -17,6 +17,7 @@ __all__ = [
     "Critic",
     "CriticAdvantage",
     "FunctionalReinforceLoss",
+    "IMPORTANCE",
     "HeadGeometry",
     "KernelRidgeCritic",
     "MLPCritic",

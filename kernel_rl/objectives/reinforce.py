@@ -23,7 +23,10 @@ from kernel_rl.objectives.advantage import (
 )  # fmt: skip
 from kernel_rl.objectives.score import functional_gradient, score_terms
 
-__all__ = ["FunctionalReinforceLoss"]
+__all__ = ["FunctionalReinforceLoss", "IMPORTANCE"]
+
+#: the importance weightings of samples from an older policy (see ``FunctionalReinforceLoss``)
+IMPORTANCE = ("none", "plain", "clip", "self_normalized", "per_step")
 
 
 class FunctionalReinforceLoss(LossModule):
@@ -37,8 +40,10 @@ class FunctionalReinforceLoss(LossModule):
     where w_t is the batch's ``"advantage"`` (written by the value estimator, see
     ``kernel_rl.objectives.advantage``: returns, minus a mean, reference or critic baseline) and
     rho(tau) = prod_t mu_f(u_t|y_t) / mu_b(u_t|y_t) reweights trajectories collected by an older
-    policy mu_b (§5; 1 when ``importance="none"``). The coefficient
-    beta_t = rho w_t d log mu / d f(y_t) / n comes from autograd on the leaf f(y_t), so it serves
+    policy mu_b (§5; 1 when ``importance="none"``); with ``importance="per_step"`` each step
+    has its own ratio rho_t = mu_f(u_t|y_t) / mu_b(u_t|y_t) instead (PPO's surrogate, unclipped:
+    the unbiased gradient of its first-order model, for steps on one batch within a trust
+    region). The coefficient beta_t = rho w_t d log mu / d f(y_t) / n comes from autograd on the leaf f(y_t), so it serves
     every distribution (sigmoid: eq. 1; softmax; Gaussian).
 
     As in torchrl's losses, the advantage is read from the input when present and computed by
@@ -51,7 +56,7 @@ class FunctionalReinforceLoss(LossModule):
     parametric part and the Gaussian log-std), ``loss_critic`` (with a critic: the mean squared
     error to the value target, differentiable for an MLP), ``entropy`` (the mean entropy),
     ``num_trajectories``, ``return_mean`` (mean discounted r(tau)), ``ess`` (effective sample
-    size of rho), and two sample tables: ``gradient`` [N] with ``centres`` [N, d],
+    size of rho: of the trajectories' weights, or of the steps' with ``per_step``), and two sample tables: ``gradient`` [N] with ``centres`` [N, d],
     ``coefficients`` [N, A], ``values`` [N, A] (the head's input f(y_t) + parametric part),
     ``action``, ``weight`` [N] (the surrogate's sample weight rho w_t / n) and ``scale`` [N]
     (1 / n), which ``FunctionalOptimizer`` reads; and ``critic`` [N] with ``observation`` and
@@ -67,8 +72,8 @@ class FunctionalReinforceLoss(LossModule):
         advantage: ``"mc"`` or ``"gae"`` (critic only).
         gae_lambda: GAE's lambda.
         normalize_advantage: standardise w_t - b_t over the batch.
-        importance: ``"none"``, ``"plain"``, ``"clip"`` (min(rho, importance_clip)) or
-            ``"self_normalized"`` (rho / mean rho).
+        importance: ``"none"``, ``"plain"``, ``"clip"`` (min(rho, importance_clip)),
+            ``"self_normalized"`` (rho / mean rho), or ``"per_step"`` (rho_t per step).
         importance_clip: clip level.
         entropy_coef: weight of an entropy bonus in the surrogate (and so in the gradient).
     """
@@ -89,7 +94,7 @@ class FunctionalReinforceLoss(LossModule):
         advantage: Literal["mc", "gae"] = "mc",
         gae_lambda: float = 0.95,
         normalize_advantage: bool = False,
-        importance: Literal["none", "plain", "clip", "self_normalized"] = "none",
+        importance: Literal["none", "plain", "clip", "self_normalized", "per_step"] = "none",
         importance_clip: float = 10.0,
         entropy_coef: float = 0.0,
     ):
@@ -101,10 +106,8 @@ class FunctionalReinforceLoss(LossModule):
             )
         if advantage == "gae" and critic is None:
             raise ValueError("advantage='gae' needs a critic")
-        if importance not in ("none", "plain", "clip", "self_normalized"):
-            raise ValueError(
-                f"importance must be none, plain, clip or self_normalized, got {importance!r}"
-            )
+        if importance not in IMPORTANCE:
+            raise ValueError(f"importance must be one of {IMPORTANCE}, got {importance!r}")
         if not importance_clip > 0:
             raise ValueError(f"importance_clip must be > 0, got {importance_clip}")
         super().__init__()
@@ -190,14 +193,20 @@ class FunctionalReinforceLoss(LossModule):
             )
 
         rho = torch.ones(seg.num_trajectories, dtype=torch.float64, device=obs.device)
+        rho_t = rho[traj]  # each step's weight: its trajectory's rho, or its own ratio
         if self.importance != "none":
             (behaviour,) = self._valid(tensordict, k.sample_log_prob)
             delta = terms.log_prob.detach().double() - behaviour.reshape(-1).double()
-            log_rho = torch.zeros_like(rho).index_add_(0, traj, delta)
-            rho = torch.where(has_samples, self._importance(log_rho, has_samples), 0.0)
-        ess = rho.sum() ** 2 / (rho**2).sum().clamp_min(1e-300)
+            if self.importance == "per_step":
+                rho_t = delta.exp()
+            else:
+                log_rho = torch.zeros_like(rho).index_add_(0, traj, delta)
+                rho = torch.where(has_samples, self._importance(log_rho, has_samples), 0.0)
+                rho_t = rho[traj]
+        weights = rho_t if self.importance == "per_step" else rho
+        ess = weights.sum() ** 2 / (weights**2).sum().clamp_min(1e-300)
 
-        w = (rho[traj] * adv.reshape(-1).double()).to(terms.log_prob.dtype)
+        w = (rho_t * adv.reshape(-1).double()).to(terms.log_prob.dtype)
         surrogate = (w * terms.log_prob).sum() / n + self.entropy_coef * terms.entropy.mean()
         coefficients = functional_gradient(surrogate, terms)
         total = b.td.get(k.returns).reshape(-1)[seg.first]  # G_0 of each trajectory = r(tau)

@@ -137,18 +137,27 @@ class FunctionalOptimizer:
 
     # ------------------------------------------------------------------- step
     @torch.no_grad()
-    def step(self, gradient: TensorDictBase, design: Design | None = None) -> dict[str, float]:
+    def step(
+        self,
+        gradient: TensorDictBase,
+        design: Design | None = None,
+        anchor: tuple[Tensor, float] | None = None,
+    ) -> dict[str, float]:
         """One update of f from a batch's gradient table; returns statistics. ``design``: the
         iteration's design (``design``), used where it is the design of the gradient's centres
-        (else its basis, in a design of the centres). Raises ``FloatingPointError`` (f
-        unchanged) on a non-finite gradient, direction, step or result: an update is never
-        skipped silently."""
+        (else its basis, in a design of the centres). ``anchor`` = (values [N, A], radius): a
+        second trust region, the mean KL from the policy whose values at the samples these are
+        (the one a batch's first step started from) kept <= radius too (a trust-region rule
+        only; reported as ``anchor_kl``). Raises ``FloatingPointError`` (f unchanged) on a
+        non-finite gradient, direction, step or result: an update is never skipped silently."""
         f, kernel = self.function, self.function.kernel
+        if anchor is not None and not self.step_rule.needs_fisher:
+            raise ValueError(f"an anchor trust region needs a KL step rule, not {self.step_rule!r}")
         watch = self.timings = Stopwatch(f.centres.device)
         with watch("direction"):
             d = self._direction(gradient, design)
         with watch("step"):
-            eta, stats = self._step_length(gradient, d)
+            eta, stats = self._step_length(gradient, d, anchor)
         shrink = 1.0 - eta * self.regularization
         centres = torch.cat([f.active_centres.double(), d.basis.double()])
         coefficients = torch.cat([shrink * f.active_coefficients.double(), eta * d.alpha])
@@ -199,7 +208,10 @@ class FunctionalOptimizer:
         return Design(self.function.kernel, samples, basis)
 
     def _step_length(
-        self, gradient: TensorDictBase, d: SolvedDirection
+        self,
+        gradient: TensorDictBase,
+        d: SolvedDirection,
+        anchor: tuple[Tensor, float] | None = None,
     ) -> tuple[float, dict[str, float]]:
         """(eta, statistics): the step rule's length along the direction, within the trust
         region where it has one, capped so that the shrinkage 1 - eta lambda stays > 0."""
@@ -229,8 +241,10 @@ class FunctionalOptimizer:
         eta = self.step_rule.initial(self.iteration, norm, quad)
         if self.step_rule.needs_fisher and eta > 0 and dv is not None:
             assert values is not None and f_values is not None  # read with the Fisher weights
-            eta, kl = self._trust_region(eta, values, f_values, dv, gradient)
+            eta, kl, anchor_kl = self._trust_region(eta, values, f_values, dv, gradient, anchor)
             stats["kl"] = kl
+            if anchor is not None:
+                stats["anchor_kl"] = anchor_kl
         if fisher is not None:
             stats["fisher_quadratic"] = quad
         if not math.isfinite(eta):
@@ -255,20 +269,40 @@ class FunctionalOptimizer:
         return values - eta * self.regularization * f_values + eta * dv
 
     def _trust_region(
-        self, eta: float, values: Tensor, f_values: Tensor, dv: Tensor, gradient: TensorDictBase
-    ) -> tuple[float, float]:
-        """eta with mean KL = the radius on the batch, to ``KL_RTOL`` and not above it (the root
-        of the exact KL along the ray, bracketed from the quadratic model's eta and found by the
-        Illinois variant of regula falsi: a handful of KL evaluations, not bisection's 40),
-        then halved until the importance-weighted surrogate does not decrease."""
+        self,
+        eta: float,
+        values: Tensor,
+        f_values: Tensor,
+        dv: Tensor,
+        gradient: TensorDictBase,
+        anchor: tuple[Tensor, float] | None = None,
+    ) -> tuple[float, float, float]:
+        """(eta, KL, anchor KL): eta with mean KL = the radius on the batch, to ``KL_RTOL`` and
+        not above it (the root of the exact KL along the ray, bracketed from the quadratic
+        model's eta and found by the Illinois variant of regula falsi: a handful of KL
+        evaluations, not bisection's 40), then halved until the importance-weighted surrogate
+        does not decrease. With an ``anchor`` (values, radius), the root is that of the larger
+        of the two excesses over their radii (the step stops at whichever region it meets
+        first; eta = 0 when it starts outside the anchor's)."""
         rule = self.step_rule
         assert isinstance(rule, KLStep)  # the rules that need the Fisher term are trust regions
         g, target = self.geometry, rule.radius
 
-        def excess(e: float) -> float:
-            return float(g.kl(values, self._new_values(e, values, f_values, dv)).mean()) - target
+        def kls(e: float) -> tuple[float, float]:
+            new = self._new_values(e, values, f_values, dv)
+            outer = float("nan") if anchor is None else float(g.kl(anchor[0], new).mean())
+            return float(g.kl(values, new).mean()), outer
 
-        lo, f_lo, hi = 0.0, -target, eta
+        def excess(e: float) -> float:
+            kl, outer = kls(e)
+            if anchor is None:
+                return kl - target
+            return max(kl - target, (outer - anchor[1]) * target / anchor[1])
+
+        f_lo = excess(0.0) if anchor is not None else -target
+        if -f_lo <= KL_RTOL * target:  # already at the anchor's radius: no step
+            return 0.0, 0.0, kls(0.0)[1]
+        lo, hi = 0.0, eta
         for _ in range(30):  # bracket: KL is increasing along the ray
             f_hi = excess(hi)
             if f_hi >= 0:
@@ -305,4 +339,4 @@ class FunctionalOptimizer:
             eta /= 2
         else:
             eta = 0.0
-        return eta, excess(eta) + target
+        return (eta, *kls(eta))

@@ -171,7 +171,7 @@ def make_loss(
         advantage=cfg.critic.advantage,
         gae_lambda=cfg.critic.gae_lambda,
         normalize_advantage=a.normalize_advantage,
-        importance=a.importance if a.reuse_batches > 0 else "none",
+        importance=a.importance if a.reuse_batches > 0 or a.epochs > 1 else "none",
         importance_clip=a.importance_clip,
         entropy_coef=a.entropy_coef,
     )

@@ -28,6 +28,7 @@ from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from kernel_rl.envs import check_env, env_exists, evaluation_options, unknown_env, with_horizon
 from kernel_rl.objectives.advantage import BASELINES, RETURNS
 from kernel_rl.objectives.critic import CRITICS
+from kernel_rl.objectives.reinforce import IMPORTANCE
 from kernel_rl.optim import BASES, DIRECTIONS, STEP_RULES, Basis, Direction, StepRule, make_basis
 from kernel_rl.optim.bases import GRID_MAX_DIM, GridBasis
 from kernel_rl.rkhs.kernel_sum.tree import tree_supports
@@ -142,7 +143,11 @@ class AlgorithmConfig:
     g itself, O(N^2) | batch: ``basis_size`` random visited points | grid | auto: grid for
     d <= 3); ``step``: a ``StepRule`` (``algorithm/step=<name>``, its arguments under
     ``algorithm.step``); ``reject_worse``: undo a step after which the batch's return fell by
-    more than one standard error. ``trace_decay``: the online algorithm's eligibility decay."""
+    more than one standard error. ``epochs``: trust-region steps per batch (the function-space
+    analogue of PPO's epochs: each after the first re-solves the direction on the batch with
+    per-step importance ratios, within the step's radius and, from the policy the batch's first
+    step started from, within ``max_total_kl``; needs a KL step and ``importance=per_step``).
+    ``trace_decay``: the online algorithm's eligibility decay."""
 
     name: str = "batch"
     iterations: int = 8
@@ -161,6 +166,8 @@ class AlgorithmConfig:
     reuse_batches: int = 0
     importance: str = "self_normalized"
     importance_clip: float = 10.0
+    epochs: int = 1
+    max_total_kl: float = 1.0
     trace_decay: float = 0.95
     update_every: int = 50
 
@@ -315,6 +322,8 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "algorithm.regularization": (0, INF, True, False),
     "algorithm.reuse_batches": (0, 1000, True, True),
     "algorithm.importance_clip": (0, INF, False, False),
+    "algorithm.epochs": (1, 1000, True, True),
+    "algorithm.max_total_kl": (0, INF, False, False),
     "algorithm.trace_decay": (0, 1, True, False),
     "algorithm.update_every": (0, 1e9, False, True),
     "critic.gae_lambda": (0, 1, True, True),
@@ -478,7 +487,14 @@ def validate(cfg: DictConfig) -> DictConfig:
     )
     _choices("algorithm.basis", a.basis, BASES.names())
     basis = make_basis(a.basis, a.basis_size)
-    _choices("algorithm.importance", a.importance, ("none", "plain", "clip", "self_normalized"))
+    _choices("algorithm.importance", a.importance, IMPORTANCE)
+    if a.epochs > 1 and not (step.needs_fisher and a.importance == "per_step"):
+        raise ValueError(
+            f"algorithm.epochs={a.epochs} with algorithm.step={step.name}, algorithm.importance="
+            f"{a.importance}: the steps after a batch's first are taken within a KL trust region "
+            "(algorithm/step=kl or kl_adaptive), on per-step importance ratios (a trajectory's "
+            "ratio collapses after one step): set algorithm.importance=per_step"
+        )
     if basis.own_centres and not direction.identity_on_samples:
         raise ValueError(
             f"algorithm.direction={direction.name} is solved on a basis: algorithm.basis="
@@ -599,7 +615,8 @@ def _sizes(cfg: DictConfig, d: int, basis: Basis) -> None:
             hint = ""
         else:
             per_step = frames if basis.own_centres else min(a.basis_size, frames)
-            added, total = f"{a.iterations} iterations x {per_step}", a.iterations * per_step
+            added = f"{a.iterations} iterations x {a.epochs} epochs x {per_step}"
+            total = a.iterations * a.epochs * per_step
             hint = " (or a grid basis, whose centres stay put, for d <= 3)"
         if total > p.capacity:
             raise ValueError(

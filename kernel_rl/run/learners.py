@@ -165,18 +165,30 @@ class BatchLearner(Learner):
             parts.snapshot.save(parts.actor)  # the policy this step starts from
         stored = chronological(parts.replay)
         batches = [*stored[max(0, len(stored) - a.reuse_batches) :], batch]
-        with watch("gradient"):
-            outs = [parts.loss(parts.loss.value_estimator(b)) for b in batches]
-            gradient = TensorDict.cat([o["gradient"] for o in outs])
-            for key in ("coefficients", "weight", "scale"):
-                gradient[key] = gradient[key] / len(outs)
-        # raises, f unchanged, on a non-finite update
-        stats = parts.optimizer.step(gradient, design)
-        if "policy" in parts.optimizers:
-            with watch("parametric"):
-                parts.optimizers["policy"].zero_grad()
-                (sum(o["loss_objective"] for o in outs) / len(outs)).backward()
-                parts.optimizers["policy"].step()
+        for b in batches:
+            parts.loss.value_estimator(b)  # advantages from the fitted critic, kept for every epoch
+        anchor, epochs = None, 0
+        while epochs < a.epochs:
+            with watch("gradient"):
+                outs = [parts.loss(b) for b in batches]
+                gradient = TensorDict.cat([o["gradient"] for o in outs])
+                for key in ("coefficients", "weight", "scale"):
+                    gradient[key] = gradient[key] / len(outs)
+            if a.epochs > 1 and anchor is None:  # the epochs share one design and one anchor
+                anchor = (gradient["values"].double(), float(a.max_total_kl))
+                if design is None and not parts.optimizer.basis.own_centres:
+                    dtype = policy_of(parts.actor).function.centres.dtype
+                    design = parts.optimizer.design(gradient["centres"].to(dtype))
+            # raises, f unchanged, on a non-finite update
+            step = parts.optimizer.step(gradient, design, anchor if epochs > 0 else None)
+            if epochs > 0 and step["eta"] == 0.0:
+                break  # at the total radius, or no longer improving the surrogate
+            stats, epochs = step, epochs + 1
+            if "policy" in parts.optimizers:
+                with watch("parametric"):
+                    parts.optimizers["policy"].zero_grad()
+                    (sum(o["loss_objective"] for o in outs) / len(outs)).backward()
+                    parts.optimizers["policy"].step()
         parts.replay.extend([batch])  # only batches whose update went through are stored
         parts.last_gradient = outs[-1]["gradient"]
         return {
@@ -184,6 +196,7 @@ class BatchLearner(Learner):
             **watch.metrics(),
             **parts.optimizer.timings.metrics(),
             **{f"train/{k}": v for k, v in stats.items()},
+            "train/epochs": epochs,
             "train/entropy": float(outs[-1]["entropy"]),
             "train/ess": float(outs[-1]["ess"]),
         }
