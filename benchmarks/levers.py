@@ -39,9 +39,11 @@ def schedule(env: str) -> tuple[int, int]:
     return every * len(BUDGETS), every
 
 
-def run_one(out: Path, env: str, name: str, overrides: list[str], seed: int) -> Path:
-    """Train one run (unless its checkpoint exists); returns its directory."""
-    its, every = schedule(env)
+def run_one(
+    out: Path, env: str, name: str, overrides: list[str], seed: int, its: int, every: int
+) -> Path:
+    """Train one run of ``its`` iterations evaluated every ``every`` (unless its summary
+    exists); returns its directory."""
     run_dir = out / f"{env}-{name}-{seed}-{its}it"
     if (run_dir / "summary.json").is_file():
         return run_dir
@@ -50,7 +52,9 @@ def run_one(out: Path, env: str, name: str, overrides: list[str], seed: int) -> 
         f"algorithm.iterations={its}", f"eval.every={every}", "eval.episodes=20", "threads=1",
         "logger.progress=false", "plots=false", f"run_dir={run_dir}",
     ]  # fmt: skip
-    env_vars = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # the library of this checkout (a worktree's, not an editable install's elsewhere)
+    path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
+    env_vars = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": path}
     done = subprocess.run(cmd, cwd=ROOT, env=env_vars, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
@@ -79,7 +83,8 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     envs, seeds = args.envs.split(","), [int(s) for s in args.seeds.split(",")]
     settings = {"off": args.off, "on": args.on}
-    jobs = [(e, n, o, s) for e in envs for n, o in settings.items() for s in seeds]
+    plans = {e: schedule(e) for e in envs}  # composed here: Hydra's global state is not thread-safe
+    jobs = [(e, n, o, s, *plans[e]) for e in envs for n, o in settings.items() for s in seeds]
     start = time.perf_counter()
     with ThreadPoolExecutor(args.jobs) as pool:  # each job is its own process
         dirs = list(pool.map(lambda j: run_one(out, *j), jobs))
@@ -94,7 +99,7 @@ def main() -> None:
         "|---|---|---|",
     ]
     results: dict[tuple[str, str], dict[int, list[float]]] = {}
-    for (env, name, _, _), run_dir in zip(jobs, dirs, strict=True):
+    for (env, name, *_), run_dir in zip(jobs, dirs, strict=True):
         for steps, value in returns(run_dir).items():
             results.setdefault((env, name), {}).setdefault(steps, []).append(value)
     for (env, name), by_steps in results.items():

@@ -834,3 +834,25 @@ def test_update_through_the_grid_sums_matches_the_exact_one(basis, rule):
     (exact, s0), (grid, s1) = results
     torch.testing.assert_close(grid, exact, atol=1e-6 * exact.abs().max(), rtol=0)
     assert s0["eta"] == pytest.approx(s1["eta"], rel=1e-5)
+
+
+def test_landmarks_reach_a_rare_region_that_random_points_miss():
+    """basis=landmarks (k-means++ seeding): distinct visited points, at most ``size``; a far
+    cluster of 10 points among 10,000 gets a landmark (a random subset of 20 includes one of
+    them with probability 2%)."""
+    from kernel_rl.optim.bases import LandmarkBasis, RandomBasis
+
+    gen = torch.Generator().manual_seed(0)
+    bulk = 0.1 * torch.randn(10_000, 3, generator=gen, dtype=torch.float64)
+    far = 5.0 + 0.1 * torch.randn(10, 3, generator=gen, dtype=torch.float64)
+    points = torch.cat([bulk, far])
+    for seed in range(5):
+        landmarks = LandmarkBasis(20, torch.Generator().manual_seed(seed))(points)
+        assert landmarks.shape == (20, 3) and landmarks.unique(dim=0).shape[0] == 20
+        assert (landmarks[:, None] == points[None]).all(-1).any(1).all()  # visited points
+        assert (landmarks.norm(dim=1) > 4).any()
+    random = RandomBasis(20, torch.Generator().manual_seed(0))(points)
+    assert not (random.norm(dim=1) > 4).any()
+    # fewer distinct points than the size: all of them; coinciding points are not repeated
+    assert LandmarkBasis(50)(points[:7]).shape[0] == 7
+    assert LandmarkBasis(5)(torch.zeros(30, 2)).shape[0] == 1

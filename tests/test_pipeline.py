@@ -439,6 +439,7 @@ VARIANTS = {
         "algorithm/step=kl", "algorithm.step.max_kl=0.05",
     ],
     "vanilla-batch-basis": ["algorithm.basis=batch", "algorithm.basis_size=50"],
+    "landmarks-basis": ["algorithm.basis=landmarks", "algorithm.basis_size=50"],
     "epochs": ["algorithm.epochs=3", "algorithm.importance=per_step", "algorithm.max_total_kl=0.6"],
     "first-episode-discounted": [
         "algorithm.episodes=first", "algorithm.returns=discounted_reward_to_go",

@@ -14,7 +14,7 @@ gamma: 0.98
 returns: reward_to_go
 baseline: mean         # none | mean | reference (input-driven: minus the env's reference_reward returns) | critic
 episodes: all          # every complete episode of a collector row (first: only the first)
-basis: auto            # samples (g itself, O(N^2)) | batch (random visited points) | grid | auto
+basis: auto            # samples (g itself, O(N^2)) | batch (random visited points) | landmarks (k-means++) | grid | auto
 basis_size: 625
 reject_worse: true     # undo a step after which the batch's return fell beyond its noise (z < -1)
 regularization: 0.0

@@ -8,6 +8,10 @@ Each basis is a class registered under its ``name`` (``BASES``; ``algorithm.basi
 - ``grid``: a regular grid of ``round(size ** (1/d))`` points per dimension over the normalised
   observation box [-1, 1]^d (d <= 3): the same centres every iteration, so f never holds more
   than B kernels and needs no compression;
+- ``landmarks``: ``size`` of the distinct centres chosen by k-means++ seeding (each next one
+  drawn with probability proportional to its squared distance from the nearest one chosen), so
+  that rare regions of the visited states get basis kernels too (any d; Arthur & Vassilvitskii,
+  2007, as Nystrom landmarks);
 - ``auto``: the grid for d <= 3, else ``batch``.
 """
 
@@ -20,7 +24,16 @@ from torch import Tensor
 
 from kernel_rl.registry import Registry
 
-__all__ = ["Basis", "SampleBasis", "RandomBasis", "GridBasis", "AutoBasis", "BASES", "make_basis"]
+__all__ = [
+    "Basis",
+    "SampleBasis",
+    "RandomBasis",
+    "LandmarkBasis",
+    "GridBasis",
+    "AutoBasis",
+    "BASES",
+    "make_basis",
+]
 
 BASES: Registry[Basis] = Registry("basis")
 
@@ -84,6 +97,34 @@ class RandomBasis(Basis):
 
     def __call__(self, centres: Tensor) -> Tensor:
         return random_subset(centres, self.size, self.generator)
+
+
+def kmeans_plus_plus(points: Tensor, size: int, generator: torch.Generator | None) -> Tensor:
+    """``size`` rows of ``points`` [N, d] by k-means++ seeding: the first uniformly, each next
+    with probability proportional to its squared distance from the nearest row chosen (all of
+    them when N <= size; fewer when the rest coincide with chosen rows)."""
+    n = points.shape[0]
+    if n <= size:
+        return points
+    first = int(torch.randint(n, (1,), generator=generator))
+    chosen = [first]
+    d2 = (points - points[first]).square_().sum(1)
+    for _ in range(size - 1):
+        total = d2.sum()
+        if not total > 0:
+            break
+        # the draw on the CPU, where the generator lives
+        i = int(torch.multinomial((d2 / total).cpu(), 1, generator=generator))
+        chosen.append(i)
+        torch.minimum(d2, (points - points[i]).square_().sum(1), out=d2)
+    return points[torch.tensor(chosen, device=points.device)]
+
+
+class LandmarkBasis(Basis):
+    name = "landmarks"
+
+    def __call__(self, centres: Tensor) -> Tensor:
+        return kmeans_plus_plus(centres, self.size, self.generator)
 
 
 class GridBasis(Basis):
