@@ -8,6 +8,7 @@ defaults:
   - algorithm: batch
   - critic: kernel
   - compression: random
+  - exploration: none
   - collector: sync
   - logger: csv
   - experiment: null

@@ -24,6 +24,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from kernel_rl import envs
 from kernel_rl.objectives import Critic, FunctionalReinforceLoss, KernelRidgeCritic, MLPCritic
+from kernel_rl.objectives.exploration import DensityBonus
 from kernel_rl.objectives.score import HeadGeometry
 from kernel_rl.optim import FunctionalOptimizer, make_basis
 from kernel_rl.policy import (
@@ -156,6 +157,16 @@ def make_critic(cfg: DictConfig, env: EnvBase) -> Critic | None:
             max_samples=cfg.critic.max_samples,
         ).to(cfg.device)
     return None
+
+
+def make_bonus(cfg: DictConfig, env: EnvBase) -> DensityBonus | None:
+    """The exploration group's bonus (None for ``exploration=none``)."""
+    x = cfg.exploration
+    if x.name == "none":
+        return None
+    kernel = make_kernel(cfg, x.lengthscale, observation_dim=observation_dim(env))
+    generator = torch.Generator().manual_seed(cfg.seed + 2)
+    return DensityBonus(kernel.to(cfg.device), x.scale, x.memory, generator, cfg.device)
 
 
 def make_loss(
@@ -336,6 +347,7 @@ class Parts:
     last_batch: Any = None
     last_gradient: Any = None
     snapshot: PolicySnapshot = field(default_factory=PolicySnapshot)  # of the last step's start
+    bonus: DensityBonus | None = None  # the exploration bonus of the training rewards
 
 
 def build(cfg: DictConfig, run_dir: Path) -> Parts:
@@ -374,6 +386,7 @@ def build(cfg: DictConfig, run_dir: Path) -> Parts:
         logger=make_logger(cfg, run_dir),
         evaluator=make_evaluator(cfg),
         started=started,
+        bonus=make_bonus(cfg, env),
     )
     parts.learner = learner(cfg, parts)
     return parts

@@ -43,6 +43,7 @@ __all__ = [
     "AlgorithmConfig",
     "CriticConfig",
     "CompressionConfig",
+    "ExplorationConfig",
     "CollectorConfig",
     "LoggerConfig",
     "EvalConfig",
@@ -210,6 +211,19 @@ class CompressionConfig:
 
 
 @dataclass
+class ExplorationConfig:
+    """``name``: none | density (``kernel_rl.objectives.exploration.DensityBonus``: the
+    intrinsic reward ``scale`` / sqrt(1 + n(y)) of a state's pseudo-count n(y) from the kernel
+    density of ``memory`` kept visited states; training rewards only). ``lengthscale``: its
+    kernel's (the kernel group's kernel), None: the policy's."""
+
+    name: str = "none"
+    scale: float = 0.1
+    memory: int = 2048
+    lengthscale: float | None = None
+
+
+@dataclass
 class CollectorConfig:
     """``name``: sync (torchrl ``Collector``) | multi_sync (``MultiSyncCollector``, one process
     per worker) | ray (``RayCollector``: ``num_workers`` remote collectors of ``env.batch_size``
@@ -264,6 +278,7 @@ class TrainConfig:
     algorithm: AlgorithmConfig = field(default_factory=AlgorithmConfig)
     critic: CriticConfig = field(default_factory=CriticConfig)
     compression: CompressionConfig = field(default_factory=CompressionConfig)
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
     collector: CollectorConfig = field(default_factory=CollectorConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
@@ -336,6 +351,9 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "critic.stored_batches": (0, 1000, True, True),
     "critic.max_samples": (0, 1e9, False, True),
     "compression.budget": (0, 1e8, False, True),
+    "exploration.scale": (0, INF, False, False),
+    "exploration.memory": (0, 1e7, False, True),
+    "exploration.lengthscale": (*LENGTHSCALE_RANGE, True, True),
     "compression.tol": (0, 1, True, False),
     "compression.eps": (0, INF, True, False),
     "collector.num_workers": (0, 256, False, True),
@@ -517,6 +535,12 @@ def validate(cfg: DictConfig) -> DictConfig:
         )
     LEARNERS.get(a.name).check(cfg, direction, step)
     _choices("compression.name", c.name, ("none", "random", "greedy"))
+    _choices("exploration.name", cfg.exploration.name, ("none", "density"))
+    if cfg.exploration.name != "none" and a.name != "batch":
+        raise ValueError(
+            f"exploration={cfg.exploration.name} with algorithm={a.name}: the bonus is added to "
+            "a collected batch's rewards (algorithm=batch)"
+        )
     if c.name != "none" and c.budget > p.capacity:
         raise ValueError(f"compression.budget={c.budget} exceeds policy.capacity={p.capacity}")
     _choices("collector.name", cfg.collector.name, ("sync", "multi_sync", "ray"))

@@ -5,7 +5,7 @@ runs its callbacks; what an algorithm does with a batch is its learner's:
 
 - ``BatchLearner`` (``algorithm=batch``, §3): judge the last step by this batch's returns (the
   adaptive trust region; with ``reject_worse``, undo a step that made things worse, and stop
-  there), fit the critic, form the functional gradient of the batch (and of the stored
+  there), add any exploration bonus to the batch's rewards, fit the critic, form the functional gradient of the batch (and of the stored
   batches, importance-weighted), step f and any parametric part, store the batch; the seconds
   of each phase are ``time/<phase>_s`` metrics (critic, gradient, direction, step,
   compression, parametric);
@@ -26,6 +26,7 @@ from omegaconf import DictConfig
 from tensordict import TensorDict, TensorDictBase
 
 from kernel_rl.objectives import Critic, OnlineGPOMDP
+from kernel_rl.objectives.exploration import DensityBonus
 from kernel_rl.optim import Direction, StepRule
 from kernel_rl.policy import policy_of
 from kernel_rl.registry import Registry
@@ -132,6 +133,19 @@ class BatchLearner(Learner):
             mse = refit(target)
         return {"train/loss_critic": mse}, design
 
+    def add_bonus(self, bonus: DensityBonus, batch: TensorDictBase) -> dict[str, float]:
+        """Add the exploration bonus of each step's next state to the batch's reward (in
+        place), then count the batch's visits (``exploration=density``)."""
+        policy = policy_of(self.parts.actor)
+        obs = batch["next", "observation"]
+        z = policy.features(obs.reshape(-1, obs.shape[-1]).to(policy.function.centres.dtype))
+        r_int = bonus(z)
+        reward = batch["next", "reward"]
+        batch["next", "reward"] = reward + r_int.reshape(reward.shape).to(reward.dtype)
+        mask = batch["collector", "mask"].reshape(-1)
+        bonus.update_(z[mask])
+        return {"train/bonus_mean": float(r_int[mask].mean()) if bool(mask.any()) else 0.0}
+
     def update(self, batch: TensorDictBase, iteration: int) -> dict[str, Any]:
         parts, a = self.parts, self.cfg.algorithm
         batch.set(
@@ -153,6 +167,8 @@ class BatchLearner(Learner):
             {"train/return_mean": float(reward.sum() / episodes), "train/episodes": episodes,
              "train/used_steps": int(mask.sum())}
         )  # fmt: skip
+        if parts.bonus is not None:  # after the judging, which reads the env's reward
+            metrics.update(self.add_bonus(parts.bonus, batch))
         if judged.get("rejected"):  # the last step made things worse: undo it, draw again
             parts.snapshot.restore(parts.actor)
             return {**metrics, "train/eta": 0.0}

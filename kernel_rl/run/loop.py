@@ -154,8 +154,10 @@ def graceful_stop():
 
 
 def optimizers(parts: Parts) -> dict[str, Stateful]:
-    """Every optimizer of the run (and the policy snapshot), by checkpoint name."""
-    return {**parts.optimizers, "functional": parts.optimizer, "snapshot": parts.snapshot}
+    """Every optimizer of the run (and the policy snapshot, and the exploration bonus's visit
+    counts), by checkpoint name."""
+    bonus = {} if parts.bonus is None else {"exploration": parts.bonus}
+    return {**parts.optimizers, "functional": parts.optimizer, "snapshot": parts.snapshot, **bonus}
 
 
 def fit_normalizers(parts: Parts, batch: TensorDictBase) -> None:
@@ -246,8 +248,8 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
         if module is not None and state:  # the new config's kernel parameters
             module.load_state_dict(state, strict=False)
     for name, opt in optimizers(parts).items():
-        if name == "snapshot" and name not in ckpt["optimizers"]:
-            continue  # files written before step rejection existed
+        if name in ("snapshot", "exploration") and name not in ckpt["optimizers"]:
+            continue  # files written before step rejection existed, or a bonus added on resume
         lrs = [g["lr"] for g in getattr(opt, "param_groups", [])]
         opt.load_state_dict(ckpt["optimizers"][name])
         for group, lr in zip(getattr(opt, "param_groups", []), lrs, strict=True):

@@ -1,0 +1,2 @@
+# no exploration bonus: the env's reward only
+name: none
