@@ -836,3 +836,52 @@ def test_an_update_on_cuda_is_the_cpu_update_and_cuda_trains(tmp_path, train_cfg
     torch.testing.assert_close(f_cuda, f_cpu, atol=1e-3 * scale, rtol=1e-3)
     cfg = train_cfg("device=cuda", "algorithm.iterations=2", run="trained")
     assert math.isfinite(run(cfg))
+
+
+def test_spread_lengthscales_follow_the_data_within_the_box():
+    from kernel_rl.run.loop import spread_lengthscales
+
+    z = torch.stack(
+        [0.1 * torch.randn(4000), 5 * torch.randn(4000), torch.randn(4000), torch.zeros(4000)], 1
+    )
+    bounded = torch.tensor([True, False, True, True])
+    ls = spread_lengthscales(z, bounded, fill=0.5)
+    std = z.double().std(0)
+    torch.testing.assert_close(
+        ls[:2], 0.5 * 2 * std[:2]
+    )  # narrow where the data is, wide where unbounded
+    assert (
+        ls[2] == 0.5 and ls[3] == 0.5
+    )  # a box's full width at most; a constant dimension keeps fill
+
+
+def test_auto_lengthscales_are_set_by_the_first_batch_and_kept_on_resume(tmp_path, train_cfg):
+    """kernel.lengthscale=auto: after the first batch the policy's and the kernel critic's ARD
+    lengthscales are the spread ones (narrower than fill in Mountain Car's barely visited
+    velocity, within the box); a resumed run keeps them."""
+    from kernel_rl.run.config import fill_lengthscale
+
+    run(validate(train_cfg("kernel.lengthscale=auto", "algorithm.iterations=1", run="a")))
+    run(
+        validate(
+            train_cfg(
+                "kernel.lengthscale=auto",
+                "algorithm.iterations=2",
+                f"resume={tmp_path / 'a'}",
+                run="b",
+            )
+        )
+    )
+    scales = {}
+    for name in ("a", "b"):
+        ckpt = load_checkpoint(tmp_path / name)
+        policy = [
+            v for k, v in ckpt["policy"]["state_dict"].items() if k.endswith("kernel.lengthscale")
+        ]
+        critic = [v for k, v in ckpt["critic"].items() if k.endswith("kernel.lengthscale")]
+        assert len(policy) == len(critic) == 1
+        torch.testing.assert_close(policy[0], critic[0])
+        scales[name] = policy[0]
+    fill = fill_lengthscale(compose_config([]).algorithm.basis_size, 2)
+    assert scales["a"].shape == (2,) and (scales["a"] <= fill).all() and (scales["a"] < fill).any()
+    torch.testing.assert_close(scales["a"], scales["b"], atol=0, rtol=0)

@@ -37,7 +37,7 @@ from kernel_rl.policy import (
 from kernel_rl.rkhs.compression import Compressor, GreedyBasis, RandomSubset
 from kernel_rl.rkhs.kernels import Kernel
 from kernel_rl.run.checkpoint import PolicySnapshot
-from kernel_rl.run.config import FILL, fill_lengthscale
+from kernel_rl.run.config import AUTO, FILL, fill_lengthscale
 from kernel_rl.run.evaluation import Evaluator
 from kernel_rl.run.learners import LEARNERS, Learner
 
@@ -87,13 +87,15 @@ def make_normalizer(cfg: DictConfig, env: EnvBase) -> ObservationNormalizer:
 
 def make_kernel(cfg: DictConfig, lengthscale=None, observation_dim: int | None = None) -> Kernel:
     """The kernel group's kernel, by ``_target_`` (with another lengthscale if given; ``fill``
-    resolved for ``observation_dim``); a per-dimension lengthscale must have d values."""
-    if lengthscale is None and cfg.kernel.get("lengthscale") == FILL:
-        lengthscale = FILL
-    if lengthscale == FILL:
+    resolved for ``observation_dim``; ``auto``: d ``fill`` values, which the first batch sets,
+    ``kernel_rl.run.loop.fit_lengthscales``); a per-dimension lengthscale must have d values."""
+    if lengthscale is None and cfg.kernel.get("lengthscale") in (FILL, AUTO):
+        lengthscale = cfg.kernel.lengthscale
+    if lengthscale in (FILL, AUTO):
         if observation_dim is None:
-            raise ValueError("kernel.lengthscale=fill needs the observation dimension")
-        lengthscale = fill_lengthscale(cfg.algorithm.basis_size, observation_dim)
+            raise ValueError(f"kernel.lengthscale={lengthscale} needs the observation dimension")
+        fill = fill_lengthscale(cfg.algorithm.basis_size, observation_dim)
+        lengthscale = fill if lengthscale == FILL else [fill] * observation_dim
     overrides = {} if lengthscale is None else {"lengthscale": lengthscale}
     kernel = instantiate(cfg.kernel, **overrides, _convert_="all")
     if None not in (observation_dim, kernel.input_dim) and kernel.input_dim != observation_dim:

@@ -32,7 +32,7 @@ from kernel_rl.objectives.reinforce import IMPORTANCE
 from kernel_rl.optim import BASES, DIRECTIONS, STEP_RULES, Basis, Direction, StepRule, make_basis
 from kernel_rl.optim.bases import GRID_MAX_DIM, GridBasis
 from kernel_rl.rkhs.kernel_sum.tree import tree_supports
-from kernel_rl.rkhs.kernels import Kernel
+from kernel_rl.rkhs.kernels import Kernel, StationaryKernel
 from kernel_rl.run.evaluation import OBJECTIVES
 from kernel_rl.run.learners import LEARNERS
 from kernel_rl.run.resources import check_device, check_memory
@@ -302,6 +302,9 @@ LENGTHSCALE_RANGE = (1e-6, 1e6)
 #: ``kernel.lengthscale: fill``: 1.25 times the spacing of ``algorithm.basis_size`` points filling
 #: the normalised box [-1, 1]^d, i.e. 2.5 / basis_size^(1/d) (0.1 for d = 2 and 625 points).
 FILL = "fill"
+#: ``kernel.lengthscale: auto``: per dimension (ARD), the ``fill`` lengthscale times the first
+#: batch's spread there (``kernel_rl.run.loop.fit_lengthscales``)
+AUTO = "auto"
 
 
 #: the kernel critic's bases (``critic.basis``)
@@ -423,7 +426,7 @@ def _kernel(k: DictConfig) -> Kernel:
         raise ValueError(f"kernel._target_={target!r} does not name an importable class") from err
     if not (isinstance(cls, type) and issubclass(cls, Kernel)):
         raise ValueError(f"kernel._target_={target!r} is not a kernel_rl.rkhs.kernels.Kernel")
-    if k.get("lengthscale") == FILL:  # resolved once d is known (builders.make_kernel)
+    if k.get("lengthscale") in (FILL, AUTO):  # resolved once d is known (builders.make_kernel)
         k = cast(DictConfig, OmegaConf.merge(k, {"lengthscale": 1.0}))
     if "lengthscale" in k:
         ls = list(k.lengthscale) if isinstance(k.lengthscale, ListConfig) else [k.lengthscale]
@@ -486,6 +489,10 @@ def validate(cfg: DictConfig) -> DictConfig:
         with_horizon(eval_name, evaluation, env["max_steps"]),
     )
     kernel = _kernel(k)
+    if k.get("lengthscale") == AUTO and not isinstance(kernel, StationaryKernel):
+        raise ValueError(
+            f"kernel.lengthscale=auto sets a stationary kernel's lengthscales, not {kernel!r}'s"
+        )
     _choices("policy.head", p.head, ("auto", "sigmoid", "softmax", "gaussian"))
     _choices("policy.normalize", p.normalize, ("auto", "bounds", "none"))
     _choices("policy.backend", p.backend, ("dense", "tree", "grid", "auto"))

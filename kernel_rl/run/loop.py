@@ -23,13 +23,16 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
+from torch import Tensor
 from torchrl.modules import ProbabilisticActor
 
 from kernel_rl.run import builders
 
 if sys.platform != "win32":
     import fcntl
-from kernel_rl.policy import ObservationNormalizer
+from kernel_rl.objectives import KernelRidgeCritic
+from kernel_rl.policy import ObservationNormalizer, policy_of
+from kernel_rl.rkhs.kernels import StationaryKernel
 from kernel_rl.run.builders import Parts
 from kernel_rl.run.callbacks import check_finite, default_callbacks
 from kernel_rl.run.checkpoint import (
@@ -40,7 +43,7 @@ from kernel_rl.run.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )  # fmt: skip
-from kernel_rl.run.config import validate
+from kernel_rl.run.config import AUTO, fill_lengthscale, validate
 from kernel_rl.run.learners import chronological
 from kernel_rl.run.plots import plot_learning_curve, plot_policy_slice
 
@@ -172,6 +175,38 @@ def fit_normalizers(parts: Parts, batch: TensorDictBase) -> None:
                 norm.fit_(batch["observation"])
 
 
+def spread_lengthscales(z: Tensor, bounded: Tensor, fill: float) -> Tensor:
+    """Per-dimension lengthscales [d] from inputs z [N, d] (normalised units): ``fill`` times
+    the width of the visited data relative to the box's, 2 std_j / 2 (a box [-1, 1] has width 2,
+    the data about 4 std_j), so kernels in a dimension the data barely spans are as narrow
+    relative to it as ``fill`` is to a full box; never wider than ``fill`` in a dimension with a
+    declared box (``bounded`` [d]); a constant dimension keeps ``fill``."""
+    std = z.double().std(0)
+    ratio = torch.where(bounded, (2 * std).clamp(max=1.0), 2 * std)
+    return fill * torch.where(std > 1e-9, ratio, torch.ones_like(ratio))
+
+
+def fit_lengthscales(parts: Parts, cfg: DictConfig, batch: TensorDictBase) -> None:
+    """``kernel.lengthscale=auto``: set the ARD lengthscales of the kernels built from the
+    kernel group (the policy's, the kernel critic's and the bonus's unless they have their own)
+    from the first batch's observations, after the normalisers: the initial f is zero, so
+    nothing has been summed with them yet. They are saved with the policy and stay fixed."""
+    policy = policy_of(parts.actor)
+    obs = batch["observation"]
+    z = policy.features(obs.reshape(-1, obs.shape[-1]).to(policy.function.centres.dtype))
+    norm = next(m for m in parts.actor.modules() if isinstance(m, ObservationNormalizer))
+    fill = fill_lengthscale(cfg.algorithm.basis_size, z.shape[-1])
+    lengthscale = spread_lengthscales(z, norm.bounded, fill)
+    kernels = [policy.function.kernel]
+    if isinstance(parts.critic, KernelRidgeCritic) and cfg.critic.lengthscale is None:
+        kernels.append(parts.critic.function.kernel)
+    if parts.bonus is not None and cfg.exploration.lengthscale is None:
+        kernels.append(parts.bonus.kernel)
+    for kernel in kernels:
+        assert isinstance(kernel, StationaryKernel)  # validated
+        kernel.lengthscale.copy_(lengthscale.to(kernel.lengthscale))
+
+
 def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
     """One iteration: seed (each batch of a learner that resets its envs; else the first),
     collect, the learner's update, sync the collector's copy of the policy."""
@@ -184,6 +219,8 @@ def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
     batch = next(parts.batches)
     batch = parts.last_batch = batch.reshape(-1, batch.shape[-1])  # [copies, T]
     fit_normalizers(parts, batch)
+    if it == 0 and cfg.kernel.get("lengthscale") == AUTO:
+        fit_lengthscales(parts, cfg, batch)
     t1 = time.perf_counter()
     metrics = learner.update(batch, it)
     parts.collector.update_policy_weights_()
@@ -234,7 +271,9 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
             "resume_allow_changes=true to train on with the new ones"
         )
     kernels = [parts.actor, parts.critic]
-    fresh = [None if m is None else _kernel_state(m) for m in kernels]
+    # the new config's kernel parameters, unless the first batch set them (``auto``)
+    fitted = cfg.kernel.get("lengthscale") == AUTO
+    fresh = [None if m is None or fitted else _kernel_state(m) for m in kernels]
     try:
         parts.actor.load_state_dict(ckpt["policy"]["state_dict"])
         if parts.critic is not None and ckpt["critic"] is not None:
