@@ -15,6 +15,7 @@ Writes ``<out>/<lever>.md``: per env, setting and evaluated budget, each seed's 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -76,6 +77,10 @@ def main() -> None:
     parser.add_argument("--on", nargs="+", required=True, help="overrides of the lever on")
     parser.add_argument("--envs", required=True, help="comma-separated env groups")
     parser.add_argument("--seeds", default="0,1,2", help="training seeds")
+    parser.add_argument(
+        "--iterations", type=int, help="train this many iterations, evaluated after the last "
+        "(instead of the env-step schedule), e.g. 8 for the default Mountain Car run"
+    )  # fmt: skip
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--out", default=str(ROOT / "reports" / "levers"))
     args = parser.parse_args()
@@ -83,7 +88,8 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     envs, seeds = args.envs.split(","), [int(s) for s in args.seeds.split(",")]
     settings = {"off": args.off, "on": args.on}
-    plans = {e: schedule(e) for e in envs}  # composed here: Hydra's global state is not thread-safe
+    # composed here: Hydra's global state is not thread-safe
+    plans = {e: (args.iterations,) * 2 if args.iterations else schedule(e) for e in envs}
     jobs = [(e, n, o, s, *plans[e]) for e in envs for n, o in settings.items() for s in seeds]
     start = time.perf_counter()
     with ThreadPoolExecutor(args.jobs) as pool:  # each job is its own process
@@ -99,15 +105,24 @@ def main() -> None:
         "|---|---|---|",
     ]
     results: dict[tuple[str, str], dict[int, list[float]]] = {}
+    to_goal: dict[tuple[str, str], list[int | None]] = {}
     for (env, name, *_), run_dir in zip(jobs, dirs, strict=True):
         for steps, value in returns(run_dir).items():
             results.setdefault((env, name), {}).setdefault(steps, []).append(value)
+        summary = json.loads((run_dir / "summary.json").read_text())
+        if "optimal_steps" in summary:  # a task that knows its optimum: the greedy steps too
+            to_goal.setdefault((env, name), []).append(summary.get("eval_steps_to_goal"))
     for (env, name), by_steps in results.items():
         cells = [
             f"{steps:,}: {' / '.join(f'{v:.0f}' for v in vals)} ({sum(vals) / len(vals):.0f})"
             for steps, vals in sorted(by_steps.items())
         ]
         lines.append(f"| {env} | {name} | {'; '.join(cells)} |")
+    if to_goal:
+        lines += ["", "| env | lever | greedy steps to the goal after the last iteration, each seed |",
+                  "|---|---|---|"]  # fmt: skip
+        for (env, name), steps in to_goal.items():
+            lines.append(f"| {env} | {name} | {' / '.join(str(s or 'never') for s in steps)} |")
     (Path(args.out) / f"{args.lever}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -463,9 +463,28 @@ def report(records: dict[str, dict], meta: dict, out: Path) -> None:
                     + " |"
                 )
     lines += ["", "Curves: " + ", ".join(f"[{n}]({png_name(n)})" for n in names), ""]
+    lines += lever_tables(out / "levers")
     (out / "suite.md").write_text("\n".join(lines))
     for n in names:
         plot_task(n, [r for r in records.values() if r["task"] == n], out / png_name(n))
+
+
+def lever_tables(levers: Path) -> list[str]:
+    """The ablation: each lever's table as ``benchmarks/levers.py`` wrote it (``<lever>.md``,
+    on and off on training seeds, with its command), under one heading."""
+    files = sorted(levers.glob("*.md"))
+    if not files:
+        return []
+    lines = [
+        "## Levers: the ablation on training seeds", "",
+        "Each lever on and off with every other setting at its default, on training seeds 0-2 "
+        "(disjoint from this suite's seeds), by `benchmarks/levers.py`; a lever becomes a default "
+        "only where it helps there. Its file: `reports/levers/<lever>.md`.", "",
+    ]  # fmt: skip
+    for f in files:
+        head, *body = f.read_text().strip().splitlines()
+        lines += [f"### {head.lstrip('#').strip()}", *body, ""]
+    return lines
 
 
 def png_name(task: str) -> str:

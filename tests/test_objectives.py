@@ -856,3 +856,32 @@ def test_landmarks_reach_a_rare_region_that_random_points_miss():
     # fewer distinct points than the size: all of them; coinciding points are not repeated
     assert LandmarkBasis(50)(points[:7]).shape[0] == 7
     assert LandmarkBasis(5)(torch.zeros(30, 2)).shape[0] == 1
+
+
+def test_the_trust_region_at_the_basis_bounds_the_change_off_the_data():
+    """The batch's states alone leave f free off the data: a grid basis on [-1, 1] with visits
+    at three points; without ``at_basis`` the step's mean KL at the grid exceeds the radius,
+    with it both the batch's and the grid's KL are within it (one meets it)."""
+    from kernel_rl.optim.optimizer import KL_RTOL
+
+    kls = {}
+    for at_basis in (False, True):
+        torch.manual_seed(6)
+        actor = make_actor()
+        f, geometry = policy_of(actor).function, HeadGeometry(actor)
+        g = FunctionalReinforceLoss(actor, gamma=1.0)(sample_chain(actor, 2000))["gradient"]
+        grid = GridBasis(16)
+        opt = FunctionalOptimizer(
+            f, geometry, NaturalDirection(1e-3), KLStep(0.1, at_basis=at_basis), grid
+        )
+        centres = grid(g["centres"].double()).to(f.centres.dtype)
+        before = f(centres).clone()
+        stats = opt.step(g)
+        kls[at_basis] = float(geometry.kl(before, f(centres)).mean())
+        if at_basis:
+            assert stats["basis_kl"] == pytest.approx(kls[True], rel=1e-6)
+            assert stats["kl"] <= 0.1 and kls[True] <= 0.1
+            assert max(stats["kl"], kls[True]) >= 0.1 * (1 - KL_RTOL)
+        else:
+            assert "basis_kl" not in stats
+    assert kls[False] > 0.1, kls  # the defect: the off-data change is outside the radius

@@ -143,6 +143,15 @@ def test_cells_read_each_budget_off_the_curve_and_give_verdicts(tmp_path):
     assert "## 20,000 env steps" in text and "**ahead**" in text and "**behind**" in text
     assert "- d, `c` on h: 15 runs in 1.0 min, 2 at once" in text
     assert (tmp_path / "suite_Pendulum-v1.png").stat().st_size > 0
+    assert "Levers" not in text  # no lever measured: no ablation section
+    (tmp_path / "levers").mkdir()
+    (tmp_path / "levers" / "epochs.md").write_text(
+        "# Lever `epochs`: on x\n\n| env |\n|---|\n| a |\n"
+    )
+    suite.report(runs, meta, tmp_path)
+    text = (tmp_path / "suite.md").read_text()
+    assert "## Levers: the ablation on training seeds" in text
+    assert "### Lever `epochs`: on x\n\n| env |\n|---|\n| a |\n" in text
 
 
 @pytest.mark.slow

@@ -33,6 +33,7 @@ from kernel_rl.rkhs.compression import Compressor, merge_duplicates
 from kernel_rl.rkhs.design import Design
 from kernel_rl.rkhs.expansion import KernelExpansion, SumRule
 from kernel_rl.rkhs.function import RKHSFunction
+from kernel_rl.rkhs.kernel_sum.dense import DEFAULT_BLOCK
 from kernel_rl.timing import Stopwatch
 
 __all__ = ["FunctionalOptimizer", "SolvedDirection"]
@@ -241,10 +242,19 @@ class FunctionalOptimizer:
         eta = self.step_rule.initial(self.iteration, norm, quad)
         if self.step_rule.needs_fisher and eta > 0 and dv is not None:
             assert values is not None and f_values is not None  # read with the Fisher weights
-            eta, kl, anchor_kl = self._trust_region(eta, values, f_values, dv, gradient, anchor)
-            stats["kl"] = kl
+            rule = self.step_rule
+            assert isinstance(rule, KLStep)  # the rules that need the Fisher term are trust regions
+            regions: dict[str, tuple] = {"kl": (values, values, f_values, dv, rule.radius)}
             if anchor is not None:
-                stats["anchor_kl"] = anchor_kl
+                regions["anchor_kl"] = (anchor[0], values, f_values, dv, anchor[1])
+            if rule.at_basis:  # the change of f at the basis centres, off the data too
+                bf, bp = self.geometry.policy.values(basis.to(self.function.centres.dtype))
+                bf = bf.double()
+                bv = bf if bp is None else bf + bp.double()
+                bd = self.sums(kernel, basis, alpha, basis, DEFAULT_BLOCK)  # d(c_b) = K_bb alpha
+                regions["basis_kl"] = (bv, bv, bf, bd, rule.radius)
+            eta, kls = self._trust_region(eta, regions, gradient)
+            stats.update(kls)
         if fisher is not None:
             stats["fisher_quadratic"] = quad
         if not math.isfinite(eta):
@@ -269,39 +279,34 @@ class FunctionalOptimizer:
         return values - eta * self.regularization * f_values + eta * dv
 
     def _trust_region(
-        self,
-        eta: float,
-        values: Tensor,
-        f_values: Tensor,
-        dv: Tensor,
-        gradient: TensorDictBase,
-        anchor: tuple[Tensor, float] | None = None,
-    ) -> tuple[float, float, float]:
-        """(eta, KL, anchor KL): eta with mean KL = the radius on the batch, to ``KL_RTOL`` and
-        not above it (the root of the exact KL along the ray, bracketed from the quadratic
+        self, eta: float, regions: dict[str, tuple], gradient: TensorDictBase
+    ) -> tuple[float, dict[str, float]]:
+        """(eta, mean KL of each region): the largest eta along the ray at which every region's
+        mean KL is within its radius, one of them meeting it to ``KL_RTOL`` from below (the
+        root of the largest excess, each relative to its radius, bracketed from the quadratic
         model's eta and found by the Illinois variant of regula falsi: a handful of KL
         evaluations, not bisection's 40), then halved until the importance-weighted surrogate
-        does not decrease. With an ``anchor`` (values, radius), the root is that of the larger
-        of the two excesses over their radii (the step stops at whichever region it meets
-        first; eta = 0 when it starts outside the anchor's)."""
+        does not decrease. A region is (reference values, values, f's values, d there,
+        radius) at its points: ``kl`` the batch's step, ``anchor_kl`` from the policy a batch's
+        first step started from, ``basis_kl`` at the basis centres. eta = 0 when a region is
+        already at its radius."""
         rule = self.step_rule
-        assert isinstance(rule, KLStep)  # the rules that need the Fisher term are trust regions
+        assert isinstance(rule, KLStep)
         g, target = self.geometry, rule.radius
 
-        def kls(e: float) -> tuple[float, float]:
-            new = self._new_values(e, values, f_values, dv)
-            outer = float("nan") if anchor is None else float(g.kl(anchor[0], new).mean())
-            return float(g.kl(values, new).mean()), outer
+        def kls(e: float) -> dict[str, float]:
+            return {
+                name: float(g.kl(ref, self._new_values(e, v, fv, dv)).mean())
+                for name, (ref, v, fv, dv, _) in regions.items()
+            }
 
         def excess(e: float) -> float:
-            kl, outer = kls(e)
-            if anchor is None:
-                return kl - target
-            return max(kl - target, (outer - anchor[1]) * target / anchor[1])
+            at = kls(e)
+            return max((at[n] - r[-1]) * target / r[-1] for n, r in regions.items())
 
-        f_lo = excess(0.0) if anchor is not None else -target
-        if -f_lo <= KL_RTOL * target:  # already at the anchor's radius: no step
-            return 0.0, 0.0, kls(0.0)[1]
+        f_lo = excess(0.0) if len(regions) > 1 else -target
+        if -f_lo <= KL_RTOL * target:  # a region is already at its radius: no step
+            return 0.0, kls(0.0)
         lo, hi = 0.0, eta
         for _ in range(30):  # bracket: KL is increasing along the ray
             f_hi = excess(hi)
@@ -325,6 +330,7 @@ class FunctionalOptimizer:
                 f_hi = f_hi / 2 if side == -1 else f_hi
                 side = -1
         eta = lo if lo > 0 else hi
+        values, _, f_values, dv, _ = regions["kl"]
         action, weight = gradient["action"], gradient["weight"].double()
         old_lp = g.log_prob(values, action).double()
 
@@ -339,4 +345,4 @@ class FunctionalOptimizer:
             eta /= 2
         else:
             eta = 0.0
-        return (eta, *kls(eta))
+        return eta, kls(eta)

@@ -233,15 +233,24 @@ class NormDecayStep(NormStep):
 
 class KLStep(StepRule):
     """The trust region: mean KL(mu_old || mu_new) = ``radius`` on the batch (``max_kl``), then
-    at most ``line_search_steps`` halvings until the surrogate does not decrease."""
+    at most ``line_search_steps`` halvings until the surrogate does not decrease. With
+    ``at_basis``, the mean KL at the basis centres is within the radius too: the batch's states
+    alone leave f free to change off the data (a grid basis spans the whole box)."""
 
     name = "kl"
     needs_fisher = True
 
     def __init__(
-        self, max_kl: float = 0.1, line_search_steps: int = 10, reject_worse: bool = False
+        self,
+        max_kl: float = 0.1,
+        line_search_steps: int = 10,
+        reject_worse: bool = False,
+        at_basis: bool = False,
     ):
         super().__init__(reject_worse)
+        if not isinstance(at_basis, bool):
+            raise ValueError(f"at_basis must be true or false, got {at_basis!r}")
+        self.at_basis = at_basis
         _positive(max_kl=max_kl)
         if isinstance(line_search_steps, bool) or int(line_search_steps) != line_search_steps:
             raise ValueError(f"line_search_steps must be an integer, got {line_search_steps}")
@@ -277,8 +286,9 @@ class AdaptiveKLStep(KLStep):
         kl_span: float = 16.0,
         line_search_steps: int = 10,
         reject_worse: bool = False,
+        at_basis: bool = False,
     ):
-        super().__init__(max_kl, line_search_steps, reject_worse)
+        super().__init__(max_kl, line_search_steps, reject_worse, at_basis)
         _at_least(1, kl_growth=kl_growth, kl_span=kl_span)
         self.kl_growth, self.kl_span = float(kl_growth), float(kl_span)
 

@@ -4,3 +4,4 @@ _target_: kernel_rl.optim.AdaptiveKLStep
 max_kl: 0.5
 kl_growth: 2.0
 kl_span: 16.0
+at_basis: false   # the KL at the basis centres within the radius too (off the data)
