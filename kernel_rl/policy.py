@@ -393,6 +393,7 @@ def make_kernel_actor(
     backend: Backend = "dense",
     atol: float = 0.0,
     tol: float = 0.0,
+    rtol: float = 0.0,
     dtype: torch.dtype | None = None,
     device: torch.device | str | None = None,
 ) -> ProbabilisticActor:
@@ -406,7 +407,7 @@ def make_kernel_actor(
         head: ``"auto"`` picks sigmoid for 2 actions, softmax for more, gaussian for a box.
         normalizer, parametric, init_log_std, mean_bound, observation_key: see
             ``KernelPolicy`` (``mean_bound`` applies to the Gaussian head only).
-        backend, atol, tol: how f is evaluated (see ``RKHSFunction``).
+        backend, atol, tol, rtol: how f is evaluated (see ``RKHSFunction``).
 
     Returns:
         An actor writing ``"action"`` (in the spec's encoding) and ``"action_log_prob"``.
@@ -432,6 +433,7 @@ def make_kernel_actor(
         backend=backend,
         atol=atol,
         tol=tol,
+        rtol=rtol,
     )
     policy = KernelPolicy(
         function, head, normalizer, parametric, init_log_std, [observation_key], mean_bound
@@ -450,6 +452,7 @@ def make_kernel_actor(
         "backend": backend,
         "atol": float(atol),
         "tol": float(tol),
+        "rtol": float(rtol),
         "dtype": str(function.centres.dtype).removeprefix("torch."),
         "parametric": parametric is not None,
     }

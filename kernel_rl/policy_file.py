@@ -132,7 +132,7 @@ CONFIG_TYPES: dict[str, tuple[type, ...]] = {
     "atol": _NUMBER, "dtype": (str,), "parametric": (bool,),
 }  # fmt: skip
 OPTIONAL_TYPES: dict[str, tuple[type, ...]] = {"mean_bound": (*_NUMBER, type(None)),
-                                               "tol": _NUMBER}  # fmt: skip
+                                               "tol": _NUMBER, "rtol": _NUMBER}  # fmt: skip
 DTYPES = ("float16", "bfloat16", "float32", "float64")
 
 
@@ -228,6 +228,7 @@ def actor_from_record(
             backend=c["backend"],
             atol=c["atol"],
             tol=c.get("tol", 0.0),  # absent in files written before it existed: exact in f units
+            rtol=c.get("rtol", 0.0),
             dtype=getattr(torch, c["dtype"]),
         )
     except (TypeError, ValueError) as err:  # a value the actor's own checks refuse

@@ -313,6 +313,8 @@ def config_cases() -> list[Case]:
         "algorithm.baseline=mean critic=mlp": "algorithm.baseline=mean",
         "compression.budget=3000": "compression.budget=3000 exceeds",
         "policy.backend=tree policy.atol=1e-3 policy.tol=1e-3": "give one tolerance",
+        "policy.backend=grid policy.rtol=1e-3": "give one tolerance",
+        "policy.backend=grid policy.atol=0 policy.rtol=1.5": "policy.rtol",
         "policy.backend=tree kernel=laplacian kernel._target_=kernel_rl.rkhs.kernels.ScaledKernel": "kernel",
         "compression=none policy.capacity=100": "compression=none keeps every kernel",
         "compression=none algorithm.basis=batch policy.capacity=500 algorithm.iterations=10": "compression=none keeps every kernel",

@@ -327,3 +327,33 @@ def test_rtol_edge_cases_and_bad_input():
             kernel_sum(kernel, centres, coefficients, queries, backend="grid", rtol=bad)
     with pytest.raises(ValueError, match="one of atol, tol and rtol"):
         kernel_sum(kernel, centres, coefficients, queries, backend="grid", tol=1e-3, rtol=1e-3)
+
+
+def test_a_function_with_rtol_meets_it_and_keeps_its_index_until_the_terms_change(tmp_path):
+    """RKHSFunction(rtol=...): f's relative RMS error on the queries is within rtol, the index
+    chosen on the first queries serves the next ones until f changes; the policy file keeps
+    rtol (policy.rtol)."""
+    from kernel_rl import load_policy, policy_of, save_policy
+    from kernel_rl.policy import ActionSpace, make_kernel_actor
+
+    kernel = RBFKernel(0.05).double()
+    centres, coefficients, queries = _clustered_signed(0, 20_000, 2000)
+    exact = dense_kernel_sum(kernel, centres, coefficients, queries)
+    f = RKHSFunction(kernel, 2, 1, capacity=20_000, dtype=torch.float64, backend="grid", rtol=1e-3)
+    f.assign_(centres, coefficients)
+    assert _rel_rms(f(queries), exact) <= 1e-3 and f.last_backend == "grid"
+    index = f._index
+    f(queries[:10])
+    assert f._index is index  # the same terms: the same index
+    f.assign_(centres, 2 * coefficients)
+    assert _rel_rms(f(queries), 2 * exact) <= 1e-3 and f._index is not index
+    with pytest.raises(ValueError, match="one of atol, tol and rtol"):
+        RKHSFunction(kernel, 2, backend="grid", atol=1e-4, rtol=1e-3)
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="rtol"):
+            RKHSFunction(kernel, 2, backend="grid", rtol=bad)
+    actor = make_kernel_actor(
+        ActionSpace("categorical", 2), 2, kernel, capacity=8, backend="grid", rtol=1e-3
+    )
+    save_policy(actor, tmp_path / "p.pt")
+    assert policy_of(load_policy(tmp_path / "p.pt")).function.rtol == 1e-3

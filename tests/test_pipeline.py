@@ -434,6 +434,7 @@ VARIANTS = {
     "kernel-critic-gae": ["critic=kernel", "critic.advantage=gae", "critic.sweeps=2"],
     "semi-parametric-reuse": ["policy=semi_parametric", "algorithm.reuse_batches=1"],
     "greedy-auto": ["compression=greedy", "compression.budget=100", "policy.backend=auto"],
+    "grid-rtol": ["policy.backend=grid", "policy.atol=0", "policy.rtol=1e-3"],
     "natural-kl-grid": [
         "algorithm/direction=natural", "algorithm.basis=grid", "algorithm.basis_size=49",
         "algorithm/step=kl", "algorithm.step.max_kl=0.05",

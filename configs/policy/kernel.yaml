@@ -8,3 +8,4 @@ parametric_hidden: []
 backend: dense     # dense | tree | grid | auto (kernel sums, §3.2)
 atol: 1.0e-04     # allowed error per unit of sum|a| (tree, grid, auto; dense is exact)
 tol: 0.0          # or: allowed absolute error in f (then set atol=0)
+rtol: 0.0         # or: a relative RMS error of f to meet on the data (then set atol=0)

@@ -13,6 +13,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
+from kernel_rl.rkhs.kernel_sum.accuracy import tolerance_for
 from kernel_rl.rkhs.kernel_sum.backends import Backend, check_tolerance, make_sum, pick
 from kernel_rl.rkhs.kernel_sum.dense import DEFAULT_BLOCK, inner_product
 from kernel_rl.rkhs.kernel_sum.grid import MAX_DIM
@@ -49,6 +50,10 @@ class RKHSFunction(nn.Module):
             buffers' dtype being ``kernel_sum.backends.rounding_error`` (float32: up to
             eps_32 (N + 4 (d + 4) (1 + R^2)) s sum_i |a_i|, R the largest scaled norm of a centre
             or query, s the kernel's output scale; float64 for sums that must be tighter).
+        rtol: instead of a tolerance, an accuracy: the relative RMS error of f over the queries
+            (against f's RMS), met by the loosest tolerance that achieves it on a sample of
+            the first queries after the terms change, computed exactly
+            (``kernel_sum.accuracy.tolerance_for``; exact sums where none does).
     """
 
     centres: Tensor
@@ -67,6 +72,7 @@ class RKHSFunction(nn.Module):
         backend: Backend = "dense",
         atol: float = 0.0,
         tol: float = 0.0,
+        rtol: float = 0.0,
     ):
         super().__init__()
         if not isinstance(kernel, Kernel):
@@ -87,6 +93,10 @@ class RKHSFunction(nn.Module):
         if kernel.input_dim is not None and kernel.input_dim != input_dim:
             raise ValueError(f"input_dim={input_dim} but the kernel has d={kernel.input_dim}")
         check_tolerance(backend, atol, tol)
+        if not (isinstance(rtol, int | float) and 0 <= rtol < 1):
+            raise ValueError(f"rtol must be a number in [0, 1), got {rtol!r}")
+        if rtol > 0 and (atol > 0 or tol > 0):
+            raise ValueError(f"give one of atol, tol and rtol, got {atol}, {tol}, {rtol}")
         if backend in ("tree", "grid") and not tree_supports(kernel):
             raise ValueError(
                 f"backend={backend!r} needs a stationary kernel, got {type(kernel).__name__}"
@@ -96,6 +106,7 @@ class RKHSFunction(nn.Module):
         self.kernel = kernel.to(device)
         self.block = int(block)
         self.backend, self.atol, self.tol = backend, float(atol), float(tol)
+        self.rtol = float(rtol)
         self.last_backend: str | None = None
         # the last index (tree or grid) with its backend and a copy of the terms it was built on:
         # rebuilt whenever the terms differ, however they were written (our methods,
@@ -149,6 +160,7 @@ class RKHSFunction(nn.Module):
             backend=self.backend,
             atol=self.atol,
             tol=self.tol,
+            rtol=self.rtol,
         )
 
     # ------------------------------------------------------------- evaluation
@@ -170,7 +182,7 @@ class RKHSFunction(nn.Module):
         c, a = self.active_centres, self.active_coefficients
         self.last_backend = name = pick(
             self.backend, self.kernel, c.shape[0], flat.shape[0], self.input_dim,
-            c.device, self.atol > 0 or self.tol > 0,
+            c.device, self.atol > 0 or self.tol > 0 or self.rtol > 0,
         )  # fmt: skip
         if name == "dense":
             out = make_sum(name, self.kernel, c, a, 0.0, 0.0, self.block)(flat)
@@ -182,8 +194,7 @@ class RKHSFunction(nn.Module):
                 or t[1].shape != c.shape
                 or not (torch.equal(t[1], c) and torch.equal(t[2], a))
             ):
-                index = make_sum(name, self.kernel, c, a, self.atol, self.tol, self.block)
-                t = self._index = (name, c.clone(), a.clone(), index)
+                t = self._index = (name, c.clone(), a.clone(), self._build(name, c, a, flat))
             out = t[3](flat)
         if not torch.isfinite(out).all():  # finite terms and inputs: the arithmetic overflowed
             raise FloatingPointError(
@@ -192,6 +203,24 @@ class RKHSFunction(nn.Module):
                 "inputs need float64 or normalised observations"
             )
         return out.reshape(*y.shape[:-1], self.output_dim)
+
+    def _build(
+        self, name: str, c: Tensor, a: Tensor, queries: Tensor
+    ) -> Callable[[Tensor], Tensor]:
+        """The index of the terms (c, a) for backend ``name``: at the tolerance given, or (with
+        ``rtol``) at the loosest one whose relative RMS error on a sample of these queries is
+        within rtol (``kernel_sum.accuracy.tolerance_for``; exact where none is), kept until
+        the terms change."""
+        if self.rtol == 0:
+            return make_sum(name, self.kernel, c, a, self.atol, self.tol, self.block)
+
+        def build(tol: float) -> Callable[[Tensor], Tensor]:
+            return make_sum(name, self.kernel, c, a, 0.0, tol, self.block)
+
+        met = tolerance_for(self.kernel, c, a, queries, self.rtol, build)
+        if met.built is None:
+            return make_sum("dense", self.kernel, c, a, 0.0, 0.0, self.block)
+        return met.built
 
     def inner(self, other: RKHSFunction) -> Tensor:
         """<f, g>_H = sum_j b_j . f(c'_j), a scalar tensor; exact whatever the backend."""

@@ -134,6 +134,7 @@ def make_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
         backend=cfg.policy.backend,
         atol=cfg.policy.atol,
         tol=cfg.policy.tol,
+        rtol=cfg.policy.rtol,
         device=cfg.device,
     )
 

@@ -119,8 +119,9 @@ class PolicyConfig:
     onto [-1, 1]^d, unbounded dimensions raw) | auto (the same, unbounded dimensions from the
     first batch's statistics: ``ObservationNormalizer.fit_``) | none;
     ``parametric_hidden``: hidden sizes of an MLP added to f (empty: none); ``backend``:
-    dense | tree | grid | auto kernel sums, within ``atol`` per unit of sum |a_i| or ``tol`` in
-    f's own units (one of them; see ``RKHSFunction``);
+    dense | tree | grid | auto kernel sums, within ``atol`` per unit of sum |a_i|, ``tol`` in
+    f's own units, or a relative RMS error ``rtol`` met on the data (one of them; see
+    ``RKHSFunction``);
     ``mean_bound``: the Gaussian head's pre-tanh mean is c tanh(f / c) (null: f)."""
 
     head: str = "auto"
@@ -133,6 +134,7 @@ class PolicyConfig:
     backend: str = "dense"
     atol: float = 1e-4
     tol: float = 0.0
+    rtol: float = 0.0
 
 
 @dataclass
@@ -333,6 +335,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "policy.parametric_lr": (0, INF, False, False),
     "policy.atol": (0, 1, True, False),
     "policy.tol": (0, INF, True, False),
+    "policy.rtol": (0, 1, True, False),
     "algorithm.iterations": (0, 1e9, False, True),
     "algorithm.gamma": (0, 1, True, True),
     "algorithm.entropy_coef": (0, INF, True, False),
@@ -498,9 +501,10 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choices("policy.backend", p.backend, ("dense", "tree", "grid", "auto"))
     if p.backend in ("tree", "grid") and not tree_supports(kernel):
         raise ValueError(f"policy.backend={p.backend} cannot sum {kernel!r} (no compiled profile)")
-    if p.atol > 0 and p.tol > 0:
+    if sum(t > 0 for t in (p.atol, p.tol, p.rtol)) > 1:
         raise ValueError(
-            f"policy.atol={p.atol} and policy.tol={p.tol}: give one tolerance (set the other to 0)"
+            f"policy.atol={p.atol}, policy.tol={p.tol} and policy.rtol={p.rtol}: give one "
+            "tolerance (set the others to 0)"
         )
     _choices("algorithm.name", a.name, LEARNERS.names())
     _choices("algorithm.returns", a.returns, RETURNS)
