@@ -28,7 +28,7 @@ from kernel_rl.run.loop import run
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
 GROUPS = ["env", "kernel", "policy", "algorithm", "algorithm/step", "algorithm/direction",
-          "critic", "compression", "collector", "logger", "debug"]  # fmt: skip
+          "critic", "compression", "exploration", "collector", "logger", "debug"]  # fmt: skip
 EXPERIMENTS = sorted(p.stem for p in (CONFIGS / "experiment").glob("*.yaml"))
 
 
