@@ -128,3 +128,36 @@ def test_bad_estimator_arguments_are_refused(make, message):
 def test_missing_keys_are_named():
     with pytest.raises(KeyError, match="reward"):
         Returns(0.9)(batch().exclude(("next", "reward")))
+
+
+def test_the_critic_is_evaluated_once_per_distinct_observation():
+    """A next observation equal to the row's following observation takes that one's value; the
+    others (here: an episode's last, whose next observation is not the reset one) are
+    evaluated on their own, and every value is the critic's at its own observation."""
+    seen = []
+
+    class Counted(nn.Module):
+        def forward(self, observation):
+            seen.append(observation.reshape(-1, 1).shape[0])
+            return 3 * observation + observation**2
+
+    critic = TensorDictModule(Counted(), in_keys=["observation"], out_keys=["state_value"])
+    td = batch()
+    td["next", "observation"][:, :-1] = td["observation"][:, 1:]  # exactly (not 0.1 + 0.1)
+    td["next", "observation"][0, 1] = 5.0  # a terminal state, not the reset observation after it
+    out = CriticAdvantage(critic, GAMMA, estimator="gae", lmbda=0.5)(td.clone())
+    assert seen == [8, 3]  # the 8 observations, then 3 next ones: (0, 1) and each row's last
+    direct = lambda y: 3 * y + y**2  # noqa: E731
+    v, v_next = direct(td["observation"][..., 0]), direct(td["next", "observation"][..., 0])
+    reward, done = td["next", "reward"][..., 0], td["next", "done"][..., 0]
+    terminated = td["next", "terminated"][..., 0]
+    # GAE by hand: delta_t = r_t + gamma V(y'_t) (1 - terminated) - V(y_t), lambda-discounted
+    # within each episode (a done ends the sum), the row's end bootstrapped by V(y'_t)
+    delta = reward + GAMMA * v_next * (~terminated) - v
+    adv = torch.zeros_like(delta)
+    for r in range(2):
+        running = 0.0
+        for t in reversed(range(4)):
+            running = delta[r, t] + (0.0 if done[r, t] or t == 3 else GAMMA * 0.5 * running)
+            adv[r, t] = running
+    torch.testing.assert_close(out["advantage"][..., 0], adv)

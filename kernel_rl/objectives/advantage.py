@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
@@ -270,13 +270,25 @@ class CriticAdvantage(Returns):
         return [*super().in_keys, self.keys.observation, ("next", self.keys.observation)]
 
     def _critic_values(self, b: Batch) -> tuple[Tensor, Tensor]:
-        """V(y_t), V(y_{t+1}) as [R, T] float64."""
+        """V(y_t), V(y_{t+1}) as [R, T] float64. The critic is evaluated once per distinct
+        point: a next observation that is the row's following observation (every step but an
+        episode's last) takes that one's value, so only the episodes' last next observations
+        are evaluated on their own (about half the kernel sums of evaluating both)."""
         k = self.keys
         nxt = _get(b.td, ("next", k.observation), "next observation, for the critic")
         obs = _get(b.td, k.observation, "observation")
-        value = self.critic(b.td.empty().set(k.observation, obs))[k.value]
-        next_value = self.critic(b.td.empty().set(k.observation, nxt))[k.value]
-        return value.reshape(b.shape).double(), next_value.reshape(b.shape).double()
+        shape = (*b.shape, obs.shape[-1])
+        obs, nxt = obs.reshape(shape), nxt.reshape(shape)
+        value = self.critic(b.td.empty().set(k.observation, obs))[k.value].reshape(b.shape)
+        own = torch.ones(b.shape, dtype=torch.bool, device=obs.device)
+        own[:, :-1] = (nxt[:, :-1] != obs[:, 1:]).any(-1)  # not the row's next observation
+        next_value = torch.empty_like(value)
+        next_value[:, :-1] = value[:, 1:]
+        if bool(own.any()):
+            rest = nxt[own]
+            td = TensorDict({k.observation: rest}, batch_size=[rest.shape[0]], device=rest.device)
+            next_value[own] = self.critic(td)[k.value].reshape(-1).to(value.dtype)
+        return value.double(), next_value.double()
 
     def _bootstrap(self, b: Batch) -> Tensor:
         self._values = self._critic_values(b)
