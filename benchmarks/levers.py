@@ -20,6 +20,7 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -30,12 +31,13 @@ ROOT = Path(__file__).resolve().parents[1]
 BUDGETS = (48_000, 96_000, 144_000)
 
 
-def schedule(env: str) -> tuple[int, int]:
-    """(iterations, eval.every) of a run on the env group ``configs/env/<env>.yaml``: evaluated
-    about every ``BUDGETS[0]`` env steps (at least every iteration), ``len(BUDGETS)`` times."""
+def schedule(env: str, overrides: Sequence[str] = ()) -> tuple[int, int]:
+    """(iterations, eval.every) of a run on the env group ``configs/env/<env>.yaml`` with
+    ``overrides`` (which may change the env steps of an iteration): evaluated about every
+    ``BUDGETS[0]`` env steps (at least every iteration), ``len(BUDGETS)`` times."""
     from kernel_rl.run.config import compose_config
 
-    cfg = compose_config([f"env={env}"])
+    cfg = compose_config([f"env={env}", *overrides])
     every = max(1, BUDGETS[0] // (int(cfg.env.batch_size) * int(cfg.env.max_steps)))
     return every * len(BUDGETS), every
 
@@ -89,8 +91,11 @@ def main() -> None:
     envs, seeds = args.envs.split(","), [int(s) for s in args.seeds.split(",")]
     settings = {"off": args.off, "on": args.on}
     # composed here: Hydra's global state is not thread-safe
-    plans = {e: (args.iterations,) * 2 if args.iterations else schedule(e) for e in envs}
-    jobs = [(e, n, o, s, *plans[e]) for e in envs for n, o in settings.items() for s in seeds]
+    plans = {
+        (e, n): (args.iterations,) * 2 if args.iterations else schedule(e, o)
+        for e in envs for n, o in settings.items()
+    }  # fmt: skip
+    jobs = [(e, n, o, s, *plans[e, n]) for e in envs for n, o in settings.items() for s in seeds]
     start = time.perf_counter()
     with ThreadPoolExecutor(args.jobs) as pool:  # each job is its own process
         dirs = list(pool.map(lambda j: run_one(out, *j), jobs))

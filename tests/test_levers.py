@@ -16,3 +16,5 @@ def test_each_env_is_evaluated_at_about_the_budgets():
         if per_iteration is not None:
             assert every * per_iteration <= levers.BUDGETS[0] < (every + 1) * per_iteration
     assert levers.schedule("mountain_car") == (3, 1)  # 102,400 steps an iteration: every one
+    # a setting that changes the steps of an iteration gets its own schedule (4 x 999 steps)
+    assert levers.schedule("mountain_car_continuous", ["env.batch_size=4"]) == (36, 12)
