@@ -73,6 +73,8 @@ def returns(run_dir: Path) -> dict[int, float]:
 
 
 def main() -> None:
+    from suite import code_commit  # this script's folder is on the path
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("lever", help="a name for the lever (the output's file name)")
     parser.add_argument("--off", nargs="*", default=[], help="overrides of the lever off")
@@ -103,7 +105,7 @@ def main() -> None:
         f"# Lever `{args.lever}`: on `{' '.join(args.on)}`, off `{' '.join(args.off) or '(defaults)'}`",
         "",
         f"`python benchmarks/levers.py {' '.join(sys.argv[1:])}` ({time.strftime('%Y-%m-%d')}; "
-        f"training seeds {args.seeds}; greedy return of 20 episodes; "
+        f"code {code_commit()}; training seeds {args.seeds}; greedy return of 20 episodes; "
         f"{(time.perf_counter() - start) / 60:.1f} min for the runs not already there)",
         "",
         "| env | lever | env steps: each seed's return (mean) |",
