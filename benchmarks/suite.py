@@ -12,7 +12,8 @@ Learners:
 - ``kernel_rl``: the defaults, only the env chosen (``python train.py env=<group>``) and the
   iterations set by the budget;
 - ``kernel_rl_tuned``: a per-task config where the repo has one (the paper's Mountain Car:
-  ``experiment=mountain_car_paper``, whose settings were chosen on seeds 0-9);
+  ``experiment=mountain_car_paper``, whose settings were chosen on seeds 0-9;
+  MountainCarContinuous-v0: the exploration bonus, chosen on seeds 0-4);
 - ``ppo``, and ``sac`` for continuous actions (to at most 50k env steps: ``MAX_BUDGET``):
   Stable-Baselines3 with rl-zoo3's hyperparameters for the task, read from the installed rl-zoo3 (``zoo_hyperparams``; where it has no entry, a
   borrowed one, named in the report). Observation normalisation (``normalize``) is applied to
@@ -149,7 +150,11 @@ def tasks() -> dict[str, Task]:
 
 
 #: kernel_rl configs per task beyond the defaults, each tuned on training seeds 0-9 only
-TUNED = {"paper Mountain Car": ["experiment=mountain_car_paper"]}
+#: (MountainCarContinuous-v0's exploration bonus on seeds 0-4: reports/levers/bonus_4_copies.md)
+TUNED = {
+    "paper Mountain Car": ["experiment=mountain_car_paper"],
+    "MountainCarContinuous-v0": ["exploration=density", "exploration.scale=1.0"],
+}
 LEARNERS = ("kernel_rl", "kernel_rl_tuned", "ppo", "sac")
 PEERS = ("ppo", "sac")
 

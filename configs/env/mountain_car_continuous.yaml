@@ -1,5 +1,8 @@
 name: MountainCarContinuous-v0
-batch_size: 16
+# 4 copies: 36 iterations of 4 x 999 steps in 144k env steps; 16 copies gave 9 (greedy return
+# at 144k on training seeds 0-2: 16 copies -20 / -1 / -3, 4 copies 90 / 63 / 91; seeds 3-4:
+# -83 / 92; reports/levers/bonus_4_copies.md, reports/levers/bonus.md)
+batch_size: 4
 max_steps: 999
 options: {}
 eval_options: {}
