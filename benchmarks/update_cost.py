@@ -8,7 +8,8 @@ train.py``, or the config the overrides give), each iteration's seconds split in
 (``time/*`` metrics: collect, critic, gradient, direction, step, compression, eval), and the
 update's seconds (everything but collection and evaluation) divided by the seconds of one float64
 ``X.T @ X`` of the same N x B design (N visited steps per batch, B the basis size), timed in the
-same process: the update's unavoidable arithmetic is about that product (the critic's normal
+same process right after each update (the host's speed drifts: one timing at the end ranged
+0.57-1.10 s between two runs on the same host): the update's unavoidable arithmetic is about that product (the critic's normal
 equations and the natural direction's Fisher term are each one). It also prints the error of the
 design's float32 Gram against float64's there.
 
@@ -104,18 +105,23 @@ def roofline(overrides: list[str]) -> dict:
             f"threads={torch.get_num_threads()}", "plots=false", "logger.progress=false",
             "eval.stop_near_optimal=false",
         ]))  # fmt: skip
+        n = int(cfg.env.batch_size) * int(cfg.env.max_steps)
+        grams: list[float] = []  # timed right after each update: the host's speed drifts
+
+        def after(actor, state) -> None:
+            grams.append(gram_seconds(n, int(state.history[-1]["train/basis_size"])))
+
         states = []
-        run(cfg, on_iteration=lambda actor, state: states.append(state))
+        run(cfg, on_iteration=lambda actor, state: (states.append(state), after(actor, state)))
     history = states[-1].history
-    n = int(cfg.env.batch_size) * int(cfg.env.max_steps)
     b = int(history[-1]["train/basis_size"])
-    gram = gram_seconds(n, b)
     rows = []
-    for h in history:
+    for h, gram in zip(history, grams, strict=True):
         phases = {p: float(h.get(f"time/{p}_s", 0.0)) for p in PHASES}
         update = float(h["time/update_s"])
         rows.append({"iteration": h["iteration"], "update_s": update, "phases_s": phases,
-                     "ratio": update / gram})  # fmt: skip
+                     "gram_s": gram, "ratio": update / gram})  # fmt: skip
+    gram = sorted(grams)[len(grams) // 2]
     return {"overrides": overrides, "N": n, "B": b, "gram_s": gram, "iterations": rows,
             "ratio_median": sorted(r["ratio"] for r in rows)[len(rows) // 2],
             "float32_gram_rel_error": float32_gram_error(n, b, 0.1)}  # fmt: skip
@@ -123,11 +129,12 @@ def roofline(overrides: list[str]) -> dict:
 
 def print_roofline(r: dict) -> None:
     print(f"roofline: {' '.join(r['overrides']) or 'python train.py'}; N = {r['N']:,}, "
-          f"B = {r['B']}; one float64 X.T @ X: {r['gram_s']:.2f} s", flush=True)  # fmt: skip
+          f"B = {r['B']}; one float64 X.T @ X (median): {r['gram_s']:.2f} s", flush=True)  # fmt: skip
     for row in r["iterations"]:
         split = ", ".join(f"{p} {s:.2f}" for p, s in row["phases_s"].items() if s > 0)
         print(f"  iteration {row['iteration']}: update {row['update_s']:.2f} s = "
-              f"{row['ratio']:.1f}x the Gram ({split} s)", flush=True)  # fmt: skip
+              f"{row['ratio']:.1f}x the Gram timed after it ({row['gram_s']:.2f} s; {split} s)",
+              flush=True)  # fmt: skip
     print(f"  median update / Gram: {r['ratio_median']:.1f}x; the design's float32 Gram against "
           f"float64's at this N x B: relative error {r['float32_gram_rel_error']:.1e}",
           flush=True)  # fmt: skip

@@ -18,12 +18,13 @@ def test_each_learner_of_the_scaling_table_updates():
         assert torch.isfinite(values).all()
 
 
-def test_the_roofline_splits_each_update_and_divides_it_by_one_gram(tmp_path):
+def test_the_roofline_splits_each_update_and_divides_it_by_the_gram_timed_after_it(tmp_path):
     r = update_cost.roofline(["debug=tiny"])
     assert r["N"] == 4 * 60 and r["B"] > 0 and r["gram_s"] > 0
     assert len(r["iterations"]) == update_cost.ITERATIONS
+    assert r["gram_s"] == sorted(row["gram_s"] for row in r["iterations"])[1]  # the median
     for row in r["iterations"]:
-        assert row["ratio"] == row["update_s"] / r["gram_s"]
+        assert row["gram_s"] > 0 and row["ratio"] == row["update_s"] / row["gram_s"]
         phases = row["phases_s"]
         assert phases["critic"] > 0 and phases["direction"] > 0 and phases["collect"] > 0
         inside = sum(phases[p] for p in ("critic", "gradient", "direction", "step", "compression"))
