@@ -595,7 +595,7 @@ def test_a_non_finite_update_raises_and_keeps_the_last_good_state(tmp_path, trai
 
     step = FunctionalOptimizer.step
 
-    def poisoned(self, gradient, design=None):
+    def poisoned(self, gradient, design=None, anchor=None):
         if self.iteration == 1:
             gradient = gradient.clone()
             gradient["coefficients"][0] = float("nan")
