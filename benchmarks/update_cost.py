@@ -9,8 +9,9 @@ train.py``, or the config the overrides give), each iteration's seconds split in
 update's seconds (everything but collection and evaluation) divided by the seconds of one float64
 ``X.T @ X`` of the same N x B design (N visited steps per batch, B the basis size), timed in the
 same process right after each update (the host's speed drifts: one timing at the end ranged
-0.57-1.10 s between two runs on the same host): the update's unavoidable arithmetic is about that product (the critic's normal
-equations and the natural direction's Fisher term are each one). It also prints the error of the
+0.57-1.10 s between two runs on the same host): the update's unavoidable arithmetic is about
+that product (the critic's normal equations and the natural direction's Fisher term are each
+one). It also prints the error of the
 design's float32 Gram against float64's there.
 
 **Scaling** (then):

@@ -43,8 +43,8 @@ class FunctionalReinforceLoss(LossModule):
     policy mu_b (§5; 1 when ``importance="none"``); with ``importance="per_step"`` each step
     has its own ratio rho_t = mu_f(u_t|y_t) / mu_b(u_t|y_t) instead (PPO's surrogate, unclipped:
     the unbiased gradient of its first-order model, for steps on one batch within a trust
-    region). The coefficient beta_t = rho w_t d log mu / d f(y_t) / n comes from autograd on the leaf f(y_t), so it serves
-    every distribution (sigmoid: eq. 1; softmax; Gaussian).
+    region). The coefficient beta_t = rho w_t d log mu / d f(y_t) / n comes from autograd on
+    the leaf f(y_t), so it serves every distribution (sigmoid: eq. 1; softmax; Gaussian).
 
     As in torchrl's losses, the advantage is read from the input when present and computed by
     ``value_estimator`` otherwise; ``make_value_estimator`` replaces the estimator (the
@@ -56,8 +56,9 @@ class FunctionalReinforceLoss(LossModule):
     parametric part and the Gaussian log-std), ``loss_critic`` (with a critic: the mean squared
     error to the value target, differentiable for an MLP), ``entropy`` (the mean entropy),
     ``num_trajectories``, ``return_mean`` (mean discounted r(tau)), ``ess`` (effective sample
-    size of rho: of the trajectories' weights, or of the steps' with ``per_step``), and two sample tables: ``gradient`` [N] with ``centres`` [N, d],
-    ``coefficients`` [N, A], ``values`` [N, A] (the head's input f(y_t) + parametric part),
+    size of rho: of the trajectories' weights, or of the steps' with ``per_step``), and two
+    sample tables: ``gradient`` [N] with ``centres`` [N, d], ``coefficients`` [N, A],
+    ``values`` [N, A] (the head's input f(y_t) + parametric part),
     ``action``, ``weight`` [N] (the surrogate's sample weight rho w_t / n) and ``scale`` [N]
     (1 / n), which ``FunctionalOptimizer`` reads; and ``critic`` [N] with ``observation`` and
     ``value_target`` [N, 1].

@@ -5,10 +5,11 @@ runs its callbacks; what an algorithm does with a batch is its learner's:
 
 - ``BatchLearner`` (``algorithm=batch``, §3): judge the last step by this batch's returns (the
   adaptive trust region; with ``reject_worse``, undo a step that made things worse, and stop
-  there), add any exploration bonus to the batch's rewards, fit the critic, form the functional gradient of the batch (and of the stored
-  batches, importance-weighted), step f and any parametric part, store the batch; the seconds
-  of each phase are ``time/<phase>_s`` metrics (critic, gradient, direction, step,
-  compression, parametric);
+  there), add any exploration bonus to the batch's rewards, fit the critic, form the
+  functional gradient of the batch (and of the stored batches, importance-weighted), step f
+  and any parametric part (``algorithm.epochs`` times, each step re-solved on the batch),
+  store the batch; the seconds of each phase are ``time/<phase>_s`` metrics (critic,
+  gradient, direction, step, compression, parametric; the optimizer's of its last step);
 - ``OnlineLearner`` (``algorithm=online``, Algorithm 1): run GPOMDP's eligibility traces over
   the batch's steps, then step f along the estimate; episodes carry over from batch to batch.
 
