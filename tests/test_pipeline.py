@@ -859,20 +859,13 @@ def test_spread_lengthscales_follow_the_data_within_the_box():
 def test_auto_lengthscales_are_set_by_the_first_batch_and_kept_on_resume(tmp_path, train_cfg):
     """kernel.lengthscale=auto: after the first batch the policy's and the kernel critic's ARD
     lengthscales are the spread ones (narrower than fill in Mountain Car's barely visited
-    velocity, within the box); a resumed run keeps them."""
+    velocity, within the box), and so are the exploration bonus's; a resumed run keeps them
+    (the bonus's came back as the config's placeholder before they were checkpointed)."""
     from kernel_rl.run.config import fill_lengthscale
 
-    run(validate(train_cfg("kernel.lengthscale=auto", "algorithm.iterations=1", run="a")))
-    run(
-        validate(
-            train_cfg(
-                "kernel.lengthscale=auto",
-                "algorithm.iterations=2",
-                f"resume={tmp_path / 'a'}",
-                run="b",
-            )
-        )
-    )
+    auto = ["kernel.lengthscale=auto", "exploration=density"]
+    run(validate(train_cfg(*auto, "algorithm.iterations=1", run="a")))
+    run(validate(train_cfg(*auto, "algorithm.iterations=2", f"resume={tmp_path / 'a'}", run="b")))
     scales = {}
     for name in ("a", "b"):
         ckpt = load_checkpoint(tmp_path / name)
@@ -882,6 +875,8 @@ def test_auto_lengthscales_are_set_by_the_first_batch_and_kept_on_resume(tmp_pat
         critic = [v for k, v in ckpt["critic"].items() if k.endswith("kernel.lengthscale")]
         assert len(policy) == len(critic) == 1
         torch.testing.assert_close(policy[0], critic[0])
+        bonus = ckpt["optimizers"]["exploration"]["kernel"]["lengthscale"]  # the bonus's too
+        torch.testing.assert_close(policy[0], bonus.to(policy[0]))
         scales[name] = policy[0]
     fill = fill_lengthscale(compose_config([]).algorithm.basis_size, 2)
     assert scales["a"].shape == (2,) and (scales["a"] <= fill).all() and (scales["a"] < fill).any()

@@ -89,10 +89,13 @@ class DensityBonus:
             self.seen += tail.shape[0]
 
     def state_dict(self) -> dict:
+        """The kept states, the count, the generator and the kernel's buffers (lengthscales the
+        first batch may have set: ``kernel.lengthscale=auto``)."""
         return {
             "points": None if self.points is None else self.points.cpu(),
             "seen": self.seen,
             "generator": self.generator.get_state(),
+            "kernel": {k: v.cpu() for k, v in self.kernel.state_dict().items()},
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -100,6 +103,7 @@ class DensityBonus:
         self.points = None if points is None else points.to(self.device)
         self.seen = int(state["seen"])
         self.generator.set_state(state["generator"])
+        self.kernel.load_state_dict(state["kernel"])
 
     def __repr__(self) -> str:
         return f"DensityBonus(scale={self.scale}, memory={self.memory}, seen={self.seen})"

@@ -270,7 +270,8 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
             f"{'; '.join(changes)}. Resume with the checkpoint's values, or pass "
             "resume_allow_changes=true to train on with the new ones"
         )
-    kernels = [parts.actor, parts.critic]
+    bonus = None if parts.bonus is None else torch.nn.ModuleDict({"kernel": parts.bonus.kernel})
+    kernels = [parts.actor, parts.critic, bonus]
     # the new config's kernel parameters, unless the first batch set them (``auto``)
     fitted = cfg.kernel.get("lengthscale") == AUTO
     fresh = [None if m is None or fitted else _kernel_state(m) for m in kernels]
@@ -283,9 +284,6 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
             f"resume={cfg.resume}: the checkpoint's policy or critic does not fit this config "
             f"(another env or policy shape): {str(err).splitlines()[-1].strip()}"
         ) from None
-    for module, state in zip(kernels, fresh, strict=True):
-        if module is not None and state:  # the new config's kernel parameters
-            module.load_state_dict(state, strict=False)
     for name, opt in optimizers(parts).items():
         if name in ("snapshot", "exploration") and name not in ckpt["optimizers"]:
             continue  # files written before step rejection existed, or a bonus added on resume
@@ -293,6 +291,9 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
         opt.load_state_dict(ckpt["optimizers"][name])
         for group, lr in zip(getattr(opt, "param_groups", []), lrs, strict=True):
             group["lr"] = lr  # the configured learning rate, not the checkpoint's
+    for module, state in zip(kernels, fresh, strict=True):  # after the bonus's own state
+        if module is not None and state:  # the new config's kernel parameters
+            module.load_state_dict(state, strict=False)
     if ckpt["generator"] is not None:
         parts.generator.set_state(ckpt["generator"])
     for old in ckpt["replay"]:
