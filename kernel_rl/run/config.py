@@ -145,8 +145,8 @@ class AlgorithmConfig:
     (``algorithm/direction=vanilla | natural``); ``basis``: a registered ``Basis`` name (samples:
     g itself, O(N^2) | batch: ``basis_size`` random visited points | landmarks: k-means++
     seeding of the visited points | grid | auto: grid for d <= 3); ``step``: a ``StepRule``
-    (``algorithm/step=<name>``, its arguments under ``algorithm.step``); ``reject_worse``: undo a step after which the batch's return fell by
-    more than one standard error. ``epochs``: trust-region steps per batch (the function-space
+    (``algorithm/step=<name>``, its arguments under ``algorithm.step``); ``reject_worse``:
+    undo a step after which the batch's return fell by more than one standard error. ``epochs``: trust-region steps per batch (the function-space
     analogue of PPO's epochs: each after the first re-solves the direction on the batch with
     per-step importance ratios, within the step's radius and, from the policy the batch's first
     step started from, within ``max_total_kl``; needs a KL step and ``importance=per_step``).
