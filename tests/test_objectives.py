@@ -739,6 +739,36 @@ def test_kernel_critic_refit_reuses_its_design_and_reports_the_true_error():
     assert mse == pytest.approx(direct, rel=1e-6) and mse > 1e-4  # an error it really made
 
 
+def test_kernel_critic_values_at_its_held_design_equal_the_kernel_sum():
+    """At the samples of the fit's held design V is the design's product with the coefficients
+    (no kernel sum); elsewhere, after the design is gone, or after a refit on a new basis, the
+    kernel sum. Both give the same values."""
+    from kernel_rl.objectives import KernelRidgeCritic
+
+    x = torch.rand(400, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    critic = KernelRidgeCritic(RBFKernel(0.4), 2, ridge=1e-4, budget=50)
+    design = Design(critic.function.kernel, x.double(), x[:50].double(), hold=True,
+                    products=torch.float64)  # fmt: skip
+    critic.fitter(x, design=design)(torch.sin(3 * x[:, 0]))
+    module = critic.module
+    assert module.design() is design
+    td = TensorDict({"observation": x.reshape(20, 20, 2)}, [20, 20])
+    shortcut = critic(td.clone())["state_value"]
+    exact = critic.function(x.double()).reshape(20, 20, 1).to(shortcut.dtype)
+    torch.testing.assert_close(shortcut, exact, rtol=1e-6, atol=1e-9)
+    other = x.flip(0)  # other points: the kernel sum
+    torch.testing.assert_close(
+        critic(TensorDict({"observation": other}, [400]))["state_value"],
+        critic.function(other.double()).to(shortcut.dtype),
+    )
+    calls = []
+    design.apply = lambda *a, **k: calls.append(1)  # the shortcut would call this
+    critic.function.assign_(x[50:90].double(), torch.ones(40, 1, dtype=torch.float64))
+    critic(td.clone())  # the centres moved: not the design's basis any more
+    del design
+    assert module.design() is None and not calls
+
+
 def test_loss_reads_the_advantage_in_its_input_and_make_value_estimator_replaces_it():
     from kernel_rl.objectives import MeanBaseline, Returns
 

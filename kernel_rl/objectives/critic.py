@@ -9,6 +9,7 @@ targets, which the kernel critic makes cheap after its first call.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable
 from typing import cast
 
@@ -93,12 +94,31 @@ class MLPCritic(ValueOperator):
 
 
 class _KernelValue(nn.Module):
+    """V = function(normalizer(observation)); at the samples of the last fit's held design
+    (whose basis is the function's centres) V is that design's ``apply`` of the coefficients,
+    one matrix product where a kernel sum evaluates the N x B kernels again. The design is
+    weakly referenced: it lives as long as the update that made it."""
+
     def __init__(self, function: RKHSFunction, normalizer: ObservationNormalizer):
         super().__init__()
         self.function, self.normalizer = function, normalizer
+        self.design: Callable[[], Design | None] = lambda: None
 
     def forward(self, observation: Tensor) -> Tensor:
-        return self.function(self.normalizer(observation)).to(observation.dtype)
+        z = self.normalizer(observation)
+        phi, f = self.design(), self.function
+        if phi is not None and self._fits(phi, z):
+            value = phi.apply(f.active_coefficients).reshape(*z.shape[:-1], 1)
+            return value.to(observation.dtype)
+        return f(z).to(observation.dtype)
+
+    def _fits(self, phi: Design, z: Tensor) -> bool:
+        centres = self.function.active_centres
+        return (
+            centres.shape == phi.basis.shape
+            and torch.equal(centres.double(), phi.basis)
+            and phi.matches(self.function.kernel, z.reshape(-1, z.shape[-1]))
+        )
 
 
 class KernelRidgeCritic(TensorDictModule):
@@ -205,6 +225,7 @@ class KernelRidgeCritic(TensorDictModule):
             assert cross is not None
             alpha = torch.linalg.lu_solve(normal["lu"], normal["pivots"], cross / n)
             self.function.assign_(phi.basis, alpha)
+            cast(_KernelValue, self.module).design = weakref.ref(phi) if phi.held else lambda: None
             # ||Phi alpha - y||^2 = y^T y - 2 alpha^T Phi^T y + alpha^T Phi^T Phi alpha
             sse = (
                 (y * y).sum() - 2 * (alpha * cross).sum() + (alpha * (normal["gram"] @ alpha)).sum()

@@ -51,7 +51,7 @@ def safe32(x: Tensor) -> Tensor:
         return x.float()
     z = x.float()  # cast first: the floor's passes then read half the bytes (0.14 s against
     # 0.66 s for a 102,400 x 625 design on two threads); the same values either way
-    return torch.copysign(torch.nn.functional.threshold_(z.abs(), FLOOR, 0.0), z)
+    return torch.copysign(torch.threshold_(z.abs(), FLOOR, 0.0), z)
 
 
 def _hold_limit() -> int:
