@@ -7,6 +7,7 @@ functional gradient is sum_s dJ/df(y_s) k(y_s, .).
 """
 
 import math
+import pickle
 
 import pytest
 import torch
@@ -752,6 +753,7 @@ def test_kernel_critic_values_at_its_held_design_equal_the_kernel_sum():
     critic.fitter(x, design=design)(torch.sin(3 * x[:, 0]))
     module = critic.module
     assert module.design() is design
+    assert pickle.loads(pickle.dumps(critic)).module.design is None  # the reference stays here
     td = TensorDict({"observation": x.reshape(20, 20, 2)}, [20, 20])
     shortcut = critic(td.clone())["state_value"]
     exact = critic.function(x.double()).reshape(20, 20, 1).to(shortcut.dtype)

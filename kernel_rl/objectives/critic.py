@@ -102,11 +102,14 @@ class _KernelValue(nn.Module):
     def __init__(self, function: RKHSFunction, normalizer: ObservationNormalizer):
         super().__init__()
         self.function, self.normalizer = function, normalizer
-        self.design: Callable[[], Design | None] = lambda: None
+        self.design: weakref.ref[Design] | None = None
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "design": None}  # a weak reference does not pickle
 
     def forward(self, observation: Tensor) -> Tensor:
         z = self.normalizer(observation)
-        phi, f = self.design(), self.function
+        phi, f = None if self.design is None else self.design(), self.function
         if phi is not None and self._fits(phi, z):
             value = phi.apply(f.active_coefficients).reshape(*z.shape[:-1], 1)
             return value.to(observation.dtype)
@@ -225,7 +228,7 @@ class KernelRidgeCritic(TensorDictModule):
             assert cross is not None
             alpha = torch.linalg.lu_solve(normal["lu"], normal["pivots"], cross / n)
             self.function.assign_(phi.basis, alpha)
-            cast(_KernelValue, self.module).design = weakref.ref(phi) if phi.held else lambda: None
+            cast(_KernelValue, self.module).design = weakref.ref(phi) if phi.held else None
             # ||Phi alpha - y||^2 = y^T y - 2 alpha^T Phi^T y + alpha^T Phi^T Phi alpha
             sse = (
                 (y * y).sum() - 2 * (alpha * cross).sum() + (alpha * (normal["gram"] @ alpha)).sum()
