@@ -421,7 +421,9 @@ DEFAULT_STEPS_BOUND = 1.1
 def test_default_training_reaches_the_goal_within_10_percent_of_the_optimum(tmp_path):
     """`python train.py` as it is: the greedy policy reaches the goal from (-0.5, 0) within
     1.1 x the optimal 102 steps, in the configured 8 iterations."""
-    train(tmp_path, "logger.progress=false")
+    # the full default run (about 40 s on 2 idle cores): a hang guard, not a speed limit; on a
+    # loaded host it took over 300 s (2026-12-21, two benchmark processes on the 2 cores)
+    train(tmp_path, "logger.progress=false", timeout=1200)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["optimal_steps"] == 102 and summary["iterations"] == 8, summary
     steps = summary["eval_steps_to_goal"]
