@@ -73,6 +73,19 @@ def test_experiments_compose(experiment, critic):
     assert (cfg.algorithm.baseline == "critic") == (critic != "none")
 
 
+@pytest.mark.parametrize("step", options("algorithm/step"))
+def test_the_paper_experiment_keeps_its_radius_and_any_step_rule_replaces_it(step):
+    """experiment=mountain_car_paper was measured at max_kl 0.5 (kl_wide), the default elsewhere
+    is 0.2; another step rule from the command line replaces the experiment's, none of kl's keys
+    leaking into it."""
+    assert compose_config([]).algorithm.step.max_kl == 0.2
+    assert compose_config(["experiment=mountain_car_paper"]).algorithm.step.max_kl == 0.5
+    cfg = validate(compose_config(["experiment=mountain_car_paper", f"algorithm/step={step}"]))
+    assert cfg.algorithm.step == compose_config([f"algorithm/step={step}"]).algorithm.step
+    actor = builders.make_actor(cfg, builders.make_env(cfg, batch_size=2))
+    builders.make_optimizer(cfg, actor, torch.Generator().manual_seed(0))  # the rule is built
+
+
 def train(tmp_path, *overrides, check=True, timeout=300):
     cmd = [sys.executable, str(ROOT / "train.py"), f"hydra.run.dir={tmp_path}", *overrides]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=tmp_path)

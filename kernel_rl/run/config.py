@@ -100,7 +100,7 @@ def kernel_schema() -> dict[str, Any]:
 
 def step_schema() -> dict[str, Any]:
     """``algorithm.step``: a ``StepRule`` by ``_target_`` (``configs/algorithm/step/kl.yaml``)."""
-    return {"_target_": "kernel_rl.optim.KLStep", "max_kl": 0.5, "at_basis": False}
+    return {"_target_": "kernel_rl.optim.KLStep", "max_kl": 0.2, "at_basis": False}
 
 
 def direction_schema() -> dict[str, Any]:
