@@ -22,6 +22,7 @@ from kernel_rl.optim import (
     AdaptiveKLStep,
     FunctionalOptimizer,
     GridBasis,
+    KLDecayStep,
     KLStep,
     NaturalDirection,
     NormStep,
@@ -336,6 +337,37 @@ def test_an_anchor_bounds_the_total_kl_of_several_steps():
         optimizer(actor, "norm", delta=0.1).step(g, anchor=anchor)
 
 
+def test_an_annealed_trust_region_meets_its_shrinking_radius():
+    """kl_decay: the k-th step's measured KL on the batch is max_kl / (1 + k / decay_steps), met
+    from below to the optimizer's tolerance; the radius is logged and survives a state round trip."""
+    from kernel_rl.optim.optimizer import KL_RTOL
+
+    torch.manual_seed(6)
+    actor = make_actor()
+    f, geometry = policy_of(actor).function, HeadGeometry(actor)
+    rule = KLDecayStep(max_kl=0.05, decay_steps=2.0, decay_power=1.0)
+    opt = FunctionalOptimizer(f, geometry, NaturalDirection(1e-3), rule, GridBasis(16))
+    loss = FunctionalReinforceLoss(actor, gamma=1.0)
+    for k in range(4):
+        g = loss(sample_chain(actor, 2000))["gradient"]
+        before = f(g["centres"]).double()
+        stats = opt.step(g)
+        radius = 0.05 / (1 + k / 2.0)
+        measured = float(geometry.kl(before, f(g["centres"]).double()).mean())
+        assert rule.report() == {"max_kl": pytest.approx(radius)}
+        assert radius * (1 - KL_RTOL) <= measured <= radius * (1 + 1e-9), (k, measured)
+        assert stats["kl"] == pytest.approx(measured, rel=1e-6)
+    fresh = KLDecayStep(max_kl=0.05, decay_steps=2.0)
+    fresh.load_state_dict(rule.state_dict())
+    assert fresh.radius == rule.radius
+
+
+@pytest.mark.parametrize("bad", [{"decay_steps": 0.0}, {"decay_power": -1.0}, {"max_kl": 0.0}])
+def test_bad_kl_decay_is_refused(bad):
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        KLDecayStep(**bad)
+
+
 @pytest.mark.parametrize("compressor", [RandomSubset(50), GreedyBasis(50)])
 def test_budget_is_never_exceeded(compressor):
     torch.manual_seed(4)
@@ -359,13 +391,15 @@ def test_step_rules():
     assert rule("norm")(delta=0.5).initial(0, 2.0, 1.0) == pytest.approx(0.25)
     assert rule("norm_decay")(delta=0.5, decay_steps=4).initial(4, 2.0, 1.0) == pytest.approx(0.125)
     assert rule("kl")(max_kl=0.02).initial(0, 1.0, 4.0) == pytest.approx(0.1)
+    assert rule("kl_decay")(max_kl=0.04, decay_steps=2).initial(2, 1.0, 4.0) == pytest.approx(0.1)
     own = [n for n in STEP_RULES.names() if "." not in n]  # (other tests register their own)
     needs = {n: (c.needs_norm, c.needs_fisher, c.adapts) for n, c in zip(
         own, map(STEP_RULES.get, own), strict=True)}  # fmt: skip
     assert needs == {
         "constant": (False, False, False), "decay": (False, False, False),
         "norm": (True, False, False), "norm_decay": (True, False, False),
-        "kl": (False, True, False), "kl_adaptive": (False, True, True),
+        "kl": (False, True, False), "kl_decay": (False, True, False),
+        "kl_adaptive": (False, True, True),
     }  # fmt: skip
     actor = make_actor()
     f = policy_of(actor).function

@@ -19,6 +19,7 @@ from kernel_rl.optim.steps import (
     AdaptiveKLStep,
     ConstantStep,
     DecayStep,
+    KLDecayStep,
     KLStep,
     NormDecayStep,
     NormStep,
@@ -46,5 +47,6 @@ __all__ = [
     "NormStep",
     "NormDecayStep",
     "KLStep",
+    "KLDecayStep",
     "AdaptiveKLStep",
 ]

@@ -11,6 +11,8 @@ quadratic d^T F d and the exact KL of the batch), ``adapts`` (it reads ``observe
   closed form eta = sqrt(2 max_kl / mean_t dv_t^T W_t dv_t) of the quadratic model (dv = d(y_t)),
   corrected on the exact KL of the batch by bisection, then halved until the importance-weighted
   surrogate sum_t w_t mu_new(u_t|y_t) / mu_old(u_t|y_t) does not decrease;
+- ``kl_decay``: the same step within a radius max_kl / (1 + k / decay_steps) ** decay_power at
+  optimizer step k, as ``norm_decay`` shrinks its length: an annealed trust region;
 - ``kl_adaptive``: the same step within a radius r that the outcome of the last step adapts, as
   a classical trust-region method does (Nocedal & Wright, Alg. 4.1, with the measured change of
   the return standing in for its ratio of actual to predicted decrease). Before each step the
@@ -43,6 +45,7 @@ __all__ = [
     "NormStep",
     "NormDecayStep",
     "KLStep",
+    "KLDecayStep",
     "AdaptiveKLStep",
     "STEP_RULES",
 ]
@@ -70,6 +73,13 @@ def _at_least(low: float, **values: float) -> None:
 def decay_factor(iteration: int, decay_steps: float, decay_power: float) -> float:
     """(1 + k / decay_steps) ** -decay_power."""
     return (1 + iteration / decay_steps) ** -decay_power
+
+
+def decay_args(decay_steps: float, decay_power: float) -> tuple[float, float]:
+    """A decay schedule's (decay_steps > 0, decay_power >= 0), checked, as floats."""
+    _positive(decay_steps=decay_steps)
+    _at_least(0, decay_power=decay_power)
+    return float(decay_steps), float(decay_power)
 
 
 class StepRule:
@@ -182,11 +192,9 @@ class DecayStep(StepRule):
         reject_worse: bool = False,
     ):
         super().__init__(reject_worse)
-        _positive(eta=eta, decay_steps=decay_steps)
-        _at_least(0, decay_power=decay_power)
-        self.eta, self.decay_steps, self.decay_power = (
-            float(eta), float(decay_steps), float(decay_power)
-        )  # fmt: skip
+        _positive(eta=eta)
+        self.eta = float(eta)
+        self.decay_steps, self.decay_power = decay_args(decay_steps, decay_power)
 
     def initial(self, iteration: int, norm: float, fisher_quadratic: float) -> float:
         return self.eta * decay_factor(iteration, self.decay_steps, self.decay_power)
@@ -223,9 +231,7 @@ class NormDecayStep(NormStep):
         reject_worse: bool = False,
     ):
         super().__init__(delta, reject_worse)
-        _positive(decay_steps=decay_steps)
-        _at_least(0, decay_power=decay_power)
-        self.decay_steps, self.decay_power = float(decay_steps), float(decay_power)
+        self.decay_steps, self.decay_power = decay_args(decay_steps, decay_power)
 
     def length(self, iteration: int) -> float:
         return self.delta * decay_factor(iteration, self.decay_steps, self.decay_power)
@@ -270,6 +276,29 @@ class KLStep(StepRule):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
         self.radius = float(state.get("radius", self.max_kl))
+
+
+class KLDecayStep(KLStep):
+    """The trust region with the radius max_kl / (1 + k / decay_steps) ** decay_power at
+    optimizer step k."""
+
+    name = "kl_decay"
+
+    def __init__(
+        self,
+        max_kl: float = 0.1,
+        decay_steps: float = 10.0,
+        decay_power: float = 1.0,
+        line_search_steps: int = 10,
+        reject_worse: bool = False,
+        at_basis: bool = False,
+    ):
+        super().__init__(max_kl, line_search_steps, reject_worse, at_basis)
+        self.decay_steps, self.decay_power = decay_args(decay_steps, decay_power)
+
+    def initial(self, iteration: int, norm: float, fisher_quadratic: float) -> float:
+        self.radius = self.max_kl * decay_factor(iteration, self.decay_steps, self.decay_power)
+        return super().initial(iteration, norm, fisher_quadratic)
 
 
 class AdaptiveKLStep(KLStep):
