@@ -6,7 +6,7 @@ epochs, clip, entropy, gamma, learning rate, parallel envs), trained on the pape
 Car (its gymnasium view, the suite's ``paper Mountain Car`` task: mixed starts for training, the
 fixed start for evaluation) for ``BUDGET`` env steps: the env steps the kernel learner
 (``experiment=mountain_car_paper``) needed on its slowest training seed to reach 1.05x the
-optimum (``suite.kernel_budget``: ``reports/reproduce.json``'s ablation, seeds 0-9), the
+optimum (``suite.kernel_budget``: the ablation defaults row's cap, 8 iterations), the
 suite's largest budget on this task. The suite's evaluation
 loop judges each (``suite.evaluate``: the unmodified env, deterministic actions), scored by the
 return discounted at ``GAMMA``: gamma^(steps to the top - 1) for a success, so a faster

@@ -96,15 +96,17 @@ class Task:
 
 
 def kernel_budget(reproduce_json: Path = ROOT / "reports" / "reproduce.json") -> int:
-    """The env steps to near-optimal of the kernel learner's slowest training seed on the
-    paper's Mountain Car (the ablation's defaults row of ``reproduce.json``, seeds 0-9): the
-    largest budget of that task, here and in ``ppo_sweep.py``. ValueError if a seed never got
-    there."""
+    """The largest budget of the paper's Mountain Car, here and in ``ppo_sweep.py``: the env
+    steps of the ablation's defaults row (``reproduce.json``) at its cap, its iterations of
+    ``experiment=mountain_car_paper``'s batch; the kernel learner's slowest training seed needed
+    all of them (seed 1, 8 of 8 iterations, 2026-12-16). Read from the row's cap, not from its
+    seeds, so that the row measured on held-out seeds sets no budget."""
+    from kernel_rl.run.config import compose_config
+
     sections = json.loads(reproduce_json.read_text())["sections"]
     row = next(r for r in sections["ablation"]["data"] if r["name"].endswith("the defaults"))
-    if any(x["near_optimal_iteration"] is None for x in row["seeds"]):
-        raise ValueError("a training seed of the kernel learner never got near-optimal")
-    return max(int(x["env_steps"]) for x in row["seeds"])
+    env = compose_config(["experiment=mountain_car_paper"]).env
+    return int(row["cap"]) * int(env.batch_size) * int(env.max_steps)
 
 
 def _paper_mountain_car() -> Task:

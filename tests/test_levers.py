@@ -10,7 +10,7 @@ import levers  # noqa: E402
 
 
 def test_each_env_is_evaluated_at_about_the_budgets():
-    for env, per_iteration in (("pendulum", 16 * 200), ("cartpole", None), ("acrobot", None)):
+    for env, per_iteration in (("pendulum", 64 * 200), ("cartpole", None), ("acrobot", None)):
         its, every = levers.schedule(env)
         assert its == every * len(levers.BUDGETS)
         if per_iteration is not None:

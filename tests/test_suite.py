@@ -183,16 +183,16 @@ def test_the_ppo_sweep_picks_the_best_mean_and_the_kernel_budget_is_read(tmp_pat
     runs[f"{names[2]}|1"] = record(0.4)
     assert ppo_sweep.best_setting(runs, names, [0, 1]) == names[1]  # mean 0.5
     assert ppo_sweep.steps_of(ppo_sweep.GAMMA**102) == "103" and ppo_sweep.steps_of(0.0) == "—"
-    rows = [{"name": "x: the defaults", "seeds": [
+    rows = [{"name": "x: the defaults", "cap": 8, "seeds": [
         {"near_optimal_iteration": 5, "env_steps": 2048000},
-        {"near_optimal_iteration": 8, "env_steps": 3276800}]}]  # fmt: skip
+        {"near_optimal_iteration": None, "env_steps": 3276800}]}]  # fmt: skip
     path = tmp_path / "reproduce.json"
     path.write_text(json.dumps({"sections": {"ablation": {"data": rows}}}))
-    assert suite.kernel_budget(path) == 3276800
-    rows[0]["seeds"][0]["near_optimal_iteration"] = None
+    assert suite.kernel_budget(path) == 8 * 1024 * 400  # the cap's env steps, whatever the seeds
+    rows[0]["cap"] = 4
     path.write_text(json.dumps({"sections": {"ablation": {"data": rows}}}))
-    with pytest.raises(ValueError, match="never got near-optimal"):
-        suite.kernel_budget(path)
+    assert suite.kernel_budget(path) == 4 * 1024 * 400
+    assert suite.kernel_budget() == 3276800  # the committed report's row
 
 
 def test_suites_sharing_a_store_merge_and_stale_runs_rerun(tmp_path):
