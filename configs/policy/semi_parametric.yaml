@@ -10,3 +10,5 @@ backend: dense     # dense | tree | grid | auto (kernel sums, §3.2)
 atol: 1.0e-04     # allowed error per unit of sum|a| (tree, grid, auto; dense is exact)
 tol: 0.0          # or: allowed absolute error in f (then set atol=0)
 rtol: 0.0         # or: a relative RMS error of f to meet on the data (then set atol=0)
+noise: white      # white | function (state-dependent: a random function of the state per env copy and batch)
+noise_features: 256  # random Fourier features of each noise function

@@ -143,6 +143,32 @@ class StationaryKernel(Kernel):
     #: the name of this profile in the kd-tree's compiled set, or None (no tree support)
     tree_profile: str | None = None
 
+    #: whether ``spectral_sample`` exists, and the degrees of freedom of its multivariate t
+    #: (None: a Gaussian)
+    has_spectral_sampler: bool = False
+    spectral_dof: float | None = None
+
+    def spectral_sample(self, n: int, dim: int, generator: torch.Generator | None = None) -> Tensor:
+        """n frequencies omega [n, dim] of the kernel's spectral measure (Bochner's theorem), in
+        the scaled inputs' units: profile(||delta / lengthscale||) = E cos(omega . delta /
+        lengthscale). Random Fourier features cos(omega . x / lengthscale + b), b ~ U[0, 2 pi),
+        then have inner products whose mean is k (Rahimi & Recht, 2007). RBF: omega ~ N(0, I);
+        Matern-nu: a multivariate t with 2 nu degrees of freedom (Laplacian: nu = 1/2), drawn on
+        the CPU in float64."""
+        if not self.has_spectral_sampler:
+            raise NotImplementedError(f"{type(self).__name__} has no spectral sampler")
+        if n < 1 or dim < 1:
+            raise ValueError(f"n and dim must be >= 1, got {n}, {dim}")
+        if self.input_dim is not None and dim != self.input_dim:
+            raise ValueError(f"dim={dim} but the kernel's lengthscale has d={self.input_dim}")
+        z = torch.randn(n, dim, generator=generator, dtype=torch.float64)
+        if self.spectral_dof is None:
+            return z
+        # chi-square with nu' (an integer here: 1, 3, 5) degrees of freedom
+        dof = int(self.spectral_dof)
+        chi2 = torch.randn(n, dof, generator=generator, dtype=torch.float64).pow(2).sum(-1, True)
+        return z * torch.sqrt(dof / chi2)
+
     def tree_terms(self) -> tuple[Tensor, str, float] | None:
         return None if self.tree_profile is None else (self.lengthscale, self.tree_profile, 1.0)
 
@@ -166,6 +192,7 @@ class RBFKernel(StationaryKernel):
     """Gaussian kernel k(x, y) = exp(-||x - y||^2 / (2 lengthscale^2))."""
 
     tree_profile = "rbf"
+    has_spectral_sampler = True
 
     def profile(self, r: Tensor) -> Tensor:
         return neg_exp_(0.5 * r * r)
@@ -184,6 +211,7 @@ class LaplacianKernel(StationaryKernel):
     """Laplacian kernel k(x, y) = exp(-||x - y|| / lengthscale)."""
 
     tree_profile = "laplacian"
+    has_spectral_sampler, spectral_dof = True, 1.0  # Matern-1/2
 
     def profile(self, r: Tensor) -> Tensor:
         return neg_exp_(r.clone())
@@ -201,6 +229,7 @@ class MaternKernel(StationaryKernel):
         super().__init__(lengthscale)
         self.nu = float(nu)
         self.tree_profile = f"matern{int(nu * 10)}"
+        self.has_spectral_sampler, self.spectral_dof = True, 2 * self.nu
 
     def profile(self, r: Tensor) -> Tensor:
         if self.nu == 1.5:

@@ -13,6 +13,7 @@ from typing import Any, cast
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictSequential
 from torch import nn
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import ListStorage, ReplayBuffer
@@ -23,6 +24,7 @@ from torchrl.record.loggers.mlflow import MLFlowLogger  # mlflow itself is impor
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from kernel_rl import envs
+from kernel_rl.noise import FunctionNoise
 from kernel_rl.objectives import Critic, FunctionalReinforceLoss, KernelRidgeCritic, MLPCritic
 from kernel_rl.objectives.exploration import DensityBonus
 from kernel_rl.objectives.score import HeadGeometry
@@ -170,6 +172,13 @@ def make_bonus(cfg: DictConfig, env: EnvBase) -> DensityBonus | None:
     kernel = make_kernel(cfg, x.lengthscale, observation_dim=observation_dim(env))
     generator = torch.Generator().manual_seed(cfg.seed + 2)
     return DensityBonus(kernel.to(cfg.device), x.scale, x.memory, generator, cfg.device)
+
+
+def make_noise(cfg: DictConfig, actor: ProbabilisticActor) -> FunctionNoise | None:
+    """The collector's state-dependent noise (None for ``policy.noise=white``)."""
+    if cfg.policy.noise == "white":
+        return None
+    return FunctionNoise(actor, cfg.env.batch_size, cfg.policy.noise_features, seed=cfg.seed)
 
 
 def make_loss(
@@ -351,6 +360,7 @@ class Parts:
     last_gradient: Any = None
     snapshot: PolicySnapshot = field(default_factory=PolicySnapshot)  # of the last step's start
     bonus: DensityBonus | None = None  # the exploration bonus of the training rewards
+    noise: FunctionNoise | None = None  # state-dependent sampling noise (policy.noise=function)
 
 
 def build(cfg: DictConfig, run_dir: Path) -> Parts:
@@ -374,7 +384,9 @@ def build(cfg: DictConfig, run_dir: Path) -> Parts:
         optimizers["critic"] = critic.optimizer
     learner = LEARNERS.get(a.name)
     frames = cfg.env.batch_size * learner.steps_per_batch(cfg)
-    collector = make_collector(cfg, env, actor, frames, reset_each=learner.reset_each_batch)
+    noise = make_noise(cfg, actor)
+    behaviour = actor if noise is None else TensorDictSequential(actor, noise)
+    collector = make_collector(cfg, env, behaviour, frames, reset_each=learner.reset_each_batch)
     parts = Parts(
         env=env,
         actor=actor,
@@ -390,6 +402,7 @@ def build(cfg: DictConfig, run_dir: Path) -> Parts:
         evaluator=make_evaluator(cfg),
         started=started,
         bonus=make_bonus(cfg, env),
+        noise=noise,
     )
     parts.learner = learner(cfg, parts)
     return parts

@@ -122,7 +122,10 @@ class PolicyConfig:
     dense | tree | grid | auto kernel sums, within ``atol`` per unit of sum |a_i|, ``tol`` in
     f's own units, or a relative RMS error ``rtol`` met on the data (one of them; see
     ``RKHSFunction``);
-    ``mean_bound``: the Gaussian head's pre-tanh mean is c tanh(f / c) (null: f)."""
+    ``mean_bound``: the Gaussian head's pre-tanh mean is c tanh(f / c) (null: f);
+    ``noise``: white (each step's sampling noise afresh) | function (state-dependent: a random
+    function of the state per env copy and batch, ``kernel_rl.noise.FunctionNoise``, of
+    ``noise_features`` random Fourier features)."""
 
     head: str = "auto"
     capacity: int = 2000
@@ -135,6 +138,8 @@ class PolicyConfig:
     atol: float = 1e-4
     tol: float = 0.0
     rtol: float = 0.0
+    noise: str = "white"
+    noise_features: int = 256
 
 
 @dataclass
@@ -336,6 +341,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "policy.atol": (0, 1, True, False),
     "policy.tol": (0, INF, True, False),
     "policy.rtol": (0, 1, True, False),
+    "policy.noise_features": (0, 1e6, False, True),
     "algorithm.iterations": (0, 1e9, False, True),
     "algorithm.gamma": (0, 1, True, True),
     "algorithm.entropy_coef": (0, INF, True, False),
@@ -499,6 +505,18 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choices("policy.head", p.head, ("auto", "sigmoid", "softmax", "gaussian"))
     _choices("policy.normalize", p.normalize, ("auto", "bounds", "none"))
     _choices("policy.backend", p.backend, ("dense", "tree", "grid", "auto"))
+    _choices("policy.noise", p.noise, ("white", "function"))
+    if p.noise == "function":
+        if not (isinstance(kernel, StationaryKernel) and kernel.has_spectral_sampler):
+            raise ValueError(
+                f"policy.noise=function draws random Fourier features of a stationary kernel "
+                f"(rbf, laplacian, matern), not {kernel!r}"
+            )
+        if cfg.collector.name != "sync":
+            raise ValueError(
+                f"policy.noise=function redraws its functions in the learner's process: use "
+                f"collector=sync, not collector={cfg.collector.name}"
+            )
     if p.backend in ("tree", "grid") and not tree_supports(kernel):
         raise ValueError(f"policy.backend={p.backend} cannot sum {kernel!r} (no compiled profile)")
     if sum(t > 0 for t in (p.atol, p.tol, p.rtol)) > 1:

@@ -216,6 +216,8 @@ def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
         s = iteration_seed(cfg.seed, it)
         parts.collector.set_seed(s)  # every worker's env, from (seed, iteration)
         torch.manual_seed(s)
+    if parts.noise is not None:  # this batch's exploration functions, one per env copy
+        parts.noise.redraw_(iteration_seed(cfg.seed, it))
     batch = next(parts.batches)
     batch = parts.last_batch = batch.reshape(-1, batch.shape[-1])  # [copies, T]
     fit_normalizers(parts, batch)
