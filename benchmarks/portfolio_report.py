@@ -54,9 +54,11 @@ LEVERS = {
     "the paper's update: mean baseline, g itself, RKHS-norm step, 128 paths (the first "
     "reproduction's learner)": (
         ["algorithm.baseline=mean", "algorithm.returns=total", "algorithm.basis=samples",
-         "algorithm/step=norm", "env.batch_size=128"], ("sharpe", "log")),
+         "algorithm/step=norm", "algorithm.step.delta=2.0", "env.batch_size=128"],
+        ("sharpe", "log")),
     "+ reference baseline (buy-and-hold's return on the same market path)": (
-        ["algorithm.basis=samples", "algorithm/step=norm", "env.batch_size=128"], ("sharpe",)),
+        ["algorithm.basis=samples", "algorithm/step=norm", "algorithm.step.delta=2.0",
+         "env.batch_size=128"], ("sharpe",)),
     "+ decaying step (norm_decay)": (
         ["algorithm.basis=samples", "env.batch_size=128"], ("sharpe",)),
     "natural direction + KL step (max_kl 0.05) instead, 128 paths": (

@@ -73,14 +73,31 @@ def test_experiments_compose(experiment, critic):
     assert (cfg.algorithm.baseline == "critic") == (critic != "none")
 
 
+#: each experiment's step rule and radius, as measured (the defaults elsewhere: kl, max_kl 0.2)
+MEASURED_STEPS = {
+    "mountain_car_paper": ("KLStep", "max_kl", 0.5),
+    "mountain_car_gym": ("KLStep", "max_kl", 0.1),
+    "portfolio_paper": ("NormDecayStep", "delta", 2.0),
+    "portfolio_log": ("NormDecayStep", "delta", 2.0),
+}
+
+
+def test_every_experiment_names_its_measured_step():
+    assert sorted(MEASURED_STEPS) == EXPERIMENTS
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
 @pytest.mark.parametrize("step", options("algorithm/step"))
-def test_the_paper_experiment_keeps_its_radius_and_any_step_rule_replaces_it(step):
-    """experiment=mountain_car_paper was measured at max_kl 0.5 (kl_wide), the default elsewhere
-    is 0.2; another step rule from the command line replaces the experiment's, none of kl's keys
-    leaking into it."""
+def test_experiments_keep_their_radius_and_any_step_rule_replaces_it(experiment, step):
+    """Each experiment was measured with its own step rule and radius (a step config that
+    extends the rule's, e.g. kl_wide); another step rule from the command line replaces the
+    experiment's, none of its keys leaking in (an experiment that set ``algorithm.step.delta``
+    itself broke every ``algorithm/step=kl`` on it)."""
     assert compose_config([]).algorithm.step.max_kl == 0.2
-    assert compose_config(["experiment=mountain_car_paper"]).algorithm.step.max_kl == 0.5
-    cfg = validate(compose_config(["experiment=mountain_car_paper", f"algorithm/step={step}"]))
+    rule, key, value = MEASURED_STEPS[experiment]
+    own = compose_config([f"experiment={experiment}"]).algorithm.step
+    assert own._target_.endswith(rule) and own[key] == value
+    cfg = validate(compose_config([f"experiment={experiment}", f"algorithm/step={step}"]))
     assert cfg.algorithm.step == compose_config([f"algorithm/step={step}"]).algorithm.step
     actor = builders.make_actor(cfg, builders.make_env(cfg, batch_size=2))
     builders.make_optimizer(cfg, actor, torch.Generator().manual_seed(0))  # the rule is built

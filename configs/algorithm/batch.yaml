@@ -5,7 +5,7 @@
 # algorithm/direction=vanilla algorithm.basis=samples algorithm/step=norm critic=none.
 defaults:
   - direction: natural   # algorithm/direction=vanilla | natural
-  - step: kl             # algorithm/step=constant | decay | norm | norm_decay | kl | kl_wide | kl_decay | kl_adaptive
+  - step: kl             # algorithm/step=constant | decay | norm | norm_decay | norm_decay_narrow | kl | kl_wide | kl_narrow | kl_decay | kl_adaptive
   - _self_
 
 name: batch

@@ -7,6 +7,7 @@
 # a narrow batch: 30 x 8 cars x 200 steps = 48,000 env steps, inside the 50k budget.
 defaults:
   - override /env: mountain_car_gym
+  - override /algorithm/step: kl_narrow  # max_kl 0.1, its measured radius (default: 0.2)
 
 env:
   eval_name: MountainCar-v0
@@ -20,8 +21,6 @@ kernel:
 algorithm:
   iterations: 30
   gamma: 0.99
-  step:
-    max_kl: 0.1
   reject_worse: false  # measured without step rejection (reports/README.md)
 eval:
   episodes: 100

@@ -13,7 +13,7 @@ defaults:
   - override /env: portfolio
   - override /critic: none
   - override /algorithm/direction: vanilla
-  - override /algorithm/step: norm_decay
+  - override /algorithm/step: norm_decay_narrow  # delta 2.0, its measured radius (default: 5.0)
 
 env:
   batch_size: 512
@@ -30,8 +30,6 @@ algorithm:
   baseline: reference
   basis: batch
   basis_size: 1000
-  step:
-    delta: 2.0
   reject_worse: false  # measured without step rejection (reports/README.md)
 eval:
   episodes: 10000   # held-out paths: the paired comparison needs them (issue [portfolio])
