@@ -26,15 +26,16 @@ through.
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase, interaction_type
+from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModuleBase, interaction_type
 from torch import Tensor
 from torchrl.envs.utils import ExplorationType
 from torchrl.modules import ProbabilisticActor
 
-from kernel_rl.policy import policy_of
+from kernel_rl.policy import KernelPolicy, policy_of
 from kernel_rl.rkhs.kernels import StationaryKernel
 
 __all__ = ["FunctionNoise"]
@@ -72,11 +73,11 @@ class FunctionNoise(TensorDictModuleBase):
                 f"state-dependent noise needs a stationary kernel with a spectral sampler (RBF, "
                 f"Laplacian, Matern), got {type(kernel).__name__}"
             )
-        self.actor, self.policy, self.kernel = actor, policy, kernel
-        self.distribution = actor.module[-1]  # the ProbabilisticTensorDictModule
-        self.obs_key = policy.in_keys[0]
-        self.action_key = self.distribution.out_keys[0]
-        self.log_prob_key = actor.log_prob_key
+        # read, not owned: a tuple keeps them out of this module's parameters and state
+        self._parts = (policy, kernel, actor.module[-1])  # [-1]: the distribution module
+        self.obs_key = cast(str, policy.in_keys[0])  # make_kernel_actor's: a str
+        self.action_key = cast(str, self.distribution.out_keys[0])
+        self.log_prob_key = cast(str, actor.log_prob_key)
         self.in_keys = [self.obs_key, *self.distribution.in_keys]
         self.out_keys = [self.action_key, self.log_prob_key]
         self.discrete = policy.head != "gaussian"
@@ -92,6 +93,18 @@ class FunctionNoise(TensorDictModuleBase):
         self.register_buffer("w", torch.empty(copies, channels, features, dtype=torch.float64,
                                               device=device))  # fmt: skip
         self.redraw_(seed)
+
+    @property
+    def policy(self) -> KernelPolicy:
+        return self._parts[0]
+
+    @property
+    def kernel(self) -> StationaryKernel:
+        return self._parts[1]
+
+    @property
+    def distribution(self) -> ProbabilisticTensorDictModule:
+        return self._parts[2]
 
     @torch.no_grad()
     def redraw_(self, seed: int) -> None:
@@ -130,6 +143,7 @@ class FunctionNoise(TensorDictModuleBase):
         else:
             loc, scale = tensordict.get("loc"), tensordict.get("scale")
             action = loc + scale * eps.to(loc.dtype)
+            assert isinstance(dist, torch.distributions.TransformedDistribution)  # TanhNormal
             for transform in dist.transforms:
                 action = transform(action)
         tensordict.set(self.action_key, action)
