@@ -14,7 +14,9 @@ Phi(eps)) a standard Gumbel (the Gumbel-max trick). For fixed features eps_c(z) 
 z over the draw of w_c, so each action's law given its state is exactly the head's and the
 learner's log-probabilities are unchanged; what changes is that the noise at two states has
 correlation phi(z) . phi(z') / (||phi(z)|| ||phi(z')||), which tends to k(z, z') as D grows
-(random Fourier features): nearby states explore alike, distant ones independently. Like gSDE,
+(random Fourier features; its RMS error against k is about 1 / sqrt(D): 0.06 at the default
+D = 256, 0.02 at 2048, over pairs of uniform points in the box, ``tests/test_noise.py``): nearby
+states explore alike, distant ones independently. Like gSDE,
 the per-step likelihood ratios then ignore the correlation over a trajectory (the joint law of a
 batch's actions is not the product of its steps' laws).
 
@@ -36,7 +38,7 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.modules import ProbabilisticActor
 
 from kernel_rl.policy import KernelPolicy, policy_of
-from kernel_rl.rkhs.kernels import StationaryKernel
+from kernel_rl.rkhs.kernels import StationaryKernel, has_random_features
 
 __all__ = ["FunctionNoise"]
 
@@ -68,13 +70,17 @@ class FunctionNoise(TensorDictModuleBase):
             raise ValueError(f"features must be an int >= 1, got {features!r}")
         policy = policy_of(actor)
         kernel = policy.function.kernel
-        if not (isinstance(kernel, StationaryKernel) and kernel.has_spectral_sampler):
+        if not has_random_features(kernel):
             raise ValueError(
                 f"state-dependent noise needs a stationary kernel with a spectral sampler (RBF, "
                 f"Laplacian, Matern), got {type(kernel).__name__}"
             )
         # read, not owned: a tuple keeps them out of this module's parameters and state
-        self._parts = (policy, kernel, actor.module[-1])  # [-1]: the distribution module
+        self._parts = (
+            policy,
+            cast(StationaryKernel, kernel),
+            actor.module[-1],
+        )  # [-1]: the distribution module
         self.obs_key = cast(str, policy.in_keys[0])  # make_kernel_actor's: a str
         self.action_key = cast(str, self.distribution.out_keys[0])
         self.log_prob_key = cast(str, actor.log_prob_key)
@@ -87,7 +93,7 @@ class FunctionNoise(TensorDictModuleBase):
         device = policy.function.centres.device
         g = torch.Generator().manual_seed(int(seed))
         d = policy.function.input_dim
-        self.register_buffer("omega", kernel.spectral_sample(features, d, g).to(device))
+        self.register_buffer("omega", self.kernel.spectral_sample(features, d, g).to(device))
         self.register_buffer("phase", (2 * math.pi * torch.rand(features, generator=g,
                                                                  dtype=torch.float64)).to(device))  # fmt: skip
         self.register_buffer("w", torch.empty(copies, channels, features, dtype=torch.float64,

@@ -69,6 +69,23 @@ def test_the_noise_is_standard_normal_at_each_state_and_correlated_as_the_kernel
         assert corr == pytest.approx(k, abs=0.05), (other, corr, k)
 
 
+@pytest.mark.parametrize(("features", "bound"), [(256, 0.08), (2048, 0.03)])
+def test_the_noise_correlation_approximates_the_kernel_within_its_quoted_error(features, bound):
+    """For one draw of the features, the correlation of eps between two states (over w) is
+    cos(phi(z), phi(z')); its RMS error against k over pairs of 400 uniform points in the box
+    is about 1 / sqrt(D), the figure the module quotes (0.06 at D = 256, 0.02 at 2048)."""
+    kernel = RBFKernel(0.1)
+    actor = make_kernel_actor(Bounded(-1.0, 1.0, shape=(1,)), 2, kernel)
+    errors = []
+    for seed in range(5):
+        noise = FunctionNoise(actor, copies=1, features=features, seed=seed)
+        z = torch.rand(400, 2, dtype=torch.float64) * 2 - 1
+        phi = torch.cos(kernel.scale_inputs(z) @ noise.omega.T + noise.phase)
+        phi = phi / phi.norm(dim=-1, keepdim=True)
+        errors.append(float((phi @ phi.T - kernel(z, z)).pow(2).mean().sqrt()))
+    assert sum(errors) / len(errors) < bound, errors
+
+
 @pytest.mark.parametrize("spec", [OneHot(3), Categorical(2)], ids=["softmax", "sigmoid"])
 def test_discrete_actions_follow_the_heads_probabilities(spec):
     """Gumbel-max on the noise: over 20000 copies at one state the action frequencies are the

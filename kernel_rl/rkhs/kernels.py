@@ -33,6 +33,7 @@ __all__ = [
     "ProductKernel",
     "ScaleKernel",
     "KERNELS",
+    "has_random_features",
     "kernel_from_config",
 ]
 
@@ -108,6 +109,12 @@ class Kernel(nn.Module):
         return ScaleKernel(self, other)
 
     __rmul__ = __mul__
+
+
+def has_random_features(kernel: Kernel) -> bool:
+    """Whether ``kernel`` is stationary with a spectral sampler, so random Fourier features of it
+    exist (``StationaryKernel.spectral_sample``)."""
+    return isinstance(kernel, StationaryKernel) and kernel.has_spectral_sampler
 
 
 class StationaryKernel(Kernel):

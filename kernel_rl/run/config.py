@@ -32,7 +32,7 @@ from kernel_rl.objectives.reinforce import IMPORTANCE
 from kernel_rl.optim import BASES, DIRECTIONS, STEP_RULES, Basis, Direction, StepRule, make_basis
 from kernel_rl.optim.bases import GRID_MAX_DIM, GridBasis
 from kernel_rl.rkhs.kernel_sum.tree import tree_supports
-from kernel_rl.rkhs.kernels import Kernel, StationaryKernel
+from kernel_rl.rkhs.kernels import Kernel, StationaryKernel, has_random_features
 from kernel_rl.run.evaluation import OBJECTIVES
 from kernel_rl.run.learners import LEARNERS
 from kernel_rl.run.resources import check_device, check_memory
@@ -507,7 +507,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choices("policy.backend", p.backend, ("dense", "tree", "grid", "auto"))
     _choices("policy.noise", p.noise, ("white", "function"))
     if p.noise == "function":
-        if not (isinstance(kernel, StationaryKernel) and kernel.has_spectral_sampler):
+        if not has_random_features(kernel):
             raise ValueError(
                 f"policy.noise=function draws random Fourier features of a stationary kernel "
                 f"(rbf, laplacian, matern), not {kernel!r}"
