@@ -8,6 +8,9 @@ draws, per env copy and action channel, a random function
     eps_c(z) = w_c . phi(z) / ||phi(z)||,   phi(z) = cos(Omega z / lengthscale + b) in R^D,
     w_c ~ N(0, I_D),  Omega [D, d] from the policy kernel's spectral measure,  b ~ U[0, 2 pi),
 
+(the lengthscale the policy kernel's, or the noise's own: a longer one makes each function
+smoother, nearly linear across the box, as gSDE's noise is linear in the policy's features),
+
 on the policy's normalised observations z, and samples the action from it: a Gaussian head's
 u = transform(loc + scale * eps), a discrete head's argmax(logits + G) with G = -log(-log
 Phi(eps)) a standard Gumbel (the Gumbel-max trick). For fixed features eps_c(z) ~ N(0, 1) at every
@@ -56,18 +59,31 @@ class FunctionNoise(TensorDictModuleBase):
         copies: B, the env copies the collector steps at once (the tensordict's batch size).
         features: D, the random Fourier features per function (>= 1).
         seed: the first batch's draw (later ones: ``redraw_``).
+        lengthscale: the functions' lengthscale in normalised observation units (> 0); None:
+            the policy kernel's (read at each draw of eps, so ``kernel.lengthscale=auto``'s fit
+            applies).
     """
 
     w: Tensor
     omega: Tensor
     phase: Tensor
 
-    def __init__(self, actor: ProbabilisticActor, copies: int, features: int = 256, seed: int = 0):
+    def __init__(
+        self,
+        actor: ProbabilisticActor,
+        copies: int,
+        features: int = 256,
+        seed: int = 0,
+        lengthscale: float | None = None,
+    ):
         super().__init__()
         if not (isinstance(copies, int) and copies >= 1):
             raise ValueError(f"copies must be an int >= 1, got {copies!r}")
         if not (isinstance(features, int) and features >= 1):
             raise ValueError(f"features must be an int >= 1, got {features!r}")
+        if lengthscale is not None and not (math.isfinite(lengthscale) and lengthscale > 0):
+            raise ValueError(f"lengthscale must be finite and > 0 (or None), got {lengthscale!r}")
+        self.lengthscale = None if lengthscale is None else float(lengthscale)
         policy = policy_of(actor)
         kernel = policy.function.kernel
         if not has_random_features(kernel):
@@ -126,7 +142,8 @@ class FunctionNoise(TensorDictModuleBase):
                 f"{tuple(observation.shape)}"
             )
         z = self.policy.normalizer(observation.to(torch.float64))
-        phi = torch.cos(self.kernel.scale_inputs(z) @ self.omega.T + self.phase)  # [B, D]
+        scaled = self.kernel.scale_inputs(z) if self.lengthscale is None else z / self.lengthscale
+        phi = torch.cos(scaled @ self.omega.T + self.phase)  # [B, D]
         phi = phi / phi.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         return torch.einsum("bcd,bd->bc", self.w, phi)
 

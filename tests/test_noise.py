@@ -54,11 +54,15 @@ def actor_with_f(spec, value: float):
     return actor
 
 
-def test_the_noise_is_standard_normal_at_each_state_and_correlated_as_the_kernel():
+@pytest.mark.parametrize(("kernel_lengthscale", "noise_lengthscale"), [(0.5, None), (0.1, 0.5)])
+def test_the_noise_is_standard_normal_at_each_state_and_correlated_as_the_kernel(
+    kernel_lengthscale, noise_lengthscale
+):
     """Over the copies (each its own w), eps at one state is N(0, 1) (Kolmogorov-Smirnov), and
-    eps at two states correlates as k(z, z') (2048 features: within 0.05)."""
-    actor = make_kernel_actor(Bounded(-1.0, 1.0, shape=(1,)), 2, RBFKernel(0.5))
-    noise = FunctionNoise(actor, copies=4000, features=2048, seed=3)
+    eps at two states correlates as k(z, z') (2048 features: within 0.05), k of the noise's own
+    lengthscale where one is given (0.5 here either way)."""
+    actor = make_kernel_actor(Bounded(-1.0, 1.0, shape=(1,)), 2, RBFKernel(kernel_lengthscale))
+    noise = FunctionNoise(actor, copies=4000, features=2048, seed=3, lengthscale=noise_lengthscale)
     here, near, far = torch.zeros(2), torch.tensor([0.3, 0.0]), torch.tensor([1.5, 1.5])
     eps = {name: noise.noise(z.expand(4000, 2))[:, 0] for name, z in
            {"here": here, "near": near, "far": far}.items()}  # fmt: skip
@@ -136,6 +140,9 @@ def test_redraws_are_reproducible_and_the_copies_are_checked():
         FunctionNoise(actor, copies=4, features=0)
     with pytest.raises(ValueError, match="copies"):
         FunctionNoise(actor, copies=0)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="lengthscale"):
+            FunctionNoise(actor, copies=4, lengthscale=bad)
 
 
 def repeat_share(batch) -> float:
@@ -178,6 +185,8 @@ def test_a_run_with_function_noise_resumes_as_if_uninterrupted(tmp_path, train_c
         (["policy.noise=pink"], "policy.noise"),
         (["policy.noise=function", "collector=multi_sync"], "collector=sync"),
         (["policy.noise=function", "policy.noise_features=0"], "noise_features"),
+        (["policy.noise=function", "policy.noise_lengthscale=0"], "noise_lengthscale"),
+        (["policy.noise_lengthscale=1.0"], "would be ignored"),
     ],
 )
 def test_bad_noise_configs_are_refused(train_cfg, overrides, match):

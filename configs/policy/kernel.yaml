@@ -11,3 +11,4 @@ tol: 0.0          # or: allowed absolute error in f (then set atol=0)
 rtol: 0.0         # or: a relative RMS error of f to meet on the data (then set atol=0)
 noise: white      # white | function (state-dependent: a random function of the state per env copy and batch)
 noise_features: 256  # random Fourier features of each noise function
+noise_lengthscale: null  # the noise functions' lengthscale, normalised units (null: the kernel's)

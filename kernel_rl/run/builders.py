@@ -178,7 +178,9 @@ def make_noise(cfg: DictConfig, actor: ProbabilisticActor) -> FunctionNoise | No
     """The collector's state-dependent noise (None for ``policy.noise=white``)."""
     if cfg.policy.noise == "white":
         return None
-    return FunctionNoise(actor, cfg.env.batch_size, cfg.policy.noise_features, seed=cfg.seed)
+    p = cfg.policy
+    return FunctionNoise(actor, cfg.env.batch_size, p.noise_features, seed=cfg.seed,
+                         lengthscale=p.noise_lengthscale)  # fmt: skip
 
 
 def make_loss(

@@ -125,7 +125,8 @@ class PolicyConfig:
     ``mean_bound``: the Gaussian head's pre-tanh mean is c tanh(f / c) (null: f);
     ``noise``: white (each step's sampling noise afresh) | function (state-dependent: a random
     function of the state per env copy and batch, ``kernel_rl.noise.FunctionNoise``, of
-    ``noise_features`` random Fourier features)."""
+    ``noise_features`` random Fourier features, of lengthscale ``noise_lengthscale`` in
+    normalised units; null: the kernel's)."""
 
     head: str = "auto"
     capacity: int = 2000
@@ -140,6 +141,7 @@ class PolicyConfig:
     rtol: float = 0.0
     noise: str = "white"
     noise_features: int = 256
+    noise_lengthscale: float | None = None
 
 
 @dataclass
@@ -342,6 +344,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "policy.tol": (0, INF, True, False),
     "policy.rtol": (0, 1, True, False),
     "policy.noise_features": (0, 1e6, False, True),
+    "policy.noise_lengthscale": (*LENGTHSCALE_RANGE, True, True),
     "algorithm.iterations": (0, 1e9, False, True),
     "algorithm.gamma": (0, 1, True, True),
     "algorithm.entropy_coef": (0, INF, True, False),
@@ -506,6 +509,11 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choices("policy.normalize", p.normalize, ("auto", "bounds", "none"))
     _choices("policy.backend", p.backend, ("dense", "tree", "grid", "auto"))
     _choices("policy.noise", p.noise, ("white", "function"))
+    if p.noise_lengthscale is not None and p.noise != "function":
+        raise ValueError(
+            f"policy.noise_lengthscale={p.noise_lengthscale} is the lengthscale of "
+            f"policy.noise=function's functions; with policy.noise={p.noise} it would be ignored"
+        )
     if p.noise == "function":
         if not has_random_features(kernel):
             raise ValueError(
