@@ -94,9 +94,16 @@ def defaults_row(rows: list[dict]) -> dict:
 
 
 def ablation(
-    out: Path, seeds: list[int], quick: bool, only: set[int] | None, previous: list[dict], date: str
+    out: Path,
+    seeds: list[int],
+    quick: bool,
+    only: set[int] | None,
+    previous: list[dict],
+    date: str,
+    resume: bool = False,
 ) -> list[dict]:
-    """The rows of ``ABLATION`` (those in ``only`` when given; the others from ``previous``)."""
+    """The rows of ``ABLATION`` (those in ``only`` when given; the others from ``previous``);
+    ``resume``: each seed's finished run of the same config is read, not trained again."""
     rows: list[dict] = []
     kept = {r["name"]: r for r in previous}
     for name, (overrides, cap) in ABLATION.items():
@@ -117,6 +124,7 @@ def ablation(
                 extra,
                 plots=False,
                 experiment="mountain_car_paper",
+                reuse=resume,
             )
             per_seed.append({"seed": seed, **seed_record(summary_of(d), history_of(d))})
         rows.append(
@@ -232,10 +240,12 @@ def ppo(out: Path, seeds: list[int], budget: int) -> list[dict]:
     return rows
 
 
-def mountain_car_gym(out: Path, seeds: list[int], extra: list[str]) -> list[dict]:
+def mountain_car_gym(
+    out: Path, seeds: list[int], extra: list[str], resume: bool = False
+) -> list[dict]:
     rows = []
     for seed in seeds:
-        d = train_seed(out, "mountain_car_gym", seed, extra, plots=False)
+        d = train_seed(out, "mountain_car_gym", seed, extra, plots=False, reuse=resume)
         s = summary_of(d)
         actor = load_policy(s["checkpoint"])
         env = envs.make_env("MountainCar-v0", batch_size=100, seed=1000 + seed)
@@ -376,6 +386,11 @@ def main() -> None:
         help="comma-separated ablation row indices to run (the others are kept from the "
         "previous reproduce.json); default: all",
     )  # fmt: skip
+    parser.add_argument(
+        "--resume", action="store_true",
+        help="ablation and gym: keep each seed's run that finished with the same config (a "
+        "section stopped part-way goes on from its first unfinished seed)",
+    )  # fmt: skip
     parser.add_argument("--out", default=str(ROOT / "reports"))
     args = parser.parse_args()
     out = Path(args.out)
@@ -397,7 +412,7 @@ def main() -> None:
         only = None if args.rows is None else {int(i) for i in args.rows.split(",")}
         old = sections.get("ablation", {})
         previous = [{"date": old.get("date"), **r} for r in old.get("data", [])]
-        data = ablation(out, seeds, args.quick, only, previous, today)
+        data = ablation(out, seeds, args.quick, only, previous, today, args.resume)
         sections["ablation"] = {"date": today, "data": data}
     if "ppo" in wanted:
         if "ablation" not in sections:
@@ -409,7 +424,7 @@ def main() -> None:
         gym_seeds = seeds[: max(2, len(seeds) // 2)]
         sections["gym"] = {
             "date": today,
-            "data": mountain_car_gym(out, gym_seeds, short),
+            "data": mountain_car_gym(out, gym_seeds, short, args.resume),
             "learner": "natural direction, KL step max_kl 0.1, kernel critic; trained on the "
             "batched clone with gymnasium's starts and rewards plus potential-based energy "
             "shaping (c = 10, gamma 0.99); 30 iterations x 8 cars x 200 steps",

@@ -10,8 +10,9 @@ import statistics
 from pathlib import Path
 
 import torch
+from omegaconf import DictConfig, OmegaConf
 
-from kernel_rl.run.config import compose_config
+from kernel_rl.run.config import compose_config, validate
 from kernel_rl.run.loop import run
 
 
@@ -32,6 +33,17 @@ def fmt(x, digits=1):
     return "—" if x is None else (f"{x:.{digits}f}" if isinstance(x, float) else str(x))
 
 
+def finished_with(run_dir: Path, cfg: DictConfig) -> bool:
+    """Whether ``run_dir`` holds a run of ``cfg`` that ran to its last iteration (summary and
+    checkpoint written, not interrupted, the same config)."""
+    summary, saved = run_dir / "summary.json", run_dir / "config.yaml"
+    if not (summary.is_file() and saved.is_file() and (run_dir / "checkpoint.pt").is_file()):
+        return False
+    if json.loads(summary.read_text()).get("interrupted", True):
+        return False
+    return OmegaConf.to_container(OmegaConf.load(saved)) == OmegaConf.to_container(cfg)
+
+
 def train_seed(
     out: Path,
     name: str,
@@ -39,16 +51,22 @@ def train_seed(
     overrides: list[str],
     plots: bool,
     experiment: str | None = None,
+    reuse: bool = False,
 ) -> Path:
     """Train one seed of an experiment (``name`` by default; "" for none) into
-    ``out/runs/<name>/<seed>``, replacing an earlier measurement there; returns that dir."""
+    ``out/runs/<name>/<seed>``, replacing an earlier measurement there; returns that dir.
+    ``reuse``: keep an earlier run there that finished with the same config (``finished_with``)
+    instead, so that a section stopped part-way resumes at its first unfinished seed."""
     d = out / "runs" / name / str(seed)
-    if d.exists():  # the report's own run tree: a section measured again replaces its runs
-        shutil.rmtree(d)
     experiment = name if experiment is None else experiment
     common = [f"seed={seed}", "logger.progress=false", f"plots={plots}"]
     common += [f"experiment={experiment}"] if experiment else []
-    run(compose_config([*common, f"run_dir={d}", *overrides]))
+    cfg = validate(compose_config([*common, f"run_dir={d}", *overrides]))
+    if reuse and finished_with(d, cfg):
+        return d
+    if d.exists():  # the report's own run tree: a section measured again replaces its runs
+        shutil.rmtree(d)
+    run(cfg)
     return d
 
 

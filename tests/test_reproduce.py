@@ -114,3 +114,25 @@ def test_the_reported_seeds_are_held_out():
     row = [{"seed": s} for s in reproduce.REPORT_SEEDS[:3]]
     assert reproduce.seed_range(row) == "100-102 (held out)"
     assert reproduce.seed_range([{"seed": 0}, {"seed": 9}]) == "0-9 (training)"
+
+
+def test_a_resumed_section_keeps_each_seed_that_finished_with_the_same_config(tmp_path):
+    """``train_seed(..., reuse=True)`` (``reproduce.py --resume``) keeps a finished run of the
+    same config and trains again where the config differs or the run did not finish."""
+    _benchmarks()  # benchmarks/ on sys.path
+    import runs
+
+    tiny = ["debug=tiny", "algorithm.iterations=1"]
+    first = runs.train_seed(tmp_path, "x", 0, tiny, plots=False, experiment="")
+    stamp = (first / "checkpoint.pt").stat().st_mtime_ns
+    again = runs.train_seed(tmp_path, "x", 0, tiny, plots=False, experiment="", reuse=True)
+    assert again == first and (again / "checkpoint.pt").stat().st_mtime_ns == stamp
+    other = [*tiny, "algorithm.gamma=0.9"]
+    runs.train_seed(tmp_path, "x", 0, other, plots=False, experiment="", reuse=True)
+    assert (first / "checkpoint.pt").stat().st_mtime_ns != stamp  # another config: trained
+    summary = first / "summary.json"
+    summary.write_text(summary.read_text().replace('"interrupted": false', '"interrupted": true'))
+    stamp = (first / "checkpoint.pt").stat().st_mtime_ns
+    runs.train_seed(tmp_path, "x", 0, other, plots=False, experiment="", reuse=True)
+    assert (first / "checkpoint.pt").stat().st_mtime_ns != stamp  # interrupted: trained again
+    assert '"interrupted": false' in summary.read_text()
