@@ -10,13 +10,15 @@ draws, per env copy and action channel, a random function
 
 (the lengthscale the policy kernel's, or the noise's own: a longer one makes each function
 smoother, nearly linear across the box, as gSDE's noise is linear in the policy's features),
+mixed with white noise as sqrt(rho) eps_c(z) + sqrt(1 - rho) xi, xi ~ N(0, 1) afresh at each step
+(``correlation`` rho in (0, 1]: the share of the variance that is a function of the state),
 
 on the policy's normalised observations z, and samples the action from it: a Gaussian head's
 u = transform(loc + scale * eps), a discrete head's argmax(logits + G) with G = -log(-log
 Phi(eps)) a standard Gumbel (the Gumbel-max trick). For fixed features eps_c(z) ~ N(0, 1) at every
 z over the draw of w_c, so each action's law given its state is exactly the head's and the
 learner's log-probabilities are unchanged; what changes is that the noise at two states has
-correlation phi(z) . phi(z') / (||phi(z)|| ||phi(z')||), which tends to k(z, z') as D grows
+correlation rho phi(z) . phi(z') / (||phi(z)|| ||phi(z')||), which tends to rho k(z, z') as D grows
 (random Fourier features; its RMS error against k is about 1 / sqrt(D): 0.06 at the default
 D = 256, 0.02 at 2048, over pairs of uniform points in the box, ``tests/test_noise.py``): nearby
 states explore alike, distant ones independently. Like gSDE,
@@ -62,6 +64,8 @@ class FunctionNoise(TensorDictModuleBase):
         lengthscale: the functions' lengthscale in normalised observation units (> 0); None:
             the policy kernel's (read at each draw of eps, so ``kernel.lengthscale=auto``'s fit
             applies).
+        correlation: rho in (0, 1], the share of each step's noise variance that is the
+            copy's function (the rest white, from torch's global generator).
     """
 
     w: Tensor
@@ -75,6 +79,7 @@ class FunctionNoise(TensorDictModuleBase):
         features: int = 256,
         seed: int = 0,
         lengthscale: float | None = None,
+        correlation: float = 1.0,
     ):
         super().__init__()
         if not (isinstance(copies, int) and copies >= 1):
@@ -84,6 +89,9 @@ class FunctionNoise(TensorDictModuleBase):
         if lengthscale is not None and not (math.isfinite(lengthscale) and lengthscale > 0):
             raise ValueError(f"lengthscale must be finite and > 0 (or None), got {lengthscale!r}")
         self.lengthscale = None if lengthscale is None else float(lengthscale)
+        if not 0 < correlation <= 1:
+            raise ValueError(f"correlation must be in (0, 1], got {correlation!r}")
+        self.correlation = float(correlation)
         policy = policy_of(actor)
         kernel = policy.function.kernel
         if not has_random_features(kernel):
@@ -145,7 +153,11 @@ class FunctionNoise(TensorDictModuleBase):
         scaled = self.kernel.scale_inputs(z) if self.lengthscale is None else z / self.lengthscale
         phi = torch.cos(scaled @ self.omega.T + self.phase)  # [B, D]
         phi = phi / phi.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        return torch.einsum("bcd,bd->bc", self.w, phi)
+        eps = torch.einsum("bcd,bd->bc", self.w, phi)
+        if self.correlation == 1:
+            return eps
+        white = torch.randn(eps.shape, dtype=eps.dtype, device=eps.device)
+        return math.sqrt(self.correlation) * eps + math.sqrt(1 - self.correlation) * white
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -54,21 +54,25 @@ def actor_with_f(spec, value: float):
     return actor
 
 
-@pytest.mark.parametrize(("kernel_lengthscale", "noise_lengthscale"), [(0.5, None), (0.1, 0.5)])
+@pytest.mark.parametrize(
+    ("kernel_lengthscale", "noise_lengthscale", "rho"), [(0.5, None, 1.0), (0.1, 0.5, 1.0),
+                                                         (0.5, None, 0.4)]
+)  # fmt: skip
 def test_the_noise_is_standard_normal_at_each_state_and_correlated_as_the_kernel(
-    kernel_lengthscale, noise_lengthscale
+    kernel_lengthscale, noise_lengthscale, rho
 ):
     """Over the copies (each its own w), eps at one state is N(0, 1) (Kolmogorov-Smirnov), and
-    eps at two states correlates as k(z, z') (2048 features: within 0.05), k of the noise's own
-    lengthscale where one is given (0.5 here either way)."""
+    eps at two states correlates as rho k(z, z') (2048 features: within 0.05), k of the noise's
+    own lengthscale where one is given (0.5 here either way), rho its correlated share."""
     actor = make_kernel_actor(Bounded(-1.0, 1.0, shape=(1,)), 2, RBFKernel(kernel_lengthscale))
-    noise = FunctionNoise(actor, copies=4000, features=2048, seed=3, lengthscale=noise_lengthscale)
+    noise = FunctionNoise(actor, copies=4000, features=2048, seed=3, lengthscale=noise_lengthscale,
+                          correlation=rho)  # fmt: skip
     here, near, far = torch.zeros(2), torch.tensor([0.3, 0.0]), torch.tensor([1.5, 1.5])
     eps = {name: noise.noise(z.expand(4000, 2))[:, 0] for name, z in
            {"here": here, "near": near, "far": far}.items()}  # fmt: skip
     assert stats.kstest(eps["here"].numpy(), "norm").pvalue > 0.01
     for other, z in (("near", near), ("far", far)):
-        k = math.exp(-float(z.pow(2).sum()) / (2 * 0.5**2))
+        k = rho * math.exp(-float(z.pow(2).sum()) / (2 * 0.5**2))
         corr = float(torch.corrcoef(torch.stack([eps["here"], eps[other]]))[0, 1])
         assert corr == pytest.approx(k, abs=0.05), (other, corr, k)
 
@@ -143,6 +147,9 @@ def test_redraws_are_reproducible_and_the_copies_are_checked():
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="lengthscale"):
             FunctionNoise(actor, copies=4, lengthscale=bad)
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="correlation"):
+            FunctionNoise(actor, copies=4, correlation=bad)
 
 
 def repeat_share(batch) -> float:
@@ -168,9 +175,12 @@ def test_a_collected_batch_explores_alike_in_nearby_states(tmp_path, train_cfg):
     assert share["function"] > 0.8, share
 
 
-def test_a_run_with_function_noise_resumes_as_if_uninterrupted(tmp_path, train_cfg):
-    """The functions are redrawn from (seed, iteration): 2 + 1 iterations equal 3."""
-    base = ["policy.noise=function", "compression.budget=150", "policy.capacity=300"]
+@pytest.mark.parametrize("rho", [1.0, 0.5])
+def test_a_run_with_function_noise_resumes_as_if_uninterrupted(tmp_path, train_cfg, rho):
+    """The functions are redrawn from (seed, iteration), the white share from torch's generator
+    seeded per batch: 2 + 1 iterations equal 3."""
+    base = ["policy.noise=function", "compression.budget=150", "policy.capacity=300",
+            f"policy.noise_correlation={rho}"]  # fmt: skip
     run(train_cfg(*base, "algorithm.iterations=3", run="full"))
     run(train_cfg(*base, "algorithm.iterations=2", run="half"))
     run(train_cfg(*base, "algorithm.iterations=3", f"resume={tmp_path / 'half'}", run="resumed"))
@@ -187,6 +197,8 @@ def test_a_run_with_function_noise_resumes_as_if_uninterrupted(tmp_path, train_c
         (["policy.noise=function", "policy.noise_features=0"], "noise_features"),
         (["policy.noise=function", "policy.noise_lengthscale=0"], "noise_lengthscale"),
         (["policy.noise_lengthscale=1.0"], "would be ignored"),
+        (["policy.noise_correlation=0.5"], "would be ignored"),
+        (["policy.noise=function", "policy.noise_correlation=0"], "noise_correlation"),
     ],
 )
 def test_bad_noise_configs_are_refused(train_cfg, overrides, match):

@@ -13,3 +13,4 @@ rtol: 0.0         # or: a relative RMS error of f to meet on the data (then set 
 noise: white      # white | function (state-dependent: a random function of the state per env copy and batch)
 noise_features: 256  # random Fourier features of each noise function
 noise_lengthscale: null  # the noise functions' lengthscale, normalised units (null: the kernel's)
+noise_correlation: 1.0   # the share of each step's noise variance that is the function (the rest white)

@@ -180,7 +180,7 @@ def make_noise(cfg: DictConfig, actor: ProbabilisticActor) -> FunctionNoise | No
         return None
     p = cfg.policy
     return FunctionNoise(actor, cfg.env.batch_size, p.noise_features, seed=cfg.seed,
-                         lengthscale=p.noise_lengthscale)  # fmt: skip
+                         lengthscale=p.noise_lengthscale, correlation=p.noise_correlation)  # fmt: skip
 
 
 def make_loss(

@@ -126,7 +126,8 @@ class PolicyConfig:
     ``noise``: white (each step's sampling noise afresh) | function (state-dependent: a random
     function of the state per env copy and batch, ``kernel_rl.noise.FunctionNoise``, of
     ``noise_features`` random Fourier features, of lengthscale ``noise_lengthscale`` in
-    normalised units; null: the kernel's)."""
+    normalised units (null: the kernel's), a share ``noise_correlation`` of each step's noise
+    variance, the rest white)."""
 
     head: str = "auto"
     capacity: int = 2000
@@ -142,6 +143,7 @@ class PolicyConfig:
     noise: str = "white"
     noise_features: int = 256
     noise_lengthscale: float | None = None
+    noise_correlation: float = 1.0
 
 
 @dataclass
@@ -345,6 +347,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "policy.rtol": (0, 1, True, False),
     "policy.noise_features": (0, 1e6, False, True),
     "policy.noise_lengthscale": (*LENGTHSCALE_RANGE, True, True),
+    "policy.noise_correlation": (0, 1, False, True),
     "algorithm.iterations": (0, 1e9, False, True),
     "algorithm.gamma": (0, 1, True, True),
     "algorithm.entropy_coef": (0, INF, True, False),
@@ -509,11 +512,12 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choices("policy.normalize", p.normalize, ("auto", "bounds", "none"))
     _choices("policy.backend", p.backend, ("dense", "tree", "grid", "auto"))
     _choices("policy.noise", p.noise, ("white", "function"))
-    if p.noise_lengthscale is not None and p.noise != "function":
-        raise ValueError(
-            f"policy.noise_lengthscale={p.noise_lengthscale} is the lengthscale of "
-            f"policy.noise=function's functions; with policy.noise={p.noise} it would be ignored"
-        )
+    for key, unset in (("noise_lengthscale", None), ("noise_correlation", 1.0)):
+        if p[key] != unset and p.noise != "function":
+            raise ValueError(
+                f"policy.{key}={p[key]} shapes policy.noise=function's functions; with "
+                f"policy.noise={p.noise} it would be ignored"
+            )
     if p.noise == "function":
         if not has_random_features(kernel):
             raise ValueError(
