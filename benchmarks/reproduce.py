@@ -125,12 +125,27 @@ def ablation(
                 plots=False,
                 experiment="mountain_car_paper",
                 reuse=resume,
+                needs=(RECORD,),
             )
-            per_seed.append({"seed": seed, **seed_record(summary_of(d), history_of(d))})
+            per_seed.append({"seed": seed, **recorded(d)})
         rows.append(
             {"name": name, "overrides": overrides, "cap": cap, "seeds": per_seed, "date": date}
         )
     return rows
+
+
+#: a seed's record beside its run (committed, unlike the checkpoint): what ``--resume`` reads
+RECORD = "record.json"
+
+
+def recorded(run_dir: Path) -> dict:
+    """The seed record of a finished ablation run: its ``RECORD`` where written, else computed
+    from its summary and checkpoint and written there."""
+    path = run_dir / RECORD
+    if path.is_file():
+        return json.loads(path.read_text())
+    path.write_text(json.dumps(seed_record(summary_of(run_dir), history_of(run_dir)), indent=1))
+    return json.loads(path.read_text())  # as a resumed section reads it
 
 
 def seed_record(summary: dict, history: list[dict], optimum: int | None = None) -> dict:

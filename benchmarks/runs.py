@@ -33,11 +33,11 @@ def fmt(x, digits=1):
     return "—" if x is None else (f"{x:.{digits}f}" if isinstance(x, float) else str(x))
 
 
-def finished_with(run_dir: Path, cfg: DictConfig) -> bool:
-    """Whether ``run_dir`` holds a run of ``cfg`` that ran to its last iteration (summary and
-    checkpoint written, not interrupted, the same config)."""
+def finished_with(run_dir: Path, cfg: DictConfig, needs: tuple[str, ...] = ()) -> bool:
+    """Whether ``run_dir`` holds a run of ``cfg`` that ran to its last iteration (summary
+    written, not interrupted, the same config) and the files ``needs`` names."""
     summary, saved = run_dir / "summary.json", run_dir / "config.yaml"
-    if not (summary.is_file() and saved.is_file() and (run_dir / "checkpoint.pt").is_file()):
+    if not all((run_dir / f).is_file() for f in ("summary.json", "config.yaml", *needs)):
         return False
     if json.loads(summary.read_text()).get("interrupted", True):
         return False
@@ -52,17 +52,19 @@ def train_seed(
     plots: bool,
     experiment: str | None = None,
     reuse: bool = False,
+    needs: tuple[str, ...] = ("checkpoint.pt",),
 ) -> Path:
     """Train one seed of an experiment (``name`` by default; "" for none) into
     ``out/runs/<name>/<seed>``, replacing an earlier measurement there; returns that dir.
-    ``reuse``: keep an earlier run there that finished with the same config (``finished_with``)
-    instead, so that a section stopped part-way resumes at its first unfinished seed."""
+    ``reuse``: keep an earlier run there that finished with the same config and has the files
+    ``needs`` names (``finished_with``) instead, so that a section stopped part-way resumes at
+    its first unfinished seed."""
     d = out / "runs" / name / str(seed)
     experiment = name if experiment is None else experiment
     common = [f"seed={seed}", "logger.progress=false", f"plots={plots}"]
     common += [f"experiment={experiment}"] if experiment else []
     cfg = validate(compose_config([*common, f"run_dir={d}", *overrides]))
-    if reuse and finished_with(d, cfg):
+    if reuse and finished_with(d, cfg, needs):
         return d
     if d.exists():  # the report's own run tree: a section measured again replaces its runs
         shutil.rmtree(d)

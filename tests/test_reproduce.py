@@ -130,6 +130,15 @@ def test_a_resumed_section_keeps_each_seed_that_finished_with_the_same_config(tm
     other = [*tiny, "algorithm.gamma=0.9"]
     runs.train_seed(tmp_path, "x", 0, other, plots=False, experiment="", reuse=True)
     assert (first / "checkpoint.pt").stat().st_mtime_ns != stamp  # another config: trained
+    # an ablation seed's record is written beside the run: with it, the checkpoint is not needed
+    reproduce, _ = _benchmarks()
+    record = reproduce.recorded(first)
+    (first / "checkpoint.pt").unlink()
+    kept = runs.train_seed(tmp_path, "x", 0, other, plots=False, experiment="", reuse=True,
+                           needs=(reproduce.RECORD,))  # fmt: skip
+    assert not (kept / "checkpoint.pt").exists() and reproduce.recorded(kept) == record
+    runs.train_seed(tmp_path, "x", 0, other, plots=False, experiment="", reuse=True)
+    assert (first / "checkpoint.pt").is_file()  # the default needs the checkpoint: trained
     summary = first / "summary.json"
     summary.write_text(summary.read_text().replace('"interrupted": false', '"interrupted": true'))
     stamp = (first / "checkpoint.pt").stat().st_mtime_ns
