@@ -24,6 +24,8 @@ shared paths (``portfolio_report.seeds_and_paths``). Each row says which seeds i
 
 Every figure and number in the report comes from a run of this script; sections not run again are
 re-rendered from ``reports/reproduce.json`` under the date and command that measured them.
+``--resume`` keeps each ablation or gym seed that already finished with the same config (an
+ablation seed's ``record.json``, committed beside its run), so a stopped section goes on.
 """
 
 from __future__ import annotations
