@@ -37,7 +37,7 @@ def finished_with(run_dir: Path, cfg: DictConfig, needs: tuple[str, ...] = ()) -
     """Whether ``run_dir`` holds a run of ``cfg`` that ran to its last iteration (summary
     written, not interrupted, the same config) and the files ``needs`` names."""
     summary, saved = run_dir / "summary.json", run_dir / "config.yaml"
-    if not all((run_dir / f).is_file() for f in ("summary.json", "config.yaml", *needs)):
+    if not all(p.is_file() for p in (summary, saved, *(run_dir / f for f in needs))):
         return False
     if json.loads(summary.read_text()).get("interrupted", True):
         return False
