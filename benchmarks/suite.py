@@ -17,7 +17,10 @@ Learners:
 - ``ppo``, and ``sac`` for continuous actions (to at most 50k env steps: ``MAX_BUDGET``):
   Stable-Baselines3 with rl-zoo3's hyperparameters for the task, read from the installed rl-zoo3 (``zoo_hyperparams``; where it has no entry, a
   borrowed one, named in the report). Observation normalisation (``normalize``) is applied to
-  the agent's evaluation with its training statistics.
+  the agent's evaluation with its training statistics. On the project's envs (the paper's
+  Mountain Car) their ``n_envs`` copies are one batch (``batched_vec_env.BatchedVecEnv``), so
+  ``start: mixed`` means what it means for the kernel learner: half the copies at the fixed
+  start. (Runs measured before 2026-12-22 used batch-1 copies, which always explore.)
 
 Each run is one process with one torch thread; ``--jobs`` runs at once (default: the cores).
 Finished runs are kept in ``<out>/suite.json``, each with the commit of the code it ran, and
@@ -308,20 +311,24 @@ def train_sb3(
     discounted by ``eval_gamma``)."""
     import gymnasium as gym
     import stable_baselines3 as sb3
+    from batched_vec_env import BatchedVecEnv
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import VecNormalize
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
-    import kernel_rl.envs  # noqa: F401  (registers the project's gymnasium ids)
+    from kernel_rl.envs import GYM_IDS  # (and registers the project's gymnasium ids)
 
     hp = {**zoo_hyperparams(algo, env_id), **(overrides or {})}
     if hp["normalize"] is not None and "gamma" in (overrides or {}):
         hp["normalize"] = {**hp["normalize"], "gamma": hp["gamma"]}  # as rl-zoo3 does
     n_envs, normalize, policy = hp.pop("n_envs"), hp.pop("normalize"), hp.pop("policy")
     check_seeds(set(range(seed, seed + n_envs)))
-    venv = make_vec_env(
-        lambda: gym.make(task.gym_id, **task.train_kwargs), n_envs=n_envs, seed=seed
-    )
+    if task.gym_id in GYM_IDS:  # a project env: the copies as one batch
+        venv = VecMonitor(BatchedVecEnv(GYM_IDS[task.gym_id], n_envs, seed, **task.train_kwargs))
+    else:
+        venv = make_vec_env(
+            lambda: gym.make(task.gym_id, **task.train_kwargs), n_envs=n_envs, seed=seed
+        )
     if normalize is not None:
         venv = VecNormalize(venv, **normalize)
     model = getattr(sb3, algo.upper())(policy, venv, seed=seed, device="cpu", verbose=0, **hp)

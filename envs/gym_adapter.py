@@ -11,6 +11,20 @@ import torch
 from kernel_rl.envs.base import BatchedTorchEnv
 
 
+def gym_spaces(env: BatchedTorchEnv) -> tuple[gym.spaces.Box, gym.spaces.Discrete]:
+    """The gymnasium spaces of one copy of ``env``: its ``"observation"`` entry as a float32
+    ``Box`` of shape (d,) and its actions as ``Discrete``."""
+    spec = env.observation_spec["observation"]
+    low = getattr(spec.space, "low", None)
+    observation_space = gym.spaces.Box(
+        low=-np.inf if low is None else spec.space.low[0].cpu().numpy(),
+        high=np.inf if low is None else spec.space.high[0].cpu().numpy(),
+        shape=(spec.shape[-1],),
+        dtype=np.float32,
+    )
+    return observation_space, gym.spaces.Discrete(int(env.action_spec.space.n))
+
+
 class TorchEnvAsGym(gym.Env):
     """Wraps a ``BatchedTorchEnv`` class (built with batch 1) as a ``gymnasium.Env``.
 
@@ -23,16 +37,7 @@ class TorchEnvAsGym(gym.Env):
     def __init__(self, env_cls: type[BatchedTorchEnv], **kwargs: Any):
         kwargs.pop("batch_size", None)
         self.env = env_cls(batch_size=1, **kwargs)
-        spec = self.env.observation_spec["observation"]
-        low = getattr(spec.space, "low", None)
-        d = spec.shape[-1]
-        self.observation_space = gym.spaces.Box(
-            low=-np.inf if low is None else spec.space.low[0].cpu().numpy(),
-            high=np.inf if low is None else spec.space.high[0].cpu().numpy(),
-            shape=(d,),
-            dtype=np.float32,
-        )
-        self.action_space = gym.spaces.Discrete(int(self.env.action_spec.space.n))
+        self.observation_space, self.action_space = gym_spaces(self.env)
         self._td = None
 
     def _split(self, td) -> tuple[np.ndarray, dict]:

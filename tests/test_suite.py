@@ -115,6 +115,47 @@ def test_zoo_hyperparams_reader():
         suite.zoo_hyperparams("ppo", "X-v0", table)
 
 
+def test_the_batched_vec_env_steps_like_sb3s_copies_of_the_gym_env():
+    """``BatchedVecEnv`` (one batch of n copies) gives what SB3's ``make_vec_env`` over the
+    gymnasium view gives, step for step: observations, rewards, dones, the terminal observation
+    and the truncation flag, through terminations at the goal, out of the back and timeouts."""
+    pytest.importorskip("stable_baselines3")
+    from batched_vec_env import BatchedVecEnv
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from kernel_rl.envs import MountainCarEnv
+
+    kw = {"num_actions": 2, "start": "fixed", "back": "penalty", "reward": "paper",
+          "max_steps": 150}  # fmt: skip
+    ours = BatchedVecEnv(MountainCarEnv, 3, seed=0, **kw)
+    sb3s = make_vec_env(lambda: gym.make("kernel_rl/MountainCar-v0", **kw), n_envs=3, seed=0)
+    obs = ours.reset()
+    assert np.array_equal(obs, sb3s.reset()) and obs.dtype == np.float32
+    rng, ends = np.random.default_rng(0), {"goal": 0, "back": 0, "timeout": 0}
+    for _ in range(500):
+        # copies 0 and 1 pump energy, starting forward (to the top) or back (out of the back)
+        action = np.array([obs[0, 1] >= 0, obs[1, 1] > 0, rng.integers(2)], dtype=np.int64)
+        obs, reward, done, infos = ours.step(action)
+        *theirs, their_infos = sb3s.step(action)
+        for a, b in zip((obs, reward, done), theirs, strict=True):
+            assert np.array_equal(a, b)
+        for i, (a, b) in enumerate(zip(infos, their_infos, strict=True)):
+            assert a["TimeLimit.truncated"] == b["TimeLimit.truncated"]
+            assert np.array_equal(a.get("terminal_observation"), b.get("terminal_observation"))
+            if done[i]:
+                end = "timeout" if a["TimeLimit.truncated"] else "goal" if reward[i] > 0 else "back"
+                ends[end] += 1
+    assert min(ends.values()) > 0, ends
+    with pytest.raises(ValueError, match="not all in"):
+        ours.step(np.array([0, 2, 0]))
+    with pytest.raises(ValueError, match="batch_size is set by"):
+        BatchedVecEnv(MountainCarEnv, 2, **kw, batch_size=4)
+
+    mixed = BatchedVecEnv(MountainCarEnv, 4, seed=0, **{**kw, "start": "mixed"}).reset()
+    fixed = ours.reset()[0]
+    assert np.array_equal(mixed[:2], [fixed, fixed]) and not np.isin(mixed[2:], fixed).all()
+
+
 def _record(task, learner, seed, curve, budget):
     return {"task": task, "learner": learner, "seed": seed, "budget": budget, "curve": curve,
             "train_wall_s": 1.0, "env_steps": curve[-1][0], "config": "", "date": "d"}  # fmt: skip
