@@ -96,6 +96,32 @@ def steps_of(score: float) -> str:
     return "—" if score <= 0 else f"{1 + np.log(score) / np.log(GAMMA):.0f}"
 
 
+def greedy_steps(returns: list[float]) -> int | None:
+    """Steps to the top in an evaluation: its slowest episode's, from the discounted returns
+    gamma^(steps - 1) (None when an episode missed the top)."""
+    if min(returns) <= 0:
+        return None
+    return max(round(1 + np.log(r) / np.log(GAMMA)) for r in returns)
+
+
+def held_out_rows(runs: dict[str, dict], optimum: int) -> tuple[str, list[dict]] | None:
+    """The best setting and its held-out runs as ``reproduce.py``'s peer rows (greedy steps at
+    each evaluation; the env steps of the first within 1.05x ``optimum``), or None until the
+    sweep and the best setting's held-out runs are all in."""
+    best = best_setting(runs, list(SETTINGS), list(TRAINING_SEEDS))
+    if best is None or any(f"{best}|{s}" not in runs for s in HELD_OUT_SEEDS):
+        return None
+    rows = []
+    for seed in HELD_OUT_SEEDS:
+        record = runs[f"{best}|{seed}"]
+        curve = [(n, greedy_steps(returns)) for n, returns in record["curve"]]
+        near = [n for n, steps in curve if steps is not None and steps <= 1.05 * optimum]
+        rows.append({"seed": seed, "budget": record["budget"], "curve": curve,
+                     "env_steps_to_near_optimal": near[0] if near else None,
+                     "wall_s_to_near_optimal": None, "final_greedy_steps": curve[-1][1]})  # fmt: skip
+    return best, rows
+
+
 def report(runs: dict[str, dict], settings: list[str], seeds: list[int], held: list[int],
            budget: int, meta: dict, out: Path) -> None:  # fmt: skip
     lines = [

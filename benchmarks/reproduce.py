@@ -46,6 +46,7 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import portfolio_report  # noqa: E402
+import ppo_sweep  # noqa: E402
 from ppo_peer import train_ppo  # noqa: E402
 from runs import ci95, fmt, history_of, summary_of, train_seed  # noqa: E402
 
@@ -172,7 +173,26 @@ def seed_record(summary: dict, history: list[dict], optimum: int | None = None) 
     }
 
 
-def ablation_lines(rows: list[dict], peer: list[dict] | None, optimum: int) -> list[str]:
+def peer_line(name: str, peer: list[dict], optimum: int) -> str:
+    """A PPO row of the ablation table: each seed's first near-optimal evaluation (env steps,
+    train wall seconds where recorded), its greedy steps at the end and the share of its last
+    ``LAST`` evaluations that are near-optimal."""
+    got = [p for p in peer if p["env_steps_to_near_optimal"] is not None]
+    walls = [p["wall_s_to_near_optimal"] for p in got if p["wall_s_to_near_optimal"] is not None]
+    finals = [p["final_greedy_steps"] for p in peer]
+    near = [[s is not None and s <= 1.05 * optimum for _, s in p["curve"][-LAST:]] for p in peer]
+    return (
+        f"| {name} | {seed_range(peer)} | {len(got)}/{len(peer)} | — | — | "
+        f"{fmt(statistics.median([p['env_steps_to_near_optimal'] for p in got]) if got else None, 0)} | "
+        f"{fmt(statistics.median(walls) if walls else None)} | "
+        f"{fmt(statistics.median(finals)) if None not in finals else '—'} | "
+        f"{statistics.mean(sum(x) / len(x) for x in near):.0%} | — |"
+    )
+
+
+def ablation_lines(
+    rows: list[dict], peers: list[tuple[str, list[dict]]], optimum: int
+) -> list[str]:
     lines = [
         f"## Mountain Car ablation (paper variant; optimum {optimum} steps; near-optimal: <= "
         f"{1.05 * optimum:.0f} greedy steps from (-0.5, 0))",
@@ -209,14 +229,7 @@ def ablation_lines(rows: list[dict], peer: list[dict] | None, optimum: int) -> l
             f"{final} | {held} | "
             f"{statistics.mean(x['s_per_iteration'] for x in r['seeds']):.1f} |"
         )
-    if peer:
-        got = [p for p in peer if p["env_steps_to_near_optimal"] is not None]
-        lines.append(
-            f"| PPO (torchrl ClipPPOLoss, same env, starts, batch and env-step budget {peer[0]['budget']}) | "
-            f"{len(got)}/{len(peer)} | — | — | "
-            f"{fmt(statistics.median([p['env_steps_to_near_optimal'] for p in got]) if got else None, 0)} | "
-            f"{fmt(statistics.median([p['wall_s_to_near_optimal'] for p in got]) if got else None)} | — |"
-        )
+    lines += [peer_line(name, rows, optimum) for name, rows in peers]
     lines += ["", "Overrides per row:", ""]
     lines += [
         f"- {r['name']}: `{' '.join(r['overrides']) or '(none)'}`"
@@ -290,16 +303,14 @@ def _finish(fig, ax, xlabel: str, ylabel: str, title: str, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_mountain_car(kernel_rows, ppo_rows, optimum, path: Path):
+def plot_mountain_car(learners: list[tuple[str, list[dict]]], optimum: int, path: Path) -> None:
+    """Each seed's greedy steps against env steps, one colour per (legend name, seeds)."""
     fig, ax = plt.subplots(figsize=(7, 4))
-    for rows, color, name in (
-        (kernel_rows, "C0", "kernel (natural + KL + critic)"),
-        (ppo_rows, "C3", "PPO (torchrl)"),
-    ):
+    for j, (name, rows) in enumerate(learners):
         for i, r in enumerate(rows):
             x = [c[0] for c in r["curve"]]
             y = [c[1] if c[1] is not None else np.nan for c in r["curve"]]
-            ax.plot(x, y, color=color, alpha=0.6, lw=1, label=name if i == 0 else None)
+            ax.plot(x, y, color=f"C{j}", alpha=0.6, lw=1, label=name if i == 0 else None)
     ax.axhline(optimum, color="k", ls="--", lw=1, label=f"optimum ({optimum})")
     ax.axhline(1.05 * optimum, color="k", ls=":", lw=1, label="1.05 x optimum")
     title = "Mountain Car (paper variant): greedy steps per iteration, best learner vs PPO"
@@ -469,15 +480,26 @@ def main() -> None:
     ]
     if "ablation" in sections:
         sec = sections["ablation"]
-        peer = sections.get("ppo", {}).get("data")
-        best = defaults_row(sec["data"])["seeds"]
-        plot_mountain_car(best, peer or [], optimum, out / "mountain_car.png")
-        lines += [
-            f"Ablation measured: {sec['date']}"
-            + (f"; PPO: {sections['ppo']['date']}" if peer else ""),
-            "",
-        ]
-        lines += ablation_lines(sec["data"], peer, optimum)
+        measured = [f"Ablation measured: {sec['date']}"]
+        curves = [("kernel (natural + KL + critic)", defaults_row(sec["data"])["seeds"])]
+        peers = []  # (table row, seeds)
+        if peer := sections.get("ppo", {}).get("data"):
+            peers.append((f"PPO (torchrl ClipPPOLoss, untuned: same env, starts, batch and "
+                          f"env-step budget {peer[0]['budget']})", peer))  # fmt: skip
+            curves.append(("PPO (torchrl, untuned)", peer))
+            measured.append(f"torchrl PPO: {sections['ppo']['date']}")
+        sweep = out / "ppo_sweep.json"
+        if sweep.is_file() and (held := ppo_sweep.held_out_rows(
+                json.loads(sweep.read_text())["runs"], optimum)):  # fmt: skip
+            best_setting, rows = held
+            peers.append((f"PPO (SB3: rl-zoo3's entry + the sweep's best on training seeds, "
+                          f"{best_setting}; {rows[0]['budget']} env steps, evaluated at "
+                          f"{len(rows[0]['curve'])} points)", rows))  # fmt: skip
+            curves.append(("PPO (SB3, swept)", rows))
+            measured.append("SB3 PPO: [ppo_sweep.md](ppo_sweep.md)")
+        plot_mountain_car(curves, optimum, out / "mountain_car.png")
+        lines += ["; ".join(measured), ""]
+        lines += ablation_lines(sec["data"], peers, optimum)
     if "gym" in sections:
         optimum = out / "mountain_car_optimum.json"
         lines += gym_lines(

@@ -236,6 +236,39 @@ def test_the_ppo_sweep_picks_the_best_mean_and_the_kernel_budget_is_read(tmp_pat
     assert suite.kernel_budget() == 3276800  # the committed report's row
 
 
+def test_the_ppo_sweeps_held_out_runs_become_a_row_of_the_reproduction_table():
+    """Greedy steps come back from the discounted returns (the slowest episode's; None if one
+    missed); the row counts the first evaluation within 1.05x the optimum, the final steps and
+    the share of the last 3 evaluations near-optimal; nothing until the held-out runs are in."""
+    import ppo_sweep
+    import reproduce
+
+    g = ppo_sweep.GAMMA
+    assert ppo_sweep.greedy_steps([g**102, g**104]) == 105
+    assert ppo_sweep.greedy_steps([g**102, 0.0]) is None
+    assert ppo_sweep.greedy_steps([g**102, -1.0]) is None
+
+    def record(seed, steps):  # one evaluation per entry of steps (None: the car stays down)
+        curve = [[1000 * i, [0.0 if n is None else g ** (n - 1)] * 2] for i, n in enumerate(steps)]
+        return {"seed": seed, "budget": 3000, "curve": curve, "train_wall_s": 1.0}
+
+    names = list(ppo_sweep.SETTINGS)
+    runs = {f"{n}|{s}": record(s, [None, 150 if i else 120])
+            for i, n in enumerate(names) for s in ppo_sweep.TRAINING_SEEDS}  # fmt: skip
+    assert ppo_sweep.held_out_rows(runs, 100) is None  # the best (names[0]) has no held-out run
+    held = dict(zip(ppo_sweep.HELD_OUT_SEEDS, ([None, 120, 104, 103], [None, 130, 104, 140],
+                                               [None, None, None, None], [103] * 4,
+                                               [None, 104, 104, None]), strict=False))  # fmt: skip
+    runs.update({f"{names[0]}|{s}": record(s, steps) for s, steps in held.items()})
+    best, rows = ppo_sweep.held_out_rows(runs, 100)
+    assert best == names[0] and [r["seed"] for r in rows] == list(ppo_sweep.HELD_OUT_SEEDS)
+    assert [r["env_steps_to_near_optimal"] for r in rows] == [2000, 2000, None, 0, 1000]
+    assert [r["final_greedy_steps"] for r in rows] == [103, 140, None, 103, None]
+    line = reproduce.peer_line("PPO", rows, 100)
+    # 4/5 near-optimal, median 1500 env steps, a final miss, last 3: (2 + 1 + 0 + 3 + 2) / 15
+    assert line == "| PPO | 100-104 (held out) | 4/5 | — | — | 1500 | — | — | 53% | — |", line
+
+
 def test_suites_sharing_a_store_merge_and_stale_runs_rerun(tmp_path):
     """Two writers of one store (each holding an old copy) keep both runs; a run measured at
     another commit, or before runs recorded theirs, is stale only with --rerun-stale; a smaller
