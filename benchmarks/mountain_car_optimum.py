@@ -5,10 +5,11 @@ the goal. ``envs.optimal_steps`` finds it by exhaustive search over bang-bang ac
 (full push back / forward; the third action, no push, never shortens a path) with at most
 ``--switches`` switches, on gymnasium's dynamics (its left wall, float64). Each figure is reached
 by a real action sequence, so the best mean return is at least this; a policy scoring above it
-would be an error in the evaluation. The starts are those of the report's gym evaluation:
-``envs.make_env("MountainCar-v0", batch_size=100, seed=1000 + seed)`` reset once per seed.
+would be an error in the evaluation. The starts are those of the report's gym evaluation
+(``eval_starts``): 100 copies of ``MountainCar-v0`` reset once, copy i with seed
+``eval_seed(seed) + i``, so no two seeds share a start.
 
-    python benchmarks/mountain_car_optimum.py --seeds 0,1,2,3,4 --json reports/mountain_car_optimum.json
+    python benchmarks/mountain_car_optimum.py --seeds 100,101,102,103,104 --json reports/mountain_car_optimum.json
 """
 
 from __future__ import annotations
@@ -18,15 +19,31 @@ import json
 import time
 from pathlib import Path
 
+from torchrl.envs import EnvBase
+
 from kernel_rl import envs
 
 LIMIT = 200  # MountainCar-v0's TimeLimit
 
 
+STARTS = 100  # evaluation episodes per seed
+
+
+def eval_seed(seed: int) -> int:
+    """The reset seed of the first of a training seed's ``STARTS`` evaluation copies (copy i
+    takes it + i): blocks of ``STARTS``, disjoint between seeds. (Before 2026-12-22 it was
+    1000 + seed, so consecutive seeds shared 99 of their starts.)"""
+    return 1000 + STARTS * seed
+
+
+def eval_env(seed: int) -> EnvBase:
+    """The report's gym evaluation env of a training seed: ``STARTS`` seeded copies."""
+    return envs.make_env("MountainCar-v0", batch_size=STARTS, seed=eval_seed(seed))
+
+
 def eval_starts(seed: int) -> list[float]:
-    """The 100 start positions of the report's gym evaluation for a training seed."""
-    env = envs.make_env("MountainCar-v0", batch_size=100, seed=1000 + seed)
-    return env.reset()["observation"][..., 0].double().reshape(-1).tolist()
+    """The start positions of the report's gym evaluation for a training seed."""
+    return eval_env(seed).reset()["observation"][..., 0].double().reshape(-1).tolist()
 
 
 def main() -> None:

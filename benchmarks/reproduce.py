@@ -45,6 +45,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import mountain_car_optimum  # noqa: E402
 import portfolio_report  # noqa: E402
 import ppo_sweep  # noqa: E402
 from ppo_peer import train_ppo  # noqa: E402
@@ -278,8 +279,7 @@ def mountain_car_gym(
         d = train_seed(out, "mountain_car_gym", seed, extra, plots=False, reuse=resume)
         s = summary_of(d)
         actor = load_policy(s["checkpoint"])
-        env = envs.make_env("MountainCar-v0", batch_size=100, seed=1000 + seed)
-        td = rollout_episodes(actor, env, 200, greedy=True)
+        td = rollout_episodes(actor, mountain_car_optimum.eval_env(seed), 200, greedy=True)
         mask = td["collector", "mask"]
         ret = torch.where(mask, td["next", "reward"].reshape(mask.shape), 0).sum(1)
         rows.append(
@@ -361,15 +361,25 @@ def gym_lines(sec: dict, optimum: dict | None) -> list[str]:
         f"Mean return {fmt(mean)} ± {fmt(half)} (95%); target: >= -100 within 50k env steps.",
         "",
     ]
-    if optimum:
+    seeds = [r["seed"] for r in rows]
+    if all(s in best for s in seeds):
+        reach = statistics.mean(best[s] for s in seeds)
         lines += [
-            f"The best mean return reachable from the same starts is {optimum['best_mean_return']:.2f} "
+            f"The best mean return reachable from the same starts is {reach:.2f} "
             f"(`python benchmarks/mountain_car_optimum.py`: the fewest steps from each start by "
             f"exhaustive search over bang-bang sequences with <= {optimum['switches']} switches on "
             "gymnasium's dynamics; each is reached by a real action sequence): the target asks for "
-            f"a policy within {optimum['best_mean_return'] + 100:.1f} steps per episode of the "
-            f"optimum, this learner is {fmt(optimum['best_mean_return'] - mean if mean else None)} "
-            "steps short of it.",
+            f"a policy within {reach + 100:.1f} steps per episode of the optimum, this learner is "
+            f"{fmt(reach - mean if mean else None)} steps short of it.",
+            "",
+        ]
+    else:
+        lines += [
+            "The best mean return reachable from these starts is not computed"
+            + (f" (`reports/mountain_car_optimum.json` has seeds {sorted(best)})" if best else "")
+            + ": `python benchmarks/mountain_car_optimum.py --seeds "
+            + ",".join(map(str, seeds))
+            + " --json reports/mountain_car_optimum.json`.",
             "",
         ]
     return lines

@@ -46,6 +46,16 @@ def test_the_report_quotes_the_gym_gap_and_the_control_curves():
     text = "\n".join(reproduce.gym_lines(sec, optimum))
     assert "| 0 | 48000 | -120.0 | 1.00 | -97.00 |" in text
     assert "within 2.5 steps per episode of the optimum, this learner is 27.5 steps short" in text
+    # an optimum computed for other seeds' starts is not quoted as these starts' optimum
+    optimum["seeds"] = optimum["seeds"][:1]
+    text = "\n".join(reproduce.gym_lines(sec, optimum))
+    assert "same starts is" not in text and "| 1 | 48000 | -130.0 | 1.00 | — |" in text
+    assert "not computed (`reports/mountain_car_optimum.json` has seeds [0])" in text
+    assert "mountain_car_optimum.py --seeds 0,1 --json" in text
+    import mountain_car_optimum
+
+    starts = [set(mountain_car_optimum.eval_starts(s)) for s in (100, 101)]
+    assert len(starts[0]) == mountain_car_optimum.STARTS and not starts[0] & starts[1]
     row = {"overrides": ["a=1"], "first": -500.0, "best": -200.0, "last": -250.0,
            "largest_fall": 50.0}  # fmt: skip
     data = {"date": "d", "seeds": [0], "iterations": 4, "envs": {"pendulum": {"v": row}}}
