@@ -191,9 +191,43 @@ def peer_line(name: str, peer: list[dict], optimum: int) -> str:
     )
 
 
+def ablation_line(r: dict) -> str:
+    """One learner's row of the ablation table."""
+    got = [x for x in r["seeds"] if x["near_optimal_iteration"] is not None]
+    its = [x["near_optimal_iteration"] for x in got]
+    per = ", ".join(fmt(x["near_optimal_iteration"]) for x in r["seeds"])
+    # rows measured before runs went to their cap stopped at the first near-optimal
+    # evaluation: their last policy is not the cap's
+    capped = all("last_near_optimal_share" in x for x in r["seeds"])
+    finals = [x["final_greedy_steps"] for x in r["seeds"]] if capped else []
+    final = fmt(statistics.median(finals)) if finals and None not in finals else "—"
+    final = final if capped else "not measured"
+    shares = [x["last_near_optimal_share"] for x in r["seeds"]] if capped else []
+    held = f"{statistics.mean(shares):.0%}" if capped else "not measured"
+    return (
+        f"| {r['name']} (cap {r['cap']}) | {seed_range(r['seeds'])} | "
+        f"{len(got)}/{len(r['seeds'])} | "
+        f"{fmt(statistics.median(its) if its else None)} | {per} | "
+        f"{fmt(statistics.median([x['env_steps'] for x in got]) if got else None, 0)} | "
+        f"{fmt(statistics.median([x['train_wall_s'] for x in got]) if got else None)} | "
+        f"{final} | {held} | "
+        f"{statistics.mean(x['s_per_iteration'] for x in r['seeds']):.1f} |"
+    )
+
+
+def held_out(seeds: list[dict]) -> bool:
+    return {x["seed"] for x in seeds} <= set(REPORT_SEEDS)
+
+
 def ablation_lines(
     rows: list[dict], peers: list[tuple[str, list[dict]]], optimum: int
 ) -> list[str]:
+    """The ablation section: a table of the rows measured on the held-out seeds (the reported
+    figures), then one of those still on training seeds, where settings were chosen."""
+    header = [
+        "| learner | seeds | near-optimal seeds | iterations (median) | iterations per seed | env steps (median) | train wall s (median) | final greedy steps (median) | last 3 near-optimal | s / iteration |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     lines = [
         f"## Mountain Car ablation (paper variant; optimum {optimum} steps; near-optimal: <= "
         f"{1.05 * optimum:.0f} greedy steps from (-0.5, 0))",
@@ -206,31 +240,23 @@ def ablation_lines(
         f"the share of each seed's last {LAST} evaluations that are near-optimal (mean over "
         "seeds).",
         "",
-        "| learner | seeds | near-optimal seeds | iterations (median) | iterations per seed | env steps (median) | train wall s (median) | final greedy steps (median) | last 3 near-optimal | s / iteration |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        *header,
+        *(ablation_line(r) for r in rows if held_out(r["seeds"])),
+        *(peer_line(name, seeds, optimum) for name, seeds in peers if held_out(seeds)),
     ]
-    for r in rows:
-        got = [x for x in r["seeds"] if x["near_optimal_iteration"] is not None]
-        its = [x["near_optimal_iteration"] for x in got]
-        per = ", ".join(fmt(x["near_optimal_iteration"]) for x in r["seeds"])
-        # rows measured before runs went to their cap stopped at the first near-optimal
-        # evaluation: their last policy is not the cap's
-        capped = all("last_near_optimal_share" in x for x in r["seeds"])
-        finals = [x["final_greedy_steps"] for x in r["seeds"]] if capped else []
-        final = fmt(statistics.median(finals)) if finals and None not in finals else "—"
-        final = final if capped else "not measured"
-        shares = [x["last_near_optimal_share"] for x in r["seeds"]] if capped else []
-        held = f"{statistics.mean(shares):.0%}" if capped else "not measured"
-        lines.append(
-            f"| {r['name']} (cap {r['cap']}) | {seed_range(r['seeds'])} | "
-            f"{len(got)}/{len(r['seeds'])} | "
-            f"{fmt(statistics.median(its) if its else None)} | {per} | "
-            f"{fmt(statistics.median([x['env_steps'] for x in got]) if got else None, 0)} | "
-            f"{fmt(statistics.median([x['train_wall_s'] for x in got]) if got else None)} | "
-            f"{final} | {held} | "
-            f"{statistics.mean(x['s_per_iteration'] for x in r['seeds']):.1f} |"
-        )
-    lines += [peer_line(name, rows, optimum) for name, rows in peers]
+    training = [ablation_line(r) for r in rows if not held_out(r["seeds"])]
+    training += [peer_line(name, seeds, optimum) for name, seeds in peers if not held_out(seeds)]
+    if training:
+        lines += [
+            "",
+            "Not yet measured on the held-out seeds: these rows are from the training seeds, "
+            "where settings were chosen, so they are not results of the held-out protocol; "
+            "`python benchmarks/reproduce.py --sections ablation --rows <i> --resume` measures an "
+            "ablation row on the held-out seeds.",
+            "",
+            *header,
+            *training,
+        ]
     lines += ["", "Overrides per row:", ""]
     lines += [
         f"- {r['name']}: `{' '.join(r['overrides']) or '(none)'}`"
@@ -244,7 +270,7 @@ def ablation_lines(
 def seed_range(seeds: list[dict]) -> str:
     """``first-last`` of a row's seeds, marked held out or training (where settings were chosen)."""
     ids = [x["seed"] for x in seeds]
-    kind = "held out" if set(ids) <= set(REPORT_SEEDS) else (
+    kind = "held out" if held_out(seeds) else (
         "training" if set(ids) <= set(TRAINING_SEEDS) else "mixed")  # fmt: skip
     return f"{ids[0]}-{ids[-1]} ({kind})"
 

@@ -63,6 +63,29 @@ def test_the_report_quotes_the_gym_gap_and_the_control_curves():
     assert "| pendulum | v (`a=1`) | -500.0 | -200.0 | -250.0 | 50.0 |" in text
 
 
+def test_rows_still_on_training_seeds_are_set_apart_from_the_held_out_figures():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import reproduce
+
+    def seeds(ids, it):
+        return [{"seed": s, "near_optimal_iteration": it, "env_steps": 1000, "train_wall_s": 2.0,
+                 "final_greedy_steps": 104, "last_near_optimal_share": 1.0,
+                 "s_per_iteration": 1.0} for s in ids]  # fmt: skip
+
+    rows = [{"name": "trained", "cap": 8, "overrides": [], "seeds": seeds(range(10), 6)},
+            {"name": "held", "cap": 8, "overrides": [], "seeds": seeds(range(100, 110), 5)}]  # fmt: skip
+    peer = [{"seed": s, "env_steps_to_near_optimal": None, "wall_s_to_near_optimal": None,
+             "final_greedy_steps": None, "curve": [(1, None)]} for s in range(10)]  # fmt: skip
+    text = "\n".join(reproduce.ablation_lines(rows, [("PPO", peer)], 102))
+    results, rest = text.split("Not yet measured on the held-out seeds")
+    assert "| held (cap 8) | 100-109 (held out) | 10/10 | 5.0 |" in results
+    assert "trained" not in results.split("Overrides")[0] and "PPO" not in results
+    assert "| trained (cap 8) | 0-9 (training) | 10/10 | 6.0 |" in rest
+    assert "| PPO | 0-9 (training) | 0/10 |" in rest
+    rows.pop(0)
+    assert "Not yet measured" not in "\n".join(reproduce.ablation_lines(rows, [], 102))
+
+
 def _benchmarks():
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import portfolio_report
