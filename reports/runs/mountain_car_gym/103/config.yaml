@@ -36,6 +36,8 @@ policy:
   rtol: 0.0
   noise: white
   noise_features: 256
+  noise_lengthscale: null
+  noise_correlation: 1.0
 algorithm:
   name: batch
   iterations: 30
