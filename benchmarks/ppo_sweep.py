@@ -21,6 +21,7 @@ Each run is one process with one torch thread, ``--jobs`` at once; finished runs
 
     python benchmarks/ppo_sweep.py             # hours per run on 2 cores: run it in the background
     python benchmarks/ppo_sweep.py --quick     # 2 settings, 1 seed, 20k steps (reports/ppo_sweep_quick)
+    python benchmarks/ppo_sweep.py --report-only   # redraw ppo_sweep.md from ppo_sweep.json
 """
 
 from __future__ import annotations
@@ -131,7 +132,8 @@ def report(runs: dict[str, dict], settings: list[str], seeds: list[int], held: l
         "",
         f"SB3 PPO, rl-zoo3's `MountainCar-v0` entry with each setting's changes, {budget:,} env "
         f"steps ({meta['budget_is']}), trained with "
-        "the paper variant's mixed starts, evaluated greedily from the fixed start by the suite's "
+        "the paper variant's mixed starts (half the copies at the fixed start, as in the kernel "
+        "learner's batch; `batched_vec_env.py`), evaluated greedily from the fixed start by the suite's "
         f"loop. Score: the return discounted at {GAMMA} (gamma^(steps - 1) for reaching the top, "
         "0 for a timeout, < 0 for leaving the back); steps: the steps to the top that score means.",
         "",
@@ -170,6 +172,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--quick", action="store_true", help="2 settings, 1 seed, 20k steps")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--out", help="default reports/ (reports/ppo_sweep_quick with --quick)")
+    parser.add_argument("--report-only", action="store_true",
+                        help="redraw ppo_sweep.md from ppo_sweep.json, running nothing")  # fmt: skip
     args = parser.parse_args(argv)
     out = (
         Path(args.out) if args.out else ROOT / "reports" / ("ppo_sweep_quick" if args.quick else "")
@@ -186,10 +190,15 @@ def main(argv: list[str] | None = None) -> None:
         argv if argv is not None else sys.argv[1:]
     )
     with suite.locked(store) as data:
-        data.setdefault("invocations", []).append(
-            {"date": time.strftime("%Y-%m-%d %H:%M"), "command": command.strip(),
-             "host": f"{platform.node()} ({os.cpu_count()} cores)", "commit": suite.code_commit()}
-        )  # fmt: skip
+        if not args.report_only:
+            data.setdefault("invocations", []).append(
+                {"date": time.strftime("%Y-%m-%d %H:%M"), "command": command.strip(),
+                 "host": f"{platform.node()} ({os.cpu_count()} cores)",
+                 "commit": suite.code_commit()}
+            )  # fmt: skip
+
+    def write_report() -> None:
+        report(data["runs"], settings, seeds, held, budget, {**data, "budget_is": budget_is}, out)
 
     def pending(names: list[str], ss: list[int]) -> list[dict]:
         return [{"setting": n, "seed": s, "budget": budget} for n in names for s in ss
@@ -203,14 +212,16 @@ def main(argv: list[str] | None = None) -> None:
                 with suite.locked(store) as stored:
                     stored["runs"][f"{r['setting']}|{r['seed']}"] = r
                 data["runs"][f"{r['setting']}|{r['seed']}"] = r
+                write_report()  # after each run: a stopped sweep still shows what it has
                 print(f"{r['setting']} seed {r['seed']}: {final_score(r):.3f} "
                       f"({r['train_wall_s']:.0f} s)", flush=True)  # fmt: skip
 
-    launch(pending(settings, seeds))
-    best = best_setting(data["runs"], settings, seeds)
-    if best is not None:
-        launch(pending([best], held))
-    report(data["runs"], settings, seeds, held, budget, {**data, "budget_is": budget_is}, out)
+    if not args.report_only:
+        launch(pending(settings, seeds))
+        best = best_setting(data["runs"], settings, seeds)
+        if best is not None:
+            launch(pending([best], held))
+    write_report()
     print(f"wrote {out / 'ppo_sweep.md'}")
 
 
