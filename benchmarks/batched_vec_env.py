@@ -1,8 +1,9 @@
 """Stable-Baselines3's view of a project env: ``n_envs`` copies stepped at once as one batch.
 
 SB3's ``make_vec_env`` steps ``n_envs`` gymnasium copies one by one (``DummyVecEnv``), each a
-``TorchEnvAsGym`` of batch 1, so every env step pays torchrl's per-call overhead; on the paper's
-Mountain Car that was most of a PPO run's time (0.5 ms a step). ``BatchedVecEnv`` holds one
+``TorchEnvAsGym`` of batch 1, so every env step pays torchrl's per-call overhead (0.5 ms under
+cProfile: 33 s of a 58 s PPO training of 65,536 steps on the paper's Mountain Car; unprofiled,
+this view trained the same in 16 s, 2026-12-22). ``BatchedVecEnv`` holds one
 ``BatchedTorchEnv`` of batch ``n_envs`` and steps it once per vector step, with SB3's semantics:
 done copies are reset at once (a partial ``"_reset"``), their last observation is in
 ``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"]`` says whether the
