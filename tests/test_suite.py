@@ -1,6 +1,7 @@
 """The benchmark suite's instruments: its statistics (against rliable on fixed arrays), its one
-evaluation loop (on policies whose returns are known), the rl-zoo3 reader, and the report;
-end to end with ``--quick`` (slow: needs ``pip install -e ".[bench]"``)."""
+evaluation loop (on policies whose returns are known), the rl-zoo3 reader, SB3's batched view of
+the project envs (against SB3's own copies), the PPO sweep's rows, and the report; end to end
+with ``--quick`` (slow: needs ``pip install -e ".[bench]"``)."""
 
 import json
 import subprocess
