@@ -323,7 +323,8 @@ def train_sb3(
         hp["normalize"] = {**hp["normalize"], "gamma": hp["gamma"]}  # as rl-zoo3 does
     n_envs, normalize, policy = hp.pop("n_envs"), hp.pop("normalize"), hp.pop("policy")
     check_seeds(set(range(seed, seed + n_envs)))
-    if task.gym_id in GYM_IDS:  # a project env: the copies as one batch
+    batched = task.gym_id in GYM_IDS  # a project env: the copies as one batch
+    if batched:
         venv = VecMonitor(BatchedVecEnv(GYM_IDS[task.gym_id], n_envs, seed, **task.train_kwargs))
     else:
         venv = make_vec_env(
@@ -358,7 +359,24 @@ def train_sb3(
     model.learn(total_timesteps=budget, callback=Evaluate())
     wall = time.perf_counter() - t0 - eval_s
     borrowed = "" if env_id == task.gym_id else " (borrowed)"
-    return {"curve": curve, "train_wall_s": wall, "config": f"rl-zoo3 {algo}/{env_id}{borrowed}"}
+    config = f"rl-zoo3 {algo}/{env_id}{borrowed}" + (f", {BATCHED}" if batched else "")
+    return {"curve": curve, "train_wall_s": wall, "config": config}
+
+
+#: how a peer's run on a project env says it trained on one batch of copies
+BATCHED = "its copies as one batch"
+
+
+def run_config(record: dict) -> str:
+    """A run's config as the report shows it: a peer's run on a project env from before
+    ``BATCHED`` (batch-1 copies) is marked, since batch options such as ``start: mixed`` then
+    meant something else (half of a batch of 1 is 0: every copy explored)."""
+    from kernel_rl.envs import GYM_IDS
+
+    task = tasks().get(record["task"])
+    old = (record["learner"] in PEERS and task is not None and task.gym_id in GYM_IDS
+           and BATCHED not in record["config"])  # fmt: skip
+    return record["config"] + (" (batch-1 copies: `start: mixed` always explored)" if old else "")
 
 
 def run_job(job: dict) -> dict:
@@ -469,7 +487,8 @@ def report(records: dict[str, dict], meta: dict, out: Path) -> None:
             rs = [r for r in records.values() if r["task"] == n and r["learner"] == learner]
             if rs:
                 lines.append(
-                    f"| {n} | {learner} | {rs[0]['config'] or 'defaults'} | "
+                    f"| {n} | {learner} | "
+                    f"{'; '.join(sorted({run_config(r) for r in rs})) or 'defaults'} | "
                     f"{','.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))} | "
                     f"{max(r['env_steps'] for r in rs):,} | "
                     f"{float(np.median([r['train_wall_s'] for r in rs])):.0f} | "

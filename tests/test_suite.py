@@ -186,6 +186,12 @@ def test_cells_read_each_budget_off_the_curve_and_give_verdicts(tmp_path):
     assert "- d, `c` on h: 15 runs in 1.0 min, 2 at once" in text
     assert (tmp_path / "suite_Pendulum-v1.png").stat().st_size > 0
     assert "Levers" not in text  # no lever measured: no ablation section
+    # a peer's run on a project env says whether its copies were one batch (else `mixed` lied)
+    paper = {"task": "paper Mountain Car", "learner": "ppo", "config": "rl-zoo3 ppo/M"}
+    assert suite.run_config(paper).endswith("(batch-1 copies: `start: mixed` always explored)")
+    paper["config"] += f", {suite.BATCHED}"
+    assert suite.run_config(paper) == paper["config"]
+    assert suite.run_config({**runs["ppo0"], "config": "c"}) == "c"  # a gymnasium task
     (tmp_path / "levers").mkdir()
     (tmp_path / "levers" / "epochs.md").write_text(
         "# Lever `epochs`: on x\n\n| env |\n|---|\n| a |\n"
