@@ -33,15 +33,30 @@ def fmt(x, digits=1):
     return "—" if x is None else (f"{x:.{digits}f}" if isinstance(x, float) else str(x))
 
 
-def finished_with(run_dir: Path, cfg: DictConfig, needs: tuple[str, ...] = ()) -> bool:
-    """Whether ``run_dir`` holds a run of ``cfg`` that ran to its last iteration (summary
-    written, not interrupted, the same config) and the files ``needs`` names."""
+def _flat(tree: object, prefix: str = "") -> dict[str, object]:
+    """A nested config as {dotted key: leaf value} (an empty mapping is a leaf)."""
+    if not isinstance(tree, dict) or not tree:
+        return {prefix: tree}
+    return {k: v for key, sub in tree.items()
+            for k, v in _flat(sub, f"{prefix}.{key}" if prefix else str(key)).items()}  # fmt: skip
+
+
+def not_kept(run_dir: Path, cfg: DictConfig, needs: tuple[str, ...] = ()) -> str | None:
+    """Why ``run_dir`` does not hold a run of ``cfg`` that ran to its last iteration (summary
+    written, not interrupted, the same config) with the files ``needs`` names; None if it does."""
     summary, saved = run_dir / "summary.json", run_dir / "config.yaml"
-    if not all(p.is_file() for p in (summary, saved, *(run_dir / f for f in needs))):
-        return False
+    files = (summary, saved, *(run_dir / f for f in needs))
+    if missing := [p.name for p in files if not p.is_file()]:
+        return f"no {', '.join(missing)}"
     if json.loads(summary.read_text()).get("interrupted", True):
-        return False
-    return OmegaConf.to_container(OmegaConf.load(saved)) == OmegaConf.to_container(cfg)
+        return "interrupted"
+    old, new = OmegaConf.to_container(OmegaConf.load(saved)), OmegaConf.to_container(cfg)
+    if old == new:
+        return None
+    old, new = _flat(old), _flat(new)
+    differ = sorted(k for k in old.keys() | new.keys() if old.get(k, ...) != new.get(k, ...))
+    more = f" and {len(differ) - 5} more" if len(differ) > 5 else ""
+    return f"another config ({', '.join(differ[:5])}{more})"
 
 
 def train_seed(
@@ -57,15 +72,17 @@ def train_seed(
     """Train one seed of an experiment (``name`` by default; "" for none) into
     ``out/runs/<name>/<seed>``, replacing an earlier measurement there; returns that dir.
     ``reuse``: keep an earlier run there that finished with the same config and has the files
-    ``needs`` names (``finished_with``) instead, so that a section stopped part-way resumes at
+    ``needs`` names (``not_kept``; the reason is printed otherwise) instead, so that a section stopped part-way resumes at
     its first unfinished seed."""
     d = out / "runs" / name / str(seed)
     experiment = name if experiment is None else experiment
     common = [f"seed={seed}", "logger.progress=false", f"plots={plots}"]
     common += [f"experiment={experiment}"] if experiment else []
     cfg = validate(compose_config([*common, f"run_dir={d}", *overrides]))
-    if reuse and finished_with(d, cfg, needs):
-        return d
+    if reuse and d.exists():
+        if (why := not_kept(d, cfg, needs)) is None:
+            return d
+        print(f"{d}: trained again: {why}", flush=True)
     if d.exists():  # the report's own run tree: a section measured again replaces its runs
         shutil.rmtree(d)
     run(cfg)

@@ -161,12 +161,18 @@ def test_a_resumed_section_keeps_each_seed_that_finished_with_the_same_config(tm
     again = runs.train_seed(tmp_path, "x", 0, tiny, plots=False, experiment="", reuse=True)
     assert again == first and (again / "checkpoint.pt").stat().st_mtime_ns == stamp
     other = [*tiny, "algorithm.gamma=0.9"]
+    cfg = runs.validate(runs.compose_config(["debug=tiny", "algorithm.iterations=1",
+                                             "algorithm.gamma=0.9", "seed=0",
+                                             "logger.progress=false", "plots=False",
+                                             f"run_dir={first}"]))  # fmt: skip
+    assert runs.not_kept(first, cfg) == "another config (algorithm.gamma)"
     runs.train_seed(tmp_path, "x", 0, other, plots=False, experiment="", reuse=True)
     assert (first / "checkpoint.pt").stat().st_mtime_ns != stamp  # another config: trained
     # an ablation seed's record is written beside the run: with it, the checkpoint is not needed
     reproduce, _ = _benchmarks()
     record = reproduce.recorded(first)
     (first / "checkpoint.pt").unlink()
+    assert runs.not_kept(first, cfg, needs=("checkpoint.pt",)) == "no checkpoint.pt"
     kept = runs.train_seed(tmp_path, "x", 0, other, plots=False, experiment="", reuse=True,
                            needs=(reproduce.RECORD,))  # fmt: skip
     assert not (kept / "checkpoint.pt").exists() and reproduce.recorded(kept) == record
@@ -174,6 +180,7 @@ def test_a_resumed_section_keeps_each_seed_that_finished_with_the_same_config(tm
     assert (first / "checkpoint.pt").is_file()  # the default needs the checkpoint: trained
     summary = first / "summary.json"
     summary.write_text(summary.read_text().replace('"interrupted": false', '"interrupted": true'))
+    assert runs.not_kept(first, cfg) == "interrupted"
     stamp = (first / "checkpoint.pt").stat().st_mtime_ns
     runs.train_seed(tmp_path, "x", 0, other, plots=False, experiment="", reuse=True)
     assert (first / "checkpoint.pt").stat().st_mtime_ns != stamp  # interrupted: trained again
