@@ -40,6 +40,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import suite  # noqa: E402
 
+from kernel_rl.envs.mountain_car import NEAR_OPTIMAL  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 TASK = "paper Mountain Car"
 #: the discount of the score (the paper's learner discounts by 0.98; the suite's Optuna
@@ -107,7 +109,7 @@ def greedy_steps(returns: list[float]) -> int | None:
 
 def held_out_rows(runs: dict[str, dict], optimum: int) -> tuple[str, list[dict]] | None:
     """The best setting and its held-out runs as ``reproduce.py``'s peer rows (greedy steps at
-    each evaluation; the env steps of the first within 1.05x ``optimum``), or None until the
+    each evaluation; the env steps of the first within ``NEAR_OPTIMAL`` x ``optimum``), or None until the
     sweep and the best setting's held-out runs are all in."""
     best = best_setting(runs, list(SETTINGS), list(TRAINING_SEEDS))
     if best is None or any(f"{best}|{s}" not in runs for s in HELD_OUT_SEEDS):
@@ -116,7 +118,7 @@ def held_out_rows(runs: dict[str, dict], optimum: int) -> tuple[str, list[dict]]
     for seed in HELD_OUT_SEEDS:
         record = runs[f"{best}|{seed}"]
         curve = [(n, greedy_steps(returns)) for n, returns in record["curve"]]
-        near = [n for n, steps in curve if steps is not None and steps <= 1.05 * optimum]
+        near = [n for n, steps in curve if steps is not None and steps <= NEAR_OPTIMAL * optimum]
         rows.append({"seed": seed, "budget": record["budget"], "curve": curve,
                      "env_steps_to_near_optimal": near[0] if near else None,
                      "wall_s_to_near_optimal": None, "final_greedy_steps": curve[-1][1]})  # fmt: skip

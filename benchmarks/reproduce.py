@@ -52,6 +52,7 @@ from ppo_peer import train_ppo  # noqa: E402
 from runs import ci95, fmt, history_of, summary_of, train_seed  # noqa: E402
 
 from kernel_rl import envs, load_policy  # noqa: E402
+from kernel_rl.envs.mountain_car import NEAR_OPTIMAL  # noqa: E402
 from kernel_rl.run.config import compose_config, validate  # noqa: E402
 from kernel_rl.run.evaluation import rollout_episodes  # noqa: E402
 
@@ -157,7 +158,7 @@ def seed_record(summary: dict, history: list[dict], optimum: int | None = None) 
     the first near-optimal iteration with the env steps and train wall seconds up to it, the
     greedy steps after the last iteration, and the share of the last ``LAST`` evaluations that
     are near-optimal (<= 1.05 x the optimum)."""
-    limit = 1.05 * (envs.optimal_steps() if optimum is None else optimum)
+    limit = NEAR_OPTIMAL * (envs.optimal_steps() if optimum is None else optimum)
     it = summary["near_optimal_iteration"]
     walls = [x["time/collect_s"] + x["time/update_s"] for x in history]
     upto = history if it is None else history[:it]
@@ -181,7 +182,8 @@ def peer_line(name: str, peer: list[dict], optimum: int) -> str:
     got = [p for p in peer if p["env_steps_to_near_optimal"] is not None]
     walls = [p["wall_s_to_near_optimal"] for p in got if p["wall_s_to_near_optimal"] is not None]
     finals = [p["final_greedy_steps"] for p in peer]
-    near = [[s is not None and s <= 1.05 * optimum for _, s in p["curve"][-LAST:]] for p in peer]
+    limit = NEAR_OPTIMAL * optimum
+    near = [[s is not None and s <= limit for _, s in p["curve"][-LAST:]] for p in peer]
     return (
         f"| {name} | {seed_range(peer)} | {len(got)}/{len(peer)} | — | — | "
         f"{fmt(statistics.median([p['env_steps_to_near_optimal'] for p in got]) if got else None, 0)} | "
@@ -230,7 +232,7 @@ def ablation_lines(
     ]
     lines = [
         f"## Mountain Car ablation (paper variant; optimum {optimum} steps; near-optimal: <= "
-        f"{1.05 * optimum:.0f} greedy steps from (-0.5, 0))",
+        f"{NEAR_OPTIMAL * optimum:.0f} greedy steps from (-0.5, 0))",
         "",
         "Each row is `experiment=mountain_car_paper` with the overrides shown, evaluated "
         "greedily after every iteration. Env steps and train wall seconds (collection + update, "
@@ -338,7 +340,7 @@ def plot_mountain_car(learners: list[tuple[str, list[dict]]], optimum: int, path
             y = [c[1] if c[1] is not None else np.nan for c in r["curve"]]
             ax.plot(x, y, color=f"C{j}", alpha=0.6, lw=1, label=name if i == 0 else None)
     ax.axhline(optimum, color="k", ls="--", lw=1, label=f"optimum ({optimum})")
-    ax.axhline(1.05 * optimum, color="k", ls=":", lw=1, label="1.05 x optimum")
+    ax.axhline(NEAR_OPTIMAL * optimum, color="k", ls=":", lw=1, label=f"{NEAR_OPTIMAL} x optimum")
     title = "Mountain Car (paper variant): greedy steps per iteration, best learner vs PPO"
     _finish(fig, ax, "env steps", "greedy steps to the goal from (-0.5, 0)", title, path)
 
