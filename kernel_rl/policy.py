@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import asdict, dataclass
-from typing import Literal, cast
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch
@@ -326,6 +326,19 @@ class KernelPolicy(TensorDictModule):
         self.action_space: ActionSpace | None = None
         self.build_config: dict | None = None
         self.warned_outside = False  # predict's once-per-policy warning
+
+    #: read-only views of the head's parts: nn.Module would register an assigned module as a
+    #: new child that the property shadows and the forward never reads (a silent no-op)
+    _VIEWS = frozenset({"function", "normalizer", "parametric", "head"})
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in self._VIEWS:
+            raise AttributeError(
+                f"KernelPolicy.{name} is read-only; change f in place "
+                "(policy.function.assign_(centres, coefficients) or .copy_(other)) "
+                "or build another policy"
+            )
+        super().__setattr__(name, value)
 
     @property
     def _head(self) -> _KernelHead:

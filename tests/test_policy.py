@@ -151,6 +151,23 @@ def test_bad_policy_arguments():
         predict(filled_actor("softmax"), np.zeros(5))
 
 
+def test_the_policy_refuses_to_replace_its_parts_instead_of_ignoring_it():
+    """``policy.function = g`` would register g as a stray child that the forward never reads:
+    refused, while f changed in place is what the actor computes."""
+    actor = filled_actor("softmax")
+    pol = policy_of(actor)
+    obs = TensorDict({"observation": torch.randn(5, D_OBS)}, [5])
+    before = actor(obs.clone())["logits"]
+    for name in ("function", "normalizer", "parametric", "head"):
+        with pytest.raises(AttributeError, match="read-only"):
+            setattr(pol, name, getattr(pol, name))
+    assert not any(k.startswith("function.") for k in pol.state_dict())
+    pol.function.copy_(pol.function.like())  # in place: the empty f, a uniform policy
+    after = actor(obs.clone())["logits"]
+    assert not torch.allclose(before, after)
+    torch.testing.assert_close(after, torch.zeros_like(after))
+
+
 def test_normalizer_from_bounds_maps_box_to_unit_cube():
     n = ObservationNormalizer.from_bounds(
         torch.tensor([-1.2, -0.07, -np.inf]), torch.tensor([0.6, 0.07, np.inf])
