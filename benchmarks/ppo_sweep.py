@@ -40,6 +40,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import suite  # noqa: E402
 
+from kernel_rl import envs  # noqa: E402
 from kernel_rl.envs.mountain_car import NEAR_OPTIMAL  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -107,6 +108,16 @@ def greedy_steps(returns: list[float]) -> int | None:
     return max(round(1 + np.log(r) / np.log(GAMMA)) for r in returns)
 
 
+def near_optimal_at(record: dict, optimum: int) -> int | None:
+    """The env steps of a run's first evaluation within ``NEAR_OPTIMAL`` x ``optimum`` steps of
+    the top (None: none was)."""
+    for n, returns in record["curve"]:
+        steps = greedy_steps(returns)
+        if steps is not None and steps <= NEAR_OPTIMAL * optimum:
+            return n
+    return None
+
+
 def held_out_rows(runs: dict[str, dict], optimum: int) -> tuple[str, list[dict]] | None:
     """The best setting and its held-out runs as ``reproduce.py``'s peer rows (greedy steps at
     each evaluation; the env steps of the first within ``NEAR_OPTIMAL`` x ``optimum``), or None until the
@@ -118,9 +129,8 @@ def held_out_rows(runs: dict[str, dict], optimum: int) -> tuple[str, list[dict]]
     for seed in HELD_OUT_SEEDS:
         record = runs[f"{best}|{seed}"]
         curve = [(n, greedy_steps(returns)) for n, returns in record["curve"]]
-        near = [n for n, steps in curve if steps is not None and steps <= NEAR_OPTIMAL * optimum]
         rows.append({"seed": seed, "budget": record["budget"], "curve": curve,
-                     "env_steps_to_near_optimal": near[0] if near else None,
+                     "env_steps_to_near_optimal": near_optimal_at(record, optimum),
                      "wall_s_to_near_optimal": None, "final_greedy_steps": curve[-1][1]})  # fmt: skip
     return best, rows
 
@@ -137,17 +147,26 @@ def report(runs: dict[str, dict], settings: list[str], seeds: list[int], held: l
         "the paper variant's mixed starts (half the copies at the fixed start, as in the kernel "
         "learner's batch; `batched_vec_env.py`), evaluated greedily from the fixed start by the suite's "
         f"loop. Score: the return discounted at {GAMMA} (gamma^(steps - 1) for reaching the top, "
-        "0 for a timeout, < 0 for leaving the back); steps: the steps to the top that score means.",
+        "0 for a timeout, < 0 for leaving the back); steps: the steps to the top that score means; "
+        f"near-optimal: the env steps of the first evaluation within {NEAR_OPTIMAL}x the optimum's "
+        "steps (the greedy policy is evaluated about 20 times a run, so this is a point of that grid).",
         "",
         "## Sweep (training seeds " + ", ".join(map(str, seeds)) + ")",
         "",
         "| setting | changes | " + " | ".join(f"seed {s}" for s in seeds) + " | mean |",
         "|---|---|" + "---|" * (len(seeds) + 1),
     ]
+    optimum = envs.optimal_steps()
+    assert optimum is not None
+
+    def cell(r: dict) -> str:
+        near = near_optimal_at(r, optimum)
+        first = "never" if near is None else f"{near / 1e6:.2f}M"
+        return f"{final_score(r):.3f} ({steps_of(final_score(r))} steps; near-optimal: {first})"
+
     for name in settings:
         scores = [runs.get(f"{name}|{s}") for s in seeds]
-        cells = [f"{final_score(r):.3f} ({steps_of(final_score(r))} steps)" if r else "—"
-                 for r in scores]  # fmt: skip
+        cells = [cell(r) if r else "—" for r in scores]
         done = [final_score(r) for r in scores if r]
         mean = f"{np.mean(done):.3f}" if len(done) == len(seeds) else "—"
         lines.append(f"| {name} | `{SETTINGS[name] or 'none'}` | " + " | ".join(cells)
@@ -160,11 +179,12 @@ def report(runs: dict[str, dict], settings: list[str], seeds: list[int], held: l
     ]
     if best is not None:
         lines += ["## The best setting on held-out seeds " + ", ".join(map(str, held)), "",
-                  "| seed | score | steps to the top | train wall s |", "|---|---|---|---|"]  # fmt: skip
+                  "| seed | score (steps; near-optimal from) | train wall s |", "|---|---|---|"]  # fmt: skip
         for s in held:
             r = runs.get(f"{best}|{s}")
-            lines.append(f"| {s} | {final_score(r):.3f} | {steps_of(final_score(r))} | "
-                         f"{r['train_wall_s']:.0f} |" if r else f"| {s} | — | — | — |")  # fmt: skip
+            lines.append(
+                f"| {s} | {cell(r)} | {r['train_wall_s']:.0f} |" if r else f"| {s} | — | — |"
+            )
         lines.append("")
     (out / "ppo_sweep.md").write_text("\n".join(lines))
 

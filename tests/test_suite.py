@@ -276,6 +276,26 @@ def test_the_ppo_sweeps_held_out_runs_become_a_row_of_the_reproduction_table():
     assert line == "| PPO | 100-104 (held out) | 4/5 | — | — | 1500 | — | — | 53% | — |", line
 
 
+def test_the_sweep_report_says_when_each_run_first_came_near_the_optimum(tmp_path):
+    """Each cell: the final score, its steps, and the env steps of the first evaluation within
+    1.05x the optimum (102 steps from the paper's start: 107.1), or never."""
+    import ppo_sweep
+
+    g = ppo_sweep.GAMMA
+    curve = [[0, [0.0]], [250_000, [g**120]], [1_500_000, [g**106]], [3_000_000, [g**103]]]
+    slow = [[0, [0.0]], [3_000_000, [g**109]]]  # 110 steps: above 107.1
+    names = list(ppo_sweep.SETTINGS)[:2]
+    runs = {f"{names[0]}|0": {"curve": curve}, f"{names[1]}|0": {"curve": slow}}
+    assert ppo_sweep.near_optimal_at(runs[f"{names[0]}|0"], 102) == 1_500_000
+    assert ppo_sweep.near_optimal_at(runs[f"{names[1]}|0"], 102) is None
+    meta = {"invocations": [], "budget_is": "a test's"}
+    ppo_sweep.report(runs, names, [0], [100], 3_000_000, meta, tmp_path)
+    text = (tmp_path / "ppo_sweep.md").read_text()
+    assert "(104 steps; near-optimal: 1.50M)" in text
+    assert "(110 steps; near-optimal: never)" in text
+    assert f"Best: {names[0]}" in text
+
+
 def test_suites_sharing_a_store_merge_and_stale_runs_rerun(tmp_path):
     """Two writers of one store (each holding an old copy) keep both runs; a run measured at
     another commit, or before runs recorded theirs, is stale only with --rerun-stale; a smaller
