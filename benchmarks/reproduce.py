@@ -157,7 +157,7 @@ def seed_record(summary: dict, history: list[dict], optimum: int | None = None) 
     """One seed of an ablation row, trained to its cap with a greedy evaluation per iteration:
     the first near-optimal iteration with the env steps and train wall seconds up to it, the
     greedy steps after the last iteration, and the share of the last ``LAST`` evaluations that
-    are near-optimal (<= 1.05 x the optimum)."""
+    are near-optimal (<= ``NEAR_OPTIMAL`` x the optimum)."""
     limit = NEAR_OPTIMAL * (envs.optimal_steps() if optimum is None else optimum)
     it = summary["near_optimal_iteration"]
     walls = [x["time/collect_s"] + x["time/update_s"] for x in history]
