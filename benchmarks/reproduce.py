@@ -24,8 +24,9 @@ shared paths (``portfolio_report.seeds_and_paths``). Each row says which seeds i
 
 Every figure and number in the report comes from a run of this script; sections not run again are
 re-rendered from ``reports/reproduce.json`` under the date and command that measured them.
-``--resume`` keeps each ablation or gym seed that already finished with the same config (an
-ablation seed's ``record.json``, committed beside its run), so a stopped section goes on.
+``--resume`` keeps each ablation, PPO or gym seed that already finished with the same config (an
+ablation seed's ``record.json``, a PPO seed's ``summary.json``, committed beside its run), so a
+stopped section goes on.
 """
 
 from __future__ import annotations
@@ -43,13 +44,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import mountain_car_optimum  # noqa: E402
 import portfolio_report  # noqa: E402
 import ppo_sweep  # noqa: E402
 from ppo_peer import train_ppo  # noqa: E402
-from runs import ci95, fmt, history_of, summary_of, train_seed  # noqa: E402
+from runs import ci95, fmt, history_of, not_kept, summary_of, train_seed  # noqa: E402
 
 from kernel_rl import envs, load_policy  # noqa: E402
 from kernel_rl.envs.mountain_car import NEAR_OPTIMAL  # noqa: E402
@@ -277,25 +279,40 @@ def seed_range(seeds: list[dict]) -> str:
     return f"{ids[0]}-{ids[-1]} ({kind})"
 
 
-def ppo(out: Path, seeds: list[int], budget: int) -> list[dict]:
+def ppo(out: Path, seeds: list[int], budget: int, resume: bool = False) -> list[dict]:
+    """TorchRL's PPO (``ppo_peer.train_ppo``) for ``budget`` env steps per seed; each seed's
+    row is written to ``out/runs/ppo/<seed>`` (its ``summary.json`` beside its ``config.yaml``)
+    as it finishes, and ``resume`` keeps a seed's row there of the same config and budget."""
     rows = []
     for seed in seeds:
+        d = out / "runs" / "ppo" / str(seed)
         cfg = validate(
             compose_config(["experiment=mountain_car_paper", f"seed={seed}", "eval.episodes=1"])
         )
+        if resume:
+            why = not_kept(d, cfg) or (
+                None if summary_of(d)["budget"] == budget else "another budget"
+            )
+            if why is None:
+                rows.append({k: v for k, v in summary_of(d).items() if k != "interrupted"})
+                continue
+            print(f"{d}: trained again: {why}", flush=True)
         res = train_ppo(cfg, budget)
         first = res["near_optimal"] or {}
-        rows.append(
-            {
-                "seed": seed,
-                "budget": budget,
-                "env_steps_to_near_optimal": first.get("env_steps"),
-                "wall_s_to_near_optimal": first.get("wall_s"),
-                "final_greedy_steps": res["history"][-1]["steps_to_goal"],
-                "env_steps_total": res["history"][-1]["env_steps"],
-                "curve": [(x["env_steps"], x["steps_to_goal"]) for x in res["history"]],
-            }
-        )
+        row = {
+            "seed": seed,
+            "budget": budget,
+            "env_steps_to_near_optimal": first.get("env_steps"),
+            "wall_s_to_near_optimal": first.get("wall_s"),
+            "final_greedy_steps": res["history"][-1]["steps_to_goal"],
+            "env_steps_total": res["history"][-1]["env_steps"],
+            "wall_s_total": res["history"][-1]["wall_s"],
+            "curve": [(x["env_steps"], x["steps_to_goal"]) for x in res["history"]],
+        }
+        d.mkdir(parents=True, exist_ok=True)
+        OmegaConf.save(cfg, d / "config.yaml")
+        (d / "summary.json").write_text(json.dumps({**row, "interrupted": False}, indent=1))
+        rows.append(json.loads(json.dumps(row)))  # as a resumed section reads it
     return rows
 
 
@@ -454,7 +471,7 @@ def main() -> None:
     )  # fmt: skip
     parser.add_argument(
         "--resume", action="store_true",
-        help="ablation and gym: keep each seed's run that finished with the same config (a "
+        help="ablation, ppo and gym: keep each seed's run that finished with the same config (a "
         "section stopped part-way goes on from its first unfinished seed)",
     )  # fmt: skip
     parser.add_argument("--out", default=str(ROOT / "reports"))
@@ -485,7 +502,7 @@ def main() -> None:
             parser.error("ppo takes its env-step budget from the ablation: run it first")
         best = defaults_row(sections["ablation"]["data"])
         budget = max(x["env_steps"] for x in best["seeds"]) if not args.quick else 1024 * 400 * 2
-        sections["ppo"] = {"date": today, "data": ppo(out, ppo_seeds, budget)}
+        sections["ppo"] = {"date": today, "data": ppo(out, ppo_seeds, budget, args.resume)}
     if "gym" in wanted:
         gym_seeds = seeds[: max(2, len(seeds) // 2)]
         sections["gym"] = {

@@ -185,3 +185,28 @@ def test_a_resumed_section_keeps_each_seed_that_finished_with_the_same_config(tm
     runs.train_seed(tmp_path, "x", 0, other, plots=False, experiment="", reuse=True)
     assert (first / "checkpoint.pt").stat().st_mtime_ns != stamp  # interrupted: trained again
     assert '"interrupted": false' in summary.read_text()
+
+
+def test_the_ppo_section_keeps_each_finished_seed_of_the_same_config_and_budget(
+    tmp_path, monkeypatch
+):
+    """``reproduce.py --sections ppo --resume``: a seed's row written as it finished is read
+    back, not trained again; another budget trains it again."""
+    reproduce, _ = _benchmarks()
+    calls = []
+
+    def fake(cfg, budget):
+        calls.append((cfg.seed, budget))
+        history = [{"env_steps": budget, "wall_s": 2.0, "steps_to_goal": 110.0}]
+        return {"history": history, "near_optimal": None, "optimum": 102}
+
+    monkeypatch.setattr(reproduce, "train_ppo", fake)
+    first = reproduce.ppo(tmp_path, [100, 101], 4096, resume=True)
+    assert calls == [(100, 4096), (101, 4096)]
+    assert [r["final_greedy_steps"] for r in first] == [110.0, 110.0]
+    assert reproduce.ppo(tmp_path, [100, 101], 4096, resume=True) == first
+    assert len(calls) == 2  # both kept
+    reproduce.ppo(tmp_path, [100], 8192, resume=True)
+    assert calls[-1] == (100, 8192)  # another budget: trained again
+    reproduce.ppo(tmp_path, [100], 8192)
+    assert len(calls) == 4  # without resume: always trained
