@@ -289,7 +289,7 @@ def ppo(out: Path, seeds: list[int], budget: int, resume: bool = False) -> list[
         cfg = validate(
             compose_config(["experiment=mountain_car_paper", f"seed={seed}", "eval.episodes=1"])
         )
-        if resume:
+        if resume and d.exists():
             why = not_kept(d, cfg) or (
                 None if summary_of(d)["budget"] == budget else "another budget"
             )
