@@ -3,6 +3,7 @@
 Examples:
     python train.py                                   # Mountain Car, the defaults
     python train.py experiment=portfolio_paper
+    python train.py env.name=CartPole-v1              # that env's group (env=cartpole)
     python train.py -m kernel.lengthscale=0.1,0.2 seed=0,1,2
 """
 
@@ -11,7 +12,7 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
-from kernel_rl.run.config import check_plugins, register_configs
+from kernel_rl.run.config import check_plugins, register_configs, route_env_name
 from kernel_rl.run.loop import run
 
 register_configs()
@@ -27,4 +28,5 @@ if __name__ == "__main__":
         check_plugins(sys.argv[1:])
     except ValueError as err:
         sys.exit(f"Error: {err}")
+    sys.argv[1:] = route_env_name(sys.argv[1:])  # env.name=CartPole-v1 -> also env=cartpole
     main()

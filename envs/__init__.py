@@ -135,8 +135,8 @@ def _check_gym(name: str, options: Mapping[str, Any], key: str) -> int:
         raise ValueError(f"{key}: {name} needs a package that is not installed ({err})") from None
     except Exception as err:  # the env's own message: e.g. an option it does not take
         hint = (
-            f" (an env group's options stay when only env.name changes: for {name} use "
-            f"env=gym env.name={name}, or the group of that env)"
+            f" (an env group chosen with another env.name keeps its options: for {name} use "
+            f"env.name={name} alone, env=gym env.name={name}, or the group of that env)"
             if options
             else ""
         )

@@ -21,7 +21,7 @@ from kernel_rl.objectives import KernelRidgeCritic
 from kernel_rl.optim import StepRule
 from kernel_rl.run import builders
 from kernel_rl.run.checkpoint import load_checkpoint
-from kernel_rl.run.config import CONFIG_DIR, compose_config, validate
+from kernel_rl.run.config import CONFIG_DIR, compose_config, route_env_name, validate
 from kernel_rl.run.learners import BatchLearner
 from kernel_rl.run.loop import run
 
@@ -346,6 +346,36 @@ def test_a_missing_hydra_plugin_names_its_extra(monkeypatch):
     ):
         config.check_plugins(["-m", "hparams_search=mountain_car_optuna"])
     config.check_plugins(["seed=1", "hydra/launcher=joblib_local"])  # joblib: a core dependency
+
+
+@pytest.mark.parametrize(
+    ("overrides", "group"),
+    [
+        (["env.name=CartPole-v1"], "cartpole"),  # the group that names it
+        (["env.name=LunarLander-v3", "seed=1"], "gym"),  # no group of its own
+        (["env=acrobot", "env.name=CartPole-v1"], None),  # a group chosen: as given
+        (["experiment=mountain_car_paper", "env.name=mountain_car"], None),
+        (["env.name=CartPole-v1,Acrobot-v1"], None),  # a sweep over names: as given
+        (["env.name=mountain_car"], None),  # the default group's own env
+    ],
+)
+def test_an_env_name_alone_takes_its_group_not_the_default_groups_options(overrides, group):
+    """``env.name=<id>`` without ``env=``: the paper Mountain Car's options (``num_actions``,
+    ``start``, ...) would reach the other env, so the id's own group (or ``gym``) is chosen."""
+    routed = route_env_name(overrides)
+    assert routed == (overrides if group is None else [f"env={group}", *overrides])
+    if group == "cartpole":
+        cfg = validate(compose_config(overrides))
+        assert cfg.env.name == "CartPole-v1" and not cfg.env.options
+        assert cfg.env.batch_size == compose_config(["env=cartpole"]).env.batch_size
+
+
+def test_an_env_name_alone_trains_that_env_through_train_py(tmp_path):
+    out = train(tmp_path, "env.name=CartPole-v1", "--cfg", "job")
+    assert "name: CartPole-v1" in out.stdout and "num_actions" not in out.stdout
+    # a group chosen with another env's name keeps that group's options: refused, with the fix
+    out = train(tmp_path, "env=mountain_car", "env.name=CartPole-v1", check=False)
+    assert out.returncode != 0 and "env=gym env.name=CartPole-v1" in out.stderr
 
 
 def test_invalid_config_through_train_py_fails_before_training(tmp_path):

@@ -744,11 +744,36 @@ CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
 
 def compose_config(overrides: Sequence[str] = (), name: str = "train") -> DictConfig:
-    """The config ``name`` of ``configs/`` with command-line style ``overrides``, composed
-    outside a Hydra app (tests, benchmarks, notebooks); ``run(compose_config([...]))`` trains."""
+    """The config ``name`` of ``configs/`` with command-line style ``overrides`` (env names
+    routed to their group, ``route_env_name``), composed outside a Hydra app (tests, benchmarks,
+    notebooks); ``run(compose_config([...]))`` trains."""
     register_configs()
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return compose(name, overrides=list(overrides))
+        return compose(name, overrides=route_env_name(overrides, name))
+
+
+def route_env_name(overrides: Sequence[str], name: str = "train") -> list[str]:
+    """``overrides`` with ``env=<group>`` put before ``env.name`` where only the name is given:
+    the group of ``configs/env`` that names that env (``env.name=CartPole-v1`` -> ``env=cartpole``),
+    else ``env=gym``, so that the default group's options (the paper Mountain Car's
+    ``num_actions``, ``start``, ...) do not reach another env. Left as given: an env group or an
+    experiment chosen, a sweep over names, the default group's own env, a config ``name``
+    without an env group."""
+    keys = [o.split("=", 1)[0].lstrip("+~") for o in overrides]
+    values = [o.split("=", 1)[1] for o, k in zip(overrides, keys, strict=True) if k == "env.name"]
+    root = cast(dict, OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / f"{name}.yaml")))
+    defaults = root.get("defaults") or []
+    default = next((d["env"] for d in defaults if isinstance(d, dict) and "env" in d), None)
+    if (default is None or {"env", "experiment"} & set(keys) or len(values) != 1
+            or re.search(r"[,()\[\]]", values[0])):  # fmt: skip
+        return list(overrides)
+    groups = {p.stem: cast(dict, OmegaConf.to_container(OmegaConf.load(p))).get("name")
+              for p in sorted((CONFIG_DIR / "env").glob("*.yaml"))}  # fmt: skip
+    if groups.get(default) == values[0]:
+        return list(overrides)
+    group = next((g for g, env in groups.items() if env == values[0]), "gym")
+    at = keys.index("env.name")  # beside it: argparse takes no positional after an option
+    return [*overrides[:at], f"env={group}", *overrides[at:]]
 
 
 def register_configs() -> None:
