@@ -294,7 +294,7 @@ def ppo(out: Path, seeds: list[int], budget: int, resume: bool = False) -> list[
                 None if summary_of(d)["budget"] == budget else "another budget"
             )
             if why is None:
-                rows.append({k: v for k, v in summary_of(d).items() if k != "interrupted"})
+                rows.append(_ppo_row(d))
                 continue
             print(f"{d}: trained again: {why}", flush=True)
         res = train_ppo(cfg, budget)
@@ -312,8 +312,13 @@ def ppo(out: Path, seeds: list[int], budget: int, resume: bool = False) -> list[
         d.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(cfg, d / "config.yaml")
         (d / "summary.json").write_text(json.dumps({**row, "interrupted": False}, indent=1))
-        rows.append(json.loads(json.dumps(row)))  # as a resumed section reads it
+        rows.append(_ppo_row(d))  # as a resumed section reads it
     return rows
+
+
+def _ppo_row(run_dir: Path) -> dict:
+    """A PPO seed's row as written beside its run (its summary less the ``interrupted`` flag)."""
+    return {k: v for k, v in summary_of(run_dir).items() if k != "interrupted"}
 
 
 def mountain_car_gym(
