@@ -252,9 +252,9 @@ def gradient_expansion(n: int) -> tuple[torch.Tensor, torch.Tensor]:
         while sum(len(c) for c in cs) < n:
             batch = next(parts.batches)
             g = parts.loss(batch.reshape(-1, batch.shape[-1]))["gradient"]
-            keep = g["coefficients"].abs().sum(1) > 0
-            cs.append(g["centres"][keep].float())
-            cf.append(g["coefficients"][keep].float())
+            keep = g.coefficients.abs().sum(1) > 0
+            cs.append(g.centres[keep].float())
+            cf.append(g.coefficients[keep].float())
         parts.collector.shutdown()
     return torch.cat(cs)[:n], torch.cat(cf)[:n]
 

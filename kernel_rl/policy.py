@@ -31,6 +31,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import OneHotCategorical, ProbabilisticActor, TanhNormal
 
+from kernel_rl.gradient import record
 from kernel_rl.rkhs.function import Backend, RKHSFunction
 from kernel_rl.rkhs.kernels import Kernel
 
@@ -250,10 +251,13 @@ class _KernelHead(nn.Module):
         return self.normalizer(observation)
 
     def values(self, z: Tensor) -> tuple[Tensor, Tensor | None]:
-        """(f(z), parametric(z) or None): the RKHS part without grad, the parametric part with."""
+        """(f(z), parametric(z) or None): the RKHS part evaluated without a graph (inside an open
+        ``FunctionCapture``, with grad enabled, a recorded leaf: ``kernel_rl.gradient``), the
+        parametric part with one."""
         with torch.no_grad():
             fz = self.function(z)
-        return fz, (None if self.parametric is None else self.parametric(z))
+        p = None if self.parametric is None else self.parametric(z)
+        return record(self.function, z, fz, p), p
 
     def link(self, f: Tensor) -> tuple[Tensor, ...]:
         """Distribution parameters from the function values f [..., A_f]."""
@@ -365,7 +369,8 @@ class KernelPolicy(TensorDictModule):
         return self._head.features(observation)
 
     def values(self, z: Tensor) -> tuple[Tensor, Tensor | None]:
-        """(f(z) without grad, parametric(z) with grad or None), each [..., output_dim]."""
+        """(f(z) without a graph, or a recorded leaf inside a ``FunctionCapture``; parametric(z)
+        with grad or None), each [..., output_dim]."""
         return self._head.values(z)
 
     def link(self, f: Tensor) -> tuple[Tensor, ...]:

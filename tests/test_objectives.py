@@ -15,6 +15,7 @@ from tensordict import TensorDict
 from torchrl.data import Categorical
 
 from kernel_rl import RBFKernel, make_kernel_actor, policy_of
+from kernel_rl.gradient import FunctionalGradient
 from kernel_rl.objectives import FunctionalReinforceLoss, OnlineGPOMDP
 from kernel_rl.objectives.score import HeadGeometry
 from kernel_rl.optim import (
@@ -113,7 +114,7 @@ def sample_chain(actor, n, generator=None, noise=0.0):
 
 def estimate_at(out, kernel, points):
     g = out["gradient"]
-    return kernel(points, g["centres"].double()) @ g["coefficients"].double()[:, 0]
+    return kernel(points, g.centres.double()) @ g.coefficients.double()[:, 0]
 
 
 @pytest.mark.parametrize(
@@ -193,8 +194,8 @@ def test_shrinkage_is_the_gradient_of_the_norm_penalty():
     f = policy_of(actor).function
     old = f.like().copy_(f)
     eta, lam = 0.1, 0.5
-    empty = TensorDict(
-        {"centres": torch.zeros(0, 1), "coefficients": torch.zeros(0, 1)}, batch_size=[0]
+    empty = FunctionalGradient(
+        centres=torch.zeros(0, 1), coefficients=torch.zeros(0, 1), batch_size=[0]
     )
     stats = optimizer(actor, eta=eta, regularization=lam).step(empty)
     assert stats["shrink"] == pytest.approx(1 - eta * lam)
@@ -263,7 +264,7 @@ def test_importance_weights_are_one_on_policy():
     td = sample_chain(actor, 500)
     plain = FunctionalReinforceLoss(actor, gamma=1.0, importance="plain")(td)
     none = FunctionalReinforceLoss(actor, gamma=1.0, importance="none")(td)
-    torch.testing.assert_close(plain["gradient", "coefficients"], none["gradient", "coefficients"])
+    torch.testing.assert_close(plain["gradient", "coefficients"], none["gradient"].coefficients)
     assert float(plain["ess"]) == pytest.approx(500, rel=1e-6)
 
 
@@ -294,15 +295,11 @@ def test_per_step_ratios_weigh_each_step_by_its_own_ratio():
     none = FunctionalReinforceLoss(new, gamma=1.0, baseline="none")(td)
     g = per_step["gradient"]
     geometry = HeadGeometry(new)
-    values_old = policy_of(old).function(g["centres"])
-    ratio = (
-        geometry.log_prob(g["values"], g["action"]) - geometry.log_prob(values_old, g["action"])
-    ).exp()
+    values_old = policy_of(old).function(g.centres)
+    ratio = (geometry.log_prob(g.outputs, g.action) - geometry.log_prob(values_old, g.action)).exp()
     assert not torch.allclose(ratio, torch.ones_like(ratio))
-    torch.testing.assert_close(
-        g["coefficients"][:, 0], ratio * none["gradient", "coefficients"][:, 0]
-    )
-    torch.testing.assert_close(g["weight"], ratio * none["gradient", "weight"])
+    torch.testing.assert_close(g.coefficients[:, 0], ratio * none["gradient"].coefficients[:, 0])
+    torch.testing.assert_close(g.weight, ratio * none["gradient"].weight)
     assert float(per_step["ess"]) == pytest.approx(
         float(ratio.sum() ** 2 / (ratio**2).sum()), rel=1e-5
     )
@@ -325,9 +322,9 @@ def test_an_anchor_bounds_the_total_kl_of_several_steps():
     anchor = None
     for _ in range(5):
         g = loss(batch)["gradient"]
-        anchor = anchor if anchor is not None else (g["values"].double(), 0.08)
+        anchor = anchor if anchor is not None else (g.outputs.double(), 0.08)
         stats = opt.step(g, anchor=anchor if opt.iteration else None)
-        total = float(geometry.kl(anchor[0], f(g["centres"]).double()).mean())
+        total = float(geometry.kl(anchor[0], f(g.centres).double()).mean())
         assert stats["kl"] <= 0.05 and total <= 0.08, (stats, total)
         if "anchor_kl" in stats:
             assert stats["anchor_kl"] == pytest.approx(total, rel=1e-6)
@@ -350,10 +347,10 @@ def test_an_annealed_trust_region_meets_its_shrinking_radius():
     loss = FunctionalReinforceLoss(actor, gamma=1.0)
     for k in range(4):
         g = loss(sample_chain(actor, 2000))["gradient"]
-        before = f(g["centres"]).double()
+        before = f(g.centres).double()
         stats = opt.step(g)
         radius = 0.05 / (1 + k / 2.0)
-        measured = float(geometry.kl(before, f(g["centres"]).double()).mean())
+        measured = float(geometry.kl(before, f(g.centres).double()).mean())
         assert rule.report() == {"max_kl": pytest.approx(radius)}
         assert radius * (1 - KL_RTOL) <= measured <= radius * (1 + 1e-9), (k, measured)
         assert stats["kl"] == pytest.approx(measured, rel=1e-6)
@@ -509,15 +506,15 @@ def test_natural_direction_matches_the_exact_natural_gradient():
     estimates = []
     for _ in range(20):
         g = loss(sample_chain(actor, 4000))["gradient"]
-        fisher = geometry.fisher(g["values"])
-        design = Design(f.kernel, g["centres"], basis)
-        estimates.append(natural.solve(design, g["coefficients"], fisher, g["scale"])[:, 0])
+        fisher = geometry.fisher(g.outputs)
+        design = Design(f.kernel, g.centres, basis)
+        estimates.append(natural.solve(design, g.coefficients, fisher, g.scale)[:, 0])
     est = torch.stack(estimates)
     mean, se = est.mean(0), est.std(0) / math.sqrt(len(est))
     exact = exact_natural_alpha(actor, basis, lam)
     assert ((mean - exact).abs() <= 4 * se + 1e-3 * exact.abs().max()).all(), (mean, exact, se)
     # and the Fisher weights are p (1 - p) for the sigmoid head
-    p = torch.sigmoid(g["values"][:, 0])
+    p = torch.sigmoid(g.outputs[:, 0])
     torch.testing.assert_close(fisher[:, 0, 0], p * (1 - p))
 
 
@@ -535,12 +532,12 @@ def test_kl_step_meets_its_trust_region_and_improves_the_surrogate(max_kl):
         GridBasis(16),
     )
     stats = opt.step(g)
-    new_values = policy_of(actor).function(g["centres"])
-    kl = float(geometry.kl(g["values"], new_values).mean())
+    new_values = policy_of(actor).function(g.centres)
+    kl = float(geometry.kl(g.outputs, new_values).mean())
     assert kl == pytest.approx(max_kl, rel=0.1) and stats["kl"] == pytest.approx(kl, rel=1e-4)
-    old_lp = geometry.log_prob(g["values"], g["action"])
-    new_lp = geometry.log_prob(new_values, g["action"])
-    assert float((g["weight"] * (new_lp - old_lp).exp()).sum()) >= float(g["weight"].sum())
+    old_lp = geometry.log_prob(g.outputs, g.action)
+    new_lp = geometry.log_prob(new_values, g.action)
+    assert float((g.weight * (new_lp - old_lp).exp()).sum()) >= float(g.weight.sum())
 
 
 @pytest.mark.parametrize("max_kl", [0.01, 0.1])
@@ -584,15 +581,15 @@ def test_the_trust_region_with_a_parametric_part_and_shrinkage_meets_its_kl():
     policy.function.add_(torch.tensor([[0.3], [-0.5]]), torch.tensor([[2.0], [-3.0]]))
     geometry = HeadGeometry(actor)
     g = FunctionalReinforceLoss(actor, gamma=1.0)(sample_chain(actor, 2000))["gradient"]
-    assert not torch.equal(g["values"], g["f_values"])  # the MLP's part is there
+    assert not torch.equal(g.outputs, g.f_values)  # the MLP's part is there
     opt = FunctionalOptimizer(
         policy.function, geometry, NaturalDirection(1e-3), KLStep(max_kl=0.05), GridBasis(16),
         regularization=0.5,
     )  # fmt: skip
     stats = opt.step(g)
     with torch.no_grad():
-        f_new, parametric = policy.values(g["centres"])
-        kl = float(geometry.kl(g["values"], f_new + parametric).mean())
+        f_new, parametric = policy.values(g.centres)
+        kl = float(geometry.kl(g.outputs, f_new + parametric).mean())
     assert stats["shrink"] < 1 and stats["kl"] == pytest.approx(kl, rel=1e-6), (stats, kl)
 
 
@@ -602,9 +599,9 @@ def test_optimizer_state_round_trip():
     g = FunctionalReinforceLoss(actor, gamma=1.0)(sample_chain(actor, 64))["gradient"]
     opt.step(g)
     state = opt.state_dict()
-    a = opt.basis(g["centres"].double())
+    a = opt.basis(g.centres.double())
     opt.load_state_dict(state)
-    torch.testing.assert_close(opt.basis(g["centres"].double()), a)
+    torch.testing.assert_close(opt.basis(g.centres.double()), a)
     assert state["iteration"] == 1 and state["step_rule"] == {"last": None, "pending": True}
 
 
@@ -687,7 +684,7 @@ def test_gpomdp_follows_algorithm_1():
     expected = torch.tensor(
         [sum(rew[t, 0, 0] * beta ** (t - s) * score[s] for t in range(s, T)) / T for s in range(T)]
     )
-    torch.testing.assert_close(est.gradient()["coefficients"][:, 0], expected.double())
+    torch.testing.assert_close(est.gradient().coefficients[:, 0], expected.double())
     est.restart()
     assert est.count <= T and (est.delta == 0).all()
 
@@ -718,7 +715,7 @@ def test_gpomdp_on_one_step_episodes_estimates_the_gradient():
             )
         )
     g = est.gradient()
-    value = float(g["coefficients"].sum())  # all kernels sit at y0
+    value = float(g.coefficients.sum())  # all kernels sit at y0
     exact = float((pay[1] - pay[0]) * p * (1 - p))
     assert value == pytest.approx(exact, abs=0.02)
 
@@ -857,8 +854,8 @@ def test_subsampled_fisher_is_close_to_the_full_one():
     actor = make_actor()
     f = policy_of(actor).function
     g = FunctionalReinforceLoss(actor, gamma=1.0)(sample_chain(actor, 4000))["gradient"]
-    fisher = HeadGeometry(actor).fisher(g["values"])
-    args = (Design(f.kernel, g["centres"], Y.clone()), g["coefficients"], fisher, g["scale"])
+    fisher = HeadGeometry(actor).fisher(g.outputs)
+    args = (Design(f.kernel, g.centres, Y.clone()), g.coefficients, fisher, g.scale)
     full = NaturalDirection(1e-2).solve(*args)
     sub = NaturalDirection(1e-2, fisher_samples=4000, generator=torch.Generator().manual_seed(0))
     half = sub.solve(*args)
@@ -885,10 +882,9 @@ def test_update_through_the_grid_sums_matches_the_exact_one(basis, rule):
         p = torch.sigmoid(values[:, 0])
         action = (torch.rand(n, generator=gen, dtype=torch.float64) < p).long()
         adv = torch.randn(n, generator=gen, dtype=torch.float64)
-        g = TensorDict(
-            {"centres": y, "coefficients": (adv * (action - p))[:, None] / n, "values": values,
-             "action": action, "weight": adv / n, "scale": torch.full((n,), 1.0 / n)},
-            batch_size=[n],
+        g = FunctionalGradient(
+            centres=y, coefficients=(adv * (action - p))[:, None] / n, outputs=values,
+            action=action, weight=adv / n, scale=torch.full((n,), 1.0 / n), batch_size=[n],
         )  # fmt: skip
         direction = NaturalDirection(1e-3) if rule == "kl" else None
         opt = FunctionalOptimizer(
@@ -940,7 +936,7 @@ def test_the_trust_region_at_the_basis_bounds_the_change_off_the_data():
         opt = FunctionalOptimizer(
             f, geometry, NaturalDirection(1e-3), KLStep(0.1, at_basis=at_basis), grid
         )
-        centres = grid(g["centres"].double()).to(f.centres.dtype)
+        centres = grid(g.centres.double()).to(f.centres.dtype)
         before = f(centres).clone()
         stats = opt.step(g)
         kls[at_basis] = float(geometry.kl(before, f(centres)).mean())

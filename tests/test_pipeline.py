@@ -660,7 +660,7 @@ def test_a_non_finite_update_raises_and_keeps_the_last_good_state(tmp_path, trai
     def poisoned(self, gradient, design=None, anchor=None):
         if self.iteration == 1:
             gradient = gradient.clone()
-            gradient["coefficients"][0] = float("nan")
+            gradient.coefficients[0] = float("nan")
         return step(self, gradient, design)
 
     monkeypatch.setattr(FunctionalOptimizer, "step", poisoned)

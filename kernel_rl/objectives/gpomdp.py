@@ -15,9 +15,10 @@ wished) and keeps the kernels whose eligibility still matters for the running tr
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.modules import ProbabilisticActor
 
+from kernel_rl.gradient import FunctionalGradient
 from kernel_rl.objectives.score import functional_gradient, score_terms
 from kernel_rl.policy import policy_of
 
@@ -94,11 +95,16 @@ class OnlineGPOMDP:
         if done.any():  # a new trajectory starts with empty eligibility
             self.eligibility[live][done[self.env[live]]] = 0
 
-    def gradient(self) -> TensorDict:
+    #: the optional ``FunctionalGradient`` fields ``gradient`` fills (none: Algorithm 1 keeps
+    #: the kernels and their coefficients only)
+    provides: frozenset[str] = frozenset()
+
+    def gradient(self) -> FunctionalGradient:
         """The estimate as kernel terms: ``centres`` [n, d], ``coefficients`` = Delta / B [n, A]."""
         n = self.count
-        return TensorDict(
-            {"centres": self.centres[:n].clone(), "coefficients": self.delta[:n] / self.num_envs},
+        return FunctionalGradient(
+            centres=self.centres[:n].clone(),
+            coefficients=self.delta[:n] / self.num_envs,
             batch_size=[n],
         )
 

@@ -11,6 +11,7 @@ from torch import Tensor, nn
 from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import LossModule
 
+from kernel_rl.gradient import FIELDS, FunctionalGradient
 from kernel_rl.objectives.advantage import (
     BASELINES,
     CriticAdvantage,
@@ -57,11 +58,12 @@ class FunctionalReinforceLoss(LossModule):
     error to the value target, differentiable for an MLP), ``entropy`` (the mean entropy),
     ``num_trajectories``, ``return_mean`` (mean discounted r(tau)), ``ess`` (effective sample
     size of rho: of the trajectories' weights, or of the steps' with ``per_step``), and two
-    sample tables: ``gradient`` [N] with ``centres`` [N, d], ``coefficients`` [N, A],
-    ``values`` [N, A] (the head's input f(y_t) + parametric part),
-    ``action``, ``weight`` [N] (the surrogate's sample weight rho w_t / n) and ``scale`` [N]
-    (1 / n), which ``FunctionalOptimizer`` reads; and ``critic`` [N] with ``observation`` and
-    ``value_target`` [N, 1].
+    sample tables: ``gradient``, a ``kernel_rl.gradient.FunctionalGradient`` [N] with
+    ``centres`` [N, d], ``coefficients`` [N, A] and every optional field (``outputs``, the head's
+    input f(y_t) + parametric part; ``f_values``; ``action``; ``weight``, the surrogate's sample
+    weight rho w_t / n; ``scale``, 1 / n), which ``FunctionalOptimizer`` reads; and ``critic``
+    [N] with ``observation`` and ``value_target`` [N, 1]. Its keys are ``tensor_keys``
+    (``set_keys`` renames them), ``in_keys`` and ``out_keys``, as in TorchRL's losses.
 
     Args:
         actor: a ``make_kernel_actor`` actor.
@@ -83,6 +85,12 @@ class FunctionalReinforceLoss(LossModule):
     default_keys = Keys
     default_value_estimator = "mc"
     tensor_keys: Keys
+    out_keys = [
+        "loss_objective", "loss_critic", "entropy", "num_trajectories", "return_mean", "ess",
+        "gradient", "critic",
+    ]  # fmt: skip
+    #: the optional ``FunctionalGradient`` fields of its ``gradient``: all of them
+    provides = frozenset(FIELDS)
 
     def __init__(
         self,
@@ -141,6 +149,18 @@ class FunctionalReinforceLoss(LossModule):
         self.value_type = value_type
         self._forward_value_estimator_keys()
         return self
+
+    @property
+    def in_keys(self) -> list:
+        """The batch keys the loss reads (the value estimator's included)."""
+        k = self.tensor_keys
+        keys = [k.observation, k.action, ("next", k.reward), ("next", k.done),
+                ("next", k.terminated), k.mask]  # fmt: skip
+        if self.importance != "none":
+            keys.append(k.sample_log_prob)
+        if self._baseline == "reference":
+            keys.append(("next", k.reference_reward))
+        return keys
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         if isinstance(self._value_estimator, Returns):  # ours share the loss's keys
@@ -222,16 +242,14 @@ class FunctionalReinforceLoss(LossModule):
             },
             batch_size=[],
         )
-        out["gradient"] = TensorDict(
-            {
-                "centres": terms.centres,
-                "coefficients": coefficients.detach(),
-                "values": terms.total,
-                "f_values": terms.values.detach(),
-                "action": action,
-                "weight": (w / n).detach(),
-                "scale": torch.full_like(w, 1.0 / n).detach(),
-            },
+        out["gradient"] = FunctionalGradient(
+            centres=terms.centres,
+            coefficients=coefficients.detach(),
+            outputs=terms.total,
+            f_values=terms.values.detach(),
+            action=action,
+            weight=(w / n).detach(),
+            scale=torch.full_like(w, 1.0 / n).detach(),
             batch_size=[valid.numel()],
         )
         out["critic"] = TensorDict(

@@ -1,10 +1,10 @@
 """The score d log mu_f(u | y) / d f(y), by autograd on the function values.
 
-The policy's RKHS part is evaluated without grad and turned into a leaf tensor; the parametric
-part (if any) and the Gaussian log-std keep their graph. Any scalar built from the returned
-log-probabilities then differentiates to (a) the coefficients of the functional gradient, through
-the leaf, and (b) ordinary parameter gradients, through the rest: one code path for the sigmoid,
-softmax and Gaussian policies.
+The policy is evaluated inside a ``FunctionCapture`` (``kernel_rl.gradient``): its RKHS part is a
+leaf tensor, while the parametric part (if any) and the Gaussian log-std keep their graph. Any
+scalar built from the returned log-probabilities then differentiates to (a) the coefficients of
+the functional gradient, through the leaf, and (b) ordinary parameter gradients, through the
+rest: one code path for the sigmoid, softmax and Gaussian policies.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from tensordict import TensorDict
 from torch import Tensor
 from torchrl.modules import ProbabilisticActor
 
+from kernel_rl.gradient import FunctionCapture
 from kernel_rl.policy import policy_of
 
 
@@ -41,18 +42,17 @@ class ScoreTerms:
 def score_terms(actor: ProbabilisticActor, observation: Tensor, action: Tensor) -> ScoreTerms:
     """Log-probabilities of ``action`` [N, ...] at ``observation`` [N, d] with a leaf f(y)."""
     policy = policy_of(actor)
-    z = policy.features(observation.to(policy.function.centres.dtype))
-    fz, parametric = policy.values(z)
-    leaf = fz.detach().requires_grad_(True)
-    total = leaf if parametric is None else leaf + parametric
-    params = dict(zip(policy.out_keys, policy.link(total), strict=True))
-    dist = actor.build_dist_from_params(TensorDict(params, batch_size=[z.shape[0]]))
-    log_prob = dist.log_prob(action)
-    try:
-        entropy = dist.entropy()
-    except NotImplementedError:
-        entropy = -log_prob
-    return ScoreTerms(z.detach(), leaf, total.detach(), log_prob, entropy)
+    obs = observation.to(policy.function.centres.dtype)
+    td = TensorDict({policy.in_keys[0]: obs}, batch_size=[obs.shape[0]])
+    with torch.enable_grad(), FunctionCapture(policy.function) as capture:
+        dist = actor.get_dist(td)
+        log_prob = dist.log_prob(action)
+        try:
+            entropy = dist.entropy()
+        except NotImplementedError:
+            entropy = -log_prob
+    (evaluation,) = capture.records
+    return ScoreTerms(evaluation.points, evaluation.leaf, evaluation.outputs, log_prob, entropy)
 
 
 def functional_gradient(objective: Tensor, terms: ScoreTerms, retain_graph: bool = True) -> Tensor:

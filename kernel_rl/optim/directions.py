@@ -38,6 +38,8 @@ class Direction:
     name: ClassVar[str]
     #: the direction needs the head's Fisher weights W_t at the samples
     needs_fisher: ClassVar[bool] = False
+    #: the optional ``FunctionalGradient`` fields it reads
+    needs: ClassVar[frozenset[str]] = frozenset()
     #: on g's own centres the direction is g itself (``basis=samples`` allowed)
     identity_on_samples: ClassVar[bool] = False
     #: random draws (the optimizer's generator when None)
@@ -89,6 +91,7 @@ class NaturalDirection(Direction):
 
     name = "natural"
     needs_fisher = True
+    needs = frozenset({"outputs", "scale"})
 
     def __init__(
         self,

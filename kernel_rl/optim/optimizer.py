@@ -22,9 +22,9 @@ import math
 from typing import NamedTuple
 
 import torch
-from tensordict import TensorDictBase
 from torch import Tensor
 
+from kernel_rl.gradient import FunctionalGradient, require
 from kernel_rl.objectives.score import HeadGeometry
 from kernel_rl.optim.bases import Basis, RandomBasis
 from kernel_rl.optim.directions import Direction, VanillaDirection
@@ -75,11 +75,12 @@ class FunctionalOptimizer:
             ``auto`` within the function's ``atol`` (the cutoff grid where it is faster: its
             achieved error is far below its bound, unlike the kd-tree's, which stays exact here).
 
-    ``step(gradient)`` reads a TensorDict [N] with ``centres`` [N, d], ``coefficients`` [N, A]
-    (beta_t) and, for the natural direction or the KL step, ``values`` [N, A] (f(y_t) + any
-    parametric part), ``f_values`` [N, A] (f(y_t) alone; default: ``values``), ``action``, ``weight`` [N] (the
-    surrogate's per-sample weight, for the KL line search) and ``scale`` [N] (1/n, the Fisher's
-    normalisation); ``FunctionalReinforceLoss`` writes all of them.
+    ``step(gradient)`` reads a ``kernel_rl.gradient.FunctionalGradient`` [N]: ``centres``
+    [N, d], ``coefficients`` [N, A] (beta_t) and the optional fields its strategies declare
+    (``needs``: the natural direction ``outputs`` and ``scale``, the KL step ``outputs`` and, for
+    its line search, ``action`` and ``weight``). ``check(provides, producer)`` refuses, before
+    any step, a producer that lacks one; ``FunctionalReinforceLoss`` provides all of them, a
+    ``FunctionCapture`` all but ``action`` and ``weight``, ``OnlineGPOMDP`` none.
     """
 
     def __init__(
@@ -118,6 +119,17 @@ class FunctionalOptimizer:
         #: seconds of the last step's phases: direction, step, compression
         self.timings = Stopwatch()
 
+    @property
+    def needs(self) -> frozenset[str]:
+        """The optional ``FunctionalGradient`` fields the direction and the step rule read."""
+        return self.direction.needs | self.step_rule.needs
+
+    def check(self, provides: frozenset[str] | set[str], producer: str) -> None:
+        """ValueError naming the strategy and ``producer`` when the strategies need a field of
+        the gradient that ``producer`` does not provide (``provides``)."""
+        for strategy in (self.direction, self.step_rule):
+            require(strategy.needs, provides, repr(strategy), producer)
+
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
         return {
@@ -140,7 +152,7 @@ class FunctionalOptimizer:
     @torch.no_grad()
     def step(
         self,
-        gradient: TensorDictBase,
+        gradient: FunctionalGradient,
         design: Design | None = None,
         anchor: tuple[Tensor, float] | None = None,
     ) -> dict[str, float]:
@@ -175,20 +187,25 @@ class FunctionalOptimizer:
         stats.update({"eta": eta, "shrink": shrink, "num_kernels": float(f.num_kernels)})
         return stats
 
-    def _direction(self, gradient: TensorDictBase, design: Design | None) -> SolvedDirection:
+    def _direction(self, gradient: FunctionalGradient, design: Design | None) -> SolvedDirection:
         """The direction of this gradient table on the basis (see ``SolvedDirection``), from
         ``design`` where it is the design of the gradient's centres."""
         f, kernel = self.function, self.function.kernel
-        samples = gradient["centres"].to(f.centres.dtype)
-        beta = gradient["coefficients"].double()
+        if not isinstance(gradient, FunctionalGradient):
+            raise TypeError(
+                f"step takes a kernel_rl.gradient.FunctionalGradient, got {type(gradient).__name__}"
+            )
+        samples = gradient.centres.to(f.centres.dtype)
+        beta = gradient.coefficients.double()
         self._check_finite("functional-gradient coefficients", beta)
         fisher = values = f_values = scale = None
         if self.direction.needs_fisher or self.step_rule.needs_fisher:
-            values, scale = gradient["values"], gradient["scale"].double()
+            values = gradient.field("outputs")
+            scale = gradient.field("scale").double() if self.direction.needs_fisher else None
             fisher = self.geometry.fisher(values).double()
             values = values.double()
             # f's own part of the values (without a parametric part): what the shrinkage scales
-            f_values = gradient.get("f_values", values).double()
+            f_values = values if gradient.f_values is None else gradient.f_values.double()
         if self.basis.own_centres:  # the direction is g itself
             basis, alpha = merge_duplicates(samples.double(), beta)
             return SolvedDirection(basis, alpha, fisher, values, f_values, None)
@@ -210,7 +227,7 @@ class FunctionalOptimizer:
 
     def _step_length(
         self,
-        gradient: TensorDictBase,
+        gradient: FunctionalGradient,
         d: SolvedDirection,
         anchor: tuple[Tensor, float] | None = None,
     ) -> tuple[float, dict[str, float]]:
@@ -227,7 +244,7 @@ class FunctionalOptimizer:
         dv = None
         if fisher is not None:
             if design is None:  # basis=samples: d's kernels are the samples' (O(N^2) sums)
-                samples = gradient["centres"].to(basis.dtype)
+                samples = gradient.centres.to(basis.dtype)
                 design = Design(kernel, samples, basis, hold=False)
             dv = design.apply(alpha, self.sums)  # d(y_t) [N, A]
             quad = float(torch.einsum("na,nab,nb->n", dv, fisher, dv).mean())
@@ -279,7 +296,7 @@ class FunctionalOptimizer:
         return values - eta * self.regularization * f_values + eta * dv
 
     def _trust_region(
-        self, eta: float, regions: dict[str, tuple], gradient: TensorDictBase
+        self, eta: float, regions: dict[str, tuple], gradient: FunctionalGradient
     ) -> tuple[float, dict[str, float]]:
         """(eta, mean KL of each region): the largest eta along the ray at which every region's
         mean KL is within its radius, one of them meeting it to ``KL_RTOL`` from below (the
@@ -330,8 +347,10 @@ class FunctionalOptimizer:
                 f_hi = f_hi / 2 if side == -1 else f_hi
                 side = -1
         eta = lo if lo > 0 else hi
+        if rule.line_search_steps == 0:  # the trust region's step as it is
+            return eta, kls(eta)
         values, _, f_values, dv, _ = regions["kl"]
-        action, weight = gradient["action"], gradient["weight"].double()
+        action, weight = gradient.field("action"), gradient.field("weight").double()
         old_lp = g.log_prob(values, action).double()
 
         def surrogate(e: float) -> float:

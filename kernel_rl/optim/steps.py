@@ -9,8 +9,9 @@ quadratic d^T F d and the exact KL of the batch), ``adapts`` (it reads ``observe
 - ``norm``: eta = delta / ||d||_H (a step of length delta in H); ``norm_decay``: delta decays;
 - ``kl``: a trust region, eta such that the batch's mean KL(mu_old || mu_new) = max_kl: the
   closed form eta = sqrt(2 max_kl / mean_t dv_t^T W_t dv_t) of the quadratic model (dv = d(y_t)),
-  corrected on the exact KL of the batch by bisection, then halved until the importance-weighted
-  surrogate sum_t w_t mu_new(u_t|y_t) / mu_old(u_t|y_t) does not decrease;
+  corrected on the exact KL of the batch by bisection, then halved (at most
+  ``line_search_steps`` times; 0: no line search) until the importance-weighted surrogate
+  sum_t w_t mu_new(u_t|y_t) / mu_old(u_t|y_t) does not decrease;
 - ``kl_decay``: the same step within a radius max_kl / (1 + k / decay_steps) ** decay_power at
   optimizer step k, as ``norm_decay`` shrinks its length: an annealed trust region;
 - ``kl_adaptive``: the same step within a radius r that the outcome of the last step adapts, as
@@ -113,6 +114,11 @@ class StepRule:
         """eta before any line search, at optimizer step ``iteration``, from ||d||_H (when
         ``needs_norm``) and d^T F d (when ``needs_fisher``; else nan)."""
         raise NotImplementedError
+
+    @property
+    def needs(self) -> frozenset[str]:
+        """The optional ``FunctionalGradient`` fields the rule reads."""
+        return frozenset()
 
     @property
     def observes(self) -> bool:
@@ -263,6 +269,13 @@ class KLStep(StepRule):
         _at_least(0, line_search_steps=line_search_steps)
         self.max_kl, self.line_search_steps = float(max_kl), int(line_search_steps)
         self.radius = self.max_kl  # the trust region's KL radius
+
+    @property
+    def needs(self) -> frozenset[str]:
+        """The head's input at the samples (the KL), and for the line search the actions and
+        the surrogate's weights."""
+        search = {"action", "weight"} if self.line_search_steps > 0 else set()
+        return frozenset({"outputs", *search})
 
     def initial(self, iteration: int, norm: float, fisher_quadratic: float) -> float:
         return math.sqrt(2 * self.radius / fisher_quadratic) if fisher_quadratic > 0 else 0.0

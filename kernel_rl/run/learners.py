@@ -24,9 +24,10 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 from omegaconf import DictConfig
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 
-from kernel_rl.objectives import Critic, OnlineGPOMDP
+from kernel_rl.gradient import FunctionalGradient, require
+from kernel_rl.objectives import Critic, FunctionalReinforceLoss, OnlineGPOMDP
 from kernel_rl.objectives.exploration import DensityBonus
 from kernel_rl.optim import Direction, StepRule
 from kernel_rl.policy import policy_of
@@ -82,9 +83,18 @@ class Learner:
         """Steps per env copy in each collected batch."""
         return int(cfg.env.max_steps)
 
+    #: what produces its functional gradients, and the optional fields they hold
+    gradient_producer: ClassVar[str] = "FunctionalReinforceLoss"
+    provides: ClassVar[frozenset[str]] = FunctionalReinforceLoss.provides
+
     @classmethod
     def check(cls, cfg: DictConfig, direction: Direction, step: StepRule) -> None:
-        """ValueError naming the keys of a combination this algorithm cannot honour."""
+        """ValueError naming the keys of a combination this algorithm cannot honour; the base
+        refuses a direction or step rule that needs a gradient field the algorithm's producer
+        lacks."""
+        producer = f"algorithm={cfg.algorithm.name}'s {cls.gradient_producer}"
+        for key, strategy in (("direction", direction), ("step", step)):
+            require(strategy.needs, cls.provides, f"algorithm.{key}={strategy.name}", producer)
 
     def update(self, batch: TensorDictBase, iteration: int) -> dict[str, Any]:
         """Learn from ``batch`` [B, T] (collected at ``iteration``); returns ``train/*``
@@ -100,6 +110,7 @@ class BatchLearner(Learner):
 
     @classmethod
     def check(cls, cfg: DictConfig, direction: Direction, step: StepRule) -> None:
+        super().check(cfg, direction, step)
         if step.observes and cfg.env.batch_size < 2:
             raise ValueError(
                 f"env.batch_size={cfg.env.batch_size} with algorithm.reject_worse="
@@ -188,14 +199,12 @@ class BatchLearner(Learner):
         while epochs < a.epochs:
             with watch("gradient"):
                 outs = [parts.loss(b) for b in batches]
-                gradient = TensorDict.cat([o["gradient"] for o in outs])
-                for key in ("coefficients", "weight", "scale"):
-                    gradient[key] = gradient[key] / len(outs)
+                gradient = FunctionalGradient.average([o["gradient"] for o in outs])
             if a.epochs > 1 and anchor is None:  # the epochs share one design and one anchor
-                anchor = (gradient["values"].double(), float(a.max_total_kl))
+                anchor = (gradient.field("outputs").double(), float(a.max_total_kl))
                 if design is None and not parts.optimizer.basis.own_centres:
                     dtype = policy_of(parts.actor).function.centres.dtype
-                    design = parts.optimizer.design(gradient["centres"].to(dtype))
+                    design = parts.optimizer.design(gradient.centres.to(dtype))
             # raises, f unchanged, on a non-finite update
             step = parts.optimizer.step(gradient, design, anchor if epochs > 0 else None)
             if epochs > 0 and step["eta"] == 0.0:
@@ -239,8 +248,12 @@ class OnlineLearner(Learner):
     def steps_per_batch(cls, cfg: DictConfig) -> int:
         return int(cfg.algorithm.update_every)
 
+    gradient_producer = "OnlineGPOMDP (Algorithm 1: kernels and coefficients only)"
+    provides = OnlineGPOMDP.provides
+
     @classmethod
     def check(cls, cfg: DictConfig, direction: Direction, step: StepRule) -> None:
+        super().check(cfg, direction, step)
         a = cfg.algorithm
         if a.baseline != "none":
             raise ValueError(
@@ -249,12 +262,6 @@ class OnlineLearner(Learner):
             )
         if a.reject_worse:
             raise ValueError("algorithm.reject_worse needs algorithm=batch (online has no batches)")
-        if direction.needs_fisher or step.needs_fisher:
-            raise ValueError(
-                f"algorithm=online with algorithm.direction={direction.name}, algorithm.step="
-                f"{step.name}: Algorithm 1 has no Fisher term; use a direction and a step that "
-                "do not need it (vanilla; constant, decay, norm or norm_decay)"
-            )
         if cfg.critic.name != "none":
             raise ValueError(
                 f"critic={cfg.critic.name} with algorithm=online: the online algorithm "

@@ -139,8 +139,8 @@ def plot_policy_slice(
 
     if gradient is not None and gradient.batch_size[0] > 0:
         z = policy.features(pts_dev).to(policy.function.centres.dtype)
-        c = gradient["centres"].to(z)
-        b = gradient["coefficients"].to(z)
+        c = gradient.centres.to(z)
+        b = gradient.coefficients.to(z)
         g = dense_kernel_sum(policy.function.kernel, c, b, z)[:, -1].reshape(n, n).cpu()
         lim = float(g.abs().max()) or 1.0
         fig, ax = _heatmap(

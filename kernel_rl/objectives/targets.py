@@ -1,0 +1,96 @@
+"""Target networks of kernel policies: a soft update of RKHS functions.
+
+TorchRL's ``SoftUpdate`` lerps only the target entries whose source requires grad. An RKHS
+function's terms are buffers (``centres``, ``coefficients``, ``count``), so under a stock
+``SoftUpdate`` a kernel actor's target copy (``TD3Loss``'s, or any loss built with
+``delay_actor=True``) keeps the function it started with, silently. ``KernelSoftUpdate`` is the
+working call: the parameters as ``SoftUpdate`` moves them, and each target function
+
+    f_target <- (1 - tau) f_target + tau f
+
+in H: on shared centres (the usual case: a learner whose basis stays put between refreshes) the
+coefficients are interpolated, exactly; otherwise the interpolation is projected by least squares
+in H onto f's centres (``kernel_rl.rkhs.compression.project``), so the target holds f's centres
+from then on.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.objectives import LossModule, SoftUpdate
+
+from kernel_rl.rkhs.compression import project
+from kernel_rl.rkhs.function import RKHSFunction
+
+__all__ = ["KernelSoftUpdate", "kernel_functions", "soft_update_function_"]
+
+#: the buffers of an RKHS function, as ``TensorDict.from_module`` names them
+TERMS = ("centres", "coefficients", "count")
+
+
+def kernel_functions(module: torch.nn.Module) -> dict[tuple[str, ...], RKHSFunction]:
+    """The RKHS functions inside ``module``, by their key path in ``TensorDict.from_module``."""
+    return {
+        tuple(name.split(".")): m
+        for name, m in module.named_modules()
+        if isinstance(m, RKHSFunction) and name
+    }
+
+
+@torch.no_grad()
+def soft_update_function_(
+    target: TensorDictBase, source: TensorDictBase, function: RKHSFunction, tau: float
+) -> None:
+    """target <- (1 - tau) target + tau source, for one function's terms (TensorDicts with
+    ``centres`` [C, d], ``coefficients`` [C, A], ``count`` []) written in place; ``function``
+    gives the kernel."""
+    n_s, n_t = int(source["count"]), int(target["count"])
+    c_s, a_s = source["centres"][:n_s], source["coefficients"][:n_s]
+    c_t, a_t = target["centres"][:n_t], target["coefficients"][:n_t]
+    if n_s == n_t and torch.equal(c_s, c_t):
+        target["coefficients"][:n_t].lerp_(a_s, tau)
+        return
+    mixed = project(
+        function.kernel,
+        torch.cat([c_t, c_s]).double(),
+        torch.cat([(1 - tau) * a_t.double(), tau * a_s.double()]),
+        c_s.double(),
+    )
+    target["centres"].zero_()
+    target["coefficients"].zero_()
+    target["centres"][:n_s] = c_s
+    target["coefficients"][:n_s] = mixed.coefficients.to(target["coefficients"].dtype)
+    target["count"].fill_(n_s)
+
+
+class KernelSoftUpdate(SoftUpdate):
+    """``SoftUpdate`` whose ``step`` also moves the kernel functions of the loss's target
+    networks (see the module docstring); ``tau`` or ``eps = 1 - tau`` as for ``SoftUpdate``.
+
+    Example::
+
+        loss = TD3Loss(kernel_actor, qvalue, action_spec=spec)
+        updater = KernelSoftUpdate(loss, tau=0.005)
+        ...
+        updater.step()  # after each optimisation step
+    """
+
+    def __init__(
+        self, loss_module: LossModule, *, eps: float | None = None, tau: float | None = None
+    ):
+        self._functions: list[tuple[str, tuple[str, ...], RKHSFunction]] = []
+        for name, _ in loss_module.named_children():
+            if name.startswith("target_") and name.endswith("_params"):
+                network = getattr(loss_module, name[len("target_") : -len("_params")], None)
+                if isinstance(network, torch.nn.Module):
+                    for path, function in kernel_functions(network).items():
+                        self._functions.append((name[len("target_") :], path, function))
+        super().__init__(loss_module, eps=eps, tau=tau)
+
+    def step(self) -> None:
+        super().step()
+        for source_name, path, function in self._functions:
+            source = getattr(self.loss_module, source_name).get(path)
+            target = getattr(self.loss_module, f"target_{source_name}").get(path)
+            soft_update_function_(target, source, function, 1 - self.eps)
