@@ -12,7 +12,7 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
-from kernel_rl.run.config import check_plugins, register_configs, route_env_name
+from kernel_rl.run.cli import check_plugins, register_configs, route_env_name
 from kernel_rl.run.loop import run
 
 register_configs()

@@ -6,7 +6,7 @@ seeded evaluation episodes (``eval.seed``). Prints, per env and variant, the mea
 the first, best and last evaluation and the largest fall of the seed-mean curve below its running
 best; writes the curves to ``--json`` and a PNG per env beside it (``--replot``: only the PNGs).
 
-    python benchmarks/control_curves.py --seeds 0,1,2 --json reports/control_curves.json
+    python -m benchmarks.control_curves --seeds 0,1,2 --json reports/control_curves.json
 """
 
 from __future__ import annotations
@@ -24,8 +24,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from runs import history_of, train_seed  # noqa: E402
+from benchmarks.runs import history_of, train_seed  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ENVS = ("pendulum", "acrobot")
@@ -74,7 +73,7 @@ def main() -> None:
     out, seeds = Path(args.json), [int(s) for s in args.seeds.split(",")]
     if args.replot:
         return plot(json.loads(out.read_text()), out.parent)
-    date = f"{time.strftime('%Y-%m-%d')}, `python benchmarks/control_curves.py {' '.join(sys.argv[1:])}`"
+    date = f"{time.strftime('%Y-%m-%d')}, `python -m benchmarks.control_curves {' '.join(sys.argv[1:])}`"
     results: dict = {"date": date, "iterations": args.iterations, "seeds": seeds, "envs": {}}
     for env in args.envs.split(","):
         results["envs"][env] = {}

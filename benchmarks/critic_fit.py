@@ -1,7 +1,7 @@
 """Seconds for the kernel critic's fitted TD(lambda) fit per iteration: sweeps in one basis
 against a fresh fit per sweep.
 
-    python benchmarks/critic_fit.py [--json reports/critic_fit.json] [--sweeps 3]
+    python -m benchmarks.critic_fit [--json reports/critic_fit.json] [--sweeps 3]
 
 ``KernelRidgeCritic`` (RBF, lengthscale 0.1, d = 2, budget 625, ridge 1e-4) on N observations
 uniform in [-1, 1]^2, refitted ``--sweeps`` times to new targets (as ``critic.sweeps`` does):

@@ -3,7 +3,7 @@
 Every env runs the same torchrl ``rollout`` with random actions (auto-reset on done), so the
 figures include torchrl's per-step TensorDict overhead, which is what a collector pays.
 
-    python benchmarks/env_throughput.py [--steps 200] [--json PATH] [--device cpu]
+    python -m benchmarks.env_throughput [--steps 200] [--json PATH] [--device cpu]
 """
 
 from __future__ import annotations

@@ -26,7 +26,7 @@ Rows: N centres (uniform in [-1, 1]^d, or ``clustered``: 20 Gaussian blobs of wi
 signed (a ~ N(0, 1)) or positive (|a|) weights, RBF with lengthscale 0.05 (d = 1, 2), 0.1 (d = 3),
 0.3 (d = 6), M queries uniform in the box, float32 inputs.
 
-    python benchmarks/kernel_sum.py [--sizes 1e5,1e6] [--dims 1,2,3,6] [--json reports/kernel_sum.json]
+    python -m benchmarks.kernel_sum [--sizes 1e5,1e6] [--dims 1,2,3,6] [--json reports/kernel_sum.json]
 
 ``--accuracy 1e-3`` instead asks ``kernel_sum(..., rtol=1e-3)`` for that accuracy on uniform,
 clustered and a real functional gradient's centres (N from ``--sizes``, M = 4000 and
@@ -241,17 +241,18 @@ def gradient_expansion(n: int) -> tuple[torch.Tensor, torch.Tensor]:
     gradient after another until n terms (float32)."""
     import tempfile
 
-    from kernel_rl.run import builders
-    from kernel_rl.run.config import compose_config, validate
+    from kernel_rl.run.cli import compose_config
+    from kernel_rl.run.parts import build
+    from kernel_rl.run.validation import validate
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg = validate(compose_config([f"run_dir={tmp}", "logger.progress=false", "critic=none",
                                        "algorithm.baseline=mean"]))  # fmt: skip
-        parts = builders.build(cfg, Path(tmp))
+        parts = build(cfg, Path(tmp))
         cs, cf = [], []
         while sum(len(c) for c in cs) < n:
             batch = next(parts.batches)
-            g = parts.loss(batch.reshape(-1, batch.shape[-1]))["gradient"]
+            g = parts.learner.loss(batch.reshape(-1, batch.shape[-1]))["gradient"]
             keep = g.coefficients.abs().sum(1) > 0
             cs.append(g.centres[keep].float())
             cf.append(g.coefficients[keep].float())

@@ -6,7 +6,7 @@ every evaluated budget. Settings are chosen on these training seeds (0-2 by defa
 reported by ``benchmarks/suite.py`` on its held-out ones. Finished runs are kept under
 ``<out>/<lever>/`` and reused when the script is run again.
 
-    python benchmarks/levers.py normalize --off policy.normalize=bounds --on policy.normalize=auto \\
+    python -m benchmarks.levers normalize --off policy.normalize=bounds --on policy.normalize=auto \\
         --envs inverted_pendulum,inverted_double_pendulum,cartpole
 
 Writes ``<out>/<lever>.md``: per env, setting and evaluated budget, each seed's return and the mean.
@@ -35,7 +35,7 @@ def schedule(env: str, overrides: Sequence[str] = ()) -> tuple[int, int]:
     """(iterations, eval.every) of a run on the env group ``configs/env/<env>.yaml`` with
     ``overrides`` (which may change the env steps of an iteration): evaluated about every
     ``BUDGETS[0]`` env steps (at least every iteration), ``len(BUDGETS)`` times."""
-    from kernel_rl.run.config import compose_config
+    from kernel_rl.run.cli import compose_config
 
     cfg = compose_config([f"env={env}", *overrides])
     every = max(1, BUDGETS[0] // (int(cfg.env.batch_size) * int(cfg.env.max_steps)))
@@ -73,7 +73,7 @@ def returns(run_dir: Path) -> dict[int, float]:
 
 
 def main() -> None:
-    from suite import code_commit  # this script's folder is on the path
+    from benchmarks.suite import code_commit
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("lever", help="a name for the lever (the output's file name)")
@@ -104,7 +104,7 @@ def main() -> None:
     lines = [
         f"# Lever `{args.lever}`: on `{' '.join(args.on)}`, off `{' '.join(args.off) or '(defaults)'}`",
         "",
-        f"`python benchmarks/levers.py {' '.join(sys.argv[1:])}` ({time.strftime('%Y-%m-%d')}; "
+        f"`python -m benchmarks.levers {' '.join(sys.argv[1:])}` ({time.strftime('%Y-%m-%d')}; "
         f"code {code_commit()}; training seeds {args.seeds}; greedy return of 20 episodes; "
         f"{(time.perf_counter() - start) / 60:.1f} min for the runs not already there)",
         "",

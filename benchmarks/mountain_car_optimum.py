@@ -9,7 +9,7 @@ would be an error in the evaluation. The starts are those of the report's gym ev
 (``eval_starts``): 100 copies of ``MountainCar-v0`` reset once, copy i with seed
 ``eval_seed(seed) + i``, so no two seeds share a start.
 
-    python benchmarks/mountain_car_optimum.py --seeds 100,101,102,103,104 --json reports/mountain_car_optimum.json
+    python -m benchmarks.mountain_car_optimum --seeds 100,101,102,103,104 --json reports/mountain_car_optimum.json
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Two parallel jobs on one machine against one job (issue [scale], item 5).
 
-    python benchmarks/parallel_jobs.py [--json reports/parallel_jobs.json] [--iterations 4]
+    python -m benchmarks.parallel_jobs [--json reports/parallel_jobs.json] [--iterations 4]
 
 Times, as whole ``train.py`` processes on this machine's cores:
 

@@ -28,12 +28,12 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from matplotlib.colors import LogNorm  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
-from runs import ci95, fmt, history_of, summary_of, train_seed  # noqa: E402
 
+from benchmarks.runs import ci95, fmt, history_of, summary_of, train_seed  # noqa: E402
 from kernel_rl import load_policy, predict  # noqa: E402
 from kernel_rl.envs.portfolio import PortfolioEnv, baselines, paired  # noqa: E402
 from kernel_rl.run.builders import make_env  # noqa: E402
-from kernel_rl.run.config import compose_config  # noqa: E402
+from kernel_rl.run.cli import compose_config  # noqa: E402
 from kernel_rl.run.evaluation import rollout_episodes  # noqa: E402
 
 #: the paper's two rewards: (experiment, the metric judged, the reference it must beat)

@@ -19,9 +19,9 @@ Each run is one process with one torch thread, ``--jobs`` at once; finished runs
 ``<out>/ppo_sweep.json`` and skipped when the script runs again (it resumes). Writes
 ``<out>/ppo_sweep.md``.
 
-    python benchmarks/ppo_sweep.py             # hours per run on 2 cores: run it in the background
-    python benchmarks/ppo_sweep.py --quick     # 2 settings, 1 seed, 20k steps (reports/ppo_sweep_quick)
-    python benchmarks/ppo_sweep.py --report-only   # redraw ppo_sweep.md from ppo_sweep.json
+    python -m benchmarks.ppo_sweep             # hours per run on 2 cores: run it in the background
+    python -m benchmarks.ppo_sweep --quick     # 2 settings, 1 seed, 20k steps (reports/ppo_sweep_quick)
+    python -m benchmarks.ppo_sweep --report-only   # redraw ppo_sweep.md from ppo_sweep.json
 """
 
 from __future__ import annotations
@@ -37,9 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import suite  # noqa: E402
-
+from benchmarks import suite  # noqa: E402
 from kernel_rl import envs  # noqa: E402
 from kernel_rl.envs.mountain_car import NEAR_OPTIMAL  # noqa: E402
 
@@ -208,7 +206,7 @@ def main(argv: list[str] | None = None) -> None:
     budget_is = ("--quick's budget" if args.quick else
                  "the kernel learner's slowest training seed to 1.05x the optimum")  # fmt: skip
     store = out / "ppo_sweep.json"
-    command = "python benchmarks/ppo_sweep.py " + " ".join(
+    command = "python -m benchmarks.ppo_sweep " + " ".join(
         argv if argv is not None else sys.argv[1:]
     )
     with suite.locked(store) as data:

@@ -1,6 +1,6 @@
 """Reproduce the paper's experiments (§4) and compare with TorchRL's PPO; writes ``reports/``.
 
-    python benchmarks/reproduce.py [--quick] [--seeds 10] [--sections ablation,ppo,gym,portfolio]
+    python -m benchmarks.reproduce [--quick] [--seeds 10] [--sections ablation,ppo,gym,portfolio]
 
 1. ``ablation``: ``experiment=mountain_car_paper`` with each learner of ``ABLATION`` over the
    seeds: iterations, env steps and wall seconds until the greedy policy needs at most 1.05x the
@@ -46,17 +46,18 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import mountain_car_optimum  # noqa: E402
-import portfolio_report  # noqa: E402
-import ppo_sweep  # noqa: E402
-from ppo_peer import train_ppo  # noqa: E402
-from runs import ci95, fmt, history_of, not_kept, summary_of, train_seed  # noqa: E402
-
+from benchmarks import (
+    mountain_car_optimum,  # noqa: E402
+    portfolio_report,  # noqa: E402
+    ppo_sweep,  # noqa: E402
+)
+from benchmarks.ppo_peer import train_ppo  # noqa: E402
+from benchmarks.runs import ci95, fmt, history_of, not_kept, summary_of, train_seed  # noqa: E402
 from kernel_rl import envs, load_policy  # noqa: E402
 from kernel_rl.envs.mountain_car import NEAR_OPTIMAL  # noqa: E402
-from kernel_rl.run.config import compose_config, validate  # noqa: E402
+from kernel_rl.run.cli import compose_config  # noqa: E402
 from kernel_rl.run.evaluation import rollout_episodes  # noqa: E402
+from kernel_rl.run.validation import validate  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 #: every setting of the experiments (the ablation's rows, the configs' defaults) was chosen on
@@ -255,7 +256,7 @@ def ablation_lines(
             "",
             "Not yet measured on the held-out seeds: these rows are from the training seeds, "
             "where settings were chosen, so they are not results of the held-out protocol; "
-            "`python benchmarks/reproduce.py --sections ablation --rows <i> --resume` measures an "
+            "`python -m benchmarks.reproduce --sections ablation --rows <i> --resume` measures an "
             "ablation row on the held-out seeds.",
             "",
             *header,
@@ -378,7 +379,7 @@ def load_previous(path: Path) -> dict:
     if "sections" in old:
         return old["sections"]
     # the first reproduction's layout (one key per table, no dates): gym and portfolio rows
-    when = "2026-12-14, first reproduction (`python benchmarks/reproduce.py`, the learner of then)"
+    when = "2026-12-14, first reproduction (`python -m benchmarks.reproduce`, the learner of then)"
     return {k: {"date": when, "data": old[k]} for k in ("gym", "portfolio") if k in old}
 
 
@@ -416,7 +417,7 @@ def gym_lines(sec: dict, optimum: dict | None) -> list[str]:
         reach = statistics.mean(best[s] for s in seeds)
         lines += [
             f"The best mean return reachable from the same starts is {reach:.2f} "
-            f"(`python benchmarks/mountain_car_optimum.py`: the fewest steps from each start by "
+            f"(`python -m benchmarks.mountain_car_optimum`: the fewest steps from each start by "
             f"exhaustive search over bang-bang sequences with <= {optimum['switches']} switches on "
             "gymnasium's dynamics; each is reached by a real action sequence): the target asks for "
             f"a policy within {reach + 100:.1f} steps per episode of the optimum, this learner is "
@@ -427,7 +428,7 @@ def gym_lines(sec: dict, optimum: dict | None) -> list[str]:
         lines += [
             "The best mean return reachable from these starts is not computed"
             + (f" (`reports/mountain_car_optimum.json` has seeds {sorted(best)})" if best else "")
-            + ": `python benchmarks/mountain_car_optimum.py --seeds "
+            + ": `python -m benchmarks.mountain_car_optimum --seeds "
             + ",".join(map(str, seeds))
             + " --json reports/mountain_car_optimum.json`.",
             "",
@@ -440,7 +441,7 @@ def control_lines(data: dict) -> list[str]:
     lines = [
         "## Pendulum-v1 and Acrobot-v1: learning curves",
         "",
-        f"Measured by `python benchmarks/control_curves.py` ({data.get('date', 'date not stored')}"
+        f"Measured by `python -m benchmarks.control_curves` ({data.get('date', 'date not stored')}"
         f"): seeds {', '.join(map(str, data['seeds']))}, {data['iterations']} iterations of "
         "`python train.py env=<env>` with the overrides shown, greedy evaluation every 2 "
         "iterations (`eval.seed`). Returns are means over the seeds; the largest fall is how far "
@@ -491,7 +492,7 @@ def main() -> None:
     seeds = list(REPORT_SEEDS[: 2 if args.quick else args.seeds])
     ppo_seeds = seeds[: args.ppo_seeds] if args.ppo_seeds else seeds
     short = ["algorithm.iterations=4"] if args.quick else []
-    command = "python benchmarks/reproduce.py " + " ".join(sys.argv[1:])
+    command = "python -m benchmarks.reproduce " + " ".join(sys.argv[1:])
     today = f"{time.strftime('%Y-%m-%d')}, `{command.strip()}`"
     sections = load_previous(out / "reproduce.json") if not args.quick else {}
     start = time.perf_counter()

@@ -12,8 +12,9 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from kernel_rl.run.config import compose_config, validate
+from kernel_rl.run.cli import compose_config
 from kernel_rl.run.loop import run
+from kernel_rl.run.validation import validate
 
 
 def ci95(xs):

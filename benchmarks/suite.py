@@ -29,9 +29,9 @@ those measured at another commit. Suites sharing one store merge their runs (``l
 Writes ``<out>/suite.md`` and ``<out>/suite_<task>.png`` (greedy return against env steps, mean
 and 95% band over seeds, every learner on one axis).
 
-    python benchmarks/suite.py                  # the full suite (hours; resumable)
-    python benchmarks/suite.py --quick          # 2 tasks, 2 seeds, 20k steps (reports/suite_quick)
-    python benchmarks/suite.py --report-only    # redraw suite.md and the PNGs from suite.json
+    python -m benchmarks.suite                  # the full suite (hours; resumable)
+    python -m benchmarks.suite --quick          # 2 tasks, 2 seeds, 20k steps (reports/suite_quick)
+    python -m benchmarks.suite --report-only    # redraw suite.md and the PNGs from suite.json
 
 Needs ``pip install -e ".[bench]"`` (SB3, rl-zoo3, rliable, MuJoCo).
 """
@@ -57,8 +57,7 @@ from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import stats  # noqa: E402
+from benchmarks import stats  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -104,7 +103,7 @@ def kernel_budget(reproduce_json: Path = ROOT / "reports" / "reproduce.json") ->
     ``experiment=mountain_car_paper``'s batch; the kernel learner's slowest training seed needed
     all of them (seed 1, 8 of 8 iterations, 2026-12-16). Read from the row's cap, not from its
     seeds, so that the row measured on held-out seeds sets no budget."""
-    from kernel_rl.run.config import compose_config
+    from kernel_rl.run.cli import compose_config
 
     sections = json.loads(reproduce_json.read_text())["sections"]
     row = next(r for r in sections["ablation"]["data"] if r["name"].endswith("the defaults"))
@@ -119,7 +118,7 @@ def _paper_mountain_car() -> Task:
     from omegaconf import OmegaConf
 
     from kernel_rl.envs import evaluation_options
-    from kernel_rl.run.config import compose_config
+    from kernel_rl.run.cli import compose_config
 
     env = compose_config(["env=mountain_car"]).env
     train = OmegaConf.to_container(env.options, resolve=True)
@@ -215,8 +214,9 @@ def train_kernel_rl(task: Task, seed: int, budget: int, overrides: list[str]) ->
     training and after every iteration."""
     from kernel_rl import predict
     from kernel_rl.run import builders
-    from kernel_rl.run.config import compose_config, validate
+    from kernel_rl.run.cli import compose_config
     from kernel_rl.run.loop import iteration_seed, run
+    from kernel_rl.run.validation import validate
 
     base = [f"env={task.env_group}", *overrides]
     probe = compose_config(base)
@@ -311,11 +311,11 @@ def train_sb3(
     discounted by ``eval_gamma``)."""
     import gymnasium as gym
     import stable_baselines3 as sb3
-    from batched_vec_env import BatchedVecEnv
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
+    from benchmarks.batched_vec_env import BatchedVecEnv
     from kernel_rl.envs import GYM_IDS  # (and registers the project's gymnasium ids)
 
     hp = {**zoo_hyperparams(algo, env_id), **(overrides or {})}
@@ -630,7 +630,7 @@ def main(argv: list[str] | None = None) -> None:
     store = out / "suite.json"
     data = load_store(store)
     commit = code_commit()
-    command = "python benchmarks/suite.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python -m benchmarks.suite " + " ".join(argv if argv is not None else sys.argv[1:])
     host = (
         f"{platform.node()} ({os.cpu_count()} cores, {platform.processor() or platform.machine()})"
     )

@@ -1,7 +1,7 @@
 """What one update costs: against its unavoidable arithmetic, by phase, and against N.
 
-    python benchmarks/update_cost.py [--json reports/update_cost.json] [--quick]
-    python benchmarks/update_cost.py --roofline-only [overrides ...]
+    python -m benchmarks.update_cost [--json reports/update_cost.json] [--quick]
+    python -m benchmarks.update_cost --roofline-only [overrides ...]
 
 **Roofline** (first): ``ITERATIONS`` iterations of the default training run (``python
 train.py``, or the config the overrides give), each iteration's seconds split into its phases
@@ -44,10 +44,10 @@ import time
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict
 from torchrl.data import Categorical
 
 from kernel_rl import RBFKernel, make_kernel_actor, policy_of
+from kernel_rl.gradient import FunctionalGradient
 from kernel_rl.objectives.score import HeadGeometry
 from kernel_rl.optim import (
     FunctionalOptimizer,
@@ -97,8 +97,9 @@ def roofline(overrides: list[str]) -> dict:
     docstring); returns each iteration's phases, the Gram's seconds and the ratio."""
     import tempfile
 
-    from kernel_rl.run.config import compose_config, validate
+    from kernel_rl.run.cli import compose_config
     from kernel_rl.run.loop import run
+    from kernel_rl.run.validation import validate
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg = validate(compose_config([
@@ -149,7 +150,7 @@ def make_policy(seed: int):
     return actor, f
 
 
-def gradient(f, n: int, seed: int) -> TensorDict:
+def gradient(f, n: int, seed: int) -> FunctionalGradient:
     g = torch.Generator().manual_seed(seed + 1)
     centres = torch.rand(n, D, generator=g) * 2 - 1
     with torch.no_grad():
@@ -158,15 +159,13 @@ def gradient(f, n: int, seed: int) -> TensorDict:
     action = (torch.rand(n, generator=g) < p).long()
     advantage = torch.randn(n, generator=g, dtype=torch.float64).float()
     score = (action.float() - p).unsqueeze(-1)
-    return TensorDict(
-        {
-            "centres": centres,
-            "coefficients": advantage[:, None] * score / 100,
-            "values": values,
-            "action": action,
-            "weight": advantage / 100 / n,
-            "scale": torch.full((n,), 1.0 / 100),
-        },
+    return FunctionalGradient(
+        centres=centres,
+        coefficients=advantage[:, None] * score / 100,
+        outputs=values,
+        action=action,
+        weight=advantage / 100 / n,
+        scale=torch.full((n,), 1.0 / 100),
         batch_size=[n],
     )
 

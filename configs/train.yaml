@@ -2,13 +2,13 @@
 defaults:
   - train_schema
   - _self_
-  - env: mountain_car
   - kernel: rbf
   - policy: kernel
-  - algorithm: batch
-  - critic: kernel
+  - critic: kernel         # before the algorithm: a learner that reads no critic sets none
   - compression: random
   - exploration: none
+  - algorithm: batch
+  - env: mountain_car      # after the algorithm: an env group may choose its learner
   - collector: sync
   - logger: csv
   - experiment: null
@@ -43,4 +43,4 @@ hydra:  # a directory per process: runs started in the same second never share o
     chdir: false
   callbacks:  # every job of a multirun is validated before the first one starts
     sweep_check:
-      _target_: kernel_rl.run.config.SweepCheck
+      _target_: kernel_rl.run.cli.SweepCheck

@@ -17,7 +17,8 @@ from omegaconf import DictConfig
 
 from kernel_rl.policy_file import load_policy
 from kernel_rl.run.builders import make_evaluator
-from kernel_rl.run.config import register_configs, validate
+from kernel_rl.run.cli import register_configs
+from kernel_rl.run.validation import validate
 
 
 @hydra.main(version_base="1.3", config_path="../configs", config_name="evaluate")

@@ -175,7 +175,8 @@ class FunctionCapture:
 
     def gradient(self, scale: Tensor | None = None) -> FunctionalGradient:
         """The functional gradient of minus what was backpropagated through the recorded leaves
-        (a leaf no loss reached contributes zeros): centres = the points of every record,
+        (a leaf no loss reached contributes zeros), as rows [N] over every call's batch
+        dimensions: centres = the points of every record,
         coefficients = -leaf.grad, ``outputs`` and ``f_values`` the values there, ``scale`` (the
         Fisher shares) 1/N unless given [N]."""
         if not self.records:
@@ -183,7 +184,12 @@ class FunctionCapture:
                 "the capture recorded no evaluation of a watched kernel function with grad "
                 "enabled: evaluate the policy inside the capture, outside torch.no_grad()"
             )
-        points = torch.cat([r.points for r in self.records])
+        d, a = self.records[0].points.shape[-1], self.records[0].leaf.shape[-1]
+
+        def rows(tensors: list[Tensor], width: int) -> Tensor:  # every call's points as rows
+            return torch.cat([t.reshape(-1, width) for t in tensors])
+
+        points = rows([r.points for r in self.records], d)
         grads = [
             torch.zeros_like(r.leaf) if r.leaf.grad is None else r.leaf.grad for r in self.records
         ]
@@ -192,9 +198,9 @@ class FunctionCapture:
             scale = torch.full((n,), 1.0 / n, dtype=torch.float64, device=points.device)
         return FunctionalGradient(
             centres=points,
-            coefficients=-torch.cat(grads).detach(),
-            outputs=torch.cat([r.outputs for r in self.records]),
-            f_values=torch.cat([r.leaf.detach() for r in self.records]),
+            coefficients=-rows(grads, a).detach(),
+            outputs=rows([r.outputs for r in self.records], a),
+            f_values=rows([r.leaf.detach() for r in self.records], a),
             scale=scale,
             batch_size=[n],
         )

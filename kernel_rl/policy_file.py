@@ -19,11 +19,15 @@ from torch import nn
 from torchrl.modules import ProbabilisticActor
 
 from kernel_rl.policy import ActionSpace, make_kernel_actor, policy_of
+from kernel_rl.rkhs.function import MAX_CAPACITY
 from kernel_rl.rkhs.kernels import kernel_from_config
+from kernel_rl.rkhs.lengthscale import LENGTHSCALE_RANGE
 
-__all__ = ["save_policy", "load_policy", "atomic_save", "safe_load"]
+__all__ = ["FILENAME", "save_policy", "load_policy", "atomic_save", "safe_load"]
 
 FORMAT = "kernel_rl.policy/1"
+#: a run directory's training checkpoint, which embeds its policy (``load_policy`` opens it)
+FILENAME = "checkpoint.pt"
 
 
 def _umask() -> int:
@@ -141,8 +145,6 @@ def check_record(record: dict) -> None:
     capacity in ``policy.capacity``'s range and a floating dtype, its kernel buffers have the
     shapes its config says and a count within the capacity, every floating tensor is finite,
     the normaliser's scale is > 0 and every lengthscale in ``LENGTHSCALE_RANGE``."""
-    from kernel_rl.run.config import LENGTHSCALE_RANGE, RANGES
-
     c, state = record.get("config"), record.get("state_dict")
     if not (isinstance(c, dict) and isinstance(state, dict)):
         raise ValueError("the policy record needs a 'config' dict and a 'state_dict' dict")
@@ -154,9 +156,10 @@ def check_record(record: dict) -> None:
         if wrong or (isinstance(value, float) and not math.isfinite(value)):
             raise ValueError(f"the policy's config has {key}={value!r}, not a valid {key}")
     capacity, d = c["capacity"], c["observation_dim"]
-    low, high = RANGES["policy.capacity"][:2]
-    if not (isinstance(capacity, int) and low < capacity <= high):
-        raise ValueError(f"the policy's capacity {capacity!r} is not an int in ({low}, {high:g}]")
+    if not (isinstance(capacity, int) and 0 < capacity <= MAX_CAPACITY):
+        raise ValueError(
+            f"the policy's capacity {capacity!r} is not an int in (0, {MAX_CAPACITY:g}]"
+        )
     if not (isinstance(d, int) and d >= 1):
         raise ValueError(f"the policy's observation_dim {d!r} is not a positive int")
     if c["dtype"] not in DTYPES:
@@ -252,8 +255,6 @@ def load_policy(
         parametric: the module structure of a semi-parametric policy, if it has one.
         device: where to put the actor.
     """
-    from kernel_rl.run.checkpoint import FILENAME
-
     path = Path(path)
     obj = safe_load(path / FILENAME if path.is_dir() else path)
     record = obj.get("policy", obj)

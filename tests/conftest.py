@@ -4,7 +4,7 @@ import pytest
 import torch
 from hypothesis import settings
 
-from kernel_rl.run.config import compose_config
+from kernel_rl.run.cli import compose_config
 
 # the test size: configs/debug/tiny.yaml (tiny batches, short episodes, quiet), as users get it
 TEST_SIZE = ("debug=tiny",)

@@ -113,7 +113,7 @@ def train_run(*overrides: str, run: str = "run", tiny: bool = True) -> Callable[
     """``run()`` on the composed config, its run dir in the case's folder."""
 
     def act(folder: Path) -> Any:
-        from kernel_rl.run.config import compose_config
+        from kernel_rl.run.cli import compose_config
         from kernel_rl.run.loop import run as train
 
         size = TINY if tiny else []
@@ -146,7 +146,7 @@ _BASE: dict[str, Path] = {}
 def base_run(env: str = "mountain_car") -> Path:
     """A finished tiny run (its checkpoint and config), trained once per process and env."""
     if env not in _BASE:
-        from kernel_rl.run.config import compose_config
+        from kernel_rl.run.cli import compose_config
         from kernel_rl.run.loop import run as train
 
         folder = Path(tempfile.mkdtemp(prefix=f"probe_base_{env}_"))
@@ -280,10 +280,10 @@ def after_a_run(act: Callable[[Path], Any], run: str = "run", *first: str):
 
 # ------------------------------------------------------------------------------------ cases
 def config_cases() -> list[Case]:
-    from kernel_rl.run.config import RANGES
+    from kernel_rl.run.validation import ranges_of
 
     cases = []
-    for key, (lo, hi, lo_in, hi_in) in RANGES.items():  # just outside each range
+    for key, (lo, hi, lo_in, hi_in) in ranges_of("batch").items():  # just outside each range
         outside = [lo - 1 if lo_in else lo] + ([hi * 2 if hi_in else hi] if hi < math.inf else [])
         for value in outside:
             text = f"{key}={value:g}" if abs(value) < 1e15 else f"{key}={value:.0f}"
@@ -308,7 +308,7 @@ def config_cases() -> list[Case]:
         "+eval.every2=3": r"eval\.every2",
         "algorithm/direction=natural algorithm.basis=samples": "direction=natural",
         "algorithm=online critic=mlp": "algorithm=online",
-        "algorithm=online algorithm.baseline=none critic=none algorithm.reject_worse=true": "reject_worse",
+        "algorithm=online algorithm.reject_worse=true": "reject_worse",
         "algorithm.baseline=critic critic=none": "algorithm.baseline=critic",
         "algorithm.baseline=mean critic=mlp": "algorithm.baseline=mean",
         "compression.budget=3000": "compression.budget=3000 exceeds",
@@ -516,7 +516,8 @@ def file_cases() -> list[Case]:
     def evaluate_on(env: str, *extra: str) -> Callable[[Path], Any]:
         def act(folder: Path) -> Any:
             from kernel_rl.run.builders import make_evaluator
-            from kernel_rl.run.config import compose_config, validate
+            from kernel_rl.run.cli import compose_config
+            from kernel_rl.run.validation import validate
 
             cfg = validate(
                 compose_config(

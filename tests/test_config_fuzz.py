@@ -10,14 +10,18 @@ from hypothesis import strategies as st
 from omegaconf import OmegaConf
 
 from kernel_rl.run.checkpoint import load_checkpoint
-from kernel_rl.run.config import RANGES, TrainConfig, compose_config, validate
+from kernel_rl.run.cli import compose_config
+from kernel_rl.run.learners import LEARNERS
 from kernel_rl.run.loop import run
+from kernel_rl.run.schemas import TrainConfig
+from kernel_rl.run.validation import ranges_of, validate
 
 TINY = ["env.batch_size=2", "env.max_steps=30", "eval.episodes=1", "logger.progress=false",
         "plots=false", "algorithm.iterations=1", "eval.every=1"]  # fmt: skip
 SCHEMA = OmegaConf.structured(TrainConfig())
 #: nodes checked by the class they build (its constructor), not by ``RANGES``
 OPEN = ("kernel.", "env.options.", "env.eval_options.", "algorithm.step.", "algorithm.direction.")
+RANGES = ranges_of("batch")  # the default run's keys
 KEYS = sorted([*RANGES, "kernel.lengthscale", "algorithm.step.max_kl",
                "algorithm.direction.fisher_regularization", "algorithm.direction.fisher_samples"])  # fmt: skip
 FLOATS = [math.nan, math.inf, -math.inf, -1.0, 0.0, 1e-12, 0.5, 1e12]
@@ -71,7 +75,8 @@ def test_the_whole_grid(key, value, tmp_path):
     check(key, value, tmp_path)
 
 
-def test_every_numeric_key_has_a_range():
+@pytest.mark.parametrize("learner", LEARNERS.names())
+def test_every_numeric_key_has_a_range(learner):
     def numeric(node, prefix=""):
         for k, v in node.items():
             path = f"{prefix}{k}"
@@ -80,8 +85,12 @@ def test_every_numeric_key_has_a_range():
             elif isinstance(v, int | float) and not isinstance(v, bool) or path in OPTIONAL_INTS:
                 yield path
 
-    schema = OmegaConf.to_container(SCHEMA, throw_on_missing=False)
-    missing = [k for k in numeric(schema) if k not in RANGES and not k.startswith(OPEN)]
+    schema = OmegaConf.to_container(
+        OmegaConf.structured(TrainConfig(algorithm=LEARNERS.get(learner).Config())),
+        throw_on_missing=False,
+    )
+    ranges = ranges_of(learner)
+    missing = [k for k in numeric(schema) if k not in ranges and not k.startswith(OPEN)]
     assert not missing, missing
 
 

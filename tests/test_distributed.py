@@ -13,10 +13,10 @@ import torch
 from omegaconf import OmegaConf
 
 from kernel_rl import policy_of
-from kernel_rl.run import builders
 from kernel_rl.run.checkpoint import TrainState
-from kernel_rl.run.config import validate
 from kernel_rl.run.loop import run, train_iteration
+from kernel_rl.run.parts import build
+from kernel_rl.run.validation import validate
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -40,7 +40,7 @@ def test_ray_collector_workers_run_the_synced_policy(tmp_path, train_cfg, backen
             f"policy.backend={backend}",
         )
     )  # fmt: skip
-    parts = builders.build(cfg, tmp_path)
+    parts = build(cfg, tmp_path)
     try:
         state = TrainState()
         for _ in range(2):
@@ -66,7 +66,7 @@ def test_ray_collector_resumes_from_the_checkpoint_policy(tmp_path, train_cfg):
     cfg = validate(train_cfg(*base, "algorithm.iterations=2", f"resume={tmp_path / 'half'}"))
     from kernel_rl.run.loop import restore
 
-    parts = builders.build(cfg, tmp_path / "resumed")
+    parts = build(cfg, tmp_path / "resumed")
     try:
         restore(parts, cfg)
         local = policy_of(parts.actor).function

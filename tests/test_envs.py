@@ -333,7 +333,7 @@ def test_shaping_follows_the_learners_gamma_and_evaluation_is_unshaped():
     potential; the run's evaluation env has no shaping."""
     from kernel_rl.envs.mountain_car import energy
     from kernel_rl.run.builders import make_env as build_env
-    from kernel_rl.run.config import compose_config
+    from kernel_rl.run.cli import compose_config
     from kernel_rl.run.evaluation import discounted_return
 
     over = ["env=mountain_car_gym", "env.max_steps=50", "algorithm.gamma=0.99", "seed=3"]

@@ -6,8 +6,9 @@ import torch
 from kernel_rl.objectives.exploration import DensityBonus
 from kernel_rl.rkhs.kernels import RBFKernel
 from kernel_rl.run.checkpoint import load_checkpoint
-from kernel_rl.run.config import compose_config, validate
+from kernel_rl.run.cli import compose_config
 from kernel_rl.run.loop import run
+from kernel_rl.run.validation import validate
 
 
 def test_the_bonus_is_its_scale_where_nothing_was_visited_and_falls_with_the_visits():
@@ -73,9 +74,10 @@ def test_the_bonus_enters_the_training_rewards_only(tmp_path, train_cfg):
     off, on = (runs[n]["state"].history[0] for n in ("off", "on"))
     assert on["train/return_mean"] == off["train/return_mean"]
     assert on["train/bonus_mean"] == pytest.approx(1000.0) and "train/bonus_mean" not in off
-    counts = runs["on"]["optimizers"]["exploration"]
+    counts = runs["on"]["learner"]["optimizers"]["exploration"]
     assert (
-        counts["seen"] == on["train/used_steps"] and "exploration" not in runs["off"]["optimizers"]
+        counts["seen"] == on["train/used_steps"]
+        and "exploration" not in runs["off"]["learner"]["optimizers"]
     )
     with pytest.raises(ValueError, match="exploration=density with algorithm=online"):
         validate(
@@ -83,11 +85,6 @@ def test_the_bonus_enters_the_training_rewards_only(tmp_path, train_cfg):
                 [
                     "exploration=density",
                     "algorithm=online",
-                    "critic=none",
-                    "algorithm.baseline=none",
-                    "algorithm/step=norm",
-                    "algorithm/direction=vanilla",
-                    "algorithm.reject_worse=false",
                 ]
             )
         )

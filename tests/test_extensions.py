@@ -1,9 +1,13 @@
-"""A new kernel, env or step rule is one class and one YAML file: nothing in kernel_rl is edited.
+"""A new kernel, env, step rule or learner is one class and one YAML file: nothing in kernel_rl
+is edited.
 
-The three are written into a module and a config directory of the test's own, outside the
-package, and used end to end: ``python train.py`` picks them by group name (Hydra's
-``hydra.searchpath`` adds the directory), the run's checkpoint is read back by ``load_policy``
-(the kernel rebuilt from its registered name), and validation lists the new options.
+They are written into a module and a config directory of the test's own, outside the package,
+and used end to end: ``python train.py`` picks them by group name (Hydra's ``hydra.searchpath``
+adds the directory), the run's checkpoint is read back by ``load_policy`` (the kernel rebuilt
+from its registered name), and validation lists the new options. The learner is a kernel policy
+trained by TorchRL's own ``A2CLoss`` with a ``ValueOperator`` critic, through a
+``FunctionCapture``: its class builds its loss, critic and optimisers and says what its
+checkpoint holds, and a resumed run ends bit-identical to an uninterrupted one.
 """
 
 import os
@@ -23,9 +27,17 @@ import math
 import torch
 from torchrl.data import Bounded, Categorical, Composite
 
+from dataclasses import dataclass
+
+from torchrl.modules import MLP, ValueOperator
+from torchrl.objectives import A2CLoss
+
 from kernel_rl.envs import BatchedTorchEnv
-from kernel_rl.rkhs.kernels import StationaryKernel
+from kernel_rl.gradient import FunctionCapture
 from kernel_rl.optim import StepRule
+from kernel_rl.policy import policy_of
+from kernel_rl.rkhs.kernels import StationaryKernel
+from kernel_rl.run.learners import FunctionalConfig, FunctionalLearner, load_optimizer
 
 
 class RationalQuadraticKernel(StationaryKernel):
@@ -87,6 +99,60 @@ class DoubleIntegrator(BatchedTorchEnv):
 
     def _observe(self):
         return self._td(observation=torch.stack([self.x, self.v], -1).to(torch.float32))
+
+
+@dataclass
+class A2CConfig(FunctionalConfig):
+    name: str = "kernel_rl_extension.a2c"
+    critic_lr: float = 1e-2
+    gae_lambda: float = 0.95
+
+
+class A2CLearner(FunctionalLearner):
+    """f trained by torchrl's A2CLoss (GAE advantages from a ValueOperator MLP critic)."""
+
+    name = "a2c"
+    Config = A2CConfig
+    ranges = {**FunctionalLearner.ranges, "critic_lr": (0, 1, False, True)}
+    gradient_producer = "a FunctionCapture around A2CLoss"
+    provides = frozenset({"outputs", "f_values", "scale"})
+
+    def __init__(self, cfg, actor, env, run_dir):
+        super().__init__(cfg, actor, env, run_dir)
+        d = env.observation_spec["observation"].shape[-1]
+        net = MLP(in_features=d, out_features=1, num_cells=[32])
+        self.critic = ValueOperator(net, in_keys=["observation"])
+        self.loss = A2CLoss(actor, self.critic, entropy_bonus=False)
+        self.loss.make_value_estimator(gamma=cfg.algorithm.gamma, lmbda=cfg.algorithm.gae_lambda)
+        self.critic_optimizer = torch.optim.Adam(net.parameters(), lr=cfg.algorithm.critic_lr)
+
+    def modules(self):
+        return {"critic": self.critic}
+
+    def update(self, batch, iteration):
+        with torch.no_grad():
+            self.loss.value_estimator(batch)
+        with FunctionCapture(policy_of(self.actor).function) as capture:
+            out = self.loss(batch)
+            self.critic_optimizer.zero_grad()
+            (out["loss_objective"] + out["loss_critic"]).backward()
+        self.critic_optimizer.step()
+        self.last_gradient = capture.gradient()
+        stats = self.optimizer.step(self.last_gradient)
+        return {
+            **{f"train/{k}": v for k, v in stats.items()},
+            "train/loss_critic": float(out["loss_critic"]),
+            "train/return_mean": float(batch["next", "reward"].sum(-2).mean()),
+        }
+
+    def state_dict(self):
+        return {**super().state_dict(), "critic": self.critic.state_dict(),
+                "critic_optimizer": self.critic_optimizer.state_dict()}
+
+    def load_state_dict(self, state):
+        super().load_state_dict(state)
+        self.critic.load_state_dict(state["critic"])
+        load_optimizer(self.critic_optimizer, state["critic_optimizer"])
 '''
 
 YAMLS = {
@@ -105,6 +171,21 @@ YAMLS = {
     "algorithm/step/inverse_sqrt.yaml": """
         _target_: kernel_rl_extension.InverseSqrtStep
         delta: 2.0
+    """,
+    "algorithm/a2c.yaml": """
+        defaults:
+          - direction: vanilla
+          - step: norm
+          - override /critic@_global_.critic: none
+          - _self_
+        name: kernel_rl_extension.a2c
+        iterations: 3
+        gamma: 0.95
+        basis: batch
+        basis_size: 64
+        step:
+          delta: 0.5
+        critic_lr: 0.01
     """,
 }
 
@@ -166,3 +247,39 @@ def test_validation_lists_the_registered_options(extension):
     assert env_exists("kernel_rl_extension.double_integrator")
     with pytest.raises(ValueError, match="unknown step rule 'inverse_sqr'.*inverse_sqrt"):
         STEP_RULES.get("inverse_sqr")
+
+
+def test_a_new_learner_is_one_class_and_one_yaml_and_resumes_bit_identical(tmp_path, extension):
+    """``algorithm=a2c`` from outside the package: a kernel policy trained by TorchRL's A2CLoss
+    with a ValueOperator critic; 3 iterations equal 2 then a resume to 3, f and the critic alike."""
+    configs, env = extension
+
+    def train(name, *extra):
+        cmd = [
+            sys.executable, str(ROOT / "train.py"), f"hydra.searchpath=[file://{configs}]",
+            "algorithm=a2c", "env=double_integrator", "debug=tiny", "env.max_steps=40",
+            f"run_dir={tmp_path / name}", *extra,
+        ]  # fmt: skip
+        done = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True,
+                              timeout=600)  # fmt: skip
+        assert done.returncode == 0, done.stderr[-3000:]
+
+    train("full")
+    train("half", "algorithm.iterations=2")
+    train("resumed", f"resume={tmp_path / 'half'}")
+
+    from kernel_rl.run.checkpoint import load_checkpoint
+
+    full, resumed = (load_checkpoint(tmp_path / r) for r in ("full", "resumed"))
+    assert full["state"].iteration == resumed["state"].iteration == 3
+    assert full["config"]["algorithm"]["name"] == "kernel_rl_extension.a2c"
+    f_state = full["policy"]["state_dict"]
+    count = next(v for k, v in f_state.items() if k.endswith("function.count"))
+    assert int(count) > 0  # the captured A2C gradient moved f
+    for k, v in f_state.items():
+        torch.testing.assert_close(resumed["policy"]["state_dict"][k], v, atol=0, rtol=0, msg=k)
+    for k, v in full["learner"]["critic"].items():
+        torch.testing.assert_close(resumed["learner"]["critic"][k], v, atol=0, rtol=0, msg=k)
+    assert [h["train/loss_critic"] for h in full["state"].history] == [
+        h["train/loss_critic"] for h in resumed["state"].history
+    ]

@@ -14,7 +14,7 @@ from hypothesis.extra import numpy as hnp
 from omegaconf import open_dict
 
 from kernel_rl.policy_file import load_policy
-from kernel_rl.run.config import compose_config
+from kernel_rl.run.cli import compose_config
 from kernel_rl.run.loop import run
 
 QUICK = hp.cases(tuple(g for g in hp.GROUPS if g not in hp.SLOW))

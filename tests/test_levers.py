@@ -1,12 +1,7 @@
 """benchmarks/levers.py evaluates every env at about the same env-step budgets (its fixed
 9-iteration schedule gave Pendulum-v1 28.8k steps where its docstring said 144k)."""
 
-import sys
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
-import levers  # noqa: E402
+from benchmarks import levers
 
 
 def test_each_env_is_evaluated_at_about_the_budgets():

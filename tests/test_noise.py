@@ -15,9 +15,9 @@ from kernel_rl import load_policy, policy_of
 from kernel_rl.noise import FunctionNoise
 from kernel_rl.policy import make_kernel_actor
 from kernel_rl.rkhs.kernels import LaplacianKernel, MaternKernel, RBFKernel
-from kernel_rl.run import builders
-from kernel_rl.run.config import validate
 from kernel_rl.run.loop import run
+from kernel_rl.run.parts import build
+from kernel_rl.run.validation import validate
 
 KERNELS = [RBFKernel(0.7), LaplacianKernel(0.7), MaternKernel(0.7, 1.5), MaternKernel(0.7, 2.5)]
 
@@ -166,7 +166,7 @@ def test_a_collected_batch_explores_alike_in_nearby_states(tmp_path, train_cfg):
     share, n = {}, 0
     for noise in ("white", "function"):
         cfg = validate(train_cfg(f"policy.noise={noise}", "env.batch_size=16", run=noise))
-        parts = builders.build(cfg, tmp_path / noise)
+        parts = build(cfg, tmp_path / noise)
         batch = next(parts.batches)
         parts.collector.shutdown()
         share[noise] = repeat_share(batch)

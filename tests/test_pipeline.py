@@ -21,9 +21,11 @@ from kernel_rl.objectives import KernelRidgeCritic
 from kernel_rl.optim import StepRule
 from kernel_rl.run import builders
 from kernel_rl.run.checkpoint import load_checkpoint
-from kernel_rl.run.config import CONFIG_DIR, compose_config, route_env_name, validate
-from kernel_rl.run.learners import BatchLearner
+from kernel_rl.run.cli import CONFIG_DIR, compose_config, route_env_name
+from kernel_rl.run.learners import LEARNERS, BatchLearner
 from kernel_rl.run.loop import run
+from kernel_rl.run.parts import build
+from kernel_rl.run.validation import validate
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -50,12 +52,12 @@ def test_every_config_composes_and_instantiates(group, option):
     cfg = validate(compose_config([f"{group}={option}", *extra]))
     env = builders.make_env(cfg, batch_size=2)
     actor = builders.make_actor(cfg, env)
-    critic = builders.make_critic(cfg, env)
-    loss = builders.make_loss(cfg, actor, critic)
-    optimizer = builders.make_optimizer(cfg, actor, torch.Generator().manual_seed(0))
+    learner = LEARNERS.get(cfg.algorithm.name)(cfg, actor, env, Path("unused"))
     td = env.rollout(3, actor, break_when_any_done=False)
     assert td.shape == (2, 3)
-    assert optimizer.function is policy_of(actor).function and loss.actor is actor
+    assert learner.optimizer.function is policy_of(actor).function
+    if isinstance(learner, BatchLearner):
+        assert learner.loss.actor is actor
 
 
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
@@ -185,9 +187,10 @@ def test_resumed_run_equals_uninterrupted(tmp_path, train_cfg):
     torch.testing.assert_close(a[1], b[1], atol=0, rtol=0)
     full_ckpt, resumed_ckpt = (load_checkpoint(tmp_path / r) for r in ("full", "resumed"))
     for part in ("policy", "critic"):  # every buffer, the normaliser's declared box included
-        a_state, b_state = full_ckpt[part], resumed_ckpt[part]
         if part == "policy":
-            a_state, b_state = a_state["state_dict"], b_state["state_dict"]
+            a_state, b_state = full_ckpt[part]["state_dict"], resumed_ckpt[part]["state_dict"]
+        else:
+            a_state, b_state = full_ckpt["learner"][part], resumed_ckpt["learner"][part]
         assert a_state.keys() == b_state.keys()
         for k in a_state:
             torch.testing.assert_close(a_state[k], b_state[k], atol=0, rtol=0, msg=k)
@@ -197,6 +200,26 @@ def test_resumed_run_equals_uninterrupted(tmp_path, train_cfg):
     assert state.iteration == 4 and len(state.history) == 4
     full = load_checkpoint(tmp_path / "full")["state"].history
     assert [h["train/max_kl"] for h in state.history] == [h["train/max_kl"] for h in full]
+
+
+def test_a_checkpoint_of_the_first_format_resumes_as_if_uninterrupted(tmp_path, train_cfg):
+    """Files written before learners owned their parts (format 1: the critic, optimizers,
+    generator and replay store at the top level; every learner's keys in one algorithm node)
+    resume: 1 + 1 iterations equal 2."""
+    base = ["compression.budget=150", "policy.capacity=300", "critic.stored_batches=1"]
+    run(train_cfg(*base, "algorithm.iterations=2", run="full"))
+    run(train_cfg(*base, "algorithm.iterations=1", run="old"))
+    path = tmp_path / "old" / "checkpoint.pt"
+    obj = torch.load(path, weights_only=True)
+    obj.update(obj.pop("learner"))
+    obj["replay"] = [r["__tensordict__"] for r in obj["replay"]]
+    obj["format"] = "kernel_rl.run.checkpoint/1"
+    obj["config"]["algorithm"].update(trace_decay=0.95, update_every=50)  # online's, then
+    torch.save(obj, path)
+    run(train_cfg(*base, "algorithm.iterations=2", f"resume={tmp_path / 'old'}", run="new"))
+    for a, b in zip(*(final_coefficients(tmp_path / r / "checkpoint.pt") for r in ("full", "new")),
+                    strict=True):  # fmt: skip
+        torch.testing.assert_close(a, b, atol=0, rtol=0)
 
 
 def test_sigterm_checkpoints_and_resumes(tmp_path, train_cfg, test_size):
@@ -338,14 +361,14 @@ def test_lengthscale_of_the_wrong_dimension_names_the_key(train_cfg):
 
 
 def test_a_missing_hydra_plugin_names_its_extra(monkeypatch):
-    from kernel_rl.run import config
+    from kernel_rl.run import cli
 
-    monkeypatch.setattr(config.importlib.util, "find_spec", lambda name: None)
+    monkeypatch.setattr(cli.importlib.util, "find_spec", lambda name: None)
     with pytest.raises(
         ValueError, match=r'hydra_optuna_sweeper .*pip install -e "\.\[distributed\]"'
     ):
-        config.check_plugins(["-m", "hparams_search=mountain_car_optuna"])
-    config.check_plugins(["seed=1", "hydra/launcher=joblib_local"])  # joblib: a core dependency
+        cli.check_plugins(["-m", "hparams_search=mountain_car_optuna"])
+    cli.check_plugins(["seed=1", "hydra/launcher=joblib_local"])  # joblib: a core dependency
 
 
 @pytest.mark.parametrize(
@@ -626,7 +649,7 @@ def test_one_design_per_iteration_with_the_policys_basis(tmp_path, train_cfg, mo
         assert built == [49, 49]  # the 7 x 7 grid of algorithm.basis=auto in d = 2
         ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
         grid = torch.cartesian_prod(*[torch.linspace(-1, 1, 7, dtype=torch.float64)] * 2)
-        critic_centres = ckpt["critic"]["module.function.centres"][:49]
+        critic_centres = ckpt["learner"]["critic"]["module.function.centres"][:49]
         torch.testing.assert_close(critic_centres.double(), grid, atol=1e-6, rtol=0)
 
 
@@ -668,7 +691,7 @@ def test_a_non_finite_update_raises_and_keeps_the_last_good_state(tmp_path, trai
                        "at iteration 1.*last good state"):  # fmt: skip
         run(train_cfg("algorithm.iterations=3", "checkpoint_every=100"))
     ckpt = load_checkpoint(tmp_path)
-    assert ckpt["state"].iteration == 1 and len(ckpt["replay"]) == 1
+    assert ckpt["state"].iteration == 1 and len(ckpt["learner"]["replay"]) == 1
     f = policy_of(load_policy(tmp_path / "checkpoint.pt")).function
     assert torch.isfinite(f.active_coefficients).all() and f.num_kernels > 0
 
@@ -820,7 +843,7 @@ def test_sigterm_during_the_final_evaluation_still_writes_the_summary(
 def test_the_python_defaults_are_the_command_lines():
     """``TrainConfig()`` (a run built in Python) is ``python train.py``'s composed config: one
     set of defaults, whichever way a run is made."""
-    from kernel_rl.run.config import TrainConfig
+    from kernel_rl.run.schemas import TrainConfig
 
     composed = OmegaConf.to_container(compose_config([]), resolve=True)
     python = OmegaConf.to_container(OmegaConf.structured(TrainConfig()), resolve=True)
@@ -858,7 +881,7 @@ def test_auto_normalisation_fits_the_unbounded_dimensions_on_the_first_batch(tmp
     policy's and the kernel critic's normalisers hold the same first-batch statistics there and
     the box's map elsewhere; the file keeps them."""
     cfg = validate(train_cfg("env=cartpole", "policy.normalize=auto", "algorithm.iterations=2"))
-    parts = builders.build(cfg, tmp_path / "parts")
+    parts = build(cfg, tmp_path / "parts")
     fresh = policy_of(parts.actor).normalizer
     assert fresh.to_fit.tolist() == [False, True, False, True]
     run(cfg)
@@ -866,7 +889,7 @@ def test_auto_normalisation_fits_the_unbounded_dimensions_on_the_first_batch(tmp
     assert not saved.to_fit.any() and (saved.scale[[1, 3]] != 1).all()
     torch.testing.assert_close(saved.loc[[0, 2]], fresh.loc[[0, 2]])
     torch.testing.assert_close(saved.scale[[0, 2]], fresh.scale[[0, 2]])
-    critic = load_checkpoint(tmp_path)["critic"]
+    critic = load_checkpoint(tmp_path)["learner"]["critic"]
     keys = [k for k in critic if k.endswith("normalizer.scale")]
     assert keys and all(torch.equal(critic[k].to(saved.scale.dtype), saved.scale) for k in keys)
 
@@ -885,7 +908,7 @@ def test_an_update_on_cuda_is_the_cpu_update_and_cuda_trains(tmp_path, train_cfg
     parts = {}
     for dev, cfg in cfgs.items():
         (tmp_path / dev).mkdir()
-        parts[dev] = builders.build(cfg, tmp_path / dev)
+        parts[dev] = build(cfg, tmp_path / dev)
     batch = next(parts["cpu"].batches)
     batch = batch.reshape(-1, batch.shape[-1])
     for dev, p in parts.items():
@@ -902,7 +925,7 @@ def test_an_update_on_cuda_is_the_cpu_update_and_cuda_trains(tmp_path, train_cfg
 
 
 def test_spread_lengthscales_follow_the_data_within_the_box():
-    from kernel_rl.run.loop import spread_lengthscales
+    from kernel_rl.rkhs.lengthscale import spread_lengthscales
 
     z = torch.stack(
         [0.1 * torch.randn(4000), 5 * torch.randn(4000), torch.randn(4000), torch.zeros(4000)], 1
@@ -923,7 +946,7 @@ def test_auto_lengthscales_are_set_by_the_first_batch_and_kept_on_resume(tmp_pat
     lengthscales are the spread ones (narrower than fill in Mountain Car's barely visited
     velocity, within the box), and so are the exploration bonus's; a resumed run keeps them
     (the bonus's came back as the config's placeholder before they were checkpointed)."""
-    from kernel_rl.run.config import fill_lengthscale
+    from kernel_rl.rkhs.lengthscale import fill_lengthscale
 
     auto = ["kernel.lengthscale=auto", "exploration=density"]
     run(validate(train_cfg(*auto, "algorithm.iterations=1", run="a")))
@@ -934,10 +957,12 @@ def test_auto_lengthscales_are_set_by_the_first_batch_and_kept_on_resume(tmp_pat
         policy = [
             v for k, v in ckpt["policy"]["state_dict"].items() if k.endswith("kernel.lengthscale")
         ]
-        critic = [v for k, v in ckpt["critic"].items() if k.endswith("kernel.lengthscale")]
+        critic = [
+            v for k, v in ckpt["learner"]["critic"].items() if k.endswith("kernel.lengthscale")
+        ]
         assert len(policy) == len(critic) == 1
         torch.testing.assert_close(policy[0], critic[0])
-        bonus = ckpt["optimizers"]["exploration"]["kernel"]["lengthscale"]  # the bonus's too
+        bonus = ckpt["learner"]["optimizers"]["exploration"]["kernel"]["lengthscale"]
         torch.testing.assert_close(policy[0], bonus.to(policy[0]))
         scales[name] = policy[0]
     fill = fill_lengthscale(compose_config([]).algorithm.basis_size, 2)

@@ -13,14 +13,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.mark.slow
 def test_quick_reproduction_writes_its_report(tmp_path):
-    cmd = [
-        sys.executable,
-        str(ROOT / "benchmarks" / "reproduce.py"),
-        "--quick",
-        "--out",
-        str(tmp_path),
-    ]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=2400, cwd=tmp_path)
+    cmd = [sys.executable, "-m", "benchmarks.reproduce", "--quick", "--out", str(tmp_path)]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=2400, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-3000:]
     report = (tmp_path / "README.md").read_text()
     for section in ("Mountain Car ablation (paper variant", "MountainCar-v0", "Portfolio"):
@@ -35,8 +29,7 @@ def test_quick_reproduction_writes_its_report(tmp_path):
 def test_the_report_quotes_the_gym_gap_and_the_control_curves():
     """The gym section's distance to the optimum and the control-curve rows, from their JSONs
     (the rendering only: no training)."""
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    import reproduce
+    from benchmarks import reproduce
 
     sec = {"date": "d", "data": [
         {"seed": s, "env_steps": 48000, "gym_mean_return": r, "gym_success": 1.0}
@@ -51,8 +44,8 @@ def test_the_report_quotes_the_gym_gap_and_the_control_curves():
     text = "\n".join(reproduce.gym_lines(sec, optimum))
     assert "same starts is" not in text and "| 1 | 48000 | -130.0 | 1.00 | — |" in text
     assert "not computed (`reports/mountain_car_optimum.json` has seeds [0])" in text
-    assert "mountain_car_optimum.py --seeds 0,1 --json" in text
-    import mountain_car_optimum
+    assert "benchmarks.mountain_car_optimum --seeds 0,1 --json" in text
+    from benchmarks import mountain_car_optimum
 
     starts = [set(mountain_car_optimum.eval_starts(s)) for s in (100, 101)]
     assert len(starts[0]) == mountain_car_optimum.STARTS and not starts[0] & starts[1]
@@ -64,8 +57,7 @@ def test_the_report_quotes_the_gym_gap_and_the_control_curves():
 
 
 def test_rows_still_on_training_seeds_are_set_apart_from_the_held_out_figures():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    import reproduce
+    from benchmarks import reproduce
 
     def seeds(ids, it):
         return [{"seed": s, "near_optimal_iteration": it, "env_steps": 1000, "train_wall_s": 2.0,
@@ -87,9 +79,7 @@ def test_rows_still_on_training_seeds_are_set_apart_from_the_held_out_figures():
 
 
 def _benchmarks():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    import portfolio_report
-    import reproduce
+    from benchmarks import portfolio_report, reproduce
 
     return reproduce, portfolio_report
 
@@ -152,8 +142,8 @@ def test_the_reported_seeds_are_held_out():
 def test_a_resumed_section_keeps_each_seed_that_finished_with_the_same_config(tmp_path):
     """``train_seed(..., reuse=True)`` (``reproduce.py --resume``) keeps a finished run of the
     same config and trains again where the config differs or the run did not finish."""
-    _benchmarks()  # benchmarks/ on sys.path
-    import runs
+    _benchmarks()
+    from benchmarks import runs
 
     tiny = ["debug=tiny", "algorithm.iterations=1"]
     first = runs.train_seed(tmp_path, "x", 0, tiny, plots=False, experiment="")

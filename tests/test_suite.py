@@ -12,10 +12,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from benchmarks import stats, suite
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
-import stats  # noqa: E402
-import suite  # noqa: E402
 
 FIXED = {
     "five": np.array([[3.0], [-1.0], [7.5], [2.0], [100.0]]),
@@ -121,9 +120,9 @@ def test_the_batched_vec_env_steps_like_sb3s_copies_of_the_gym_env():
     gymnasium view gives, step for step: observations, rewards, dones, the terminal observation
     and the truncation flag, through terminations at the goal, out of the back and timeouts."""
     pytest.importorskip("stable_baselines3")
-    from batched_vec_env import BatchedVecEnv
     from stable_baselines3.common.env_util import make_vec_env
 
+    from benchmarks.batched_vec_env import BatchedVecEnv
     from kernel_rl.envs import MountainCarEnv
 
     kw = {"num_actions": 2, "start": "fixed", "back": "penalty", "reward": "paper",
@@ -206,8 +205,8 @@ def test_cells_read_each_budget_off_the_curve_and_give_verdicts(tmp_path):
 def test_quick_suite_runs_and_reports(tmp_path):
     pytest.importorskip("stable_baselines3")
     out = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "suite.py"), "--quick", "--out", str(tmp_path)],
-        capture_output=True, text=True, timeout=1800,
+        [sys.executable, "-m", "benchmarks.suite", "--quick", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=1800, cwd=ROOT,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr[-3000:]
     data = json.loads((tmp_path / "suite.json").read_text())
@@ -218,7 +217,7 @@ def test_quick_suite_runs_and_reports(tmp_path):
 
 
 def test_the_ppo_sweep_picks_the_best_mean_and_the_kernel_budget_is_read(tmp_path):
-    import ppo_sweep
+    from benchmarks import ppo_sweep
 
     def record(score):
         return {"curve": [[0, [0.0]], [100, [score, score]]]}
@@ -247,8 +246,7 @@ def test_the_ppo_sweeps_held_out_runs_become_a_row_of_the_reproduction_table():
     """Greedy steps come back from the discounted returns (the slowest episode's; None if one
     missed); the row counts the first evaluation within 1.05x the optimum, the final steps and
     the share of the last 3 evaluations near-optimal; nothing until the held-out runs are in."""
-    import ppo_sweep
-    import reproduce
+    from benchmarks import ppo_sweep, reproduce
 
     g = ppo_sweep.GAMMA
     assert ppo_sweep.greedy_steps([g**102, g**104]) == 105
@@ -279,7 +277,7 @@ def test_the_ppo_sweeps_held_out_runs_become_a_row_of_the_reproduction_table():
 def test_the_sweep_report_says_when_each_run_first_came_near_the_optimum(tmp_path):
     """Each cell: the final score, its steps, and the env steps of the first evaluation within
     1.05x the optimum (102 steps from the paper's start: 107.1), or never."""
-    import ppo_sweep
+    from benchmarks import ppo_sweep
 
     g = ppo_sweep.GAMMA
     curve = [[0, [0.0]], [250_000, [g**120]], [1_500_000, [g**106]], [3_000_000, [g**103]]]
@@ -321,17 +319,17 @@ def test_suites_sharing_a_store_merge_and_stale_runs_rerun(tmp_path):
 
 
 def test_the_benchmarks_import_as_a_user_runs_them(tmp_path):
-    """From outside the repo (only the installed package on the path, as ``python
-    benchmarks/suite.py`` runs): the suite's evaluation loop registers the project's ids, and
+    """As a user runs them (``python -m benchmarks.suite`` from the repo root, the installed
+    package beside it): the suite's evaluation loop registers the project's ids, and
     reproduce.py imports (both imported a top-level ``envs`` that only the repo root provides)."""
     code = (
-        f"import sys; sys.path.insert(0, {str(ROOT / 'benchmarks')!r}); import numpy as np; "
-        "import suite; r = suite.evaluate(lambda o: np.zeros(len(o), dtype=np.int64), "
+        "import numpy as np; from benchmarks import suite; "
+        "r = suite.evaluate(lambda o: np.zeros(len(o), dtype=np.int64), "
         "'kernel_rl/MountainCar-v0', seeds=(7,)); print(r)"
     )
-    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                           text=True, timeout=300)  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
-    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), "--help"],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
+    done = subprocess.run([sys.executable, "-m", "benchmarks.reproduce", "--help"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]

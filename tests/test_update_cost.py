@@ -1,14 +1,9 @@
 """benchmarks/update_cost.py runs on the current API (it broke silently when the step rules
 became classes): its scaling and roofline sections at a tiny size, and the figures they print."""
 
-import sys
-from pathlib import Path
-
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
-import update_cost  # noqa: E402
+from benchmarks import update_cost
 
 
 def test_each_learner_of_the_scaling_table_updates():

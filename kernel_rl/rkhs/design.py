@@ -55,7 +55,7 @@ def safe32(x: Tensor) -> Tensor:
 
 
 def _hold_limit() -> int:
-    from kernel_rl.run.resources import physical_memory
+    from kernel_rl.resources import physical_memory
 
     return min(HOLD_BYTES, physical_memory() // 8)
 

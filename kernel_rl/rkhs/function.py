@@ -13,15 +13,19 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
+from kernel_rl.resources import check_device, check_memory
 from kernel_rl.rkhs.kernel_sum.accuracy import tolerance_for
 from kernel_rl.rkhs.kernel_sum.backends import Backend, check_tolerance, make_sum, pick
 from kernel_rl.rkhs.kernel_sum.dense import DEFAULT_BLOCK, inner_product
 from kernel_rl.rkhs.kernel_sum.grid import MAX_DIM
 from kernel_rl.rkhs.kernel_sum.tree import tree_supports
 from kernel_rl.rkhs.kernels import Kernel
-from kernel_rl.run.resources import check_device, check_memory
 
-__all__ = ["Backend", "RKHSFunction"]
+__all__ = ["Backend", "MAX_CAPACITY", "RKHSFunction"]
+
+#: the most kernels a function may hold: far above any run a machine can hold, so that a typo
+#: (1e12) fails here and not in an allocation
+MAX_CAPACITY = 100_000_000
 
 
 class RKHSFunction(nn.Module):
@@ -84,6 +88,8 @@ class RKHSFunction(nn.Module):
             ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
             if not (ok and value >= 1):
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if capacity > MAX_CAPACITY:
+            raise ValueError(f"capacity must be <= {MAX_CAPACITY:g} kernels, got {capacity}")
         dtype = dtype or torch.get_default_dtype()
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise TypeError(f"dtype must be a floating torch dtype, got {dtype!r}")

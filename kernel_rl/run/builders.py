@@ -1,22 +1,18 @@
-"""Construction helpers: one function per component, from the (validated) run config, and
-``build`` that makes every part of a run once (``Parts``)."""
+"""Construction helpers: one function per component, from the (validated) run config. The run's
+parts are made once by ``kernel_rl.run.parts.build``; a learner makes its own with these."""
 
 from __future__ import annotations
 
 import os
 import sys
-import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
-from tensordict.nn import TensorDictSequential
 from torch import nn
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.data import ListStorage, ReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.modules import MLP, ProbabilisticActor
 from torchrl.record.loggers import CSVLogger, Logger
@@ -38,10 +34,8 @@ from kernel_rl.policy import (
 )
 from kernel_rl.rkhs.compression import Compressor, GreedyBasis, RandomSubset
 from kernel_rl.rkhs.kernels import Kernel
-from kernel_rl.run.checkpoint import PolicySnapshot
-from kernel_rl.run.config import AUTO, FILL, fill_lengthscale
+from kernel_rl.rkhs.lengthscale import AUTO, FILL, fill_lengthscale
 from kernel_rl.run.evaluation import Evaluator
-from kernel_rl.run.learners import LEARNERS, Learner
 
 
 def make_env(
@@ -214,14 +208,16 @@ def make_compressor(cfg: DictConfig, budget: int, generator: torch.Generator) ->
 def make_optimizer(
     cfg: DictConfig, actor: ProbabilisticActor, generator: torch.Generator
 ) -> FunctionalOptimizer:
-    """The functional optimizer of the policy's f, with its own generator."""
+    """The functional optimizer of the policy's f, with its own generator (``algorithm``'s
+    direction, step rule, basis and regularization; ``reject_worse`` where the learner has it)."""
     a = cfg.algorithm
     function = policy_of(actor).function
+    extra = {"reject_worse": a.reject_worse} if "reject_worse" in a else {}
     return FunctionalOptimizer(
         function,
         HeadGeometry(actor),
         instantiate(a.direction, _convert_="all"),
-        instantiate(a.step, reject_worse=a.reject_worse, _convert_="all"),
+        instantiate(a.step, **extra, _convert_="all"),
         make_basis(a.basis, a.basis_size, generator),
         a.regularization,
         make_compressor(cfg, cfg.compression.budget, generator),
@@ -338,73 +334,3 @@ def make_ray_collector(cfg: DictConfig, actor, frames: int, reset_each: bool):
     )
     collector.update_policy_weights_(actor)  # the workers' copies are the learner's from now on
     return collector
-
-
-@dataclass
-class Parts:
-    """Everything a run is made of, built once by ``build``."""
-
-    env: EnvBase
-    actor: ProbabilisticActor
-    critic: Critic | None
-    loss: FunctionalReinforceLoss
-    optimizer: FunctionalOptimizer
-    optimizers: dict[str, torch.optim.Optimizer]  # the parametric part's and the MLP critic's
-    generator: torch.Generator  # the critic's basis draws
-    replay: ReplayBuffer
-    collector: Any
-    batches: Any  # iter(collector)
-    logger: Logger
-    evaluator: Evaluator
-    learner: Learner = field(init=False)  # the algorithm's update (made from the other parts)
-    started: float = 0.0
-    last_batch: Any = None
-    last_gradient: Any = None
-    snapshot: PolicySnapshot = field(default_factory=PolicySnapshot)  # of the last step's start
-    bonus: DensityBonus | None = None  # the exploration bonus of the training rewards
-    noise: FunctionNoise | None = None  # state-dependent sampling noise (policy.noise=function)
-
-
-def build(cfg: DictConfig, run_dir: Path) -> Parts:
-    """Build every part of a run from a validated config."""
-    started = time.perf_counter()
-    a = cfg.algorithm
-    kept = max(a.reuse_batches, cfg.critic.stored_batches)  # batches the replay store holds
-    env = make_env(cfg)
-    if a.baseline == "reference" and "reference_reward" not in env.observation_spec.keys():
-        raise ValueError(
-            f"algorithm.baseline=reference needs an env that writes 'reference_reward' (a "
-            f"reference strategy's reward on the same exogenous inputs); env.name={cfg.env.name} "
-            "does not (the portfolio env does)"
-        )
-    actor = make_actor(cfg, env)
-    critic = make_critic(cfg, env)
-    optimizers: dict[str, torch.optim.Optimizer] = {}
-    if params := [p for p in actor.parameters() if p.requires_grad]:
-        optimizers["policy"] = torch.optim.Adam(params, lr=cfg.policy.parametric_lr)
-    if isinstance(critic, MLPCritic):
-        optimizers["critic"] = critic.optimizer
-    learner = LEARNERS.get(a.name)
-    frames = cfg.env.batch_size * learner.steps_per_batch(cfg)
-    noise = make_noise(cfg, actor)
-    behaviour = actor if noise is None else TensorDictSequential(actor, noise)
-    collector = make_collector(cfg, env, behaviour, frames, reset_each=learner.reset_each_batch)
-    parts = Parts(
-        env=env,
-        actor=actor,
-        critic=critic,
-        loss=make_loss(cfg, actor, critic),
-        optimizer=make_optimizer(cfg, actor, torch.Generator().manual_seed(cfg.seed)),
-        optimizers=optimizers,
-        generator=torch.Generator().manual_seed(cfg.seed + 1),
-        replay=ReplayBuffer(storage=ListStorage(kept + 1)),
-        collector=collector,
-        batches=iter(collector),
-        logger=make_logger(cfg, run_dir),
-        evaluator=make_evaluator(cfg),
-        started=started,
-        bonus=make_bonus(cfg, env),
-        noise=noise,
-    )
-    parts.learner = learner(cfg, parts)
-    return parts

@@ -18,7 +18,9 @@ from omegaconf import DictConfig
 from torchrl.modules import ProbabilisticActor
 from tqdm import tqdm
 
+from kernel_rl.policy import policy_of
 from kernel_rl.run.checkpoint import TrainState
+from kernel_rl.run.nodes import nonfinite
 
 if TYPE_CHECKING:
     from kernel_rl.run.loop import Loop
@@ -39,14 +41,8 @@ __all__ = [
 def check_finite(values: Any, where: str, key: str = "") -> None:
     """FloatingPointError naming the first non-finite number in ``values`` (nested dicts and
     lists; None is a missing value, not an error)."""
-    if isinstance(values, dict):
-        for k, v in values.items():
-            check_finite(v, where, f"{key}.{k}" if key else str(k))
-    elif isinstance(values, list | tuple):
-        for i, v in enumerate(values):
-            check_finite(v, where, f"{key}[{i}]")
-    elif isinstance(values, int | float) and not math.isfinite(values):
-        raise FloatingPointError(f"{where}: {key} = {values} is not finite")
+    if (found := nonfinite(values, key)) is not None:
+        raise FloatingPointError(f"{where}: {found[0]} = {found[1]} is not finite")
 
 
 class Callback:
@@ -106,7 +102,9 @@ class Progress(Callback):
     def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
         ret = metrics.get(loop.parts.learner.progress_key, math.nan)
         self.bar.update(1)
-        self.bar.set_postfix(ret=f"{ret:.3g}", kernels=loop.parts.optimizer.function.num_kernels)
+        self.bar.set_postfix(
+            ret=f"{ret:.3g}", kernels=policy_of(loop.parts.actor).function.num_kernels
+        )
 
     def on_end(self, loop: Loop) -> None:
         self.bar.close()

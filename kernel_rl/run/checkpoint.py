@@ -1,9 +1,11 @@
 """Training checkpoints: everything needed to continue a run exactly, without pickled code.
 
 A checkpoint is a dict of plain values and tensors (``torch.load(weights_only=True)`` reads it):
-the policy (as ``save_policy`` writes it, so ``load_policy`` opens a checkpoint too), the critic
-and optimizer states, the replay store's batches, the compression generator, the iteration and
-env-step counters, the metric history and the run's config.
+the policy (as ``save_policy`` writes it, so ``load_policy`` opens a checkpoint too), the
+learner's state (``Learner.state_dict``: its critics, optimisers, replay store and generators,
+TensorDicts stored as tagged plain dicts), the iteration and env-step counters, the metric
+history and the run's config. Files of the first format (the batch learner's parts at the top
+level) are read as the second.
 """
 
 from __future__ import annotations
@@ -15,9 +17,10 @@ from typing import Any, Protocol
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 
-from kernel_rl.policy_file import atomic_save, check_record, policy_record, safe_load
+from kernel_rl.policy_file import FILENAME, atomic_save, check_record, policy_record, safe_load
+from kernel_rl.run.nodes import nonfinite
 
 __all__ = [
     "RESUMABLE", "PolicySnapshot", "TrainState", "config_changes", "find_checkpoint",
@@ -25,8 +28,11 @@ __all__ = [
     "save_checkpoint",
 ]  # fmt: skip
 
-FORMAT = "kernel_rl.run.checkpoint/1"
-FILENAME = "checkpoint.pt"
+FORMAT = "kernel_rl.run.checkpoint/2"
+#: the first format: the critic, optimizers, generator and replay store at the top level
+FORMAT_1 = "kernel_rl.run.checkpoint/1"
+#: the tag of a stored TensorDict
+TENSORDICT = "__tensordict__"
 
 
 class Stateful(Protocol):
@@ -71,8 +77,29 @@ class TrainState:
     near_optimal: dict[str, int] = field(default_factory=dict)
 
 
-def _td_to_dict(td: TensorDict) -> dict:
-    return {"batch_size": list(td.batch_size), "data": td.to_dict()}
+def to_plain(obj: Any) -> Any:
+    """``obj`` with every TensorDict (at any depth of dicts, lists and tuples) as a tagged plain
+    dict of its batch size and tensors, on the CPU: what ``torch.load(weights_only=True)``
+    reads back."""
+    if isinstance(obj, TensorDictBase):
+        return {TENSORDICT: {"batch_size": list(obj.batch_size), "data": obj.cpu().to_dict()}}
+    if isinstance(obj, Mapping):
+        return {k: to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(to_plain(v) for v in obj)
+    return obj
+
+
+def from_plain(obj: Any) -> Any:
+    """The inverse of ``to_plain``: tagged dicts back to TensorDicts."""
+    if isinstance(obj, dict):
+        if obj.keys() == {TENSORDICT}:
+            stored = obj[TENSORDICT]
+            return TensorDict(stored["data"], batch_size=stored["batch_size"])
+        return {k: from_plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(from_plain(v) for v in obj)
+    return obj
 
 
 def save_checkpoint(
@@ -81,22 +108,15 @@ def save_checkpoint(
     cfg: DictConfig,
     state: TrainState,
     actor,
-    critic=None,
-    optimizers: Mapping[str, Stateful] | None = None,
-    generator: torch.Generator | None = None,
-    replay: list[TensorDict] | None = None,
+    learner: Mapping[str, Any] | None = None,
 ) -> Path:
-    """Write the checkpoint atomically (temp file + rename)."""
+    """Write the checkpoint atomically (temp file + rename); ``learner`` is the learner's
+    ``state_dict()``."""
     record = {
         "format": FORMAT,
         "config": OmegaConf.to_container(cfg, resolve=True),
         "policy": policy_record(actor),
-        "critic": None
-        if critic is None
-        else {k: v.detach().cpu() for k, v in critic.state_dict().items()},
-        "optimizers": {k: o.state_dict() for k, o in (optimizers or {}).items()},
-        "generator": None if generator is None else generator.get_state(),
-        "replay": [_td_to_dict(td.cpu()) for td in (replay or [])],
+        "learner": to_plain(dict(learner or {})),
         "state": {
             "iteration": state.iteration,
             "env_steps": state.env_steps,
@@ -153,15 +173,21 @@ def find_checkpoint(path: str | Path) -> Path:
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> dict:
     """Read a checkpoint (no code is unpickled); replay batches come back as TensorDicts."""
     obj = safe_load(find_checkpoint(path), map_location=device)
-    if obj.get("format") != FORMAT:
+    if obj.get("format") == FORMAT_1:  # the batch learner's parts, at the top level
+        parts = ("critic", "optimizers", "generator", "replay")
+        obj["learner"] = {k: obj.pop(k) for k in parts if k in obj}
+        obj["learner"]["replay"] = [{TENSORDICT: r} for r in obj["learner"].get("replay", [])]
+        obj["upgraded_from"] = FORMAT_1
+    elif obj.get("format") != FORMAT:
         raise ValueError(
             f"{path} is not a kernel_rl training checkpoint (format {obj.get('format')!r})"
         )
     check_record(obj["policy"])
-    for key, value in (obj.get("critic") or {}).items():
-        if not (isinstance(value, torch.Tensor) and torch.isfinite(value).all()):
-            raise ValueError(f"{path}: the critic's {key} is not a finite tensor")
-    obj["replay"] = [TensorDict(r["data"], batch_size=r["batch_size"]) for r in obj["replay"]]
+    if not isinstance(obj.get("learner"), dict):
+        raise ValueError(f"{path}: the checkpoint has no learner state (a dict)")
+    if (found := nonfinite(obj["learner"])) is not None:
+        raise ValueError(f"{path}: the learner's {found[0]} is not a finite tensor")
+    obj["learner"] = from_plain(obj["learner"])
     obj["state"] = train_state(obj["state"], path)
     return obj
 

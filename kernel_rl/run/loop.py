@@ -1,7 +1,7 @@
 """The training loop: collect a batch -> the learner's ``update`` -> the callbacks.
 
 ``run(cfg)`` is what ``train.py`` calls under Hydra; it also runs from Python on a config built
-from ``kernel_rl.run.config.TrainConfig``. What an algorithm does with a batch is its learner's
+from ``kernel_rl.run.schemas.TrainConfig``. What an algorithm does with a batch is its learner's
 (``kernel_rl.run.learners``); evaluation, logging, progress, checkpoints and early stopping are
 callbacks (``kernel_rl.run.callbacks``). Each iteration reseeds the env and torch from
 (seed, iteration) and the collector resets the env, so a run stopped after iteration k and
@@ -23,29 +23,26 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
-from torch import Tensor
 from torchrl.modules import ProbabilisticActor
 
 from kernel_rl.run import builders
 
 if sys.platform != "win32":
     import fcntl
-from kernel_rl.objectives import KernelRidgeCritic
 from kernel_rl.policy import ObservationNormalizer, policy_of
 from kernel_rl.rkhs.kernels import StationaryKernel
-from kernel_rl.run.builders import Parts
+from kernel_rl.rkhs.lengthscale import AUTO, fill_lengthscale, spread_lengthscales
 from kernel_rl.run.callbacks import check_finite, default_callbacks
 from kernel_rl.run.checkpoint import (
     FILENAME,
-    Stateful,
     TrainState,
     config_changes,
     load_checkpoint,
     save_checkpoint,
 )  # fmt: skip
-from kernel_rl.run.config import AUTO, fill_lengthscale, validate
-from kernel_rl.run.learners import chronological
+from kernel_rl.run.parts import Parts, build
 from kernel_rl.run.plots import plot_learning_curve, plot_policy_slice
+from kernel_rl.run.validation import validate
 
 __all__ = ["run", "train_iteration", "Loop"]
 
@@ -156,39 +153,21 @@ def graceful_stop():
             signal.signal(s, h)
 
 
-def optimizers(parts: Parts) -> dict[str, Stateful]:
-    """Every optimizer of the run (and the policy snapshot, and the exploration bonus's visit
-    counts), by checkpoint name."""
-    bonus = {} if parts.bonus is None else {"exploration": parts.bonus}
-    return {**parts.optimizers, "functional": parts.optimizer, "snapshot": parts.snapshot, **bonus}
-
-
 def fit_normalizers(parts: Parts, batch: TensorDictBase) -> None:
     """Set the observation normalisers' dimensions left to data (``policy.normalize=auto``:
     the unbounded ones) from the first batch, before anything has read them: the initial f is
     zero (and a parametric part starts at zero), so the batch did not depend on them. The
     policy's and the critic's normalisers get the same statistics; they stay fixed after."""
-    modules = [parts.actor, *([parts.critic] if parts.critic is not None else [])]
+    modules = [parts.actor, *parts.learner.modules().values()]
     for module in modules:
         for norm in module.modules():
             if isinstance(norm, ObservationNormalizer):
                 norm.fit_(batch["observation"])
 
 
-def spread_lengthscales(z: Tensor, bounded: Tensor, fill: float) -> Tensor:
-    """Per-dimension lengthscales [d] from inputs z [N, d] (normalised units): ``fill`` times
-    the width of the visited data relative to the box's, 2 std_j / 2 (a box [-1, 1] has width 2,
-    the data about 4 std_j), so kernels in a dimension the data barely spans are as narrow
-    relative to it as ``fill`` is to a full box; never wider than ``fill`` in a dimension with a
-    declared box (``bounded`` [d]); a constant dimension keeps ``fill``."""
-    std = z.double().std(0)
-    ratio = torch.where(bounded, (2 * std).clamp(max=1.0), 2 * std)
-    return fill * torch.where(std > 1e-9, ratio, torch.ones_like(ratio))
-
-
 def fit_lengthscales(parts: Parts, cfg: DictConfig, batch: TensorDictBase) -> None:
     """``kernel.lengthscale=auto``: set the ARD lengthscales of the kernels built from the
-    kernel group (the policy's, the kernel critic's and the bonus's unless they have their own)
+    kernel group (the policy's, and the learner's that follow it: ``kernels_like_policy``)
     from the first batch's observations, after the normalisers: the initial f is zero, so
     nothing has been summed with them yet. They are saved with the policy and stay fixed."""
     policy = policy_of(parts.actor)
@@ -197,11 +176,7 @@ def fit_lengthscales(parts: Parts, cfg: DictConfig, batch: TensorDictBase) -> No
     norm = next(m for m in parts.actor.modules() if isinstance(m, ObservationNormalizer))
     fill = fill_lengthscale(cfg.algorithm.basis_size, z.shape[-1])
     lengthscale = spread_lengthscales(z, norm.bounded, fill)
-    kernels = [policy.function.kernel]
-    if isinstance(parts.critic, KernelRidgeCritic) and cfg.critic.lengthscale is None:
-        kernels.append(parts.critic.function.kernel)
-    if parts.bonus is not None and cfg.exploration.lengthscale is None:
-        kernels.append(parts.bonus.kernel)
+    kernels = [policy.function.kernel, *parts.learner.kernels_like_policy()]
     for kernel in kernels:
         assert isinstance(kernel, StationaryKernel)  # validated
         kernel.lengthscale.copy_(lengthscale.to(kernel.lengthscale))
@@ -238,10 +213,8 @@ def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
 def checkpoint(parts: Parts, cfg: DictConfig, state: TrainState, wall0: float, path: Path) -> Path:
     state.wall_time_s = wall0 + time.perf_counter() - parts.started
     return save_checkpoint(
-        path, cfg=cfg, state=state, actor=parts.actor, critic=parts.critic,
-        optimizers=optimizers(parts),
-        generator=parts.generator, replay=chronological(parts.replay),
-    )  # fmt: skip
+        path, cfg=cfg, state=state, actor=parts.actor, learner=parts.learner.state_dict()
+    )
 
 
 def _kernel_state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
@@ -265,6 +238,9 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
     ``resume_allow_changes``: then the new values are used (the kernels' and the optimizers'
     hyperparameters are set from the new config after loading)."""
     ckpt = load_checkpoint(cfg.resume, device=cfg.device)
+    if ckpt.get("upgraded_from"):  # format 1's flat algorithm node held every learner's keys
+        algorithm = ckpt["config"].get("algorithm", {})
+        ckpt["config"]["algorithm"] = {k: v for k, v in algorithm.items() if k in cfg.algorithm}
     changes = config_changes(ckpt["config"], cfg)
     if changes and not cfg.resume_allow_changes:
         raise ValueError(
@@ -272,34 +248,22 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
             f"{'; '.join(changes)}. Resume with the checkpoint's values, or pass "
             "resume_allow_changes=true to train on with the new ones"
         )
-    bonus = None if parts.bonus is None else torch.nn.ModuleDict({"kernel": parts.bonus.kernel})
-    kernels = [parts.actor, parts.critic, bonus]
     # the new config's kernel parameters, unless the first batch set them (``auto``)
     fitted = cfg.kernel.get("lengthscale") == AUTO
-    fresh = [None if m is None or fitted else _kernel_state(m) for m in kernels]
+    modules = [parts.actor, *parts.learner.modules().values()]
+    fresh = [None if fitted else _kernel_state(m) for m in modules]
     try:
         parts.actor.load_state_dict(ckpt["policy"]["state_dict"])
-        if parts.critic is not None and ckpt["critic"] is not None:
-            parts.critic.load_state_dict(ckpt["critic"])
-    except RuntimeError as err:
+        parts.learner.load_state_dict(ckpt["learner"])
+    except (RuntimeError, KeyError) as err:
         raise ValueError(
-            f"resume={cfg.resume}: the checkpoint's policy or critic does not fit this config "
-            f"(another env or policy shape): {str(err).splitlines()[-1].strip()}"
+            f"resume={cfg.resume}: the checkpoint's policy or learner state does not fit this "
+            f"config (another env, policy shape or algorithm): "
+            f"{str(err).splitlines()[-1].strip()}"
         ) from None
-    for name, opt in optimizers(parts).items():
-        if name in ("snapshot", "exploration") and name not in ckpt["optimizers"]:
-            continue  # files written before step rejection existed, or a bonus added on resume
-        lrs = [g["lr"] for g in getattr(opt, "param_groups", [])]
-        opt.load_state_dict(ckpt["optimizers"][name])
-        for group, lr in zip(getattr(opt, "param_groups", []), lrs, strict=True):
-            group["lr"] = lr  # the configured learning rate, not the checkpoint's
-    for module, state in zip(kernels, fresh, strict=True):  # after the bonus's own state
-        if module is not None and state:  # the new config's kernel parameters
+    for module, state in zip(modules, fresh, strict=True):  # after the learner's own state
+        if state:  # the new config's kernel parameters
             module.load_state_dict(state, strict=False)
-    if ckpt["generator"] is not None:
-        parts.generator.set_state(ckpt["generator"])
-    for old in ckpt["replay"]:
-        parts.replay.extend([old.to(cfg.device)])
     parts.collector.update_policy_weights_()  # workers holding their own copy (ray) get it too
     return ckpt["state"]
 
@@ -319,7 +283,7 @@ def finish(
     summary = {
         "eval_return": final["return"], "eval_episode_length": final["episode_length"],
         "iterations": state.iteration, "env_steps": state.env_steps,
-        "wall_time_s": state.wall_time_s, "num_kernels": parts.optimizer.function.num_kernels,
+        "wall_time_s": state.wall_time_s, "num_kernels": policy_of(parts.actor).function.num_kernels,
         "threads": torch.get_num_threads(),
         "checkpoint": str(path), "interrupted": interrupted, "eval": final, **task.reference,
         **task.summary(final),
@@ -335,7 +299,7 @@ def finish(
         pngs.append(plot_learning_curve(state.history, run_dir / "learning_curve.png", title))
         if parts.last_batch is not None:
             pngs += plot_policy_slice(
-                parts.actor, parts.last_batch, parts.last_gradient, run_dir,
+                parts.actor, parts.last_batch, parts.learner.last_gradient, run_dir,
                 task.plot_dims, task.plot_names,
             )  # fmt: skip
     builders.close_logger(parts.logger, [path, run_dir / "summary.json", *pngs])
@@ -378,7 +342,7 @@ def _train(
     on_iteration: Callable[[ProbabilisticActor, TrainState], None] | None,
 ) -> float:
     torch.manual_seed(cfg.seed)
-    parts = builders.build(cfg, run_dir)
+    parts = build(cfg, run_dir)
     state = restore(parts, cfg) if cfg.resume else TrainState()
     cut_logs(run_dir, state.iteration)
     OmegaConf.save(cfg, run_dir / "config.yaml")

@@ -21,6 +21,7 @@ import torch  # noqa: E402
 from tensordict import TensorDict, TensorDictBase  # noqa: E402
 from torchrl.modules import ProbabilisticActor  # noqa: E402
 
+from kernel_rl.gradient import FunctionalGradient  # noqa: E402
 from kernel_rl.policy import policy_of  # noqa: E402
 from kernel_rl.rkhs.kernel_sum.dense import dense_kernel_sum  # noqa: E402
 
@@ -104,7 +105,7 @@ def _grid(low, high, dims, base, n=80):
 def plot_policy_slice(
     actor: ProbabilisticActor,
     batch: TensorDictBase,
-    gradient: TensorDictBase | None,
+    gradient: FunctionalGradient | None,
     out_dir: Path,
     dims: tuple[int, int] = (0, 1),
     names: tuple[str, str] | None = None,

@@ -1,0 +1,297 @@
+"""What a learner is: one algorithm, with its own config node, parts, checks and checkpoint state.
+
+The training loop (``kernel_rl.run.loop``) collects a batch with the run's actor and hands it to
+the learner's ``update``; everything else an algorithm needs (its loss, critics, optimisers, replay
+store, random generators) the learner builds itself from the config, in ``__init__``, and says
+what of it a checkpoint holds (``state_dict`` / ``load_state_dict``, in plain values, tensors and
+TensorDicts). A new algorithm is one ``Learner`` subclass (it registers under its ``name``:
+``algorithm.name``) with its config schema (``Config``, a dataclass of ``LearnerConfig``'s keys
+and its own) and one YAML file ``configs/algorithm/<name>.yaml``.
+
+A learner declares how its batches are collected (``steps_per_batch``, ``reset_each_batch``),
+the config groups it reads besides ``algorithm`` (``uses``: a run that picks an option of a group
+it ignores is refused), the ranges of its own numeric keys (``ranges``), its other config rules
+(``check``) and the metric a progress bar shows (``progress_key``).
+
+``FunctionalLearner`` is the base of the learners that step f with a ``FunctionalOptimizer``
+(direction, step rule, basis and norm regularisation from ``algorithm.*``, compression from the
+``compression`` group); it refuses a strategy that needs a gradient field its producer lacks.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, cast
+
+import torch
+from omegaconf import MISSING, DictConfig
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.envs import EnvBase
+from torchrl.modules import ProbabilisticActor
+
+from kernel_rl.gradient import FunctionalGradient, require
+from kernel_rl.optim import (
+    BASES,
+    DIRECTIONS,
+    STEP_RULES,
+    Basis,
+    Direction,
+    FunctionalOptimizer,
+    StepRule,
+    make_basis,
+)
+from kernel_rl.optim.bases import GRID_MAX_DIM, GridBasis
+from kernel_rl.registry import Registry
+from kernel_rl.rkhs.kernels import Kernel
+from kernel_rl.run.builders import make_optimizer
+from kernel_rl.run.nodes import build_node, choices
+
+__all__ = [
+    "LEARNERS",
+    "FunctionalConfig",
+    "FunctionalLearner",
+    "Learner",
+    "LearnerConfig",
+    "Range",
+    "load_optimizer",
+]
+
+LEARNERS: Registry[Learner] = Registry("algorithm")
+
+#: (low, high, low included, high included) of a numeric key
+Range = tuple[float, float, bool, bool]
+
+
+@dataclass
+class LearnerConfig:
+    """The keys every learner has: ``name`` (the registered learner), ``iterations`` (batches
+    collected and learned from) and ``gamma`` (the discount; also the evaluation's, unless
+    ``eval.gamma``)."""
+
+    name: str = MISSING
+    iterations: int = 8
+    gamma: float = 0.98
+
+
+def step_schema() -> dict[str, Any]:
+    """``algorithm.step``: a ``StepRule`` by ``_target_`` (``configs/algorithm/step/kl.yaml``)."""
+    return {"_target_": "kernel_rl.optim.KLStep", "max_kl": 0.2, "at_basis": False}
+
+
+def direction_schema() -> dict[str, Any]:
+    """``algorithm.direction``: a ``Direction`` by ``_target_``
+    (``configs/algorithm/direction/natural.yaml``)."""
+    return {
+        "_target_": "kernel_rl.optim.NaturalDirection",
+        "fisher_regularization": 1e-3,
+        "fisher_samples": None,
+    }
+
+
+@dataclass
+class FunctionalConfig(LearnerConfig):
+    """A functional optimizer's keys: ``direction`` (a ``Direction``, chosen with
+    ``algorithm/direction=vanilla | natural``), ``step`` (a ``StepRule``,
+    ``algorithm/step=<name>``, its arguments under ``algorithm.step``), ``basis`` (a registered
+    ``Basis``: samples, g itself, O(N^2) | batch: ``basis_size`` random visited points |
+    landmarks: k-means++ seeding of the visited points | grid | auto: grid for d <= 3),
+    ``basis_size`` and ``regularization`` (lambda of the norm penalty, eq. 2)."""
+
+    direction: Any = field(default_factory=direction_schema)
+    step: Any = field(default_factory=step_schema)
+    basis: str = "auto"
+    basis_size: int = 625
+    regularization: float = 0.0
+
+
+def load_optimizer(optimizer: torch.optim.Optimizer, state: dict) -> None:
+    """Load a torch optimizer's state, keeping its configured learning rates (not the saved
+    ones: a resume may change them with ``resume_allow_changes``)."""
+    lrs = [group["lr"] for group in optimizer.param_groups]
+    optimizer.load_state_dict(state)
+    for group, lr in zip(optimizer.param_groups, lrs, strict=True):
+        group["lr"] = lr
+
+
+class Learner:
+    """One algorithm's update from a collected batch [B, T], with the parts it builds.
+
+    Args:
+        cfg: the validated run config (``cfg.algorithm`` is the learner's own node).
+        actor: the run's ``make_kernel_actor`` actor (the collector acts with it).
+        env: the training env (its specs).
+        run_dir: the run's directory (for state too large for a checkpoint file).
+    """
+
+    name: ClassVar[str]
+    #: the schema of ``cfg.algorithm``
+    Config: ClassVar[type[LearnerConfig]] = LearnerConfig
+    #: the config groups the learner reads besides ``algorithm`` (a run choosing an option of
+    #: another group, other than ``none``, is refused)
+    uses: ClassVar[tuple[str, ...]] = ()
+    #: the ranges of its numeric keys (relative to ``algorithm``), as ``validate`` checks them
+    ranges: ClassVar[dict[str, Range]] = {
+        "iterations": (0, 1e9, False, True),
+        "gamma": (0, 1, True, True),
+    }
+    #: the collector resets every env copy at each batch (else episodes carry over)
+    reset_each_batch: ClassVar[bool] = True
+    #: the training metric a progress bar shows
+    progress_key: ClassVar[str] = "train/return_mean"
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "name" in cls.__dict__:  # a base without a name of its own is not an option
+            LEARNERS.add(cls)
+
+    def __init__(self, cfg: DictConfig, actor: ProbabilisticActor, env: EnvBase, run_dir: Path):
+        self.cfg, self.actor, self.run_dir = cfg, actor, run_dir
+        #: the last functional gradient (for the run's gradient plot), or None
+        self.last_gradient: FunctionalGradient | None = None
+
+    @classmethod
+    def steps_per_batch(cls, cfg: DictConfig) -> int:
+        """Steps per env copy in each collected batch."""
+        return int(cfg.env.max_steps)
+
+    @classmethod
+    def frames_per_batch(cls, cfg: DictConfig) -> int:
+        """Env steps in one collected batch: env copies x steps per copy x workers."""
+        workers = 1 if cfg.collector.name == "sync" else cfg.collector.num_workers
+        return cfg.env.batch_size * cls.steps_per_batch(cfg) * workers
+
+    @classmethod
+    def stored_batches(cls, cfg: DictConfig) -> int:
+        """Batches the learner keeps besides the current one (the memory estimate's)."""
+        return 0
+
+    @classmethod
+    def complete(cls, cfg: DictConfig) -> None:
+        """Fill in the learner's keys whose defaults depend on the rest of the config (in
+        place, before the ranges are checked; the base has none)."""
+
+    @classmethod
+    def check(cls, cfg: DictConfig, observation_dim: int) -> None:
+        """ValueError naming the keys of a combination this algorithm cannot honour, now that
+        the env's observation size is known (the base refuses nothing)."""
+
+    def modules(self) -> dict[str, nn.Module]:
+        """The learner's networks that read observations, by name: their normalisers are
+        fitted on the first batch like the actor's, and their kernels keep the configured
+        lengthscales on a resume."""
+        return {}
+
+    def kernels_like_policy(self) -> list[Kernel]:
+        """Kernels built from the kernel group that take the policy's lengthscales when the
+        first batch sets them (``kernel.lengthscale=auto``)."""
+        return []
+
+    def update(self, batch: TensorDictBase, iteration: int) -> dict[str, Any]:
+        """Learn from ``batch`` [B, T] (collected at ``iteration``); returns ``train/*``
+        metrics. Raises ``FloatingPointError`` with f unchanged on a non-finite update."""
+        raise NotImplementedError
+
+    def state_dict(self) -> dict[str, Any]:
+        """What a checkpoint holds of the learner (beyond the policy): plain values, tensors and
+        TensorDicts."""
+        return {}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore ``state_dict``'s output (the config's hyperparameters are kept)."""
+
+
+class FunctionalLearner(Learner):
+    """A learner that steps f with a ``FunctionalOptimizer`` (``self.optimizer``), built from
+    the ``FunctionalConfig`` keys and the ``compression`` group, with its own generator seeded
+    from the run's seed. Subclasses say what produces their gradients and which optional
+    fields those hold (``gradient_producer``, ``provides``)."""
+
+    Config = FunctionalConfig
+    uses: ClassVar[tuple[str, ...]] = ("compression",)
+    ranges = {
+        **Learner.ranges,
+        "basis_size": (0, 1e6, False, True),
+        "regularization": (0, math.inf, True, False),
+    }
+    gradient_producer: ClassVar[str] = "its loss"
+    provides: ClassVar[frozenset[str]] = frozenset()
+
+    def __init__(self, cfg: DictConfig, actor: ProbabilisticActor, env: EnvBase, run_dir: Path):
+        super().__init__(cfg, actor, env, run_dir)
+        self.optimizer: FunctionalOptimizer = make_optimizer(
+            cfg, actor, torch.Generator().manual_seed(cfg.seed)
+        )
+        self.optimizer.check(self.provides, self.gradient_producer)
+
+    @classmethod
+    def strategies(cls, cfg: DictConfig) -> tuple[Direction, StepRule]:
+        """The direction and step rule ``cfg.algorithm`` builds (ValueError naming the key)."""
+        a = cfg.algorithm
+        direction = build_node("algorithm.direction", a.direction, DIRECTIONS)
+        extra = {"reject_worse": a.reject_worse} if "reject_worse" in a else {}
+        step = build_node("algorithm.step", a.step, STEP_RULES, **extra)
+        return cast(Direction, direction), cast(StepRule, step)
+
+    @classmethod
+    def check(cls, cfg: DictConfig, observation_dim: int) -> None:
+        """The base's, then: the strategies build, and need no gradient field the producer
+        lacks; the basis is known, and solves the direction."""
+        super().check(cfg, observation_dim)
+        a = cfg.algorithm
+        direction, step = cls.strategies(cfg)
+        producer = f"algorithm={a.name}'s {cls.gradient_producer}"
+        for key, strategy in (("direction", direction), ("step", step)):
+            require(strategy.needs, cls.provides, f"algorithm.{key}={strategy.name}", producer)
+        choices("algorithm.basis", a.basis, BASES.names())
+        basis = make_basis(a.basis, a.basis_size)
+        if basis.own_centres and not direction.identity_on_samples:
+            raise ValueError(
+                f"algorithm.direction={direction.name} is solved on a basis: algorithm.basis="
+                f"{a.basis} is g's own centres; use algorithm.basis=batch, grid or auto"
+            )
+        cls._check_sizes(cfg, observation_dim, basis)
+
+    @classmethod
+    def _check_sizes(cls, cfg: DictConfig, d: int, basis: Basis) -> None:
+        """Refuse sizes the run cannot honour, now that the observation size d is known: a grid
+        basis beyond d = 3 or below its 2^d minimum; with ``compression=none``, a policy
+        capacity below the kernels the iterations add (f keeps every one)."""
+        a, p = cfg.algorithm, cfg.policy
+        grid = basis.is_grid(d)
+        if grid and d > GRID_MAX_DIM:
+            raise ValueError(
+                f"algorithm.basis={a.basis} with a {d}-dimensional observation: a grid fills "
+                f"d <= {GRID_MAX_DIM}; use algorithm.basis=batch (or auto, which picks it)"
+            )
+        if grid and a.basis_size < 2**d:
+            raise ValueError(
+                f"algorithm.basis_size={a.basis_size}: a grid basis in d={d} has at least 2 "
+                f"points per dimension, {2**d} in all"
+            )
+        if cfg.compression.name != "none":
+            return
+        if grid:  # the same centres every iteration
+            added, total = "the grid's", cast(GridBasis, basis).points_per_dim(d) ** d
+            hint = ""
+        else:
+            frames, epochs = cls.frames_per_batch(cfg), int(a.get("epochs", 1))
+            per_step = frames if basis.own_centres else min(a.basis_size, frames)
+            added = f"{a.iterations} iterations x {epochs} epochs x {per_step}"
+            total = a.iterations * epochs * per_step
+            hint = " (or a grid basis, whose centres stay put, for d <= 3)"
+        if total > p.capacity:
+            raise ValueError(
+                f"compression=none keeps every kernel: {added} kernels = {total} exceed "
+                f"policy.capacity={p.capacity}; raise policy.capacity, or use "
+                f"compression=random | greedy{hint}"
+            )
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"functional": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.optimizer.load_state_dict(state["functional"])

@@ -1,0 +1,82 @@
+"""``algorithm=online`` (Algorithm 1): GPOMDP's eligibility traces over each batch's steps, then a
+step of f along the estimate; episodes carry over from batch to batch."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+from torchrl.modules import ProbabilisticActor
+
+from kernel_rl.objectives import OnlineGPOMDP
+from kernel_rl.run.learners.base import FunctionalConfig, FunctionalLearner
+
+__all__ = ["OnlineConfig", "OnlineLearner"]
+
+
+def _vanilla() -> dict[str, Any]:
+    return {"_target_": "kernel_rl.optim.VanillaDirection", "eps": 1e-8}
+
+
+def _norm() -> dict[str, Any]:
+    return {"_target_": "kernel_rl.optim.NormStep", "delta": 1.0}
+
+
+@dataclass
+class OnlineConfig(FunctionalConfig):
+    """``algorithm=online``: ``trace_decay`` (beta, the eligibility traces' decay) and
+    ``update_every`` (steps per env copy between updates of f); each step's kernels are its own
+    visited points (``basis: samples``)."""
+
+    name: str = "online"
+    iterations: int = 30
+    gamma: float = 0.99
+    direction: Any = field(default_factory=_vanilla)
+    step: Any = field(default_factory=_norm)
+    basis: str = "samples"
+    basis_size: int = 500
+    trace_decay: float = 0.98
+    update_every: int = 50
+
+
+class OnlineLearner(FunctionalLearner):
+    """Algorithm 1: online GPOMDP with eligibility traces, a step every ``update_every`` steps."""
+
+    name = "online"
+    Config = OnlineConfig
+    ranges = {
+        **FunctionalLearner.ranges,
+        "trace_decay": (0, 1, True, False),
+        "update_every": (0, 1e9, False, True),
+    }
+    reset_each_batch = False
+    progress_key = "train/reward_mean"
+    gradient_producer = "OnlineGPOMDP (Algorithm 1: kernels and coefficients only)"
+    provides = OnlineGPOMDP.provides
+
+    def __init__(self, cfg: DictConfig, actor: ProbabilisticActor, env: EnvBase, run_dir: Path):
+        super().__init__(cfg, actor, env, run_dir)
+        # the traces hold, per env copy, this batch's steps and those of its episode in progress
+        # (at most env.max_steps, the episode limit), carried over by ``restart``
+        capacity = cfg.env.batch_size * (self.steps_per_batch(cfg) + cfg.env.max_steps)
+        self.gpomdp = OnlineGPOMDP(actor, cfg.env.batch_size, cfg.algorithm.trace_decay, capacity)
+
+    @classmethod
+    def steps_per_batch(cls, cfg: DictConfig) -> int:
+        return int(cfg.algorithm.update_every)
+
+    def update(self, batch: TensorDictBase, iteration: int) -> dict[str, Any]:
+        for t in range(batch.shape[-1]):
+            self.gpomdp.step(batch[:, t])
+        gradient = self.gpomdp.gradient()
+        stats = self.optimizer.step(gradient)
+        self.last_gradient = gradient
+        self.gpomdp.restart()
+        return {
+            **{f"train/{k}": v for k, v in stats.items()},
+            "train/reward_mean": float(batch["next", "reward"].mean()),
+        }

@@ -1,0 +1,274 @@
+"""Validation of a run's config: every value against its schema and range, every combination the
+code cannot honour refused, naming the key, before any env or policy is built.
+
+``validate`` checks what every run shares (the env, the kernel, the policy, the collector, the
+logger, the evaluation, the memory a batch needs) and hands ``cfg.algorithm`` to its learner: the
+learner's ``Config`` is its schema, its ``ranges`` its numeric keys' ranges, its ``check`` its own
+rules (``kernel_rl.run.learners``); a group the learner does not read (``Learner.uses``) must be
+``none``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from typing import cast
+
+from hydra.utils import get_class, instantiate
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from kernel_rl.envs import check_env, env_exists, evaluation_options, unknown_env, with_horizon
+from kernel_rl.objectives.critic import CRITICS
+from kernel_rl.resources import check_device, check_memory
+from kernel_rl.rkhs.function import MAX_CAPACITY
+from kernel_rl.rkhs.kernel_sum.tree import tree_supports
+from kernel_rl.rkhs.kernels import Kernel, StationaryKernel, has_random_features
+from kernel_rl.rkhs.lengthscale import AUTO, FILL, LENGTHSCALE_RANGE
+from kernel_rl.run.evaluation import OBJECTIVES
+from kernel_rl.run.learners import LEARNERS, Learner
+from kernel_rl.run.nodes import choices, finite_leaves, in_range, unknown_keys
+from kernel_rl.run.schemas import EvaluateConfig, TrainConfig, algorithm_schema, schema
+
+__all__ = ["RANGES", "check_kernel", "ranges_of", "validate"]
+
+
+INF = math.inf
+
+#: the allowed range of every numeric key, (low, high, low included, high included); keys whose
+#: value may be null are checked only when set. Every number is also checked to be finite. Sizes
+#: are capped far above any run this machine class can hold, so that a typo (1e12 envs) fails
+#: here and not in an allocation. The ``algorithm`` keys' ranges are their learner's
+#: (``Learner.ranges``).
+RANGES: dict[str, tuple[float, float, bool, bool]] = {
+    "seed": (0, 2**31 - 1, True, True),
+    "checkpoint_every": (0, 1e9, False, True),
+    "threads": (0, 4096, False, True),
+    "env.batch_size": (0, 2**20, False, True),
+    "env.max_steps": (0, 1e7, False, True),
+    "policy.capacity": (0, MAX_CAPACITY, False, True),
+    "policy.init_log_std": (-20, 5, True, True),
+    "policy.mean_bound": (0, 100, False, True),
+    "policy.parametric_lr": (0, INF, False, False),
+    "policy.atol": (0, 1, True, False),
+    "policy.tol": (0, INF, True, False),
+    "policy.rtol": (0, 1, True, False),
+    "policy.noise_features": (0, 1e6, False, True),
+    "policy.noise_lengthscale": (*LENGTHSCALE_RANGE, True, True),
+    "policy.noise_correlation": (0, 1, False, True),
+    "critic.gae_lambda": (0, 1, True, True),
+    "critic.lr": (0, INF, False, False),
+    "critic.updates": (0, 1e6, False, True),
+    "critic.ridge": (0, INF, False, False),
+    "critic.budget": (0, 1e6, False, True),
+    "critic.lengthscale": (*LENGTHSCALE_RANGE, True, True),
+    "critic.sweeps": (0, 100, False, True),
+    "critic.stored_batches": (0, 1000, True, True),
+    "critic.max_samples": (0, 1e9, False, True),
+    "compression.budget": (0, 1e8, False, True),
+    "exploration.scale": (0, INF, False, False),
+    "exploration.memory": (0, 1e7, False, True),
+    "exploration.lengthscale": (*LENGTHSCALE_RANGE, True, True),
+    "compression.tol": (0, 1, True, False),
+    "compression.eps": (0, INF, True, False),
+    "collector.num_workers": (0, 256, False, True),
+    "collector.ray_num_cpus": (0, 4096, False, True),
+    "collector.cpus_per_worker": (0, 4096, False, True),
+    "eval.episodes": (0, 1e6, False, True),
+    "eval.every": (0, 1e9, False, True),
+    "eval.seed": (0, 2**31 - 1, True, True),
+    "eval.gamma": (0, 1, True, True),
+}
+
+
+def ranges_of(learner: type[Learner] | str) -> dict[str, tuple[float, float, bool, bool]]:
+    """Every numeric key's range in a run of ``learner`` (a class or its registered name):
+    ``RANGES`` and the learner's own ``ranges`` under ``algorithm.``."""
+    cls = LEARNERS.get(learner) if isinstance(learner, str) else learner
+    return {**RANGES, **{f"algorithm.{key}": r for key, r in cls.ranges.items()}}
+
+
+def check_kernel(k: DictConfig) -> Kernel:
+    """The kernel group's kernel, or a ValueError naming the key at fault."""
+    target = k.get("_target_")
+    try:
+        cls = get_class(str(target))
+    except Exception as err:
+        raise ValueError(f"kernel._target_={target!r} does not name an importable class") from err
+    if not (isinstance(cls, type) and issubclass(cls, Kernel)):
+        raise ValueError(f"kernel._target_={target!r} is not a kernel_rl.rkhs.kernels.Kernel")
+    if k.get("lengthscale") in (FILL, AUTO):  # resolved once d is known (builders.make_kernel)
+        k = cast(DictConfig, OmegaConf.merge(k, {"lengthscale": 1.0}))
+    if "lengthscale" in k:
+        ls = list(k.lengthscale) if isinstance(k.lengthscale, ListConfig) else [k.lengthscale]
+        lo, hi = LENGTHSCALE_RANGE
+        for v in ls:
+            ok = isinstance(v, int | float) and not isinstance(v, bool)
+            if not (ok and math.isfinite(v) and lo <= v <= hi):
+                raise ValueError(
+                    f"kernel.lengthscale must be a number or a list of numbers in [{lo:g}, {hi:g}] "
+                    f"(normalised observation units), got {k.lengthscale!r}"
+                )
+    try:
+        return instantiate(k, _convert_="all")
+    except Exception as err:  # Hydra wraps the constructor's error
+        raise ValueError(f"kernel ({target}): {err}") from err
+
+
+def validate(cfg: DictConfig) -> DictConfig:
+    """Check every value against its schema and range; raises ``ValueError`` naming the key.
+
+    Returns the config merged onto the ``TrainConfig`` schema and ``cfg.algorithm`` onto its
+    learner's ``Config`` (so types are checked too). Checks run before any env or policy is
+    built: numbers are finite and in ``RANGES`` (and the learner's ``ranges``), choices are
+    known, the env names exist, and combinations the code cannot honour are refused.
+    """
+    if "shared_basis" in (cfg.get("critic") or {}):
+        raise ValueError(
+            "critic.shared_basis is now critic.basis: shared_basis=true is critic.basis=shared, "
+            "false is critic.basis=fresh (and critic.basis=policy shares the policy's design)"
+        )
+    learner = _learner(cfg)
+    try:
+        structured = schema(EvaluateConfig if "checkpoint" in cfg else TrainConfig)
+        unknown_keys(cfg, structured)
+        structured.algorithm = algorithm_schema(learner)
+        unknown_keys(cfg.algorithm, structured.algorithm, "algorithm.")
+        cfg = cast(DictConfig, OmegaConf.merge(structured, cfg))
+    except ValueError:
+        raise
+    except Exception as err:  # omegaconf's ValidationError names the full key
+        raise ValueError(f"invalid config: {err}") from err
+    learner.complete(cfg)
+    c, k, p, x = cfg.compression, cfg.kernel, cfg.policy, cfg.critic
+    finite_leaves(OmegaConf.to_container(cfg, resolve=True, throw_on_missing=False))
+    for key, bounds in ranges_of(learner).items():
+        value = OmegaConf.select(cfg, key)
+        if value is not None:
+            in_range(key, value, *bounds)
+    check_device(str(cfg.device))
+    if OmegaConf.is_missing(cfg.env, "name"):
+        raise ValueError(
+            "env.name is missing: name the env (env=gym env.name=<gymnasium id>, or an env group)"
+        )
+    for key in ("env.name", "env.eval_name"):
+        name = OmegaConf.select(cfg, key)
+        if name is not None and not env_exists(name):
+            raise ValueError(unknown_env(key, name))
+    env = cast(dict, OmegaConf.to_container(cfg.env, resolve=True))
+    evaluation = env["eval_options"]
+    if env["eval_name"] in (None, env["name"]):  # the training env, its options overridden
+        evaluation = {**evaluation_options(env["name"], env["options"]), **evaluation}
+    eval_name = env["eval_name"] or env["name"]
+    d = check_env(
+        env["name"],
+        with_horizon(env["name"], env["options"], env["max_steps"]),
+        eval_name,
+        with_horizon(eval_name, evaluation, env["max_steps"]),
+    )
+    kernel = check_kernel(k)
+    if k.get("lengthscale") == AUTO and not isinstance(kernel, StationaryKernel):
+        raise ValueError(
+            f"kernel.lengthscale=auto sets a stationary kernel's lengthscales, not {kernel!r}'s"
+        )
+    if k.get("lengthscale") in (FILL, AUTO) and "basis_size" not in cfg.algorithm:
+        raise ValueError(
+            f"kernel.lengthscale={k.lengthscale} is sized to algorithm.basis_size, which "
+            f"algorithm={cfg.algorithm.name} does not have: give kernel.lengthscale a number"
+        )
+    choices("policy.head", p.head, ("auto", "sigmoid", "softmax", "gaussian"))
+    choices("policy.normalize", p.normalize, ("auto", "bounds", "none"))
+    choices("policy.backend", p.backend, ("dense", "tree", "grid", "auto"))
+    choices("policy.noise", p.noise, ("white", "function"))
+    for key, unset in (("noise_lengthscale", None), ("noise_correlation", 1.0)):
+        if p[key] != unset and p.noise != "function":
+            raise ValueError(
+                f"policy.{key}={p[key]} shapes policy.noise=function's functions; with "
+                f"policy.noise={p.noise} it would be ignored"
+            )
+    if p.noise == "function":
+        if not has_random_features(kernel):
+            raise ValueError(
+                f"policy.noise=function draws random Fourier features of a stationary kernel "
+                f"(rbf, laplacian, matern), not {kernel!r}"
+            )
+        if cfg.collector.name != "sync":
+            raise ValueError(
+                f"policy.noise=function redraws its functions in the learner's process: use "
+                f"collector=sync, not collector={cfg.collector.name}"
+            )
+    if p.backend in ("tree", "grid") and not tree_supports(kernel):
+        raise ValueError(f"policy.backend={p.backend} cannot sum {kernel!r} (no compiled profile)")
+    if sum(t > 0 for t in (p.atol, p.tol, p.rtol)) > 1:
+        raise ValueError(
+            f"policy.atol={p.atol}, policy.tol={p.tol} and policy.rtol={p.rtol}: give one "
+            "tolerance (set the others to 0)"
+        )
+    choices("critic.name", x.name, ("none", *CRITICS))
+    choices("critic.advantage", x.advantage, ("mc", "gae"))
+    choices("compression.name", c.name, ("none", "random", "greedy"))
+    choices("exploration.name", cfg.exploration.name, ("none", "density"))
+    if c.name != "none" and c.budget > p.capacity:
+        raise ValueError(f"compression.budget={c.budget} exceeds policy.capacity={p.capacity}")
+    choices("collector.name", cfg.collector.name, ("sync", "multi_sync", "ray"))
+    if cfg.collector.ray_address is not None and cfg.collector.ray_num_cpus is not None:
+        raise ValueError(
+            "collector.ray_num_cpus sizes a local Ray instance; with collector.ray_address the "
+            "cluster has its own CPUs: leave ray_num_cpus null"
+        )
+    choices("logger.name", cfg.logger.name, ("csv", "tensorboard", "mlflow"))
+    for key, value, module, extra in (
+        ("collector.name", cfg.collector.name, "ray", "distributed"),
+        ("logger.name", cfg.logger.name, "mlflow", "distributed"),
+        ("logger.name", cfg.logger.name, "tensorboard", "tensorboard"),
+    ):
+        if value == module and importlib.util.find_spec(module) is None:
+            raise ValueError(
+                f'{key}={value} needs the {module} package: pip install -e ".[{extra}]"'
+            )
+    choices("eval.objective", cfg.eval.objective, OBJECTIVES)
+    learner.check(cfg, d)
+    _memory(cfg, d, learner)
+    return cfg
+
+
+#: the config groups a learner may leave unread: their ``none`` option is required then
+OPTIONAL_GROUPS = ("critic", "exploration", "compression")
+
+
+def _learner(cfg: DictConfig) -> type[Learner]:
+    """The learner ``algorithm.name`` names, with the groups it does not read set to ``none``
+    (checked first: a group option's keys may reach into ``algorithm``)."""
+    if not isinstance(cfg.get("algorithm"), DictConfig) or "name" not in cfg.algorithm:
+        raise ValueError("algorithm.name is missing: choose a learner with algorithm=<name>")
+    name = cfg.algorithm.name
+    try:
+        learner = LEARNERS.get(str(name))  # a dotted name imports its module first
+    except ValueError as err:
+        raise ValueError(f"algorithm.name={name!r}: {err}") from None
+    for group in OPTIONAL_GROUPS:
+        chosen = OmegaConf.select(cfg, f"{group}.name")
+        if group not in learner.uses and chosen not in (None, "none"):
+            reads = ", ".join(learner.uses) or "no group beside algorithm"
+            raise ValueError(
+                f"{group}={chosen} with algorithm={name}: algorithm={name} does not read the "
+                f"{group} group (it reads {reads}); set {group}=none"
+            )
+    return learner
+
+
+#: bytes a collected step costs the learner, in float64 terms, per observation dimension and on
+#: top (observation, next observation and the gradient's centres; rewards, flags, log-probs and
+#: coefficients), and how many such copies the update holds at once besides the stored batches
+BYTES_PER_DIM, BYTES_PER_STEP, WORKING_COPIES = 3 * 8, 16 * 8, 4
+
+
+def _memory(cfg: DictConfig, d: int, learner: type[Learner]) -> None:
+    """Refuse a batch (times the batches the learner stores) whose estimated memory exceeds half
+    of this machine's."""
+    frames, kept = learner.frames_per_batch(cfg), learner.stored_batches(cfg)
+    need = frames * (BYTES_PER_DIM * d + BYTES_PER_STEP) * (kept + 1 + WORKING_COPIES)
+    check_memory(
+        need,
+        f"env.batch_size x steps x workers = {frames} frames per batch (d={d}, with {kept} "
+        "stored batches; lower env.batch_size or env.max_steps)",
+    )
