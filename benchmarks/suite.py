@@ -14,6 +14,9 @@ Learners:
 - ``kernel_rl_tuned``: a per-task config where the repo has one (the paper's Mountain Car:
   ``experiment=mountain_car_paper``, whose settings were chosen on seeds 0-9;
   MountainCarContinuous-v0: the exploration bonus, chosen on seeds 0-4);
+- ``kernel_rl_sac`` for continuous actions: the off-policy learner (``algorithm=sac``, one env
+  copy as SB3's SAC; to at most 50k env steps like SAC: a gradient step per env step), with
+  ``--overrides`` on top for an ablation on training seeds (``--seeds 0,1,2 --out <its own>``);
 - ``ppo``, and ``sac`` for continuous actions (to at most 50k env steps: ``MAX_BUDGET``):
   Stable-Baselines3 with rl-zoo3's hyperparameters for the task, read from the installed rl-zoo3 (``zoo_hyperparams``; where it has no entry, a
   borrowed one, named in the report). Observation normalisation (``normalize``) is applied to
@@ -47,7 +50,7 @@ import platform
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -72,7 +75,7 @@ BUDGETS = (20_000, 50_000, 150_000)
 CURVE_POINTS = 15
 #: the largest budget of a learner whose per-step cost makes the tasks' largest impractical: SAC
 #: takes a gradient step per env step (the report's run table gives its wall seconds)
-MAX_BUDGET = {"sac": 50_000}
+MAX_BUDGET = {"sac": 50_000, "kernel_rl_sac": 50_000}
 
 
 @dataclass(frozen=True)
@@ -159,14 +162,25 @@ TUNED = {
     "paper Mountain Car": ["experiment=mountain_car_paper"],
     "MountainCarContinuous-v0": ["exploration=density", "exploration.scale=1.0"],
 }
-LEARNERS = ("kernel_rl", "kernel_rl_tuned", "ppo", "sac")
+#: kernel_rl's off-policy learner (``algorithm=sac``), one env copy as SB3's SAC has
+SAC = ["algorithm=sac", "env.batch_size=1"]
+LEARNERS = ("kernel_rl", "kernel_rl_tuned", "kernel_rl_sac", "ppo", "sac")
+OURS = ("kernel_rl", "kernel_rl_tuned", "kernel_rl_sac")
 PEERS = ("ppo", "sac")
 
 
 def learners_for(name: str, task: Task) -> list[str]:
     """The learners that run on a task."""
-    out = ["kernel_rl"] + (["kernel_rl_tuned"] if name in TUNED else []) + ["ppo"]
-    return out + (["sac"] if task.continuous else [])
+    out = ["kernel_rl"] + (["kernel_rl_tuned"] if name in TUNED else [])
+    return out + (["kernel_rl_sac", "ppo", "sac"] if task.continuous else ["ppo"])
+
+
+def kernel_overrides(learner: str, task: str, extra: Sequence[str] = ()) -> list[str]:
+    """The overrides of one of kernel_rl's learners on a task (``extra``: an ablation's, for
+    ``kernel_rl_sac``)."""
+    if learner == "kernel_rl_tuned":
+        return list(TUNED[task])
+    return [*SAC, *extra] if learner == "kernel_rl_sac" else []
 
 
 # ---------------------------------------------------------------- the one evaluation loop
@@ -387,8 +401,8 @@ def run_job(job: dict) -> dict:
     torch.set_num_threads(1)
     task = tasks()[job["task"]]
     learner, seed, budget = job["learner"], job["seed"], job["budget"]
-    if learner.startswith("kernel_rl"):
-        overrides = TUNED[job["task"]] if learner == "kernel_rl_tuned" else []
+    if learner in OURS:
+        overrides = kernel_overrides(learner, job["task"], job.get("overrides", ()))
         out = train_kernel_rl(task, seed, budget, overrides)
     else:
         out = train_sb3(learner, task, seed, budget, task.zoo.get(learner, task.gym_id))
@@ -429,7 +443,7 @@ def cells(records: dict[str, dict], names: list[str]) -> dict:
             peers = [row[p] for p in PEERS if p in row]
             if peers:
                 best = max(peers, key=lambda c: c["iqm"].estimate)
-                for learner in ("kernel_rl", "kernel_rl_tuned"):
+                for learner in OURS:
                     if learner in row:
                         row[learner]["verdict"] = stats.verdict(row[learner]["iqm"], best["iqm"])
     return table
@@ -612,6 +626,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", help="folder of suite.json/md/PNGs (default reports/, "
                         "reports/suite_quick with --quick)")  # fmt: skip
     parser.add_argument("--report-only", action="store_true")
+    parser.add_argument("--overrides", default="",
+                        help="space-separated overrides of kernel_rl_sac's runs (an ablation: "
+                        "use its own --out)")  # fmt: skip
     parser.add_argument("--rerun-stale", action="store_true",
                         help="also re-run the selected runs measured at another commit")  # fmt: skip
     args = parser.parse_args(argv)
@@ -648,8 +665,10 @@ def main(argv: list[str] | None = None) -> None:
                    if wanted & {"ppo", "sac"} and importlib.util.find_spec(m) is None]  # fmt: skip
         if missing:
             parser.error(f'the peers need {missing}: pip install -e ".[bench]"')
+        extra = args.overrides.split()
         jobs = [{"task": n, "learner": l, "seed": s,
-                 "budget": min(budget_of[n], MAX_BUDGET.get(l, budget_of[n]))}
+                 "budget": min(budget_of[n], MAX_BUDGET.get(l, budget_of[n])),
+                 **({"overrides": extra} if extra and l == "kernel_rl_sac" else {})}
                 for n in names for l in learners_for(n, known[n]) if l in wanted
                 for s in seeds]  # fmt: skip
         todo = [j for j in jobs if stale(data["runs"].get(key(j)), j, commit, args.rerun_stale)]

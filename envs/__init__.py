@@ -12,7 +12,7 @@ from __future__ import annotations
 import difflib
 import inspect
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import torch
@@ -34,6 +34,7 @@ __all__ = [
     "BatchedTorchEnv",
     "ENVS",
     "project_env",
+    "EnvShape",
     "check_env",
     "check_options",
     "MountainCarEnv",
@@ -126,8 +127,17 @@ def _check_type(key: str, value: Any, param: inspect.Parameter) -> None:
             raise ValueError(f"{key}={value!r}: must be a list of {size}")
 
 
-def _check_gym(name: str, options: Mapping[str, Any], key: str) -> int:
-    """The observation size of gymnasium's ``name`` built with ``options``; ValueError naming
+class EnvShape(NamedTuple):
+    """What a config's checks need to know of an env: its observation size and whether its
+    actions are discrete."""
+
+    observation_dim: int
+    discrete: bool
+
+
+def _check_gym(name: str, options: Mapping[str, Any], key: str) -> EnvShape:
+    """The observation size and action kind of gymnasium's ``name`` built with ``options``;
+    ValueError naming
     ``key`` unless it builds and has a 1-D Box observation and a Discrete or 1-D Box action."""
     try:
         env = gym.make(name, **options)
@@ -159,7 +169,7 @@ def _check_gym(name: str, options: Mapping[str, Any], key: str) -> int:
     if not (isinstance(act, gym.spaces.Discrete)
             or (isinstance(act, gym.spaces.Box) and len(act.shape) == 1)):  # fmt: skip
         raise ValueError(f"{name}'s actions are {act}: supported are Discrete and 1-D Box actions")
-    return int(obs.shape[0])
+    return EnvShape(int(obs.shape[0]), isinstance(act, gym.spaces.Discrete))
 
 
 def _interface(env: EnvBase) -> tuple:
@@ -173,14 +183,15 @@ def _interface(env: EnvBase) -> tuple:
 
 def check_env(
     name: str, options: Mapping[str, Any], eval_name: str, eval_options: Mapping[str, Any]
-) -> int:
-    """Check the training and evaluation envs before training, and return the observation size.
+) -> EnvShape:
+    """Check the training and evaluation envs before training, and return the training env's
+    observation size and action kind.
 
     Checked: a project env's options (``check_options``) and its own range checks (a batch-1
     copy is built); a gymnasium id built once, with a 1-D Box observation and a Discrete or 1-D
     Box action; an evaluation env other than the training env with the same observation size
     and action space. ValueError naming the ``env.*`` key otherwise."""
-    sizes = []
+    shapes = []
     for n, o, key in (
         (name, options, "env.options"),
         (eval_name, eval_options, "env.eval_options"),
@@ -188,11 +199,12 @@ def check_env(
         if project_env(n) is not None:
             check_options(n, o, key)
             try:  # a batch-1 copy: the env's own range checks
-                sizes.append(_interface(make_env(n, **o))[0])
+                d, action = _interface(make_env(n, **o))
             except (ValueError, TypeError) as err:
                 raise ValueError(f"{key}: {err}") from None
+            shapes.append(EnvShape(d, action[0] == "discrete"))
         else:
-            sizes.append(_check_gym(n, o, key))
+            shapes.append(_check_gym(n, o, key))
     if eval_name != name:
         train, evaluation = (_interface(make_env(n, **o))
                              for n, o in ((name, options), (eval_name, eval_options)))  # fmt: skip
@@ -201,7 +213,7 @@ def check_env(
                 f"env.eval_name={eval_name} does not match env.name={name}: (observation size, "
                 f"action space) {evaluation} against {train}"
             )
-    return sizes[0]
+    return shapes[0]
 
 
 def with_horizon(name: str, options: Mapping[str, Any], max_steps: int) -> dict[str, Any]:

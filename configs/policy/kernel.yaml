@@ -1,7 +1,7 @@
 # f alone: sigmoid for 2 actions, softmax for more, Gaussian for boxes.
 head: auto
 capacity: 2000
-normalize: bounds  # bounds | auto (unbounded dimensions from the first batch) | none
+normalize: null    # bounds | auto (unbounded dimensions from the first batch) | none; null: the learner's (sac: auto, else bounds)
 init_log_std: 0.0
 mean_bound: 3.0   # Gaussian head: pre-tanh mean c tanh(f / c), so f cannot saturate the tanh
 parametric_hidden: []

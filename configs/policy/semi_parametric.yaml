@@ -1,7 +1,7 @@
 # §5: f plus a small MLP, the MLP stepped by Adam from the same surrogate.
 head: auto
 capacity: 2000
-normalize: bounds  # bounds | auto (unbounded dimensions from the first batch) | none
+normalize: null    # bounds | auto (unbounded dimensions from the first batch) | none; null: the learner's (sac: auto, else bounds)
 init_log_std: 0.0
 mean_bound: 3.0   # Gaussian head: pre-tanh mean c tanh(f / c), so f cannot saturate the tanh
 parametric_hidden: [32]

@@ -75,7 +75,8 @@ def kernel_schema() -> dict[str, Any]:
 
 @dataclass
 class PolicyConfig:
-    """``head``: auto | sigmoid | softmax | gaussian; ``normalize``: bounds (the observation box
+    """``head``: auto | sigmoid | softmax | gaussian; ``normalize`` (None: the learner's own
+    default, ``Learner.normalize``): bounds (the observation box
     onto [-1, 1]^d, unbounded dimensions raw) | auto (the same, unbounded dimensions from the
     first batch's statistics: ``ObservationNormalizer.fit_``) | none;
     ``parametric_hidden``: hidden sizes of an MLP added to f (empty: none); ``backend``:
@@ -91,7 +92,7 @@ class PolicyConfig:
 
     head: str = "auto"
     capacity: int = 2000
-    normalize: str = "bounds"
+    normalize: str | None = None  # None: the learner's (``Learner.normalize``)
     init_log_std: float = 0.0
     mean_bound: float | None = 3.0
     parametric_hidden: list[int] = field(default_factory=list)

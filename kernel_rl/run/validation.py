@@ -159,7 +159,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     if env["eval_name"] in (None, env["name"]):  # the training env, its options overridden
         evaluation = {**evaluation_options(env["name"], env["options"]), **evaluation}
     eval_name = env["eval_name"] or env["name"]
-    d = check_env(
+    shape = check_env(
         env["name"],
         with_horizon(env["name"], env["options"], env["max_steps"]),
         eval_name,
@@ -226,8 +226,8 @@ def validate(cfg: DictConfig) -> DictConfig:
                 f'{key}={value} needs the {module} package: pip install -e ".[{extra}]"'
             )
     choices("eval.objective", cfg.eval.objective, OBJECTIVES)
-    learner.check(cfg, d)
-    _memory(cfg, d, learner)
+    learner.check(cfg, shape)
+    _memory(cfg, shape.observation_dim, learner)
     return cfg
 
 

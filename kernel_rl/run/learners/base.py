@@ -33,6 +33,7 @@ from torch import nn
 from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor
 
+from kernel_rl.envs import EnvShape
 from kernel_rl.gradient import FunctionalGradient, require
 from kernel_rl.optim import (
     BASES,
@@ -142,6 +143,8 @@ class Learner:
     reset_each_batch: ClassVar[bool] = True
     #: the training metric a progress bar shows
     progress_key: ClassVar[str] = "train/return_mean"
+    #: ``policy.normalize`` when the config leaves it null
+    normalize: ClassVar[str] = "bounds"
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -171,13 +174,16 @@ class Learner:
 
     @classmethod
     def complete(cls, cfg: DictConfig) -> None:
-        """Fill in the learner's keys whose defaults depend on the rest of the config (in
-        place, before the ranges are checked; the base has none)."""
+        """Fill in the keys whose defaults depend on the learner or the rest of the config (in
+        place, before the ranges are checked): the base sets a null ``policy.normalize`` to
+        the learner's ``normalize``."""
+        if cfg.policy.normalize is None:
+            cfg.policy.normalize = cls.normalize
 
     @classmethod
-    def check(cls, cfg: DictConfig, observation_dim: int) -> None:
+    def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
         """ValueError naming the keys of a combination this algorithm cannot honour, now that
-        the env's observation size is known (the base refuses nothing)."""
+        the env's observation size and action kind are known (the base refuses nothing)."""
 
     def modules(self) -> dict[str, nn.Module]:
         """The learner's networks that read observations, by name: their normalisers are
@@ -237,10 +243,10 @@ class FunctionalLearner(Learner):
         return cast(Direction, direction), cast(StepRule, step)
 
     @classmethod
-    def check(cls, cfg: DictConfig, observation_dim: int) -> None:
+    def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
         """The base's, then: the strategies build, and need no gradient field the producer
         lacks; the basis is known, and solves the direction."""
-        super().check(cfg, observation_dim)
+        super().check(cfg, shape)
         a = cfg.algorithm
         direction, step = cls.strategies(cfg)
         producer = f"algorithm={a.name}'s {cls.gradient_producer}"
@@ -253,7 +259,7 @@ class FunctionalLearner(Learner):
                 f"algorithm.direction={direction.name} is solved on a basis: algorithm.basis="
                 f"{a.basis} is g's own centres; use algorithm.basis=batch, grid or auto"
             )
-        cls._check_sizes(cfg, observation_dim, basis)
+        cls._check_sizes(cfg, shape.observation_dim, basis)
 
     @classmethod
     def _check_sizes(cls, cfg: DictConfig, d: int, basis: Basis) -> None:

@@ -29,6 +29,7 @@ from torchrl.data import ListStorage, ReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor
 
+from kernel_rl.envs import EnvShape
 from kernel_rl.gradient import FunctionalGradient
 from kernel_rl.objectives import Critic, FunctionalReinforceLoss, KernelRidgeCritic, MLPCritic
 from kernel_rl.objectives.advantage import BASELINES, RETURNS
@@ -145,12 +146,13 @@ class BatchLearner(FunctionalLearner):
     @classmethod
     def complete(cls, cfg: DictConfig) -> None:
         """``algorithm.baseline: null`` is the critic's with a critic, else the batch mean."""
+        super().complete(cfg)
         if cfg.algorithm.baseline is None:
             cfg.algorithm.baseline = "critic" if cfg.critic.name != "none" else "mean"
 
     @classmethod
-    def check(cls, cfg: DictConfig, observation_dim: int) -> None:
-        super().check(cfg, observation_dim)
+    def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
+        super().check(cfg, shape)
         a, x = cfg.algorithm, cfg.critic
         choices("algorithm.returns", a.returns, RETURNS)
         choices("algorithm.baseline", a.baseline, BASELINES)

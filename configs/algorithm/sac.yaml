@@ -1,0 +1,32 @@
+# SAC with a kernel actor (off-policy): every transition in a replay buffer, TorchRL's SACLoss for
+# the twin Q-networks and the temperature, f on landmarks of the replay states moved along the
+# captured functional gradient of SAC's actor objective (kernel_rl/run/learners/sac.py).
+# Defaults as rl-zoo3's SAC where it has one; it reads no critic or compression group.
+defaults:
+  - direction: vanilla   # (actor_update=functional) the gradient projected onto the landmarks
+  - step: kl             # (actor_update=functional) a closed-form KL cap on the Gaussian mean
+  - override /critic@_global_.critic: none
+  - override /compression@_global_.compression: none
+  - _self_
+
+name: sac
+iterations: 100        # collected batches of env.batch_size x env.max_steps steps
+gamma: 0.99
+basis: landmarks       # k-means++ seeding of the replay states, redrawn every refresh_every steps
+basis_size: 256
+buffer_size: 1000000
+memmap: false          # true: the buffer on disk under the run directory (LazyMemmapStorage)
+learning_starts: 100   # env steps before the first gradient step
+batch_size: 256
+utd: 1.0               # gradient steps per env step
+tau: 0.005             # the target Q-networks' soft update
+lr: 3.0e-4             # the critics', the temperature's and the log-std's Adam
+hidden: [256, 256]
+alpha_init: 1.0
+target_entropy: auto   # auto: minus the action dimension
+actor_update: adam     # adam (on f's coefficients) | functional (algorithm.direction and .step)
+actor_lr: 3.0e-3
+refresh_every: 5000    # env steps between landmark draws (f projected onto the new ones)
+step:
+  max_kl: 0.01
+  line_search_steps: 0

@@ -1,0 +1,114 @@
+"""``algorithm=sac``: SAC with a kernel actor on a replay buffer, end to end through the run.
+
+TorchRL's ``SACLoss`` trains the critics and the temperature; the kernel actor moves along the
+functional gradient of SAC's actor objective that a ``FunctionCapture`` records (its gradient is
+checked against finite differences in ``tests/test_torchrl_losses.py``). Here: a tiny run trains
+f, a resumed run ends bit-identical with its replay buffer, the landmark refresh keeps f on the
+replay states, and the configs SAC cannot honour are refused naming the key.
+"""
+
+import pytest
+import torch
+
+from kernel_rl import load_policy, policy_of
+from kernel_rl.run.checkpoint import load_checkpoint
+from kernel_rl.run.cli import compose_config
+from kernel_rl.run.learners.sac import TRANSITION
+from kernel_rl.run.loop import fit_normalizers, run
+from kernel_rl.run.parts import build
+from kernel_rl.run.validation import validate
+
+#: a SAC of seconds: 4 Pendulum copies x 60 steps per iteration, small critics and basis
+SMALL = [
+    "algorithm=sac", "env=pendulum", "algorithm.learning_starts=40", "algorithm.batch_size=32",
+    "algorithm.basis_size=16", "algorithm.hidden=[16]", "algorithm.refresh_every=200",
+    "algorithm.utd=0.25",
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("update", ["adam", "functional"])
+def test_a_tiny_sac_run_trains_the_kernel_actor(tmp_path, train_cfg, update):
+    run(train_cfg(*SMALL, "algorithm.iterations=3", f"algorithm.actor_update={update}"))
+    ckpt = load_checkpoint(tmp_path)
+    history = ckpt["state"].history
+    # 240 env steps per iteration, updates from learning_starts=40 on at 0.25 per step
+    assert [h.get("train/updates", 0) for h in history] == [50, 110, 170]
+    assert all(h["train/loss_qvalue"] > 0 for h in history)
+    f = policy_of(load_policy(tmp_path)).function
+    assert f.num_kernels == 16 and f.active_coefficients.abs().sum() > 0
+    assert ckpt["config"]["policy"]["normalize"] == "auto"  # SAC's default
+    assert ckpt["learner"]["counters"]["env_steps"] == 720
+
+
+@pytest.mark.parametrize("memmap", [False, True])
+def test_a_resumed_sac_run_ends_bit_identical(tmp_path, train_cfg, memmap):
+    """The replay buffer, the critics and their targets, the temperature, the landmarks and
+    every optimizer are checkpointed: 2 + 2 iterations equal 4 (a refresh falls in between). A
+    memmap buffer stays in its files: the checkpoint holds its count, not its rows."""
+    small = [*SMALL, f"algorithm.memmap={memmap}", "algorithm.buffer_size=2000"]
+    run(train_cfg(*small, "algorithm.iterations=4", run="full"))
+    run(train_cfg(*small, "algorithm.iterations=2", run="half"))
+    run(train_cfg(*small, "algorithm.iterations=4", f"resume={tmp_path / 'half'}", run="resumed"))
+    half = load_checkpoint(tmp_path / "half")["learner"]["buffer"]
+    assert half["len"] == 480 and (half["rows"] is None) == memmap
+    full, resumed = (load_checkpoint(tmp_path / r) for r in ("full", "resumed"))
+    for k, v in full["policy"]["state_dict"].items():
+        torch.testing.assert_close(resumed["policy"]["state_dict"][k], v, atol=0, rtol=0, msg=k)
+    for k, v in full["learner"]["loss"].items():  # critics, targets, log-alpha
+        torch.testing.assert_close(resumed["learner"]["loss"][k], v, atol=0, rtol=0, msg=k)
+    assert full["learner"]["counters"] == resumed["learner"]["counters"]
+    keys = ("train/loss_qvalue", "train/loss_actor", "train/alpha")
+    assert [[h.get(k) for k in keys] for h in full["state"].history] == [
+        [h.get(k) for k in keys] for h in resumed["state"].history
+    ]
+
+
+def test_the_landmark_refresh_keeps_f_on_the_replay_states(tmp_path):
+    """A refresh redraws the landmarks from the replay states and projects f onto them: on those
+    states f moves by under 5% of its RMS (relative RMS), and the landmarks are replay states."""
+    cfg = validate(compose_config(["debug=tiny", *SMALL, "algorithm.basis_size=64",
+                                   f"run_dir={tmp_path}"]))  # fmt: skip
+    parts = build(cfg, tmp_path)
+    learner = parts.learner
+    for i in range(3):
+        batch = next(parts.batches).reshape(-1, cfg.env.max_steps)
+        if i == 0:
+            fit_normalizers(parts, batch)
+        learner.buffer.extend(batch.reshape(-1).select(*TRANSITION))
+        learner.env_steps += batch.numel()
+    parts.collector.shutdown()
+    learner.refresh()
+    f = learner.function
+    gen = torch.Generator().manual_seed(0)
+    f.coefficients[: f.num_kernels] = torch.randn(f.num_kernels, 1, generator=gen)
+    z = policy_of(parts.actor).features(
+        learner.buffer.storage[: len(learner.buffer)]["observation"]
+    )
+    before = f(z).clone()
+    stats = learner.refresh()
+    after = f(z)
+    rms = before.square().mean().sqrt()
+    assert (after - before).square().mean().sqrt() < 0.05 * rms
+    assert stats["train/refresh_residual"] < 0.2  # in H, off the data too
+    assert torch.isin(f.active_centres, z.to(f.centres.dtype)).all(-1).all()
+
+
+@pytest.mark.parametrize(
+    "overrides, key",
+    [
+        (["env=cartpole"], "algorithm=sac with env.name=CartPole-v1"),
+        (["critic=kernel"], "critic=kernel with algorithm=sac"),
+        (["compression=random"], "compression=random with algorithm=sac"),
+        (["algorithm.actor_update=sgd"], "algorithm.actor_update"),
+        (["algorithm.basis=grid"], "algorithm.basis"),
+        (["algorithm.batch_size=512", "algorithm.buffer_size=100"], "algorithm.batch_size"),
+        (["policy.capacity=8"], "policy.capacity"),
+        (["algorithm.tau=0"], "algorithm.tau"),
+    ],
+)
+def test_what_sac_cannot_honour_is_refused_naming_the_key(overrides, key):
+    base = (
+        [o for o in SMALL if not o.startswith("env=")] if overrides[0].startswith("env=") else SMALL
+    )
+    with pytest.raises(ValueError, match=key):
+        validate(compose_config([*base, *overrides]))
