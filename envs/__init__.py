@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import difflib
 import inspect
+import warnings
 from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import gymnasium as gym
+import numpy as np
 import torch
 from torchrl.envs import EnvBase, GymWrapper
 
@@ -235,6 +237,18 @@ def evaluation_options(name: str, options: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in options.items() if k not in drop}
 
 
+def float32_observations(env: gym.Env) -> gym.Env:
+    """``env`` observing in float32 where its Box observations are float64 (MuJoCo's): the
+    vector env's final observations and the policy's buffers are float32, and a float64
+    observation beside them failed at the first episode end."""
+    space = env.observation_space
+    if isinstance(space, gym.spaces.Box) and space.dtype == np.float64:
+        with warnings.catch_warnings():  # the bounds' precision lowered: said once here
+            warnings.simplefilter("ignore", UserWarning)
+            return gym.wrappers.DtypeObservation(env, np.float32)
+    return env
+
+
 def make_env(
     name: str,
     batch_size: int = 1,
@@ -251,7 +265,8 @@ def make_env(
         seed: the env's seed.
         **kwargs: the env's own options (for a gymnasium id: passed to ``gymnasium.make``).
 
-    Discrete gymnasium actions use integer (``Categorical``) encoding, like the project's envs.
+    Discrete gymnasium actions use integer (``Categorical``) encoding, like the project's envs;
+    float64 observations are cast to float32 (``float32_observations``).
     """
     cls = project_env(name)
     if cls is not None:
@@ -261,7 +276,7 @@ def make_env(
     # a synchronous gymnasium vector env (same-step autoreset; no worker processes), also for one
     # copy: every env has the batch dimension that rollouts, masks and evaluation count along
     vector = gym.vector.SyncVectorEnv(
-        [lambda: gym.make(name, **kwargs) for _ in range(batch_size)],
+        [lambda: float32_observations(gym.make(name, **kwargs)) for _ in range(batch_size)],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
     )
     env = GymWrapper(vector, device=device, categorical_action_encoding=True)

@@ -21,22 +21,35 @@ from kernel_rl.run.validation import validate
 #: a SAC of seconds: 4 Pendulum copies x 60 steps per iteration, small critics and basis
 SMALL = [
     "algorithm=sac", "env=pendulum", "algorithm.learning_starts=40", "algorithm.batch_size=32",
-    "algorithm.basis_size=16", "algorithm.hidden=[16]", "algorithm.refresh_every=200",
-    "algorithm.utd=0.25",
+    "algorithm.basis_size=16", "algorithm.hidden=[8]", "algorithm.refresh_every=200",
+    "algorithm.utd=0.1",
 ]  # fmt: skip
 
 
 @pytest.mark.parametrize("update", ["adam", "functional"])
 def test_a_tiny_sac_run_trains_the_kernel_actor(tmp_path, train_cfg, update):
     run(train_cfg(*SMALL, "algorithm.iterations=3", f"algorithm.actor_update={update}"))
+    check_trained(tmp_path, auto=True)
+
+
+def test_a_tiny_discrete_sac_run_trains_the_logits(tmp_path, train_cfg):
+    """CartPole through TorchRL's DiscreteSACLoss: the sigmoid head's f is the actor."""
+    small = [o for o in SMALL if o != "env=pendulum"]
+    run(train_cfg(*small, "env=cartpole", "env.max_steps=60", "algorithm.iterations=3"))
+    check_trained(tmp_path, auto=True)
+
+
+def check_trained(tmp_path, auto: bool) -> None:
+    """3 iterations of 240 env steps (4 copies x 60): updates from learning_starts=40 on at 0.1
+    per step; f holds its 16 landmarks, moved."""
     ckpt = load_checkpoint(tmp_path)
     history = ckpt["state"].history
-    # 240 env steps per iteration, updates from learning_starts=40 on at 0.25 per step
-    assert [h.get("train/updates", 0) for h in history] == [50, 110, 170]
+    # 240 env steps per iteration, updates from learning_starts=40 on at 0.1 per step
+    assert [h.get("train/updates", 0) for h in history] == [20, 44, 68]
     assert all(h["train/loss_qvalue"] > 0 for h in history)
     f = policy_of(load_policy(tmp_path)).function
     assert f.num_kernels == 16 and f.active_coefficients.abs().sum() > 0
-    assert ckpt["config"]["policy"]["normalize"] == "auto"  # SAC's default
+    assert (ckpt["config"]["policy"]["normalize"] == "auto") == auto  # SAC's default
     assert ckpt["learner"]["counters"]["env_steps"] == 720
 
 
@@ -96,7 +109,8 @@ def test_the_landmark_refresh_keeps_f_on_the_replay_states(tmp_path):
 @pytest.mark.parametrize(
     "overrides, key",
     [
-        (["env=cartpole"], "algorithm=sac with env.name=CartPole-v1"),
+        (["env=cartpole", "policy.head=gaussian"], "policy.head=gaussian with algorithm=sac"),
+        (["policy.head=softmax"], "policy.head=softmax with algorithm=sac"),
         (["critic=kernel"], "critic=kernel with algorithm=sac"),
         (["compression=random"], "compression=random with algorithm=sac"),
         (["algorithm.actor_update=sgd"], "algorithm.actor_update"),

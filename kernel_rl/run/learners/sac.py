@@ -4,8 +4,10 @@ Every collected transition goes into a TorchRL ``ReplayBuffer`` (``LazyTensorSto
 ``LazyMemmapStorage`` under the run directory with ``algorithm.memmap``); from
 ``learning_starts`` on, each env step buys ``utd`` gradient steps on ``batch_size`` transitions
 drawn from it. The critic side is TorchRL's own ``SACLoss`` (twin MLP Q-networks with target
-copies moved by ``SoftUpdate``, the automatic entropy temperature), not rewritten. The actor is
-the kernel policy's f: at the replay states s_i, SAC's actor objective
+copies moved by ``SoftUpdate``, the automatic entropy temperature), not rewritten; for discrete
+actions its ``DiscreteSACLoss`` (Q(s, .) of every action, the policy's softmax or sigmoid logits
+as f, the expectations over actions exact). The actor is the kernel policy's f: at the replay
+states s_i, SAC's actor objective
 
     L(f) = mean_i [alpha log pi(a_i | s_i) - min_j Q_j(s_i, a_i)],   a_i = tanh-squashed f(s_i) + noise
 
@@ -43,12 +45,12 @@ from torch import nn
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
-from torchrl.objectives import SACLoss, SoftUpdate
+from torchrl.objectives import DiscreteSACLoss, SACLoss, SoftUpdate
 
 from kernel_rl.envs import EnvShape
 from kernel_rl.gradient import FunctionalGradient, FunctionCapture
 from kernel_rl.optim.bases import kmeans_plus_plus
-from kernel_rl.policy import policy_of
+from kernel_rl.policy import ActionSpace, policy_of
 from kernel_rl.rkhs.compression import project
 from kernel_rl.rkhs.design import Design
 from kernel_rl.run.learners.base import FunctionalConfig, FunctionalLearner, load_optimizer
@@ -134,16 +136,20 @@ class SACLearner(FunctionalLearner):
         self.function = policy_of(actor).function
         spec = env.action_spec[(0,) * env.batch_dims] if env.batch_dims else env.action_spec
         d = int(env.observation_spec["observation"].shape[-1])
-        net = MLP(
-            in_features=d + int(spec.shape[-1]), out_features=1, num_cells=list(a.hidden),
-            activation_class=nn.ReLU,
-        )  # fmt: skip
-        qvalue = ValueOperator(net, in_keys=["observation", "action"]).to(cfg.device)
         entropy = a.target_entropy if a.target_entropy == "auto" else float(a.target_entropy)
-        self.loss = SACLoss(
-            actor, qvalue, num_qvalue_nets=2, loss_function="l2", alpha_init=a.alpha_init,
-            target_entropy=entropy, action_spec=spec,
-        )  # fmt: skip
+        common = dict(num_qvalue_nets=2, loss_function="l2", alpha_init=a.alpha_init,
+                      target_entropy=entropy)  # fmt: skip
+        self.loss: SACLoss | DiscreteSACLoss
+        if ActionSpace.from_spec(spec).discrete:  # Q(s, .) of every action, the exact expectation
+            n = int(ActionSpace.from_spec(spec).n)
+            qvalue = ValueOperator(self._mlp(d, n), in_keys=["observation"],
+                                   out_keys=["action_value"]).to(cfg.device)  # fmt: skip
+            self.loss = DiscreteSACLoss(actor, qvalue, action_space=spec, num_actions=n, **common)
+        else:
+            qvalue = ValueOperator(
+                self._mlp(d + int(spec.shape[-1]), 1), in_keys=["observation", "action"]
+            ).to(cfg.device)
+            self.loss = SACLoss(actor, qvalue, action_spec=spec, **common)
         self.loss.make_value_estimator(gamma=a.gamma)
         self.target = SoftUpdate(self.loss, tau=a.tau)
         self.optimizers: dict[str, torch.optim.Optimizer] = {
@@ -162,6 +168,12 @@ class SACLearner(FunctionalLearner):
             batch_size=int(a.batch_size),
         )
         self.env_steps, self.updates, self.refreshed_at, self.carry = 0, 0, -1, 0.0
+
+    def _mlp(self, inputs: int, outputs: int) -> MLP:
+        return MLP(
+            in_features=inputs, out_features=outputs, num_cells=list(self.cfg.algorithm.hidden),
+            activation_class=nn.ReLU,
+        )  # fmt: skip
 
     @classmethod
     def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
@@ -184,11 +196,13 @@ class SACLearner(FunctionalLearner):
                 f"{total} env steps: a memmap buffer is resumed from its files as they are, "
                 "which is exact only while it never wraps; raise algorithm.buffer_size"
             )
-        if shape.discrete or cfg.policy.head not in ("auto", "gaussian"):
+        head = cfg.policy.head
+        if (head == "gaussian") if shape.discrete else (head in ("sigmoid", "softmax")):
+            kind = "discrete" if shape.discrete else "Box"
             raise ValueError(
-                f"algorithm=sac with env.name={cfg.env.name} (policy.head={cfg.policy.head}): "
-                "this SAC's actor is the Gaussian head of a Box action space; for discrete "
-                "actions use algorithm=batch"
+                f"policy.head={cfg.policy.head} with algorithm=sac on env.name={cfg.env.name}'s "
+                f"{kind} actions: SAC's actor is the Gaussian head for Box actions, the softmax "
+                "or sigmoid head's logits for discrete ones (policy.head=auto picks it)"
             )
 
     # ------------------------------------------------------------------ state
