@@ -476,9 +476,42 @@ def test_the_batch_after_a_rejection_is_not_judged_but_becomes_the_reference():
     rule.observe(noise + 5)
     assert judge(rule, noise + 4.0)["rejected"] == 1.0
     out = rule.observe(noise + 3.0)  # the restored policy's batch, far below the reference
-    assert out == {"max_kl": 0.1, "return_z": 0.0, "rejected": 0.0}
+    assert out == {"max_kl": 0.1, "return_z": 0.0, "rejected": 0.0, "retreat": 0.5}
     assert rule.last is not None and rule.last[0] == pytest.approx(3.0)
     assert judge(rule, noise + 2.5)["rejected"] == 1.0  # the next step is judged against it
+
+
+@pytest.mark.parametrize("rule", ["kl", "norm"])
+def test_a_rejected_step_is_not_retaken_unchanged(rule):
+    """Each rejection halves the next step (a trust region's KL radius, a step rule's length;
+    at most to 1/16), and a step that passes restores it: the learner's livelock of accept,
+    worse, reject, the same step again, is broken. Measured on the optimizer's own steps."""
+    actor = make_actor()
+    rules = {"kl": KLStep(max_kl=0.05, reject_worse=True), "norm": NormStep(0.5, True)}
+    step = rules[rule]
+    opt = FunctionalOptimizer(
+        policy_of(actor).function, HeadGeometry(actor), NaturalDirection(1e-3), step,
+        GridBasis(16),
+    )  # fmt: skip
+    noise = torch.tensor([-1.0, 1.0] * 50)
+    sizes = []
+    batch = sample_chain(actor, 400)
+    loss = FunctionalReinforceLoss(actor, gamma=1.0)
+    # the learner's batches: each fall is rejected (the restored policy's next batch is not
+    # judged and a smaller step is taken from it), five in a row, then a step that passes
+    for returns in (5, 4, 4, 3, 3, 2, 2, 1, 1, 0, 0, 10):
+        out = step.observe(noise + returns)
+        if out["rejected"]:
+            continue  # the learner restores the policy the step started from
+        stats = opt.step(loss(batch)["gradient"])
+        sizes.append((out["retreat"], stats["kl"] if rule == "kl" else stats["eta"]))
+    retreats = [r for r, _ in sizes]
+    assert retreats == [1.0, 0.5, 0.25, 0.125, 1 / 16, 1 / 16, 1.0]
+    for (r0, s0), (r1, s1) in zip(sizes, sizes[1:], strict=False):
+        if r1 < r0:  # a smaller step after a rejection
+            assert s1 < s0
+    if rule == "kl":  # the KL of the step meets the halved radius
+        assert all(kl == pytest.approx(0.05 * r, rel=2e-3) for r, kl in sizes)
 
 
 def exact_natural_alpha(actor, basis, lam):

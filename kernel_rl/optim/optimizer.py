@@ -257,11 +257,13 @@ class FunctionalOptimizer:
                 f"d^T F d={quad}"
             )
         eta = self.step_rule.initial(self.iteration, norm, quad)
+        if not self.step_rule.needs_fisher:  # (a trust region retreats by its radius)
+            eta *= self.step_rule.retreat
         if self.step_rule.needs_fisher and eta > 0 and dv is not None:
             assert values is not None and f_values is not None  # read with the Fisher weights
             rule = self.step_rule
             assert isinstance(rule, KLStep)  # the rules that need the Fisher term are trust regions
-            regions: dict[str, tuple] = {"kl": (values, values, f_values, dv, rule.radius)}
+            regions: dict[str, tuple] = {"kl": (values, values, f_values, dv, rule.region)}
             if anchor is not None:
                 regions["anchor_kl"] = (anchor[0], values, f_values, dv, anchor[1])
             if rule.at_basis:  # the change of f at the basis centres, off the data too
@@ -269,7 +271,7 @@ class FunctionalOptimizer:
                 bf = bf.double()
                 bv = bf if bp is None else bf + bp.double()
                 bd = self.sums(kernel, basis, alpha, basis, DEFAULT_BLOCK)  # d(c_b) = K_bb alpha
-                regions["basis_kl"] = (bv, bv, bf, bd, rule.radius)
+                regions["basis_kl"] = (bv, bv, bf, bd, rule.region)
             eta, kls = self._trust_region(eta, regions, gradient)
             stats.update(kls)
         if fisher is not None:
@@ -309,7 +311,7 @@ class FunctionalOptimizer:
         already at its radius."""
         rule = self.step_rule
         assert isinstance(rule, KLStep)
-        g, target = self.geometry, rule.radius
+        g, target = self.geometry, rule.region
 
         def kls(e: float) -> dict[str, float]:
             return {

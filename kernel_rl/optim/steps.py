@@ -27,7 +27,11 @@ is rejected, as a trust-region method rejects a step whose actual decrease is to
 training loop restores the policy the step started from and the next batch is drawn from it again.
 Only a batch drawn after a step is judged: the batch after a rejection comes from the restored
 policy itself, so it is not judged but becomes the reference (a fresh estimate of that policy's
-return, not the batch that was kept for passing a test), and the next step is taken from it.
+return, not the batch that was kept for passing a test), and the next step is taken from it. That
+step is not the rejected one again: each rejection halves the steps (``retreat``: the length of
+a step rule, the KL radius of a trust region; at most ``1 / MAX_RETREAT``), as a trust-region
+method shrinks its radius after a rejected step, and a step that passes its test restores them
+(on a task of ours a rule that retook the same step was rejected every other iteration).
 """
 
 from __future__ import annotations
@@ -52,6 +56,9 @@ __all__ = [
 ]
 
 STEP_RULES: Registry[StepRule] = Registry("step rule")
+
+#: the most a run of rejections shrinks the steps: 1/16 of their length (or KL radius)
+MAX_RETREAT = 16.0
 
 
 def is_number(value: Any) -> bool:
@@ -105,6 +112,8 @@ class StepRule:
         self.reject_worse = reject_worse
         self.last: tuple[float, float] | None = None  # (mean, standard error) of the reference
         self.pending = False  # a step was taken since the reference: the next batch judges it
+        #: the steps' factor after rejections: halved by each, back to 1 when a step passes
+        self.retreat = 1.0
 
     def step_taken(self) -> None:
         """The optimizer took a step: the next ``observe`` judges it."""
@@ -153,21 +162,27 @@ class StepRule:
             z = change / noise if noise > 0 else 2.0 * ((change > 0) - (change < 0))
             self.adapt(z)
         rejected = self.reject_worse and z < -1
+        if rejected:
+            self.retreat = max(self.retreat / 2, 1 / MAX_RETREAT)
+        elif self.pending:
+            self.retreat = 1.0
         self.pending = False
         if not rejected:
             self.last = now
-        return {**self.report(), "return_z": z, "rejected": float(rejected)}
+        return {**self.report(), "return_z": z, "rejected": float(rejected),
+                "retreat": self.retreat}  # fmt: skip
 
     def state_dict(self) -> dict[str, Any]:
-        return {"last": self.last, "pending": self.pending}
+        return {"last": self.last, "pending": self.pending, "retreat": self.retreat}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.last = None if state["last"] is None else tuple(state["last"])
         # files written before ``pending`` existed judged every batch after the first
         self.pending = bool(state.get("pending", self.last is not None))
+        self.retreat = float(state.get("retreat", 1.0))  # (absent before the retreat existed)
 
     def __repr__(self) -> str:
-        args = ", ".join(f"{k}={v}" for k, v in vars(self).items() if k not in ("last",))
+        args = ", ".join(f"{k}={v}" for k, v in vars(self).items() if k not in ("last", "retreat"))
         return f"{type(self).__name__}({args})"
 
 
@@ -277,8 +292,13 @@ class KLStep(StepRule):
         search = {"action", "weight"} if self.line_search_steps > 0 else set()
         return frozenset({"outputs", *search})
 
+    @property
+    def region(self) -> float:
+        """The KL radius of the next step: ``radius`` after any rejections' retreat."""
+        return self.radius * self.retreat
+
     def initial(self, iteration: int, norm: float, fisher_quadratic: float) -> float:
-        return math.sqrt(2 * self.radius / fisher_quadratic) if fisher_quadratic > 0 else 0.0
+        return math.sqrt(2 * self.region / fisher_quadratic) if fisher_quadratic > 0 else 0.0
 
     def report(self) -> dict[str, float]:
         return {"max_kl": self.radius}
