@@ -222,6 +222,24 @@ def test_a_checkpoint_of_the_first_format_resumes_as_if_uninterrupted(tmp_path, 
         torch.testing.assert_close(a, b, atol=0, rtol=0)
 
 
+def test_a_run_killed_before_its_first_checkpoint_is_no_dead_end(tmp_path, train_cfg):
+    """The first checkpoint comes at the first iteration's end, whatever checkpoint_every says;
+    a run directory holding only its config (a kill before that) is reused by a fresh run, or
+    resumed as a fresh start of its config, warned."""
+    seen = []
+    run(train_cfg("algorithm.iterations=2", "checkpoint_every=100", run="a"),
+        on_iteration=lambda actor, state: seen.append((tmp_path / "a" / "checkpoint.pt").exists()))  # fmt: skip
+    assert seen == [True, True]
+    for name in ("b", "c"):  # killed before iteration 1 ended: its config.yaml alone
+        (tmp_path / name).mkdir()
+        OmegaConf.save(train_cfg(run=name), tmp_path / name / "config.yaml")
+    run(train_cfg("algorithm.iterations=1", run="b"))
+    with pytest.warns(UserWarning, match="before its first checkpoint"):
+        run(train_cfg("algorithm.iterations=1", f"resume={tmp_path / 'c'}", run="c"))
+    for name in ("b", "c"):
+        assert load_checkpoint(tmp_path / name)["state"].iteration == 1
+
+
 def test_sigterm_checkpoints_and_resumes(tmp_path, train_cfg, test_size):
     args = [
         f"hydra.run.dir={tmp_path / 'run'}",

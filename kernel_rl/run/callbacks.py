@@ -111,13 +111,14 @@ class Progress(Callback):
 
 
 class Checkpointing(Callback):
-    """A checkpoint every ``every`` iterations (and always at the end, by the loop)."""
+    """A checkpoint after the first iteration and every ``every`` iterations (and always at the
+    end, by the loop): a run killed at any time after its first iteration resumes."""
 
     def __init__(self, every: int):
         self.every = every
 
     def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
-        if loop.state.iteration % self.every == 0:
+        if loop.state.iteration % self.every == 0 or loop.state.iteration == 1:
             loop.save()
 
 

@@ -15,6 +15,7 @@ import os
 import signal
 import sys
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -89,12 +90,29 @@ def owned_dir(cfg: DictConfig) -> Iterator[Path]:
                     f"run_dir={path} is in use by another running process: choose another run_dir"
                 ) from None
         held = [name for name in RUN_FILES if (path / name).exists()]
+        if held == ["config.yaml"] and cfg.resume is None:  # killed before its first checkpoint:
+            held = []  # nothing was learned, the directory is reused (its logs are cut)
         if held and not _resumes(cfg.resume, path):
             raise ValueError(
                 f"run_dir={path} already holds a run ({', '.join(held)}): pass resume={path} "
                 "to continue it, or choose another run_dir"
             )
         yield path
+
+
+def _never_checkpointed(cfg: DictConfig) -> bool:
+    """Whether ``resume`` names a run directory killed before its first checkpoint (its
+    config.yaml alone): it is resumed as a fresh start of the same config, warned."""
+    target = Path(cfg.resume)
+    fresh = (
+        target.is_dir() and not (target / FILENAME).exists() and (target / "config.yaml").exists()
+    )
+    if fresh:
+        warnings.warn(
+            f"resume={cfg.resume}: the run stopped before its first checkpoint; starting it afresh",
+            stacklevel=2,
+        )
+    return fresh
 
 
 def _resumes(resume: str | None, path: Path) -> bool:
@@ -343,7 +361,7 @@ def _train(
 ) -> float:
     torch.manual_seed(cfg.seed)
     parts = build(cfg, run_dir)
-    state = restore(parts, cfg) if cfg.resume else TrainState()
+    state = restore(parts, cfg) if cfg.resume and not _never_checkpointed(cfg) else TrainState()
     cut_logs(run_dir, state.iteration)
     OmegaConf.save(cfg, run_dir / "config.yaml")
     loop = Loop(cfg, parts, state, run_dir / FILENAME, state.wall_time_s)
