@@ -494,8 +494,11 @@ def report(records: dict[str, dict], meta: dict, out: Path) -> None:
             )
         lines.append("")
     lines += ["## Runs", "",
-              "| task | learner | config | seeds | env steps | train wall s (median) | code |",
-              "|---|---|---|---|---|---|---|"]  # fmt: skip
+              "Wall seconds of training alone (evaluation excluded), one torch thread; per 1k env "
+              "steps they compare learners run in the same invocation (the invocations above).", "",
+              "| task | learner | config | seeds | env steps | train wall s (median) | "
+              "s per 1k env steps (median) | code |",
+              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for n in names:
         for learner in present:
             rs = [r for r in records.values() if r["task"] == n and r["learner"] == learner]
@@ -506,6 +509,7 @@ def report(records: dict[str, dict], meta: dict, out: Path) -> None:
                     f"{','.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))} | "
                     f"{max(r['env_steps'] for r in rs):,} | "
                     f"{float(np.median([r['train_wall_s'] for r in rs])):.0f} | "
+                    f"{float(np.median([1e3 * r['train_wall_s'] / r['env_steps'] for r in rs])):.2f} | "
                     + ", ".join(sorted({r.get("commit", "not recorded") for r in rs}))
                     + " |"
                 )
