@@ -7,18 +7,21 @@ to run code, and rebuilds the actor with ``make_kernel_actor``.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import pickletools
 import tempfile
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
 from torchrl.modules import ProbabilisticActor
 
 from kernel_rl.policy import ActionSpace, make_kernel_actor, policy_of
+from kernel_rl.resources import check_memory
 from kernel_rl.rkhs.function import MAX_CAPACITY
 from kernel_rl.rkhs.kernels import kernel_from_config
 from kernel_rl.rkhs.lengthscale import LENGTHSCALE_RANGE
@@ -36,11 +39,44 @@ def _umask() -> int:
     return mask
 
 
+#: the record entry holding the digest of its tensors (``checksum``)
+CHECKSUM = "checksum"
+#: the most a kernel_rl file's members may inflate, per byte of the file (torch stores them
+#: uncompressed: a ratio beyond this is a decompression bomb)
+MAX_INFLATION = 64
+
+
+def checksum(obj: Any) -> str:
+    """A digest of every tensor in a plain container (its key path, dtype, shape and bytes), in
+    the order the container lists them: written with a file, verified when it is read, so that
+    a flipped byte in a stored tensor is refused (torch's archive does not check its CRCs)."""
+    digest = hashlib.blake2b(digest_size=16)
+
+    def visit(node: Any, key: str) -> None:
+        if isinstance(node, torch.Tensor):
+            t = node.detach().cpu().contiguous()
+            digest.update(f"{key}|{t.dtype}|{tuple(t.shape)}".encode())
+            digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+        elif isinstance(node, dict):
+            for k in node:
+                if not (key == "" and k == CHECKSUM):
+                    visit(node[k], f"{key}.{k}")
+        elif isinstance(node, list | tuple):
+            for i, v in enumerate(node):
+                visit(v, f"{key}[{i}]")
+
+    visit(obj, "")
+    return digest.hexdigest()
+
+
 def atomic_save(obj: object, path: str | Path) -> Path:
     """``torch.save`` to a temporary file in the same folder, then rename: never a partial file.
-    Temporary files left by an interrupted earlier save of the same path are removed first; the
-    file gets the mode of any other output (0666 less the umask)."""
+    A dict gets the ``checksum`` of its tensors. Temporary files left by an interrupted earlier
+    save of the same path are removed first; the file gets the mode of any other output (0666
+    less the umask)."""
     path = Path(path)
+    if isinstance(obj, dict):
+        obj = {**obj, CHECKSUM: checksum(obj)}
     path.parent.mkdir(parents=True, exist_ok=True)
     for stale in path.parent.glob(f".{path.name}.*.tmp"):
         stale.unlink(missing_ok=True)
@@ -80,11 +116,14 @@ def _pickle_verdict(data: bytes) -> str:
 
 def safe_load(path: str | Path, map_location: str | torch.device | None = "cpu") -> dict:
     """``torch.load(weights_only=True)``, with one clear sentence for each way a file can be
-    wrong: missing, empty, truncated, not a torch archive, not a kernel_rl file, or holding
-    objects that would run code when unpickled (refused, never loaded)."""
+    wrong: missing, not a regular file, empty, truncated, inflating far beyond its size, not a
+    torch archive, not a kernel_rl file, holding objects that would run code when unpickled
+    (refused, never loaded), or tensors that do not match the file's checksum."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise FileNotFoundError(f"no such file: {path}")
+    if not path.is_file():  # a directory, a FIFO or a device would be read without end
+        raise ValueError(f"{path} is not a regular file: kernel_rl reads its files only")
     size = path.stat().st_size
     if size == 0:
         raise ValueError(f"{path} is empty (0 bytes): an interrupted copy? It holds no data")
@@ -97,6 +136,15 @@ def safe_load(path: str | Path, map_location: str | torch.device | None = "cpu")
         verdict = _pickle_verdict(path.read_bytes())
         if verdict != "plain":
             raise ValueError(_REFUSALS[verdict].format(path=path, size=size))
+    if zip_like and zipfile.is_zipfile(path):  # sizes checked before anything is inflated
+        with zipfile.ZipFile(path) as archive:
+            inflated = sum(info.file_size for info in archive.infolist())
+        if inflated > MAX_INFLATION * size:
+            raise ValueError(
+                f"{path} inflates to {inflated / 2**30:.3g} GiB from {size / 2**20:.3g} MiB: a "
+                "decompression bomb, not a kernel_rl file (its members are stored uncompressed)"
+            )
+        check_memory(inflated, f"{path}'s members")
     try:
         obj = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # torch raises several types for a damaged or unsafe archive
@@ -109,6 +157,12 @@ def safe_load(path: str | Path, map_location: str | torch.device | None = "cpu")
         raise ValueError(f"{path} is not a readable kernel_rl file ({first})") from None
     if not isinstance(obj, dict) or "format" not in obj:
         raise ValueError(f"{path} is not a kernel_rl file (no 'format' entry)")
+    stored = obj.pop(CHECKSUM, None)  # (absent from files written before it existed)
+    if stored is not None and stored != checksum(obj):
+        raise ValueError(
+            f"{path}: its stored tensors do not match the checksum written with them (damaged on "
+            "disk or in a copy); it is refused"
+        )
     return obj
 
 

@@ -168,12 +168,22 @@ def tampered(change: Callable[[dict], Any], what: str = "policy") -> Callable[[P
     return act
 
 
+def resign(record: dict) -> dict:
+    """``record`` with the checksum of its tensors as they are now: a hostile file carries a
+    valid one (its author recomputes it), so that the checks behind it are what is probed."""
+    from kernel_rl.policy_file import CHECKSUM, checksum
+
+    record.pop(CHECKSUM, None)
+    record[CHECKSUM] = checksum(record)
+    return record
+
+
 def write_tampered(folder: Path, change: Callable[[dict], Any], what: str = "policy") -> Path:
     obj = torch.load(base_run() / "checkpoint.pt", weights_only=False)
     record = obj["policy"] if what == "policy" else obj
     change(record)
     path = folder / ("policy.pt" if what == "policy" else "checkpoint.pt")
-    torch.save(record, path)
+    torch.save(resign(record), path)
     return path
 
 
@@ -411,6 +421,44 @@ def env_cases() -> list[Case]:
     return cases
 
 
+def bomb(folder: Path) -> Any:
+    """A 300 kB zip member that inflates to 256 MiB, as a policy file."""
+    import zipfile
+
+    from kernel_rl.policy_file import load_policy
+
+    with zipfile.ZipFile(folder / "p.pt", "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        archive.writestr("archive/data.pkl", b"\0" * 2**28)
+    return load_policy(folder / "p.pt")
+
+
+def flipped(k: int) -> Callable[[Path], Any]:
+    """The base run's checkpoint with one byte flipped at a random offset inside its tensors'
+    bytes (seeded by ``k``), loaded."""
+
+    def act(folder: Path) -> Any:
+        import random
+        import zipfile
+
+        from kernel_rl.policy_file import load_policy
+
+        path = folder / "checkpoint.pt"
+        path.write_bytes((base_run() / "checkpoint.pt").read_bytes())
+        with zipfile.ZipFile(path) as archive:
+            members = [i for i in archive.infolist() if "/data/" in i.filename and i.file_size]
+        rng = random.Random(k)
+        info = rng.choice(members)
+        data = bytearray(path.read_bytes())
+        name, extra = (int.from_bytes(data[info.header_offset + o : info.header_offset + o + 2],
+                                      "little") for o in (26, 28))  # fmt: skip
+        start = info.header_offset + 30 + name + extra
+        data[start + rng.randrange(info.file_size)] ^= 1 << rng.randrange(8)
+        path.write_bytes(bytes(data))
+        return load_policy(path)
+
+    return act
+
+
 def file_cases() -> list[Case]:
     from kernel_rl.policy_file import load_policy
 
@@ -458,6 +506,18 @@ def file_cases() -> list[Case]:
             lambda f: load_policy(f),
             "checkpoint|No such file|does not exist",
         ),
+        Case(
+            "files",
+            "a FIFO",
+            lambda f: (os.mkfifo(f / "p.pt"), load_policy(f / "p.pt")),
+            "not a regular file",
+        ),  # fmt: skip
+        Case("files", "/dev/zero", api(lambda: load_policy("/dev/zero")), "not a regular file"),
+        Case("files", "a decompression bomb", bomb, "decompression bomb"),
+        *(
+            Case("files", f"a flipped byte at random offset {k}", flipped(k), "checksum|policy.pt")
+            for k in range(5)
+        ),  # fmt: skip
     ]
     tampers = {
         "format 'other'": (set_in("format", "other"), "format"),
@@ -561,7 +621,7 @@ def file_cases() -> list[Case]:
             if change is not None:
                 obj = torch.load(target / "checkpoint.pt", weights_only=False)
                 change(obj)
-                torch.save(obj, target / "checkpoint.pt")
+                torch.save(resign(obj), target / "checkpoint.pt")
             return target
 
         return make

@@ -265,3 +265,47 @@ def test_a_corrupt_policy_file_is_refused_before_it_is_built(tmp_path, corrupt, 
 
 def _key(record, suffix):
     return next(k for k in record["state_dict"] if k.endswith(suffix))
+
+
+def _data_member(path):
+    """(offset, size) of the largest tensor member's bytes inside a torch archive."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as archive:
+        info = max((i for i in archive.infolist() if "/data/" in i.filename),
+                   key=lambda i: i.file_size)  # fmt: skip
+        with path.open("rb") as fh:  # the local header: 30 bytes, the name and the extra field
+            fh.seek(info.header_offset + 26)
+            n, m = int.from_bytes(fh.read(2), "little"), int.from_bytes(fh.read(2), "little")
+        return info.header_offset + 30 + n + m, info.file_size
+
+
+def test_a_flipped_byte_in_a_stored_tensor_is_refused_naming_the_file(tmp_path):
+    """A file's tensors carry a checksum written with them: a byte flipped inside one (which
+    torch's archive loads without a word) is refused; the untouched file loads."""
+    path = save_policy(filled_actor("softmax"), tmp_path / "policy.pt")
+    load_policy(path)
+    offset, size = _data_member(path)
+    data = bytearray(path.read_bytes())
+    data[offset + size // 2] ^= 0x10
+    path.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=f"{path}.*checksum"):
+        load_policy(path)
+
+
+def test_only_regular_files_are_read_and_a_decompression_bomb_is_not_inflated(tmp_path):
+    import os
+    import zipfile
+
+    from kernel_rl.policy_file import safe_load
+
+    fifo = tmp_path / "fifo.pt"
+    os.mkfifo(fifo)
+    for target in (fifo, tmp_path):
+        with pytest.raises(ValueError, match="not a regular file"):
+            safe_load(target)
+    bomb = tmp_path / "bomb.pt"  # 256 MiB of zeros in a few hundred kB
+    with zipfile.ZipFile(bomb, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        archive.writestr("archive/data.pkl", b"\0" * 2**28)
+    with pytest.raises(ValueError, match="decompression bomb"):
+        safe_load(bomb)
