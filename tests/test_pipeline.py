@@ -1,5 +1,6 @@
 """The training pipeline end to end: configs, train.py, multirun, resume, evaluation, errors."""
 
+import errno
 import importlib.util
 import json
 import math
@@ -19,6 +20,7 @@ from omegaconf import OmegaConf
 from kernel_rl import load_policy, policy_of
 from kernel_rl.objectives import KernelRidgeCritic
 from kernel_rl.optim import StepRule
+from kernel_rl.policy_file import CHECKSUM
 from kernel_rl.run import builders
 from kernel_rl.run.checkpoint import load_checkpoint
 from kernel_rl.run.cli import CONFIG_DIR, compose_config, route_env_name
@@ -211,6 +213,7 @@ def test_a_checkpoint_of_the_first_format_resumes_as_if_uninterrupted(tmp_path, 
     run(train_cfg(*base, "algorithm.iterations=1", run="old"))
     path = tmp_path / "old" / "checkpoint.pt"
     obj = torch.load(path, weights_only=True)
+    del obj[CHECKSUM]  # (format 1 had none)
     obj.update(obj.pop("learner"))
     obj["replay"] = [r["__tensordict__"] for r in obj["replay"]]
     obj["format"] = "kernel_rl.run.checkpoint/1"
@@ -238,6 +241,50 @@ def test_a_run_killed_before_its_first_checkpoint_is_no_dead_end(tmp_path, train
         run(train_cfg("algorithm.iterations=1", f"resume={tmp_path / 'c'}", run="c"))
     for name in ("b", "c"):
         assert load_checkpoint(tmp_path / name)["state"].iteration == 1
+
+
+@pytest.mark.parametrize(
+    "code, cause",
+    [(errno.ENOSPC, "no space left"), (errno.EFBIG, "size limit"), (errno.EACCES, "permission")],
+)
+def test_a_storage_fault_names_the_run_dir_and_keeps_the_last_checkpoint(
+    tmp_path, train_cfg, monkeypatch, code, cause
+):
+    """A write that fails for want of space, a size limit or a permission is a StorageError
+    naming the run directory, the cause and the command that goes on; the last good checkpoint
+    stays (a checkpoint is renamed into place), and the resume works once the cause is gone.
+    The first checkpoint is written before any training: a run that cannot write one stops
+    there, and its directory is reused."""
+    from kernel_rl.run import checkpoint as ck
+    from kernel_rl.run.loop import StorageError
+
+    save, saves = ck.atomic_save, []
+
+    def failing(fail_at):
+        def write(obj, path):
+            saves.append(path)
+            if len(saves) == fail_at:
+                raise OSError(code, os.strerror(code), str(path))
+            return save(obj, path)
+
+        return write
+
+    monkeypatch.setattr(ck, "atomic_save", failing(3))  # iteration 0, 1, then 2 fails
+    cfg = train_cfg("algorithm.iterations=3", "checkpoint_every=1")
+    with pytest.raises(StorageError, match=f"run_dir={tmp_path}: .*{cause}.*resume={tmp_path}"):
+        run(cfg)
+    assert load_checkpoint(tmp_path)["state"].iteration == 1
+    monkeypatch.setattr(ck, "atomic_save", save)
+    run(train_cfg("algorithm.iterations=3", f"resume={tmp_path}"))
+    assert load_checkpoint(tmp_path)["state"].iteration == 3
+    saves.clear()
+    monkeypatch.setattr(ck, "atomic_save", failing(1))
+    fresh = train_cfg("algorithm.iterations=1", run="fresh")
+    with pytest.raises(StorageError, match="no checkpoint was written.*run it again"):
+        run(fresh)
+    monkeypatch.setattr(ck, "atomic_save", save)
+    run(fresh)  # the directory (its config alone) is reused
+    assert load_checkpoint(tmp_path / "fresh")["state"].iteration == 1
 
 
 def test_sigterm_checkpoints_and_resumes(tmp_path, train_cfg, test_size):

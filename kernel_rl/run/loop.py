@@ -10,6 +10,7 @@ resumed from its checkpoint ends with the same policy as an uninterrupted one.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import signal
@@ -350,8 +351,46 @@ def run(
     benchmark that evaluates the policy in its own loop; it must not change the actor."""
     cfg = validate(cfg)
     size_threads(cfg)
-    with owned_dir(cfg) as run_dir:
+    with owned_dir(cfg) as run_dir, storage_faults(run_dir):
         return _train(cfg, run_dir, on_iteration)
+
+
+#: the storage faults a run reports as such: what they mean, and what to do
+STORAGE_FAULTS = {
+    errno.ENOSPC: "no space left on its device",
+    errno.EDQUOT: "the disk quota is exhausted",
+    errno.EFBIG: "a file reached the size limit (ulimit -f)",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "the operation is not permitted",
+    errno.EROFS: "its file system is read-only",
+}
+
+
+class StorageError(OSError):
+    """A run's write failed for want of space, a size limit or a permission (``errno`` kept)."""
+
+
+@contextmanager
+def storage_faults(run_dir: Path) -> Iterator[None]:
+    """Re-raise a storage fault (``STORAGE_FAULTS``) of a run as a ``StorageError`` naming the
+    run directory, the cause, the last good checkpoint (a checkpoint is written to a temporary
+    file and renamed, so a failed write leaves the previous one) and the command that goes on
+    once the cause is gone."""
+    try:
+        yield
+    except OSError as err:
+        if err.errno not in STORAGE_FAULTS or isinstance(err, StorageError):
+            raise
+        last = run_dir / FILENAME
+        kept = (
+            f"the last good checkpoint is {last}; once the cause is gone, resume={run_dir}"
+            if last.is_file()
+            else "no checkpoint was written; once the cause is gone, run it again"
+        )
+        raise StorageError(
+            err.errno,
+            f"run_dir={run_dir}: {STORAGE_FAULTS[err.errno]} ({err.filename or 'a write'}); {kept}",
+        ) from err
 
 
 def _train(
@@ -365,6 +404,8 @@ def _train(
     cut_logs(run_dir, state.iteration)
     OmegaConf.save(cfg, run_dir / "config.yaml")
     loop = Loop(cfg, parts, state, run_dir / FILENAME, state.wall_time_s)
+    if state.iteration == 0:  # the dir is writable and holds a checkpoint, before any training
+        loop.save()
     callbacks = default_callbacks(cfg, state.iteration, on_iteration)
     with graceful_stop() as stop:
         while state.iteration < cfg.algorithm.iterations and not loop.stopped:
