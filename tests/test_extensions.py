@@ -1,5 +1,5 @@
-"""A new kernel, env, step rule or learner is one class and one YAML file: nothing in kernel_rl
-is edited.
+"""A new kernel, env, step rule, compression or learner is one class and one YAML file: nothing
+in kernel_rl is edited.
 
 They are written into a module and a config directory of the test's own, outside the package,
 and used end to end: ``python train.py`` picks them by group name (Hydra's ``hydra.searchpath``
@@ -36,6 +36,7 @@ from kernel_rl.envs import BatchedTorchEnv
 from kernel_rl.gradient import FunctionCapture
 from kernel_rl.optim import StepRule
 from kernel_rl.policy import policy_of
+from kernel_rl.rkhs.compression import Compressor
 from kernel_rl.rkhs.kernels import StationaryKernel
 from kernel_rl.run.learners import FunctionalConfig, FunctionalLearner, load_optimizer
 
@@ -66,6 +67,19 @@ class InverseSqrtStep(StepRule):
 
     def initial(self, iteration, norm, fisher_quadratic):
         return self.delta / math.sqrt(iteration + 1) / norm if norm > 0 else 0.0
+
+
+class LargestTerms(Compressor):
+    """The budget kernels of largest |a| (over outputs), then the projection."""
+
+    name = "largest"
+
+    @classmethod
+    def from_config(cls, node, budget, generator=None):
+        return cls(budget, node["eps"])
+
+    def select(self, kernel, centres, coefficients):
+        return coefficients.abs().amax(1).argsort(descending=True)[: self.budget]
 
 
 class DoubleIntegrator(BatchedTorchEnv):
@@ -172,6 +186,11 @@ YAMLS = {
         _target_: kernel_rl_extension.InverseSqrtStep
         delta: 2.0
     """,
+    "compression/largest.yaml": """
+        name: kernel_rl_extension.largest
+        budget: 30
+        eps: 1.0e-08
+    """,
     "algorithm/a2c.yaml": """
         defaults:
           - direction: vanilla
@@ -210,7 +229,7 @@ def test_a_kernel_an_env_and_a_step_rule_each_one_class_and_one_yaml(tmp_path, e
         sys.executable, str(ROOT / "train.py"), f"hydra.searchpath=[file://{configs}]",
         "kernel=rq", "env=double_integrator", "algorithm/step=inverse_sqrt",
         "algorithm.iterations=2", "critic=none", "algorithm.baseline=mean", "debug=tiny",
-        "env.max_steps=40", f"run_dir={run_dir}",
+        "env.max_steps=40", "compression=largest", f"run_dir={run_dir}",
     ]  # fmt: skip
     done = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -227,6 +246,9 @@ def test_a_kernel_an_env_and_a_step_rule_each_one_class_and_one_yaml(tmp_path, e
     # eta = delta / sqrt(k + 1) / ||d||: the new rule's own formula, iteration by iteration
     for k, h in enumerate(history):
         assert h["train/eta"] == pytest.approx(2.0 / (k + 1) ** 0.5 / h["train/direction_norm"])
+    # the new compression kept f to its budget of 30 kernels, by projection
+    assert [h["train/num_kernels"] for h in history] == [30, 30]
+    assert all(0 <= h["train/policy_residual"] < 1 for h in history)
 
     actor = load_policy(run_dir)  # the kernel rebuilt by its registered name
     rebuilt = policy_of(actor).function.kernel
@@ -240,9 +262,11 @@ def test_validation_lists_the_registered_options(extension):
 
     from kernel_rl.envs import env_exists
     from kernel_rl.optim import STEP_RULES
+    from kernel_rl.rkhs.compression import COMPRESSORS
     from kernel_rl.rkhs.kernels import KERNELS
 
     assert "kernel_rl_extension.RationalQuadraticKernel" in KERNELS.names()
+    assert "kernel_rl_extension.largest" in COMPRESSORS.names()
     assert "kernel_rl_extension.inverse_sqrt" in STEP_RULES.names()
     assert env_exists("kernel_rl_extension.double_integrator")
     with pytest.raises(ValueError, match="unknown step rule 'inverse_sqr'.*inverse_sqrt"):

@@ -635,7 +635,8 @@ def test_optimizer_state_round_trip():
     a = opt.basis(g.centres.double())
     opt.load_state_dict(state)
     torch.testing.assert_close(opt.basis(g.centres.double()), a)
-    assert state["iteration"] == 1 and state["step_rule"] == {"last": None, "pending": True, "retreat": 1.0}
+    assert state["iteration"] == 1
+    assert state["step_rule"] == {"last": None, "pending": True, "retreat": 1.0}
 
 
 @pytest.mark.parametrize("gamma", [0.5, 0.9])

@@ -24,6 +24,7 @@ from kernel_rl.policy_file import CHECKSUM
 from kernel_rl.run import builders
 from kernel_rl.run.checkpoint import load_checkpoint
 from kernel_rl.run.cli import CONFIG_DIR, compose_config, route_env_name
+from kernel_rl.run.collectors import COLLECTORS
 from kernel_rl.run.learners import LEARNERS, BatchLearner
 from kernel_rl.run.loop import run
 from kernel_rl.run.parts import build
@@ -540,7 +541,7 @@ def test_tree_backed_workers_follow_the_weight_sync(train_cfg):
         return torch.rand(40, 2, generator=g) * 2 - 1, torch.randn(40, f.output_dim, generator=g)
 
     f.assign_(*terms())
-    collector = builders.make_collector(cfg, env, actor, frames=20, reset_each=True)
+    collector = COLLECTORS.get("multi_sync").make(cfg, env, actor, frames=20, reset_each=True)
     try:
         batches = iter(collector)
         next(batches)

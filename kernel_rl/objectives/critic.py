@@ -10,8 +10,8 @@ targets, which the kernel critic makes cheap after its first call.
 from __future__ import annotations
 
 import weakref
-from collections.abc import Callable
-from typing import cast
+from collections.abc import Callable, Mapping
+from typing import Any, ClassVar, cast
 
 import torch
 from tensordict import TensorDict
@@ -20,6 +20,7 @@ from torch import Tensor, nn
 from torchrl.modules import MLP, ValueOperator
 
 from kernel_rl.policy import ObservationNormalizer
+from kernel_rl.registry import Registry
 from kernel_rl.rkhs.design import Design
 from kernel_rl.rkhs.function import RKHSFunction
 from kernel_rl.rkhs.kernels import Kernel
@@ -27,7 +28,54 @@ from kernel_rl.rkhs.kernels import Kernel
 __all__ = ["CRITICS", "Critic", "KernelRidgeCritic", "MLPCritic"]
 
 
-class MLPCritic(ValueOperator):
+#: the ``critic`` group's options by name (``none``: no critic)
+CRITICS: Registry[Critic] = Registry("critic")
+
+
+class Critic(TensorDictModule):
+    """A value module: ``observation`` [..., d] -> ``state_value`` [..., 1], regressed on value
+    targets by ``fit`` (and ``fitter``, the fit for fixed observations as a function of the
+    targets). Each subclass is an option of the ``critic`` group, registered in ``CRITICS`` under
+    its ``name`` and built from its config node by ``from_config``."""
+
+    name: ClassVar[str]
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        CRITICS.add(cls)
+
+    @classmethod
+    def from_config(
+        cls,
+        node: Mapping[str, Any],
+        observation_dim: int,
+        normalizer: ObservationNormalizer | None,
+        kernel: Callable[[Any], Kernel],
+        budget: int,
+    ) -> Critic:
+        """The option built from its ``critic`` node; ``kernel(lengthscale)`` makes the kernel
+        group's kernel, ``budget`` is the size of a kernel critic's basis."""
+        raise NotImplementedError
+
+    def fit(
+        self, observation: Tensor, target: Tensor, generator: torch.Generator | None = None
+    ) -> float:
+        """Regress on observation [N, d] and target [N] or [N, 1]; the mean squared error."""
+        raise NotImplementedError
+
+    def fitter(
+        self,
+        observation: Tensor,
+        generator: torch.Generator | None = None,
+        design: Design | None = None,
+        hold: bool | None = None,
+    ) -> Callable[[Tensor], float]:
+        """``target -> fit(observation, target)``, with what does not depend on the target
+        computed once."""
+        raise NotImplementedError
+
+
+class MLPCritic(ValueOperator, Critic):
     """A torchrl ``ValueOperator``: observation [..., d] -> state_value [..., 1] (tanh MLP),
     with its own Adam optimizer (``optimizer``, checkpointed by the training loop).
 
@@ -39,6 +87,8 @@ class MLPCritic(ValueOperator):
         updates: most Adam steps per ``fit``.
         patience: ``fit`` stops after this many steps without a 0.1% improvement.
     """
+
+    name = "mlp"
 
     def __init__(
         self,
@@ -57,9 +107,20 @@ class MLPCritic(ValueOperator):
             activation_class=nn.Tanh,
         )
         body = mlp if normalizer is None else nn.Sequential(normalizer, mlp)
-        super().__init__(body, in_keys=[in_key])
+        super().__init__(body, in_keys=[in_key], out_keys=["state_value"])
         self.updates, self.patience = int(updates), int(patience)
         self.optimizer = torch.optim.Adam(self.parameters(), lr=lr)
+
+    @classmethod
+    def from_config(
+        cls,
+        node: Mapping[str, Any],
+        observation_dim: int,
+        normalizer: ObservationNormalizer | None,
+        kernel: Callable[[Any], Kernel],
+        budget: int,
+    ) -> Critic:
+        return cls(observation_dim, tuple(node["hidden"]), normalizer, node["lr"], node["updates"])
 
     def fitter(
         self,
@@ -124,7 +185,7 @@ class _KernelValue(nn.Module):
         )
 
 
-class KernelRidgeCritic(TensorDictModule):
+class KernelRidgeCritic(Critic):
     """V(y) = sum_j alpha_j k(b_j, y) fitted by kernel ridge regression of returns on observations.
 
     ``fit`` uses the subset-of-regressors form on a random basis of at most ``budget`` samples:
@@ -139,6 +200,20 @@ class KernelRidgeCritic(TensorDictModule):
         normalizer: observation map (identity if None).
         max_samples: fit on at most this many samples, drawn uniformly (None: all of them).
     """
+
+    name = "kernel"
+
+    @classmethod
+    def from_config(
+        cls,
+        node: Mapping[str, Any],
+        observation_dim: int,
+        normalizer: ObservationNormalizer | None,
+        kernel: Callable[[Any], Kernel],
+        budget: int,
+    ) -> Critic:
+        return cls(kernel(node["lengthscale"]), observation_dim, node["ridge"], budget, normalizer,
+                   max_samples=node["max_samples"])  # fmt: skip
 
     def __init__(
         self,
@@ -236,14 +311,3 @@ class KernelRidgeCritic(TensorDictModule):
             return float(sse.clamp_min(0) / n)
 
         return refit
-
-
-#: a value module with ``fit(observation, target, generator) -> mse`` and ``fitter``
-Critic = MLPCritic | KernelRidgeCritic
-
-
-#: the critics ``critic.name`` picks (``none``: no critic), by name
-CRITICS: dict[str, type[MLPCritic] | type[KernelRidgeCritic]] = {
-    "mlp": MLPCritic,
-    "kernel": KernelRidgeCritic,
-}

@@ -15,17 +15,57 @@ batch's rewards (after the step judging, so neither that nor any evaluation sees
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
 
+from kernel_rl.registry import Registry
 from kernel_rl.rkhs.kernel_sum.dense import dense_kernel_sum
 from kernel_rl.rkhs.kernels import Kernel
 
-__all__ = ["DensityBonus"]
+__all__ = ["EXPLORATIONS", "DensityBonus", "ExplorationBonus"]
+
+#: the ``exploration`` group's options by name (``none``: no bonus)
+EXPLORATIONS: Registry[ExplorationBonus] = Registry("exploration")
 
 
-class DensityBonus:
+class ExplorationBonus:
+    """An intrinsic reward of states: ``bonus(y [N, d]) -> r_int [N]`` on the policy's
+    (normalised) inputs, ``update_(y)`` counts visits, ``state_dict`` holds what it has seen. Each
+    subclass is an option of the ``exploration`` group, registered in ``EXPLORATIONS`` under its
+    ``name`` and built from its config node by ``from_config``."""
+
+    name: ClassVar[str]
+    kernel: Kernel
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        EXPLORATIONS.add(cls)
+
+    @classmethod
+    def from_config(
+        cls, node: Mapping[str, Any], kernel: Kernel, generator: torch.Generator,
+        device: torch.device | str,
+    ) -> ExplorationBonus:  # fmt: skip
+        """The option built from its ``exploration`` node, on ``kernel`` (its lengthscale's)."""
+        raise NotImplementedError
+
+    def __call__(self, y: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def update_(self, y: Tensor) -> None:
+        raise NotImplementedError
+
+    def state_dict(self) -> dict:
+        raise NotImplementedError
+
+    def load_state_dict(self, state: dict) -> None:
+        raise NotImplementedError
+
+
+class DensityBonus(ExplorationBonus):
     """``bonus(y [N, d]) -> r_int [N]``; ``update_(y)`` counts visits (see the module docstring).
 
     Args:
@@ -35,6 +75,15 @@ class DensityBonus:
         generator: the reservoir's draws (its state is part of ``state_dict``).
         device: where the kept states live (those of ``load_state_dict`` too).
     """
+
+    name = "density"
+
+    @classmethod
+    def from_config(
+        cls, node: Mapping[str, Any], kernel: Kernel, generator: torch.Generator,
+        device: torch.device | str,
+    ) -> ExplorationBonus:  # fmt: skip
+        return cls(kernel, node["scale"], node["memory"], generator, device)
 
     def __init__(
         self,

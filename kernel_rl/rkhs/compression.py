@@ -16,15 +16,25 @@ Basis selection:
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
 
+from kernel_rl.registry import Registry
 from kernel_rl.rkhs.kernel_sum.dense import dense_kernel_sum, inner_product
 from kernel_rl.rkhs.kernels import Kernel
 
-__all__ = ["Compressed", "project", "merge_duplicates", "RandomSubset", "GreedyBasis", "Compressor"]
+__all__ = [
+    "COMPRESSORS", "Compressed", "project", "merge_duplicates", "RandomSubset", "GreedyBasis",
+    "Compressor",
+]  # fmt: skip
+
+
+#: the ``compression`` group's options by name (``none``: no compression)
+COMPRESSORS: Registry[Compressor] = Registry("compression")
 
 
 @dataclass
@@ -82,7 +92,23 @@ def project(
 
 
 class Compressor:
-    """Basis selection + projection with a kernel budget. Call: (kernel, centres, coefficients)."""
+    """Basis selection + projection with a kernel budget. Call: (kernel, centres, coefficients).
+
+    Each subclass is an option of the ``compression`` group, registered in ``COMPRESSORS`` under
+    its ``name`` and built from its config node by ``from_config``."""
+
+    name: ClassVar[str]
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        COMPRESSORS.add(cls)
+
+    @classmethod
+    def from_config(
+        cls, node: Mapping[str, Any], budget: int, generator: torch.Generator | None = None
+    ) -> Compressor:
+        """The option built from its ``compression`` node (``eps``, and its own keys)."""
+        raise NotImplementedError
 
     def __init__(self, budget: int, eps: float = 1e-8):
         if int(budget) != budget or budget < 1:
@@ -114,6 +140,14 @@ class Compressor:
 class RandomSubset(Compressor):
     """A uniform random subset of ``budget`` centres, then the projection."""
 
+    name = "random"
+
+    @classmethod
+    def from_config(
+        cls, node: Mapping[str, Any], budget: int, generator: torch.Generator | None = None
+    ) -> Compressor:
+        return cls(budget, node["eps"], generator)
+
     def __init__(self, budget: int, eps: float = 1e-8, generator: torch.Generator | None = None):
         super().__init__(budget, eps)
         self.generator = generator
@@ -128,6 +162,14 @@ class GreedyBasis(Compressor):
 
     With ``tol > 0`` it compresses whenever that saves kernels, even under the budget.
     """
+
+    name = "greedy"
+
+    @classmethod
+    def from_config(
+        cls, node: Mapping[str, Any], budget: int, generator: torch.Generator | None = None
+    ) -> Compressor:
+        return cls(budget, node["tol"], node["eps"])
 
     def __init__(self, budget: int, tol: float = 0.0, eps: float = 1e-8):
         super().__init__(budget, eps)

@@ -15,10 +15,14 @@ from torch import Tensor, nn
 
 from kernel_rl.resources import check_device, check_memory
 from kernel_rl.rkhs.kernel_sum.accuracy import tolerance_for
-from kernel_rl.rkhs.kernel_sum.backends import Backend, check_tolerance, make_sum, pick
+from kernel_rl.rkhs.kernel_sum.backends import (
+    BACKENDS,
+    Backend,
+    check_tolerance,
+    make_sum,
+    pick,
+)
 from kernel_rl.rkhs.kernel_sum.dense import DEFAULT_BLOCK, inner_product
-from kernel_rl.rkhs.kernel_sum.grid import MAX_DIM
-from kernel_rl.rkhs.kernel_sum.tree import tree_supports
 from kernel_rl.rkhs.kernels import Kernel
 
 __all__ = ["Backend", "MAX_CAPACITY", "RKHSFunction"]
@@ -103,12 +107,17 @@ class RKHSFunction(nn.Module):
             raise ValueError(f"rtol must be a number in [0, 1), got {rtol!r}")
         if rtol > 0 and (atol > 0 or tol > 0):
             raise ValueError(f"give one of atol, tol and rtol, got {atol}, {tol}, {rtol}")
-        if backend in ("tree", "grid") and not tree_supports(kernel):
-            raise ValueError(
-                f"backend={backend!r} needs a stationary kernel, got {type(kernel).__name__}"
-            )
-        if backend == "grid" and input_dim > MAX_DIM:
-            raise ValueError(f"backend='grid' serves d <= {MAX_DIM}, got input_dim={input_dim}")
+        if backend != "auto":
+            chosen = BACKENDS.get(backend)
+            if not chosen.supports(kernel):
+                raise ValueError(
+                    f"backend={backend!r} cannot sum {type(kernel).__name__} within its bound "
+                    "(the tree and the grid need a stationary kernel)"
+                )
+            if chosen.max_dim is not None and input_dim > chosen.max_dim:
+                raise ValueError(
+                    f"backend={backend!r} serves d <= {chosen.max_dim}, got input_dim={input_dim}"
+                )
         self.kernel = kernel.to(device)
         self.block = int(block)
         self.backend, self.atol, self.tol = backend, float(atol), float(tol)

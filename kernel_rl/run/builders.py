@@ -3,26 +3,20 @@ parts are made once by ``kernel_rl.run.parts.build``; a learner makes its own wi
 
 from __future__ import annotations
 
-import os
-import sys
-from pathlib import Path
 from typing import Any, cast
 
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
-from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase
 from torchrl.modules import MLP, ProbabilisticActor
-from torchrl.record.loggers import CSVLogger, Logger
-from torchrl.record.loggers.mlflow import MLFlowLogger  # mlflow itself is imported on use
-from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from kernel_rl import envs
 from kernel_rl.noise import FunctionNoise
-from kernel_rl.objectives import Critic, FunctionalReinforceLoss, KernelRidgeCritic, MLPCritic
-from kernel_rl.objectives.exploration import DensityBonus
+from kernel_rl.objectives import Critic, FunctionalReinforceLoss
+from kernel_rl.objectives.critic import CRITICS
+from kernel_rl.objectives.exploration import EXPLORATIONS, ExplorationBonus
 from kernel_rl.objectives.score import HeadGeometry
 from kernel_rl.optim import FunctionalOptimizer, make_basis
 from kernel_rl.policy import (
@@ -32,7 +26,7 @@ from kernel_rl.policy import (
     policy_of,
     resolve_head,
 )
-from kernel_rl.rkhs.compression import Compressor, GreedyBasis, RandomSubset
+from kernel_rl.rkhs.compression import COMPRESSORS, Compressor
 from kernel_rl.rkhs.kernels import Kernel
 from kernel_rl.rkhs.lengthscale import AUTO, FILL, fill_lengthscale
 from kernel_rl.run.evaluation import Evaluator
@@ -136,36 +130,35 @@ def make_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
 
 
 def make_critic(cfg: DictConfig, env: EnvBase) -> Critic | None:
+    """The ``critic`` group's critic (None for ``critic=none``)."""
+    x = cfg.critic
+    if x.name == "none":
+        return None
     d = observation_dim(env)
-    if cfg.critic.name == "mlp":
-        return MLPCritic(
-            d, tuple(cfg.critic.hidden), make_normalizer(cfg, env), cfg.critic.lr,
-            cfg.critic.updates,
-        ).to(cfg.device)  # fmt: skip
-    if cfg.critic.name == "kernel":
-        kernel = make_kernel(cfg, cfg.critic.lengthscale, observation_dim=d)
-        budget = cfg.critic.budget
-        if cfg.critic.basis == "policy":  # the policy's basis: its size
-            budget = make_basis(cfg.algorithm.basis, cfg.algorithm.basis_size).count(d)
-        return KernelRidgeCritic(
-            kernel,
-            d,
-            cfg.critic.ridge,
-            budget,
-            make_normalizer(cfg, env),
-            max_samples=cfg.critic.max_samples,
-        ).to(cfg.device)
-    return None
+    budget = x.get("budget")
+    if x.get("basis") == "policy":  # the policy's basis: its size
+        budget = make_basis(cfg.algorithm.basis, cfg.algorithm.basis_size).count(d)
+    return (
+        CRITICS.get(x.name)
+        .from_config(
+            x,
+            observation_dim=d,
+            normalizer=make_normalizer(cfg, env),
+            kernel=lambda lengthscale: make_kernel(cfg, lengthscale, observation_dim=d),
+            budget=budget,
+        )
+        .to(cfg.device)
+    )
 
 
-def make_bonus(cfg: DictConfig, env: EnvBase) -> DensityBonus | None:
-    """The exploration group's bonus (None for ``exploration=none``)."""
+def make_bonus(cfg: DictConfig, env: EnvBase) -> ExplorationBonus | None:
+    """The ``exploration`` group's bonus (None for ``exploration=none``)."""
     x = cfg.exploration
     if x.name == "none":
         return None
     kernel = make_kernel(cfg, x.lengthscale, observation_dim=observation_dim(env))
     generator = torch.Generator().manual_seed(cfg.seed + 2)
-    return DensityBonus(kernel.to(cfg.device), x.scale, x.memory, generator, cfg.device)
+    return EXPLORATIONS.get(x.name).from_config(x, kernel.to(cfg.device), generator, cfg.device)
 
 
 def make_noise(cfg: DictConfig, actor: ProbabilisticActor) -> FunctionNoise | None:
@@ -197,12 +190,11 @@ def make_loss(
 
 
 def make_compressor(cfg: DictConfig, budget: int, generator: torch.Generator) -> Compressor | None:
+    """The ``compression`` group's compressor of ``budget`` kernels (None for ``none``)."""
     c = cfg.compression
-    if c.name == "random":
-        return RandomSubset(budget, c.eps, generator)
-    if c.name == "greedy":
-        return GreedyBasis(budget, c.tol, c.eps)
-    return None
+    if c.name == "none":
+        return None
+    return COMPRESSORS.get(c.name).from_config(c, budget, generator)
 
 
 def make_optimizer(
@@ -230,107 +222,3 @@ def make_evaluator(cfg: DictConfig) -> Evaluator:
     return Evaluator(
         cfg, lambda n: make_env(cfg, evaluation=True, batch_size=n, seed=cfg.eval.seed)
     )
-
-
-def make_logger(cfg: DictConfig, run_dir: Path) -> Logger:
-    """The ``logger`` group's torchrl logger, with the resolved config logged as its params
-    (flat dotted keys)."""
-    logger: Logger
-    if cfg.logger.name == "mlflow":
-        uri, artifacts = cfg.logger.tracking_uri, None
-        if uri is None:  # a store of the run's own, its artifacts beside it
-            uri = f"sqlite:///{(run_dir / 'mlflow.db').resolve()}"
-            artifacts = (run_dir / "mlartifacts").resolve().as_uri()
-        logger = MLFlowLogger(cfg.logger.experiment, uri, artifact_location=artifacts)
-    elif cfg.logger.name == "tensorboard":
-        from torchrl.record.loggers import TensorboardLogger
-
-        logger = TensorboardLogger("logs", log_dir=str(run_dir))
-    else:
-        logger = CSVLogger("logs", log_dir=str(run_dir))
-    logger.log_hparams(flat_config(cfg))
-    return logger
-
-
-def flat_config(cfg: DictConfig) -> dict[str, str]:
-    """The resolved config as ``{"algorithm.gamma": "0.98", ...}`` (lists as their repr)."""
-    flat: dict[str, str] = {}
-
-    def visit(node: Any, prefix: str) -> None:
-        if isinstance(node, dict) and node:
-            for k, v in node.items():
-                visit(v, f"{prefix}{k}.")
-        else:
-            flat[prefix[:-1]] = str(node)
-
-    visit(OmegaConf.to_container(cfg, resolve=True), "")
-    return flat
-
-
-def close_logger(logger: Logger, artifacts: list[Path]) -> None:
-    """End the logger's run: with mlflow, ``artifacts`` (the files that exist) are logged and
-    the run is marked finished."""
-    if isinstance(logger, MLFlowLogger):
-        import mlflow
-
-        for path in artifacts:
-            if path.is_file():
-                mlflow.log_artifact(str(path))
-        mlflow.end_run()
-
-
-def make_collector(cfg: DictConfig, env: EnvBase, actor, frames: int, reset_each: bool):
-    """A torchrl collector of ``frames`` steps per env copy set: ``[B, T]`` batches, or
-    ``[workers, B, T]`` with ``collector=multi_sync | ray``."""
-    common = dict(
-        total_frames=-1, reset_at_each_iter=reset_each, auto_register_policy_transforms=False
-    )
-    if cfg.collector.name == "ray":
-        return make_ray_collector(cfg, actor, frames, reset_each)
-    if cfg.collector.name == "multi_sync":
-        workers = cfg.collector.num_workers
-        return MultiSyncCollector(
-            [lambda: make_env(cfg)] * workers,
-            actor,
-            frames_per_batch=frames * workers,
-            cat_results="stack",
-            # workers read a private copy, refreshed by update_policy_weights_() after each update:
-            # the policy's fixed-capacity buffers make that in-place copy possible
-            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
-            **common,
-        )
-    return Collector(env, actor, frames_per_batch=frames, **common)
-
-
-def make_ray_collector(cfg: DictConfig, actor, frames: int, reset_each: bool):
-    """torchrl's ``RayCollector``: ``collector.num_workers`` remote ``Collector`` objects, each
-    of ``frames`` steps of its own ``env.batch_size`` copies, stacked into ``[workers, B, T]``. The
-    policy reaches them through Ray's weight sync (``update_policy_weights_``); the Ray instance
-    is the cluster at ``collector.ray_address``, or a local one torchrl starts and stops."""
-    from torchrl.collectors.distributed import RayCollector
-
-    c, workers = cfg.collector, cfg.collector.num_workers
-    init = {"address": c.ray_address, "include_dashboard": False, "log_to_driver": False}
-    if c.ray_address is None:
-        init["num_cpus"] = c.ray_num_cpus or os.cpu_count()
-    cuda = torch.device(cfg.device).type == "cuda"
-    collector = RayCollector(
-        [lambda: make_env(cfg)] * workers,
-        actor,
-        frames_per_batch=frames * workers,
-        total_frames=sys.maxsize,  # RayCollector has no "unbounded" (-1): the loop stops it
-        collector_class=Collector,
-        collector_kwargs={"auto_register_policy_transforms": False},
-        num_collectors=workers,
-        sync=True,
-        reset_at_each_iter=reset_each,
-        ray_init_config=init,
-        remote_configs={
-            "num_cpus": c.cpus_per_worker,
-            "num_gpus": 1 / workers if cuda else 0,
-            # each worker's torch uses the CPUs it reserved (Ray would set OMP_NUM_THREADS=1)
-            "runtime_env": {"env_vars": {"OMP_NUM_THREADS": str(c.cpus_per_worker)}},
-        },
-    )
-    collector.update_policy_weights_(actor)  # the workers' copies are the learner's from now on
-    return collector

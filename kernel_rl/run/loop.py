@@ -27,8 +27,6 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torchrl.modules import ProbabilisticActor
 
-from kernel_rl.run import builders
-
 if sys.platform != "win32":
     import fcntl
 from kernel_rl.policy import ObservationNormalizer, policy_of
@@ -42,6 +40,7 @@ from kernel_rl.run.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )  # fmt: skip
+from kernel_rl.run.loggers import LOGGERS
 from kernel_rl.run.parts import Parts, build
 from kernel_rl.run.plots import plot_learning_curve, plot_policy_slice
 from kernel_rl.run.validation import validate
@@ -321,7 +320,7 @@ def finish(
                 parts.actor, parts.last_batch, parts.learner.last_gradient, run_dir,
                 task.plot_dims, task.plot_names,
             )  # fmt: skip
-    builders.close_logger(parts.logger, [path, run_dir / "summary.json", *pngs])
+    LOGGERS.get(cfg.logger.name).close(parts.logger, [path, run_dir / "summary.json", *pngs])
     return final[cfg.eval.objective]
 
 

@@ -16,16 +16,11 @@ from torchrl.modules import ProbabilisticActor
 from torchrl.record.loggers import Logger
 
 from kernel_rl.noise import FunctionNoise
-from kernel_rl.run.builders import (
-    make_actor,
-    make_collector,
-    make_env,
-    make_evaluator,
-    make_logger,
-    make_noise,
-)
+from kernel_rl.run.builders import make_actor, make_env, make_evaluator, make_noise
+from kernel_rl.run.collectors import COLLECTORS
 from kernel_rl.run.evaluation import Evaluator
 from kernel_rl.run.learners import LEARNERS, Learner
+from kernel_rl.run.loggers import LOGGERS
 
 __all__ = ["Parts", "build"]
 
@@ -57,14 +52,16 @@ def build(cfg: DictConfig, run_dir: Path) -> Parts:
     frames = cfg.env.batch_size * cls.steps_per_batch(cfg)
     noise = make_noise(cfg, actor)
     behaviour = actor if noise is None else TensorDictSequential(actor, noise)
-    collector = make_collector(cfg, env, behaviour, frames, reset_each=cls.reset_each_batch)
+    collector = COLLECTORS.get(cfg.collector.name).make(
+        cfg, env, behaviour, frames, reset_each=cls.reset_each_batch
+    )
     return Parts(
         env=env,
         actor=actor,
         learner=learner,
         collector=collector,
         batches=iter(collector),
-        logger=make_logger(cfg, run_dir),
+        logger=LOGGERS.get(cfg.logger.name).make(cfg, run_dir),
         evaluator=make_evaluator(cfg),
         started=started,
         noise=noise,

@@ -19,13 +19,17 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from kernel_rl.envs import check_env, env_exists, evaluation_options, unknown_env, with_horizon
 from kernel_rl.objectives.critic import CRITICS
+from kernel_rl.objectives.exploration import EXPLORATIONS
 from kernel_rl.resources import check_device, check_memory
+from kernel_rl.rkhs.compression import COMPRESSORS
 from kernel_rl.rkhs.function import MAX_CAPACITY
-from kernel_rl.rkhs.kernel_sum.tree import tree_supports
+from kernel_rl.rkhs.kernel_sum.backends import BACKENDS, backend_names
 from kernel_rl.rkhs.kernels import Kernel, StationaryKernel, has_random_features
 from kernel_rl.rkhs.lengthscale import AUTO, FILL, LENGTHSCALE_RANGE
+from kernel_rl.run.collectors import COLLECTORS
 from kernel_rl.run.evaluation import OBJECTIVES
 from kernel_rl.run.learners import LEARNERS, Learner
+from kernel_rl.run.loggers import LOGGERS
 from kernel_rl.run.nodes import choices, finite_leaves, in_range, unknown_keys
 from kernel_rl.run.schemas import EvaluateConfig, TrainConfig, algorithm_schema, schema
 
@@ -177,7 +181,7 @@ def validate(cfg: DictConfig) -> DictConfig:
         )
     choices("policy.head", p.head, ("auto", "sigmoid", "softmax", "gaussian"))
     choices("policy.normalize", p.normalize, ("auto", "bounds", "none"))
-    choices("policy.backend", p.backend, ("dense", "tree", "grid", "auto"))
+    choices("policy.backend", p.backend, backend_names())
     choices("policy.noise", p.noise, ("white", "function"))
     for key, unset in (("noise_lengthscale", None), ("noise_correlation", 1.0)):
         if p[key] != unset and p.noise != "function":
@@ -191,39 +195,37 @@ def validate(cfg: DictConfig) -> DictConfig:
                 f"policy.noise=function draws random Fourier features of a stationary kernel "
                 f"(rbf, laplacian, matern), not {kernel!r}"
             )
-        if cfg.collector.name != "sync":
+        if not COLLECTORS.get(cfg.collector.name).in_process:
             raise ValueError(
                 f"policy.noise=function redraws its functions in the learner's process: use "
                 f"collector=sync, not collector={cfg.collector.name}"
             )
-    if p.backend in ("tree", "grid") and not tree_supports(kernel):
+    if p.backend != "auto" and not BACKENDS.get(p.backend).supports(kernel):
         raise ValueError(f"policy.backend={p.backend} cannot sum {kernel!r} (no compiled profile)")
     if sum(t > 0 for t in (p.atol, p.tol, p.rtol)) > 1:
         raise ValueError(
             f"policy.atol={p.atol}, policy.tol={p.tol} and policy.rtol={p.rtol}: give one "
             "tolerance (set the others to 0)"
         )
-    choices("critic.name", x.name, ("none", *CRITICS))
+    choices("critic.name", x.name, ("none", *CRITICS.names()))
     choices("critic.advantage", x.advantage, ("mc", "gae"))
-    choices("compression.name", c.name, ("none", "random", "greedy"))
-    choices("exploration.name", cfg.exploration.name, ("none", "density"))
+    choices("compression.name", c.name, ("none", *COMPRESSORS.names()))
+    choices("exploration.name", cfg.exploration.name, ("none", *EXPLORATIONS.names()))
     if c.name != "none" and c.budget > p.capacity:
         raise ValueError(f"compression.budget={c.budget} exceeds policy.capacity={p.capacity}")
-    choices("collector.name", cfg.collector.name, ("sync", "multi_sync", "ray"))
+    choices("collector.name", cfg.collector.name, COLLECTORS.names())
+    choices("logger.name", cfg.logger.name, LOGGERS.names())
+    collector, logger = COLLECTORS.get(cfg.collector.name), LOGGERS.get(cfg.logger.name)
     if cfg.collector.ray_address is not None and cfg.collector.ray_num_cpus is not None:
         raise ValueError(
             "collector.ray_num_cpus sizes a local Ray instance; with collector.ray_address the "
             "cluster has its own CPUs: leave ray_num_cpus null"
         )
-    choices("logger.name", cfg.logger.name, ("csv", "tensorboard", "mlflow"))
-    for key, value, module, extra in (
-        ("collector.name", cfg.collector.name, "ray", "distributed"),
-        ("logger.name", cfg.logger.name, "mlflow", "distributed"),
-        ("logger.name", cfg.logger.name, "tensorboard", "tensorboard"),
-    ):
-        if value == module and importlib.util.find_spec(module) is None:
+    for key, option in (("collector.name", collector), ("logger.name", logger)):
+        if option.requires is not None and importlib.util.find_spec(option.requires[0]) is None:
+            module, extra = option.requires
             raise ValueError(
-                f'{key}={value} needs the {module} package: pip install -e ".[{extra}]"'
+                f'{key}={option.name} needs the {module} package: pip install -e ".[{extra}]"'
             )
     choices("eval.objective", cfg.eval.objective, OBJECTIVES)
     learner.check(cfg, shape)

@@ -19,11 +19,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Literal
+from typing import ClassVar
 
 import torch
 from torch import Tensor
 
+from kernel_rl.registry import Registry
 from kernel_rl.rkhs.kernel_sum.dense import DEFAULT_BLOCK, dense_kernel_sum
 from kernel_rl.rkhs.kernel_sum.grid import MAX_DIM, GridSum
 from kernel_rl.rkhs.kernel_sum.tree import KDTree, _kernel_code, tree_supports
@@ -32,18 +33,108 @@ from kernel_rl.rkhs.kernels import Kernel
 __all__ = [
     "AUTO_MIN_EVALS",
     "AUTO_MIN_KERNELS",
+    "BACKENDS",
     "Backend",
+    "SumBackend",
     "check_terms",
     "check_tolerance",
     "kernel_sum",
     "rounding_error",
+    "backend_names",
     "make_sum",
     "pick",
 ]
 
-#: how a kernel sum is computed
-Backend = Literal["dense", "tree", "grid", "auto"]
-BACKENDS = ("dense", "tree", "grid", "auto")
+#: how a kernel sum is computed: a ``BACKENDS`` name, or ``auto`` (``pick``)
+Backend = str
+#: the kernel-sum backends by name
+BACKENDS: Registry[SumBackend] = Registry("kernel-sum backend")
+
+
+class SumBackend:
+    """One way to compute kernel sums: ``build`` indexes the terms (centres [N, d], coefficients
+    [N, A]) once and returns queries [M, d] -> [M, A] within the module's error contract at
+    ``atol`` or ``tol``. Each subclass registers in ``BACKENDS`` under its ``name``."""
+
+    name: ClassVar[str]
+    #: the most input dimensions it serves (None: any)
+    max_dim: ClassVar[int | None] = None
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        BACKENDS.add(cls)
+
+    @staticmethod
+    def supports(kernel: Kernel) -> bool:
+        """Whether it can sum ``kernel`` within the contract."""
+        return True
+
+    @classmethod
+    def build(
+        cls, kernel: Kernel, centres: Tensor, coefficients: Tensor, atol: float, tol: float,
+        block: int,
+    ) -> Callable[[Tensor], Tensor]:  # fmt: skip
+        raise NotImplementedError
+
+
+class Dense(SumBackend):
+    """The exact sum, in blocks of ``block`` queries (``dense_kernel_sum``)."""
+
+    name = "dense"
+
+    @classmethod
+    def build(
+        cls, kernel: Kernel, centres: Tensor, coefficients: Tensor, atol: float, tol: float,
+        block: int,
+    ) -> Callable[[Tensor], Tensor]:  # fmt: skip
+        return lambda q: dense_kernel_sum(kernel, centres, coefficients, q, block)
+
+
+class Tree(SumBackend):
+    """The kd-tree with cached node weights (paper §3.2), its tolerance per unit of sum|a|."""
+
+    name = "tree"
+    supports = staticmethod(tree_supports)
+
+    @classmethod
+    def build(
+        cls, kernel: Kernel, centres: Tensor, coefficients: Tensor, atol: float, tol: float,
+        block: int,
+    ) -> Callable[[Tensor], Tensor]:  # fmt: skip
+        tree = KDTree(kernel, centres, coefficients)
+        total = _total(coefficients)
+        per_unit = atol if tol == 0 else (tol / total if total > 0 else 0.0)
+        return lambda q: tree(q, per_unit)
+
+
+class Grid(SumBackend):
+    """The cutoff grid (``GridSum``), for d <= ``MAX_DIM``, its tolerance absolute."""
+
+    name = "grid"
+    max_dim = MAX_DIM
+    supports = staticmethod(tree_supports)
+
+    @classmethod
+    def build(
+        cls, kernel: Kernel, centres: Tensor, coefficients: Tensor, atol: float, tol: float,
+        block: int,
+    ) -> Callable[[Tensor], Tensor]:  # fmt: skip
+        return GridSum(
+            kernel, centres, coefficients, tol if tol > 0 else atol * _total(coefficients)
+        )
+
+
+def _total(coefficients: Tensor) -> float:
+    """max_j sum_i |a_ij| (0 with no terms)."""
+    if not coefficients.numel():
+        return 0.0
+    return float(coefficients.abs().sum(0, dtype=torch.float64).max())
+
+
+def backend_names() -> tuple[str, ...]:
+    """The names ``backend`` accepts: the registered backends and ``auto``."""
+    return (*BACKENDS.names(), "auto")
+
 
 #: ``auto`` takes the grid from this many kernel evaluations (N * M) on, per d: below it, building
 #: the grid and its per-cell loop cost more than they save (the crossover that
@@ -57,8 +148,8 @@ AUTO_MIN_KERNELS = 10_000
 
 def check_tolerance(backend: str, atol: float, tol: float) -> None:
     """ValueError unless ``backend`` is known and ``atol``, ``tol`` are finite, >= 0, not both > 0."""
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
+    if backend not in backend_names():
+        raise ValueError(f"backend must be one of {list(backend_names())}, got {backend!r}")
     for name, value in (("atol", atol), ("tol", tol)):
         if not (value >= 0 and math.isfinite(value)):
             raise ValueError(f"{name} must be finite and >= 0, got {value}")
@@ -150,18 +241,7 @@ def make_sum(
 ) -> Callable[[Tensor], Tensor]:  # fmt: skip
     """queries [M, d] -> [M, A] by the backend ``name`` (not ``auto``), its index built once
     over ``centres`` [N, d] and ``coefficients`` [N, A]."""
-    if name == "dense":
-        return lambda q: dense_kernel_sum(kernel, centres, coefficients, q, block)
-    total = (
-        float(coefficients.abs().sum(0, dtype=torch.float64).max()) if coefficients.numel() else 0.0
-    )
-    if name == "tree":
-        tree = KDTree(kernel, centres, coefficients)
-        per_unit = atol if tol == 0 else (tol / total if total > 0 else 0.0)
-        return lambda q: tree(q, per_unit)
-    if name == "grid":
-        return GridSum(kernel, centres, coefficients, tol if tol > 0 else atol * total)
-    raise ValueError(f"no kernel-sum backend {name!r}")
+    return BACKENDS.get(name).build(kernel, centres, coefficients, atol, tol, block)
 
 
 def kernel_sum(

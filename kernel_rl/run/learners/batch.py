@@ -33,7 +33,7 @@ from kernel_rl.envs import EnvShape
 from kernel_rl.gradient import FunctionalGradient
 from kernel_rl.objectives import Critic, FunctionalReinforceLoss, KernelRidgeCritic, MLPCritic
 from kernel_rl.objectives.advantage import BASELINES, RETURNS
-from kernel_rl.objectives.exploration import DensityBonus
+from kernel_rl.objectives.exploration import ExplorationBonus
 from kernel_rl.objectives.reinforce import IMPORTANCE
 from kernel_rl.optim import make_basis
 from kernel_rl.policy import policy_of
@@ -137,7 +137,7 @@ class BatchLearner(FunctionalLearner):
         self.generator = torch.Generator().manual_seed(cfg.seed + 1)  # the critic's basis draws
         self.replay = ReplayBuffer(storage=ListStorage(self.stored_batches(cfg) + 1))
         self.snapshot = PolicySnapshot()  # the policy the last step started from
-        self.bonus: DensityBonus | None = make_bonus(cfg, env)
+        self.bonus: ExplorationBonus | None = make_bonus(cfg, env)
 
     @classmethod
     def stored_batches(cls, cfg: DictConfig) -> int:
@@ -269,7 +269,7 @@ class BatchLearner(FunctionalLearner):
             mse = refit(target)
         return {"train/loss_critic": mse}, design
 
-    def add_bonus(self, bonus: DensityBonus, batch: TensorDictBase) -> dict[str, float]:
+    def add_bonus(self, bonus: ExplorationBonus, batch: TensorDictBase) -> dict[str, float]:
         """Add the exploration bonus of each step's next state to the batch's reward (in
         place), then count the batch's visits (``exploration=density``)."""
         policy = policy_of(self.actor)
