@@ -33,6 +33,9 @@ NEAR_OPTIMAL = 1.05
 FORCE, GRAVITY, MAX_SPEED = 0.001, 0.0025, 0.07
 MIN_POSITION, MAX_POSITION, GOAL_POSITION = -1.2, 0.6, 0.5
 PAPER_START = (-0.5, 0.0)
+#: the largest shaping coefficient: beyond it the shaping term drowns the task's reward (+-1)
+#: by more than six orders of magnitude and its sums overflow float32 returns
+MAX_SHAPING = 1e6
 
 
 def _push(action: torch.Tensor, num_actions: int) -> torch.Tensor:
@@ -103,9 +106,9 @@ class MountainCarEnv(BatchedTorchEnv):
         device: str | torch.device = "cpu",
         seed: int | None = None,
     ):
-        if not (math.isfinite(shaping) and shaping >= 0 and 0 <= shaping_gamma <= 1):
+        if not (0 <= shaping <= MAX_SHAPING and 0 <= shaping_gamma <= 1):
             raise ValueError(
-                f"shaping must be finite and >= 0 and shaping_gamma in [0, 1], got "
+                f"shaping must be in [0, {MAX_SHAPING:g}] and shaping_gamma in [0, 1], got "
                 f"{shaping}, {shaping_gamma}"
             )
         self.shaping, self.shaping_gamma = float(shaping), float(shaping_gamma)

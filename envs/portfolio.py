@@ -138,6 +138,11 @@ class PortfolioEnv(BatchedTorchEnv):
                 f"per step, at most 3 is supported; sigma_v must be <= {3 / math.sqrt(dt):.3g} "
                 "at this dt"
             )
+        if not abs(mu) * dt <= 1:  # (NaN too) a drift of at most e per step of the log-price
+            raise ValueError(
+                f"mu={mu} with dt={dt:.3g}: a drift of {abs(mu) * dt:.3g} per step in log-price, at "
+                f"most 1 is supported; |mu| must be <= {1 / dt:.3g} at this dt"
+            )
         if levels < 2 or not moves or 0 not in moves:
             raise ValueError("levels must be >= 2 and moves must include 0 (hold)")
         if not 0 <= initial_position <= 1:
@@ -163,8 +168,11 @@ class PortfolioEnv(BatchedTorchEnv):
             "returns_window": returns_window, "reward": reward, "noise": noise,
             "vol_noise": vol_noise,
         }  # fmt: skip
-        if returns_window < 0:
-            raise ValueError(f"returns_window must be >= 0, got {returns_window}")
+        if not 0 <= returns_window <= 1000:  # (each one an observation dimension)
+            raise ValueError(
+                f"returns_window must be in [0, 1000] (the observation has 3 + returns_window "
+                f"dimensions), got {returns_window}"
+            )
         self.mu, self.v_hat, self.kappa, self.sigma_v = mu, v_hat, kappa, sigma_v
         self.dt, self.levels = dt, int(levels)
         self.moves = torch.tensor(moves, dtype=torch.long)

@@ -9,6 +9,7 @@ this reproduces the ``eval`` figures of the run's ``summary.json`` exactly. Writ
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import hydra
@@ -20,9 +21,27 @@ from kernel_rl.run.builders import make_evaluator
 from kernel_rl.run.cli import register_configs
 from kernel_rl.run.validation import validate
 
+#: the keys evaluate reads (a key under one of them included): the policy, its kernel sums and
+#: normaliser included, comes from its file, and the discounted return uses ``algorithm.gamma``
+#: unless ``eval.gamma`` is given
+READS = ("checkpoint", "env", "eval", "device", "algorithm.gamma", "hydra")
+
+
+def check_overrides(overrides: Sequence[str]) -> None:
+    """ValueError naming the first command-line override that evaluate would not read."""
+    for text in overrides:
+        key = text.lstrip("~+").split("=", 1)[0].replace("/", ".").split("@")[0]
+        if not any(key == r or key.startswith(f"{r}.") for r in READS):
+            raise ValueError(
+                f"{key}: python -m kernel_rl.evaluate does not read it (the policy comes from its "
+                f"file, with its own settings; episodes are seeded by eval.seed); it reads "
+                f"{', '.join(READS[:-1])}"
+            )
+
 
 @hydra.main(version_base="1.3", config_path="../configs", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
+    check_overrides(HydraConfig.get().overrides.task)
     cfg = validate(cfg)
     actor = load_policy(cfg.checkpoint, device=cfg.device)
     metrics = make_evaluator(cfg)(actor)

@@ -534,16 +534,24 @@ def predict(
     """
     policy = policy_of(actor)
     d = policy.function.input_dim
+    if isinstance(observation, Tensor) and observation.is_meta:
+        raise ValueError("observation is a meta tensor (a shape without values): pass real data")
     array = (
         observation.cpu().numpy() if isinstance(observation, Tensor) else np.asarray(observation)
     )
     if array.dtype.kind not in "iuf":
         raise ValueError(f"observation must be real numbers, got {array.dtype} ({array!r:.60})")
-    obs = torch.as_tensor(array, dtype=policy.function.centres.dtype)
+    if not np.isfinite(array).all():
+        raise ValueError("observation contains NaN or inf")
+    dtype = policy.function.centres.dtype
+    obs = torch.as_tensor(array, dtype=dtype)
     if obs.shape[-1:] != (d,) or obs.ndim > 2:
         raise ValueError(f"observation must have shape [{d}] or [B, {d}], got {tuple(obs.shape)}")
-    if not torch.isfinite(obs).all():
-        raise ValueError("observation contains NaN or inf")
+    if not torch.isfinite(obs).all():  # finite numbers beyond the policy's dtype
+        raise ValueError(
+            f"observation holds values beyond the range of the policy's {dtype} "
+            f"(|x| up to {float(np.abs(array).max()):.3g}, at most {torch.finfo(dtype).max:.3g})"
+        )
     single = obs.ndim == 1
     obs = obs.reshape(-1, d).to(policy.function.centres.device)
     if not policy.warned_outside and policy.normalizer.outside(obs).any():

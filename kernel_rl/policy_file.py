@@ -75,6 +75,11 @@ def atomic_save(obj: object, path: str | Path) -> Path:
     save of the same path are removed first; the file gets the mode of any other output (0666
     less the umask)."""
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(
+            f"{path} is a directory: the file is written in its place (give a file path, e.g. "
+            f"{path / 'policy.pt'})"
+        )
     if isinstance(obj, dict):
         obj = {**obj, CHECKSUM: checksum(obj)}
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -265,8 +270,8 @@ def actor_from_record(
             None if space["low"] is None else tuple(space["low"]),
             None if space["high"] is None else tuple(space["high"]),
         )
-    except (KeyError, TypeError) as err:
-        raise ValueError(f"the policy's action_space {space!r} is malformed ({err})") from None
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"the policy's action_space {space!r} is not valid ({err})") from None
     try:
         kernel = kernel_from_config(c["kernel"])
     except (KeyError, TypeError, ValueError) as err:
@@ -310,6 +315,10 @@ def load_policy(
         device: where to put the actor.
     """
     path = Path(path)
-    obj = safe_load(path / FILENAME if path.is_dir() else path)
-    record = obj.get("policy", obj)
-    return actor_from_record(record, parametric, device)
+    file = path / FILENAME if path.is_dir() else path
+    record = safe_load(file)
+    record = record.get("policy", record)
+    try:
+        return actor_from_record(record, parametric, device)
+    except ValueError as err:  # the record's fault: name the file
+        raise ValueError(f"{file}: {err}") from None

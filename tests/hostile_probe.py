@@ -28,7 +28,9 @@ import json
 import math
 import os
 import pickle
+import random
 import re
+import resource
 import signal
 import subprocess
 import sys
@@ -354,6 +356,13 @@ def config_cases() -> list[Case]:
         "threads=-1": "threads",
         "env.max_steps=0": "env.max_steps",
         "policy.mean_bound=-1": "policy.mean_bound",
+        # magnitudes that only overflow in training, and keys refused under another name
+        "algorithm.entropy_coef=1e300": r"algorithm\.entropy_coef",
+        "algorithm/step=constant algorithm.step.eta=1e300": r"algorithm\.step.*eta",
+        "algorithm/step=norm algorithm.step.delta=1e300": r"algorithm\.step.*delta",
+        "algorithm.gamma=nan": r"^algorithm\.gamma",
+        "critic=mlp critic.hidden=[0]": r"critic\.hidden",
+        "policy.parametric_hidden=[-5]": r"policy\.parametric_hidden",
     }
     for overrides, expect in combos.items():
         cases.append(Case("config", overrides, train_run(*overrides.split()), expect))
@@ -373,6 +382,7 @@ def env_cases() -> list[Case]:
         "env.options.shaping=nan": r"env\.options\.shaping",
         "env.options.shaping=-1": r"env\.options.*shaping",
         "env.options.shaping=abc": r"env\.options.*shaping",
+        "env.options.shaping=1e300": r"env\.options.*shaping",
         "+env.options.shaping_gamma=2": r"env\.options.*shaping_gamma",
         "+env.options.start_state=[0.1]": r"env\.options.*start_state",
         "+env.options.start_state=[9,9]": r"env\.options.*start_state",
@@ -398,6 +408,8 @@ def env_cases() -> list[Case]:
         "+env.options.initial_volatility=bogus": r"env\.options.*initial_volatility",
         "+env.options.returns_window=-3": r"env\.options.*returns_window",
         "+env.options.mu=nan": r"env\.options\.mu",
+        "+env.options.mu=1e300": r"env\.options.*mu",
+        "+env.options.returns_window=100000000": r"env\.options.*returns_window",
     }
     gym = {
         "env=cartpole +env.options.bogus=1": "gymnasium could not build CartPole-v1",
@@ -568,6 +580,7 @@ def file_cases() -> list[Case]:
         "backend 'bogus'": (set_in("config/backend", "bogus"), "backend"),
         "atol NaN": (set_in("config/atol", float("nan")), "atol"),
         "a missing config key": (lambda r: r["config"].pop("head"), "head"),
+        "an action space of 0 actions": (set_in("config/action_space/n", 0), r"policy\.pt.*n"),
         "init_log_std NaN": (set_in("config/init_log_std", float("nan")), "init_log_std"),
     }
     for name, (change, expect) in tampers.items():
@@ -658,6 +671,12 @@ def file_cases() -> list[Case]:
         ),
         Case(
             "files",
+            "resume= a checkpoint with its format and no body",
+            resume_from(copy_run(lambda obj: [obj.pop(k) for k in list(obj) if k != "format"])),
+            r"checkpoint\.pt.*'policy'",
+        ),
+        Case(
+            "files",
             "resume= with a changed config",
             resume_from(copy_run(), "algorithm.gamma=0.5"),
             "gamma",
@@ -717,6 +736,8 @@ def api_cases() -> list[Case]:
         "predict: complex numbers": (lambda: predict(obs + 1j), "observation"),
         "predict: a scalar": (lambda: predict(1.0), "shape"),
         "predict: None": (lambda: predict(None), "observation"),
+        "predict: a meta tensor": (lambda: predict(torch.zeros(2, device="meta")), "meta"),
+        "predict: a finite 1e300": (lambda: predict(np.array([1e300, 0.0])), "float32|range"),
         "predict: a dict": (lambda: predict({"observation": obs}), "observation"),
         "predict: not an actor": (
             lambda: __import__("kernel_rl.policy").policy.predict(torch.nn.Linear(2, 2), obs),
@@ -890,6 +911,42 @@ def api_cases() -> list[Case]:
             action_in(2),
         ),
     ]
+
+    def save_onto_a_directory(folder: Path) -> Any:
+        from kernel_rl.policy_file import save_policy
+
+        (folder / "policy.pt").mkdir()
+        return save_policy(actor(), folder / "policy.pt")
+
+    def evaluate(*overrides: str) -> Callable[[Path], Any]:
+        def act(folder: Path) -> Any:
+            return fails(subprocess.run(
+                [sys.executable, "-m", "kernel_rl.evaluate", *overrides,
+                 "eval.episodes=1", f"hydra.run.dir={folder}"],
+                cwd=folder, capture_output=True, text=True, timeout=300))  # fmt: skip
+
+        return act
+
+    out += [
+        Case(
+            "api", "save_policy onto a directory", save_onto_a_directory, r"policy\.pt.*directory"
+        ),
+        Case("api", "evaluate without checkpoint=", evaluate(), "checkpoint="),
+        Case(
+            "api",
+            "evaluate with policy.backend and policy.atol",
+            lambda f: evaluate(
+                f"checkpoint={base_run()}", "policy.backend=tree", "policy.atol=0.1"
+            )(f),  # fmt: skip
+            r"policy\.backend",
+        ),
+        Case(
+            "api",
+            "evaluate with a training key",
+            lambda f: evaluate(f"checkpoint={base_run()}", "critic.ridge=0.5")(f),
+            r"critic\.ridge",
+        ),
+    ]
     return out
 
 
@@ -925,6 +982,10 @@ def multirun_cases() -> list[Case]:
 
     def sweep_with_a_bad_job(folder: Path) -> Any:
         return fails(train_py(folder, "-m", "algorithm.gamma=0.9,7", f"run_dir={folder}/s"))
+
+    def occupied_second_dir(folder: Path) -> Any:
+        train_run(run="s/1")(folder)
+        return fails(train_py(folder, "-m", "seed=0,1", f"run_dir={folder}/s"))
 
     def bad_job_first(folder: Path, result: Any) -> tuple[str, str] | None:
         if (folder / "s" / "0" / "checkpoint.pt").exists():
@@ -999,6 +1060,20 @@ def multirun_cases() -> list[Case]:
             lambda f: fails(train_py(f, "-m", "seed=0,1", "+algorithm.gama=0.9", f"run_dir={f}/s")),
             "algorithm.gama",
         ),
+        Case(
+            "multirun",
+            "-m with an overflowing env option in the second job",
+            lambda f: fails(train_py(f, "-m", "env.options.shaping=0,1e300", f"run_dir={f}/s")),
+            "shaping",
+            bad_job_first,
+        ),
+        Case(
+            "multirun",
+            "-m whose second job's run dir holds a run",
+            occupied_second_dir,
+            r"s/1 already holds a run",
+            bad_job_first,
+        ),
     ]
 
 
@@ -1027,13 +1102,13 @@ def signal_cases() -> list[Case]:
 
         run_dir = folder / "run"
         try:
-            state = load_checkpoint(run_dir)["state"]
+            load_checkpoint(run_dir)
         except Exception as err:
             return "lost", f"no loadable checkpoint after the signal: {err}"
         summary = run_dir / "summary.json"
         if summary.exists() and not json.loads(summary.read_text()).get("interrupted"):
             return "silent", "the summary of an interrupted run does not say so"
-        return None if state.iteration >= 1 else ("lost", "the checkpoint holds no iteration")
+        return None  # (iteration 0: the checkpoint written before training, a fresh start)
 
     def twice(folder: Path) -> Any:
         """Two SIGTERMs a moment apart: the second must not cut the checkpoint's write."""
@@ -1083,9 +1158,101 @@ def signal_cases() -> list[Case]:
             "SIGKILL during training",
             signalled(signal.SIGKILL, "checkpoint.pt"),
             None,
-            resumable,
+            resumes_on,
         ),
+        *(
+            Case("signals", f"SIGKILL at a random moment ({k})", killed_at(k), None, goes_on)
+            for k in range(KILLS)
+        ),
+        Case(
+            "signals",
+            "a file-size limit (RLIMIT_FSIZE) hit mid-run",
+            size_limited,
+            r"run_dir=.*size limit.*resume=",
+            kept_and_resumed,
+        ),  # fmt: skip
     ]
+
+
+#: kills at random moments in ``signal_cases``
+KILLS = 10
+#: the run a random kill interrupts: long enough that a kill lands anywhere from the imports to
+#: the last checkpoint
+KILLED_RUN = ("algorithm.iterations=6", "checkpoint_every=1")
+
+
+def killed_at(k: int) -> Callable[[Path], Any]:
+    """SIGKILL a run at a moment drawn (seeded by ``k``) from its first 12 s: the imports, the
+    build, the first checkpoint's write or any iteration."""
+
+    def act(folder: Path) -> float:
+        delay = random.Random(k).uniform(0, 12)
+        proc = subprocess.Popen(
+            [sys.executable, str(ROOT / "train.py"), *TINY, *KILLED_RUN, f"run_dir={folder / 'run'}"],
+            cwd=folder, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+        time.sleep(delay)
+        proc.kill()
+        proc.wait(timeout=60)
+        return delay
+
+    return act
+
+
+def goes_on(folder: Path, delay: Any) -> tuple[str, str] | None:
+    """The killed run goes on, resumed (or started afresh where nothing was written), and ends
+    with the policy of an uninterrupted run, bit for bit."""
+    from kernel_rl.policy_file import load_policy
+
+    run_dir = folder / "run"
+    started = (run_dir / "config.yaml").exists() or (run_dir / "checkpoint.pt").exists()
+    proc = train_py(folder, *KILLED_RUN, f"run_dir={run_dir}",
+                    *([f"resume={run_dir}"] if started else []))  # fmt: skip
+    if proc.returncode != 0:
+        last = (proc.stderr.strip().splitlines() or ["?"])[-1]
+        return "lost", f"killed at {delay:.2f} s, the run cannot go on: {last}"
+    full = train_py(folder, *KILLED_RUN, f"run_dir={folder / 'full'}")
+    if full.returncode != 0:
+        return "lost", f"the uninterrupted run failed: {full.stderr[-300:]}"
+    a, b = (load_policy(d).state_dict() for d in (run_dir, folder / "full"))
+    if a.keys() != b.keys() or not all(torch.equal(a[key], b[key]) for key in a):
+        return (
+            "lost",
+            f"killed at {delay:.2f} s and resumed, the policy differs from an uninterrupted run",
+        )
+    return None
+
+
+def size_limited(folder: Path) -> Any:
+    """A run whose process may write no file beyond its first iteration's checkpoint and 300
+    bytes (ulimit -f): the history of later iterations makes a later checkpoint larger."""
+    sized = folder / "sized"
+    fails(train_py(folder, "algorithm.iterations=1", "checkpoint_every=1", f"run_dir={sized}"))
+    limit = (sized / "checkpoint.pt").stat().st_size + 300
+
+    def limited() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    return fails(subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), *TINY, "algorithm.iterations=30",
+         "checkpoint_every=1", f"run_dir={folder / 'run'}"],
+        cwd=folder, capture_output=True, text=True, timeout=300, preexec_fn=limited,
+        env={**os.environ, "OMP_NUM_THREADS": "1"}))  # fmt: skip
+
+
+def kept_and_resumed(folder: Path, err: Any) -> tuple[str, str] | None:
+    """After the fault, the last good checkpoint loads, and the run resumes without the limit."""
+    from kernel_rl.run.checkpoint import load_checkpoint
+
+    try:
+        load_checkpoint(folder / "run")
+    except Exception as problem:
+        return "lost", f"no good checkpoint after the fault: {problem}"
+    proc = train_py(folder, "algorithm.iterations=30", "checkpoint_every=1",
+                    f"run_dir={folder / 'run'}", f"resume={folder / 'run'}")  # fmt: skip
+    if proc.returncode != 0:
+        return "lost", f"the run does not resume once the limit is gone: {proc.stderr[-300:]}"
+    return None
 
 
 def cases(groups: tuple[str, ...] = GROUPS) -> list[Case]:

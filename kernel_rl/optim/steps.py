@@ -72,6 +72,22 @@ def _positive(**values: float) -> None:
             raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
 
 
+#: the largest step size (eta, delta) and KL radius a rule takes: f's coefficients move by eta
+#: per unit of direction, and beyond these the policy's values overflow float32 within a step
+#: or two (a KL of 100 nats is no trust region)
+MAX_STEP, MAX_KL = 1e6, 100.0
+
+
+def _step_size(high: float, **values: float) -> None:
+    _positive(**values)
+    for name, value in values.items():
+        if value > high:
+            raise ValueError(
+                f"{name} must be <= {high:g} (larger steps overflow the policy's values), "
+                f"got {value!r}"
+            )
+
+
 def _at_least(low: float, **values: float) -> None:
     for name, value in values.items():
         if not (is_number(value) and value >= low and math.isfinite(value)):
@@ -193,7 +209,7 @@ class ConstantStep(StepRule):
 
     def __init__(self, eta: float = 1.0, reject_worse: bool = False):
         super().__init__(reject_worse)
-        _positive(eta=eta)
+        _step_size(MAX_STEP, eta=eta)
         self.eta = float(eta)
 
     def initial(self, iteration: int, norm: float, fisher_quadratic: float) -> float:
@@ -213,7 +229,7 @@ class DecayStep(StepRule):
         reject_worse: bool = False,
     ):
         super().__init__(reject_worse)
-        _positive(eta=eta)
+        _step_size(MAX_STEP, eta=eta)
         self.eta = float(eta)
         self.decay_steps, self.decay_power = decay_args(decay_steps, decay_power)
 
@@ -229,7 +245,7 @@ class NormStep(StepRule):
 
     def __init__(self, delta: float = 1.0, reject_worse: bool = False):
         super().__init__(reject_worse)
-        _positive(delta=delta)
+        _step_size(MAX_STEP, delta=delta)
         self.delta = float(delta)
 
     def length(self, iteration: int) -> float:
@@ -278,7 +294,7 @@ class KLStep(StepRule):
         if not isinstance(at_basis, bool):
             raise ValueError(f"at_basis must be true or false, got {at_basis!r}")
         self.at_basis = at_basis
-        _positive(max_kl=max_kl)
+        _step_size(MAX_KL, max_kl=max_kl)
         if isinstance(line_search_steps, bool) or int(line_search_steps) != line_search_steps:
             raise ValueError(f"line_search_steps must be an integer, got {line_search_steps}")
         _at_least(0, line_search_steps=line_search_steps)

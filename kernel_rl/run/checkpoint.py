@@ -172,7 +172,8 @@ def find_checkpoint(path: str | Path) -> Path:
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> dict:
     """Read a checkpoint (no code is unpickled); replay batches come back as TensorDicts."""
-    obj = safe_load(find_checkpoint(path), map_location=device)
+    file = find_checkpoint(path)
+    obj = safe_load(file, map_location=device)
     if obj.get("format") == FORMAT_1:  # the batch learner's parts, at the top level
         parts = ("critic", "optimizers", "generator", "replay")
         obj["learner"] = {k: obj.pop(k) for k in parts if k in obj}
@@ -182,7 +183,12 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> dic
         raise ValueError(
             f"{path} is not a kernel_rl training checkpoint (format {obj.get('format')!r})"
         )
-    check_record(obj["policy"])
+    if missing := [k for k in ("config", "policy", "state") if k not in obj]:
+        raise ValueError(f"{file}: the checkpoint has no {', '.join(map(repr, missing))} entry")
+    try:
+        check_record(obj["policy"])
+    except ValueError as err:
+        raise ValueError(f"{file}: {err}") from None
     if not isinstance(obj.get("learner"), dict):
         raise ValueError(f"{path}: the checkpoint has no learner state (a dict)")
     if (found := nonfinite(obj["learner"])) is not None:

@@ -51,8 +51,8 @@ def check_plugins(argv: Sequence[str]) -> None:
 
 class SweepCheck(Callback):
     """Hydra callback (``hydra.callbacks`` in ``configs/train.yaml``): before a multirun
-    launches, every job's config is composed and validated, so that a bad value in a later job
-    is refused before the first one trains (the process exits with the job's error: Hydra
+    launches, every job's config is composed and validated and its run directory checked, so
+    that a bad value or an occupied directory in a later job is refused before the first trains (the process exits with the job's error: Hydra
     would only warn about an exception raised here). Sweeps whose values a sweeper draws (Optuna's
     ``interval``) are left to the sweeper, whose search space the config declares."""
 
@@ -64,9 +64,13 @@ class SweepCheck(Callback):
         parsed = OverridesParser.create().parse_overrides(list(config.hydra.overrides.task))
         if any(o.is_interval_sweep() for o in parsed):
             return
+        from kernel_rl.run.loop import check_reusable
+
         for num, job in enumerate(BasicSweeper.split_arguments(parsed, None)[0]):
             try:
-                validate(compose(config.hydra.job.config_name, overrides=list(job)))
+                cfg = validate(compose(config.hydra.job.config_name, overrides=list(job)))
+                if cfg.get("run_dir") is not None:  # (the job's own: run_dir/<job number>)
+                    check_reusable(Path(cfg.run_dir) / str(num), cfg.resume)
             except Exception as err:  # Hydra turns a callback's Exception into a warning
                 raise SystemExit(f"Error: sweep job {num} ({' '.join(job)}): {err}") from None
 

@@ -89,15 +89,22 @@ def owned_dir(cfg: DictConfig) -> Iterator[Path]:
                 raise ValueError(
                     f"run_dir={path} is in use by another running process: choose another run_dir"
                 ) from None
-        held = [name for name in RUN_FILES if (path / name).exists()]
-        if held == ["config.yaml"] and cfg.resume is None:  # killed before its first checkpoint:
-            held = []  # nothing was learned, the directory is reused (its logs are cut)
-        if held and not _resumes(cfg.resume, path):
-            raise ValueError(
-                f"run_dir={path} already holds a run ({', '.join(held)}): pass resume={path} "
-                "to continue it, or choose another run_dir"
-            )
+        check_reusable(path, cfg.resume)
         yield path
+
+
+def check_reusable(path: Path, resume: str | None) -> None:
+    """ValueError unless a run may start in ``path``: it holds no run (``RUN_FILES``), or only
+    the config of one killed before its first checkpoint (nothing was learned: the directory is
+    reused, its logs cut), or ``resume`` names it."""
+    held = [name for name in RUN_FILES if (path / name).exists()]
+    if held == ["config.yaml"] and resume is None:
+        return
+    if held and not _resumes(resume, path):
+        raise ValueError(
+            f"run_dir={path} already holds a run ({', '.join(held)}): pass resume={path} "
+            "to continue it, or choose another run_dir"
+        )
 
 
 def _never_checkpointed(cfg: DictConfig) -> bool:

@@ -84,6 +84,11 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
 }
 
 
+#: the keys that list an MLP's hidden widths (where a run has them), and the widest layer
+WIDTHS = ("policy.parametric_hidden", "critic.hidden", "algorithm.hidden")
+MAX_WIDTH = 2**16
+
+
 def ranges_of(learner: type[Learner] | str) -> dict[str, tuple[float, float, bool, bool]]:
     """Every numeric key's range in a run of ``learner`` (a class or its registered name):
     ``RANGES`` and the learner's own ``ranges`` under ``algorithm.``."""
@@ -133,7 +138,13 @@ def validate(cfg: DictConfig) -> DictConfig:
         )
     learner = _learner(cfg)
     try:
-        structured = schema(EvaluateConfig if "checkpoint" in cfg else TrainConfig)
+        evaluating = "checkpoint" in cfg.keys()  # (``in cfg`` is False while it is ???)
+        if evaluating and OmegaConf.is_missing(cfg, "checkpoint"):
+            raise ValueError(
+                "checkpoint= is missing: python -m kernel_rl.evaluate checkpoint=<a policy file, "
+                "a checkpoint or a run directory>"
+            )
+        structured = schema(EvaluateConfig if evaluating else TrainConfig)
         unknown_keys(cfg, structured)
         structured.algorithm = algorithm_schema(learner)
         unknown_keys(cfg.algorithm, structured.algorithm, "algorithm.")
@@ -144,11 +155,20 @@ def validate(cfg: DictConfig) -> DictConfig:
         raise ValueError(f"invalid config: {err}") from err
     learner.complete(cfg)
     c, k, p, x = cfg.compression, cfg.kernel, cfg.policy, cfg.critic
-    finite_leaves(OmegaConf.to_container(cfg, resolve=True, throw_on_missing=False))
+    for resolve in (False, True):  # the key typed first, then what interpolations carry
+        finite_leaves(OmegaConf.to_container(cfg, resolve=resolve, throw_on_missing=False))
     for key, bounds in ranges_of(learner).items():
         value = OmegaConf.select(cfg, key)
         if value is not None:
             in_range(key, value, *bounds)
+    for key in WIDTHS:
+        widths = OmegaConf.select(cfg, key)
+        if widths is not None and not all(
+            isinstance(w, int) and not isinstance(w, bool) and 1 <= w <= MAX_WIDTH for w in widths
+        ):
+            raise ValueError(
+                f"{key} lists layer widths, each an integer in [1, {MAX_WIDTH}], got {list(widths)}"
+            )
     check_device(str(cfg.device))
     if OmegaConf.is_missing(cfg.env, "name"):
         raise ValueError(

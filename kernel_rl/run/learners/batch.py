@@ -108,7 +108,7 @@ class BatchLearner(FunctionalLearner):
     uses = ("compression", "critic", "exploration")
     ranges = {
         **FunctionalLearner.ranges,
-        "entropy_coef": (0, math.inf, True, False),
+        "entropy_coef": (0, 1e6, True, True),  # (beyond, the bonus overflows the advantages)
         "reuse_batches": (0, 1000, True, True),
         "importance_clip": (0, math.inf, False, False),
         "epochs": (1, 1000, True, True),
