@@ -1110,8 +1110,8 @@ def signal_cases() -> list[Case]:
             return "silent", "the summary of an interrupted run does not say so"
         return None  # (iteration 0: the checkpoint written before training, a fresh start)
 
-    def twice(folder: Path) -> Any:
-        """Two SIGTERMs a moment apart: the second must not cut the checkpoint's write."""
+    def twice(folder: Path, sig: int = signal.SIGTERM) -> Any:
+        """Two signals a moment apart: the second must not cut the checkpoint's write."""
         run_dir = folder / "run"
         proc = subprocess.Popen(
             [sys.executable, str(ROOT / "train.py"), *TINY, "algorithm.iterations=400",
@@ -1121,9 +1121,9 @@ def signal_cases() -> list[Case]:
         deadline = time.time() + 120
         while not (run_dir / "checkpoint.pt").exists() and time.time() < deadline:
             time.sleep(0.05)
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         time.sleep(0.05)
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         return proc.wait(timeout=120)
 
     def resumes_on(folder: Path, code: Any) -> tuple[str, str] | None:
@@ -1139,6 +1139,13 @@ def signal_cases() -> list[Case]:
 
     return [
         Case("signals", "SIGTERM twice", twice, None, resumes_on),
+        Case(
+            "signals",
+            "SIGINT twice (a double Ctrl-C)",
+            lambda f: twice(f, signal.SIGINT),
+            None,
+            resumes_on,
+        ),  # fmt: skip
         Case(
             "signals",
             "SIGTERM during training",
@@ -1170,8 +1177,73 @@ def signal_cases() -> list[Case]:
             size_limited,
             r"run_dir=.*size limit.*resume=",
             kept_and_resumed,
-        ),  # fmt: skip
+        ),
+        *(
+            [
+                Case(
+                    "signals",
+                    "a full file system (a 160 KB tmpfs) mid-run",
+                    on_a_full_disk,
+                    r"run_dir=.*no space left.*resume=",
+                    kept_and_resumed,
+                ),
+                Case(
+                    "signals",
+                    "a run dir on a read-only file system",
+                    on_a_read_only_disk,
+                    r"run_dir=.*(read-only|not a writable)",
+                ),
+            ]
+            if can_mount()
+            else []
+        ),
     ]
+
+
+def can_mount() -> bool:
+    """Whether this process may mount a tmpfs (root on Linux, outside most containers)."""
+    if sys.platform != "linux":
+        return False
+    with tempfile.TemporaryDirectory() as where:
+        made = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", where], capture_output=True
+        )
+        if made.returncode != 0:
+            return False
+        subprocess.run(["umount", where], check=True)
+    return True
+
+
+def on_a_read_only_disk(folder: Path) -> Any:
+    """A run into a read-only file system (a tmpfs mounted ro; a mount with writers open
+    cannot be made read-only mid-run, so this is the fresh run's check)."""
+    disk = folder / "disk"
+    disk.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k,ro", "tmpfs", str(disk)], check=True)
+    try:
+        return fails(train_py(folder, f"run_dir={disk / 'run'}"))
+    finally:
+        subprocess.run(["umount", str(disk)], check=True)
+
+
+def on_a_full_disk(folder: Path) -> Any:
+    """A run on a 160 KB tmpfs: its first checkpoints fit, a later one (written beside the
+    previous one until it is renamed into place) does not. What the run left is copied off the
+    disk into ``folder / "run"`` for the check."""
+    import shutil
+
+    disk = folder / "disk"
+    disk.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=160k", "tmpfs", str(disk)], check=True)
+    try:
+        return fails(
+            train_py(
+                folder, "algorithm.iterations=30", "checkpoint_every=1", f"run_dir={disk / 'run'}"
+            )
+        )
+    finally:
+        shutil.copytree(disk / "run", folder / "run", ignore=shutil.ignore_patterns(".lock"))
+        subprocess.run(["umount", str(disk)], check=True)
 
 
 #: kills at random moments in ``signal_cases``

@@ -146,7 +146,9 @@ def test_two_iterations_per_experiment_through_train_py(tmp_path, experiment, te
     load_policy(summary["checkpoint"])  # the checkpoint opens as a policy
 
 
-@pytest.mark.parametrize("fixed_run_dir", [False, True])
+@pytest.mark.parametrize(
+    "fixed_run_dir", [pytest.param(False, marks=pytest.mark.slow), True]
+)  # (the sweep's own run_dir by default; Hydra's sweep dir on demand: 20 s each)
 def test_multirun_two_jobs(tmp_path, test_size, fixed_run_dir):
     """Both jobs' results survive, also with one run_dir for the sweep (run_dir/<job number>)."""
     cmd = [
@@ -567,11 +569,12 @@ def test_tensorboard_logger(tmp_path, train_cfg):
 DEFAULT_STEPS_BOUND = 1.1
 
 
+@pytest.mark.slow  # the full default run (~75 s): an experiment check, with the benchmarks
 def test_default_training_reaches_the_goal_within_10_percent_of_the_optimum(tmp_path):
     """`python train.py` as it is: the greedy policy reaches the goal from (-0.5, 0) within
     1.1 x the optimal 102 steps, in the configured 8 iterations."""
-    # the full default run (about 40 s on 2 idle cores): a hang guard, not a speed limit; on a
-    # loaded host it took over 300 s (2026-12-21, two benchmark processes on the 2 cores)
+    # the full default run (70-76 s on 2 idle cores, 2026-12-23): a hang guard, not a speed
+    # limit; on a loaded host it took over 300 s (2026-12-21, two benchmarks on the 2 cores)
     train(tmp_path, "logger.progress=false", timeout=1200)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["optimal_steps"] == 102 and summary["iterations"] == 8, summary
@@ -850,6 +853,7 @@ def test_a_run_owns_its_directory(tmp_path, train_cfg):
         run(train_cfg(run="a_file/run"))
 
 
+@pytest.mark.slow  # (3 train.py at once, ~25 s; the hostile probe's multirun group tries it too)
 def test_runs_started_together_get_their_own_directories(tmp_path, test_size):
     """Hydra's default run directory is unique per process (microseconds and the pid)."""
     cmd = [sys.executable, str(ROOT / "train.py"), "algorithm.iterations=1", *test_size]

@@ -8,6 +8,7 @@ is one subclass here (or anywhere, registered under its import path) plus one YA
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -46,6 +47,14 @@ class LoggerFactory:
     @classmethod
     def close(cls, logger: Logger, artifacts: list[Path]) -> None:
         """End the logger's run; ``artifacts`` are the run's files (those that exist)."""
+
+    @classmethod
+    def discard(cls, logger: Logger) -> None:
+        """Let go of the logger after a storage fault: its open files closed, what they could
+        not write dropped (a full disk would fail it again at exit, as a raw ``OSError``)."""
+        for file in getattr(logger.experiment, "files", {}).values():
+            with contextlib.suppress(OSError):
+                file.close()
 
 
 class CSV(LoggerFactory):

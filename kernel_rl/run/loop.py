@@ -406,9 +406,25 @@ def _train(
 ) -> float:
     torch.manual_seed(cfg.seed)
     parts = build(cfg, run_dir)
+    try:
+        return _iterate(cfg, parts, run_dir, on_iteration)
+    except OSError as err:
+        if err.errno in STORAGE_FAULTS:  # its buffered rows would fail again at exit, raw
+            LOGGERS.get(cfg.logger.name).discard(parts.logger)
+        raise
+
+
+def _iterate(
+    cfg: DictConfig,
+    parts: Parts,
+    run_dir: Path,
+    on_iteration: Callable[[ProbabilisticActor, TrainState], None] | None,
+) -> float:
     state = restore(parts, cfg) if cfg.resume and not _never_checkpointed(cfg) else TrainState()
     cut_logs(run_dir, state.iteration)
-    OmegaConf.save(cfg, run_dir / "config.yaml")
+    config = run_dir / "config.yaml"  # written whole or not at all (a kill may come any time)
+    OmegaConf.save(cfg, config.with_name(".config.yaml.tmp"))
+    os.replace(config.with_name(".config.yaml.tmp"), config)
     loop = Loop(cfg, parts, state, run_dir / FILENAME, state.wall_time_s)
     if state.iteration == 0:  # the dir is writable and holds a checkpoint, before any training
         loop.save()
