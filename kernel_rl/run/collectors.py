@@ -3,7 +3,8 @@
 ``COLLECTORS.get(cfg.collector.name).make(cfg, env, actor, frames, reset_each)`` gives a torchrl
 collector of ``frames`` steps per env copy set: ``[B, T]`` batches (``sync``), or
 ``[workers, B, T]`` (``multi_sync``, ``ray``). The package an option needs (``requires``) and
-whether it runs the policy in the learner's process (``in_process``) are read at validation. A new collector is one subclass plus one YAML.
+whether it runs the policy in the learner's process (``in_process``) are read at validation. A
+new collector is one subclass plus one YAML.
 """
 
 from __future__ import annotations
@@ -45,8 +46,8 @@ class CollectorFactory:
         raise NotImplementedError
 
 
-#: the arguments every torchrl collector here gets
 def _common(reset_each: bool) -> dict[str, Any]:
+    """The arguments every torchrl collector here gets."""
     return dict(
         total_frames=-1, reset_at_each_iter=reset_each, auto_register_policy_transforms=False
     )
