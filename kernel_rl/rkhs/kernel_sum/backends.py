@@ -227,12 +227,12 @@ def pick(backend: str, kernel: Kernel, n: int, m: int, d: int, device: torch.dev
     grid = (
         approximate
         and device.type == "cpu"
-        and d <= MAX_DIM
+        and d <= Grid.max_dim
         and n >= AUTO_MIN_KERNELS
         and n * m >= AUTO_MIN_EVALS[d]
-        and tree_supports(kernel)
+        and Grid.supports(kernel)
     )
-    return "grid" if grid else "dense"
+    return Grid.name if grid else Dense.name
 
 
 def make_sum(
