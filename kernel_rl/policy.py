@@ -333,7 +333,7 @@ class KernelPolicy(TensorDictModule):
 
     #: read-only views of the head's parts: nn.Module would register an assigned module as a
     #: new child that the property shadows and the forward never reads (a silent no-op)
-    _VIEWS = frozenset({"function", "normalizer", "parametric", "head"})
+    _VIEWS = frozenset({"function", "normalizer", "parametric", "head", "log_std"})
 
     def __setattr__(self, name: str, value: Any) -> None:
         if name in self._VIEWS:
@@ -363,6 +363,11 @@ class KernelPolicy(TensorDictModule):
     @property
     def parametric(self) -> nn.Module | None:
         return self._head.parametric
+
+    @property
+    def log_std(self) -> nn.Parameter | None:
+        """The Gaussian head's state-independent log standard deviation [A] (None otherwise)."""
+        return getattr(self._head, "log_std", None)
 
     def features(self, observation: Tensor) -> Tensor:
         """The normalised points y where kernels are centred, [..., d]."""

@@ -44,8 +44,10 @@ def options(group):
 @pytest.mark.parametrize("group, option", [(g, o) for g in GROUPS for o in options(g)])
 def test_every_config_composes_and_instantiates(group, option):
     # the online algorithm has no critic baseline: the default critic=kernel is refused with it;
-    # the step rules and directions are tried with the batch algorithm's other defaults
-    extra = {("algorithm", "online"): ["critic=none"], ("env", "gym"): ["env.name=Acrobot-v1"]}
+    # the step rules and directions are tried with the batch algorithm's other defaults; TD3
+    # acts on Box actions (the default paper Mountain Car's are discrete)
+    extra = {("algorithm", "online"): ["critic=none"], ("env", "gym"): ["env.name=Acrobot-v1"],
+             ("algorithm", "td3"): ["env=pendulum"]}  # fmt: skip
     extra = extra.get((group, option), [])
     needs = {("collector", "ray"): "ray", ("logger", "mlflow"): "mlflow"}.get((group, option))
     if needs is not None and importlib.util.find_spec(needs) is None:  # named, before training

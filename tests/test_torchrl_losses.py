@@ -26,6 +26,7 @@ from kernel_rl.objectives import FunctionalReinforceLoss
 from kernel_rl.objectives.score import HeadGeometry
 from kernel_rl.objectives.targets import KernelSoftUpdate
 from kernel_rl.optim import ConstantStep, FunctionalOptimizer, SampleBasis, VanillaDirection
+from kernel_rl.policy import ObservationNormalizer
 
 D, N = 2, 32
 F64 = torch.float64
@@ -235,3 +236,26 @@ def test_a_kernel_target_actor_follows_f_under_kernel_soft_update_and_not_under_
             torch.testing.assert_close(target_values(loss, y), start)
         actor, spec = kernel_actor()
         f = policy_of(actor).function
+
+
+def test_a_kernel_target_actor_takes_the_normaliser_fitted_after_it_was_copied():
+    """A target copied before the first batch holds the unfitted normaliser; KernelSoftUpdate
+    copies the fitted one (``copy_buffers_``, and at each step): the target acts on the
+    observations as its source does."""
+    spec = Bounded(-1.0, 1.0, shape=(1,), dtype=F64)
+    normalizer = ObservationNormalizer(
+        torch.zeros(D), torch.ones(D), to_fit=torch.ones(D, dtype=torch.bool)
+    )
+    actor = make_kernel_actor(spec, D, RBFKernel(0.6), capacity=64, dtype=F64, mean_bound=None,
+                              normalizer=normalizer)  # fmt: skip
+    loss = TD3Loss(actor, qvalue(), action_spec=spec)
+    update = KernelSoftUpdate(loss, tau=0.25)
+    gen = torch.Generator().manual_seed(9)
+    policy_of(actor).normalizer.fit_(3 + 5 * torch.randn(100, D, generator=gen))
+    target = loss.target_actor_network_params
+    key = next(k for k in target.keys(True, True) if k[-1] == "scale" and "normalizer" in k)
+    assert not torch.equal(target.get(key), loss.actor_network_params.get(key))
+    update.copy_buffers_()
+    for k in ("loc", "scale"):
+        k = (*key[:-1], k)
+        torch.testing.assert_close(target.get(k), loss.actor_network_params.get(k))

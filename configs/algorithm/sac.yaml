@@ -1,6 +1,7 @@
 # SAC with a kernel actor (off-policy): every transition in a replay buffer, TorchRL's SACLoss for
 # the twin Q-networks and the temperature, f on landmarks of the replay states moved along the
-# captured functional gradient of SAC's actor objective (kernel_rl/run/learners/sac.py).
+# captured functional gradient of SAC's actor objective (kernel_rl/run/learners/sac.py; the
+# shared part: offpolicy.py).
 # Defaults as rl-zoo3's SAC where it has one; it reads no critic or compression group.
 defaults:
   - direction: vanilla   # (actor_update=functional) the gradient projected onto the landmarks

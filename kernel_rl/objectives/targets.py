@@ -11,7 +11,9 @@ working call: the parameters as ``SoftUpdate`` moves them, and each target funct
 in H: on shared centres (the usual case: a learner whose basis stays put between refreshes) the
 coefficients are interpolated, exactly; otherwise the interpolation is projected by least squares
 in H onto f's centres (``kernel_rl.rkhs.compression.project``), so the target holds f's centres
-from then on.
+from then on. The networks' other buffers (a kernel policy's observation normaliser, fitted on the
+first batch after the target was copied) are copied from the source at every step, and by
+``copy_buffers_`` when asked: a target acts on the observations as its source does.
 """
 
 from __future__ import annotations
@@ -80,17 +82,38 @@ class KernelSoftUpdate(SoftUpdate):
         self, loss_module: LossModule, *, eps: float | None = None, tau: float | None = None
     ):
         self._functions: list[tuple[str, tuple[str, ...], RKHSFunction]] = []
+        #: per source (``<network>_params``), the keys of its other buffers
+        self._buffers: dict[str, list[tuple[str, ...]]] = {}
         for name, _ in loss_module.named_children():
             if name.startswith("target_") and name.endswith("_params"):
                 network = getattr(loss_module, name[len("target_") : -len("_params")], None)
-                if isinstance(network, torch.nn.Module):
-                    for path, function in kernel_functions(network).items():
-                        self._functions.append((name[len("target_") :], path, function))
+                if isinstance(network, torch.nn.Module) and (paths := kernel_functions(network)):
+                    source_name = name[len("target_") :]
+                    for path, function in paths.items():
+                        self._functions.append((source_name, path, function))
+                    leaves = getattr(loss_module, source_name).items(True, True)
+                    keys = [(k if isinstance(k, tuple) else (k,), v) for k, v in leaves]
+                    self._buffers[source_name] = [
+                        k
+                        for k, v in keys
+                        if not v.requires_grad and not any(k[: len(p)] == p for p in paths)
+                    ]
         super().__init__(loss_module, eps=eps, tau=tau)
 
     def step(self) -> None:
         super().step()
+        self.copy_buffers_()
         for source_name, path, function in self._functions:
             source = getattr(self.loss_module, source_name).get(path)
             target = getattr(self.loss_module, f"target_{source_name}").get(path)
             soft_update_function_(target, source, function, 1 - self.eps)
+
+    @torch.no_grad()
+    def copy_buffers_(self) -> None:
+        """Copy the kernel networks' buffers other than their functions' terms (a fitted
+        observation normaliser) from each source into its target."""
+        for source_name, keys in self._buffers.items():
+            source = getattr(self.loss_module, source_name)
+            target = getattr(self.loss_module, f"target_{source_name}")
+            for key in keys:
+                target.get(key).copy_(source.get(key))

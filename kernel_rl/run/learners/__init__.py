@@ -1,7 +1,7 @@
 """Learners: each algorithm behind one interface (``kernel_rl.run.learners.base.Learner``), with
 the parts, config schema, checks and checkpoint state it owns. ``LEARNERS`` maps
-``algorithm.name`` to its class: ``batch`` (§3), ``online`` (Algorithm 1), ``sac`` (an
-off-policy functional actor-critic on a replay buffer)."""
+``algorithm.name`` to its class: ``batch`` (§3), ``online`` (Algorithm 1), ``sac`` and ``td3``
+(off-policy functional actor-critics on a replay buffer, ``OffPolicyLearner``)."""
 
 from kernel_rl.run.learners.base import (
     LEARNERS,
@@ -12,8 +12,10 @@ from kernel_rl.run.learners.base import (
     load_optimizer,
 )
 from kernel_rl.run.learners.batch import BatchConfig, BatchLearner, chronological, episodes_mask
+from kernel_rl.run.learners.offpolicy import OffPolicyConfig, OffPolicyLearner
 from kernel_rl.run.learners.online import OnlineConfig, OnlineLearner
 from kernel_rl.run.learners.sac import SACConfig, SACLearner
+from kernel_rl.run.learners.td3 import TD3Config, TD3Learner
 
 __all__ = [
     "LEARNERS",
@@ -23,10 +25,14 @@ __all__ = [
     "FunctionalLearner",
     "Learner",
     "LearnerConfig",
+    "OffPolicyConfig",
+    "OffPolicyLearner",
     "OnlineConfig",
     "OnlineLearner",
     "SACConfig",
     "SACLearner",
+    "TD3Config",
+    "TD3Learner",
     "chronological",
     "episodes_mask",
     "load_optimizer",

@@ -1,11 +1,16 @@
-"""``algorithm=sac``: SAC with a kernel actor on a replay buffer, end to end through the run.
+"""``algorithm=sac`` and ``algorithm=td3``: a kernel actor on a replay buffer, end to end.
 
-TorchRL's ``SACLoss`` trains the critics and the temperature; the kernel actor moves along the
-functional gradient of SAC's actor objective that a ``FunctionCapture`` records (its gradient is
-checked against finite differences in ``tests/test_torchrl_losses.py``). Here: a tiny run trains
-f, a resumed run ends bit-identical with its replay buffer, the landmark refresh keeps f on the
-replay states, and the configs SAC cannot honour are refused naming the key.
+TorchRL's ``SACLoss`` / ``TD3Loss`` train the critics (and SAC's temperature); the kernel actor
+moves along the functional gradient of the loss's actor objective that a ``FunctionCapture``
+records (both gradients are checked against finite differences in
+``tests/test_torchrl_losses.py``). Here: a tiny run of each trains f, a resumed run ends
+bit-identical with its replay buffer, the landmark refresh keeps f on the replay states, TD3's
+actor and targets step every ``policy_delay``-th step at a fixed exploration noise, and the
+configs either cannot honour are refused naming the key.
 """
+
+import math
+import re
 
 import pytest
 import torch
@@ -13,7 +18,7 @@ import torch
 from kernel_rl import load_policy, policy_of
 from kernel_rl.run.checkpoint import load_checkpoint
 from kernel_rl.run.cli import compose_config
-from kernel_rl.run.learners.sac import TRANSITION
+from kernel_rl.run.learners.offpolicy import TRANSITION
 from kernel_rl.run.loop import fit_normalizers, run
 from kernel_rl.run.parts import build
 from kernel_rl.run.validation import validate
@@ -26,10 +31,52 @@ SMALL = [
 ]  # fmt: skip
 
 
+@pytest.mark.parametrize("algorithm", ["sac", "td3"])
 @pytest.mark.parametrize("update", ["adam", "functional"])
-def test_a_tiny_sac_run_trains_the_kernel_actor(tmp_path, train_cfg, update):
-    run(train_cfg(*SMALL, "algorithm.iterations=3", f"algorithm.actor_update={update}"))
+def test_a_tiny_off_policy_run_trains_the_kernel_actor(tmp_path, train_cfg, update, algorithm):
+    run(train_cfg(*SMALL, "algorithm.iterations=3", f"algorithm.actor_update={update}",
+                  f"algorithm={algorithm}"))  # fmt: skip
     check_trained(tmp_path, auto=True)
+
+
+def test_td3_steps_its_actor_every_policy_delay_th_step_at_a_fixed_noise(tmp_path, train_cfg):
+    """policy_delay=3: f and the targets move on every third step, the critics on every one;
+    the head's log-std is log(exploration_noise) and stays."""
+    cfg = validate(compose_config(["debug=tiny", *SMALL, "algorithm=td3", f"run_dir={tmp_path}",
+                                   "algorithm.policy_delay=3", "algorithm.exploration_noise=0.3"]))  # fmt: skip
+    parts = build(cfg, tmp_path)
+    learner = parts.learner
+    batch = next(parts.batches)
+    parts.collector.shutdown()
+    fit_normalizers(parts, batch)
+    learner.update(batch, 0)  # fills the buffer, refreshes the landmarks, steps
+    policy = policy_of(parts.actor)
+    assert policy.log_std is not None and not policy.log_std.requires_grad
+    torch.testing.assert_close(policy.log_std, torch.full_like(policy.log_std, math.log(0.3)))
+    target = learner.loss.target_qvalue_network_params
+    moved = []
+    for _ in range(6):
+        f_before = learner.function.active_coefficients.clone()
+        target_before = target.clone()
+        learner.gradient_step()
+        learner.updates += 1
+        f_moved = not torch.equal(learner.function.active_coefficients, f_before)
+        target_moved = not (target == target_before).all()
+        assert f_moved == target_moved
+        moved.append(f_moved)
+    start = learner.updates - 6
+    assert moved == [(start + i + 1) % 3 == 0 for i in range(6)]
+    # a target actor acts on the normalised observations as the actor does
+    loss = learner.loss
+    for name in ("loc", "scale"):
+        torch.testing.assert_close(
+            leaf(loss.target_actor_network_params, name), leaf(loss.actor_network_params, name)
+        )
+
+
+def leaf(params, name: str) -> torch.Tensor:
+    """The normaliser's buffer ``name`` in a loss's functional parameters."""
+    return params.get(next(k for k in params.keys(True, True) if k[-2:] == ("normalizer", name)))
 
 
 def test_a_tiny_discrete_sac_run_trains_the_logits(tmp_path, train_cfg):
@@ -53,12 +100,14 @@ def check_trained(tmp_path, auto: bool) -> None:
     assert ckpt["learner"]["counters"]["env_steps"] == 720
 
 
-@pytest.mark.parametrize("memmap", [False, True])
-def test_a_resumed_sac_run_ends_bit_identical(tmp_path, train_cfg, memmap):
-    """The replay buffer, the critics and their targets, the temperature, the landmarks and
-    every optimizer are checkpointed: 2 + 2 iterations equal 4 (a refresh falls in between). A
-    memmap buffer stays in its files: the checkpoint holds its count, not its rows."""
-    small = [*SMALL, f"algorithm.memmap={memmap}", "algorithm.buffer_size=2000"]
+@pytest.mark.parametrize("algorithm, memmap", [("sac", False), ("sac", True), ("td3", False)])
+def test_a_resumed_off_policy_run_ends_bit_identical(tmp_path, train_cfg, algorithm, memmap):
+    """The replay buffer, the critics and their targets (TD3: the target actor's f too), the
+    temperature, the landmarks and every optimizer are checkpointed: 2 + 2 iterations equal 4
+    (a refresh falls in between). A memmap buffer stays in its files: the checkpoint holds its
+    count, not its rows."""
+    small = [*SMALL, f"algorithm.memmap={memmap}", "algorithm.buffer_size=2000",
+             f"algorithm={algorithm}"]  # fmt: skip
     run(train_cfg(*small, "algorithm.iterations=4", run="full"))
     run(train_cfg(*small, "algorithm.iterations=2", run="half"))
     run(train_cfg(*small, "algorithm.iterations=4", f"resume={tmp_path / 'half'}", run="resumed"))
@@ -69,6 +118,8 @@ def test_a_resumed_sac_run_ends_bit_identical(tmp_path, train_cfg, memmap):
         torch.testing.assert_close(resumed["policy"]["state_dict"][k], v, atol=0, rtol=0, msg=k)
     for k, v in full["learner"]["loss"].items():  # critics, targets, log-alpha
         torch.testing.assert_close(resumed["learner"]["loss"][k], v, atol=0, rtol=0, msg=k)
+    if algorithm == "td3":
+        assert any(k.startswith("target_actor_network_params") for k in full["learner"]["loss"])
     assert full["learner"]["counters"] == resumed["learner"]["counters"]
     keys = ("train/loss_qvalue", "train/loss_actor", "train/alpha")
     assert [[h.get(k) for k in keys] for h in full["state"].history] == [
@@ -126,3 +177,21 @@ def test_what_sac_cannot_honour_is_refused_naming_the_key(overrides, key):
     )
     with pytest.raises(ValueError, match=key):
         validate(compose_config([*base, *overrides]))
+
+
+@pytest.mark.parametrize(
+    "overrides, key",
+    [
+        (["env=cartpole"], "algorithm=td3 on env.name=CartPole-v1's discrete actions"),
+        (["policy.head=softmax"], "policy.head=softmax with algorithm=td3"),
+        (["policy.init_log_std=-1"], "policy.init_log_std=-1.0 with algorithm=td3"),
+        (["algorithm.policy_delay=0"], "algorithm.policy_delay"),
+        (["algorithm.exploration_noise=0"], "algorithm.exploration_noise"),
+        (["algorithm.noise_clip=-1"], "algorithm.noise_clip"),
+        (["critic=kernel"], "critic=kernel with algorithm=td3"),
+    ],
+)
+def test_what_td3_cannot_honour_is_refused_naming_the_key(overrides, key):
+    base = [o for o in SMALL if not (overrides[0].startswith("env=") and o.startswith("env="))]
+    with pytest.raises(ValueError, match=re.escape(key)):
+        validate(compose_config([*base, "algorithm=td3", *overrides]))

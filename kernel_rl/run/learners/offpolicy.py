@@ -1,0 +1,385 @@
+"""The off-policy functional actor-critics: a kernel actor learning from a replay store.
+
+Every collected transition goes into a TorchRL ``ReplayBuffer`` (``LazyTensorStorage``, or
+``LazyMemmapStorage`` under the run directory with ``algorithm.memmap``); from
+``learning_starts`` on, each env step buys ``utd`` gradient steps on ``batch_size`` transitions
+drawn from it. The critic side is one of TorchRL's own losses, not rewritten (``SACLoss`` /
+``DiscreteSACLoss`` for ``algorithm=sac``, ``TD3Loss`` for ``algorithm=td3``: twin MLP
+Q-networks with target copies moved by ``KernelSoftUpdate``). The actor is the kernel policy's
+f: the loss's actor objective L depends on f only through its values f(s_i) at the batch's
+states, so its functional gradient is sum_i dL/df(s_i) k(s_i, .), which a ``FunctionCapture``
+around the loss records (``kernel_rl.gradient``). f lives on a basis of ``basis_size``
+landmarks, drawn from the replay states by k-means++ seeding and redrawn every
+``refresh_every`` env steps (f projected onto the new ones by least squares in H); each actor
+step moves f's coefficients on them:
+
+- ``actor_update=adam``: Adam on the coefficients, whose gradient is the functional gradient's
+  Euclidean coordinates dL/da_b = sum_i dL/df(s_i) k(s_i, c_b) (a per-coefficient preconditioner);
+- ``actor_update=functional``: the ``FunctionalOptimizer``'s step (``algorithm.direction``,
+  ``algorithm.step``: by default the gradient projected in H onto the landmarks, its length capped
+  by the KL of the Gaussian mean in closed form), the basis Gram factored once per refresh.
+
+Any parametric part of the policy (and SAC's log-std) is an ordinary parameter with its own Adam.
+A checkpoint holds the replay buffer, the critics, their targets, the loss's other state, the
+landmarks (f's centres) and every optimizer, so a resumed run ends bit-identical to an
+uninterrupted one. ``OffPolicyLearner`` is the shared part; a subclass builds its loss
+(``make_loss``) and takes its gradient step (``gradient_step``).
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, TensorSpec
+from torchrl.envs import EnvBase
+from torchrl.modules import MLP, ProbabilisticActor
+from torchrl.objectives import LossModule
+
+from kernel_rl.envs import EnvShape
+from kernel_rl.gradient import FunctionalGradient, FunctionCapture
+from kernel_rl.objectives.targets import KernelSoftUpdate
+from kernel_rl.optim.bases import kmeans_plus_plus
+from kernel_rl.policy import policy_of
+from kernel_rl.rkhs.compression import project
+from kernel_rl.rkhs.design import Design
+from kernel_rl.run.learners.base import FunctionalConfig, FunctionalLearner, load_optimizer
+from kernel_rl.run.nodes import choices
+
+__all__ = ["LANDMARK_POOL", "TRANSITION", "OffPolicyConfig", "OffPolicyLearner"]
+
+#: the transition keys the replay buffer stores
+TRANSITION = (
+    "observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
+    ("next", "terminated"),
+)  # fmt: skip
+#: replay states k-means++ draws the landmarks from (a uniform sample of the buffer)
+LANDMARK_POOL = 20_000
+
+
+def _vanilla() -> dict[str, Any]:
+    return {"_target_": "kernel_rl.optim.VanillaDirection", "eps": 1e-6}
+
+
+def _kl() -> dict[str, Any]:
+    return {"_target_": "kernel_rl.optim.KLStep", "max_kl": 0.01, "line_search_steps": 0}
+
+
+@dataclass
+class OffPolicyConfig(FunctionalConfig):
+    """The keys every off-policy learner has: ``buffer_size`` transitions kept (``memmap``: on
+    disk under the run directory); ``learning_starts`` env steps before the first gradient
+    step; ``batch_size`` transitions per step; ``utd`` gradient steps per env step; ``tau`` the
+    target networks' soft-update rate; ``lr`` the critics' (and the policy's parameters') Adam
+    rate; ``hidden`` the Q-networks' widths; ``actor_update`` (adam | functional) and
+    ``actor_lr`` the kernel actor's step; ``refresh_every`` env steps between landmark draws
+    (``basis_size`` landmarks)."""
+
+    iterations: int = 100
+    gamma: float = 0.99
+    direction: Any = field(default_factory=_vanilla)
+    step: Any = field(default_factory=_kl)
+    basis: str = "landmarks"
+    basis_size: int = 256
+    buffer_size: int = 1_000_000
+    memmap: bool = False
+    learning_starts: int = 100
+    batch_size: int = 256
+    utd: float = 1.0
+    tau: float = 0.005
+    lr: float = 3e-4
+    hidden: list[int] = field(default_factory=lambda: [256, 256])
+    actor_update: str = "adam"
+    actor_lr: float = 3e-3
+    refresh_every: int = 5000
+
+
+class OffPolicyLearner(FunctionalLearner):
+    """A kernel actor on a landmark basis trained from a replay buffer by a TorchRL actor-critic
+    loss (see the module docstring). A subclass sets ``name`` and ``Config``, builds its loss
+    (``make_loss``), may add optimizers (``extra_optimizers``), and takes one gradient step
+    (``gradient_step``, with ``backpropagate`` and ``actor_step`` to hand)."""
+
+    Config = OffPolicyConfig
+    uses = ()  # its critics are its own (algorithm.hidden); no compression: f stays on landmarks
+    ranges = {
+        **FunctionalLearner.ranges,
+        "buffer_size": (0, 1e9, False, True),
+        "learning_starts": (0, 1e9, True, True),
+        "batch_size": (0, 1e6, False, True),
+        "utd": (0, 1000, False, True),
+        "tau": (0, 1, False, True),
+        "lr": (0, 1, False, True),
+        "actor_lr": (0, 1e3, False, True),
+        "refresh_every": (0, 1e9, False, True),
+    }
+    normalize = "auto"  # lengthscales in units of the visited spread where no box is declared
+    provides = frozenset({"outputs", "f_values", "scale"})
+
+    def __init__(self, cfg: DictConfig, actor: ProbabilisticActor, env: EnvBase, run_dir: Path):
+        super().__init__(cfg, actor, env, run_dir)
+        a = cfg.algorithm
+        self.function = policy_of(actor).function
+        spec = env.action_spec[(0,) * env.batch_dims] if env.batch_dims else env.action_spec
+        d = int(env.observation_spec["observation"].shape[-1])
+        self.loss: LossModule = self.make_loss(actor, spec, d)
+        self.loss.make_value_estimator(gamma=a.gamma)
+        self.target = KernelSoftUpdate(self.loss, tau=a.tau)
+        self.optimizers: dict[str, torch.optim.Optimizer] = {
+            "critic": torch.optim.Adam(self.loss.qvalue_network_params.parameters(), lr=a.lr),
+            **self.extra_optimizers(),
+        }
+        if params := [p for p in actor.parameters() if p.requires_grad]:
+            self.optimizers["actor"] = torch.optim.Adam(params, lr=a.lr)
+        #: Adam on f's coefficients over the current landmarks (``actor_update=adam``)
+        self.coefficients: nn.Parameter | None = None
+        self.coefficient_optimizer: torch.optim.Optimizer | None = None
+        storage_cls = LazyMemmapStorage if a.memmap else LazyTensorStorage
+        kwargs = {"scratch_dir": str(run_dir / "replay")} if a.memmap else {}
+        self.buffer = ReplayBuffer(
+            storage=storage_cls(int(a.buffer_size), device=cfg.device, **kwargs),
+            batch_size=int(a.batch_size),
+        )
+        self.env_steps, self.updates, self.refreshed_at, self.carry = 0, 0, -1, 0.0
+
+    def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> LossModule:
+        """The TorchRL loss of ``actor`` (action spec ``spec``, d-dimensional observations)."""
+        raise NotImplementedError
+
+    def extra_optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        """The loss's optimizers besides the critics' (SAC: the temperature's), by name."""
+        return {}
+
+    def mlp(self, inputs: int, outputs: int) -> MLP:
+        """A Q-network of ``algorithm.hidden`` ReLU layers."""
+        return MLP(
+            in_features=inputs, out_features=outputs, num_cells=list(self.cfg.algorithm.hidden),
+            activation_class=nn.ReLU,
+        )  # fmt: skip
+
+    @classmethod
+    def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
+        super().check(cfg, shape)
+        a = cfg.algorithm
+        choices("algorithm.actor_update", a.actor_update, ("adam", "functional"))
+        choices("algorithm.basis", a.basis, ("landmarks",))
+        if a.batch_size > a.buffer_size:
+            raise ValueError(
+                f"algorithm.batch_size={a.batch_size} exceeds algorithm.buffer_size={a.buffer_size}"
+            )
+        total = a.iterations * cls.frames_per_batch(cfg)
+        if a.memmap and a.buffer_size < total:
+            raise ValueError(
+                f"algorithm.memmap with algorithm.buffer_size={a.buffer_size} below the run's "
+                f"{total} env steps: a memmap buffer is resumed from its files as they are, "
+                "which is exact only while it never wraps; raise algorithm.buffer_size"
+            )
+
+    @classmethod
+    def _check_sizes(cls, cfg: DictConfig, d: int, basis: Any) -> None:
+        """f holds its landmarks only: ``policy.capacity`` must hold ``basis_size`` of them."""
+        if cfg.policy.capacity < cfg.algorithm.basis_size:
+            raise ValueError(
+                f"policy.capacity={cfg.policy.capacity} is below algorithm.basis_size="
+                f"{cfg.algorithm.basis_size}: f holds one kernel per landmark"
+            )
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        adam = None
+        if self.coefficient_optimizer is not None:
+            assert self.coefficients is not None
+            adam = {"value": self.coefficients.detach().clone(),
+                    "optimizer": self.coefficient_optimizer.state_dict()}  # fmt: skip
+        return {
+            **super().state_dict(),
+            "loss": self._loss_state(),
+            "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
+            "coefficients": adam,
+            "target": self.target.state_dict(),
+            "buffer": self._buffer_state(),
+            "counters": {
+                "env_steps": self.env_steps,
+                "updates": self.updates,
+                "refreshed_at": self.refreshed_at,
+                "carry": self.carry,
+            },  # fmt: skip
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.loss.load_state_dict(state["loss"], strict=False)  # the actor's is the policy's
+        for name, opt in self.optimizers.items():
+            load_optimizer(opt, state["optimizers"][name])
+        self.target.load_state_dict(state["target"])
+        self._load_buffer(state["buffer"])
+        counters = state["counters"]
+        self.env_steps, self.updates = int(counters["env_steps"]), int(counters["updates"])
+        self.refreshed_at, self.carry = int(counters["refreshed_at"]), float(counters["carry"])
+        if state["coefficients"] is not None:
+            self._new_coefficient_optimizer()
+            assert self.coefficients is not None and self.coefficient_optimizer is not None
+            with torch.no_grad():
+                self.coefficients.copy_(state["coefficients"]["value"])
+            load_optimizer(self.coefficient_optimizer, state["coefficients"]["optimizer"])
+
+    def _loss_state(self) -> dict[str, torch.Tensor]:
+        """The loss's own state: the critics, their targets and the temperature (the actor's
+        parameters are the policy's, saved with it; loaded into the loss they would stop
+        sharing its storage)."""
+        return {
+            k: v.detach().clone()
+            for k, v in self.loss.state_dict().items()
+            if not k.startswith("actor_network_params")
+        }
+
+    def _buffer_state(self) -> dict[str, Any]:
+        """The replay buffer's filled rows (a memmap buffer's stay in their files under the run
+        directory: only their count is saved), its writer's cursor and its sampler's state."""
+        storage, n = self.buffer.storage, len(self.buffer)
+        memmap = self.cfg.algorithm.memmap
+        rows = None if memmap or n == 0 else storage[:n].clone()
+        return {"rows": rows, "len": n, "dir": storage.scratch_dir if memmap else None,
+                "writer": self.buffer._writer.state_dict(),
+                "sampler": self.buffer._sampler.state_dict()}  # fmt: skip
+
+    def _load_buffer(self, state: Mapping[str, Any]) -> None:
+        """Refill the replay buffer from ``_buffer_state``'s output: the saved rows, or a memmap
+        buffer's files reopened where they are (nothing read into memory)."""
+        storage, n = self.buffer.storage, int(state["len"])
+        if n:
+            if self.cfg.algorithm.memmap:  # the files of the run resumed, copied if elsewhere
+                saved, own = Path(state["dir"]), Path(storage.scratch_dir)
+                if saved.resolve() != own.resolve():
+                    shutil.copytree(saved, own, dirs_exist_ok=True)
+                storage._storage = TensorDict.load_memmap(own)
+                storage.initialized = True
+            else:
+                rows = state["rows"]
+                storage._init(rows[0])  # the full capacity, the rows' structure
+                storage._storage[:n] = rows
+            storage._len = n
+        self.buffer._writer.load_state_dict(state["writer"])
+        self.buffer._sampler.load_state_dict(state["sampler"])
+
+    # ---------------------------------------------------------------- landmarks
+    def _new_coefficient_optimizer(self) -> None:
+        """Adam on f's live coefficients (a fresh state: the landmarks changed)."""
+        if self.cfg.algorithm.actor_update != "adam":
+            return
+        self.coefficients = nn.Parameter(self.function.active_coefficients.detach().clone())
+        self.coefficient_optimizer = torch.optim.Adam(
+            [self.coefficients], lr=self.cfg.algorithm.actor_lr
+        )
+
+    @torch.no_grad()
+    def refresh(self) -> dict[str, float]:
+        """Draw ``basis_size`` landmarks from the replay states (k-means++ seeding on a uniform
+        sample of at most ``LANDMARK_POOL``), project f onto them (least squares in H) and
+        restart the coefficients' optimiser; returns the projection's relative residual in H."""
+        policy = policy_of(self.actor)
+        storage = self.buffer.storage
+        n = len(self.buffer)
+        generator = self.optimizer.generator
+        pick = torch.randperm(n, generator=generator)[:LANDMARK_POOL].to(self.cfg.device)
+        states = storage[pick]["observation"]
+        z = policy.features(states.to(self.function.centres.dtype)).double()
+        landmarks = kmeans_plus_plus(z.unique(dim=0), self.cfg.algorithm.basis_size, generator)
+        f = self.function
+        residual = 0.0
+        if f.num_kernels:
+            projected = project(
+                f.kernel, f.active_centres.double(), f.active_coefficients.double(), landmarks
+            )
+            coefficients, residual = projected.coefficients, projected.relative_residual
+        else:
+            coefficients = torch.zeros(landmarks.shape[0], f.output_dim, dtype=torch.float64)
+        f.assign_(landmarks, coefficients.to(landmarks.device))
+        self.refreshed_at = self.env_steps
+        self._new_coefficient_optimizer()
+        self.target.copy_buffers_()  # a target actor's normaliser as the actor's (fitted by now)
+        return {"train/landmarks": float(landmarks.shape[0]), "train/refresh_residual": residual}
+
+    # ----------------------------------------------------------------- update
+    def update(self, batch: TensorDictBase, iteration: int) -> dict[str, Any]:
+        a = self.cfg.algorithm
+        flat = batch.reshape(-1)
+        # in the networks' float32 (a MuJoCo env observes in float64)
+        rows = flat.select(*TRANSITION).apply(lambda x: x.float() if x.is_floating_point() else x)
+        assert rows is not None
+        self.buffer.extend(rows.to(self.cfg.device))
+        self.env_steps += flat.numel()
+        done = batch["next", "done"].reshape(batch.shape)
+        reward = batch["next", "reward"].reshape(batch.shape)
+        ended = done.flip(1).long().cumsum(1).flip(1) > 0  # steps of episodes that ended here
+        episodes = int(done.sum())
+        metrics: dict[str, Any] = {
+            "train/return_mean": float(torch.where(ended, reward, 0).sum() / max(1, episodes)),
+            "train/episodes": episodes,
+            "train/buffer": len(self.buffer),
+        }
+        if self.env_steps < max(a.learning_starts, a.batch_size):
+            return metrics
+        if self.refreshed_at < 0 or self.env_steps - self.refreshed_at >= a.refresh_every:
+            metrics.update(self.refresh())
+        steps = self.carry + a.utd * min(flat.numel(), self.env_steps - a.learning_starts)
+        n, self.carry = int(steps), steps - int(steps)
+        sums: dict[str, list[float]] = {}
+        for _ in range(n):
+            for key, value in self.gradient_step().items():
+                sums.setdefault(key, []).append(value)
+            self.updates += 1
+        metrics.update({f"train/{k}": sum(v) / len(v) for k, v in sums.items()})
+        metrics["train/updates"] = self.updates
+        return metrics
+
+    def gradient_step(self) -> dict[str, float]:
+        """One gradient step on a batch drawn from the buffer; returns its figures (each
+        averaged over the steps of an update that report it)."""
+        raise NotImplementedError
+
+    def backpropagate(
+        self, losses: Callable[[], Mapping[str, torch.Tensor]], keys: tuple[str, ...]
+    ) -> tuple[Mapping[str, torch.Tensor], FunctionCapture]:
+        """Zero every optimizer's gradients, backpropagate the sum of ``losses()``'s ``keys``
+        (in that order) inside a ``FunctionCapture`` of f and step every optimizer (a parameter
+        the losses do not reach has no gradient and stays); returns ``losses()``'s output and
+        the capture (whose ``gradient()`` is the actor objective's functional gradient when
+        the losses evaluated the actor with grad)."""
+        for opt in self.optimizers.values():
+            opt.zero_grad()
+        with FunctionCapture(self.function) as capture:
+            out = losses()
+            total = out[keys[0]]
+            for key in keys[1:]:
+                total = total + out[key]
+            total.backward()
+        for opt in self.optimizers.values():
+            opt.step()
+        return out, capture
+
+    def actor_step(self, gradient: FunctionalGradient) -> dict[str, float]:
+        """Move f's coefficients on the landmarks along ``gradient`` (of -L)."""
+        f = self.function
+        if self.coefficient_optimizer is None:  # the functional step, on the landmarks
+            design = Design(f.kernel, gradient.centres.to(f.centres.dtype), f.active_centres)
+            stats = self.optimizer.step(gradient, design)
+            return {"eta": stats["eta"], "kl": stats.get("kl", math.nan)}
+        assert self.coefficients is not None
+        phi = f.kernel.gram(gradient.centres.to(f.centres.dtype), f.active_centres)  # [N, B]
+        self.coefficient_optimizer.zero_grad()
+        self.coefficients.grad = -(phi.T @ gradient.coefficients.to(phi.dtype)).to(
+            self.coefficients.dtype
+        )  # dL/da = -Phi^T g
+        self.coefficient_optimizer.step()
+        with torch.no_grad():
+            f.coefficients[: f.num_kernels] = self.coefficients.to(f.coefficients.dtype)
+        return {}

@@ -1,0 +1,123 @@
+"""``algorithm=td3``: TD3 with a kernel actor, a deterministic off-policy functional actor-critic.
+
+The replay buffer, the landmarks and the actor's step are ``OffPolicyLearner``'s
+(``kernel_rl.run.learners.offpolicy``). The loss is TorchRL's own ``TD3Loss``: twin MLP
+Q-networks fitted to r + gamma min_j Q'_j(s', clip(mu'(s') + clip(eps, +-noise_clip), box)),
+eps ~ N(0, policy_noise^2) (the target actor mu' and the target critics Q'_j follow by
+``KernelSoftUpdate``), and the actor objective at the replay states s_i
+
+    L(f) = -mean_i Q_1(s_i, mu_f(s_i)),   mu_f(s) = the Gaussian head's mode, tanh-squashed f(s)
+
+which depends on f only through f(s_i). The critics step at every gradient step; f (along the
+captured functional gradient of L), any parametric part, and the targets every
+``policy_delay``-th. The actor explores as TD3's does, with Gaussian noise around its mode: the
+Gaussian head's log-std is held at log(``exploration_noise``) (pre-tanh), never trained.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+from torchrl.data import TensorSpec
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import ProbabilisticActor, ValueOperator
+from torchrl.objectives import LossModule, TD3Loss
+
+from kernel_rl.envs import EnvShape
+from kernel_rl.policy import policy_of
+from kernel_rl.run.learners.offpolicy import OffPolicyConfig, OffPolicyLearner
+
+__all__ = ["TD3Config", "TD3Learner"]
+
+
+@dataclass
+class TD3Config(OffPolicyConfig):
+    """``algorithm=td3`` (defaults as Stable-Baselines3's TD3): ``OffPolicyConfig``'s keys, and
+    ``policy_noise`` / ``noise_clip`` the target policy smoothing's (in the action's units, as
+    TorchRL's ``TD3Loss`` adds them), ``policy_delay`` critic steps per actor step,
+    ``exploration_noise`` the pre-tanh standard deviation the actor explores with."""
+
+    name: str = "td3"
+    lr: float = 1e-3
+    hidden: list[int] = field(default_factory=lambda: [400, 300])
+    policy_noise: float = 0.2
+    noise_clip: float = 0.5
+    policy_delay: int = 2
+    exploration_noise: float = 0.1
+
+
+class TD3Learner(OffPolicyLearner):
+    """TD3 with a kernel actor on a landmark basis (see the module docstring)."""
+
+    name = "td3"
+    Config = TD3Config
+    ranges = {
+        **OffPolicyLearner.ranges,
+        "policy_noise": (0, 1e6, True, True),
+        "noise_clip": (0, 1e6, True, True),
+        "policy_delay": (0, 1e6, False, True),
+        "exploration_noise": (0, 1e3, False, True),
+    }
+    gradient_producer = "FunctionCapture around TD3Loss"
+
+    def __init__(self, cfg: DictConfig, actor: ProbabilisticActor, env: EnvBase, run_dir: Path):
+        log_std = policy_of(actor).log_std
+        assert log_std is not None  # check(): Box actions, the Gaussian head
+        with torch.no_grad():
+            log_std.fill_(math.log(cfg.algorithm.exploration_noise))
+        log_std.requires_grad_(False)  # TD3 explores at a fixed noise
+        super().__init__(cfg, actor, env, run_dir)
+
+    def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> LossModule:
+        a = self.cfg.algorithm
+        qvalue = ValueOperator(self.mlp(d + int(spec.shape[-1]), 1),
+                               in_keys=["observation", "action"]).to(self.cfg.device)  # fmt: skip
+        return TD3Loss(actor, qvalue, action_spec=spec, num_qvalue_nets=2, loss_function="l2",
+                       policy_noise=a.policy_noise, noise_clip=a.noise_clip)  # fmt: skip
+
+    @classmethod
+    def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
+        super().check(cfg, shape)
+        if shape.discrete:
+            raise ValueError(
+                f"algorithm=td3 on env.name={cfg.env.name}'s discrete actions: TD3's actor is "
+                "deterministic on a Box; use algorithm=sac (DiscreteSACLoss) for discrete ones"
+            )
+        if cfg.policy.head not in ("auto", "gaussian"):
+            raise ValueError(
+                f"policy.head={cfg.policy.head} with algorithm=td3: its actor is the Gaussian "
+                "head's mode (policy.head=auto picks it)"
+            )
+        if cfg.policy.init_log_std != 0.0:
+            raise ValueError(
+                f"policy.init_log_std={cfg.policy.init_log_std} with algorithm=td3: TD3 explores "
+                "at the fixed algorithm.exploration_noise (its log is the head's log-std); set "
+                "that instead"
+            )
+
+    def gradient_step(self) -> dict[str, float]:
+        """One TD3 step: the critics by their Adam; every ``policy_delay``-th step also f along
+        the captured functional gradient of the actor objective (and any parametric part by
+        its Adam), then the targets' soft update. The actor acts by its mode throughout."""
+        sample = self.buffer.sample()
+        delayed = (self.updates + 1) % self.cfg.algorithm.policy_delay == 0
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            if not delayed:
+                out, _ = self.backpropagate(
+                    lambda: {"loss_qvalue": self.loss.value_loss(sample)[0]}, ("loss_qvalue",)
+                )
+                return {"loss_qvalue": float(out["loss_qvalue"].detach())}
+            out, capture = self.backpropagate(
+                lambda: self.loss(sample), ("loss_actor", "loss_qvalue")
+            )
+        gradient = capture.gradient()
+        self.last_gradient = gradient
+        stats = self.actor_step(gradient)
+        self.target.step()
+        figures = ("loss_actor", "loss_qvalue")
+        return {**{k: float(out[k].detach()) for k in figures}, **stats}
