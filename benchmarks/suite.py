@@ -14,7 +14,8 @@ Learners:
 - ``kernel_rl_tuned``: a per-task config where the repo has one (the paper's Mountain Car:
   ``experiment=mountain_car_paper``, whose settings were chosen on seeds 0-9;
   MountainCarContinuous-v0: the exploration bonus, chosen on seeds 0-4);
-- ``kernel_rl_sac`` for continuous actions: the off-policy learner (``algorithm=sac``, one env
+- ``kernel_rl_sac``: the off-policy learner (``algorithm=sac``; discrete actions through
+  ``DiscreteSACLoss``), and ``kernel_rl_td3`` for continuous actions (``algorithm=td3``), one env
   copy as SB3's SAC; to at most 50k env steps like SAC: a gradient step per env step), with
   ``--overrides`` on top for an ablation on training seeds (``--seeds 0,1,2 --out <its own>``);
 - ``ppo``, and ``sac`` for continuous actions (to at most 50k env steps: ``MAX_BUDGET``):
@@ -75,7 +76,7 @@ BUDGETS = (20_000, 50_000, 150_000)
 CURVE_POINTS = 15
 #: the largest budget of a learner whose per-step cost makes the tasks' largest impractical: SAC
 #: takes a gradient step per env step (the report's run table gives its wall seconds)
-MAX_BUDGET = {"sac": 50_000, "kernel_rl_sac": 50_000}
+MAX_BUDGET = {"sac": 50_000, "kernel_rl_sac": 50_000, "kernel_rl_td3": 50_000}
 
 
 @dataclass(frozen=True)
@@ -162,25 +163,28 @@ TUNED = {
     "paper Mountain Car": ["experiment=mountain_car_paper"],
     "MountainCarContinuous-v0": ["exploration=density", "exploration.scale=1.0"],
 }
-#: kernel_rl's off-policy learner (``algorithm=sac``), one env copy as SB3's SAC has
-SAC = ["algorithm=sac", "env.batch_size=1"]
-LEARNERS = ("kernel_rl", "kernel_rl_tuned", "kernel_rl_sac", "ppo", "sac")
-OURS = ("kernel_rl", "kernel_rl_tuned", "kernel_rl_sac")
+#: kernel_rl's off-policy learners, one env copy as SB3's SAC has
+OFF_POLICY = {
+    "kernel_rl_sac": ["algorithm=sac", "env.batch_size=1"],
+    "kernel_rl_td3": ["algorithm=td3", "env.batch_size=1"],
+}
+LEARNERS = ("kernel_rl", "kernel_rl_tuned", "kernel_rl_sac", "kernel_rl_td3", "ppo", "sac")
+OURS = ("kernel_rl", "kernel_rl_tuned", "kernel_rl_sac", "kernel_rl_td3")
 PEERS = ("ppo", "sac")
 
 
 def learners_for(name: str, task: Task) -> list[str]:
     """The learners that run on a task."""
-    out = ["kernel_rl"] + (["kernel_rl_tuned"] if name in TUNED else [])
-    return out + (["kernel_rl_sac", "ppo", "sac"] if task.continuous else ["ppo"])
+    out = ["kernel_rl"] + (["kernel_rl_tuned"] if name in TUNED else []) + ["kernel_rl_sac"]
+    return out + (["kernel_rl_td3", "ppo", "sac"] if task.continuous else ["ppo"])
 
 
 def kernel_overrides(learner: str, task: str, extra: Sequence[str] = ()) -> list[str]:
     """The overrides of one of kernel_rl's learners on a task (``extra``: an ablation's, for
-    ``kernel_rl_sac``)."""
+    the off-policy learners)."""
     if learner == "kernel_rl_tuned":
         return list(TUNED[task])
-    return [*SAC, *extra] if learner == "kernel_rl_sac" else []
+    return [*OFF_POLICY[learner], *extra] if learner in OFF_POLICY else []
 
 
 # ---------------------------------------------------------------- the one evaluation loop
@@ -631,8 +635,8 @@ def main(argv: list[str] | None = None) -> None:
                         "reports/suite_quick with --quick)")  # fmt: skip
     parser.add_argument("--report-only", action="store_true")
     parser.add_argument("--overrides", default="",
-                        help="space-separated overrides of kernel_rl_sac's runs (an ablation: "
-                        "use its own --out)")  # fmt: skip
+                        help="space-separated overrides of the off-policy learners' runs (an "
+                        "ablation: use its own --out)")  # fmt: skip
     parser.add_argument("--rerun-stale", action="store_true",
                         help="also re-run the selected runs measured at another commit")  # fmt: skip
     args = parser.parse_args(argv)
@@ -672,7 +676,7 @@ def main(argv: list[str] | None = None) -> None:
         extra = args.overrides.split()
         jobs = [{"task": n, "learner": l, "seed": s,
                  "budget": min(budget_of[n], MAX_BUDGET.get(l, budget_of[n])),
-                 **({"overrides": extra} if extra and l == "kernel_rl_sac" else {})}
+                 **({"overrides": extra} if extra and l in OFF_POLICY else {})}
                 for n in names for l in learners_for(n, known[n]) if l in wanted
                 for s in seeds]  # fmt: skip
         todo = [j for j in jobs if stale(data["runs"].get(key(j)), j, commit, args.rerun_stale)]
@@ -704,9 +708,10 @@ def main(argv: list[str] | None = None) -> None:
                     f"{record['env_steps']} steps, {record['train_wall_s']:.0f} s",
                     flush=True,
                 )
-    data = load_store(store)
-    runs = {k: r for k, r in data["runs"].items() if r["task"] in names and r["seed"] in seeds}
-    report(runs, {"seeds": seeds, "invocations": data.get("invocations", [])}, out)
+    data = load_store(store)  # the report covers every stored run, not only this invocation's
+    runs = data["runs"]
+    all_seeds = sorted({r["seed"] for r in runs.values()})
+    report(runs, {"seeds": all_seeds, "invocations": data.get("invocations", [])}, out)
     print(f"wrote {out / 'suite.md'} ({(time.perf_counter() - t0) / 60:.1f} min)")
     if failed:
         sys.exit(f"{len(failed)} runs failed: {', '.join(failed)}")

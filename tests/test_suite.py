@@ -294,6 +294,22 @@ def test_the_sweep_report_says_when_each_run_first_came_near_the_optimum(tmp_pat
     assert f"Best: {names[0]}" in text
 
 
+def test_the_report_covers_every_stored_run_whatever_the_invocation_selects(tmp_path):
+    """An invocation with --seeds and --tasks runs those alone, but its report is drawn from the
+    whole store: every task, every seed."""
+    runs = {}
+    for name in ("Pendulum-v1", "CartPole-v1"):
+        for seed in (100, 101):
+            record = _record(name, "kernel_rl", seed, [[0, [0.0]], [20_000, [seed]]], 20_000)
+            runs[suite.key(record)] = {**record, "host": "h", "commit": "c"}
+    (tmp_path / "suite.json").write_text(json.dumps({"runs": runs, "invocations": []}))
+    suite.main(["--report-only", "--seeds", "101", "--tasks", "Pendulum-v1",
+                "--out", str(tmp_path)])  # fmt: skip
+    text = (tmp_path / "suite.md").read_text()
+    assert "| Pendulum-v1 | 100.5 " in text and "| CartPole-v1 | 100.5 " in text
+    assert text.count("n=2") == 2 and "Training seeds 100, 101" in text
+
+
 def test_suites_sharing_a_store_merge_and_stale_runs_rerun(tmp_path):
     """Two writers of one store (each holding an old copy) keep both runs; a run measured at
     another commit, or before runs recorded theirs, is stale only with --rerun-stale; a smaller
