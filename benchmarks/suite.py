@@ -519,6 +519,7 @@ def report(records: dict[str, dict], meta: dict, out: Path) -> None:
                 )
     lines += ["", "Curves: " + ", ".join(f"[{n}]({png_name(n)})" for n in names), ""]
     lines += lever_tables(out / "levers")
+    lines += ablation_tables(out / ABLATION)
     (out / "suite.md").write_text("\n".join(lines))
     for n in names:
         plot_task(n, [r for r in records.values() if r["task"] == n], out / png_name(n))
@@ -540,6 +541,46 @@ def lever_tables(levers: Path) -> list[str]:
         head, *body = f.read_text().strip().splitlines()
         lines += [f"### {head.lstrip('#').strip()}", *body, ""]
     return lines
+
+
+#: the off-policy learners' ablation: one store per variant, ``<out>/ABLATION/<variant>/``
+ABLATION = "sac_ablation"
+
+
+def ablation_tables(folder: Path) -> list[str]:
+    """The off-policy learners' ablation on training seeds: each variant's store
+    (``--out reports/sac_ablation/<variant>``, its learner and ``--overrides``), one row per
+    variant, task and budget, the cells as the suite's own."""
+    stores = sorted(folder.glob("*/suite.json"))
+    if not stores:
+        return []
+    lines = [
+        "## The off-policy learners' ablation on training seeds", "",
+        "Each variant trains on training seeds (disjoint from this suite's) with one change from "
+        "the defaults, by `python -m benchmarks.suite --learners <learner> --tasks <task> --seeds "
+        f"0,1,2 --budget 20000 --jobs 1 --overrides '<overrides>' --out reports/{ABLATION}/"
+        "<variant>`; a choice becomes a default only where it helps there.", "",
+        "| variant | learner | overrides | task | env steps | IQM [95%] (mean, n) | seeds | "
+        "s per 1k env steps (median) | code |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for store in stores:
+        runs = load_store(store)["runs"]
+        names = [n for n in tasks() if any(r["task"] == n for r in runs.values())]
+        table = cells(runs, names)
+        for n in names:
+            for budget, row in sorted(table[n].items()):
+                for learner, cell in row.items():
+                    rs = [r for r in runs.values() if r["task"] == n and r["learner"] == learner]
+                    overrides = "; ".join(sorted({" ".join(r.get("overrides", [])) for r in rs}))
+                    lines.append(
+                        f"| {store.parent.name} | {learner} | {overrides or 'defaults'} | {n} | "
+                        f"{budget:,} | {_fmt(cell)} | "
+                        f"{','.join(str(r['seed']) for r in sorted(rs, key=lambda r: r['seed']))}"
+                        f" | {float(np.median([1e3 * r['train_wall_s'] / r['env_steps'] for r in rs])):.2f}"
+                        " | " + ", ".join(sorted({r.get("commit", "?") for r in rs})) + " |"
+                    )
+    return [*lines, ""]
 
 
 def png_name(task: str) -> str:

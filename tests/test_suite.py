@@ -199,6 +199,19 @@ def test_cells_read_each_budget_off_the_curve_and_give_verdicts(tmp_path):
     text = (tmp_path / "suite.md").read_text()
     assert "## Levers: the ablation on training seeds" in text
     assert "### Lever `epochs`: on x\n\n| env |\n|---|\n| a |\n" in text
+    # the off-policy learners' ablation: one store per variant, its overrides named
+    variant = tmp_path / suite.ABLATION / "functional"
+    variant.mkdir(parents=True)
+    ablated = {k: {**r, "learner": "kernel_rl_sac", "overrides": ["algorithm.actor_update=x"]}
+               for k, r in runs.items() if r["learner"] == "kernel_rl"}  # fmt: skip
+    (variant / "suite.json").write_text(json.dumps({"runs": ablated}))
+    suite.report(runs, meta, tmp_path)
+    text = (tmp_path / "suite.md").read_text()
+    assert "## The off-policy learners' ablation on training seeds" in text
+    assert (
+        "| functional | kernel_rl_sac | algorithm.actor_update=x | Pendulum-v1 | 20,000 | 102.0 "
+        in text
+    )
 
 
 @pytest.mark.slow
