@@ -15,9 +15,10 @@ Learners:
   ``experiment=mountain_car_paper``, whose settings were chosen on seeds 0-9;
   MountainCarContinuous-v0: the exploration bonus, chosen on seeds 0-4);
 - ``kernel_rl_sac``: the off-policy learner (``algorithm=sac``; discrete actions through
-  ``DiscreteSACLoss``), and ``kernel_rl_td3`` for continuous actions (``algorithm=td3``), one env
-  copy as SB3's SAC; to at most 50k env steps like SAC: a gradient step per env step), with
-  ``--overrides`` on top for an ablation on training seeds (``--seeds 0,1,2 --out <its own>``);
+  ``DiscreteSACLoss``), and ``kernel_rl_td3`` for continuous actions (``algorithm=td3``; only
+  where ``--learners`` names it: ``ON_REQUEST``), one env copy as SB3's SAC, to at most 50k env
+  steps like SAC (a gradient step per env step), with ``--overrides`` on top for an ablation on
+  training seeds (``--seeds 0,1,2 --out <its own>``);
 - ``ppo``, and ``sac`` for continuous actions (to at most 50k env steps: ``MAX_BUDGET``):
   Stable-Baselines3 with rl-zoo3's hyperparameters for the task, read from the installed rl-zoo3 (``zoo_hyperparams``; where it has no entry, a
   borrowed one, named in the report). Observation normalisation (``normalize``) is applied to
@@ -170,6 +171,9 @@ OFF_POLICY = {
 }
 LEARNERS = ("kernel_rl", "kernel_rl_tuned", "kernel_rl_sac", "kernel_rl_td3", "ppo", "sac")
 OURS = ("kernel_rl", "kernel_rl_tuned", "kernel_rl_sac", "kernel_rl_td3")
+#: learners that run only where ``--learners`` names them, not in the suite's rows:
+#: kernel_rl_td3 lost to kernel_rl_sac on training seeds (reports/sac_ablation/td3)
+ON_REQUEST = ("kernel_rl_td3",)
 PEERS = ("ppo", "sac")
 
 
@@ -709,7 +713,7 @@ def main(argv: list[str] | None = None) -> None:
         with locked(store) as data:
             data.setdefault("invocations", []).append(invocation)
             number = len(data["invocations"]) - 1
-        wanted = set(args.learners.split(",")) if args.learners else set(LEARNERS)
+        wanted = set(args.learners.split(",")) if args.learners else set(LEARNERS) - set(ON_REQUEST)
         missing = [m for m in ("stable_baselines3", "rl_zoo3", "rliable")
                    if wanted & {"ppo", "sac"} and importlib.util.find_spec(m) is None]  # fmt: skip
         if missing:

@@ -307,6 +307,18 @@ def test_the_sweep_report_says_when_each_run_first_came_near_the_optimum(tmp_pat
     assert f"Best: {names[0]}" in text
 
 
+def test_the_off_policy_learners_run_where_their_actions_allow():
+    """kernel_rl_sac on every task (discrete actions through DiscreteSACLoss), kernel_rl_td3
+    on the continuous ones and only on request."""
+    known = suite.tasks()
+    assert "kernel_rl_sac" in suite.learners_for("CartPole-v1", known["CartPole-v1"])
+    assert "kernel_rl_td3" not in suite.learners_for("CartPole-v1", known["CartPole-v1"])
+    assert {"kernel_rl_sac", "kernel_rl_td3", "sac"} <= set(
+        suite.learners_for("Pendulum-v1", known["Pendulum-v1"])
+    )
+    assert set(suite.ON_REQUEST) <= set(suite.LEARNERS) and "kernel_rl_sac" not in suite.ON_REQUEST
+
+
 def test_the_report_covers_every_stored_run_whatever_the_invocation_selects(tmp_path):
     """An invocation with --seeds and --tasks runs those alone, but its report is drawn from the
     whole store: every task, every seed."""
