@@ -239,9 +239,9 @@ def test_a_kernel_target_actor_follows_f_under_kernel_soft_update_and_not_under_
 
 
 def test_a_kernel_target_actor_takes_the_normaliser_fitted_after_it_was_copied():
-    """A target copied before the first batch holds the unfitted normaliser; KernelSoftUpdate
-    copies the fitted one (``copy_buffers_``, and at each step): the target acts on the
-    observations as its source does."""
+    """A target copied before the first batch holds the unfitted normaliser and the kernel's
+    first lengthscale; KernelSoftUpdate copies the fitted ones (``copy_buffers_``, and at each
+    step): the target acts on the observations as its source does."""
     spec = Bounded(-1.0, 1.0, shape=(1,), dtype=F64)
     normalizer = ObservationNormalizer(
         torch.zeros(D), torch.ones(D), to_fit=torch.ones(D, dtype=torch.bool)
@@ -255,7 +255,11 @@ def test_a_kernel_target_actor_takes_the_normaliser_fitted_after_it_was_copied()
     target = loss.target_actor_network_params
     key = next(k for k in target.keys(True, True) if k[-1] == "scale" and "normalizer" in k)
     assert not torch.equal(target.get(key), loss.actor_network_params.get(key))
+    kernel = policy_of(actor).function.kernel  # a lengthscale set from that batch too
+    kernel.lengthscale.copy_(torch.full_like(kernel.lengthscale, 0.9))
+    scale = next(k for k in target.keys(True, True) if k[-2:] == ("kernel", "lengthscale"))
     update.copy_buffers_()
     for k in ("loc", "scale"):
         k = (*key[:-1], k)
         torch.testing.assert_close(target.get(k), loss.actor_network_params.get(k))
+    torch.testing.assert_close(target.get(scale), kernel.lengthscale)

@@ -12,8 +12,9 @@ in H: on shared centres (the usual case: a learner whose basis stays put between
 coefficients are interpolated, exactly; otherwise the interpolation is projected by least squares
 in H onto f's centres (``kernel_rl.rkhs.compression.project``), so the target holds f's centres
 from then on. The networks' other buffers (a kernel policy's observation normaliser, fitted on the
-first batch after the target was copied) are copied from the source at every step, and by
-``copy_buffers_`` when asked: a target acts on the observations as its source does.
+first batch after the target was copied; a kernel lengthscale set from that batch) are copied
+from the source at every step, and by ``copy_buffers_`` when asked: a target acts on the
+observations as its source does.
 """
 
 from __future__ import annotations
@@ -93,10 +94,9 @@ class KernelSoftUpdate(SoftUpdate):
                         self._functions.append((source_name, path, function))
                     leaves = getattr(loss_module, source_name).items(True, True)
                     keys = [(k if isinstance(k, tuple) else (k,), v) for k, v in leaves]
+                    terms = {(*p, t) for p in paths for t in TERMS}  # interpolated, not copied
                     self._buffers[source_name] = [
-                        k
-                        for k, v in keys
-                        if not v.requires_grad and not any(k[: len(p)] == p for p in paths)
+                        k for k, v in keys if not v.requires_grad and k not in terms
                     ]
         super().__init__(loss_module, eps=eps, tau=tau)
 
@@ -111,7 +111,7 @@ class KernelSoftUpdate(SoftUpdate):
     @torch.no_grad()
     def copy_buffers_(self) -> None:
         """Copy the kernel networks' buffers other than their functions' terms (a fitted
-        observation normaliser) from each source into its target."""
+        observation normaliser, the kernels' lengthscales) from each source into its target."""
         for source_name, keys in self._buffers.items():
             source = getattr(self.loss_module, source_name)
             target = getattr(self.loss_module, f"target_{source_name}")

@@ -41,7 +41,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, TensorSpec
 from torchrl.envs import EnvBase
-from torchrl.modules import MLP, ProbabilisticActor
+from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
 from torchrl.objectives import LossModule
 
 from kernel_rl.envs import EnvShape
@@ -106,7 +106,7 @@ class OffPolicyLearner(FunctionalLearner):
     """A kernel actor on a landmark basis trained from a replay buffer by a TorchRL actor-critic
     loss (see the module docstring). A subclass sets ``name`` and ``Config``, builds its loss
     (``make_loss``), may add optimizers (``extra_optimizers``), and takes one gradient step
-    (``gradient_step``, with ``backpropagate`` and ``actor_step`` to hand)."""
+    (``gradient_step``, with ``backpropagate`` and ``follow`` to hand)."""
 
     Config = OffPolicyConfig
     uses = ()  # its critics are its own (algorithm.hidden); no compression: f stays on landmarks
@@ -158,12 +158,16 @@ class OffPolicyLearner(FunctionalLearner):
         """The loss's optimizers besides the critics' (SAC: the temperature's), by name."""
         return {}
 
-    def mlp(self, inputs: int, outputs: int) -> MLP:
-        """A Q-network of ``algorithm.hidden`` ReLU layers."""
-        return MLP(
+    def qvalue(self, inputs: int, outputs: int, **keys: Any) -> ValueOperator:
+        """A Q-network of ``algorithm.hidden`` ReLU layers on the run's device: by default
+        Q(s, a) from ``observation`` and ``action`` (``inputs`` = d + the action dimension, one
+        output); ``keys`` (``in_keys``, ``out_keys``) as ``ValueOperator``'s otherwise."""
+        mlp = MLP(
             in_features=inputs, out_features=outputs, num_cells=list(self.cfg.algorithm.hidden),
             activation_class=nn.ReLU,
         )  # fmt: skip
+        keys.setdefault("in_keys", ["observation", "action"])
+        return ValueOperator(mlp, **keys).to(self.cfg.device)
 
     @classmethod
     def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
@@ -365,6 +369,16 @@ class OffPolicyLearner(FunctionalLearner):
         for opt in self.optimizers.values():
             opt.step()
         return out, capture
+
+    def follow(self, capture: FunctionCapture) -> dict[str, float]:
+        """The actor's half of a step that evaluated the actor objective: f along the captured
+        functional gradient (kept for the run's gradient plot), then the targets' soft update;
+        returns the actor step's figures."""
+        gradient = capture.gradient()
+        self.last_gradient = gradient
+        stats = self.actor_step(gradient)
+        self.target.step()
+        return stats
 
     def actor_step(self, gradient: FunctionalGradient) -> dict[str, float]:
         """Move f's coefficients on the landmarks along ``gradient`` (of -L)."""

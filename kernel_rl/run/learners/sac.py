@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig
 from torchrl.data import TensorSpec
-from torchrl.modules import ProbabilisticActor, ValueOperator
+from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import DiscreteSACLoss, LossModule, SACLoss
 
 from kernel_rl.envs import EnvShape
@@ -51,18 +51,16 @@ class SACLearner(OffPolicyLearner):
     gradient_producer = "FunctionCapture around SACLoss"
 
     def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> LossModule:
-        a, device = self.cfg.algorithm, self.cfg.device
+        a = self.cfg.algorithm
         entropy = a.target_entropy if a.target_entropy == "auto" else float(a.target_entropy)
         common = dict(num_qvalue_nets=2, loss_function="l2", alpha_init=a.alpha_init,
                       target_entropy=entropy)  # fmt: skip
         space = ActionSpace.from_spec(spec)
         if space.discrete:  # Q(s, .) of every action, the exact expectation
             n = int(space.n)
-            qvalue = ValueOperator(self.mlp(d, n), in_keys=["observation"],
-                                   out_keys=["action_value"]).to(device)  # fmt: skip
+            qvalue = self.qvalue(d, n, in_keys=["observation"], out_keys=["action_value"])
             return DiscreteSACLoss(actor, qvalue, action_space=spec, num_actions=n, **common)
-        qvalue = ValueOperator(self.mlp(d + int(spec.shape[-1]), 1),
-                               in_keys=["observation", "action"]).to(device)  # fmt: skip
+        qvalue = self.qvalue(d + int(spec.shape[-1]), 1)
         return SACLoss(actor, qvalue, action_spec=spec, **common)
 
     def extra_optimizers(self) -> dict[str, torch.optim.Optimizer]:
@@ -92,9 +90,6 @@ class SACLearner(OffPolicyLearner):
         out, capture = self.backpropagate(
             lambda: self.loss(sample), ("loss_actor", "loss_qvalue", "loss_alpha")
         )
-        gradient = capture.gradient()
-        self.last_gradient = gradient
-        stats = self.actor_step(gradient)
-        self.target.step()
+        stats = self.follow(capture)
         figures = ("loss_actor", "loss_qvalue", "alpha", "entropy")
         return {**{k: float(out[k].detach()) for k in figures}, **stats}

@@ -25,7 +25,7 @@ from omegaconf import DictConfig
 from torchrl.data import TensorSpec
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import ProbabilisticActor, ValueOperator
+from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import LossModule, TD3Loss
 
 from kernel_rl.envs import EnvShape
@@ -75,8 +75,7 @@ class TD3Learner(OffPolicyLearner):
 
     def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> LossModule:
         a = self.cfg.algorithm
-        qvalue = ValueOperator(self.mlp(d + int(spec.shape[-1]), 1),
-                               in_keys=["observation", "action"]).to(self.cfg.device)  # fmt: skip
+        qvalue = self.qvalue(d + int(spec.shape[-1]), 1)
         return TD3Loss(actor, qvalue, action_spec=spec, num_qvalue_nets=2, loss_function="l2",
                        policy_noise=a.policy_noise, noise_clip=a.noise_clip)  # fmt: skip
 
@@ -115,9 +114,6 @@ class TD3Learner(OffPolicyLearner):
             out, capture = self.backpropagate(
                 lambda: self.loss(sample), ("loss_actor", "loss_qvalue")
             )
-        gradient = capture.gradient()
-        self.last_gradient = gradient
-        stats = self.actor_step(gradient)
-        self.target.step()
+        stats = self.follow(capture)
         figures = ("loss_actor", "loss_qvalue")
         return {**{k: float(out[k].detach()) for k in figures}, **stats}
