@@ -111,8 +111,11 @@ class FunctionNoise(TensorDictModuleBase):
         self.in_keys = [self.obs_key, *self.distribution.in_keys]
         self.out_keys = [self.action_key, self.log_prob_key]
         self.discrete = policy.head != "gaussian"
-        # one channel per action dimension or logit (the sigmoid head's two: 0 and f)
-        channels = policy.function.output_dim + (policy.head == "sigmoid")
+        # one channel per action dimension or logit (the sigmoid head's two: 0 and f; a
+        # state-dependent log-std's f has two outputs per action dimension)
+        channels = policy.function.output_dim // (1 + policy.state_log_std) + (
+            policy.head == "sigmoid"
+        )
         self.copies, self.features, self.channels = copies, features, channels
         device = policy.function.centres.device
         g = torch.Generator().manual_seed(int(seed))

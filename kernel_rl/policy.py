@@ -9,8 +9,10 @@ parametric part, §5) -> distribution parameters. ``make_kernel_actor`` wraps it
   (eq. 1): the sign of f is flipped here, so its eq. 1 reads
   d log mu(u_t | y_t) / d f = sign(u_t) (1 - mu(u_t | y_t)) k(y_t, .) with u in {-1, +1};
 - ``softmax`` (n actions): one function per action, mu(u | y) = exp f_u(y) / sum_a exp f_a(y);
-- ``gaussian`` (Box actions): the mean in the RKHS, a learned state-independent log-std, squashed
-  into the action bounds by a tanh (torchrl's ``TanhNormal``).
+- ``gaussian`` (Box actions): the mean in the RKHS and a learned log-std, squashed into the
+  action bounds by a tanh (torchrl's ``TanhNormal``). The log-std is state-independent, or
+  (``state_log_std``) a second RKHS output per action dimension: f has 2A outputs, the means
+  first, and log sigma(y) = b + s tanh(g(y) / s) about the learned b within ``LOG_STD_SPAN``.
 """
 
 from __future__ import annotations
@@ -47,6 +49,9 @@ __all__ = [
 ]
 
 Head = Literal["sigmoid", "softmax", "gaussian"]
+
+#: a state-dependent log-std moves at most this far (in nats) from its learned offset b
+LOG_STD_SPAN = 2.0
 
 
 @dataclass(frozen=True)
@@ -235,9 +240,10 @@ class _KernelHead(nn.Module):
         parametric: nn.Module | None,
         init_log_std: float,
         mean_bound: float | None = None,
+        state_log_std: bool = False,
     ):
         super().__init__()
-        self.mean_bound = mean_bound
+        self.mean_bound, self.state_log_std = mean_bound, state_log_std
         self.function, self.normalizer, self.head, self.parametric = (
             function,
             normalizer,
@@ -245,7 +251,8 @@ class _KernelHead(nn.Module):
             parametric,
         )
         if head == "gaussian":
-            self.log_std = nn.Parameter(torch.full((function.output_dim,), float(init_log_std)))
+            actions = function.output_dim // (2 if state_log_std else 1)
+            self.log_std = nn.Parameter(torch.full((actions,), float(init_log_std)))
 
     def features(self, observation: Tensor) -> Tensor:
         return self.normalizer(observation)
@@ -265,9 +272,13 @@ class _KernelHead(nn.Module):
             return (torch.cat([torch.zeros_like(f), f], dim=-1),)
         if self.head == "softmax":
             return (f,)
+        log_std = self.log_std.to(f.dtype)
+        if self.state_log_std:
+            f, g = f.chunk(2, dim=-1)
+            log_std = log_std + LOG_STD_SPAN * torch.tanh(g / LOG_STD_SPAN)
         c = self.mean_bound
         loc = f if c is None else c * torch.tanh(f / c)
-        return loc, self.log_std.exp().to(f.dtype).expand_as(f)
+        return loc, log_std.exp().expand_as(f)
 
     def forward(self, observation: Tensor) -> tuple[Tensor, ...]:
         fz, p = self.values(self.features(observation))
@@ -283,7 +294,8 @@ class KernelPolicy(TensorDictModule):
 
     Args:
         function: the RKHS function f on normalised observations (output_dim 1 for ``sigmoid``,
-            n for ``softmax``, the action dimension for ``gaussian``).
+            n for ``softmax``, the action dimension A for ``gaussian``, 2A with
+            ``state_log_std``).
         head: ``"sigmoid"``, ``"softmax"`` or ``"gaussian"``.
         normalizer: the fixed observation map (identity if None).
         parametric: optional ``nn.Module`` from the normalised observation [..., d] to
@@ -293,6 +305,8 @@ class KernelPolicy(TensorDictModule):
         mean_bound: the Gaussian head's pre-tanh mean is c tanh(f / c) for this c > 0, so that f
             cannot push the mean deep into the squashing tanh's flat tails (where every sample
             lands on an action bound and the score vanishes); None: the mean is f.
+        state_log_std: (Gaussian head) f's last A outputs g move the log-std:
+            log sigma(y) = b + s tanh(g(y) / s), b the learned offset, s = ``LOG_STD_SPAN``.
     """
 
     def __init__(
@@ -304,6 +318,7 @@ class KernelPolicy(TensorDictModule):
         init_log_std: float = 0.0,
         in_keys: list | None = None,
         mean_bound: float | None = None,
+        state_log_std: bool = False,
     ):
         if mean_bound is not None and not (math.isfinite(mean_bound) and mean_bound > 0):
             raise ValueError(f"mean_bound must be finite and > 0 (or None), got {mean_bound}")
@@ -311,6 +326,11 @@ class KernelPolicy(TensorDictModule):
             raise ValueError(f"head must be sigmoid, softmax or gaussian, got {head!r}")
         if head == "sigmoid" and function.output_dim != 1:
             raise ValueError(f"the sigmoid head needs output_dim=1, got {function.output_dim}")
+        if state_log_std and (head != "gaussian" or function.output_dim % 2):
+            raise ValueError(
+                "state_log_std needs the Gaussian head and f with 2A outputs (means, then "
+                f"log-std terms), got head={head!r}, output_dim={function.output_dim}"
+            )
         if not math.isfinite(init_log_std):
             raise ValueError(f"init_log_std must be finite, got {init_log_std}")
         if parametric is not None:
@@ -324,7 +344,9 @@ class KernelPolicy(TensorDictModule):
         if len(in_keys) != 1:
             raise ValueError(f"KernelPolicy reads one observation key, got in_keys={in_keys}")
         out_keys: list[NestedKey] = ["loc", "scale"] if head == "gaussian" else ["logits"]
-        module = _KernelHead(function, normalizer, head, parametric, init_log_std, mean_bound)
+        module = _KernelHead(
+            function, normalizer, head, parametric, init_log_std, mean_bound, state_log_std
+        )
         super().__init__(module, in_keys=in_keys, out_keys=out_keys)
         #: set by ``make_kernel_actor``: the action space, and what ``load_policy`` rebuilds from
         self.action_space: ActionSpace | None = None
@@ -333,7 +355,7 @@ class KernelPolicy(TensorDictModule):
 
     #: read-only views of the head's parts: nn.Module would register an assigned module as a
     #: new child that the property shadows and the forward never reads (a silent no-op)
-    _VIEWS = frozenset({"function", "normalizer", "parametric", "head", "log_std"})
+    _VIEWS = frozenset({"function", "normalizer", "parametric", "head", "log_std", "state_log_std"})
 
     def __setattr__(self, name: str, value: Any) -> None:
         if name in self._VIEWS:
@@ -366,8 +388,14 @@ class KernelPolicy(TensorDictModule):
 
     @property
     def log_std(self) -> nn.Parameter | None:
-        """The Gaussian head's state-independent log standard deviation [A] (None otherwise)."""
+        """The Gaussian head's log standard deviation [A] (None otherwise): with
+        ``state_log_std``, the offset b that f's log-std outputs move."""
         return getattr(self._head, "log_std", None)
+
+    @property
+    def state_log_std(self) -> bool:
+        """Whether f's last half sets the Gaussian log-std per state."""
+        return self._head.state_log_std
 
     def features(self, observation: Tensor) -> Tensor:
         """The normalised points y where kernels are centred, [..., d]."""
@@ -391,14 +419,18 @@ def policy_of(actor: ProbabilisticActor) -> KernelPolicy:
     raise TypeError("this actor holds no KernelPolicy")
 
 
-def resolve_head(space: ActionSpace, head: Head | Literal["auto"] = "auto") -> tuple[Head, int]:
+def resolve_head(
+    space: ActionSpace, head: Head | Literal["auto"] = "auto", state_log_std: bool = False
+) -> tuple[Head, int]:
     """The head for an action space (``auto``: sigmoid for 2 actions, softmax for more, gaussian
-    for a box) and the output dimension of f it needs."""
+    for a box) and the output dimension of f it needs (2A for a Gaussian ``state_log_std``)."""
     if head == "auto":
         head = "gaussian" if not space.discrete else ("sigmoid" if space.n == 2 else "softmax")
     if space.discrete == (head == "gaussian") or (head == "sigmoid" and space.n != 2):
         raise ValueError(f"head={head!r} does not fit the action space {space}")
-    return head, 1 if head == "sigmoid" else space.n
+    if state_log_std and head != "gaussian":
+        raise ValueError(f"state_log_std needs the Gaussian head (Box actions), got {head!r}")
+    return head, 1 if head == "sigmoid" else space.n * (2 if state_log_std else 1)
 
 
 def make_kernel_actor(
@@ -412,6 +444,7 @@ def make_kernel_actor(
     parametric: nn.Module | None = None,
     init_log_std: float = 0.0,
     mean_bound: float | None = 3.0,
+    state_log_std: bool = False,
     observation_key: str = "observation",
     backend: Backend = "dense",
     atol: float = 0.0,
@@ -428,8 +461,8 @@ def make_kernel_actor(
         kernel: the kernel on normalised observations.
         capacity: the kernel budget of f.
         head: ``"auto"`` picks sigmoid for 2 actions, softmax for more, gaussian for a box.
-        normalizer, parametric, init_log_std, mean_bound, observation_key: see
-            ``KernelPolicy`` (``mean_bound`` applies to the Gaussian head only).
+        normalizer, parametric, init_log_std, mean_bound, state_log_std, observation_key: see
+            ``KernelPolicy`` (``mean_bound`` and ``state_log_std``: the Gaussian head only).
         backend, atol, tol, rtol: how f is evaluated (see ``RKHSFunction``).
 
     Returns:
@@ -445,7 +478,7 @@ def make_kernel_actor(
         raise TypeError(
             f"action_space must be an ActionSpace or a torchrl TensorSpec, got {action_space!r}"
         )
-    head, output_dim = resolve_head(space, head)
+    head, output_dim = resolve_head(space, head, state_log_std)
     function = RKHSFunction(
         kernel,
         observation_dim,
@@ -459,7 +492,14 @@ def make_kernel_actor(
         rtol=rtol,
     )
     policy = KernelPolicy(
-        function, head, normalizer, parametric, init_log_std, [observation_key], mean_bound
+        function,
+        head,
+        normalizer,
+        parametric,
+        init_log_std,
+        [observation_key],
+        mean_bound,
+        state_log_std,
     )
     policy.action_space = space
     #: what ``load_policy`` needs to rebuild this actor, in plain values.
@@ -471,6 +511,7 @@ def make_kernel_actor(
         "head": head,
         "init_log_std": float(init_log_std),
         "mean_bound": None if mean_bound is None else float(mean_bound),
+        "state_log_std": bool(state_log_std),
         "observation_key": observation_key,
         "backend": backend,
         "atol": float(atol),

@@ -195,7 +195,8 @@ CONFIG_TYPES: dict[str, tuple[type, ...]] = {
     "atol": _NUMBER, "dtype": (str,), "parametric": (bool,),
 }  # fmt: skip
 OPTIONAL_TYPES: dict[str, tuple[type, ...]] = {"mean_bound": (*_NUMBER, type(None)),
-                                               "tol": _NUMBER, "rtol": _NUMBER}  # fmt: skip
+                                               "tol": _NUMBER, "rtol": _NUMBER,
+                                               "state_log_std": (bool,)}  # fmt: skip
 DTYPES = ("float16", "bfloat16", "float32", "float64")
 
 
@@ -210,7 +211,9 @@ def check_record(record: dict) -> None:
     if missing := [k for k in CONFIG_TYPES if k not in c]:
         raise ValueError(f"the policy's config lacks {missing}")
     for key, types in {**CONFIG_TYPES, **OPTIONAL_TYPES}.items():
-        value = c.get(key, 0.0)
+        if key not in c:  # an optional key (every other one was checked present)
+            continue
+        value = c[key]
         wrong = not isinstance(value, types) or (bool not in types and isinstance(value, bool))
         if wrong or (isinstance(value, float) and not math.isfinite(value)):
             raise ValueError(f"the policy's config has {key}={value!r}, not a valid {key}")
@@ -286,6 +289,7 @@ def actor_from_record(
             parametric=parametric if c["parametric"] else None,
             init_log_std=c["init_log_std"],
             mean_bound=c.get("mean_bound"),  # absent in files written before it existed: unbounded
+            state_log_std=c.get("state_log_std", False),
             observation_key=c["observation_key"],
             backend=c["backend"],
             atol=c["atol"],

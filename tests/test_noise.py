@@ -46,9 +46,9 @@ def test_spectral_sample_refuses_bad_arguments():
         FunctionNoise(summed, copies=4)
 
 
-def actor_with_f(spec, value: float):
+def actor_with_f(spec, value: float, state_log_std: bool = False):
     """A kernel actor on d = 2 whose f is about ``value`` (every output) near the origin."""
-    actor = make_kernel_actor(spec, 2, RBFKernel(5.0))
+    actor = make_kernel_actor(spec, 2, RBFKernel(5.0), state_log_std=state_log_std)
     f = policy_of(actor).function
     f.assign_(torch.zeros(1, 2), torch.full((1, f.output_dim), value))
     return actor
@@ -111,11 +111,15 @@ def test_discrete_actions_follow_the_heads_probabilities(spec):
     torch.testing.assert_close(td["action_log_prob"], dist.log_prob(td["action"]))
 
 
-def test_gaussian_actions_are_the_heads_law_and_evaluation_is_untouched():
-    """The Gaussian head's actions, mapped back through the tanh, are loc + scale N(0, 1); the
-    written log-probability is the head's; deterministic interaction keeps the actor's mode."""
-    actor = actor_with_f(Bounded(-2.0, 2.0, shape=(1,)), 0.5)
-    seq = TensorDictSequential(actor, FunctionNoise(actor, copies=5000, features=64, seed=2))
+@pytest.mark.parametrize("state_log_std", [False, True])
+def test_gaussian_actions_are_the_heads_law_and_evaluation_is_untouched(state_log_std):
+    """The Gaussian head's actions, mapped back through the tanh, are loc + scale N(0, 1) (one
+    noise channel per action dimension, a state-dependent log-std's too); the written
+    log-probability is the head's; deterministic interaction keeps the actor's mode."""
+    actor = actor_with_f(Bounded(-2.0, 2.0, shape=(1,)), 0.5, state_log_std)
+    noise = FunctionNoise(actor, copies=5000, features=64, seed=2)
+    assert noise.channels == 1
+    seq = TensorDictSequential(actor, noise)
     td = seq(TensorDict({"observation": torch.zeros(5000, 2)}, [5000]))
     dist = actor.module[-1].get_dist(td)
     pre = torch.atanh(td["action"][:, 0].double() / 2)

@@ -693,12 +693,14 @@ def test_wrong_reward_shape_names_the_key():
         FunctionalReinforceLoss(actor, gamma=1.0)(bad)
 
 
-def test_gpomdp_follows_algorithm_1():
-    """One env, T steps: Delta = (1/T) sum_t R_t sum_{s<=t} beta^(t-s) score_s, per kernel."""
+@pytest.mark.parametrize("capacity", [16, 1])
+def test_gpomdp_follows_algorithm_1(capacity):
+    """One env, T steps: Delta = (1/T) sum_t R_t sum_{s<=t} beta^(t-s) score_s, per kernel;
+    buffers too small to start with grow (an episode may outlast any capacity given)."""
     torch.manual_seed(5)
     actor = make_actor()
     beta, T = 0.8, 6
-    est = OnlineGPOMDP(actor, num_envs=1, beta=beta, capacity=16)
+    est = OnlineGPOMDP(actor, num_envs=1, beta=beta, capacity=capacity)
     obs = torch.randn(T, 1, 1, dtype=torch.float64)
     act = torch.randint(2, (T, 1))
     rew = torch.randn(T, 1, 1, dtype=torch.float64)

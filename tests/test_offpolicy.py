@@ -14,6 +14,7 @@ import re
 
 import pytest
 import torch
+from torchrl.modules import MLP
 
 from kernel_rl import load_policy, policy_of
 from kernel_rl.run.checkpoint import load_checkpoint
@@ -72,6 +73,25 @@ def test_td3_steps_its_actor_every_policy_delay_th_step_at_a_fixed_noise(tmp_pat
         torch.testing.assert_close(
             leaf(loss.target_actor_network_params, name), leaf(loss.actor_network_params, name)
         )
+
+
+def test_sac_trains_a_state_dependent_log_std_and_a_linear_part(tmp_path, train_cfg):
+    """policy.state_log_std: f's second output is the log-std's, moved by the same captured
+    gradient (the std then differs between states); policy.parametric_hidden=[]: a linear map
+    added to f, trained by its Adam from zero."""
+    run(train_cfg(*SMALL, "algorithm.iterations=3", "policy.state_log_std=true",
+                  "policy.parametric_hidden=[]"))  # fmt: skip
+    linear = MLP(in_features=3, out_features=2, num_cells=[])  # the builder's structure
+    policy = policy_of(load_policy(tmp_path, parametric=linear))
+    assert policy.state_log_std and policy.function.output_dim == 2
+    assert policy.function.num_kernels == 16
+    assert policy.function.active_coefficients[:, 1].abs().sum() > 0  # g moved
+    (layer,) = policy.parametric
+    assert isinstance(layer, torch.nn.Linear) and layer.weight.abs().sum() > 0
+    obs = torch.tensor([[1.0, 0.0, -4.0], [-1.0, 0.0, 4.0], [0.0, 1.0, 0.0]])
+    with torch.no_grad():
+        _, scale = policy.module(obs)
+    assert scale.std() > 0
 
 
 def leaf(params, name: str) -> torch.Tensor:
@@ -169,6 +189,7 @@ def test_the_landmark_refresh_keeps_f_on_the_replay_states(tmp_path):
         (["algorithm.batch_size=512", "algorithm.buffer_size=100"], "algorithm.batch_size"),
         (["policy.capacity=8"], "policy.capacity"),
         (["algorithm.tau=0"], "algorithm.tau"),
+        (["env=cartpole", "policy.state_log_std=true"], "policy.state_log_std=true needs the"),
     ],
 )
 def test_what_sac_cannot_honour_is_refused_naming_the_key(overrides, key):
@@ -189,6 +210,7 @@ def test_what_sac_cannot_honour_is_refused_naming_the_key(overrides, key):
         (["algorithm.exploration_noise=0"], "algorithm.exploration_noise"),
         (["algorithm.noise_clip=-1"], "algorithm.noise_clip"),
         (["critic=kernel"], "critic=kernel with algorithm=td3"),
+        (["policy.state_log_std=true"], "policy.state_log_std=true with algorithm=td3"),
     ],
 )
 def test_what_td3_cannot_honour_is_refused_naming_the_key(overrides, key):

@@ -25,6 +25,7 @@ SPECS = {
     "softmax_int": Categorical(4),
     "gaussian": Bounded(low=torch.tensor([-2.0, 0.0]), high=torch.tensor([2.0, 1.0]), shape=(2,)),
 }
+SPECS["gaussian_state"] = SPECS["gaussian"]  # the log-std a second output of f per dimension
 
 
 def filled_actor(name, parametric=None, n=20):
@@ -38,9 +39,13 @@ def filled_actor(name, parametric=None, n=20):
         ),
         parametric=parametric,
         init_log_std=-0.3,
+        state_log_std=name == "gaussian_state",
     )
     f = policy_of(actor).function
-    f.add_(torch.randn(n, D_OBS), torch.randn(n, f.output_dim))
+    coefficients = torch.randn(n, f.output_dim)
+    if name == "gaussian_state":  # a moderate log-std (float32 samples short of the bounds)
+        coefficients[:, 2:] *= 0.2
+    f.add_(torch.randn(n, D_OBS), coefficients)
     return actor
 
 
@@ -61,7 +66,11 @@ def by_hand(name, actor, obs, action):
         return D.Categorical(logits=fz).log_prob(u)
     low, high = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 1.0])
     c = pol.module.mean_bound  # the pre-tanh mean is c tanh(f / c)
-    base = D.Normal(c * torch.tanh(fz / c), pol.module.log_std.exp().expand_as(fz))
+    log_std = pol.module.log_std.expand_as(fz[:, :2])
+    if name == "gaussian_state":  # f = (means, g): log sigma = b + 2 tanh(g / 2)
+        fz, g = fz[:, :2], fz[:, 2:]
+        log_std = log_std + 2 * torch.tanh(g / 2)
+    base = D.Normal(c * torch.tanh(fz / c), log_std.exp())
     squash = [D.TanhTransform(), D.AffineTransform((high + low) / 2, (high - low) / 2)]
     return D.TransformedDistribution(base, squash).log_prob(action).sum(-1)
 
@@ -70,6 +79,7 @@ def by_hand(name, actor, obs, action):
 @pytest.mark.parametrize("parametric", [False, True])
 def test_log_prob_matches_torch_distributions(name, parametric):
     head_dim = {"sigmoid": 1, "softmax": 4, "gaussian": 2}[name.split("_")[0]]
+    head_dim *= 2 if name == "gaussian_state" else 1
     param = nn.Linear(D_OBS, head_dim) if parametric else None
     actor = filled_actor(name, param)
     obs = torch.randn(64, D_OBS)
@@ -78,7 +88,7 @@ def test_log_prob_matches_torch_distributions(name, parametric):
     assert SPECS[name].is_in(action[0])
     expected = by_hand(name, actor, obs, action)
     # float32: near an action bound the tanh's log-Jacobian magnifies rounding
-    tol = 1e-3 if name == "gaussian" else 1e-4
+    tol = 1e-3 if name.startswith("gaussian") else 1e-4
     torch.testing.assert_close(td["action_log_prob"], expected, atol=tol, rtol=tol)
     torch.testing.assert_close(actor.get_dist(td).log_prob(action), expected, atol=tol, rtol=tol)
 
@@ -103,7 +113,7 @@ def test_save_load_predict_identical(tmp_path, name, deterministic):
     b = predict(loaded, obs, deterministic=deterministic)
     np.testing.assert_array_equal(a, b)
     one = predict(loaded, obs[0])
-    if name == "gaussian":
+    if name.startswith("gaussian"):
         assert isinstance(one, np.ndarray) and one.shape == (2,)
         assert (a >= np.array([-2, 0])).all() and (a <= np.array([2, 1])).all()
     else:
@@ -223,6 +233,49 @@ def test_gaussian_mean_bound_and_its_fisher():
     torch.testing.assert_close(policy_of(unbounded).link(f)[0], f)
     with pytest.raises(ValueError, match="mean_bound"):
         make_kernel_actor(spec, 1, RBFKernel(0.5), mean_bound=0.0)
+
+
+def test_a_state_dependent_log_std_is_the_second_half_of_f_and_its_fisher():
+    """state_log_std: f has 2A outputs, the means then g; log sigma(y) = b + s tanh(g(y) / s)
+    about the learned offset b (f = 0: the state-independent policy), and the head's Fisher in
+    f is block-diagonal: the mean's, and 2 (d log sigma / dg)^2 = 2 sech^4(g / s) for g."""
+    from kernel_rl.objectives import HeadGeometry
+    from kernel_rl.policy import LOG_STD_SPAN
+
+    spec = Bounded(low=-1.0, high=1.0, shape=(1,))
+    actor = make_kernel_actor(spec, 1, RBFKernel(0.5), capacity=4, init_log_std=-0.5,
+                              mean_bound=None, state_log_std=True, dtype=torch.float64)  # fmt: skip
+    policy = policy_of(actor)
+    assert policy.state_log_std and policy.function.output_dim == 2
+    assert policy.log_std.shape == (1,)
+    f = torch.tensor([[0.0, 0.0], [0.5, -1.0], [-1.0, 3.0], [2.0, 40.0]], dtype=torch.float64)
+    with torch.no_grad():
+        loc, scale = policy.link(f)
+    torch.testing.assert_close(loc, f[:, :1])
+    log_std = -0.5 + LOG_STD_SPAN * torch.tanh(f[:, 1:] / LOG_STD_SPAN)
+    torch.testing.assert_close(scale.log(), log_std)
+    assert scale[0, 0] == pytest.approx(np.exp(-0.5)) and scale.log().max() <= -0.5 + LOG_STD_SPAN
+    fisher = HeadGeometry(actor).fisher(f)
+    sech2 = 1 - torch.tanh(f[:, 1] / LOG_STD_SPAN) ** 2
+    torch.testing.assert_close(fisher[:, 0, 0], 1 / scale[:, 0] ** 2)
+    torch.testing.assert_close(fisher[:, 1, 1], 2 * sech2**2)
+    torch.testing.assert_close(fisher[:, 0, 1], torch.zeros(4, dtype=torch.float64))
+    # the score in g (what every on-policy learner's functional gradient is made of)
+    from kernel_rl.objectives import functional_gradient, score_terms
+
+    policy.function.add_(torch.linspace(-1, 1, 4).unsqueeze(-1), f[:, :2] / 4)
+    obs = torch.linspace(-1.5, 1.5, 9, dtype=torch.float64).unsqueeze(-1)
+    action = torch.linspace(-0.9, 0.9, 9, dtype=torch.float64).unsqueeze(-1)
+    terms = score_terms(actor, obs, action)
+    score = functional_gradient(terms.log_prob.sum(), terms)
+    m, g = terms.total[:, :1], terms.total[:, 1:]
+    sigma = (-0.5 + LOG_STD_SPAN * torch.tanh(g / LOG_STD_SPAN)).exp()
+    x = torch.atanh(action)  # the pre-tanh sample
+    torch.testing.assert_close(score[:, :1], (x - m) / sigma**2)
+    dlog_sigma = 1 - torch.tanh(g / LOG_STD_SPAN) ** 2
+    torch.testing.assert_close(score[:, 1:], ((x - m) ** 2 / sigma**2 - 1) * dlog_sigma)
+    with pytest.raises(ValueError, match="Gaussian head"):
+        make_kernel_actor(OneHot(3), 1, RBFKernel(0.5), state_log_std=True)
 
 
 def test_predict_refuses_non_finite_and_warns_once_outside_the_bounds():

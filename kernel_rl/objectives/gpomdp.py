@@ -26,13 +26,14 @@ __all__ = ["OnlineGPOMDP"]
 
 
 class OnlineGPOMDP:
-    """Algorithm 1 over B lockstep environments, in fixed-capacity buffers.
+    """Algorithm 1 over B lockstep environments, in buffers that double when full.
 
     Args:
         actor: a ``make_kernel_actor`` actor (the current policy mu_f).
         num_envs: B.
         beta: eligibility discount in [0, 1) (the bias/variance trade-off of GPOMDP).
-        capacity: most kernels held at once.
+        capacity: the kernels the buffers first hold (they double when a step finds them full:
+            an episode in progress may outlast any bound given here).
         keys: (observation, action, reward, done) keys of the step tensordicts.
     """
 
@@ -74,9 +75,7 @@ class OnlineGPOMDP:
             raise ValueError(f"{rew_k!r} contains NaN or inf")
         n, b = self.count, self.num_envs
         if n + b > self.capacity:
-            raise ValueError(
-                f"OnlineGPOMDP is full ({self.capacity} kernels): update the policy and restart()"
-            )
+            self._grow(max(2 * self.capacity, n + b))
         with torch.enable_grad():  # the score comes from autograd, whatever the caller's mode
             terms = score_terms(self.actor, td.get(obs_k), td.get(act_k))
             score = functional_gradient(terms.log_prob.sum(), terms, retain_graph=False).detach()
@@ -94,6 +93,14 @@ class OnlineGPOMDP:
         done = td.get(done_k).reshape(b).bool()
         if done.any():  # a new trajectory starts with empty eligibility
             self.eligibility[live][done[self.env[live]]] = 0
+
+    def _grow(self, capacity: int) -> None:
+        """Room for ``capacity`` kernels, the ones held kept."""
+        for name in ("centres", "eligibility", "delta", "env"):
+            old = getattr(self, name)
+            new = old.new_zeros((capacity, *old.shape[1:]))
+            new[: self.count] = old[: self.count]
+            setattr(self, name, new)
 
     #: the optional ``FunctionalGradient`` fields ``gradient`` fills (none: Algorithm 1 keeps
     #: the kernels and their coefficients only)

@@ -101,8 +101,9 @@ def make_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
     d = observation_dim(env)
     single = env.action_spec[(0,) * env.batch_dims] if env.batch_dims else env.action_spec
     parametric = None
-    if cfg.policy.parametric_hidden:
-        _, out = resolve_head(ActionSpace.from_spec(single), cfg.policy.head)
+    if cfg.policy.parametric_hidden is not None:  # []: a linear map
+        space = ActionSpace.from_spec(single)
+        _, out = resolve_head(space, cfg.policy.head, cfg.policy.state_log_std)
         parametric = MLP(
             in_features=d,
             out_features=out,
@@ -121,6 +122,7 @@ def make_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
         parametric=parametric,
         init_log_std=cfg.policy.init_log_std,
         mean_bound=cfg.policy.mean_bound,
+        state_log_std=cfg.policy.state_log_std,
         backend=cfg.policy.backend,
         atol=cfg.policy.atol,
         tol=cfg.policy.tol,

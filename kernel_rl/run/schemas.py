@@ -79,7 +79,10 @@ class PolicyConfig:
     default, ``Learner.normalize``): bounds (the observation box
     onto [-1, 1]^d, unbounded dimensions raw) | auto (the same, unbounded dimensions from the
     first batch's statistics: ``ObservationNormalizer.fit_``) | none;
-    ``parametric_hidden``: hidden sizes of an MLP added to f (empty: none); ``backend``:
+    ``state_log_std``: (Gaussian head) the log-std a second RKHS output per action dimension,
+    about the learned offset ``init_log_std`` (``KernelPolicy``);
+    ``parametric_hidden``: a parametric part added to f: None none, [] a linear map, else an
+    MLP's hidden widths; ``backend``:
     dense | tree | grid | auto kernel sums, within ``atol`` per unit of sum |a_i|, ``tol`` in
     f's own units, or a relative RMS error ``rtol`` met on the data (one of them; see
     ``RKHSFunction``);
@@ -94,8 +97,9 @@ class PolicyConfig:
     capacity: int = 2000
     normalize: str | None = None  # None: the learner's (``Learner.normalize``)
     init_log_std: float = 0.0
+    state_log_std: bool = False
     mean_bound: float | None = 3.0
-    parametric_hidden: list[int] = field(default_factory=list)
+    parametric_hidden: list[int] | None = None
     parametric_lr: float = 1e-3
     backend: str = "dense"
     atol: float = 1e-4

@@ -203,6 +203,11 @@ def validate(cfg: DictConfig) -> DictConfig:
     choices("policy.normalize", p.normalize, ("auto", "bounds", "none"))
     choices("policy.backend", p.backend, backend_names())
     choices("policy.noise", p.noise, ("white", "function"))
+    if p.state_log_std and (shape.discrete or p.head not in ("auto", "gaussian")):
+        raise ValueError(
+            f"policy.state_log_std=true needs the Gaussian head on Box actions; env.name="
+            f"{env['name']} with policy.head={p.head} has logits, no log-std"
+        )
     for key, unset in (("noise_lengthscale", None), ("noise_correlation", 1.0)):
         if p[key] != unset and p.noise != "function":
             raise ValueError(

@@ -61,7 +61,7 @@ class OnlineLearner(FunctionalLearner):
     def __init__(self, cfg: DictConfig, actor: ProbabilisticActor, env: EnvBase, run_dir: Path):
         super().__init__(cfg, actor, env, run_dir)
         # the traces hold, per env copy, this batch's steps and those of its episode in progress
-        # (at most env.max_steps, the episode limit), carried over by ``restart``
+        # (carried over by ``restart``): room for env.max_steps of it first, more if it lasts
         capacity = cfg.env.batch_size * (self.steps_per_batch(cfg) + cfg.env.max_steps)
         self.gpomdp = OnlineGPOMDP(actor, cfg.env.batch_size, cfg.algorithm.trace_decay, capacity)
 

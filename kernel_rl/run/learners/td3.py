@@ -92,6 +92,11 @@ class TD3Learner(OffPolicyLearner):
                 f"policy.head={cfg.policy.head} with algorithm=td3: its actor is the Gaussian "
                 "head's mode (policy.head=auto picks it)"
             )
+        if cfg.policy.state_log_std:
+            raise ValueError(
+                "policy.state_log_std=true with algorithm=td3: TD3 explores at the fixed "
+                "algorithm.exploration_noise, it learns no log-std (use algorithm=sac)"
+            )
         if cfg.policy.init_log_std != 0.0:
             raise ValueError(
                 f"policy.init_log_std={cfg.policy.init_log_std} with algorithm=td3: TD3 explores "
