@@ -1,7 +1,7 @@
 """Learning curves on Pendulum-v1 and Acrobot-v1: does the learner get better with more data?
 
 Each variant trains ``--iterations`` iterations per seed with the given overrides (defaults
-otherwise: ``python train.py env=<env>``), evaluating greedily every 2 iterations on the env's
+otherwise: ``python train.py env=<env> algorithm=batch``, the on-policy learner), evaluating greedily every 2 iterations on the env's
 seeded evaluation episodes (``eval.seed``). Prints, per env and variant, the mean over seeds of
 the first, best and last evaluation and the largest fall of the seed-mean curve below its running
 best; writes the curves to ``--json`` and a PNG per env beside it (``--replot``: only the PNGs).
@@ -78,7 +78,8 @@ def main() -> None:
     for env in args.envs.split(","):
         results["envs"][env] = {}
         for name, overrides in VARIANTS.items():
-            extra = [f"env={env}", f"algorithm.iterations={args.iterations}", "eval.every=2"]
+            extra = [f"env={env}", "algorithm=batch", f"algorithm.iterations={args.iterations}",
+                     "eval.every=2"]  # fmt: skip
             extra.append(f"threads={args.threads}")
             curves = []
             for seed in seeds:

@@ -1,5 +1,8 @@
 """A lever on and off: the same learner with and without a set of overrides, on training seeds.
 
+The learner is the on-policy batch one (``algorithm=batch``, whatever the env group chooses)
+unless the overrides name another (``--off algorithm=sac --on algorithm=sac ...``).
+
 Each (env, setting, seed) is one ``python train.py`` process with one torch thread; the greedy
 evaluation return (``eval.episodes`` episodes from ``eval.seed``) is read from its checkpoint at
 every evaluated budget. Settings are chosen on these training seeds (0-2 by default) and
@@ -37,9 +40,15 @@ def schedule(env: str, overrides: Sequence[str] = ()) -> tuple[int, int]:
     ``BUDGETS[0]`` env steps (at least every iteration), ``len(BUDGETS)`` times."""
     from kernel_rl.run.cli import compose_config
 
-    cfg = compose_config([f"env={env}", *overrides])
+    cfg = compose_config([f"env={env}", *with_learner(overrides)])
     every = max(1, BUDGETS[0] // (int(cfg.env.batch_size) * int(cfg.env.max_steps)))
     return every * len(BUDGETS), every
+
+
+def with_learner(overrides: Sequence[str]) -> list[str]:
+    """``overrides`` with ``algorithm=batch`` first unless they name the learner."""
+    named = any(o.lstrip("+~").startswith("algorithm=") for o in overrides)
+    return list(overrides) if named else ["algorithm=batch", *overrides]
 
 
 def run_one(
@@ -51,7 +60,7 @@ def run_one(
     if (run_dir / "summary.json").is_file():
         return run_dir
     cmd = [
-        sys.executable, str(ROOT / "train.py"), f"env={env}", *overrides, f"seed={seed}",
+        sys.executable, str(ROOT / "train.py"), f"env={env}", *with_learner(overrides), f"seed={seed}",
         f"algorithm.iterations={its}", f"eval.every={every}", "eval.episodes=20", "threads=1",
         "logger.progress=false", "plots=false", f"run_dir={run_dir}",
     ]  # fmt: skip

@@ -9,8 +9,9 @@ interquartile mean with 95% stratified bootstrap intervals (``stats.py``), and k
 a verdict (ahead / tied / behind) against the best peer from the intervals.
 
 Learners:
-- ``kernel_rl``: the defaults, only the env chosen (``python train.py env=<group>``) and the
-  iterations set by the budget;
+- ``kernel_rl``: the on-policy batch learner with its defaults, only the env chosen (``python
+  train.py env=<group> algorithm=batch``: an env group that chooses another learner is told
+  otherwise) and the iterations set by the budget;
 - ``kernel_rl_tuned``: a per-task config where the repo has one (the paper's Mountain Car:
   ``experiment=mountain_car_paper``, whose settings were chosen on seeds 0-9;
   MountainCarContinuous-v0: the exploration bonus, chosen on seeds 0-4);
@@ -188,7 +189,7 @@ def kernel_overrides(learner: str, task: str, extra: Sequence[str] = ()) -> list
     the off-policy learners)."""
     if learner == "kernel_rl_tuned":
         return list(TUNED[task])
-    return [*OFF_POLICY[learner], *extra] if learner in OFF_POLICY else []
+    return [*OFF_POLICY[learner], *extra] if learner in OFF_POLICY else ["algorithm=batch"]
 
 
 # ---------------------------------------------------------------- the one evaluation loop

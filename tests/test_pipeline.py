@@ -65,6 +65,26 @@ def test_every_config_composes_and_instantiates(group, option):
         assert learner.loss.actor is actor
 
 
+@pytest.mark.parametrize(
+    "overrides, learner, copies",
+    [
+        (["env=pendulum"], "sac", 1),  # chosen on training seeds (configs/env/pendulum.yaml)
+        (["env.name=InvertedPendulum-v5"], "sac", 1),  # the group that names the id
+        (["env=pendulum", "algorithm=batch"], "batch", 64),  # the command line wins
+        (["env=cartpole"], "batch", 16),
+        (["env=cartpole", "algorithm=sac"], "sac", 1),  # the copies follow the learner
+        (["env=pendulum", "algorithm=sac", "algorithm.env_copies=3"], "sac", 3),
+        (["env=pendulum", "env.batch_size=8"], "sac", 8),
+        (["env=gym", "env.name=Pendulum-v1"], "batch", 16),  # no group, no evidence: batch
+        ([], "batch", 256),  # the paper's Mountain Car keeps its own
+    ],
+)
+def test_an_env_group_chooses_its_learner_and_the_env_copies_follow_it(overrides, learner, copies):
+    cfg = validate(compose_config(overrides))
+    assert (cfg.algorithm.name, cfg.env.batch_size) == (learner, copies)
+    assert (cfg.critic.name == "none") == (learner == "sac")  # the learner's own groups
+
+
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
 @pytest.mark.parametrize("critic", ["none", "mlp", "kernel"])
 def test_experiments_compose(experiment, critic):
@@ -655,7 +675,12 @@ def test_a_rejected_step_restores_the_policy_it_started_from(tmp_path, train_cfg
     monkeypatch.setattr(
         BatchLearner, "fit_critic", lambda self, *a: fits.append(1) or fit_critic(self, *a)
     )
-    overrides = ["env=pendulum", "env.max_steps=20", "algorithm.reject_worse=true"]
+    overrides = [
+        "env=pendulum",
+        "algorithm=batch",
+        "env.max_steps=20",
+        "algorithm.reject_worse=true",
+    ]
     run(train_cfg(*overrides, "algorithm.iterations=1", run="one"))
     calls.clear(), fits.clear()
     run(train_cfg(*overrides, "algorithm.iterations=3", run="three"))  # iteration 3 rejects
@@ -686,7 +711,7 @@ def test_the_critic_regresses_on_the_stored_batches_too(tmp_path, train_cfg, mon
         return counted
 
     monkeypatch.setattr(KernelRidgeCritic, "fitter", recording)
-    run(train_cfg("env=pendulum", "env.max_steps=20", "critic.sweeps=2",
+    run(train_cfg("env=pendulum", "algorithm=batch", "env.max_steps=20", "critic.sweeps=2",
                   "critic.stored_batches=1", "algorithm.iterations=3",
                   f"critic.basis={basis}"))  # fmt: skip
     per_iteration = [4 * 20, 2 * 4 * 20, 2 * 4 * 20]
@@ -973,7 +998,8 @@ def test_an_update_on_cuda_is_the_cpu_update_and_cuda_trains(tmp_path, train_cfg
     (the grid basis and the critic's draws are the same; the products differ by rounding), and
     2 tiny iterations train end to end on the device."""
     cfgs = {
-        dev: validate(train_cfg(f"device={dev}", "env=pendulum", "algorithm.reject_worse=false",
+        dev: validate(train_cfg(f"device={dev}", "env=pendulum", "algorithm=batch",
+                                "algorithm.reject_worse=false",
                                 f"critic.basis={critic_basis}", run=dev))
         for dev in ("cpu", "cuda")
     }  # fmt: skip

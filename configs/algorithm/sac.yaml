@@ -28,6 +28,7 @@ target_entropy: auto   # auto: minus the action dimension
 actor_update: adam     # adam (on f's coefficients) | functional (algorithm.direction and .step)
 actor_lr: 3.0e-3
 refresh_every: 5000    # env steps between landmark draws (f projected onto the new ones)
+env_copies: 1          # env.batch_size where the env group leaves it to the learner (one, as SB3's)
 step:
   max_kl: 0.01
   line_search_steps: 0

@@ -1,6 +1,6 @@
 # gymnasium[mujoco] (pip install -e ".[bench]")
 name: InvertedDoublePendulum-v5
-batch_size: 16
+batch_size: ${oc.select:algorithm.env_copies,16}  # env copies: an off-policy learner's algorithm.env_copies, else 16
 max_steps: 1000
 options: {}
 eval_options: {}

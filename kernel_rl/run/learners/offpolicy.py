@@ -81,7 +81,8 @@ class OffPolicyConfig(FunctionalConfig):
     target networks' soft-update rate; ``lr`` the critics' (and the policy's parameters') Adam
     rate; ``hidden`` the Q-networks' widths; ``actor_update`` (adam | functional) and
     ``actor_lr`` the kernel actor's step; ``refresh_every`` env steps between landmark draws
-    (``basis_size`` landmarks)."""
+    (``basis_size`` landmarks); ``env_copies`` the env copies (``env.batch_size``) of an env
+    group that leaves them to the learner (one, as SB3's SAC)."""
 
     iterations: int = 100
     gamma: float = 0.99
@@ -100,6 +101,7 @@ class OffPolicyConfig(FunctionalConfig):
     actor_update: str = "adam"
     actor_lr: float = 3e-3
     refresh_every: int = 5000
+    env_copies: int = 1
 
 
 class OffPolicyLearner(FunctionalLearner):
@@ -120,6 +122,7 @@ class OffPolicyLearner(FunctionalLearner):
         "lr": (0, 1, False, True),
         "actor_lr": (0, 1e3, False, True),
         "refresh_every": (0, 1e9, False, True),
+        "env_copies": (1, 1e6, True, True),
     }
     normalize = "auto"  # lengthscales in units of the visited spread where no box is declared
     provides = frozenset({"outputs", "f_values", "scale"})
