@@ -2,10 +2,11 @@
 defaults:
   - evaluate_schema
   - _self_
-  - env: mountain_car
   - kernel: rbf          # the groups a run's config has (the policy itself comes from the checkpoint)
+  - critic: kernel       # before the algorithm, the algorithm before the env: as configs/train.yaml
+  - compression: random
   - algorithm: batch
-  - critic: kernel
+  - env: mountain_car    # (an env group may choose its learner)
 
 checkpoint: ???
 seed: 0

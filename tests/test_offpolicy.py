@@ -190,6 +190,7 @@ def test_the_landmark_refresh_keeps_f_on_the_replay_states(tmp_path):
         (["policy.capacity=8"], "policy.capacity"),
         (["algorithm.tau=0"], "algorithm.tau"),
         (["env=cartpole", "policy.state_log_std=true"], "policy.state_log_std=true needs the"),
+        (["algorithm.env_copies=0"], "algorithm.env_copies"),
     ],
 )
 def test_what_sac_cannot_honour_is_refused_naming_the_key(overrides, key):

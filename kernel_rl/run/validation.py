@@ -91,9 +91,10 @@ MAX_WIDTH = 2**16
 
 def ranges_of(learner: type[Learner] | str) -> dict[str, tuple[float, float, bool, bool]]:
     """Every numeric key's range in a run of ``learner`` (a class or its registered name):
-    ``RANGES`` and the learner's own ``ranges`` under ``algorithm.``."""
+    the learner's own ``ranges`` under ``algorithm.`` first (an env key may interpolate one of
+    them: a bad value is named where it was set), then ``RANGES``."""
     cls = LEARNERS.get(learner) if isinstance(learner, str) else learner
-    return {**RANGES, **{f"algorithm.{key}": r for key, r in cls.ranges.items()}}
+    return {**{f"algorithm.{key}": r for key, r in cls.ranges.items()}, **RANGES}
 
 
 def check_kernel(k: DictConfig) -> Kernel:
