@@ -31,7 +31,7 @@ from torch import Tensor, nn
 from torchrl.data import Bounded, Categorical, OneHot, TensorSpec
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import OneHotCategorical, ProbabilisticActor, TanhNormal
+from torchrl.modules import MLP, OneHotCategorical, ProbabilisticActor, TanhNormal
 
 from kernel_rl.gradient import record
 from kernel_rl.rkhs.function import Backend, RKHSFunction
@@ -43,6 +43,7 @@ __all__ = [
     "ObservationNormalizer",
     "KernelPolicy",
     "make_kernel_actor",
+    "parametric_mlp",
     "policy_of",
     "predict",
     "resolve_head",
@@ -211,6 +212,18 @@ class ObservationNormalizer(nn.Module):
 
     def forward(self, y: Tensor) -> Tensor:
         return (y - self.loc.to(y.dtype)) / self.scale.to(y.dtype)
+
+
+def parametric_mlp(d: int, output_dim: int, hidden: list[int]) -> MLP:
+    """The semi-parametric part ``python train.py`` builds (``policy.parametric_hidden``): an MLP
+    [..., d] -> [..., output_dim] with tanh activations and ``hidden`` widths (``[]``: a linear
+    map), its last layer zero so that the policy starts as f alone. A policy file that records
+    ``hidden`` rebuilds it (``load_policy`` needs no module then)."""
+    mlp = MLP(in_features=d, out_features=output_dim, num_cells=list(hidden),
+              activation_class=nn.Tanh)  # fmt: skip
+    nn.init.zeros_(mlp[-1].weight)
+    nn.init.zeros_(mlp[-1].bias)
+    return mlp
 
 
 def _check_parametric(module: nn.Module, d: int, output_dim: int) -> None:
@@ -441,7 +454,7 @@ def make_kernel_actor(
     capacity: int = 10_000,
     head: Head | Literal["auto"] = "auto",
     normalizer: ObservationNormalizer | None = None,
-    parametric: nn.Module | None = None,
+    parametric: nn.Module | list[int] | None = None,
     init_log_std: float = 0.0,
     mean_bound: float | None = 3.0,
     state_log_std: bool = False,
@@ -462,7 +475,9 @@ def make_kernel_actor(
         capacity: the kernel budget of f.
         head: ``"auto"`` picks sigmoid for 2 actions, softmax for more, gaussian for a box.
         normalizer, parametric, init_log_std, mean_bound, state_log_std, observation_key: see
-            ``KernelPolicy`` (``mean_bound`` and ``state_log_std``: the Gaussian head only).
+            ``KernelPolicy`` (``mean_bound`` and ``state_log_std``: the Gaussian head only);
+            ``parametric`` may also be a list of hidden widths: ``parametric_mlp``'s, which the
+            policy's file records (``load_policy`` rebuilds it).
         backend, atol, tol, rtol: how f is evaluated (see ``RKHSFunction``).
 
     Returns:
@@ -479,6 +494,12 @@ def make_kernel_actor(
             f"action_space must be an ActionSpace or a torchrl TensorSpec, got {action_space!r}"
         )
     head, output_dim = resolve_head(space, head, state_log_std)
+    hidden: list[int] | None = None
+    if isinstance(parametric, list):  # train.py's MLP, its widths recorded for load_policy
+        hidden = [int(w) for w in parametric]
+        part = parametric_mlp(observation_dim, output_dim, hidden)
+    else:
+        part = parametric
     function = RKHSFunction(
         kernel,
         observation_dim,
@@ -495,7 +516,7 @@ def make_kernel_actor(
         function,
         head,
         normalizer,
-        parametric,
+        part,
         init_log_std,
         [observation_key],
         mean_bound,
@@ -518,7 +539,8 @@ def make_kernel_actor(
         "tol": float(tol),
         "rtol": float(rtol),
         "dtype": str(function.centres.dtype).removeprefix("torch."),
-        "parametric": parametric is not None,
+        "parametric": part is not None,
+        "parametric_hidden": hidden,
     }
     if space.encoding == "box":
         dist_class = TanhNormal

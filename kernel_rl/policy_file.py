@@ -196,7 +196,8 @@ CONFIG_TYPES: dict[str, tuple[type, ...]] = {
 }  # fmt: skip
 OPTIONAL_TYPES: dict[str, tuple[type, ...]] = {"mean_bound": (*_NUMBER, type(None)),
                                                "tol": _NUMBER, "rtol": _NUMBER,
-                                               "state_log_std": (bool,)}  # fmt: skip
+                                               "state_log_std": (bool,),
+                                               "parametric_hidden": (list, type(None))}  # fmt: skip
 DTYPES = ("float16", "bfloat16", "float32", "float64")
 
 
@@ -260,7 +261,16 @@ def actor_from_record(
         raise ValueError(f"unknown policy format {record.get('format')!r}, expected {FORMAT!r}")
     check_record(record)
     c = record["config"]
-    if c["parametric"] and parametric is None:
+    hidden = c.get("parametric_hidden")  # train.py's MLP: rebuilt from its widths
+    widths = isinstance(hidden, list) and all(
+        isinstance(w, int) and not isinstance(w, bool) and 1 <= w <= 2**16 for w in hidden
+    )
+    if hidden is not None and not widths:
+        raise ValueError(f"the policy's parametric_hidden {hidden!r} is not a list of widths")
+    part: nn.Module | list[int] | None = parametric
+    if c["parametric"] and part is None:
+        part = hidden
+    if c["parametric"] and part is None:
         raise ValueError(
             "this policy has a parametric part: pass an nn.Module of the same structure as "
             "parametric= (its weights are loaded from the file)"
@@ -286,7 +296,7 @@ def actor_from_record(
             kernel,
             capacity=c["capacity"],
             head=c["head"],
-            parametric=parametric if c["parametric"] else None,
+            parametric=part if c["parametric"] else None,
             init_log_std=c["init_log_std"],
             mean_bound=c.get("mean_bound"),  # absent in files written before it existed: unbounded
             state_log_std=c.get("state_log_std", False),

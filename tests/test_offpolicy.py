@@ -14,7 +14,6 @@ import re
 
 import pytest
 import torch
-from torchrl.modules import MLP
 
 from kernel_rl import load_policy, policy_of
 from kernel_rl.run.checkpoint import load_checkpoint
@@ -81,8 +80,7 @@ def test_sac_trains_a_state_dependent_log_std_and_a_linear_part(tmp_path, train_
     added to f, trained by its Adam from zero."""
     run(train_cfg(*SMALL, "algorithm.iterations=3", "policy.state_log_std=true",
                   "policy.parametric_hidden=[]"))  # fmt: skip
-    linear = MLP(in_features=3, out_features=2, num_cells=[])  # the builder's structure
-    policy = policy_of(load_policy(tmp_path, parametric=linear))
+    policy = policy_of(load_policy(tmp_path))  # the part rebuilt from its recorded widths
     assert policy.state_log_std and policy.function.output_dim == 2
     assert policy.function.num_kernels == 16
     assert policy.function.active_coefficients[:, 1].abs().sum() > 0  # g moved

@@ -130,6 +130,23 @@ def test_semi_parametric_needs_its_module(tmp_path):
     np.testing.assert_array_equal(predict(actor, obs), predict(loaded, obs))
 
 
+def test_a_parametric_part_given_by_its_widths_is_rebuilt_on_load(tmp_path):
+    """parametric=[8] (train.py's policy.parametric_hidden): the MLP parametric_mlp builds, its
+    last layer zero (the policy starts as f alone), its widths in the file: load_policy needs no
+    module; [] is a linear map."""
+    for hidden in ([8], []):
+        actor = make_kernel_actor(SPECS["softmax"], D_OBS, RBFKernel(0.8), parametric=hidden)
+        part = policy_of(actor).parametric
+        assert len([m for m in part.modules() if isinstance(m, nn.Linear)]) == len(hidden) + 1
+        assert part[-1].weight.abs().sum() == 0
+        with torch.no_grad():
+            part[-1].weight.normal_()  # as trained
+        loaded = load_policy(save_policy(actor, tmp_path / "p.pt"))
+        obs = np.random.default_rng(0).normal(size=(20, D_OBS)).astype(np.float32)
+        np.testing.assert_array_equal(predict(actor, obs), predict(loaded, obs))
+        torch.testing.assert_close(policy_of(loaded).parametric[-1].weight, part[-1].weight)
+
+
 def test_load_never_unpickles_code(tmp_path):
     import pickle
 
@@ -303,6 +320,8 @@ def test_predict_refuses_non_finite_and_warns_once_outside_the_bounds():
         (lambda r: r["config"].update(capacity=7), "shape"),  # buffers and config disagree
         (lambda r: r["state_dict"][_key(r, "coefficients")].fill_(float("nan")), "NaN or inf"),
         (lambda r: r["state_dict"][_key(r, "normalizer.scale")].fill_(0.0), "> 0"),
+        (lambda r: r["config"].update(parametric=True, parametric_hidden=[0]), "widths"),
+        (lambda r: r["config"].update(parametric_hidden="32"), "parametric_hidden"),
     ],
 )
 def test_a_corrupt_policy_file_is_refused_before_it_is_built(tmp_path, corrupt, message):

@@ -8,9 +8,8 @@ from typing import Any, cast
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
-from torch import nn
 from torchrl.envs import EnvBase
-from torchrl.modules import MLP, ProbabilisticActor
+from torchrl.modules import ProbabilisticActor
 
 from kernel_rl import envs
 from kernel_rl.noise import FunctionNoise
@@ -20,11 +19,9 @@ from kernel_rl.objectives.exploration import EXPLORATIONS, ExplorationBonus
 from kernel_rl.objectives.score import HeadGeometry
 from kernel_rl.optim import FunctionalOptimizer, make_basis
 from kernel_rl.policy import (
-    ActionSpace,
     ObservationNormalizer,
     make_kernel_actor,
     policy_of,
-    resolve_head,
 )
 from kernel_rl.rkhs.compression import COMPRESSORS, Compressor
 from kernel_rl.rkhs.kernels import Kernel
@@ -100,18 +97,7 @@ def make_kernel(cfg: DictConfig, lengthscale=None, observation_dim: int | None =
 def make_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
     d = observation_dim(env)
     single = env.action_spec[(0,) * env.batch_dims] if env.batch_dims else env.action_spec
-    parametric = None
-    if cfg.policy.parametric_hidden is not None:  # []: a linear map
-        space = ActionSpace.from_spec(single)
-        _, out = resolve_head(space, cfg.policy.head, cfg.policy.state_log_std)
-        parametric = MLP(
-            in_features=d,
-            out_features=out,
-            num_cells=list(cfg.policy.parametric_hidden),
-            activation_class=nn.Tanh,
-        )
-        nn.init.zeros_(parametric[-1].weight)  # start from the pure kernel policy
-        nn.init.zeros_(parametric[-1].bias)
+    hidden = cfg.policy.parametric_hidden  # None: none; []: a linear map
     return make_kernel_actor(
         single,
         d,
@@ -119,7 +105,7 @@ def make_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
         capacity=cfg.policy.capacity,
         head=cfg.policy.head,
         normalizer=make_normalizer(cfg, env),
-        parametric=parametric,
+        parametric=None if hidden is None else list(hidden),
         init_log_std=cfg.policy.init_log_std,
         mean_bound=cfg.policy.mean_bound,
         state_log_std=cfg.policy.state_log_std,
