@@ -18,8 +18,9 @@ Learners:
 - ``kernel_rl_sac``: the off-policy learner (``algorithm=sac``; discrete actions through
   ``DiscreteSACLoss``), and ``kernel_rl_td3`` for continuous actions (``algorithm=td3``; only
   where ``--learners`` names it: ``ON_REQUEST``), one env copy as SB3's SAC, to at most 50k env
-  steps like SAC (a gradient step per env step), with ``--overrides`` on top for an ablation on
-  training seeds (``--seeds 0,1,2 --out <its own>``);
+  steps like SAC (a gradient step per env step), kernel_rl_sac with ``SAC_TUNED``'s settings
+  where a task has them (chosen on training seeds), or ``--overrides`` alone on top for an
+  ablation on training seeds (``--seeds 0,1,2 --out <its own>``);
 - ``ppo``, and ``sac`` for continuous actions (to at most 50k env steps: ``MAX_BUDGET``):
   Stable-Baselines3 with rl-zoo3's hyperparameters for the task, read from the installed rl-zoo3 (``zoo_hyperparams``; where it has no entry, a
   borrowed one, named in the report). Observation normalisation (``normalize``) is applied to
@@ -165,6 +166,11 @@ TUNED = {
     "paper Mountain Car": ["experiment=mountain_car_paper"],
     "MountainCarContinuous-v0": ["exploration=density", "exploration.scale=1.0"],
 }
+#: kernel_rl_sac's settings per task beyond OFF_POLICY's in the suite's rows (not in an
+#: ablation, whose ``--overrides`` stand alone), each chosen on training seeds 0-2: function-space
+#: exploration noise on MountainCarContinuous-v0 (94.1 / 39.0 / 91.3 against -0.0 / -0.1 / -0.1 at 20k,
+#: reports/sac_ablation/function_noise and adam)
+SAC_TUNED = {"MountainCarContinuous-v0": ["policy.noise=function"]}
 #: kernel_rl's off-policy learners, one env copy as SB3's SAC has
 OFF_POLICY = {
     "kernel_rl_sac": ["algorithm=sac", "env.batch_size=1"],
@@ -189,7 +195,10 @@ def kernel_overrides(learner: str, task: str, extra: Sequence[str] = ()) -> list
     the off-policy learners)."""
     if learner == "kernel_rl_tuned":
         return list(TUNED[task])
-    return [*OFF_POLICY[learner], *extra] if learner in OFF_POLICY else ["algorithm=batch"]
+    if learner not in OFF_POLICY:
+        return ["algorithm=batch"]
+    tuned = SAC_TUNED.get(task, []) if learner == "kernel_rl_sac" and not extra else []
+    return [*OFF_POLICY[learner], *tuned, *extra]
 
 
 # ---------------------------------------------------------------- the one evaluation loop

@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 
 from benchmarks import stats, suite
+from kernel_rl.run.cli import compose_config
+from kernel_rl.run.validation import validate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -317,6 +319,23 @@ def test_the_off_policy_learners_run_where_their_actions_allow():
         suite.learners_for("Pendulum-v1", known["Pendulum-v1"])
     )
     assert set(suite.ON_REQUEST) <= set(suite.LEARNERS) and "kernel_rl_sac" not in suite.ON_REQUEST
+
+
+def test_each_row_runs_its_own_learner_whatever_the_env_group_chooses():
+    """kernel_rl is the on-policy batch learner even where an env group picks SAC; kernel_rl_sac
+    adds a task's settings chosen on training seeds, except in an ablation (its overrides
+    alone)."""
+    assert suite.kernel_overrides("kernel_rl", "Pendulum-v1") == ["algorithm=batch"]
+    sac = suite.kernel_overrides("kernel_rl_sac", "MountainCarContinuous-v0")
+    assert sac == [*suite.OFF_POLICY["kernel_rl_sac"], "policy.noise=function"]
+    ablation = suite.kernel_overrides("kernel_rl_sac", "MountainCarContinuous-v0", ["x=1"])
+    assert ablation == [*suite.OFF_POLICY["kernel_rl_sac"], "x=1"]
+    assert "policy.noise=function" not in suite.kernel_overrides(
+        "kernel_rl_td3", "MountainCarContinuous-v0"
+    )
+    for learner, overrides in (("kernel_rl", ["algorithm=batch"]), ("kernel_rl_sac", sac)):
+        cfg = validate(compose_config(["env=pendulum", *overrides]))
+        assert cfg.algorithm.name == ("batch" if learner == "kernel_rl" else "sac")
 
 
 def test_the_report_covers_every_stored_run_whatever_the_invocation_selects(tmp_path):
