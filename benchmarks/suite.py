@@ -633,7 +633,8 @@ def plot_task(name: str, records: list[dict], path: Path) -> None:
 # ---------------------------------------------------------------- main
 def code_commit(root: Path = ROOT) -> str:
     """The commit the code under ``root`` is at (``+dirty`` with uncommitted changes to tracked
-    files; ``unknown`` outside git): what a run was measured with."""
+    files outside ``reports/``, where the measurements themselves are written; ``unknown``
+    outside git): what a run was measured with."""
     import subprocess
 
     def git(*cmd: str) -> str:
@@ -643,7 +644,8 @@ def code_commit(root: Path = ROOT) -> str:
     head = git("rev-parse", "--short=12", "HEAD")
     if not head:
         return "unknown"
-    return head + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
+    changed = git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!reports")
+    return head + ("+dirty" if changed else "")
 
 
 @contextmanager

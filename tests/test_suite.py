@@ -321,6 +321,24 @@ def test_the_off_policy_learners_run_where_their_actions_allow():
     assert set(suite.ON_REQUEST) <= set(suite.LEARNERS) and "kernel_rl_sac" not in suite.ON_REQUEST
 
 
+def test_a_run_s_commit_is_dirty_with_changed_code_not_with_changed_reports(tmp_path):
+    def git(*cmd):
+        subprocess.run(["git", "-C", str(tmp_path), *cmd], check=True, capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "reports").mkdir()
+    for name in ("code.py", "reports/suite.json"):
+        (tmp_path / name).write_text("0")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "x")
+    clean = suite.code_commit(tmp_path)
+    assert len(clean) == 12 and "+" not in clean
+    (tmp_path / "reports" / "suite.json").write_text("1")  # a suite writing its store
+    assert suite.code_commit(tmp_path) == clean
+    (tmp_path / "code.py").write_text("1")
+    assert suite.code_commit(tmp_path) == clean + "+dirty"
+
+
 def test_each_row_runs_its_own_learner_whatever_the_env_group_chooses():
     """kernel_rl is the on-policy batch learner even where an env group picks SAC; kernel_rl_sac
     adds a task's settings chosen on training seeds, except in an ablation (its overrides
