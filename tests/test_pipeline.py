@@ -70,6 +70,8 @@ def test_every_config_composes_and_instantiates(group, option):
     [
         (["env=pendulum"], "sac", 1),  # chosen on training seeds (configs/env/pendulum.yaml)
         (["env.name=InvertedPendulum-v5"], "sac", 1),  # the group that names the id
+        (["env=inverted_double_pendulum"], "sac", 1),
+        (["env=mountain_car_continuous"], "batch", 4),  # SAC not ahead on training seeds
         (["env=pendulum", "algorithm=batch"], "batch", 64),  # the command line wins
         (["env=cartpole"], "batch", 16),
         (["env=cartpole", "algorithm=sac"], "sac", 1),  # the copies follow the learner
