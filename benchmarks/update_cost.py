@@ -1,18 +1,18 @@
 """What one update costs: against its unavoidable arithmetic, by phase, and against N.
 
     python -m benchmarks.update_cost [--json reports/update_cost.json] [--quick]
-    python -m benchmarks.update_cost --roofline-only [overrides ...]
+    python -m benchmarks.update_cost --roofline-only [--iterations K] [overrides ...]
 
-**Roofline** (first): ``ITERATIONS`` iterations of the default training run (``python
-train.py``, or the config the overrides give), each iteration's seconds split into its phases
-(``time/*`` metrics: collect, critic, gradient, direction, step, compression, eval), and the
-update's seconds (everything but collection and evaluation) divided by the seconds of one float64
-``X.T @ X`` of the same N x B design (N visited steps per batch, B the basis size), timed in the
-same process right after each update (the host's speed drifts: one timing at the end ranged
-0.57-1.10 s between two runs on the same host): the update's unavoidable arithmetic is about
-that product (the critic's normal equations and the natural direction's Fisher term are each
-one). It also prints the error of the
-design's float32 Gram against float64's there.
+**Roofline** (first): the default training run (``python train.py``, or the config the
+overrides give; ``--iterations`` times only its first K), each iteration's seconds split into
+its phases (``time/*`` metrics: collect, critic, gradient, direction, step, compression, eval),
+and the update's and the critic's seconds divided by the seconds of one float64 ``X.T @ X`` of
+the same N x B design (N visited steps per batch, B the basis size), timed in the same process
+right after each update (the host's speed drifts: one timing at the end ranged 0.57-1.10 s
+between two runs on the same host): the update's unavoidable arithmetic is about that product
+(the critic's normal equations and the natural direction's Fisher term are each one). It also
+prints the run's wall time (its own clock, less the Grams timed inside it) in seconds and in
+Grams, and the error of the design's float32 Gram against float64's there.
 
 **Scaling** (then):
 
@@ -61,8 +61,6 @@ from kernel_rl.rkhs.compression import RandomSubset
 from kernel_rl.rkhs.expansion import SumRule
 
 B, BASIS, D = 2000, 625, 2
-#: iterations of the default run the roofline times (the first update has a zero f)
-ITERATIONS = 3
 PHASES = ("collect", "critic", "gradient", "direction", "step", "compression", "parametric", "eval")
 
 
@@ -92,20 +90,22 @@ def float32_gram_error(n: int, b: int, lengthscale: float, seed: int = 0) -> flo
     return float((fast - exact).norm() / exact.norm())
 
 
-def roofline(overrides: list[str]) -> dict:
-    """Times ``ITERATIONS`` iterations of the run the overrides configure (see the module
-    docstring); returns each iteration's phases, the Gram's seconds and the ratio."""
+def roofline(overrides: list[str], iterations: int | None = None) -> dict:
+    """Times the run the overrides configure (``iterations`` of it; None: all, as ``python
+    train.py`` runs it; see the module docstring); returns each iteration's phases, the Gram's
+    seconds, the update's and the critic's ratios to it, and the run's wall time in seconds and
+    in Grams."""
     import tempfile
 
     from kernel_rl.run.cli import compose_config
     from kernel_rl.run.loop import run
     from kernel_rl.run.validation import validate
 
+    length = [] if iterations is None else [f"algorithm.iterations={iterations}"]
     with tempfile.TemporaryDirectory() as tmp:
         cfg = validate(compose_config([
-            *overrides, f"algorithm.iterations={ITERATIONS}", f"run_dir={tmp}",
-            f"threads={torch.get_num_threads()}", "plots=false", "logger.progress=false",
-            "eval.stop_near_optimal=false",
+            *overrides, *length, f"run_dir={tmp}", f"threads={torch.get_num_threads()}",
+            "plots=false", "logger.progress=false", "eval.stop_near_optimal=false",
         ]))  # fmt: skip
         n = int(cfg.env.batch_size) * int(cfg.env.max_steps)
         grams: list[float] = []  # timed right after each update: the host's speed drifts
@@ -122,11 +122,21 @@ def roofline(overrides: list[str]) -> dict:
         phases = {p: float(h.get(f"time/{p}_s", 0.0)) for p in PHASES}
         update = float(h["time/update_s"])
         rows.append({"iteration": h["iteration"], "update_s": update, "phases_s": phases,
-                     "gram_s": gram, "ratio": update / gram})  # fmt: skip
-    gram = sorted(grams)[len(grams) // 2]
+                     "gram_s": gram, "ratio": update / gram,
+                     "critic_ratio": phases["critic"] / gram})  # fmt: skip
+    gram = median(grams)
+    # the run's own clock (collection, updates, evaluations), less the Grams timed inside it
+    wall = float(states[-1].wall_time_s) - sum(grams)
     return {"overrides": overrides, "N": n, "B": b, "gram_s": gram, "iterations": rows,
-            "ratio_median": sorted(r["ratio"] for r in rows)[len(rows) // 2],
+            "ratio_median": median([r["ratio"] for r in rows]),
+            "critic_ratio_median": median([r["critic_ratio"] for r in rows]),
+            "train_wall_s": wall, "train_wall_grams": wall / gram,
             "float32_gram_rel_error": float32_gram_error(n, b, 0.1)}  # fmt: skip
+
+
+def median(values: list[float]) -> float:
+    """The middle value (the upper one of an even count)."""
+    return sorted(values)[len(values) // 2]
 
 
 def print_roofline(r: dict) -> None:
@@ -137,9 +147,10 @@ def print_roofline(r: dict) -> None:
         print(f"  iteration {row['iteration']}: update {row['update_s']:.2f} s = "
               f"{row['ratio']:.1f}x the Gram timed after it ({row['gram_s']:.2f} s; {split} s)",
               flush=True)  # fmt: skip
-    print(f"  median update / Gram: {r['ratio_median']:.1f}x; the design's float32 Gram against "
-          f"float64's at this N x B: relative error {r['float32_gram_rel_error']:.1e}",
-          flush=True)  # fmt: skip
+    print(f"  median update / Gram: {r['ratio_median']:.1f}x, critic / Gram: "
+          f"{r['critic_ratio_median']:.2f}x; the run's wall time {r['train_wall_s']:.1f} s = "
+          f"{r['train_wall_grams']:.0f} Grams; the design's float32 Gram against float64's at "
+          f"this N x B: relative error {r['float32_gram_rel_error']:.1e}", flush=True)  # fmt: skip
 
 
 def make_policy(seed: int):
@@ -210,10 +221,16 @@ def main() -> None:
     parser.add_argument("--json", default=None, help="write the figures to this file")
     parser.add_argument("--quick", action="store_true", help="N up to 1e5")
     parser.add_argument("--roofline-only", action="store_true", help="skip the scaling table")
+    parser.add_argument(
+        "--iterations",
+        type=int,
+        default=None,
+        help="time this many iterations of the run (default: all of them)",
+    )
     parser.add_argument("overrides", nargs="*", help="config overrides of the roofline's run")
     args = parser.parse_args()
     report: dict = {"threads": torch.get_num_threads()}
-    report["roofline"] = roofline(args.overrides)
+    report["roofline"] = roofline(args.overrides, args.iterations)
     print_roofline(report["roofline"])
     if args.roofline_only:
         if args.json:

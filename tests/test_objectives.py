@@ -807,6 +807,40 @@ def test_kernel_critic_refit_reuses_its_design_and_reports_the_true_error():
     assert mse == pytest.approx(direct, rel=1e-6) and mse > 1e-4  # an error it really made
 
 
+def test_kernel_critic_sketch_solver_agrees_with_the_direct_one_and_falls_back(monkeypatch):
+    """solver=sketch (CG preconditioned by a row sketch) fits within its tol of solver=direct
+    (same basis draw), counts its iterations, and where CG does not converge solves directly,
+    saying so; a bad solver or tolerance is refused."""
+    from kernel_rl.objectives import KernelRidgeCritic
+
+    x = torch.rand(2000, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    y = torch.sin(3 * x[:, 0]) * x[:, 1]
+    fits = {}
+    for solver in ("direct", "sketch"):
+        critic = KernelRidgeCritic(RBFKernel(0.3), 2, ridge=1e-3, budget=60, solver=solver,
+                                   sketch_rows=200, tol=1e-3)  # fmt: skip
+        mse = critic.fit(x, y, torch.Generator().manual_seed(1))
+        value = critic(TensorDict({"observation": x}, [2000]))["state_value"].double()
+        fits[solver] = (mse, value, dict(critic.last_solve))
+    rms = float(y.double().square().mean().sqrt())
+    assert fits["direct"][2] == {"solver": "direct", "iterations": 0}
+    assert fits["sketch"][2]["solver"] == "sketch" and fits["sketch"][2]["iterations"] > 0
+    gap = (fits["sketch"][1] - fits["direct"][1]).square().mean().sqrt()
+    assert float(gap) <= 1e-3 * rms
+    assert fits["sketch"][0] == pytest.approx(fits["direct"][0], rel=1e-2)
+    monkeypatch.setattr(KernelRidgeCritic, "MAX_ITERATIONS", 0)
+    stubborn = KernelRidgeCritic(RBFKernel(0.3), 2, ridge=1e-3, budget=60, sketch_rows=200,
+                                 tol=1e-9)  # fmt: skip
+    with pytest.warns(RuntimeWarning, match="solving its normal equations directly"):
+        mse = stubborn.fit(x, y, torch.Generator().manual_seed(1))
+    assert stubborn.last_solve["solver"] == "direct"
+    assert mse == pytest.approx(fits["direct"][0], rel=1e-6)  # on its held float32 entries
+    with pytest.raises(ValueError, match="solver must be one of"):
+        KernelRidgeCritic(RBFKernel(0.3), 2, solver="cholesky")
+    with pytest.raises(ValueError, match="tol > 0"):
+        KernelRidgeCritic(RBFKernel(0.3), 2, tol=0.0)
+
+
 def test_kernel_critic_values_at_its_held_design_equal_the_kernel_sum():
     """At the samples of the fit's held design V is the design's product with the coefficients
     (no kernel sum); elsewhere, after the design is gone, or after a refit on a new basis, the

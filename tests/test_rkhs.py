@@ -213,12 +213,20 @@ def test_design_products_are_the_dense_ones_held_or_streamed(n, b, a, seed, bloc
             cross, gram = design.moments(coef, w)  # both in one pass
             torch.testing.assert_close(cross, phi.T @ coef, atol=tol, rtol=tol)
             torch.testing.assert_close(gram, ref_gram, atol=tol, rtol=tol)
+            normal, fitted = design.normal(alpha)  # Phi^T Phi alpha and Phi alpha, one pass
+            torch.testing.assert_close(fitted, phi @ alpha, atol=tol, rtol=tol)
+            torch.testing.assert_close(normal, phi.T @ (phi @ alpha), atol=tol, rtol=tol)
         torch.testing.assert_close(
             design.gram()[:, 0, :, 0], phi.T @ phi, atol=tol, rtol=tol
         )  # unit weights
         scalar = design.gram(w[:, 0, 0])  # one weight per step: [B, 1, B, 1]
         torch.testing.assert_close(
             scalar[:, 0, :, 0], phi.T @ (w[:, 0, 0, None] * phi), atol=tol, rtol=tol
+        )
+        torch.testing.assert_close(design.gram(w[:, :1, :1]), scalar)  # [N, 1, 1]: the same
+        signed = w[:, 0, 0] - 0.5  # weights of both signs: no square root, still symmetric
+        torch.testing.assert_close(
+            design.gram(signed)[:, 0, :, 0], phi.T @ (signed[:, None] * phi), atol=tol, rtol=tol
         )
 
 
@@ -283,3 +291,111 @@ def test_design_float32_factors_are_floored_so_no_product_is_denormal():
     assert phi.dtype == torch.float32 and bool(((phi == 0) | (phi.abs() >= FLOOR)).all())
     with pytest.raises(ValueError, match="products"):
         Design(RBFKernel(0.3), samples, basis, products=torch.float16)
+
+
+# ---------------------------------------------------------------- ridge regression in a basis
+def _ridge_problem(seed: int, n: int, b: int, duplicates: bool = False, lengthscale=0.4):
+    """Samples, targets and a design (held, float32 entries): with ``duplicates``, a third of
+    the samples are one point and the basis repeats samples (a trajectory's shared start)."""
+    from kernel_rl.rkhs.design import Design
+
+    samples, _, g = _design_data(seed, n, 1)
+    if duplicates:
+        samples[: n // 3] = samples[0]
+    basis = samples[torch.randperm(n, generator=g)[:b]]
+    y = torch.sin(3 * samples[:, :1]) * samples[:, 1:] + 0.1 * torch.randn(
+        n, 1, generator=g, dtype=torch.float64
+    )
+    kernel = RBFKernel(lengthscale).double()
+    return Design(kernel, samples, basis, hold=True), kernel.gram(basis, basis), y, g
+
+
+def _exact_ridge(design, k_bb, ridge, y):
+    """The minimiser of ||Phi alpha - y||^2 / N + ridge alpha^T K alpha (on the held entries),
+    by an eigendecomposition (a pseudo-inverse where A is singular) and its objective."""
+    n = design.shape[0]
+    phi = _dense(design)
+    a = phi.T @ phi / n + ridge * k_bb
+    vals, vecs = torch.linalg.eigh(a)
+    keep = vals > vals.max() * 1e-14
+    alpha = vecs[:, keep] @ ((vecs[:, keep].T @ (phi.T @ y / n)) / vals[keep, None])
+    return alpha, _objective(phi, k_bb, ridge, y, alpha)
+
+
+def _dense(design):
+    """The design's held entries as one float64 matrix."""
+    return torch.cat([p for _, p in design.blocks()]).double()
+
+
+def _objective(phi, k_bb, ridge, y, alpha):
+    return float((phi @ alpha - y).square().mean() + ridge * (alpha.T @ k_bb @ alpha))
+
+
+@given(seed=st.integers(0, 10_000), n=st.integers(40, 400), b=st.integers(2, 30),
+       rows=st.integers(5, 200), ridge=st.sampled_from([1e-1, 1e-3, 1e-6]),
+       duplicates=st.booleans(), tol=st.sampled_from([1e-2, 1e-3]))  # fmt: skip
+def test_sketched_ridge_is_within_its_tolerance_of_the_exact_fit(
+    seed, n, b, rows, ridge, duplicates, tol
+):
+    """CG preconditioned by a sketch of ``rows`` rows stops with an objective within tol^2
+    mean(y^2) of the exact minimiser's, so its fitted values are within tol RMS(y) of the exact
+    ones in RMS (||Phi e||^2 / N <= e^T A e, the excess objective); for any sketch size, any
+    ridge, with repeated samples and basis points."""
+    from kernel_rl.rkhs.ridge import SketchedRidge
+
+    design, k_bb, y, g = _ridge_problem(seed, n, b, duplicates)
+    solution = SketchedRidge(design, k_bb, ridge, rows, g).solve(y, tol=tol, max_iterations=500)
+    assert solution.converged
+    phi = _dense(design)
+    exact, best = _exact_ridge(design, k_bb, ridge, y)
+    excess = _objective(phi, k_bb, ridge, y, solution.alpha) - best
+    ms = float(y.square().mean())
+    assert excess <= tol**2 * ms * 1.5 + 1e-12 * ms
+    torch.testing.assert_close(solution.fitted, phi @ solution.alpha, rtol=1e-9, atol=1e-12)
+    if ridge >= 1e-3 and not duplicates:  # well posed: the fitted values themselves agree
+        rms = float((phi @ (solution.alpha - exact)).square().mean().sqrt())
+        assert rms <= 1.5 * tol * ms**0.5
+
+
+def test_sketched_ridge_at_scale_beats_the_direct_solve_on_a_near_singular_system():
+    """At 20,000 samples of a 400-kernel basis with repeated points (cond(A) ~ 1e12, as on the
+    default run's batches) the sketch's fit is as good as the float64 LU solve of the normal
+    equations: its objective is at most tol^2 mean(y^2) above that solve's, within a few
+    iterations; a full sketch (rows >= N) is the direct solve itself."""
+    from kernel_rl.rkhs.ridge import SketchedRidge, ridge_system
+
+    design, k_bb, y, g = _ridge_problem(3, 20_000, 400, duplicates=True, lengthscale=0.1)
+    n, ridge, tol = 20_000, 1e-4, 1e-2
+    phi = _dense(design)
+    system = ridge_system(phi.T @ phi, n, ridge, k_bb)
+    direct = torch.linalg.lu_solve(*torch.linalg.lu_factor(system), phi.T @ y / n)
+    solution = SketchedRidge(design, k_bb, ridge, 4_000, g).solve(y, tol=tol)
+    assert solution.converged and solution.iterations <= 20
+    ms = float(y.square().mean())
+    excess = _objective(phi, k_bb, ridge, y, solution.alpha) - _objective(
+        phi, k_bb, ridge, y, direct
+    )
+    assert excess <= tol**2 * ms
+    full = SketchedRidge(design, k_bb, ridge, n, g).solve(y, tol=tol)
+    assert full.iterations == 0
+    torch.testing.assert_close(phi @ full.alpha, phi @ direct, rtol=0, atol=1e-6 * ms**0.5)
+
+
+def test_sketched_ridge_warm_start_and_refusals():
+    """A warm start at the solution takes no iteration; a design not held, or no rows, is
+    refused; an iteration cap reports converged False."""
+    from kernel_rl.rkhs.design import Design
+    from kernel_rl.rkhs.ridge import SketchedRidge
+
+    design, k_bb, y, g = _ridge_problem(0, 300, 20)
+    ridge = SketchedRidge(design, k_bb, 1e-3, 50, g)
+    first = ridge.solve(y, tol=1e-6)
+    again = ridge.solve(y, tol=1e-6, start=first.alpha)
+    assert first.iterations > 0 and again.iterations == 0 and again.converged
+    capped = ridge.solve(y, tol=1e-12, max_iterations=1)
+    assert not capped.converged and capped.iterations == 1
+    streamed = Design(design.kernel, design.samples, design.basis, hold=False)
+    with pytest.raises(ValueError, match="held design"):
+        SketchedRidge(streamed, k_bb, 1e-3, 50)
+    with pytest.raises(ValueError, match="rows must be >= 1"):
+        SketchedRidge(design, k_bb, 1e-3, 0)

@@ -14,12 +14,16 @@ def test_each_learner_of_the_scaling_table_updates():
 
 
 def test_the_roofline_splits_each_update_and_divides_it_by_the_gram_timed_after_it(tmp_path):
-    r = update_cost.roofline(["debug=tiny"])
+    r = update_cost.roofline(["debug=tiny"], iterations=3)
     assert r["N"] == 4 * 60 and r["B"] > 0 and r["gram_s"] > 0
-    assert len(r["iterations"]) == update_cost.ITERATIONS
+    assert len(r["iterations"]) == 3
     assert r["gram_s"] == sorted(row["gram_s"] for row in r["iterations"])[1]  # the median
+    assert 0 < r["train_wall_s"] and r["train_wall_grams"] == r["train_wall_s"] / r["gram_s"]
+    assert r["train_wall_s"] >= sum(row["update_s"] for row in r["iterations"]) * 0.99
+    assert r["critic_ratio_median"] == sorted(x["critic_ratio"] for x in r["iterations"])[1]
     for row in r["iterations"]:
         assert row["gram_s"] > 0 and row["ratio"] == row["update_s"] / row["gram_s"]
+        assert row["critic_ratio"] == row["phases_s"]["critic"] / row["gram_s"]
         phases = row["phases_s"]
         assert phases["critic"] > 0 and phases["direction"] > 0 and phases["collect"] > 0
         inside = sum(phases[p] for p in ("critic", "gradient", "direction", "step", "compression"))

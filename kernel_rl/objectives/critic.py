@@ -9,6 +9,7 @@ targets, which the kernel critic makes cheap after its first call.
 
 from __future__ import annotations
 
+import warnings
 import weakref
 from collections.abc import Callable, Mapping
 from typing import Any, ClassVar, cast
@@ -24,6 +25,7 @@ from kernel_rl.registry import Registry
 from kernel_rl.rkhs.design import Design
 from kernel_rl.rkhs.function import RKHSFunction
 from kernel_rl.rkhs.kernels import Kernel
+from kernel_rl.rkhs.ridge import SketchedRidge, ridge_system
 
 __all__ = ["CRITICS", "Critic", "KernelRidgeCritic", "MLPCritic"]
 
@@ -199,9 +201,18 @@ class KernelRidgeCritic(Critic):
         budget: basis size.
         normalizer: observation map (identity if None).
         max_samples: fit on at most this many samples, drawn uniformly (None: all of them).
+        solver: ``sketch`` (conjugate gradients preconditioned by the Gram of ``sketch_rows``
+            sampled rows, ``kernel_rl.rkhs.ridge``: O(m B^2 + iterations N B)) or ``direct``
+            (the full Gram, factored: O(N B^2)).
+        sketch_rows: m, the sketch's rows.
+        tol: the sketch's accuracy: its fitted values within ``tol`` RMS(target) of the exact
+            fit's (RMS over the samples; an a posteriori bound).
     """
 
     name = "kernel"
+    SOLVERS = ("sketch", "direct")
+    #: most CG iterations before the direct solve takes over (saying so)
+    MAX_ITERATIONS = 100
 
     @classmethod
     def from_config(
@@ -213,7 +224,8 @@ class KernelRidgeCritic(Critic):
         budget: int,
     ) -> Critic:
         return cls(kernel(node["lengthscale"]), observation_dim, node["ridge"], budget, normalizer,
-                   max_samples=node["max_samples"])  # fmt: skip
+                   max_samples=node["max_samples"], solver=node["solver"],
+                   sketch_rows=node["sketch_rows"], tol=node["tol"])  # fmt: skip
 
     def __init__(
         self,
@@ -224,15 +236,25 @@ class KernelRidgeCritic(Critic):
         normalizer: ObservationNormalizer | None = None,
         in_key: str = "observation",
         max_samples: int | None = None,
+        solver: str = "sketch",
+        sketch_rows: int = 20_000,
+        tol: float = 1e-2,
     ):
         if not ridge > 0:
             raise ValueError(f"ridge must be > 0, got {ridge}")
+        if solver not in self.SOLVERS:
+            raise ValueError(f"solver must be one of {self.SOLVERS}, got {solver!r}")
+        if not (sketch_rows >= 1 and tol > 0):
+            raise ValueError(f"sketch_rows must be >= 1 and tol > 0, got {sketch_rows}, {tol}")
         function = RKHSFunction(kernel, observation_dim, 1, capacity=budget, dtype=torch.float64)
         normalizer = normalizer or ObservationNormalizer.identity(observation_dim)
         super().__init__(
             _KernelValue(function, normalizer), in_keys=[in_key], out_keys=["state_value"]
         )
         self.ridge, self.budget, self.max_samples = float(ridge), int(budget), max_samples
+        self.solver, self.sketch_rows, self.tol = solver, int(sketch_rows), float(tol)
+        #: the last fit's solve: CG iterations (0 for a direct solve), its bound, the solver
+        self.last_solve: dict[str, Any] = {}
 
     @property
     def function(self) -> RKHSFunction:
@@ -256,17 +278,26 @@ class KernelRidgeCritic(Critic):
         """A refit on fixed observations [N, d]: each call fits the critic to target [N] or
         [N, 1] and returns the fit's mean squared error on the samples. ``hold``: whether its
         own design keeps Phi in memory (``Design``; False for a fit used once, which a held
-        Phi only slows).
+        Phi only slows; the sketch solver holds it wherever it fits, in float32, since its
+        iterations read it again).
 
         The basis is ``design``'s where given (the iteration's design, whose products are reused
         where it is the design of these observations in this critic's kernel), else at most
-        ``budget`` observations drawn at random. The normal equations are accumulated and
-        factored at the first call (O(N B^2) time, O(B^2) memory: ``Design.moments``), products
-        and system in float64 since they square the condition (a float32 Gram moved a
-        near-interpolating fit by 8e-3); later calls reuse them and cost O(N B)
-        (Phi^T target only; the error comes from the moments). With ``critic.basis=shared`` or
-        ``policy`` the learner refits one fitter on every sweep's new targets; with ``fresh``
-        it draws a new one per sweep.
+        ``budget`` observations drawn at random. Every product is float64 (exact products of
+        the held entries): the systems square the condition (a float32 Gram moved a
+        near-interpolating fit by 8e-3, and float32 refinement diverges on the default run's
+        systems, ``kernel_rl.rkhs.ridge``); rounding Phi's entries to float32 moves the fit's
+        objective by 1e-5 of the targets' mean square there, below ``tol``'s bound.
+
+        ``solver=sketch`` on a held design: conjugate gradients preconditioned by the Gram of
+        ``sketch_rows`` sampled rows (factored at the first call), each later call starting
+        from the last solution (the sweeps change the targets, not the rows); where CG has not
+        met ``tol`` in ``MAX_ITERATIONS`` iterations the direct solve takes over with a
+        warning. ``direct`` (and a design not held): the normal equations are accumulated and
+        factored at the first call (O(N B^2) time, O(B^2) memory: ``Design.moments``); later
+        calls cost O(N B) (Phi^T target only). With ``critic.basis=shared`` or ``policy`` the
+        learner refits one fitter on every sweep's new targets; with ``fresh`` it draws a new
+        one per sweep.
         """
         z = cast(_KernelValue, self.module).normalizer(
             observation.reshape(-1, observation.shape[-1]).double()
@@ -276,7 +307,7 @@ class KernelRidgeCritic(Critic):
             keep = torch.randperm(z.shape[0], generator=generator)[: self.max_samples]
             keep = keep.to(z.device)
             z = z[keep]
-        k = self.function.kernel
+        k, sketch = self.function.kernel, self.solver == "sketch"
         if design is not None and design.matches(k, z):
             phi = design
         else:
@@ -284,30 +315,56 @@ class KernelRidgeCritic(Critic):
                 design.basis if design is not None
                 else z[torch.randperm(z.shape[0], generator=generator).to(z.device)[: self.budget]]
             )  # fmt: skip
-            phi = Design(k, z, basis, hold=hold, products=torch.float64)
+            phi = (
+                Design(k, z, basis, hold=None) if sketch  # held where it fits, in float32
+                else Design(k, z, basis, hold=hold, products=torch.float64)
+            )  # fmt: skip
+        sketch = sketch and phi.held
         n = z.shape[0]
-        normal: dict[str, Tensor] = {}  # the design's Gram Phi^T Phi and the factored system
+        state: dict[str, Any] = {}  # the factored system and the last solution
+
+        def direct(y: Tensor) -> tuple[Tensor, float]:
+            if "lu" not in state:  # the first fit: Phi^T y and Phi^T Phi in one pass
+                cross, gram = phi.moments(y, products=torch.float64)  # it squares the condition
+                state["gram"] = gram[:, 0, :, 0]
+                a = ridge_system(state["gram"], n, self.ridge, k.gram(phi.basis, phi.basis))
+                state["lu"], state["pivots"] = torch.linalg.lu_factor(a)
+            else:
+                cross = phi.cross(y)
+            assert cross is not None
+            alpha = torch.linalg.lu_solve(state["lu"], state["pivots"], cross / n)
+            # ||Phi alpha - y||^2 = y^T y - 2 alpha^T Phi^T y + alpha^T Phi^T Phi alpha
+            sse = (
+                (y * y).sum() - 2 * (alpha * cross).sum() + (alpha * (state["gram"] @ alpha)).sum()
+            )
+            self.last_solve = {"solver": "direct", "iterations": 0}
+            return alpha, float(sse.clamp_min(0) / n)
+
+        def sketched(y: Tensor) -> tuple[Tensor, float]:
+            if "cg" not in state:
+                k_bb = k.gram(phi.basis, phi.basis)
+                state["cg"] = SketchedRidge(phi, k_bb, self.ridge, self.sketch_rows, generator)
+            solution = state["cg"].solve(y, self.tol, self.MAX_ITERATIONS, state.get("alpha"))
+            if not solution.converged:
+                warnings.warn(
+                    f"the kernel critic's CG did not reach tol={self.tol} in "
+                    f"{self.MAX_ITERATIONS} iterations (bound {solution.bound:.2e}): solving "
+                    "its normal equations directly",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+                return direct(y)
+            state["alpha"] = solution.alpha
+            self.last_solve = {"solver": "sketch", "iterations": solution.iterations}
+            return solution.alpha, float((solution.fitted - y).square().mean())
 
         @torch.no_grad()
         def refit(target: Tensor) -> float:
             y = target.reshape(-1, 1).double().to(z.device)
             y = y if keep is None else y[keep]
-            if not normal:  # the first fit: Phi^T y and Phi^T Phi in one pass
-                cross, gram = phi.moments(y, products=torch.float64)  # it squares the condition
-                normal["gram"] = gram[:, 0, :, 0]
-                a = normal["gram"] / n + self.ridge * k.gram(phi.basis, phi.basis)
-                a.diagonal().add_(1e-10 * a.diagonal().mean())
-                normal["lu"], normal["pivots"] = torch.linalg.lu_factor(a)
-            else:
-                cross = phi.cross(y)
-            assert cross is not None
-            alpha = torch.linalg.lu_solve(normal["lu"], normal["pivots"], cross / n)
+            alpha, mse = sketched(y) if sketch else direct(y)
             self.function.assign_(phi.basis, alpha)
             cast(_KernelValue, self.module).design = weakref.ref(phi) if phi.held else None
-            # ||Phi alpha - y||^2 = y^T y - 2 alpha^T Phi^T y + alpha^T Phi^T Phi alpha
-            sse = (
-                (y * y).sum() - 2 * (alpha * cross).sum() + (alpha * (normal["gram"] @ alpha)).sum()
-            )
-            return float(sse.clamp_min(0) / n)
+            return mse
 
         return refit

@@ -38,6 +38,10 @@ HOLD_BYTES = 2 * 2**30
 FLOOR = 2.0**-63
 
 
+#: rows of a held Phi per block of ``normal``'s one pass (512 x 625 in float64: 2.4 MiB)
+CACHED_ROWS = 512
+
+
 def safe32(x: Tensor) -> Tensor:
     """x in float32, with every |value| < ``FLOOR`` set to 0 where denormals are not flushed.
 
@@ -52,6 +56,33 @@ def safe32(x: Tensor) -> Tensor:
     z = x.float()  # cast first: the floor's passes then read half the bytes (0.14 s against
     # 0.66 s for a 102,400 x 625 design on two threads); the same values either way
     return torch.copysign(torch.threshold_(z.abs(), FLOOR, 0.0), z)
+
+
+#: column blocks of a symmetric product (``add_symmetric``): 4 computes 5/8 of the full product
+#: (0.70 s against 1.27 s for a float64 102,400 x 625 X^T X on two threads; 0.36 s against
+#: 0.51 s in float32)
+SYMMETRIC_PARTS = 4
+
+
+def _edges(b: int) -> list[int]:
+    return sorted({round(i * b / SYMMETRIC_PARTS) for i in range(SYMMETRIC_PARTS + 1)})
+
+
+def add_symmetric(out: Tensor, left: Tensor, right: Tensor) -> None:
+    """out [B, B] += left^T right [N, B] x [N, B] where that product is symmetric (right = W left
+    for a diagonal W): only the blocks on and above the diagonal of ``SYMMETRIC_PARTS`` column
+    blocks, ``mirror_`` then copies them below."""
+    edges = _edges(out.shape[0])
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        out[lo:hi, lo:] += left[:, lo:hi].T @ right[:, lo:]
+
+
+def mirror_(out: Tensor) -> Tensor:
+    """The blocks below the diagonal of ``add_symmetric``'s column blocks, from those above."""
+    edges = _edges(out.shape[0])
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        out[hi:, lo:hi] = out[lo:hi, hi:].T
+    return out
 
 
 def _hold_limit() -> int:
@@ -141,6 +172,18 @@ class Design:
             sub._phi, sub._filled = self._phi[index], sub.shape[0]
         return sub
 
+    def _whole(self) -> Tensor:
+        """The held Phi, filled."""
+        assert self._phi is not None
+        if self._filled < self.shape[0]:
+            for _ in self.blocks():  # fill it
+                pass
+        return self._phi
+
+    def _whole64(self) -> Tensor | None:
+        """The held float64 Phi (a product is then one matrix product), else None."""
+        return self._whole() if self._phi is not None and self._phi.dtype == torch.float64 else None
+
     def matches(self, kernel: Kernel, samples: Tensor) -> bool:
         """Whether this is the design of ``kernel`` at ``samples`` (to float32 rounding)."""
         return (
@@ -157,6 +200,8 @@ class Design:
         if sums is not None and not self.held:
             return sums(self.kernel, self.samples, coefficients, self.basis, DEFAULT_BLOCK)
         b = coefficients.double()
+        if (whole := self._whole64()) is not None:
+            return whole.T @ b
         out = torch.zeros(self.shape[1], b.shape[1], dtype=torch.float64, device=b.device)
         for rows, phi in self.blocks():
             out += phi.double().T @ b[rows]
@@ -168,10 +213,29 @@ class Design:
         if sums is not None and not self.held:
             return sums(self.kernel, self.basis, alpha, self.samples, DEFAULT_BLOCK)
         a = alpha.double()
+        if (whole := self._whole64()) is not None:
+            return whole @ a
         out = torch.empty(self.shape[0], a.shape[1], dtype=torch.float64, device=a.device)
         for rows, phi in self.blocks():
             out[rows] = phi.double() @ a
         return out
+
+    def normal(self, alpha: Tensor) -> tuple[Tensor, Tensor]:
+        """(Phi^T Phi alpha [B, A], Phi alpha [N, A]) in float64 (exact products of the held
+        entries), in one pass over the rows: a held Phi in blocks that stay in cache (a float32
+        Phi read as float64 block by block: 0.037 s at 102,400 x 625 on two threads, against
+        0.065 s for two float64 passes)."""
+        a = alpha.double()
+        if self._phi is None:
+            fitted = self.apply(a)
+            return self.cross(fitted), fitted
+        phi = self._whole()
+        out = torch.zeros(self.shape[1], a.shape[1], dtype=torch.float64, device=a.device)
+        fitted = torch.empty(self.shape[0], a.shape[1], dtype=torch.float64, device=a.device)
+        for s in range(0, self.shape[0], CACHED_ROWS):
+            block = phi[s : s + CACHED_ROWS].double()
+            out.addmm_(block.T, torch.mm(block, a, out=fitted[s : s + CACHED_ROWS]))
+        return out, fitted
 
     def gram(self, weights: Tensor | None = None, products: torch.dtype | None = None) -> Tensor:
         """sum_t Phi_tb W_t[a, a'] Phi_tb' [B, A, B, A] (float64) for weight matrices W [N, A, A],
@@ -191,6 +255,8 @@ class Design:
         dtype of the Gram's products (None: the design's), e.g. float64 for a system whose
         condition the Gram squares with little regularisation."""
         w = None if weights is None else weights.double()
+        if w is not None and w.ndim == 3 and w.shape[1:] == (1, 1):
+            w = w[:, 0, 0]  # one output: scalar weights (the square-root product where >= 0)
         a = 1 if w is None or w.ndim == 1 else w.shape[1]
         nb = self.shape[1]
         device = self.samples.device
@@ -206,7 +272,7 @@ class Design:
                 cross += phi64.T @ b[rows]
             left = (phi if phi.dtype == torch.float32 else safe32(phi64)) if fast else phi64
             if w is None:
-                gram[:, 0, :, 0] += left.T @ left
+                add_symmetric(gram[:, 0, :, 0], left, left)
                 continue
             wr = w[rows]
             if w.ndim == 1 and fast and bool((wr >= 0).all()):
@@ -214,14 +280,16 @@ class Design:
                 # Phi) where Phi is held so: 0.42 s against 1.05 s in float64 at 102,400 x 625
                 root = wr.sqrt()[:, None]
                 u = safe32(root.float() * phi if phi.dtype == torch.float32 else root * phi64)
-                gram[:, 0, :, 0] += u.T @ u
+                add_symmetric(gram[:, 0, :, 0], u, u)
                 continue
             if w.ndim == 1:
                 right = wr[:, None] * phi64
-                gram[:, 0, :, 0] += left.T @ (safe32(right) if fast else right)
+                add_symmetric(gram[:, 0, :, 0], left, safe32(right) if fast else right)
                 continue
             for i in range(a):
                 for j in range(a):
                     right = wr[:, i, j, None] * phi64
                     gram[:, i, :, j] += left.T @ (safe32(right) if fast else right)
+        if a == 1:
+            mirror_(gram[:, 0, :, 0])
         return cross, gram

@@ -136,6 +136,9 @@ class CriticConfig:
     stored_batches: int = 0
     basis: str = "fresh"
     max_samples: int | None = None
+    solver: str = "sketch"
+    sketch_rows: int = 20_000
+    tol: float = 1e-2
 
 
 @dataclass

@@ -18,7 +18,7 @@ from hydra.utils import get_class, instantiate
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from kernel_rl.envs import check_env, env_exists, evaluation_options, unknown_env, with_horizon
-from kernel_rl.objectives.critic import CRITICS
+from kernel_rl.objectives.critic import CRITICS, KernelRidgeCritic
 from kernel_rl.objectives.exploration import EXPLORATIONS
 from kernel_rl.resources import check_device, check_memory
 from kernel_rl.rkhs.compression import COMPRESSORS
@@ -68,6 +68,8 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "critic.sweeps": (0, 100, False, True),
     "critic.stored_batches": (0, 1000, True, True),
     "critic.max_samples": (0, 1e9, False, True),
+    "critic.sketch_rows": (0, 1e9, False, True),
+    "critic.tol": (0, 1, False, False),
     "compression.budget": (0, 1e8, False, True),
     "exploration.scale": (0, INF, False, False),
     "exploration.memory": (0, 1e7, False, True),
@@ -235,6 +237,7 @@ def validate(cfg: DictConfig) -> DictConfig:
         )
     choices("critic.name", x.name, ("none", *CRITICS.names()))
     choices("critic.advantage", x.advantage, ("mc", "gae"))
+    choices("critic.solver", x.solver, KernelRidgeCritic.SOLVERS)
     choices("compression.name", c.name, ("none", *COMPRESSORS.names()))
     choices("exploration.name", cfg.exploration.name, ("none", *EXPLORATIONS.names()))
     if c.name != "none" and c.budget > p.capacity:

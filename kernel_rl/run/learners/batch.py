@@ -254,7 +254,7 @@ class BatchLearner(FunctionalLearner):
         c = self.cfg.critic
         stored = chronological(self.replay)
         batches = [*stored[max(0, len(stored) - c.stored_batches) :], batch]
-        mse, refit, design = float("nan"), None, None
+        mse, refit, design, iterations = float("nan"), None, None, 0
         for _ in range(c.sweeps):
             pairs = [self.loss.value_targets(b) for b in batches]
             obs, target = (torch.cat(x) for x in zip(*pairs, strict=True))
@@ -267,7 +267,12 @@ class BatchLearner(FunctionalLearner):
                 # a fresh basis is fitted once: its design is streamed, not held
                 refit = critic.fitter(obs, self.generator, design, hold=c.basis != "fresh")
             mse = refit(target)
-        return {"train/loss_critic": mse}, design
+            if isinstance(critic, KernelRidgeCritic):
+                iterations += critic.last_solve["iterations"]
+        out = {"train/loss_critic": mse}
+        if isinstance(critic, KernelRidgeCritic):  # the sweeps' CG iterations (0: direct)
+            out["train/critic_iterations"] = iterations
+        return out, design
 
     def add_bonus(self, bonus: ExplorationBonus, batch: TensorDictBase) -> dict[str, float]:
         """Add the exploration bonus of each step's next state to the batch's reward (in
