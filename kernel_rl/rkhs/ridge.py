@@ -23,6 +23,7 @@ the sketch keeps every product in float64.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -30,7 +31,7 @@ from torch import Tensor
 
 from kernel_rl.rkhs.design import Design
 
-__all__ = ["RidgeSolution", "SketchedRidge", "ridge_system"]
+__all__ = ["RidgeSolution", "SketchedRidge", "conjugate_gradients", "ridge_system"]
 
 
 def ridge_system(gram: Tensor, n: int, ridge: float, k_bb: Tensor) -> Tensor:
@@ -112,23 +113,45 @@ class SketchedRidge:
         if self.rows == n:  # P = A: the factor solves the system itself
             alpha = torch.cholesky_solve(c, self.factor)
             return RidgeSolution(alpha, phi.apply(alpha), 0, 0.0, True)
-        alpha = torch.cholesky_solve(c, self.factor) if start is None else start.double().clone()
-        a_alpha, fitted = self.operator(alpha)
-        r = c - a_alpha
-        z = torch.cholesky_solve(r, self.factor)
-        rz = float((r * z).sum())
-        p, iterations = z.clone(), 0
-        while rz > goal and iterations < max_iterations:
-            a_p, phi_p = self.operator(p)
-            step = rz / float((p * a_p).sum())
-            alpha += step * p
-            fitted += step * phi_p
-            r -= step * a_p
-            z = torch.cholesky_solve(r, self.factor)
-            rz, previous = float((r * z).sum()), rz
-            p = z + (rz / previous) * p
-            iterations += 1
-        return RidgeSolution(alpha, fitted, iterations, max(rz, 0.0), rz <= goal)
+        start = torch.cholesky_solve(c, self.factor) if start is None else start.double()
+        alpha, fitted, iterations, rz = conjugate_gradients(
+            self.operator, c, self.factor, goal, max_iterations, start
+        )
+        return RidgeSolution(alpha, fitted, iterations, rz, rz <= goal)
+
+
+def conjugate_gradients(
+    operator: Callable[[Tensor], tuple[Tensor, Tensor]],
+    rhs: Tensor,
+    factor: Tensor,
+    goal: float,
+    max_iterations: int,
+    start: Tensor,
+) -> tuple[Tensor, Tensor, int, float]:
+    """CG on A x = rhs preconditioned by P = factor factor^T (a Cholesky factor), from ``start``
+    until r^T P^-1 r <= ``goal`` or ``max_iterations``. ``operator(x) -> (A x, L x)`` for a
+    linear map L whose value at the solution CG also tracks (the fitted values Phi x), so that
+    no extra pass computes it. Returns (x, L x, iterations, r^T P^-1 r)."""
+    x = start.clone()
+    a_x, tracked = operator(x)
+    r = rhs - a_x
+    z = torch.cholesky_solve(r, factor)
+    rz = float((r * z).sum())
+    p, iterations = z.clone(), 0
+    while rz > goal and iterations < max_iterations:
+        a_p, l_p = operator(p)
+        curvature = float((p * a_p).sum())
+        if not curvature > 0:  # A is not positive definite along p (rounding): stop here
+            break
+        step = rz / curvature
+        x += step * p
+        tracked += step * l_p
+        r -= step * a_p
+        z = torch.cholesky_solve(r, factor)
+        rz, previous = float((r * z).sum()), rz
+        p = z + (rz / previous) * p
+        iterations += 1
+    return x, tracked, iterations, max(rz, 0.0)
 
 
 def _cholesky_jittered(a: Tensor) -> Tensor:
