@@ -29,3 +29,12 @@ def test_the_roofline_splits_each_update_and_divides_it_by_the_gram_timed_after_
         inside = sum(phases[p] for p in ("critic", "gradient", "direction", "step", "compression"))
         assert inside <= row["update_s"] * 1.01
     assert 0 <= r["float32_gram_rel_error"] < 1e-5
+
+
+def test_the_critic_fit_benchmark_times_both_solvers_and_checks_the_sketch():
+    from benchmarks import critic_fit
+
+    row = critic_fit.measure(3000, 2)
+    for key in ("gram_s", "fresh_direct_s", "fresh_sketch_s", "shared_direct_s", "shared_sketch_s"):
+        assert row[key] > 0
+    assert row["sketch_within_tol"] and set(row["objective"]) == {"direct", "sketch"}
