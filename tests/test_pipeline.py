@@ -751,6 +751,14 @@ def test_one_design_per_iteration_with_the_policys_basis(tmp_path, train_cfg, mo
         torch.testing.assert_close(critic_centres.double(), grid, atol=1e-6, rtol=0)
 
 
+def test_the_critic_solver_and_its_sketch_are_validated():
+    with pytest.raises(ValueError, match="critic.solver"):
+        validate(compose_config(["critic=kernel", "critic.solver=cholesky"]))
+    for bad in ("critic.sketch_rows=0", "critic.tol=0", "critic.tol=2"):
+        with pytest.raises(ValueError, match=bad.split("=")[0]):
+            validate(compose_config(["critic=kernel", bad]))
+
+
 def test_the_old_shared_basis_key_is_refused_with_the_new_one(train_cfg):
     with pytest.raises(ValueError, match="critic.basis=shared"):
         validate(compose_config(["critic=kernel", "+critic.shared_basis=true"]))
