@@ -109,9 +109,12 @@ def roofline(overrides: list[str], iterations: int | None = None) -> dict:
         ]))  # fmt: skip
         n = int(cfg.env.batch_size) * int(cfg.env.max_steps)
         grams: list[float] = []  # timed right after each update: the host's speed drifts
+        spent = [0.0]  # the seconds of those timings, inside the run's clock
 
         def after(actor, state) -> None:
+            start = time.perf_counter()
             grams.append(gram_seconds(n, int(state.history[-1]["train/basis_size"])))
+            spent[0] += time.perf_counter() - start
 
         states = []
         run(cfg, on_iteration=lambda actor, state: (states.append(state), after(actor, state)))
@@ -125,8 +128,8 @@ def roofline(overrides: list[str], iterations: int | None = None) -> dict:
                      "gram_s": gram, "ratio": update / gram,
                      "critic_ratio": phases["critic"] / gram})  # fmt: skip
     gram = median(grams)
-    # the run's own clock (collection, updates, evaluations), less the Grams timed inside it
-    wall = float(states[-1].wall_time_s) - sum(grams)
+    # the run's own clock (collection, updates, evaluations), less the Gram timings inside it
+    wall = float(states[-1].wall_time_s) - spent[0]
     return {"overrides": overrides, "N": n, "B": b, "gram_s": gram, "iterations": rows,
             "ratio_median": median([r["ratio"] for r in rows]),
             "critic_ratio_median": median([r["critic_ratio"] for r in rows]),
