@@ -12,4 +12,4 @@ stored_batches: 0  # also regress on the last k stored batches (their targets by
 basis: fresh       # fresh (a random draw per sweep) | shared (one draw, one Gram for all sweeps) | policy (the policy's basis and design)
 solver: sketch     # sketch (CG preconditioned by the Gram of sketch_rows sampled rows) | direct (the full Gram)
 sketch_rows: 20000
-tol: 1.0e-02       # the sketch's fitted values within tol x RMS(target) of the exact fit's (RMS; a bound)
+tol: 1.0e-02       # the sketch's fitted values within tol x RMS(target) of the exact fit's (RMS; an estimate)

@@ -206,7 +206,7 @@ class KernelRidgeCritic(Critic):
             (the full Gram, factored: O(N B^2)).
         sketch_rows: m, the sketch's rows.
         tol: the sketch's accuracy: its fitted values within ``tol`` RMS(target) of the exact
-            fit's (RMS over the samples; an a posteriori bound).
+            fit's (RMS over the samples; an a posteriori estimate).
     """
 
     name = "kernel"
@@ -253,7 +253,7 @@ class KernelRidgeCritic(Critic):
         )
         self.ridge, self.budget, self.max_samples = float(ridge), int(budget), max_samples
         self.solver, self.sketch_rows, self.tol = solver, int(sketch_rows), float(tol)
-        #: the last fit's solve: CG iterations (0 for a direct solve), its bound, the solver
+        #: the last fit's solve: the solver and its CG iterations (0 for a direct solve)
         self.last_solve: dict[str, Any] = {}
 
     @property
@@ -287,7 +287,7 @@ class KernelRidgeCritic(Critic):
         the held entries): the systems square the condition (a float32 Gram moved a
         near-interpolating fit by 8e-3, and float32 refinement diverges on the default run's
         systems, ``kernel_rl.rkhs.ridge``); rounding Phi's entries to float32 moves the fit's
-        objective by 1e-5 of the targets' mean square there, below ``tol``'s bound.
+        objective by 1e-5 of the targets' mean square there, below ``tol``'s estimate.
 
         ``solver=sketch`` on a held design: conjugate gradients preconditioned by the Gram of
         ``sketch_rows`` sampled rows (factored at the first call), each later call starting
@@ -348,7 +348,7 @@ class KernelRidgeCritic(Critic):
             if not solution.converged:
                 warnings.warn(
                     f"the kernel critic's CG did not reach tol={self.tol} in "
-                    f"{self.MAX_ITERATIONS} iterations (bound {solution.bound:.2e}): solving "
+                    f"{self.MAX_ITERATIONS} iterations (estimate {solution.estimate:.2e}): solving "
                     "its normal equations directly",
                     RuntimeWarning,
                     stacklevel=3,

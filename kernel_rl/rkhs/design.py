@@ -167,9 +167,7 @@ class Design:
             self.kernel, self.samples[index], self.basis, hold=False, products=self.product_dtype
         )
         if self._phi is not None:
-            for _ in self.blocks():  # fill it
-                pass
-            sub._phi, sub._filled = self._phi[index], sub.shape[0]
+            sub._phi, sub._filled = self._whole()[index], sub.shape[0]
         return sub
 
     def _whole(self) -> Tensor:

@@ -7,13 +7,14 @@ Gram); ``SketchedRidge`` forms instead P = Phi_S^T Phi_S / m + ridge K from m ro
 uniformly (an unbiased estimate of A, m B^2) and runs conjugate gradients on the exact system
 preconditioned by P: each iteration is one Phi a and one Phi^T v (O(N B)).
 
-The fitted values' error is bounded a posteriori: for any alpha, with alpha* the exact solution,
+The fitted values' error is estimated a posteriori: for any alpha, with alpha* the exact solution,
 
     ||Phi (alpha - alpha*)||^2 / N  <=  (alpha - alpha*)^T A (alpha - alpha*)  =  r^T A^-1 r
 
 (r = c - A alpha), and CG stops once r^T P^-1 r, its estimate of that excess objective (exact
-up to the spread of P^-1 A's eigenvalues about 1), is below (tol * RMS(y))^2. The solution is
-then within tol of the exact fit in RMS relative to the targets' RMS.
+up to the spread of P^-1 A's eigenvalues about 1, so an estimate, not a guarantee), is below
+(tol * RMS(y))^2: the solution is then within about tol of the exact fit in RMS relative to the
+targets' RMS (the tests hold it within 1.5 tol against an exact minimiser).
 
 Mixed precision (a float32 Gram refined in float64) does not serve here: the systems of a
 random basis of visited states are near-singular (cond(A) ~ 1e12 on the default run's batches:
@@ -29,6 +30,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from kernel_rl.rkhs.compression import _cholesky
 from kernel_rl.rkhs.design import Design
 
 __all__ = ["RidgeSolution", "SketchedRidge", "conjugate_gradients", "ridge_system"]
@@ -44,14 +46,14 @@ def ridge_system(gram: Tensor, n: int, ridge: float, k_bb: Tensor) -> Tensor:
 
 @dataclass
 class RidgeSolution:
-    """alpha [B, 1], the fitted values Phi alpha [N, 1], the CG iterations taken, the bound
-    r^T P^-1 r on the fitted values' mean squared error against the exact fit, and whether it
-    met the tolerance."""
+    """alpha [B, 1], the fitted values Phi alpha [N, 1], the CG iterations taken, the estimate
+    r^T P^-1 r of the excess objective (which bounds the fitted values' mean squared error
+    against the exact fit), and whether it met the tolerance."""
 
     alpha: Tensor
     fitted: Tensor
     iterations: int
-    bound: float
+    estimate: float
     converged: bool
 
 
@@ -89,7 +91,7 @@ class SketchedRidge:
             gram = design.rows(idx).gram(products=torch.float64)[:, 0, :, 0]
             m = rows
         self.rows = m
-        self.factor = _cholesky_jittered(ridge_system(gram, m, self.ridge, self.k_bb))
+        self.factor = _cholesky(ridge_system(gram, m, self.ridge, self.k_bb), 0.0)
 
     def operator(self, alpha: Tensor) -> tuple[Tensor, Tensor]:
         """(A alpha, Phi alpha) for alpha [B, 1]."""
@@ -103,7 +105,7 @@ class SketchedRidge:
         max_iterations: int = 100,
         start: Tensor | None = None,
     ) -> RidgeSolution:
-        """CG on A alpha = Phi^T y / N from ``start`` (P^-1 c when None) until the bound on the
+        """CG on A alpha = Phi^T y / N from ``start`` (P^-1 c when None) until the estimate of the
         fitted values' mean squared error is <= (tol RMS(y))^2, at most ``max_iterations``
         iterations (``converged`` False beyond)."""
         phi, n = self.design, self.design.shape[0]
@@ -152,15 +154,3 @@ def conjugate_gradients(
         p = z + (rz / previous) * p
         iterations += 1
     return x, tracked, iterations, max(rz, 0.0)
-
-
-def _cholesky_jittered(a: Tensor) -> Tensor:
-    """Cholesky of a, with a growing jitter where rounding left it indefinite."""
-    scale, jitter = float(a.diagonal().mean()), 0.0
-    for _ in range(8):
-        m = a if jitter == 0.0 else a + jitter * torch.eye(a.shape[0], dtype=a.dtype)
-        factor, info = torch.linalg.cholesky_ex(m)
-        if int(info) == 0:
-            return factor
-        jitter = max(jitter * 100, 1e-12 * scale)
-    raise RuntimeError("the sketched ridge system is not positive definite even with jitter")

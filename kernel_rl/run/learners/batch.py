@@ -255,6 +255,7 @@ class BatchLearner(FunctionalLearner):
         stored = chronological(self.replay)
         batches = [*stored[max(0, len(stored) - c.stored_batches) :], batch]
         mse, refit, design, iterations = float("nan"), None, None, 0
+        kernel = isinstance(critic, KernelRidgeCritic)
         for _ in range(c.sweeps):
             pairs = [self.loss.value_targets(b) for b in batches]
             obs, target = (torch.cat(x) for x in zip(*pairs, strict=True))
@@ -267,10 +268,10 @@ class BatchLearner(FunctionalLearner):
                 # a fresh basis is fitted once: its design is streamed, not held
                 refit = critic.fitter(obs, self.generator, design, hold=c.basis != "fresh")
             mse = refit(target)
-            if isinstance(critic, KernelRidgeCritic):
+            if kernel:
                 iterations += critic.last_solve["iterations"]
         out = {"train/loss_critic": mse}
-        if isinstance(critic, KernelRidgeCritic):  # the sweeps' CG iterations (0: direct)
+        if kernel:  # the sweeps' CG iterations (0: direct)
             out["train/critic_iterations"] = iterations
         return out, design
 
