@@ -260,14 +260,44 @@ def gradient_expansion(n: int) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.cat(cs)[:n], torch.cat(cf)[:n]
 
 
+def tile_costs(kernel, c: torch.Tensor, a: torch.Tensor, calls: int = 300) -> tuple[float, float]:
+    """What one of the grid's tile calls costs beyond its kernel evaluations, in evaluations of
+    a large dense block: (per call, per centre gathered), which ``kernel_sum.grid.TILE_CALL`` and
+    ``TILE_CENTRE`` model. One-query calls through the grid's own gather and masked sum over 5
+    ranges of 20 and of 4000 centres, against one 2048 x 2^17 block."""
+    from kernel_rl.rkhs.kernel_sum.grid import GridSum
+
+    q = torch.rand(2048, c.shape[1], dtype=c.dtype) * 2 - 1
+    _, big_s = timed(dense_kernel_sum, kernel, c[: 1 << 17], a[: 1 << 17], q)
+    per_eval = big_s / (2048 * min(len(c), 1 << 17))
+    grid = GridSum(kernel, c, a, 1e-6 * float(a.abs().sum()))
+    out = torch.zeros(calls, a.shape[1], dtype=a.dtype)
+    per_call = {}
+    for width in (20, 4000):
+        starts = [torch.randint(0, len(c) - width, (5,)).tolist() for _ in range(calls)]
+        begin = time.perf_counter()
+        for i, row in enumerate(starts):
+            idx = torch.cat([torch.arange(s, s + width) for s in row])
+            cs, ws = grid._gather(idx)
+            out[i : i + 1] = dense_kernel_sum(
+                kernel, cs, ws, q[i : i + 1], threshold=grid.threshold
+            )
+        per_call[5 * width] = (time.perf_counter() - begin) / calls / per_eval
+    (n1, t1), (n2, t2) = sorted(per_call.items())
+    centre = (t2 - t1) / (n2 - n1) - 1  # one evaluation per centre is the sum's own work
+    return t1 - n1 * (centre + 1), centre
+
+
 def accuracy(n: int, query_counts: list[int], rtol: float, path: str | None) -> None:
     """``kernel_sum(..., rtol=rtol)`` (grid backend) on three centre distributions: uniform and
     clustered signed (N centres in [-1, 1]^2) and a real functional gradient's (the default run's
     batches); its achieved relative RMS error against the float64 dense sum on every query, and
-    its speed against the float32 dense sum, on queries and with its probes and build."""
+    its speed against the float32 dense sum, on queries and with its probes and build; and the
+    grid's tile costs in kernel evaluations (``tile_costs``), measured in the same run."""
     from kernel_rl.rkhs.kernel_sum import kernel_sum
     from kernel_rl.rkhs.kernel_sum.accuracy import tolerance_for
-    from kernel_rl.rkhs.kernel_sum.backends import make_sum
+    from kernel_rl.rkhs.kernel_sum.backends import BACKENDS
+    from kernel_rl.rkhs.kernel_sum.grid import TILE_CALL, TILE_CENTRE
 
     kernel = RBFKernel(LENGTHSCALE[2])
     rows = []
@@ -277,6 +307,9 @@ def accuracy(n: int, query_counts: list[int], rtol: float, path: str | None) -> 
         "clustered": (centres(n, 2, "clustered", gen), torch.randn(n, 1, generator=gen)),
         "gradient": gradient_expansion(min(n, 102_400)),
     }
+    call, centre = tile_costs(kernel, *sets["uniform"])
+    print(f"a grid tile's call costs {call:,.0f} kernel evaluations (TILE_CALL = {TILE_CALL:,}) "
+          f"and {centre:.1f} per centre (TILE_CENTRE = {TILE_CENTRE})")  # fmt: skip
     for name, (c, a) in sets.items():
         for m in query_counts:
             q = torch.rand(m, 2, generator=gen) * 2 - 1
@@ -284,24 +317,28 @@ def accuracy(n: int, query_counts: list[int], rtol: float, path: str | None) -> 
             dense, dense_s = timed(dense_kernel_sum, kernel, c, a, q)
             fast, total_s = timed(functools.partial(kernel_sum, backend="grid", rtol=rtol),
                                   kernel, c, a, q)  # fmt: skip
-            build = functools.partial(make_sum, "grid", kernel, c, a, 0.0)
-            met = tolerance_for(kernel, c, a, q, rtol, build)
+            index = functools.partial(BACKENDS.get("grid").ladder, kernel, c, a, block=1 << 20)
+            met, search_s = timed(tolerance_for, kernel, c, a, q, rtol, index)
             assert met.built is not None
             _, query_s = timed(met.built, q)
             err = float((fast.double() - exact64).pow(2).mean().sqrt()
                         / exact64.pow(2).mean().sqrt())  # fmt: skip
             row = {"centres": name, "N": int(c.shape[0]), "M": m, "rtol": rtol,
-                   "achieved_rel_rms": err, "tol_over_bound": met.tol / met.bound_tol,
-                   "dense_s": dense_s, "query_s": query_s, "with_probes_and_build_s": total_s,
-                   "speedup_query": dense_s / query_s, "speedup_total": dense_s / total_s}  # fmt: skip
+                   "achieved_rel_rms": err, "probes": met.probes,
+                   "probe_estimate": met.error, "tol_over_bound": met.tol / met.bound_tol,
+                   "dense_s": dense_s, "query_s": query_s, "search_s": search_s,
+                   "with_probes_and_build_s": total_s, "speedup_query": dense_s / query_s,
+                   "speedup_total": dense_s / total_s}  # fmt: skip
             rows.append(row)
             print(f"{name:9s} N={row['N']:.1e} M={m}: achieved rel RMS {err:.1e} (asked "
-                  f"{rtol:g}; tol {met.tol / met.bound_tol:.0f}x the bound's), dense {dense_s:.2f} s,"
-                  f" {row['speedup_query']:.1f}x on queries, {row['speedup_total']:.1f}x with "
-                  "probes and build", flush=True)  # fmt: skip
+                  f"{rtol:g}; {met.probes} probes estimated {met.error:.1e}; tol "
+                  f"{met.tol / met.bound_tol:.0f}x the bound's), dense {dense_s:.2f} s, search "
+                  f"{search_s:.2f} s, {row['speedup_query']:.1f}x on queries, "
+                  f"{row['speedup_total']:.1f}x with probes and build", flush=True)  # fmt: skip
     if path:
         with open(path, "w") as fh:
-            json.dump({"threads": torch.get_num_threads(), "rows": rows}, fh, indent=1)
+            json.dump({"threads": torch.get_num_threads(), "tile_call": call,
+                       "tile_centre": centre, "rows": rows}, fh, indent=1)  # fmt: skip
 
 
 def main() -> None:

@@ -217,6 +217,44 @@ def test_grid_cutoff_follows_the_tolerance():
     assert grids[1](far).abs().max() == 0 and dense_kernel_sum(k, c, a, far).abs().max() <= 1e-2
 
 
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 3000),
+    m=st.integers(1, 400),
+    d=st.integers(1, 3),
+    kernel=st.sampled_from(sorted(KERNELS)),
+    cells=st.integers(1, 5),
+    spread=st.sampled_from([0.05, 1.0, 4.0]),
+)
+def test_grid_sums_exactly_the_terms_above_its_threshold_at_every_rung(
+    seed, n, d, m, kernel, cells, spread
+):
+    """At any tolerance (``at``) the grid gives the sum of the terms with k(c_i, y) >= tol /
+    sum|a| (the dense sum masked there), whatever the tile its call chooses (sparse or dense
+    queries, inside and outside the centres' box), and ``partial_sums`` gives every rung's in
+    one pass; the centres per tile's box (which choose the tile) are the brute-force counts."""
+    gen = torch.Generator().manual_seed(seed)
+    k = KERNELS[kernel](d).double()
+    c = points(gen, n, d, "clustered", torch.float64)
+    a = torch.randn(n, 2, generator=gen, dtype=torch.float64)
+    q = points(gen, m, d, "uniform", torch.float64) * spread
+    total = float(a.abs().sum(0).max())
+    tols = [total * 0.3, total * 1e-2, total * 1e-4, total * 1e-7]
+    grid = GridSum(k, c, a, tols[-1], cells_per_radius=cells)
+    partial = grid.partial_sums(q, tols)
+    for t, row in zip(tols, partial, strict=True):
+        masked = dense_kernel_sum(k, c, a, q, threshold=t / total)
+        torch.testing.assert_close(grid.at(t)(q), masked, atol=1e-9, rtol=0)
+        torch.testing.assert_close(row, masked, atol=1e-9, rtol=0)
+    cell = grid._cells(c / grid.scale)
+    corner = grid._cells(q / grid.scale)
+    for t in (1, 3):
+        lo = (corner // t) * t - grid.reach  # the tile's box of cells, inclusive
+        near = (cell[None] >= lo[:, None]) & (cell[None] <= lo[:, None] + t - 1 + 2 * grid.reach)
+        brute = near.all(-1).sum(1)
+        assert torch.equal(grid._box((corner // t) * t, t), brute)
+
+
 def test_tolerances_are_validated():
     with pytest.raises(ValueError, match="not both"):
         RKHSFunction(RBFKernel(0.1), 2, 1, backend="grid", atol=1e-4, tol=1e-3)
@@ -288,24 +326,31 @@ def _rel_rms(x, ref):
 @pytest.mark.parametrize("rtol", [1e-2, 1e-3])
 def test_rtol_meets_the_asked_relative_rms_error_and_is_looser_than_the_bound(backend, rtol):
     """kernel_sum(rtol=...) achieves the relative RMS error asked for on all the queries (not
-    only the probes), at a tolerance looser than the bound's rtol * RMS(f)."""
-    from kernel_rl.rkhs.kernel_sum.accuracy import tolerance_for
-    from kernel_rl.rkhs.kernel_sum.backends import make_sum
+    only the probes), at a tolerance looser than the bound's rtol * RMS(f), with one index."""
+    from kernel_rl.rkhs.kernel_sum.accuracy import MAX_PROBES, PROBES, tolerance_for
+    from kernel_rl.rkhs.kernel_sum.backends import BACKENDS
 
     kernel = RBFKernel(0.05).double()
     centres, coefficients, queries = _clustered_signed(0, 20_000, 2000)
     exact = dense_kernel_sum(kernel, centres, coefficients, queries)
     fast = kernel_sum(kernel, centres, coefficients, queries, backend=backend, rtol=rtol)
     assert _rel_rms(fast, exact) <= rtol
-    met = tolerance_for(kernel, centres, coefficients, queries, rtol,
-                        lambda t: make_sum(backend, kernel, centres, coefficients, 0.0, t))  # fmt: skip
-    assert met.tol > met.bound_tol and met.error <= rtol / 2 and met.probes == 64
+    built = []
+
+    def index(t):
+        built.append(t)
+        return BACKENDS.get(backend).ladder(kernel, centres, coefficients, t, 1 << 20)
+
+    met = tolerance_for(kernel, centres, coefficients, queries, rtol, index)
+    assert built == [met.bound_tol] and met.tol > met.bound_tol
+    assert met.error <= rtol and PROBES <= met.probes <= MAX_PROBES
+    assert _rel_rms(met.built(queries), exact) <= rtol
 
 
-@given(n=st.integers(1, 200), m=st.integers(1, 64), seed=st.integers(0, 10_000),
+@given(n=st.integers(1, 200), m=st.integers(1, 128), seed=st.integers(0, 10_000),
        rtol=st.sampled_from([1e-1, 1e-3, 1e-6]))  # fmt: skip
 def test_rtol_is_met_on_every_query_when_the_probes_are_all_of_them(n, m, seed, rtol):
-    """With at most 64 queries the probes are all of them: the achieved relative RMS error is
+    """With at most MAX_PROBES (128) queries the probes are all of them: the achieved relative RMS error is
     within rtol (float64: rounding far below it), whatever the data."""
     kernel = RBFKernel(0.2).double()
     centres, coefficients, queries = _clustered_signed(seed, n, m)
@@ -313,6 +358,39 @@ def test_rtol_is_met_on_every_query_when_the_probes_are_all_of_them(n, m, seed, 
     fast = kernel_sum(kernel, centres, coefficients, queries, backend="grid", rtol=rtol)
     if float(exact.abs().max()) > 0:
         assert _rel_rms(fast, exact) <= rtol * (1 + 1e-9) + 1e-12
+
+
+def _adversarial(layout: str, seed: int, n: int, m: int):
+    """Data built against the probes' estimate (float64, d = 2): ``pairs``: each centre twice
+    with opposite coefficients, a hair apart (f is a small residue of large cancelling terms);
+    ``far``: 9 in 10 queries far from every centre (f and its error live in the other tenth);
+    ``spikes``: a few heavy coefficients among many light ones (the error is heavy-tailed)."""
+    g = torch.Generator().manual_seed(seed)
+    c, a, q = _clustered_signed(seed, n, m)
+    if layout == "pairs":
+        c = torch.cat([c, c + 1e-3 * torch.randn(c.shape, generator=g, dtype=c.dtype)])
+        a = torch.cat([a, -a])
+    elif layout == "far":
+        far = torch.rand(m, generator=g) < 0.9
+        q[far] += 10.0
+    elif layout == "spikes":
+        a[torch.randperm(n, generator=g)[: max(1, n // 200)]] *= 100.0
+    return c, a, q
+
+
+@given(seed=st.integers(0, 10_000), layout=st.sampled_from(["pairs", "far", "spikes"]),
+       m=st.integers(129, 1500), rtol=st.sampled_from([1e-1, 1e-2, 1e-3]),
+       backend=st.sampled_from(["grid", "tree"]))  # fmt: skip
+def test_rtol_is_met_on_adversarial_data(seed, layout, m, rtol, backend):
+    """More queries than probes, on data built against the estimate: the relative RMS error over
+    all the queries is within 1.25 rtol (the probes estimate it, at SPREAD standard errors: with
+    9 in 10 queries far from every centre, a few unprobed queries carry much of f)."""
+    kernel = RBFKernel(0.1).double()
+    centres, coefficients, queries = _adversarial(layout, seed, 3000, m)
+    exact = dense_kernel_sum(kernel, centres, coefficients, queries)
+    fast = kernel_sum(kernel, centres, coefficients, queries, backend=backend, rtol=rtol)
+    if float(exact.abs().max()) > 0:
+        assert _rel_rms(fast, exact) <= 1.25 * rtol
 
 
 def test_rtol_edge_cases_and_bad_input():

@@ -14,10 +14,10 @@ import torch
 from torch import Tensor, nn
 
 from kernel_rl.resources import check_device, check_memory
-from kernel_rl.rkhs.kernel_sum.accuracy import tolerance_for
 from kernel_rl.rkhs.kernel_sum.backends import (
     BACKENDS,
     Backend,
+    accurate_sum,
     check_tolerance,
     make_sum,
     pick,
@@ -228,14 +228,7 @@ class RKHSFunction(nn.Module):
         the terms change."""
         if self.rtol == 0:
             return make_sum(name, self.kernel, c, a, self.atol, self.tol, self.block)
-
-        def build(tol: float) -> Callable[[Tensor], Tensor]:
-            return make_sum(name, self.kernel, c, a, 0.0, tol, self.block)
-
-        met = tolerance_for(self.kernel, c, a, queries, self.rtol, build)
-        if met.built is None:
-            return make_sum("dense", self.kernel, c, a, 0.0, 0.0, self.block)
-        return met.built
+        return accurate_sum(name, self.kernel, c, a, queries, self.rtol, self.block)
 
     def inner(self, other: RKHSFunction) -> Tensor:
         """<f, g>_H = sum_j b_j . f(c'_j), a scalar tensor; exact whatever the backend."""

@@ -17,6 +17,7 @@ output once, so its rounding is far below the bound, which holds for every backe
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from typing import ClassVar
@@ -25,6 +26,7 @@ import torch
 from torch import Tensor
 
 from kernel_rl.registry import Registry
+from kernel_rl.rkhs.kernel_sum.accuracy import Ladder, tolerance_for
 from kernel_rl.rkhs.kernel_sum.dense import DEFAULT_BLOCK, dense_kernel_sum
 from kernel_rl.rkhs.kernel_sum.grid import MAX_DIM, GridSum
 from kernel_rl.rkhs.kernel_sum.tree import KDTree, _kernel_code, tree_supports
@@ -34,6 +36,7 @@ __all__ = [
     "AUTO_MIN_EVALS",
     "AUTO_MIN_KERNELS",
     "BACKENDS",
+    "accurate_sum",
     "Backend",
     "SumBackend",
     "check_terms",
@@ -76,6 +79,14 @@ class SumBackend:
     ) -> Callable[[Tensor], Tensor]:  # fmt: skip
         raise NotImplementedError
 
+    @classmethod
+    def ladder(
+        cls, kernel: Kernel, centres: Tensor, coefficients: Tensor, tol: float, block: int
+    ) -> Ladder:
+        """One index of the terms, summed at any absolute tolerance >= ``tol`` (what
+        ``accuracy.tolerance_for`` searches)."""
+        raise NotImplementedError(f"the {cls.name} backend sums at no tolerance")
+
 
 class Dense(SumBackend):
     """The exact sum, in blocks of ``block`` queries (``dense_kernel_sum``)."""
@@ -106,6 +117,16 @@ class Tree(SumBackend):
         per_unit = atol if tol == 0 else (tol / total if total > 0 else 0.0)
         return lambda q: tree(q, per_unit)
 
+    @classmethod
+    def ladder(
+        cls, kernel: Kernel, centres: Tensor, coefficients: Tensor, tol: float, block: int
+    ) -> Ladder:
+        tree, total = KDTree(kernel, centres, coefficients), max(_total(coefficients), 1e-300)
+        return Ladder(
+            values=lambda q, tols: torch.stack([tree(q, t / total) for t in tols]),
+            at=lambda t: functools.partial(tree, atol=t / total),
+        )
+
 
 class Grid(SumBackend):
     """The cutoff grid (``GridSum``), for d <= ``MAX_DIM``, its tolerance absolute."""
@@ -122,6 +143,18 @@ class Grid(SumBackend):
         return GridSum(
             kernel, centres, coefficients, tol if tol > 0 else atol * _total(coefficients)
         )
+
+    @classmethod
+    def ladder(
+        cls, kernel: Kernel, centres: Tensor, coefficients: Tensor, tol: float, block: int
+    ) -> Ladder:
+        grid = GridSum(kernel, centres, coefficients, tol, cells_per_radius=LADDER_CELLS)
+        return Ladder(grid.partial_sums, grid.at)
+
+
+#: the ladder's grid is cut this finely at its tightest tolerance, so that the looser one chosen
+#: (a smaller radius) still has cells well inside its radius
+LADDER_CELLS = 4
 
 
 def _total(coefficients: Tensor) -> float:
@@ -274,14 +307,23 @@ def kernel_sum(
     n, d = centres.shape
     approximate = atol > 0 or tol > 0 or rtol > 0
     name = pick(backend, kernel, n, queries.shape[0], d, centres.device, approximate)
-    if rtol > 0 and name != "dense":
-        from kernel_rl.rkhs.kernel_sum.accuracy import tolerance_for
-
-        def build(t: float) -> Callable[[Tensor], Tensor]:
-            return make_sum(name, kernel, centres, coefficients, 0.0, t, block)
-
-        met = tolerance_for(kernel, centres, coefficients, queries, rtol, build)
-        if met.built is not None:
-            return met.built(queries)
-        name = "dense"
+    if rtol > 0:
+        return accurate_sum(name, kernel, centres, coefficients, queries, rtol, block)(queries)
     return make_sum(name, kernel, centres, coefficients, atol, tol, block)(queries)
+
+
+def accurate_sum(
+    name: str, kernel: Kernel, centres: Tensor, coefficients: Tensor, queries: Tensor,
+    rtol: float, block: int = DEFAULT_BLOCK,
+) -> Callable[[Tensor], Tensor]:  # fmt: skip
+    """queries [M, d] -> [M, A] by the backend ``name`` at the loosest tolerance whose relative
+    RMS error on probes drawn from ``queries`` is within ``rtol`` (``accuracy.tolerance_for``),
+    its index built once over ``centres`` [N, d] and ``coefficients`` [N, A]; the dense sum for
+    ``dense`` or where only an exact sum does."""
+    if name != Dense.name:
+        backend = BACKENDS.get(name)
+        met = tolerance_for(kernel, centres, coefficients, queries, rtol,
+                            lambda t: backend.ladder(kernel, centres, coefficients, t, block))  # fmt: skip
+        if met.built is not None:
+            return met.built
+    return make_sum(Dense.name, kernel, centres, coefficients, 0.0, 0.0, block)

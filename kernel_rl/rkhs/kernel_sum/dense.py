@@ -36,8 +36,10 @@ def dense_kernel_sum(
     coefficients: Tensor,
     queries: Tensor,
     block: int = DEFAULT_BLOCK,
+    threshold: float = 0.0,
 ) -> Tensor:
-    """sum_i coefficients[i] * k(centres[i], queries[j]) for every query.
+    """sum_i coefficients[i] * k(centres[i], queries[j]) for every query, over the terms with
+    k(centres[i], queries[j]) > ``threshold`` (0: every term).
 
     Args:
         kernel: the kernel k.
@@ -46,6 +48,8 @@ def dense_kernel_sum(
         queries: [M, d], same dtype and device as ``centres``.
         block: at most this many Gram entries are materialised at a time, so memory is
             O(block + M * A) whatever N * M is.
+        threshold: kernel values at or below it are left out (the cutoff grid's terms beyond
+            its radius).
 
     Returns:
         [M, A].
@@ -61,7 +65,10 @@ def dense_kernel_sum(
             q = queries[q0 : q0 + qb]
             acc = out[q0 : q0 + qb]
             for c0 in range(0, n, nb):
-                acc.addmm_(kernel.gram(q, centres[c0 : c0 + nb]), coefficients[c0 : c0 + nb])
+                k = kernel.gram(q, centres[c0 : c0 + nb])
+                if threshold > 0:
+                    torch.threshold_(k, threshold, 0.0)
+                acc.addmm_(k, coefficients[c0 : c0 + nb])
     return out
 
 
