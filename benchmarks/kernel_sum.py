@@ -307,6 +307,8 @@ def accuracy(n: int, query_counts: list[int], rtol: float, path: str | None) -> 
         "clustered": (centres(n, 2, "clustered", gen), torch.randn(n, 1, generator=gen)),
         "gradient": gradient_expansion(min(n, 102_400)),
     }
+    warm = sets["uniform"][0][:20_000], sets["uniform"][1][:20_000]
+    kernel_sum(kernel, *warm, warm[0][:2000], backend="grid", rtol=rtol)  # first-call costs
     call, centre = tile_costs(kernel, *sets["uniform"])
     print(f"a grid tile's call costs {call:,.0f} kernel evaluations (TILE_CALL = {TILE_CALL:,}) "
           f"and {centre:.1f} per centre (TILE_CENTRE = {TILE_CENTRE})")  # fmt: skip
