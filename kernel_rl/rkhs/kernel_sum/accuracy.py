@@ -13,9 +13,11 @@ depends on the data: a user cannot know which ``tol`` gives a relative RMS error
 3. the loosest rung from which every tighter rung passes is taken, where a rung passes when its
    relative mean squared error on the probes plus ``SPREAD`` standard errors (of that ratio of
    means over the probes) is within rtol^2. The probes double (up to ``MAX_PROBES``) and the
-   choice is made again while the spread alone rejects a rung that the probes' mean accepts, or
-   f^2 or the chosen rung's squared error rests on fewer than ``MIN_EFFECTIVE`` probes (the
-   effective sample size (sum w)^2 / sum w^2: f living at a few queries, or errors at a few).
+   choice is made again while the spread costs more than one rung (the probes' mean alone would
+   accept a rung two or more looser: a rung costs about a tenth of the query time, more probes
+   N kernel evaluations each), or f^2 or the chosen rung's squared error rests on fewer than
+   ``MIN_EFFECTIVE`` probes (the effective sample size (sum w)^2 / sum w^2: f living at a few
+   queries, or errors at a few).
 
 With at most ``MAX_PROBES`` queries the probes are all of them, so the check is exact (no spread).
 Errors are relative to the probes' RMS of f, an estimate of the queries' RMS. The rounding of the
@@ -132,7 +134,7 @@ def tolerance_for(
     while True:
         rung, fits = _choose(values, exact, rtol, 0.0 if exhaustive else SPREAD)
         settled = (
-            _choose(values, exact, rtol, 0.0)[0] >= rung
+            _choose(values, exact, rtol, 0.0)[0] >= rung - 1
             and min(
                 _effective(exact.pow(2).mean(-1)),
                 _effective((values[rung] - exact).pow(2).mean(-1)),
