@@ -51,6 +51,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from benchmarks.suite import provenance
 from kernel_rl.rkhs.kernel_sum import GridSum, KDTree, dense_kernel_sum
 from kernel_rl.rkhs.kernels import RBFKernel
 
@@ -214,9 +215,15 @@ def crossover(path: str | None) -> None:
             rows.append({"d": d, "N": n, "M": n, "dense_s": dense_s, "grid_s": grid_s})
             print(f"d={d} N=M={n:.0e} (N*M={n * n:.0e}): dense {dense_s:.3f} s, grid "
                   f"{grid_s:.3f} s, dense/grid {dense_s / grid_s:.2f}x", flush=True)  # fmt: skip
+    write_json(path, {"rows": rows})
+
+
+def write_json(path: str | None, figures: dict) -> None:
+    """Write ``figures`` to ``path`` (nothing without one), with the thread count, the commit
+    and the command that measured them."""
     if path:
         with open(path, "w") as fh:
-            json.dump({"threads": torch.get_num_threads(), "rows": rows}, fh, indent=1)
+            json.dump({"threads": torch.get_num_threads(), **provenance(), **figures}, fh, indent=1)
 
 
 def cell(result, target) -> str:
@@ -337,10 +344,7 @@ def accuracy(n: int, query_counts: list[int], rtol: float, path: str | None) -> 
                   f"{met.tol / met.bound_tol:.0f}x the bound's), dense {dense_s:.2f} s, search "
                   f"{search_s:.2f} s, {row['speedup_query']:.1f}x on queries, "
                   f"{row['speedup_total']:.1f}x with probes and build", flush=True)  # fmt: skip
-    if path:
-        with open(path, "w") as fh:
-            json.dump({"threads": torch.get_num_threads(), "tile_call": call,
-                       "tile_centre": centre, "rows": rows}, fh, indent=1)  # fmt: skip
+    write_json(path, {"tile_call": call, "tile_centre": centre, "rows": rows})
 
 
 def main() -> None:
@@ -397,9 +401,7 @@ def main() -> None:
                             print(f"   {name:8s}" + " | ".join(
                                 f"<= {t:g}: {cell(r[name], t)}" for t in TARGETS
                             ), flush=True)  # fmt: skip
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"threads": torch.get_num_threads(), "rows": rows}, fh, indent=1)
+    write_json(args.json, {"rows": rows})
 
 
 if __name__ == "__main__":

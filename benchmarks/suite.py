@@ -648,6 +648,13 @@ def code_commit(root: Path = ROOT) -> str:
     return head + ("+dirty" if changed else "")
 
 
+def provenance() -> dict[str, str]:
+    """What a benchmark's figures were measured with: the code's commit (``code_commit``) and the
+    command line that printed them."""
+    module = "benchmarks." + Path(sys.argv[0]).stem
+    return {"commit": code_commit(), "command": " ".join(["python -m", module, *sys.argv[1:]])}
+
+
 @contextmanager
 def locked(path: Path) -> Iterator[dict]:
     """The store at ``path`` (``{"runs": {}}`` if absent), read under an exclusive lock and

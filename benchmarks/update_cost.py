@@ -46,6 +46,7 @@ from pathlib import Path
 import torch
 from torchrl.data import Categorical
 
+from benchmarks.suite import provenance
 from kernel_rl import RBFKernel, make_kernel_actor, policy_of
 from kernel_rl.gradient import FunctionalGradient
 from kernel_rl.objectives.score import HeadGeometry
@@ -232,7 +233,7 @@ def main() -> None:
     )
     parser.add_argument("overrides", nargs="*", help="config overrides of the roofline's run")
     args = parser.parse_args()
-    report: dict = {"threads": torch.get_num_threads()}
+    report: dict = {"threads": torch.get_num_threads(), **provenance()}
     report["roofline"] = roofline(args.overrides, args.iterations)
     print_roofline(report["roofline"])
     if args.roofline_only:

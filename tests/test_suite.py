@@ -339,6 +339,13 @@ def test_a_run_s_commit_is_dirty_with_changed_code_not_with_changed_reports(tmp_
     assert suite.code_commit(tmp_path) == clean + "+dirty"
 
 
+def test_a_benchmarks_figures_carry_the_commit_and_the_command_that_measured_them(monkeypatch):
+    monkeypatch.setattr("sys.argv", ["/repo/benchmarks/kernel_sum.py", "--accuracy", "1e-3"])
+    got = suite.provenance()
+    assert got == {"commit": suite.code_commit(),
+                   "command": "python -m benchmarks.kernel_sum --accuracy 1e-3"}  # fmt: skip
+
+
 def test_each_row_runs_its_own_learner_whatever_the_env_group_chooses():
     """kernel_rl is the on-policy batch learner even where an env group picks SAC; kernel_rl_sac
     adds a task's settings chosen on training seeds, except in an ablation (its overrides
