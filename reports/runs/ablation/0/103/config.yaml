@@ -1,6 +1,6 @@
 seed: 103
 device: cpu
-run_dir: /work/main/reports/runs/ablation/0/103
+run_dir: /tmp/meas/repro50/runs/ablation/0/103
 resume: null
 resume_allow_changes: false
 threads: null
@@ -28,8 +28,9 @@ policy:
   capacity: 2000
   normalize: bounds
   init_log_std: 0.0
+  state_log_std: false
   mean_bound: 3.0
-  parametric_hidden: []
+  parametric_hidden: null
   parametric_lr: 0.001
   backend: dense
   atol: 0.0001
@@ -37,32 +38,32 @@ policy:
   rtol: 0.0
   noise: white
   noise_features: 256
+  noise_lengthscale: null
+  noise_correlation: 1.0
 algorithm:
   name: batch
   iterations: 40
   gamma: 0.98
+  direction:
+    _target_: kernel_rl.optim.VanillaDirection
+    eps: ${compression.eps}
+  step:
+    _target_: kernel_rl.optim.NormStep
+    delta: 10
+  basis: samples
+  basis_size: 625
+  regularization: 0.0
   returns: reward_to_go
   baseline: mean
   episodes: all
   normalize_advantage: false
   entropy_coef: 0.0
-  direction:
-    _target_: kernel_rl.optim.VanillaDirection
-    eps: ${compression.eps}
-  basis: samples
-  basis_size: 625
-  step:
-    _target_: kernel_rl.optim.NormStep
-    delta: 10
   reject_worse: false
-  regularization: 0.0
   reuse_batches: 0
   importance: self_normalized
   importance_clip: 10.0
   epochs: 1
   max_total_kl: 1.0
-  trace_decay: 0.95
-  update_every: 50
 critic:
   name: none
   advantage: mc
@@ -79,6 +80,9 @@ critic:
   stored_batches: 0
   basis: shared
   max_samples: null
+  solver: sketch
+  sketch_rows: 20000
+  tol: 0.01
 compression:
   name: random
   budget: 1500

@@ -1,6 +1,6 @@
 seed: 108
 device: cpu
-run_dir: /work/main/reports/runs/ablation/7/108
+run_dir: /tmp/meas/repro50/runs/ablation/7/108
 resume: null
 resume_allow_changes: false
 threads: null
@@ -28,8 +28,9 @@ policy:
   capacity: 2000
   normalize: bounds
   init_log_std: 0.0
+  state_log_std: false
   mean_bound: 3.0
-  parametric_hidden: []
+  parametric_hidden: null
   parametric_lr: 0.001
   backend: dense
   atol: 0.0001
@@ -43,32 +44,30 @@ algorithm:
   name: batch
   iterations: 8
   gamma: 0.98
-  returns: reward_to_go
-  baseline: critic
-  episodes: all
-  normalize_advantage: false
-  entropy_coef: 0.0
   direction:
     _target_: kernel_rl.optim.NaturalDirection
     fisher_regularization: 0.001
     fisher_samples: null
-  basis: auto
-  basis_size: 625
   step:
     _target_: kernel_rl.optim.AdaptiveKLStep
     max_kl: 0.5
     kl_growth: 2.0
     kl_span: 16.0
     at_basis: false
-  reject_worse: false
+  basis: auto
+  basis_size: 625
   regularization: 0.0
+  returns: reward_to_go
+  baseline: critic
+  episodes: all
+  normalize_advantage: false
+  entropy_coef: 0.0
+  reject_worse: false
   reuse_batches: 0
   importance: self_normalized
   importance_clip: 10.0
   epochs: 1
   max_total_kl: 1.0
-  trace_decay: 0.95
-  update_every: 50
 critic:
   name: kernel
   advantage: gae
@@ -85,6 +84,9 @@ critic:
   stored_batches: 0
   basis: fresh
   max_samples: null
+  solver: sketch
+  sketch_rows: 20000
+  tol: 0.01
 compression:
   name: random
   budget: 1500
