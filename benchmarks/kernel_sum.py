@@ -272,8 +272,6 @@ def tile_costs(kernel, c: torch.Tensor, a: torch.Tensor, calls: int = 300) -> tu
     a large dense block: (per call, per centre gathered), which ``kernel_sum.grid.TILE_CALL`` and
     ``TILE_CENTRE`` model. One-query calls through the grid's own gather and masked sum over 5
     ranges of 20 and of 4000 centres, against one 2048 x 2^17 block."""
-    from kernel_rl.rkhs.kernel_sum.grid import GridSum
-
     q = torch.rand(2048, c.shape[1], dtype=c.dtype) * 2 - 1
     _, big_s = timed(dense_kernel_sum, kernel, c[: 1 << 17], a[: 1 << 17], q)
     per_eval = big_s / (2048 * min(len(c), 1 << 17))

@@ -114,12 +114,11 @@ def ablation(
     ``resume``: each seed's finished run of the same config is read, not trained again."""
     rows: list[dict] = []
     kept = {r["name"]: r for r in previous}
+    for i, name in enumerate(ABLATION):  # before any training: a missing row ends the run
+        if only is not None and i not in only and name not in kept:
+            raise SystemExit(f"row {i} ({name}) was never measured: include it in --rows")
     for name, (overrides, cap) in ABLATION.items():
         if only is not None and len(rows) not in only:
-            if name not in kept:
-                raise SystemExit(
-                    f"row {len(rows)} ({name}) was never measured: include it in --rows"
-                )
             rows.append(kept[name])
             continue
         per_seed, cap = [], min(cap, 4) if quick else cap

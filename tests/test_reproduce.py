@@ -200,3 +200,16 @@ def test_the_ppo_section_keeps_each_finished_seed_of_the_same_config_and_budget(
     assert calls[-1] == (100, 8192)  # another budget: trained again
     reproduce.ppo(tmp_path, [100], 8192)
     assert len(calls) == 4  # without resume: always trained
+
+
+def test_ablation_rows_left_out_and_never_measured_stop_the_run_before_any_training(
+    tmp_path, monkeypatch
+):
+    """``--rows 0`` into an out dir without the other rows' figures: refused naming row 1,
+    before row 0 trains (it used to train the rows before the first missing one, then stop)."""
+    reproduce, _ = _benchmarks()
+    trained = []
+    monkeypatch.setattr(reproduce, "train_seed", lambda *a, **k: trained.append(a))
+    with pytest.raises(SystemExit, match="row 1 .* was never measured"):
+        reproduce.ablation(tmp_path, [100], True, {0}, [], "2026-12-24")
+    assert trained == []

@@ -168,7 +168,8 @@ class GridSum:
             return out
         if self.reach is None:
             return dense_kernel_sum(self.kernel, self.centres, self.coefficients, queries)
-        for rows, idx in self._tiles(queries, self.reach, self._tile(queries)):
+        cells = self._cells(queries / self.scale.to(queries))
+        for rows, idx in self._tiles(cells, self._tile(cells)):
             c, w = self._gather(idx)
             out[rows] = dense_kernel_sum(self.kernel, c, w, queries[rows], threshold=self.threshold)
         return out
@@ -189,7 +190,7 @@ class GridSum:
         out = queries.new_zeros(m, k + 1, a)
         if self.n and m and k:
             ascending = thresholds.flip(0).to(queries)
-            for tile, idx in self._tiles(queries, self.reach, 1):
+            for tile, idx in self._tiles(self._cells(queries / self.scale.to(queries)), 1):
                 c, w = self._gather(idx)
                 step = max(1, DEFAULT_BLOCK // len(idx))
                 for rows in tile.split(step):
@@ -202,13 +203,12 @@ class GridSum:
                     out[rows] = acc.view(len(rows), k + 1, a)
         return out[:, :k].cumsum(1).transpose(0, 1)
 
-    def _tile(self, queries: Tensor) -> int:
-        """The tile side t (cells) in 1..MAX_TILE that minimises the modelled cost of the call:
-        per occupied tile, ``TILE_CALL`` plus the centres within reach of it times
+    def _tile(self, index: Tensor) -> int:
+        """The tile side t (cells) in 1..MAX_TILE that minimises the modelled cost of a call on
+        queries in the cells ``index`` [M, d]: per occupied tile, ``TILE_CALL`` plus the centres within reach of it times
         (``TILE_CENTRE`` + its queries), in kernel evaluations."""
         assert self.reach is not None
-        index = self._cells(queries / self.scale.to(queries)).cpu()
-        cells, per_cell = torch.unique(index, dim=0, return_counts=True)
+        cells, per_cell = torch.unique(index.cpu(), dim=0, return_counts=True)
         best, best_cost = 1, math.inf
         for t in range(1, MAX_TILE + 1):
             tiles, inverse = torch.unique(torch.div(cells, t, rounding_mode="floor"), dim=0,
@@ -234,10 +234,9 @@ class GridSum:
             total += sign * self._prefix[tuple(at.unbind(1))]
         return total
 
-    def _tiles(self, queries: Tensor, reach: int | None, t: int):
+    def _tiles(self, index: Tensor, t: int):
         """(rows of the queries, indices of the sorted centres within ``reach`` cells) per
-        occupied tile of t cells a side."""
-        index = self._cells(queries / self.scale.to(queries))
+        occupied tile of t cells a side, for the queries' cells ``index`` [M, d]."""
         tiles, group = torch.unique(torch.div(index, t, rounding_mode="floor"), dim=0,
                                     return_inverse=True)  # fmt: skip
         order = torch.argsort(group, stable=True)
@@ -245,16 +244,16 @@ class GridSum:
             [group.new_zeros(1), torch.bincount(group, minlength=len(tiles)).cumsum(0)]
         ).tolist()
         for g, tile in enumerate((tiles * t).tolist()):
-            ranges = self._neighbourhood(tile, t, reach)
+            ranges = self._neighbourhood(tile, t)
             if ranges:  # else every centre is beyond the radius
-                idx = torch.cat([torch.arange(a, b) for a, b in ranges]).to(queries.device)
+                idx = torch.cat([torch.arange(a, b) for a, b in ranges]).to(index.device)
                 yield order[bounds[g] : bounds[g + 1]], idx
 
-    def _neighbourhood(self, corner: list[int], t: int, reach: int | None) -> list[tuple[int, int]]:
+    def _neighbourhood(self, corner: list[int], t: int) -> list[tuple[int, int]]:
         """The [start, end) ranges of sorted centres in the cells within ``reach`` of the tile
         at ``corner`` (t cells wide): one contiguous range per row of cells along the last axis."""
+        reach, shape = self.reach, self.shape
         assert reach is not None  # a cutoff: __call__ sums densely otherwise
-        shape = self.shape
         spans = [(max(0, c - reach), min(n - 1, c + t - 1 + reach))
                  for c, n in zip(corner, shape, strict=True)]  # fmt: skip
         if any(lo > hi for lo, hi in spans):
