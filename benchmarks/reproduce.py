@@ -50,6 +50,7 @@ from benchmarks import (
     mountain_car_optimum,  # noqa: E402
     portfolio_report,  # noqa: E402
     ppo_sweep,  # noqa: E402
+    stats,  # noqa: E402
 )
 from benchmarks.ppo_peer import train_ppo  # noqa: E402
 from benchmarks.runs import ci95, fmt, history_of, not_kept, summary_of, train_seed  # noqa: E402
@@ -135,10 +136,45 @@ def ablation(
                 needs=(RECORD,),
             )
             per_seed.append({"seed": seed, **recorded(d)})
-        rows.append(
-            {"name": name, "overrides": overrides, "cap": cap, "seeds": per_seed, "date": date}
-        )
+        row = {"name": name, "overrides": overrides, "cap": cap, "seeds": per_seed, "date": date}
+        if (before := measured_again(row, kept.get(name))) is not None:
+            row["before"] = before
+            print(f"row {len(rows)}: {again_line(row)}", flush=True)
+        rows.append(row)
     return rows
+
+
+def near_optimal_seeds(row: dict) -> int:
+    return sum(x["near_optimal_iteration"] is not None for x in row["seeds"])
+
+
+def measured_again(row: dict, before: dict | None) -> dict | None:
+    """A row measured again on the seeds of its previous measurement ``before``: that
+    measurement's near-optimal seeds and date, and the 95% interval of the change in the share
+    of near-optimal seeds (``stats.proportion_difference``, both samples' noise counted); None
+    when there is no previous measurement on the same seeds and cap."""
+    seeds = [x["seed"] for x in row["seeds"]]
+    if (
+        before is None
+        or [x["seed"] for x in before["seeds"]] != seeds
+        or before["cap"] != row["cap"]
+    ):
+        return None
+    n, k = len(seeds), near_optimal_seeds(before)
+    change = stats.proportion_difference(near_optimal_seeds(row), n, k, n)
+    return {"near_optimal": k, "date": before.get("date"), "change": list(change)}
+
+
+def again_line(row: dict) -> str:
+    """``k/n near-optimal seeds against k'/n (date): change d, 95% [lo, hi]: verdict``: lost or
+    gained where the interval excludes 0, else within the noise of two samples of seeds."""
+    before, n = row["before"], len(row["seeds"])
+    d, low, high = before["change"]
+    verdict = "lost" if high < 0 else "gained" if low > 0 else "within the noise"
+    return (
+        f"{near_optimal_seeds(row)}/{n} near-optimal seeds against {before['near_optimal']}/{n} "
+        f"({before['date']}): change {d:+.2f}, 95% [{low:+.2f}, {high:+.2f}]: {verdict}"
+    )
 
 
 #: a seed's record beside its run (committed, unlike the checkpoint): what ``--resume`` reads
@@ -265,6 +301,7 @@ def ablation_lines(
     lines += [
         f"- {r['name']}: `{' '.join(r['overrides']) or '(none)'}`"
         + (f" (measured {r['date']})" if r.get("date") else "")
+        + (f"; measured again: {again_line(r)}" if "before" in r else "")
         for r in rows
     ]
     lines += ["", "![ablation](mountain_car.png)", ""]

@@ -1,6 +1,9 @@
 """Statistics over seeds for the benchmark suite: the mean and the interquartile mean (IQM) with
 95% stratified bootstrap intervals, as rliable computes them (Agarwal et al. 2021), and the
-verdict of one learner against another from their intervals.
+verdict of one learner against another from their intervals; for counts of successes (the
+near-optimal seeds of an ablation row), the Wilson score interval of a proportion and Newcombe's
+interval of the difference of two (``proportion_difference``): whether a row measured again lost
+or gained beyond the noise of two samples of seeds.
 
 Scores are arrays [runs, tasks] (one column per task: a suite cell is one task, so one column).
 The stratified bootstrap resamples the runs with replacement within each task, recomputes the
@@ -12,11 +15,12 @@ these against rliable on fixed arrays.
 from __future__ import annotations
 
 from collections.abc import Callable
+from statistics import NormalDist
 from typing import Literal, NamedTuple
 
 import numpy as np
 
-__all__ = ["Interval", "interval", "iqm", "mean", "verdict"]
+__all__ = ["Interval", "interval", "iqm", "mean", "proportion_difference", "verdict", "wilson"]
 
 Statistic = Callable[[np.ndarray], float]
 
@@ -78,3 +82,35 @@ def verdict(learner: Interval, peer: Interval) -> Literal["ahead", "tied", "behi
     if learner.high < peer.low:
         return "behind"
     return "tied"
+
+
+def _count(successes: int, trials: int, confidence: float) -> None:
+    counts = isinstance(successes, int) and isinstance(trials, int)
+    if not counts or not 0 <= successes <= trials or trials < 1:
+        raise ValueError(f"need integers 0 <= successes <= trials >= 1, got {successes}/{trials}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+
+
+def wilson(successes: int, trials: int, confidence: float = 0.95) -> Interval:
+    """The proportion k/n with its Wilson score interval: the p whose score test
+    |k/n - p| <= z sqrt(p (1 - p) / n) does not reject, z the normal quantile of the confidence
+    (inside [0, 1], not degenerate at k = 0 or n, unlike the Wald interval)."""
+    _count(successes, trials, confidence)
+    z, n = NormalDist().inv_cdf(0.5 + confidence / 2), trials
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return Interval(p, float(max(centre - half, 0.0)), float(min(centre + half, 1.0)))
+
+
+def proportion_difference(k1: int, n1: int, k2: int, n2: int, confidence: float = 0.95) -> Interval:
+    """p1 - p2 = k1/n1 - k2/n2 with Newcombe's hybrid score interval (Newcombe 1998, method
+    10): each proportion's Wilson limits (l_i, u_i) combined as
+    [d - sqrt((p1 - l1)^2 + (u2 - p2)^2), d + sqrt((u1 - p1)^2 + (p2 - l2)^2)], so both samples'
+    noise counts (a single sample's interval about the other's point treats that one as exact)."""
+    a, b = wilson(k1, n1, confidence), wilson(k2, n2, confidence)
+    d = a.estimate - b.estimate
+    low = d - np.hypot(a.estimate - a.low, b.high - b.estimate)
+    high = d + np.hypot(a.high - a.estimate, b.estimate - b.low)
+    return Interval(d, float(low), float(high))

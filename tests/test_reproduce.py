@@ -213,3 +213,36 @@ def test_ablation_rows_left_out_and_never_measured_stop_the_run_before_any_train
     with pytest.raises(SystemExit, match="row 1 .* was never measured"):
         reproduce.ablation(tmp_path, [100], True, {0}, [], "2026-12-24")
     assert trained == []
+
+
+def test_a_row_measured_again_is_judged_against_its_last_measurement_on_both_samples_noise(
+    tmp_path, monkeypatch
+):
+    """Row 0 measured again on the same seeds: its near-optimal seeds against the kept ones with
+    the interval of the change (2/10 against 5/10 is within the noise of two samples; 0/10
+    against 10/10 is lost); the other rows, kept, are not judged; another seed set is not."""
+    reproduce, _ = _benchmarks()
+    names = list(reproduce.ABLATION)
+
+    def row(name, hits, seeds=range(100, 110)):
+        return {"name": name, "cap": reproduce.ABLATION.get(name, (0, 40))[1], "overrides": [], "date": "then", "seeds": [
+            {"seed": s, "near_optimal_iteration": 5 if i < hits else None, "env_steps": 1,
+             "train_wall_s": 1.0, "final_greedy_steps": None, "last_near_optimal_share": 0.0,
+             "s_per_iteration": 1.0} for i, s in enumerate(seeds)]}  # fmt: skip
+
+    def measure(hits, before):
+        got = iter(row("", hits)["seeds"])
+        monkeypatch.setattr(reproduce, "train_seed", lambda *a, **k: tmp_path)
+        monkeypatch.setattr(reproduce, "recorded", lambda d: next(got))
+        kept = [before, *(row(n, 10) for n in names[1:])]
+        return reproduce.ablation(tmp_path, list(range(100, 110)), False, {0}, kept, "now")
+
+    rows = measure(2, row(names[0], 5))
+    assert rows[0]["before"]["near_optimal"] == 5 and "before" not in rows[1]
+    d, low, high = rows[0]["before"]["change"]
+    assert d == pytest.approx(-0.3) and low < -0.3 < 0 < high
+    text = "\n".join(reproduce.ablation_lines(rows, [], 102))
+    assert "measured again: 2/10 near-optimal seeds against 5/10 (then): change -0.30" in text
+    assert "within the noise" in text
+    assert reproduce.again_line(measure(0, row(names[0], 10))[0]).endswith(": lost")
+    assert "before" not in measure(2, row(names[0], 5, seeds=range(10)))[0]

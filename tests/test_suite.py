@@ -11,6 +11,8 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from benchmarks import stats, suite
 from kernel_rl.run.cli import compose_config
@@ -59,6 +61,40 @@ def test_statistics_by_hand():
         stats.interval([1.0, float("nan")])
     with pytest.raises(ValueError, match="runs >= 1"):
         stats.interval([])
+
+
+def test_proportion_intervals_match_newcombe_1998():
+    """Wilson's interval and Newcombe's hybrid score interval of a difference (method 10)
+    against the published examples (Newcombe 1998, Stat. Med. 17: 81/263; 56/70 - 48/80 and
+    9/10 - 3/10, Table II)."""
+    w = stats.wilson(81, 263)
+    assert (w.low, w.high) == pytest.approx((0.2553, 0.3662), abs=5e-5)
+    for (k1, n1, k2, n2), (low, high) in {(56, 70, 48, 80): (0.0524, 0.3339),
+                                          (9, 10, 3, 10): (0.1705, 0.8090)}.items():  # fmt: skip
+        d = stats.proportion_difference(k1, n1, k2, n2)
+        assert d.estimate == pytest.approx(k1 / n1 - k2 / n2)
+        assert (d.low, d.high) == pytest.approx((low, high), abs=5e-5)
+    assert stats.wilson(0, 10).low == pytest.approx(0, abs=1e-15) and stats.wilson(10, 10).high == 1
+    for bad in [(11, 10), (-1, 10), (0, 0), (1.5, 10)]:
+        with pytest.raises(ValueError, match="successes"):
+            stats.wilson(*bad)
+    with pytest.raises(ValueError, match="confidence"):
+        stats.wilson(1, 10, confidence=1.0)
+
+
+@given(st.integers(1, 60), st.integers(1, 60), st.data())
+def test_the_difference_interval_holds_its_estimate_and_flips_with_the_samples(n1, n2, data):
+    k1, k2 = data.draw(st.integers(0, n1)), data.draw(st.integers(0, n2))
+    d, swapped = (
+        stats.proportion_difference(k1, n1, k2, n2),
+        stats.proportion_difference(k2, n2, k1, n1),
+    )
+    assert -1 <= d.low <= d.estimate <= d.high <= 1
+    assert (swapped.estimate, swapped.low, swapped.high) == pytest.approx(
+        (-d.estimate, -d.high, -d.low)
+    )
+    wider = stats.proportion_difference(k1, n1, k2, n2, confidence=0.99)
+    assert wider.low <= d.low + 1e-12 and wider.high >= d.high - 1e-12
 
 
 def test_the_evaluation_loop_gives_known_returns():
