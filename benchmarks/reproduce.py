@@ -21,6 +21,9 @@ settings were chosen on (``portfolio_report.REPORT_EVAL_SEED``). Ablation rows r
 and report the first near-optimal iteration, the greedy steps after the last iteration and the
 share of the last 3 evaluations that are near-optimal; portfolio intervals count the noise of the
 shared paths (``portfolio_report.seeds_and_paths``). Each row says which seeds it was measured on.
+An ablation row measured again on the seeds of its kept measurement is judged against it: its
+near-optimal seeds against the kept ones, the 95% interval of the change counting both samples'
+noise (``stats.proportion_difference``), and whether it lost, gained or stayed within the noise.
 
 Every figure and number in the report comes from a run of this script; sections not run again are
 re-rendered from ``reports/reproduce.json`` under the date and command that measured them.
