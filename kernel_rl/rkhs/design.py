@@ -42,8 +42,12 @@ FLOOR = 2.0**-63
 CACHED_ROWS = 512
 
 
-def safe32(x: Tensor) -> Tensor:
-    """x in float32, with every |value| < ``FLOOR`` set to 0 where denormals are not flushed.
+def safe32(x: Tensor, nonnegative: bool = False) -> Tensor:
+    """x in float32, with every |value| <= ``FLOOR`` set to 0 where denormals are not flushed;
+    ``nonnegative``: x >= 0 is known (a nonnegative kernel's values), so one threshold of the
+    cast gives the same values: a held float32 RBF design of 102,400 x 625 uniform samples,
+    lengthscale 0.1, filled in 0.36 s against 0.54 s with the signed floor's abs and copysign
+    (two threads; medians of 6).
 
     ``torch.set_flush_denormal`` (``no_denormals``) sets only the calling thread: on more CPU
     threads the others compute float32 products of tiny kernel values at denormal speed (a
@@ -55,6 +59,8 @@ def safe32(x: Tensor) -> Tensor:
         return x.float()
     z = x.float()  # cast first: the floor's passes then read half the bytes (0.14 s against
     # 0.66 s for a 102,400 x 625 design on two threads); the same values either way
+    if nonnegative:
+        return torch.threshold_(z, FLOOR, 0.0)
     return torch.copysign(torch.threshold_(z.abs(), FLOOR, 0.0), z)
 
 
@@ -156,7 +162,9 @@ class Design:
                     continue
                 phi = self.kernel.gram(self.samples[rows], self.basis)
                 if self._phi is not None:
-                    self._phi[rows] = safe32(phi) if self._phi.dtype == torch.float32 else phi
+                    if self._phi.dtype == torch.float32:
+                        phi = safe32(phi, self.kernel.nonnegative)
+                    self._phi[rows] = phi
                     self._filled = rows.stop
                     phi = self._phi[rows]
                 yield rows, phi
@@ -264,11 +272,14 @@ class Design:
             None if b is None else torch.zeros(nb, b.shape[1], dtype=torch.float64, device=device)
         )
         fast = (products or self.product_dtype) == torch.float32
+        nonnegative = self.kernel.nonnegative
         for rows, phi in self.blocks():
             phi64 = phi.double()
             if cross is not None and b is not None:
                 cross += phi64.T @ b[rows]
-            left = (phi if phi.dtype == torch.float32 else safe32(phi64)) if fast else phi64
+            left = phi64
+            if fast:
+                left = phi if phi.dtype == torch.float32 else safe32(phi64, nonnegative)
             if w is None:
                 add_symmetric(gram[:, 0, :, 0], left, left)
                 continue
@@ -277,7 +288,8 @@ class Design:
                 # Phi^T W Phi = (W^1/2 Phi)^T (W^1/2 Phi), the product in float32 (of a floored
                 # Phi) where Phi is held so: 0.42 s against 1.05 s in float64 at 102,400 x 625
                 root = wr.sqrt()[:, None]
-                u = safe32(root.float() * phi if phi.dtype == torch.float32 else root * phi64)
+                u = root.float() * phi if phi.dtype == torch.float32 else root * phi64
+                u = safe32(u, nonnegative)
                 add_symmetric(gram[:, 0, :, 0], u, u)
                 continue
             if w.ndim == 1:

@@ -64,6 +64,9 @@ class Kernel(nn.Module):
 
     #: input dimension the kernel is tied to (a per-dimension lengthscale), or None for any d.
     input_dim: int | None = None
+    #: every value k(x, y) is >= 0 (a Gram's float32 factors are then floored by one threshold,
+    #: ``kernel_rl.rkhs.design.safe32``); False unless the kernel says so.
+    nonnegative: bool = False
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -200,6 +203,7 @@ class RBFKernel(StationaryKernel):
 
     tree_profile = "rbf"
     has_spectral_sampler = True
+    nonnegative = True
 
     def profile(self, r: Tensor) -> Tensor:
         return neg_exp_(0.5 * r * r)
@@ -221,6 +225,7 @@ class LaplacianKernel(StationaryKernel):
 
     tree_profile = "laplacian"
     has_spectral_sampler, spectral_dof = True, 1.0  # Matern-1/2
+    nonnegative = True
 
     def profile(self, r: Tensor) -> Tensor:
         return neg_exp_(r.clone())
@@ -231,6 +236,8 @@ class MaternKernel(StationaryKernel):
 
     nu = 1.5: (1 + sqrt(3) r) exp(-sqrt(3) r);  nu = 2.5: (1 + sqrt(5) r + 5 r^2 / 3) exp(-sqrt(5) r).
     """
+
+    nonnegative = True
 
     def __init__(self, lengthscale: float | Tensor | list[float], nu: float = 2.5):
         if nu not in (1.5, 2.5):
@@ -264,6 +271,7 @@ class _Combined(Kernel):
             raise ValueError(f"kernels disagree on d: {k1.input_dim} vs {k2.input_dim}")
         self.k1, self.k2 = k1, k2
         self.input_dim = k1.input_dim if k1.input_dim is not None else k2.input_dim
+        self.nonnegative = k1.nonnegative and k2.nonnegative
 
     def arguments(self) -> dict[str, Any]:
         return {"k1": self.k1, "k2": self.k2}
@@ -300,7 +308,7 @@ class ScaleKernel(Kernel):
         if not math.isfinite(c) or c <= 0:
             raise ValueError(f"outputscale must be finite and > 0, got {outputscale}")
         self.base, self.outputscale = base, c
-        self.input_dim = base.input_dim
+        self.input_dim, self.nonnegative = base.input_dim, base.nonnegative
 
     def gram(self, x1: Tensor, x2: Tensor) -> Tensor:
         return self.base.gram(x1, x2).mul_(self.outputscale)
