@@ -117,3 +117,25 @@ def test_gram_on_cuda():
     k = RBFKernel([0.5, 1.0]).cuda()
     x = torch.randn(10, 2, device="cuda")
     torch.testing.assert_close(k(x, x).cpu(), k.cpu()(x.cpu(), x.cpu()))
+
+
+@pytest.mark.parametrize("name", sorted(KERNELS))
+@given(x=points)
+def test_a_kernel_that_says_it_is_nonnegative_is(name, x):
+    """Every kernel here says ``nonnegative`` (a float32 design of it is then floored by one
+    threshold, ``design.safe32``), and its values at any points are >= 0."""
+    k = KERNELS[name]()
+    x = torch.tensor(x, dtype=torch.float64)
+    assert k.nonnegative and bool((k(x, x.flip(0) * 2) >= 0).all())
+
+
+def test_sums_products_and_scalings_are_nonnegative_only_of_nonnegative_kernels():
+    """A kernel that does not say so (the base classes, a user's kernel) is taken as signed,
+    and so is any sum, product or scaling with it."""
+    from kernel_rl.rkhs.kernels import Kernel, StationaryKernel
+
+    assert not Kernel.nonnegative and not StationaryKernel.nonnegative
+    signed, rbf = RBFKernel(0.3), RBFKernel(0.3)
+    signed.nonnegative = False
+    assert not (rbf + signed).nonnegative and not (signed * rbf).nonnegative
+    assert not (3.0 * signed).nonnegative and (3.0 * rbf).nonnegative

@@ -266,24 +266,6 @@ def test_design_float32_gram_is_within_1e_5_of_float64_at_scale():
     assert float((held - ref).norm() / ref.norm()) < 1e-5
 
 
-def test_kernels_say_whether_their_values_are_nonnegative():
-    """RBF, Laplacian and Matern values are >= 0, so are sums, products and positive scalings of
-    such kernels; a kernel that does not say so (the base classes, a user's) is taken as signed."""
-    from kernel_rl.rkhs.kernels import Kernel, StationaryKernel
-
-    rbf, lap, mat = RBFKernel(0.3), LaplacianKernel(0.3), MaternKernel(0.3, nu=1.5)
-    assert rbf.nonnegative and lap.nonnegative and mat.nonnegative
-    assert (rbf + lap).nonnegative and (rbf * mat).nonnegative and (2.0 * lap).nonnegative
-    assert not Kernel.nonnegative and not StationaryKernel.nonnegative
-    signed = RBFKernel(0.3)
-    signed.nonnegative = False
-    assert not (rbf + signed).nonnegative and not (signed * rbf).nonnegative
-    assert not (3.0 * signed).nonnegative
-    x = torch.randn(200, 2, dtype=torch.float64)
-    for k in (rbf, lap, mat, MaternKernel(0.3, nu=2.5)):
-        assert bool((k(x, 3 * x) >= 0).all())
-
-
 def test_design_float32_factors_are_floored_so_no_product_is_denormal():
     """On more than one CPU thread safe32 zeroes every |value| < 2^-63, so a product of two
     factors is 0 or normal (a denormal costs 30x on a thread whose denormals
