@@ -163,14 +163,14 @@ def test_functional_steps_along_the_captured_gradient_lower_the_loss(name):
     optimizer = FunctionalOptimizer(
         f, HeadGeometry(actor), VanillaDirection(), ConstantStep(0.5), SampleBasis()
     )
-    start = float(evaluate(loss, keys, td))
+    start = float(evaluate(loss, keys, td).detach())
     before = f.active_coefficients.clone()
     for _ in range(3):
         with FunctionCapture(f) as capture:
             evaluate(loss, keys, td).backward()
         optimizer.step(capture.gradient())
     assert f.num_kernels > before.shape[0]  # f itself moved (not only log-std or the critic)
-    assert float(evaluate(loss, keys, td)) < start
+    assert float(evaluate(loss, keys, td).detach()) < start
 
 
 def test_a_capture_records_only_grad_enabled_calls_of_the_functions_it_watches():
