@@ -155,8 +155,11 @@ def measured_again(row: dict, before: dict | None) -> dict | None:
     """A row measured again on the seeds of its previous measurement ``before``: that
     measurement's near-optimal seeds and date, and the 95% interval of the change in the share
     of near-optimal seeds (``stats.proportion_difference``, both samples' noise counted); None
-    when there is no previous measurement on the same seeds and cap."""
+    when there is no previous measurement on the same seeds and cap. A row read back whole
+    (``--resume`` over finished seeds) is that measurement, not a new one: it keeps its judgement."""
     seeds = [x["seed"] for x in row["seeds"]]
+    if before is not None and before["seeds"] == row["seeds"]:
+        return before.get("before")
     if (
         before is None
         or [x["seed"] for x in before["seeds"]] != seeds

@@ -246,3 +246,7 @@ def test_a_row_measured_again_is_judged_against_its_last_measurement_on_both_sam
     assert "within the noise" in text
     assert reproduce.again_line(measure(0, row(names[0], 10))[0]).endswith(": lost")
     assert "before" not in measure(2, row(names[0], 5, seeds=range(10)))[0]
+    # read back whole (--resume over finished seeds): the same measurement keeps its judgement
+    again = {**row(names[0], 2), "before": rows[0]["before"]}
+    assert measure(2, again)[0]["before"] == rows[0]["before"]
+    assert "before" not in measure(2, row(names[0], 2))[0]
