@@ -156,15 +156,14 @@ def measured_again(row: dict, before: dict | None) -> dict | None:
     measurement's near-optimal seeds and date, and the 95% interval of the change in the share
     of near-optimal seeds (``stats.proportion_difference``, both samples' noise counted); None
     when there is no previous measurement on the same seeds and cap. A row read back whole
-    (``--resume`` over finished seeds) is that measurement, not a new one: it keeps its judgement."""
-    seeds = [x["seed"] for x in row["seeds"]]
-    if before is not None and before["seeds"] == row["seeds"]:
+    (``--resume`` over finished seeds) is that measurement, not a new one: it keeps its
+    judgement."""
+    if before is None or before["cap"] != row["cap"]:
+        return None
+    if before["seeds"] == row["seeds"]:
         return before.get("before")
-    if (
-        before is None
-        or [x["seed"] for x in before["seeds"]] != seeds
-        or before["cap"] != row["cap"]
-    ):
+    seeds = [x["seed"] for x in row["seeds"]]
+    if [x["seed"] for x in before["seeds"]] != seeds:
         return None
     n, k = len(seeds), near_optimal_seeds(before)
     change = stats.proportion_difference(near_optimal_seeds(row), n, k, n)

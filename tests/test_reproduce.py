@@ -225,7 +225,8 @@ def test_a_row_measured_again_is_judged_against_its_last_measurement_on_both_sam
     names = list(reproduce.ABLATION)
 
     def row(name, hits, seeds=range(100, 110)):
-        return {"name": name, "cap": reproduce.ABLATION.get(name, (0, 40))[1], "overrides": [], "date": "then", "seeds": [
+        cap = reproduce.ABLATION.get(name, (0, 40))[1]
+        return {"name": name, "cap": cap, "overrides": [], "date": "then", "seeds": [
             {"seed": s, "near_optimal_iteration": 5 if i < hits else None, "env_steps": 1,
              "train_wall_s": 1.0, "final_greedy_steps": None, "last_near_optimal_share": 0.0,
              "s_per_iteration": 1.0} for i, s in enumerate(seeds)]}  # fmt: skip

@@ -205,8 +205,8 @@ class GridSum:
 
     def _tile(self, index: Tensor) -> int:
         """The tile side t (cells) in 1..MAX_TILE that minimises the modelled cost of a call on
-        queries in the cells ``index`` [M, d]: per occupied tile, ``TILE_CALL`` plus the centres within reach of it times
-        (``TILE_CENTRE`` + its queries), in kernel evaluations."""
+        queries in the cells ``index`` [M, d]: per occupied tile, ``TILE_CALL`` plus the centres
+        within reach of it times (``TILE_CENTRE`` + its queries), in kernel evaluations."""
         assert self.reach is not None
         cells, per_cell = torch.unique(index.cpu(), dim=0, return_counts=True)
         best, best_cost = 1, math.inf
