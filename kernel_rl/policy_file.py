@@ -46,10 +46,18 @@ CHECKSUM = "checksum"
 MAX_INFLATION = 64
 
 
-def checksum(obj: Any) -> str:
-    """A digest of every tensor in a plain container (its key path, dtype, shape and bytes), in
-    the order the container lists them: written with a file, verified when it is read, so that
-    a flipped byte in a stored tensor is refused (torch's archive does not check its CRCs)."""
+#: the prefix of a checksum over every value (tensors and plain values); a stored checksum
+#: without it covers the tensors only (files written before plain values were covered)
+EVERY_VALUE = "all:"
+
+
+def checksum(obj: Any, plain: bool = True) -> str:
+    """A digest of every value in a plain container, in the order the container lists them:
+    each tensor's key path, dtype, shape and bytes, and (``plain``) each plain value's key path,
+    type and ``repr`` (ints, floats, strings, booleans, None: counters, config, history).
+    Written with a file and verified when it is read, so that a flipped byte anywhere in its
+    data is refused (torch's archive does not check its CRCs). ``plain=False`` is the digest of
+    the tensors alone, which files written before ``EVERY_VALUE`` carry."""
     digest = hashlib.blake2b(digest_size=16)
 
     def visit(node: Any, key: str) -> None:
@@ -58,20 +66,26 @@ def checksum(obj: Any) -> str:
             digest.update(f"{key}|{t.dtype}|{tuple(t.shape)}".encode())
             digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
         elif isinstance(node, dict):
+            if plain:
+                digest.update(f"{key}|dict|{len(node)}".encode())
             for k in node:
                 if not (key == "" and k == CHECKSUM):
-                    visit(node[k], f"{key}.{k}")
+                    visit(node[k], f"{key}.{k!r}" if plain else f"{key}.{k}")
         elif isinstance(node, list | tuple):
+            if plain:
+                digest.update(f"{key}|{type(node).__name__}|{len(node)}".encode())
             for i, v in enumerate(node):
                 visit(v, f"{key}[{i}]")
+        elif plain:
+            digest.update(f"{key}|{type(node).__name__}|{node!r}".encode())
 
     visit(obj, "")
-    return digest.hexdigest()
+    return (EVERY_VALUE if plain else "") + digest.hexdigest()
 
 
 def atomic_save(obj: object, path: str | Path) -> Path:
     """``torch.save`` to a temporary file in the same folder, then rename: never a partial file.
-    A dict gets the ``checksum`` of its tensors. Temporary files left by an interrupted earlier
+    A dict gets the ``checksum`` of its values. Temporary files left by an interrupted earlier
     save of the same path are removed first; the file gets the mode of any other output (0666
     less the umask)."""
     path = Path(path)
@@ -123,7 +137,8 @@ def safe_load(path: str | Path, map_location: str | torch.device | None = "cpu")
     """``torch.load(weights_only=True)``, with one clear sentence for each way a file can be
     wrong: missing, not a regular file, empty, truncated, inflating far beyond its size, not a
     torch archive, not a kernel_rl file, holding objects that would run code when unpickled
-    (refused, never loaded), or tensors that do not match the file's checksum."""
+    (refused, never loaded), or values (tensors and plain values) that do not match the file's
+    checksum."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no such file: {path}")
@@ -163,11 +178,14 @@ def safe_load(path: str | Path, map_location: str | torch.device | None = "cpu")
     if not isinstance(obj, dict) or "format" not in obj:
         raise ValueError(f"{path} is not a kernel_rl file (no 'format' entry)")
     stored = obj.pop(CHECKSUM, None)  # (absent from files written before it existed)
-    if stored is not None and stored != checksum(obj):
-        raise ValueError(
-            f"{path}: its stored tensors do not match the checksum written with them (damaged on "
-            "disk or in a copy); it is refused"
-        )
+    if stored is not None:
+        every = isinstance(stored, str) and stored.startswith(EVERY_VALUE)
+        if stored != checksum(obj, plain=every):
+            what = "values" if every else "tensors"
+            raise ValueError(
+                f"{path}: its stored {what} do not match the checksum written with them (damaged "
+                "on disk or in a copy); it is refused"
+            )
     return obj
 
 

@@ -123,14 +123,19 @@ def test_a_resumed_off_policy_run_ends_bit_identical(tmp_path, train_cfg, algori
     """The replay buffer, the critics and their targets (TD3: the target actor's f too), the
     temperature, the landmarks and every optimizer are checkpointed: 2 + 2 iterations equal 4
     (a refresh falls in between). A memmap buffer stays in its files: the checkpoint holds its
-    count, not its rows."""
+    count, not its rows, and the run resumes in place after its directory was moved."""
     small = [*SMALL, f"algorithm.memmap={memmap}", "algorithm.buffer_size=2000",
              f"algorithm={algorithm}"]  # fmt: skip
     run(train_cfg(*small, "algorithm.iterations=4", run="full"))
     run(train_cfg(*small, "algorithm.iterations=2", run="half"))
-    run(train_cfg(*small, "algorithm.iterations=4", f"resume={tmp_path / 'half'}", run="resumed"))
     half = load_checkpoint(tmp_path / "half")["learner"]["buffer"]
     assert half["len"] == 480 and (half["rows"] is None) == memmap
+    if memmap:
+        (tmp_path / "half").rename(tmp_path / "resumed")
+        resume = tmp_path / "resumed"
+    else:
+        resume = tmp_path / "half"
+    run(train_cfg(*small, "algorithm.iterations=4", f"resume={resume}", run="resumed"))
     full, resumed = (load_checkpoint(tmp_path / r) for r in ("full", "resumed"))
     for k, v in full["policy"]["state_dict"].items():
         torch.testing.assert_close(resumed["policy"]["state_dict"][k], v, atol=0, rtol=0, msg=k)
@@ -164,7 +169,7 @@ def test_the_landmark_refresh_keeps_f_on_the_replay_states(tmp_path):
     gen = torch.Generator().manual_seed(0)
     f.coefficients[: f.num_kernels] = torch.randn(f.num_kernels, 1, generator=gen)
     z = policy_of(parts.actor).features(
-        learner.buffer.storage[: len(learner.buffer)]["observation"]
+        learner.buffer.rows(torch.arange(len(learner.buffer)))["observation"]
     )
     before = f(z).clone()
     stats = learner.refresh()

@@ -365,6 +365,34 @@ def test_a_flipped_byte_in_a_stored_tensor_is_refused_naming_the_file(tmp_path):
         load_policy(path)
 
 
+@pytest.mark.parametrize(
+    "change",
+    [
+        lambda r: r["config"].__setitem__("capacity", r["config"]["capacity"] + 1),  # an int
+        lambda r: r["config"].__setitem__("head", "sigmoid"),  # a string
+        lambda r: r["config"].__setitem__("atol", 2.0),  # a float
+        lambda r: r["config"].pop("atol"),  # a key gone
+    ],
+    ids=["int", "string", "float", "key removed"],
+)
+def test_a_changed_plain_value_is_refused_by_the_checksum(tmp_path, change):
+    """The checksum covers a file's plain values (counters, config, strings) as well as its
+    tensors: a changed one is refused (the unsigned digest of the tensors alone, which older
+    files carry, still loads them)."""
+    from kernel_rl.policy_file import CHECKSUM, checksum, safe_load
+
+    path = save_policy(filled_actor("softmax"), tmp_path / "policy.pt")
+    record = torch.load(path, weights_only=True)
+    assert record[CHECKSUM].startswith("all:")
+    change(record)
+    torch.save(record, path)
+    with pytest.raises(ValueError, match=f"{path}.*values do not match the checksum"):
+        safe_load(path)
+    record[CHECKSUM] = checksum({k: v for k, v in record.items() if k != CHECKSUM}, plain=False)
+    torch.save(record, path)  # an older file's digest: the tensors only, the same tensors
+    assert safe_load(path)["config"] == record["config"]
+
+
 def test_only_regular_files_are_read_and_a_decompression_bomb_is_not_inflated(tmp_path):
     import os
     import zipfile

@@ -37,6 +37,7 @@ from kernel_rl.run.checkpoint import (
     FILENAME,
     TrainState,
     config_changes,
+    find_checkpoint,
     load_checkpoint,
     save_checkpoint,
 )  # fmt: skip
@@ -277,6 +278,7 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
     fitted = cfg.kernel.get("lengthscale") == AUTO
     modules = [parts.actor, *parts.learner.modules().values()]
     fresh = [None if fitted else _kernel_state(m) for m in modules]
+    parts.learner.checkpoint_dir = find_checkpoint(cfg.resume).parent
     try:
         parts.actor.load_state_dict(ckpt["policy"]["state_dict"])
         parts.learner.load_state_dict(ckpt["learner"])
@@ -369,6 +371,7 @@ STORAGE_FAULTS = {
     errno.EACCES: "permission denied",
     errno.EPERM: "the operation is not permitted",
     errno.EROFS: "its file system is read-only",
+    errno.ENOTDIR: "a file stands where a directory goes",
 }
 
 

@@ -153,6 +153,9 @@ class Learner:
 
     def __init__(self, cfg: DictConfig, actor: ProbabilisticActor, env: EnvBase, run_dir: Path):
         self.cfg, self.actor, self.run_dir = cfg, actor, run_dir
+        #: the folder of the checkpoint ``load_state_dict`` reads (set by the loop's resume):
+        #: files that a state names beside its checkpoint are found relative to it
+        self.checkpoint_dir = run_dir
         #: the last functional gradient (for the run's gradient plot), or None
         self.last_gradient: FunctionalGradient | None = None
 

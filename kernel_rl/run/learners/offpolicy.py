@@ -1,7 +1,8 @@
 """The off-policy functional actor-critics: a kernel actor learning from a replay store.
 
-Every collected transition goes into a TorchRL ``ReplayBuffer`` (``LazyTensorStorage``, or
-``LazyMemmapStorage`` under the run directory with ``algorithm.memmap``); from
+Every collected transition goes into a ``ReplayStore`` (``kernel_rl.run.replay``: TorchRL's
+``ReplayBuffer`` in memory, or in memmap files under the run directory with ``algorithm.memmap``,
+verified on resume); from
 ``learning_starts`` on, each env step buys ``utd`` gradient steps on ``batch_size`` transitions
 drawn from it. The critic side is one of TorchRL's own losses, not rewritten (``SACLoss`` /
 ``DiscreteSACLoss`` for ``algorithm=sac``, ``TD3Loss`` for ``algorithm=td3``: twin MLP
@@ -29,7 +30,6 @@ uninterrupted one. ``OffPolicyLearner`` is the shared part; a subclass builds it
 from __future__ import annotations
 
 import math
-import shutil
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,9 +37,9 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torch import nn
-from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, TensorSpec
+from torchrl.data import TensorSpec
 from torchrl.envs import EnvBase
 from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
 from torchrl.objectives import LossModule
@@ -53,6 +53,7 @@ from kernel_rl.rkhs.compression import project
 from kernel_rl.rkhs.design import Design
 from kernel_rl.run.learners.base import FunctionalConfig, FunctionalLearner, load_optimizer
 from kernel_rl.run.nodes import choices
+from kernel_rl.run.replay import ReplayStore
 
 __all__ = ["LANDMARK_POOL", "TRANSITION", "OffPolicyConfig", "OffPolicyLearner"]
 
@@ -145,11 +146,8 @@ class OffPolicyLearner(FunctionalLearner):
         #: Adam on f's coefficients over the current landmarks (``actor_update=adam``)
         self.coefficients: nn.Parameter | None = None
         self.coefficient_optimizer: torch.optim.Optimizer | None = None
-        storage_cls = LazyMemmapStorage if a.memmap else LazyTensorStorage
-        kwargs = {"scratch_dir": str(run_dir / "replay")} if a.memmap else {}
-        self.buffer = ReplayBuffer(
-            storage=storage_cls(int(a.buffer_size), device=cfg.device, **kwargs),
-            batch_size=int(a.batch_size),
+        self.buffer = ReplayStore(
+            int(a.buffer_size), int(a.batch_size), cfg.device, run_dir, memmap=bool(a.memmap)
         )
         self.env_steps, self.updates, self.refreshed_at, self.carry = 0, 0, -1, 0.0
 
@@ -212,7 +210,7 @@ class OffPolicyLearner(FunctionalLearner):
             "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
             "coefficients": adam,
             "target": self.target.state_dict(),
-            "buffer": self._buffer_state(),
+            "buffer": self.buffer.state_dict(),
             "counters": {
                 "env_steps": self.env_steps,
                 "updates": self.updates,
@@ -227,7 +225,7 @@ class OffPolicyLearner(FunctionalLearner):
         for name, opt in self.optimizers.items():
             load_optimizer(opt, state["optimizers"][name])
         self.target.load_state_dict(state["target"])
-        self._load_buffer(state["buffer"])
+        self.buffer.load_state_dict(state["buffer"], self.checkpoint_dir)
         counters = state["counters"]
         self.env_steps, self.updates = int(counters["env_steps"]), int(counters["updates"])
         self.refreshed_at, self.carry = int(counters["refreshed_at"]), float(counters["carry"])
@@ -248,35 +246,6 @@ class OffPolicyLearner(FunctionalLearner):
             if not k.startswith("actor_network_params")
         }
 
-    def _buffer_state(self) -> dict[str, Any]:
-        """The replay buffer's filled rows (a memmap buffer's stay in their files under the run
-        directory: only their count is saved), its writer's cursor and its sampler's state."""
-        storage, n = self.buffer.storage, len(self.buffer)
-        memmap = self.cfg.algorithm.memmap
-        rows = None if memmap or n == 0 else storage[:n].clone()
-        return {"rows": rows, "len": n, "dir": storage.scratch_dir if memmap else None,
-                "writer": self.buffer._writer.state_dict(),
-                "sampler": self.buffer._sampler.state_dict()}  # fmt: skip
-
-    def _load_buffer(self, state: Mapping[str, Any]) -> None:
-        """Refill the replay buffer from ``_buffer_state``'s output: the saved rows, or a memmap
-        buffer's files reopened where they are (nothing read into memory)."""
-        storage, n = self.buffer.storage, int(state["len"])
-        if n:
-            if self.cfg.algorithm.memmap:  # the files of the run resumed, copied if elsewhere
-                saved, own = Path(state["dir"]), Path(storage.scratch_dir)
-                if saved.resolve() != own.resolve():
-                    shutil.copytree(saved, own, dirs_exist_ok=True)
-                storage._storage = TensorDict.load_memmap(own)
-                storage.initialized = True
-            else:
-                rows = state["rows"]
-                storage._init(rows[0])  # the full capacity, the rows' structure
-                storage._storage[:n] = rows
-            storage._len = n
-        self.buffer._writer.load_state_dict(state["writer"])
-        self.buffer._sampler.load_state_dict(state["sampler"])
-
     # ---------------------------------------------------------------- landmarks
     def _new_coefficient_optimizer(self) -> None:
         """Adam on f's live coefficients (a fresh state: the landmarks changed)."""
@@ -293,11 +262,10 @@ class OffPolicyLearner(FunctionalLearner):
         sample of at most ``LANDMARK_POOL``), project f onto them (least squares in H) and
         restart the coefficients' optimiser; returns the projection's relative residual in H."""
         policy = policy_of(self.actor)
-        storage = self.buffer.storage
         n = len(self.buffer)
         generator = self.optimizer.generator
         pick = torch.randperm(n, generator=generator)[:LANDMARK_POOL].to(self.cfg.device)
-        states = storage[pick]["observation"]
+        states = self.buffer.rows(pick)["observation"]
         z = policy.features(states.to(self.function.centres.dtype)).double()
         landmarks = kmeans_plus_plus(z.unique(dim=0), self.cfg.algorithm.basis_size, generator)
         f = self.function
