@@ -194,6 +194,15 @@ def test_the_landmark_refresh_keeps_f_on_the_replay_states(tmp_path):
         (["algorithm.tau=0"], "algorithm.tau"),
         (["env=cartpole", "policy.state_log_std=true"], "policy.state_log_std=true needs the"),
         (["algorithm.env_copies=0"], "algorithm.env_copies"),
+        # runs that would take no gradient step: refused, not an untrained policy saved
+        (
+            ["algorithm.learning_starts=1000000", "algorithm.iterations=2"],
+            r"never reach algorithm.learning_starts=1000000",
+        ),
+        (["algorithm.utd=1e-9"], r"algorithm.utd=1e-09 .* is no gradient step"),
+        (["algorithm.target_entropy=1e30"], r"algorithm.target_entropy must be auto or a number"),
+        (["algorithm.target_entropy=true"], r"algorithm.target_entropy .* got True"),
+        (["algorithm.target_entropy=-1e5"], r"algorithm.target_entropy .*overflows"),
     ],
 )
 def test_what_sac_cannot_honour_is_refused_naming_the_key(overrides, key):
@@ -221,3 +230,64 @@ def test_what_td3_cannot_honour_is_refused_naming_the_key(overrides, key):
     base = [o for o in SMALL if not (overrides[0].startswith("env=") and o.startswith("env="))]
     with pytest.raises(ValueError, match=re.escape(key)):
         validate(compose_config([*base, "algorithm=td3", *overrides]))
+
+
+@pytest.mark.parametrize(
+    "iterations, frames, learning_starts, batch_size, utd, steps",
+    [
+        (4, 240, 40, 32, 0.1, int(0.1 * (200 + 3 * 240))),  # SMALL at 4 iterations: 92
+        (1, 240, 240, 32, 1.0, 0),  # the first batch only reaches learning_starts
+        (2, 240, 240, 32, 1.0, 240),
+        (3, 100, 10, 256, 1.0, 100),  # batch_size, not learning_starts, gates the start: batch 3
+    ],
+)
+def test_the_gradient_steps_of_a_run_are_counted_as_update_takes_them(
+    iterations, frames, learning_starts, batch_size, utd, steps
+):
+    """``gradient_steps`` (the no-op check's count) against ``update``'s own accounting."""
+    from omegaconf import OmegaConf
+
+    from kernel_rl.run.learners.sac import SACLearner
+
+    a = {"iterations": iterations, "learning_starts": learning_starts, "batch_size": batch_size,
+         "utd": utd}  # fmt: skip
+    cfg = OmegaConf.create({"algorithm": a, "env": {"batch_size": 1, "max_steps": frames},
+                            "collector": {"name": "sync"}})  # fmt: skip
+    assert SACLearner.gradient_steps(cfg) == steps
+    env, carry, taken = 0, 0.0, 0  # update()'s loop
+    for _ in range(iterations):
+        env += frames
+        if env >= max(learning_starts, batch_size):
+            n = carry + utd * min(frames, env - learning_starts)
+            taken, carry = taken + int(n), n - int(n)
+    assert taken == steps
+
+
+def test_a_non_finite_optimizer_state_stops_the_run_keeping_the_last_checkpoint(
+    tmp_path, train_cfg, monkeypatch
+):
+    """A temperature whose Adam state overflows (here: a gradient of 1e30 forced on it) stops
+    the run naming the parameters; the last checkpoint stays loadable and resumes."""
+    from kernel_rl.run.checkpoint import NonFiniteState
+    from kernel_rl.run.learners.sac import SACLearner
+
+    step = SACLearner.gradient_step
+
+    def overflowing(self):
+        out = step(self)
+        if self.updates >= 30:  # in the second iteration
+            state = self.optimizers["alpha"].state[self.loss.log_alpha]
+            state["exp_avg_sq"].fill_(math.inf)
+        return out
+
+    monkeypatch.setattr(SACLearner, "gradient_step", overflowing)
+    cfg = train_cfg(*SMALL, "algorithm.iterations=3", "checkpoint_every=1", run="run")
+    with pytest.raises(
+        NonFiniteState, match=r"optimizer state of the 'alpha' parameters.*last good"
+    ):
+        run(cfg)
+    ckpt = load_checkpoint(tmp_path / "run")
+    assert ckpt["state"].iteration == 1
+    monkeypatch.setattr(SACLearner, "gradient_step", step)
+    run(train_cfg(*SMALL, "algorithm.iterations=3", f"resume={tmp_path / 'run'}", run="run"))
+    assert load_checkpoint(tmp_path / "run")["state"].iteration == 3

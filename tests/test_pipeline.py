@@ -830,8 +830,11 @@ def test_resume_refuses_config_changes_unless_allowed_and_then_uses_them(tmp_pat
     assert f.kernel.lengthscale.item() == pytest.approx(0.5)
     assert OmegaConf.load(tmp_path / "c" / "config.yaml").kernel.lengthscale == 0.5
     with pytest.raises(ValueError, match="does not fit this config"):
-        run(train_cfg("env=pendulum", "resume_allow_changes=true", f"resume={tmp_path / 'a'}",
-                      run="d"))  # fmt: skip
+        run(train_cfg("env=pendulum", "algorithm=batch", "resume_allow_changes=true",
+                      f"resume={tmp_path / 'a'}", run="d"))  # fmt: skip
+    with pytest.raises(ValueError, match="is of algorithm=batch, not algorithm=online"):
+        run(train_cfg("algorithm=online", "resume_allow_changes=true", f"resume={tmp_path / 'a'}",
+                      run="e"))  # fmt: skip
 
 
 def test_the_objective_ranks_a_faster_controller_higher(tmp_path, train_cfg):

@@ -23,7 +23,7 @@ from kernel_rl.policy_file import FILENAME, atomic_save, check_record, policy_re
 from kernel_rl.run.nodes import nonfinite
 
 __all__ = [
-    "RESUMABLE", "PolicySnapshot", "TrainState", "config_changes", "find_checkpoint",
+    "RESUMABLE", "NonFiniteState", "PolicySnapshot", "TrainState", "config_changes", "find_checkpoint",
     "load_checkpoint",
     "save_checkpoint",
 ]  # fmt: skip
@@ -33,6 +33,11 @@ FORMAT = "kernel_rl.run.checkpoint/2"
 FORMAT_1 = "kernel_rl.run.checkpoint/1"
 #: the tag of a stored TensorDict
 TENSORDICT = "__tensordict__"
+
+
+class NonFiniteState(FloatingPointError):
+    """A learner's state went non-finite: it is not saved (a resume could not load it); the
+    checkpoint written before it is the run's last good state."""
 
 
 class Stateful(Protocol):
@@ -111,12 +116,16 @@ def save_checkpoint(
     learner: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write the checkpoint atomically (temp file + rename); ``learner`` is the learner's
-    ``state_dict()``."""
+    ``state_dict()``. A non-finite number in it is a ``NonFiniteState``, nothing written (the
+    previous checkpoint stays)."""
+    plain = to_plain(dict(learner or {}))
+    if (found := nonfinite(plain)) is not None:
+        raise NonFiniteState(f"the learner's {found[0]} is not finite: not saved")
     record = {
         "format": FORMAT,
         "config": OmegaConf.to_container(cfg, resolve=True),
         "policy": policy_record(actor),
-        "learner": to_plain(dict(learner or {})),
+        "learner": plain,
         "state": {
             "iteration": state.iteration,
             "env_steps": state.env_steps,

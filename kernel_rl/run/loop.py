@@ -35,6 +35,7 @@ from kernel_rl.rkhs.lengthscale import AUTO, fill_lengthscale, spread_lengthscal
 from kernel_rl.run.callbacks import check_finite, default_callbacks
 from kernel_rl.run.checkpoint import (
     FILENAME,
+    NonFiniteState,
     TrainState,
     config_changes,
     find_checkpoint,
@@ -267,6 +268,13 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
     if ckpt.get("upgraded_from"):  # format 1's flat algorithm node held every learner's keys
         algorithm = ckpt["config"].get("algorithm", {})
         ckpt["config"]["algorithm"] = {k: v for k, v in algorithm.items() if k in cfg.algorithm}
+    saved = ckpt["config"].get("algorithm", {}).get("name")
+    if saved not in (None, cfg.algorithm.name):  # another learner's parts: nothing carries over
+        raise ValueError(
+            f"resume={cfg.resume}: the checkpoint is of algorithm={saved}, not "
+            f"algorithm={cfg.algorithm.name}; a learner's state resumes only into the same learner "
+            "(resume_allow_changes does not change it): start a new run to switch"
+        )
     changes = config_changes(ckpt["config"], cfg)
     if changes and not cfg.resume_allow_changes:
         raise ValueError(
@@ -438,6 +446,8 @@ def _iterate(
                 metrics = train_iteration(parts, cfg, state)
                 for callback in callbacks:
                     callback.on_iteration(loop, metrics)
+            except NonFiniteState as err:  # not savable: the last checkpoint is the good state
+                raise NonFiniteState(f"{err}; the last good state is in {loop.path}") from err
             except FloatingPointError as err:  # f is unchanged: keep the last good state
                 raise FloatingPointError(f"{err}; the last good state is in {loop.save()}") from err
             loop.stopped = loop.stopped or stop["requested"]

@@ -51,8 +51,9 @@ from kernel_rl.optim.bases import kmeans_plus_plus
 from kernel_rl.policy import policy_of
 from kernel_rl.rkhs.compression import project
 from kernel_rl.rkhs.design import Design
+from kernel_rl.run.checkpoint import NonFiniteState
 from kernel_rl.run.learners.base import FunctionalConfig, FunctionalLearner, load_optimizer
-from kernel_rl.run.nodes import choices
+from kernel_rl.run.nodes import choices, nonfinite
 from kernel_rl.run.replay import ReplayStore
 
 __all__ = ["LANDMARK_POOL", "TRANSITION", "OffPolicyConfig", "OffPolicyLearner"]
@@ -180,13 +181,41 @@ class OffPolicyLearner(FunctionalLearner):
             raise ValueError(
                 f"algorithm.batch_size={a.batch_size} exceeds algorithm.buffer_size={a.buffer_size}"
             )
-        total = a.iterations * cls.frames_per_batch(cfg)
+        frames = cls.frames_per_batch(cfg)
+        total = a.iterations * frames
+        start = max(a.learning_starts, a.batch_size)
+        if total < start:
+            raise ValueError(
+                f"algorithm.iterations={a.iterations} x {frames} env steps per batch = {total} env "
+                f"steps never reach algorithm.learning_starts={a.learning_starts} (and "
+                f"algorithm.batch_size={a.batch_size}): the run would take no gradient step; raise "
+                "algorithm.iterations or lower algorithm.learning_starts"
+            )
+        if cls.gradient_steps(cfg) < 1:
+            raise ValueError(
+                f"algorithm.utd={a.utd} gradient steps per env step over the {total} env steps "
+                f"after algorithm.learning_starts={a.learning_starts} is no gradient step; raise "
+                "algorithm.utd"
+            )
         if a.memmap and a.buffer_size < total:
             raise ValueError(
                 f"algorithm.memmap with algorithm.buffer_size={a.buffer_size} below the run's "
                 f"{total} env steps: a memmap buffer is resumed from its files as they are, "
                 "which is exact only while it never wraps; raise algorithm.buffer_size"
             )
+
+    @classmethod
+    def gradient_steps(cls, cfg: DictConfig) -> int:
+        """The gradient steps of a whole run (``update``'s count, in closed form): ``utd`` per env
+        step from ``learning_starts`` on, counted from the first batch that fills the buffer to
+        ``max(learning_starts, batch_size)``."""
+        a = cfg.algorithm
+        frames = cls.frames_per_batch(cfg)
+        first = -(-max(a.learning_starts, a.batch_size) // frames)  # batches until then
+        if first > a.iterations:
+            return 0
+        learned = min(frames, first * frames - a.learning_starts) + (a.iterations - first) * frames
+        return int(a.utd * learned)
 
     @classmethod
     def _check_sizes(cls, cfg: DictConfig, d: int, basis: Any) -> None:
@@ -314,7 +343,20 @@ class OffPolicyLearner(FunctionalLearner):
             self.updates += 1
         metrics.update({f"train/{k}": sum(v) / len(v) for k, v in sums.items()})
         metrics["train/updates"] = self.updates
+        self.check_optimizers()
         return metrics
+
+    def check_optimizers(self) -> None:
+        """``NonFiniteState`` naming the parameter group whose optimizer state is not finite (a
+        temperature driven by a huge target entropy, a diverged critic): the run stops with its
+        last checkpoint kept, which a resume could not load with it."""
+        optimizers = {**self.optimizers, "coefficients": self.coefficient_optimizer}
+        for name, opt in optimizers.items():
+            if opt is not None and (found := nonfinite(opt.state_dict()["state"])) is not None:
+                raise NonFiniteState(
+                    f"algorithm={self.cfg.algorithm.name}: the optimizer state of the '{name}' "
+                    f"parameters ({found[0]}) is not finite after {self.updates} gradient steps"
+                )
 
     def gradient_step(self) -> dict[str, float]:
         """One gradient step on a batch drawn from the buffer; returns its figures (each

@@ -28,7 +28,11 @@ from kernel_rl.envs import EnvShape
 from kernel_rl.policy import ActionSpace
 from kernel_rl.run.learners.offpolicy import OffPolicyConfig, OffPolicyLearner
 
-__all__ = ["SACConfig", "SACLearner"]
+__all__ = ["MAX_TARGET_ENTROPY", "SACConfig", "SACLearner"]
+
+#: the largest target entropy (nats) taken: the temperature's gradient is the entropy gap, and
+#: Adam's second moment of a gap near 1e19 overflows float32 (auto is minus the action dimension)
+MAX_TARGET_ENTROPY = 1e4
 
 
 @dataclass
@@ -70,9 +74,13 @@ class SACLearner(OffPolicyLearner):
     def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
         super().check(cfg, shape)
         a = cfg.algorithm
-        if a.target_entropy != "auto" and not isinstance(a.target_entropy, int | float):
+        entropy = a.target_entropy
+        number = isinstance(entropy, int | float) and not isinstance(entropy, bool)
+        if entropy != "auto" and not (number and abs(entropy) <= MAX_TARGET_ENTROPY):
             raise ValueError(
-                f"algorithm.target_entropy must be auto or a number, got {a.target_entropy!r}"
+                f"algorithm.target_entropy must be auto or a number within "
+                f"+-{MAX_TARGET_ENTROPY:g} nats (beyond it the temperature's Adam overflows), got "
+                f"{entropy!r}"
             )
         head = cfg.policy.head
         if (head == "gaussian") if shape.discrete else (head in ("sigmoid", "softmax")):
