@@ -1,6 +1,9 @@
 """Evaluate a saved policy from the command line:
 
     python -m kernel_rl.evaluate checkpoint=outputs/.../checkpoint.pt env=mountain_car
+    python -m kernel_rl.evaluate checkpoint=outputs/.../checkpoint.pt env.name=Hopper-v5
+
+An env name is routed to the group that names it (else ``env=gym``), as ``train.py`` does.
 
 The episodes are seeded by ``eval.seed`` (default 12345): given the run's env and eval settings,
 this reproduces the ``eval`` figures of the run's ``summary.json`` exactly. Writes ``eval.json``.
@@ -9,6 +12,7 @@ this reproduces the ``eval`` figures of the run's ``summary.json`` exactly. Writ
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -18,7 +22,7 @@ from omegaconf import DictConfig
 
 from kernel_rl.policy_file import load_policy
 from kernel_rl.run.builders import make_evaluator
-from kernel_rl.run.cli import register_configs
+from kernel_rl.run.cli import register_configs, route_env_name
 from kernel_rl.run.validation import validate
 
 #: the keys evaluate reads (a key under one of them included): the policy, its kernel sums and
@@ -55,4 +59,5 @@ def main(cfg: DictConfig) -> None:
 register_configs()
 
 if __name__ == "__main__":
+    sys.argv[1:] = route_env_name(sys.argv[1:], "evaluate")  # env.name=Hopper-v5 -> also env=gym
     main()

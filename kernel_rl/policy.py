@@ -595,7 +595,7 @@ def predict(
     """Actions for a numpy observation [d] or batch [B, d], in gymnasium's encoding.
 
     Returns an ``int`` for one observation and a discrete space, an int64 array [B] for a batch;
-    a float array [n] (or [B, n]) for a box. ``deterministic`` takes the mode (greedy) action.
+    a float array [n] (or [B, n]) for a box; an empty batch [0, d] gives [0] or [0, n]. ``deterministic`` takes the mode (greedy) action.
     Raises ``ValueError`` on NaN or inf, or input that is not numbers of shape [d] / [B, d];
     ``FloatingPointError`` on an observation so far out that f's kernel arithmetic overflows;
     warns once per policy on observations outside the env's declared bounds.
@@ -628,6 +628,9 @@ def predict(
             "observation outside the env's declared bounds: the policy extrapolates there",
             stacklevel=2,
         )
+    empty = obs.shape[0] == 0  # one row acted on for the actions' dtype and shape, none returned
+    if empty:
+        obs = torch.zeros(1, d, dtype=obs.dtype, device=obs.device)
     td = TensorDict({policy.in_keys[0]: obs}, batch_size=[obs.shape[0]])
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     with set_exploration_type(mode):
@@ -639,7 +642,7 @@ def predict(
         )
     if space.encoding == "one_hot":
         action = action.argmax(-1)
-    action = action.cpu().numpy()
+    action = action.cpu().numpy()[: 0 if empty else None]
     if space.discrete:
         action = action.astype(np.int64)
         return int(action[0]) if single else action

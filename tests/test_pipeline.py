@@ -544,6 +544,17 @@ def test_evaluate_cli(tmp_path, train_cfg, target):
     assert {"return", "episode_length", "goal_rate"} <= set(metrics)
 
 
+def test_evaluate_cli_routes_an_env_name_to_its_group(tmp_path, train_cfg):
+    """``env.name=Pendulum-v1`` alone picks the env group that names it, as ``train.py`` does
+    (the default group's Mountain Car options would not fit Pendulum)."""
+    run(train_cfg("env=pendulum", "algorithm=batch", "algorithm.iterations=1", run="run"))
+    cmd = [sys.executable, "-m", "kernel_rl.evaluate", f"checkpoint={tmp_path / 'run'}",
+           "env.name=Pendulum-v1", "eval.episodes=2", f"hydra.run.dir={tmp_path / 'eval'}"]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert json.loads((tmp_path / "eval" / "eval.json").read_text())["env"] == "Pendulum-v1"
+
+
 def test_multi_process_collector_trains(tmp_path, train_cfg):
     """MultiSyncCollector workers get the updated policy through the in-place weight sync."""
     run(train_cfg("collector=multi_sync", "algorithm.iterations=2"))

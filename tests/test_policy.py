@@ -120,6 +120,16 @@ def test_save_load_predict_identical(tmp_path, name, deterministic):
         assert isinstance(one, int) and a.dtype == np.int64 and a.shape == (50,)
 
 
+@pytest.mark.parametrize("name", SPECS)
+def test_predict_on_an_empty_batch_gives_an_empty_action_batch(name):
+    """[0, d] in, [0] (discrete) or [0, n] (box) out, of the dtype a full batch has."""
+    actor = filled_actor(name)
+    full = predict(actor, np.zeros((3, D_OBS), np.float32))
+    empty = predict(actor, np.zeros((0, D_OBS), np.float32))
+    assert isinstance(empty, np.ndarray)
+    assert empty.shape == (0, *full.shape[1:]) and empty.dtype == full.dtype
+
+
 def test_semi_parametric_needs_its_module(tmp_path):
     actor = filled_actor("softmax", nn.Linear(D_OBS, 4))
     path = save_policy(actor, tmp_path / "p.pt")
