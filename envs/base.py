@@ -10,9 +10,14 @@ Subclasses hold their state in tensors of shape ``batch_size`` and implement:
 
 The base class handles seeding (one ``torch.Generator`` per env), partial resets through the
 ``"_reset"`` mask that torchrl collectors send, the step counter and truncation at ``max_steps``.
+A subclass that names its state tensors (``state_names``) can save its episodes in progress and
+continue them (``episode_state`` / ``load_episode_state``: a checkpoint of a learner whose
+episodes run across batches).
 """
 
 from __future__ import annotations
+
+from collections.abc import Mapping
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -42,6 +47,9 @@ class BatchedTorchEnv(EnvBase):
     #: the name ``env.name`` picks the env by (a class that sets one registers itself in
     #: ``ENVS``; outside this package, prefixed by its module: ``mypackage.envs.my_env``)
     env_name: str | None = None
+    #: the attributes holding the copies' state (tensors of leading shape ``batch_size``) besides
+    #: the step counter; None: not declared, so the episodes in progress cannot be saved
+    state_names: tuple[str, ...] | None = None
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -84,6 +92,30 @@ class BatchedTorchEnv(EnvBase):
 
     def _observe(self) -> TensorDictBase:
         raise NotImplementedError
+
+    # ------------------------------------------------------------ episodes
+    def episode_state(self) -> dict[str, torch.Tensor]:
+        """The copies' mid-episode state: the step counters, every ``state_names`` tensor and
+        the generator's state (copies: the env steps on unchanged)."""
+        if self.state_names is None:
+            raise TypeError(f"{type(self).__name__} does not declare its state_names")
+        names = ("steps", *self.state_names)
+        return {"rng": self.rng.get_state(), **{n: getattr(self, n).clone() for n in names}}
+
+    def load_episode_state(self, state: Mapping[str, torch.Tensor]) -> None:
+        """Continue the episodes ``episode_state`` saved (of an env of the same batch size);
+        ValueError naming a missing or misshapen entry."""
+        names = ("steps", *(self.state_names or ()))
+        for name in names:
+            saved, own = state.get(name), getattr(self, name)
+            if not isinstance(saved, torch.Tensor) or saved.shape != own.shape:
+                got = tuple(saved.shape) if isinstance(saved, torch.Tensor) else saved
+                raise ValueError(
+                    f"the saved episode state's {name} is {got}, not {tuple(own.shape)}"
+                )
+        for name in names:
+            setattr(self, name, state[name].to(getattr(self, name)))
+        self.rng.set_state(state["rng"].cpu())
 
     # -------------------------------------------------------------- EnvBase
     def _set_seed(self, seed: int | None) -> None:

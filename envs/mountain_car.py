@@ -89,6 +89,8 @@ class MountainCarEnv(BatchedTorchEnv):
     an integer index (``Categorical``).
     """
 
+    state_names = ("x", "v")
+
     env_name = "mountain_car"
     training_only = ("shaping", "shaping_gamma")
 

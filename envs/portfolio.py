@@ -97,6 +97,11 @@ class PortfolioEnv(BatchedTorchEnv):
         device, seed: see ``BatchedTorchEnv``.
     """
 
+    state_names = (
+        "v", "log_price", "log_wealth", "vol_sum", "ref_log_wealth", "ref_reward", "level",
+        "ref_level", "returns",
+    )  # fmt: skip
+
     env_name = "portfolio"
 
     def __init__(

@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -229,6 +230,39 @@ def test_resumed_run_equals_uninterrupted(tmp_path, train_cfg):
     assert state.iteration == 4 and len(state.history) == 4
     full = load_checkpoint(tmp_path / "full")["state"].history
     assert [h["train/max_kl"] for h in state.history] == [h["train/max_kl"] for h in full]
+
+
+@pytest.mark.parametrize("env", ["mountain_car", "portfolio"])
+def test_an_online_run_resumes_mid_episode_bit_identical(tmp_path, train_cfg, env):
+    """``algorithm=online``'s episodes run across batches: its checkpoint holds the traces, the
+    env copies' mid-episode state and the collector's next step, so 2 + a resume to 4 iterations
+    equal 4 (on Mountain Car, 60-step episodes cut by 20-step batches; on the portfolio env)."""
+    base = [f"env={env}", "algorithm=online", "algorithm.update_every=20", "seed=5"]
+    run(train_cfg(*base, "algorithm.iterations=4", run="full"))
+    run(train_cfg(*base, "algorithm.iterations=2", run="half"))
+    half = load_checkpoint(tmp_path / "half")
+    assert half["episodes"] is not None and int(half["episodes"]["env"]["steps"].max()) > 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)  # no "episodes restart" warning
+        run(
+            train_cfg(*base, "algorithm.iterations=4", f"resume={tmp_path / 'half'}", run="resumed")
+        )
+    full, resumed = (load_checkpoint(tmp_path / r) for r in ("full", "resumed"))
+    for k, v in full["policy"]["state_dict"].items():
+        torch.testing.assert_close(resumed["policy"]["state_dict"][k], v, atol=0, rtol=0, msg=k)
+    for k, v in full["learner"]["traces"].items():
+        torch.testing.assert_close(resumed["learner"]["traces"][k], v, atol=0, rtol=0, msg=k)
+    assert policy_of(load_policy(tmp_path / "full")).function.num_kernels > 0
+
+
+def test_episodes_that_cannot_be_saved_restart_on_resume_with_a_warning(tmp_path, train_cfg):
+    """A gymnasium env keeps its state to itself: the checkpoint holds no episodes and the
+    resume says that the interrupted ones restart."""
+    base = ["env=cartpole", "algorithm=online", "algorithm.update_every=20", "critic=none"]
+    run(train_cfg(*base, "algorithm.iterations=1", run="half"))
+    assert load_checkpoint(tmp_path / "half")["episodes"] is None
+    with pytest.warns(UserWarning, match="episodes in progress were not saved"):
+        run(train_cfg(*base, "algorithm.iterations=2", f"resume={tmp_path / 'half'}", run="r"))
 
 
 def test_a_checkpoint_of_the_first_format_resumes_as_if_uninterrupted(tmp_path, train_cfg):

@@ -115,6 +115,29 @@ class OnlineGPOMDP:
             batch_size=[n],
         )
 
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The kernels held for the trajectories in progress (after ``restart``: their centres,
+        eligibilities, envs and the estimate's Delta and t), for a checkpoint."""
+        n = self.count
+        return {"centres": self.centres[:n].clone(), "eligibility": self.eligibility[:n].clone(),
+                "delta": self.delta[:n].clone(), "env": self.env[:n].clone(), "t": self.t.clone()}  # fmt: skip
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        n = int(state["centres"].shape[0])
+        if state["t"].shape != self.t.shape or state["centres"].shape[1:] != self.centres.shape[1:]:
+            raise ValueError(
+                f"the saved traces are of {tuple(state['t'].shape)} envs and kernels of "
+                f"{tuple(state['centres'].shape[1:])}, not {self.num_envs} and "
+                f"{tuple(self.centres.shape[1:])}"
+            )
+        if n > self.capacity:
+            self._grow(n)
+        for name in ("centres", "eligibility", "delta", "env"):
+            getattr(self, name)[:n] = state[name]
+        self.delta[n:] = 0
+        self.t.copy_(state["t"])
+        self.count = n
+
     def restart(self, tol: float = 1e-6) -> None:
         """A fresh estimate (Delta = 0, t = 0), keeping the kernels with |e| > tol * max |e|."""
         mag = self.eligibility[: self.count].abs().amax(-1)

@@ -3,8 +3,9 @@
 A checkpoint is a dict of plain values and tensors (``torch.load(weights_only=True)`` reads it):
 the policy (as ``save_policy`` writes it, so ``load_policy`` opens a checkpoint too), the
 learner's state (``Learner.state_dict``: its critics, optimisers, replay store and generators,
-TensorDicts stored as tagged plain dicts), the iteration and env-step counters, the metric
-history and the run's config. Files of the first format (the batch learner's parts at the top
+TensorDicts stored as tagged plain dicts), the episodes in progress where they run on across
+batches (``kernel_rl.run.episodes``), the iteration and env-step counters, the metric history
+and the run's config; its checksum covers every value. Files of the first format (the batch learner's parts at the top
 level) are read as the second.
 """
 
@@ -114,9 +115,11 @@ def save_checkpoint(
     state: TrainState,
     actor,
     learner: Mapping[str, Any] | None = None,
+    episodes: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write the checkpoint atomically (temp file + rename); ``learner`` is the learner's
-    ``state_dict()``. A non-finite number in it is a ``NonFiniteState``, nothing written (the
+    ``state_dict()``, ``episodes`` the episodes in progress (``kernel_rl.run.episodes``) or
+    None. A non-finite number in it is a ``NonFiniteState``, nothing written (the
     previous checkpoint stays)."""
     plain = to_plain(dict(learner or {}))
     if (found := nonfinite(plain)) is not None:
@@ -126,6 +129,7 @@ def save_checkpoint(
         "config": OmegaConf.to_container(cfg, resolve=True),
         "policy": policy_record(actor),
         "learner": plain,
+        "episodes": to_plain(episodes),
         "state": {
             "iteration": state.iteration,
             "env_steps": state.env_steps,
@@ -203,6 +207,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> dic
     if (found := nonfinite(obj["learner"])) is not None:
         raise ValueError(f"{path}: the learner's {found[0]} is not a finite tensor")
     obj["learner"] = from_plain(obj["learner"])
+    obj["episodes"] = from_plain(obj.get("episodes"))  # (absent before 2026-12-25)
     obj["state"] = train_state(obj["state"], path)
     return obj
 

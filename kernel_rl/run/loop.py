@@ -3,9 +3,10 @@
 ``run(cfg)`` is what ``train.py`` calls under Hydra; it also runs from Python on a config built
 from ``kernel_rl.run.schemas.TrainConfig``. What an algorithm does with a batch is its learner's
 (``kernel_rl.run.learners``); evaluation, logging, progress, checkpoints and early stopping are
-callbacks (``kernel_rl.run.callbacks``). Each iteration reseeds the env and torch from
-(seed, iteration) and the collector resets the env, so a run stopped after iteration k and
-resumed from its checkpoint ends with the same policy as an uninterrupted one.
+callbacks (``kernel_rl.run.callbacks``). Each iteration reseeds torch from (seed, iteration),
+and the env too where the collector resets it (else the checkpoint holds the episodes in
+progress: ``kernel_rl.run.episodes``), so a run stopped after iteration k and resumed from its
+checkpoint ends with the same policy as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from kernel_rl.run.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )  # fmt: skip
+from kernel_rl.run.episodes import load_episodes, save_episodes
 from kernel_rl.run.loggers import LOGGERS
 from kernel_rl.run.parts import Parts, build
 from kernel_rl.run.plots import plot_learning_curve, plot_policy_slice
@@ -210,14 +212,15 @@ def fit_lengthscales(parts: Parts, cfg: DictConfig, batch: TensorDictBase) -> No
 
 
 def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
-    """One iteration: seed (each batch of a learner that resets its envs; else the first),
-    collect, the learner's update, sync the collector's copy of the policy."""
+    """One iteration: seed torch from (seed, iteration), and the envs too for a learner that
+    resets them at each batch (else at the first: its episodes run on, and a checkpoint holds
+    them), collect, the learner's update, sync the collector's copy of the policy."""
     it, learner = state.iteration, parts.learner
     t0 = time.perf_counter()
+    s = iteration_seed(cfg.seed, it)
     if learner.reset_each_batch or it == 0:
-        s = iteration_seed(cfg.seed, it)
         parts.collector.set_seed(s)  # every worker's env, from (seed, iteration)
-        torch.manual_seed(s)
+    torch.manual_seed(s)
     if parts.noise is not None:  # this batch's exploration functions, one per env copy
         parts.noise.redraw_(iteration_seed(cfg.seed, it))
     batch = next(parts.batches)
@@ -239,9 +242,11 @@ def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
 
 def checkpoint(parts: Parts, cfg: DictConfig, state: TrainState, wall0: float, path: Path) -> Path:
     state.wall_time_s = wall0 + time.perf_counter() - parts.started
+    carries_over = not parts.learner.reset_each_batch
     return save_checkpoint(
-        path, cfg=cfg, state=state, actor=parts.actor, learner=parts.learner.state_dict()
-    )
+        path, cfg=cfg, state=state, actor=parts.actor, learner=parts.learner.state_dict(),
+        episodes=save_episodes(parts.env, parts.collector, carries_over),
+    )  # fmt: skip
 
 
 def _kernel_state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
@@ -299,6 +304,8 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
     for module, state in zip(modules, fresh, strict=True):  # after the learner's own state
         if state:  # the new config's kernel parameters
             module.load_state_dict(state, strict=False)
+    carries_over = not parts.learner.reset_each_batch
+    load_episodes(parts.env, parts.collector, ckpt["episodes"], carries_over)
     parts.collector.update_policy_weights_()  # workers holding their own copy (ray) get it too
     return ckpt["state"]
 
@@ -453,5 +460,6 @@ def _iterate(
             loop.stopped = loop.stopped or stop["requested"]
         for callback in callbacks:
             callback.on_end(loop)
+        path = loop.save()  # the episodes in progress are read from the collector: before its end
         parts.collector.shutdown()
-        return finish(parts, cfg, state, loop.save(), loop.stopped, stop)
+        return finish(parts, cfg, state, path, loop.stopped, stop)

@@ -3,6 +3,7 @@ step of f along the estimate; episodes carry over from batch to batch."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,6 +69,14 @@ class OnlineLearner(FunctionalLearner):
     @classmethod
     def steps_per_batch(cls, cfg: DictConfig) -> int:
         return int(cfg.algorithm.update_every)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "traces": self.gpomdp.state_dict()}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        super().load_state_dict(state)
+        if "traces" in state:  # (checkpoints before 2026-12-25 held none)
+            self.gpomdp.load_state_dict(state["traces"])
 
     def update(self, batch: TensorDictBase, iteration: int) -> dict[str, Any]:
         for t in range(batch.shape[-1]):
