@@ -47,17 +47,19 @@ import numpy as np
 import torch
 from hydra.errors import ConfigCompositionException, MissingConfigException
 
+from kernel_rl.run.loop import StorageError
+
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["env.batch_size=2", "env.max_steps=30", "eval.episodes=1", "logger.progress=false",
         "plots=false", "algorithm.iterations=1", "eval.every=1"]  # fmt: skip
 #: the exceptions a refusal may raise: a config, input or file at fault
 REFUSALS = (ValueError, TypeError, FloatingPointError, FileNotFoundError, FileExistsError,
             NotADirectoryError, IsADirectoryError, PermissionError, ConfigCompositionException,
-            MissingConfigException)  # fmt: skip
+            MissingConfigException, StorageError)  # fmt: skip
 #: frames of the training loop: an error raised under one of them came after training started
 LOOP = {"train_iteration", "evaluate_iteration", "batch_step", "online_step", "finish"}
 LOCK_NAME = ".lock"  # kernel_rl.run.loop.LOCK: a running process holds it
-GROUPS = ("config", "env", "files", "api", "multirun", "signals")
+GROUPS = ("config", "env", "files", "api", "offpolicy", "multirun", "signals")
 SLOW = ("multirun", "signals")  # subprocesses of train.py
 
 
@@ -1168,9 +1170,33 @@ def signal_cases() -> list[Case]:
             resumes_on,
         ),
         *(
-            Case("signals", f"SIGKILL at a random moment ({k})", killed_at(k), None, goes_on)
+            Case("signals", f"SIGKILL at a random moment ({k})", killed_at(k), None, goes_on())
             for k in range(KILLS)
         ),
+        *(
+            Case(
+                "signals",
+                f"SIGKILL of a memmap SAC run at a random moment ({k})",
+                killed_at(k, MEMMAP_KILLED),
+                None,
+                goes_on(MEMMAP_KILLED),
+            )  # fmt: skip
+            for k in range(KILLS)
+        ),
+        *(
+            [
+                Case(
+                    "signals",
+                    "a full file system (a tmpfs) while the memmap replay store grows",
+                    replay_on_a_full_disk,
+                    r"run_dir=.*no space left.*replay.*resume=",
+                    replay_kept_and_resumed,
+                    when="result",
+                )
+            ]
+            if can_mount()
+            else []
+        ),  # fmt: skip
         Case(
             "signals",
             "a file-size limit (RLIMIT_FSIZE) hit mid-run",
@@ -1248,19 +1274,26 @@ def on_a_full_disk(folder: Path) -> Any:
 
 #: kills at random moments in ``signal_cases``
 KILLS = 10
+#: a tiny SAC run (on Pendulum-v1 with TINY's sizes: 60 env steps per iteration)
+SAC = ("algorithm=sac", "env=pendulum", "algorithm.learning_starts=40", "algorithm.batch_size=32",
+       "algorithm.basis_size=16", "algorithm.hidden=[8]", "algorithm.refresh_every=200")  # fmt: skip
+#: a memmap SAC run that random kills interrupt: about 18 s, so a kill in its first 12 s lands
+#: in the imports, the build, the replay files' creation, a checkpoint's write or any iteration
+MEMMAP_KILLED = (*SAC, "algorithm.memmap=true", "algorithm.buffer_size=20000",
+                 "algorithm.iterations=40", "checkpoint_every=1")  # fmt: skip
 #: the run a random kill interrupts: long enough that a kill lands anywhere from the imports to
 #: the last checkpoint
 KILLED_RUN = ("algorithm.iterations=6", "checkpoint_every=1")
 
 
-def killed_at(k: int) -> Callable[[Path], Any]:
-    """SIGKILL a run at a moment drawn (seeded by ``k``) from its first 12 s: the imports, the
-    build, the first checkpoint's write or any iteration."""
+def killed_at(k: int, args: tuple[str, ...] = KILLED_RUN) -> Callable[[Path], Any]:
+    """SIGKILL a run of ``args`` at a moment drawn (seeded by ``k``) from its first 12 s: the
+    imports, the build, the first checkpoint's write or any iteration."""
 
     def act(folder: Path) -> float:
         delay = random.Random(k).uniform(0, 12)
         proc = subprocess.Popen(
-            [sys.executable, str(ROOT / "train.py"), *TINY, *KILLED_RUN, f"run_dir={folder / 'run'}"],
+            [sys.executable, str(ROOT / "train.py"), *TINY, *args, f"run_dir={folder / 'run'}"],
             cwd=folder, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
             env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
         time.sleep(delay)
@@ -1271,22 +1304,46 @@ def killed_at(k: int) -> Callable[[Path], Any]:
     return act
 
 
-def goes_on(folder: Path, delay: Any) -> tuple[str, str] | None:
-    """The killed run goes on, resumed (or started afresh where nothing was written), and ends
-    with the policy of an uninterrupted run, bit for bit."""
+#: the uninterrupted runs that killed ones are compared with, trained once per process
+_UNINTERRUPTED: dict[tuple[str, ...], Path] = {}
+
+
+def uninterrupted(args: tuple[str, ...]) -> Path:
+    """The run directory of an uninterrupted run of ``args`` (trained once per process)."""
+    if args not in _UNINTERRUPTED:
+        folder = Path(tempfile.mkdtemp(prefix="probe_full_"))
+        full = train_py(folder, *args, f"run_dir={folder / 'full'}")
+        if full.returncode != 0:
+            raise RuntimeError(f"the uninterrupted run failed: {full.stderr[-300:]}")
+        _UNINTERRUPTED[args] = folder / "full"
+    return _UNINTERRUPTED[args]
+
+
+def goes_on(args: tuple[str, ...] = KILLED_RUN) -> Callable[[Path, Any], tuple[str, str] | None]:
+    """A check: the killed run of ``args`` goes on, resumed (or started afresh where nothing was
+    written), and ends with the policy of an uninterrupted run, bit for bit."""
+
+    def check(folder: Path, delay: Any) -> tuple[str, str] | None:
+        return went_on(folder, delay, args)
+
+    return check
+
+
+def went_on(folder: Path, delay: Any, args: tuple[str, ...]) -> tuple[str, str] | None:
     from kernel_rl.policy_file import load_policy
 
     run_dir = folder / "run"
     started = (run_dir / "config.yaml").exists() or (run_dir / "checkpoint.pt").exists()
-    proc = train_py(folder, *KILLED_RUN, f"run_dir={run_dir}",
+    proc = train_py(folder, *args, f"run_dir={run_dir}",
                     *([f"resume={run_dir}"] if started else []))  # fmt: skip
     if proc.returncode != 0:
         last = (proc.stderr.strip().splitlines() or ["?"])[-1]
         return "lost", f"killed at {delay:.2f} s, the run cannot go on: {last}"
-    full = train_py(folder, *KILLED_RUN, f"run_dir={folder / 'full'}")
-    if full.returncode != 0:
-        return "lost", f"the uninterrupted run failed: {full.stderr[-300:]}"
-    a, b = (load_policy(d).state_dict() for d in (run_dir, folder / "full"))
+    try:
+        full = uninterrupted(args)
+    except RuntimeError as err:
+        return "lost", str(err)
+    a, b = (load_policy(d).state_dict() for d in (run_dir, full))
     if a.keys() != b.keys() or not all(torch.equal(a[key], b[key]) for key in a):
         return (
             "lost",
@@ -1327,9 +1384,284 @@ def kept_and_resumed(folder: Path, err: Any) -> tuple[str, str] | None:
     return None
 
 
+def replay_on_a_full_disk(folder: Path) -> Any:
+    """A memmap SAC run on a 1 MB tmpfs: its checkpoint fits, the replay store's files (200,000
+    rows, 6.8 MB) do not. What the run left is copied off the disk into ``folder / "run"``."""
+    import shutil
+
+    disk = folder / "disk"
+    disk.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)], check=True)
+    try:
+        return fails(train_py(folder, *SAC, "algorithm.memmap=true", "algorithm.buffer_size=200000",
+                              "algorithm.iterations=2", f"run_dir={disk / 'run'}"))  # fmt: skip
+    finally:
+        shutil.copytree(disk / "run", folder / "run", ignore=shutil.ignore_patterns(".lock"))
+        subprocess.run(["umount", str(disk)], check=True)
+
+
+def replay_kept_and_resumed(folder: Path, err: Any) -> tuple[str, str] | None:
+    """After the full disk, the last checkpoint loads and the run resumes off that disk."""
+    from kernel_rl.run.checkpoint import load_checkpoint
+
+    try:
+        load_checkpoint(folder / "run")
+    except Exception as problem:
+        return "lost", f"no good checkpoint after the fault: {problem}"
+    proc = train_py(folder, *SAC, "algorithm.memmap=true", "algorithm.buffer_size=200000",
+                    "algorithm.iterations=2", f"run_dir={folder / 'run'}",
+                    f"resume={folder / 'run'}")  # fmt: skip
+    if proc.returncode != 0:
+        return "lost", f"the run does not resume once the disk has room: {proc.stderr[-300:]}"
+    return None
+
+
+# ------------------------------------------------------------------------ off-policy learners
+def sac_run(*overrides: str, run: str = "run") -> Callable[[Path], Any]:
+    return train_run(*SAC, *overrides, run=run)
+
+
+def killed_in_its_first_iteration(folder: Path) -> None:
+    """A memmap SAC run stopped inside its first update, after the replay files were made and
+    its rows written, before any checkpoint counted them (the one of iteration 0 is on disk),
+    as a kill there leaves it."""
+    from kernel_rl.run.cli import compose_config
+    from kernel_rl.run.learners.offpolicy import OffPolicyLearner
+    from kernel_rl.run.loop import run as train
+
+    update = OffPolicyLearner.update
+
+    def killed(self: Any, batch: Any, iteration: int) -> Any:
+        update(self, batch, iteration)
+        raise KeyboardInterrupt
+
+    cfg = compose_config([*TINY, *SAC, "algorithm.memmap=true", "algorithm.buffer_size=2000",
+                          "algorithm.iterations=3", f"run_dir={folder / 'run'}"])  # fmt: skip
+    OffPolicyLearner.update = killed  # type: ignore[method-assign]
+    try:
+        train(cfg)
+    except KeyboardInterrupt:
+        return
+    finally:
+        OffPolicyLearner.update = update  # type: ignore[method-assign]
+    raise AssertionError("the run was not stopped")
+
+
+def same_policy(a: Path, b: Path) -> bool:
+    from kernel_rl.policy_file import load_policy
+
+    x, y = (load_policy(d).state_dict() for d in (a, b))
+    return x.keys() == y.keys() and all(torch.equal(x[k], y[k]) for k in x)
+
+
+def resumes_as_uninterrupted(*extra: str) -> Callable[[Path, Any], tuple[str, str] | None]:
+    """A check: the run in ``folder / "run"`` resumes (in place) to 3 iterations and ends with
+    the policy of an uninterrupted memmap run of 3."""
+
+    def check(folder: Path, result: Any) -> tuple[str, str] | None:
+        memmap = ("algorithm.memmap=true", "algorithm.buffer_size=2000", "algorithm.iterations=3")
+        run_dir = folder / "run"
+        try:
+            sac_run(*memmap, *extra, f"resume={run_dir}")(folder)
+        except Exception as err:
+            return "lost", f"the run does not resume: {type(err).__name__}: {err}"
+        sac_run(*memmap, run="full")(folder)
+        if not same_policy(run_dir, folder / "full"):
+            return "lost", "resumed, the policy differs from an uninterrupted run"
+        return None
+
+    return check
+
+
+def memmap_then(change: Callable[[Path], Any], iterations: int = 2) -> Callable[[Path], Any]:
+    """A memmap SAC run of ``iterations`` in ``folder / "run"``, then ``change(folder)``."""
+
+    def act(folder: Path) -> Any:
+        sac_run("algorithm.memmap=true", "algorithm.buffer_size=2000",
+                f"algorithm.iterations={iterations}")(folder)  # fmt: skip
+        return change(folder)
+
+    return act
+
+
+def resume_memmap(folder: Path, *extra: str, run: str = "run") -> Any:
+    return sac_run("algorithm.memmap=true", "algorithm.buffer_size=2000", "algorithm.iterations=3",
+                   f"resume={folder / run}", *extra, run=run)(folder)  # fmt: skip
+
+
+def flip_replay_bits(folder: Path) -> Any:
+    """16 random bits of the counted rows of ``replay/next/reward.memmap`` flipped, resumed."""
+    reward = folder / "run" / "replay" / "next" / "reward.memmap"
+    data = bytearray(reward.read_bytes())
+    rng = random.Random(0)
+    for _ in range(16):
+        data[rng.randrange(4 * 120)] ^= 1 << rng.randrange(8)  # rows 0-119 of 120 counted
+    reward.write_bytes(bytes(data))
+    return resume_memmap(folder)
+
+
+def flip_plain_bit(folder: Path, k: int) -> Any:
+    """One bit flipped at a random offset (seeded by ``k``) of the checkpoint's pickled plain
+    data (``data.pkl``: counters, config, history), then resumed."""
+    import zipfile
+
+    path = folder / "run" / "checkpoint.pt"
+    with zipfile.ZipFile(path) as archive:
+        info = next(i for i in archive.infolist() if i.filename.endswith("data.pkl"))
+    data = bytearray(path.read_bytes())
+    name, extra = (int.from_bytes(data[info.header_offset + o : info.header_offset + o + 2],
+                                  "little") for o in (26, 28))  # fmt: skip
+    start = info.header_offset + 30 + name + extra
+    rng = random.Random(k)
+    data[start + rng.randrange(info.file_size)] ^= 1 << rng.randrange(8)
+    path.write_bytes(bytes(data))
+    return resume_memmap(folder)
+
+
+def set_carry(folder: Path) -> Any:
+    """``counters.carry`` 0.0 -> 2.0 in the checkpoint, its checksum left as written."""
+    from kernel_rl.policy_file import CHECKSUM
+
+    path = folder / "run" / "checkpoint.pt"
+    obj = torch.load(path, weights_only=True)
+    obj["learner"]["counters"]["carry"] = 2.0
+    assert CHECKSUM in obj
+    torch.save(obj, path)
+    return resume_memmap(folder)
+
+
+def predict_on_an_empty_box_batch(folder: Path) -> Any:
+    from kernel_rl.policy import predict as predict_
+    from kernel_rl.policy_file import load_policy
+
+    sac_run()(folder)
+    return predict_(load_policy(folder / "run"), np.zeros((0, 3), np.float32))
+
+
+def online_resumes_exactly(folder: Path) -> Any:
+    """``algorithm=online debug=tiny seed=5``: 4 iterations, and 2 + a resume to 4."""
+    base = ("debug=tiny", "algorithm=online", "seed=5")
+    train_run(*base, "algorithm.iterations=4", run="full", tiny=False)(folder)
+    train_run(*base, "algorithm.iterations=2", run="half", tiny=False)(folder)
+    train_run(*base, "algorithm.iterations=4", f"resume={folder / 'half'}", run="half",
+              tiny=False)(folder)  # fmt: skip
+    return same_policy(folder / "half", folder / "full")
+
+
+def evaluate_by_env_name(folder: Path) -> Any:
+    """``python -m kernel_rl.evaluate checkpoint=<a Pendulum run> env.name=Pendulum-v1``."""
+    sac_run()(folder)
+    return fails(subprocess.run(
+        [sys.executable, "-m", "kernel_rl.evaluate", f"checkpoint={folder / 'run'}",
+         "env.name=Pendulum-v1", "eval.episodes=1", f"hydra.run.dir={folder}"],
+        cwd=folder, capture_output=True, text=True, timeout=300))  # fmt: skip
+
+
+def offpolicy_cases() -> list[Case]:
+    """The replay store's faults, integrity and no-op budgets, resume changes across learners
+    and storages, and the small ones ([faults])."""
+    refused = {
+        "learning_starts beyond the run's env steps": (
+            ("algorithm.learning_starts=1000000",), r"never reach algorithm\.learning_starts"),
+        "a utd that gives no gradient step": (("algorithm.utd=1e-9",), r"algorithm\.utd"),
+        "target_entropy 1e30": (("algorithm.target_entropy=1e30",), r"algorithm\.target_entropy"),
+        "target_entropy 1e300": (("algorithm.target_entropy=1e300",),
+                                 r"algorithm\.target_entropy"),
+        "target_entropy true": (("algorithm.target_entropy=true",), r"algorithm\.target_entropy"),
+        "target_entropy a string": (("algorithm.target_entropy=high",),
+                                    r"algorithm\.target_entropy"),
+        "memmap below the run's env steps": (
+            ("algorithm.memmap=true", "algorithm.buffer_size=100", "algorithm.iterations=3"),
+            r"algorithm\.buffer_size"),
+    }  # fmt: skip
+    out = [Case("offpolicy", name, sac_run(*o), e) for name, (o, e) in refused.items()]
+
+    def replay_a_file(folder: Path) -> Any:
+        (folder / "run").mkdir()
+        (folder / "run" / "replay").write_text("a file")
+        return sac_run("algorithm.memmap=true", "algorithm.buffer_size=2000")(folder)
+
+    def moved(folder: Path) -> Any:
+        (folder / "run").rename(folder / "moved")
+        return resume_memmap(folder, run="moved")
+
+    def moved_same(folder: Path, result: Any) -> tuple[str, str] | None:
+        sac_run("algorithm.memmap=true", "algorithm.buffer_size=2000", "algorithm.iterations=3",
+                run="full")(folder)  # fmt: skip
+        if not same_policy(folder / "moved", folder / "full"):
+            return "lost", "the moved run resumed to another policy than an uninterrupted one"
+        return None
+
+    def copied_finished(folder: Path) -> Any:
+        import shutil
+
+        shutil.copytree(folder / "run", folder / "copy", ignore=shutil.ignore_patterns(".lock"))
+        return resume_memmap(folder, run="copy")
+
+    def td3_on_sac(folder: Path) -> Any:
+        return sac_run("algorithm=td3", "resume_allow_changes=true", "algorithm.iterations=3",
+                       f"resume={folder / 'run'}", run="td3")(folder)  # fmt: skip
+
+    def memmap_switched(on: bool) -> Callable[[Path], Any]:
+        def act(folder: Path) -> Any:
+            sac_run(f"algorithm.memmap={not on}", "algorithm.buffer_size=2000",
+                    "algorithm.iterations=2")(folder)  # fmt: skip
+            return sac_run(f"algorithm.memmap={on}", "algorithm.buffer_size=2000",
+                           "algorithm.iterations=3", "resume_allow_changes=true",
+                           f"resume={folder / 'run'}")(folder)  # fmt: skip
+
+        return act
+
+    def empty_actions(folder: Path, result: Any) -> tuple[str, str] | None:
+        if not (isinstance(result, np.ndarray) and result.shape == (0, 1)):
+            return "silent", f"an empty batch gave {result!r}"
+        return None
+
+    def exact(folder: Path, result: Any) -> tuple[str, str] | None:
+        return None if result is True else ("lost", "the resumed online run ended elsewhere")
+
+    def evaluated(folder: Path, result: Any) -> tuple[str, str] | None:
+        return None if (folder / "eval.json").is_file() else ("silent", "no eval.json written")
+
+    out += [
+        Case("offpolicy", "the memmap replay dir a file", replay_a_file,
+             r"run_dir=.*a file stands where a directory goes.*replay"),
+        Case("offpolicy", "memmap killed after its first rows, before checkpoint 1",
+             killed_in_its_first_iteration, None, resumes_as_uninterrupted()),
+        Case("offpolicy", "a moved memmap run resumed in place", memmap_then(moved), None,
+             moved_same),
+        Case("offpolicy", "a copy of a finished memmap run resumed", memmap_then(copied_finished, 3),
+             None),
+        Case("offpolicy", "the replay dir deleted, then resumed",
+             memmap_then(lambda f: (__import__("shutil").rmtree(f / "run" / "replay"),
+                                    resume_memmap(f))),
+             r"replay store .*replay is missing"),
+        Case("offpolicy", "16 flipped bits in replay/next/reward.memmap", memmap_then(flip_replay_bits),
+             r"next/reward\.memmap: rows .* do not match the checksum"),
+        Case("offpolicy", "counters.carry 0.0 -> 2.0 in the checkpoint", memmap_then(set_carry),
+             r"checkpoint\.pt: its stored values do not match the checksum"),
+        *(Case("offpolicy", f"a flipped bit in the checkpoint's plain data ({k})",
+               memmap_then(lambda f, k=k: flip_plain_bit(f, k)),
+               r"checkpoint\.pt.*(checksum|not a readable|truncated|not a kernel_rl|code)")
+          for k in range(6)),
+        Case("offpolicy", "resume_allow_changes=true algorithm=td3 on a SAC checkpoint",
+             memmap_then(td3_on_sac), r"is of algorithm=sac, not algorithm=td3"),
+        Case("offpolicy", "algorithm.memmap switched on at resume", memmap_switched(True), None),
+        Case("offpolicy", "algorithm.memmap switched off at resume", memmap_switched(False), None),
+        Case("offpolicy", "predict on an empty batch of a Box policy",
+             predict_on_an_empty_box_batch, None, empty_actions),
+        Case("offpolicy", "algorithm=online debug=tiny seed=5: 2 + a resume to 4 equal 4",
+             online_resumes_exactly, None, exact),
+        Case("offpolicy", "evaluate checkpoint=<a Pendulum run> env.name=Pendulum-v1",
+             evaluate_by_env_name, None, evaluated),
+    ]  # fmt: skip
+    return out
+
+
 def cases(groups: tuple[str, ...] = GROUPS) -> list[Case]:
     make = {"config": config_cases, "env": env_cases, "files": file_cases, "api": api_cases,
-            "multirun": multirun_cases, "signals": signal_cases}  # fmt: skip
+            "offpolicy": offpolicy_cases, "multirun": multirun_cases,
+            "signals": signal_cases}  # fmt: skip
     return [c for g in groups for c in make[g]()]
 
 

@@ -123,3 +123,20 @@ def test_a_memmap_write_fault_is_an_os_error_with_its_errno(tmp_path, monkeypatc
     with pytest.raises(OSError) as err:
         s.extend(rows(2))
     assert err.value.errno == errno.ENOSPC and err.value.filename.endswith("action.memmap")
+
+
+def test_a_memmap_stores_files_get_their_disk_blocks_when_made(tmp_path, monkeypatch):
+    """Sparse files would meet a full disk at a write into the mapping (SIGBUS, the process
+    killed); reserved up front, a full disk is an ENOSPC at the store's creation."""
+    s = store(tmp_path, capacity=4096)
+    s.extend(rows(3))
+    action = tmp_path / REPLAY_DIR / "action.memmap"
+    assert action.stat().st_size == 4096 * 4 and action.stat().st_blocks * 512 >= 4096 * 4
+
+    def full(fd, offset, length):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr("os.posix_fallocate", full)
+    with pytest.raises(OSError) as err:
+        store(tmp_path / "other").extend(rows(3))
+    assert err.value.errno == errno.ENOSPC and err.value.filename.endswith(".memmap")

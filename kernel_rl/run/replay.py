@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import errno
 import hashlib
+import os
 import re
 import shutil
 from collections.abc import Mapping
@@ -91,7 +92,9 @@ class ReplayStore:
 
     def extend(self, rows: TensorDictBase) -> None:
         """Append ``rows`` (a flat TensorDict of transitions); a failed write of a memmap file
-        (a full disk, a read-only one) is an ``OSError`` with the cause's errno and the file."""
+        (a full disk, a read-only one) is an ``OSError`` with the cause's errno and the file.
+        A memmap store's files get their disk blocks when they are made (``allocate``)."""
+        made = not self.buffer.storage.initialized
         try:
             self.buffer.extend(rows)
         except RuntimeError as err:  # torch reports a memmap file's write fault so
@@ -99,6 +102,26 @@ class ReplayStore:
             if fault is None:
                 raise
             raise OSError(int(fault["errno"]), fault["cause"], fault["file"]) from err
+        if made and self.memmap:
+            self.allocate()
+
+    def allocate(self) -> None:
+        """Reserve every memmap file's disk blocks now. The files are made sparse, so a disk
+        that fills up as the store grows would otherwise kill the process with SIGBUS at a
+        write into the mapping; reserved, a full disk is an ``OSError`` (ENOSPC) here, at the
+        store's creation. (A file system without ``posix_fallocate`` keeps the files sparse.)"""
+        for tensor in _leaves(self.buffer.storage._storage).values():
+            filename = getattr(tensor, "filename", None)
+            if filename is None:
+                continue
+            fd = os.open(filename, os.O_RDWR)
+            try:
+                os.posix_fallocate(fd, 0, tensor.numel() * tensor.element_size())
+            except OSError as err:
+                if err.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+                    raise OSError(err.errno, err.strerror, filename) from None
+            finally:
+                os.close(fd)
 
     def sample(self) -> TensorDictBase:
         return self.buffer.sample()
@@ -140,11 +163,13 @@ class ReplayStore:
                 storage._storage = self._open(self.directory, n)
                 storage.initialized, storage._len = True, n
                 self.blocks = list(state["blocks"] or [])
+                self.allocate()
             else:
                 self.buffer.storage.set(slice(0, n), self._open(files, n)[:n].clone())
         elif n:
             self.buffer.storage.set(slice(0, n), state["rows"])
             if self.memmap:
+                self.allocate()
                 self.blocks = []
                 self.state_dict()  # the digests of the rows moved into the files
         self.buffer._writer.load_state_dict(state["writer"])
