@@ -154,7 +154,9 @@ def base_run(env: str = "mountain_car") -> Path:
         from kernel_rl.run.loop import run as train
 
         folder = Path(tempfile.mkdtemp(prefix=f"probe_base_{env}_"))
-        train(compose_config([*TINY, f"env={env}", f"run_dir={folder}"]))
+        # the on-policy learner on every env (Pendulum-v1's group picks sac, whose first batch
+        # at TINY's size would not reach its learning_starts)
+        train(compose_config([*TINY, f"env={env}", "algorithm=batch", f"run_dir={folder}"]))
         _BASE[env] = folder
     return _BASE[env]
 
@@ -1502,19 +1504,39 @@ def flip_replay_bits(folder: Path) -> Any:
 
 def flip_plain_bit(folder: Path, k: int) -> Any:
     """One bit flipped at a random offset (seeded by ``k``) of the checkpoint's pickled plain
-    data (``data.pkl``: counters, config, history), then resumed."""
+    data (``data.pkl``: counters, config, history), then resumed. Offsets are drawn until the
+    flip damages the data (a value, a key or the pickle itself): a flip of a memo index that
+    nothing reads back, or of a tensor's device name (``map_location`` overrides it), leaves
+    every value as it was, which is no damage to refuse."""
     import zipfile
 
+    from kernel_rl.policy_file import checksum
+
     path = folder / "run" / "checkpoint.pt"
+    original = path.read_bytes()
     with zipfile.ZipFile(path) as archive:
         info = next(i for i in archive.infolist() if i.filename.endswith("data.pkl"))
-    data = bytearray(path.read_bytes())
-    name, extra = (int.from_bytes(data[info.header_offset + o : info.header_offset + o + 2],
+    name, extra = (int.from_bytes(original[info.header_offset + o : info.header_offset + o + 2],
                                   "little") for o in (26, 28))  # fmt: skip
     start = info.header_offset + 30 + name + extra
+
+    def values() -> str:  # read as kernel_rl reads it (map_location: a tensor's saved device
+        # name is not read, so a flip there damages nothing)
+        return checksum(torch.load(path, map_location="cpu", weights_only=True))
+
+    intact = values()
     rng = random.Random(k)
-    data[start + rng.randrange(info.file_size)] ^= 1 << rng.randrange(8)
-    path.write_bytes(bytes(data))
+    while True:
+        data = bytearray(original)
+        offset = rng.randrange(info.file_size)
+        data[start + offset] ^= 1 << rng.randrange(8)
+        path.write_bytes(bytes(data))
+        try:
+            damaged = values() != intact
+        except Exception:  # the pickle itself broken
+            damaged = True
+        if damaged:
+            break
     return resume_memmap(folder)
 
 

@@ -18,7 +18,7 @@ IDS = sorted(
 #: one classic-control id with Box actions, one with discrete, and a float64-observing MuJoCo id
 QUICK = ("Pendulum-v1", "CartPole-v1", "Hopper-v5")
 LEARNERS = {
-    "batch": [],
+    "batch": ["algorithm=batch"],  # (Pendulum-v1's group picks sac)
     "online": ["algorithm=online", "algorithm.update_every=30"],
     "sac": ["algorithm=sac", "algorithm.learning_starts=40", "algorithm.batch_size=32",
             "algorithm.basis_size=16", "algorithm.hidden=[16]", "algorithm.utd=0.1"],

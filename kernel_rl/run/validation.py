@@ -258,6 +258,8 @@ def validate(cfg: DictConfig) -> DictConfig:
             )
     choices("eval.objective", cfg.eval.objective, OBJECTIVES)
     learner.check(cfg, shape)
+    if not evaluating:
+        learner.check_budget(cfg)
     _memory(cfg, shape.observation_dim, learner)
     return cfg
 

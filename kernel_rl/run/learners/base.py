@@ -188,6 +188,11 @@ class Learner:
         """ValueError naming the keys of a combination this algorithm cannot honour, now that
         the env's observation size and action kind are known (the base refuses nothing)."""
 
+    @classmethod
+    def check_budget(cls, cfg: DictConfig) -> None:
+        """ValueError naming the keys of a training budget that would learn nothing (checked
+        for training only, not by ``python -m kernel_rl.evaluate``; the base refuses nothing)."""
+
     def modules(self) -> dict[str, nn.Module]:
         """The learner's networks that read observations, by name: their normalisers are
         fitted on the first batch like the actor's, and their kernels keep the configured

@@ -181,6 +181,19 @@ class OffPolicyLearner(FunctionalLearner):
             raise ValueError(
                 f"algorithm.batch_size={a.batch_size} exceeds algorithm.buffer_size={a.buffer_size}"
             )
+        total = a.iterations * cls.frames_per_batch(cfg)
+        if a.memmap and a.buffer_size < total:
+            raise ValueError(
+                f"algorithm.memmap with algorithm.buffer_size={a.buffer_size} below the run's "
+                f"{total} env steps: a memmap buffer is resumed from its files as they are, "
+                "which is exact only while it never wraps; raise algorithm.buffer_size"
+            )
+
+    @classmethod
+    def check_budget(cls, cfg: DictConfig) -> None:
+        """A run whose env steps never reach ``learning_starts``, or whose ``utd`` gives no
+        gradient step, would save an untrained policy: refused naming the keys."""
+        a = cfg.algorithm
         frames = cls.frames_per_batch(cfg)
         total = a.iterations * frames
         start = max(a.learning_starts, a.batch_size)
@@ -196,12 +209,6 @@ class OffPolicyLearner(FunctionalLearner):
                 f"algorithm.utd={a.utd} gradient steps per env step over the {total} env steps "
                 f"after algorithm.learning_starts={a.learning_starts} is no gradient step; raise "
                 "algorithm.utd"
-            )
-        if a.memmap and a.buffer_size < total:
-            raise ValueError(
-                f"algorithm.memmap with algorithm.buffer_size={a.buffer_size} below the run's "
-                f"{total} env steps: a memmap buffer is resumed from its files as they are, "
-                "which is exact only while it never wraps; raise algorithm.buffer_size"
             )
 
     @classmethod
