@@ -92,6 +92,20 @@ def test_sac_trains_a_state_dependent_log_std_and_a_linear_part(tmp_path, train_
     assert scale.std() > 0
 
 
+@pytest.mark.parametrize("algorithm", ["sac", "td3"])
+def test_a_parametric_part_steps_at_policy_parametric_lr(tmp_path, algorithm):
+    """The linear part beside f gets ``policy.parametric_lr``, SAC's log-std ``algorithm.lr``."""
+    cfg = validate(compose_config(["debug=tiny", *SMALL, f"algorithm={algorithm}",
+                                   "policy.parametric_hidden=[]", "policy.parametric_lr=0.002",
+                                   "algorithm.lr=0.0001", f"run_dir={tmp_path}"]))  # fmt: skip
+    parts = build(cfg, tmp_path)
+    parts.collector.shutdown()
+    groups = parts.learner.optimizers["actor"].param_groups
+    layer = policy_of(parts.actor).parametric
+    assert [g["lr"] for g in groups] == ([0.0001, 0.002] if algorithm == "sac" else [0.002])
+    assert {id(p) for p in groups[-1]["params"]} == {id(p) for p in layer.parameters()}
+
+
 def leaf(params, name: str) -> torch.Tensor:
     """The normaliser's buffer ``name`` in a loss's functional parameters."""
     return params.get(next(k for k in params.keys(True, True) if k[-2:] == ("normalizer", name)))

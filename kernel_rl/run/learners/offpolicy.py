@@ -20,7 +20,8 @@ step moves f's coefficients on them:
   ``algorithm.step``: by default the gradient projected in H onto the landmarks, its length capped
   by the KL of the Gaussian mean in closed form), the basis Gram factored once per refresh.
 
-Any parametric part of the policy (and SAC's log-std) is an ordinary parameter with its own Adam.
+Any parametric part of the policy (at ``policy.parametric_lr``) and SAC's log-std (at
+``algorithm.lr``) are ordinary parameters with their own Adam.
 A checkpoint holds the replay buffer, the critics, their targets, the loss's other state, the
 landmarks (f's centres) and every optimizer, so a resumed run ends bit-identical to an
 uninterrupted one. ``OffPolicyLearner`` is the shared part; a subclass builds its loss
@@ -73,6 +74,17 @@ def _vanilla() -> dict[str, Any]:
 
 def _kl() -> dict[str, Any]:
     return {"_target_": "kernel_rl.optim.KLStep", "max_kl": 0.01, "line_search_steps": 0}
+
+
+def actor_groups(actor: ProbabilisticActor, lr: float, parametric_lr: float) -> list[dict]:
+    """The actor's trained parameters besides f as Adam's groups: a parametric part (the
+    linear or MLP part beside f) at ``parametric_lr`` (``policy.parametric_lr``), the rest (the
+    Gaussian head's log-std) at ``lr`` (``algorithm.lr``); empty groups left out."""
+    part = policy_of(actor).parametric
+    own = [] if part is None else [p for p in part.parameters() if p.requires_grad]
+    rest = [p for p in actor.parameters() if p.requires_grad and all(p is not q for q in own)]
+    groups = [{"params": rest, "lr": lr}, {"params": own, "lr": parametric_lr}]
+    return [g for g in groups if g["params"]]
 
 
 @dataclass
@@ -142,8 +154,8 @@ class OffPolicyLearner(FunctionalLearner):
             "critic": torch.optim.Adam(self.loss.qvalue_network_params.parameters(), lr=a.lr),
             **self.extra_optimizers(),
         }
-        if params := [p for p in actor.parameters() if p.requires_grad]:
-            self.optimizers["actor"] = torch.optim.Adam(params, lr=a.lr)
+        if groups := actor_groups(actor, a.lr, cfg.policy.parametric_lr):
+            self.optimizers["actor"] = torch.optim.Adam(groups)
         #: Adam on f's coefficients over the current landmarks (``actor_update=adam``)
         self.coefficients: nn.Parameter | None = None
         self.coefficient_optimizer: torch.optim.Optimizer | None = None
