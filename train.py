@@ -12,7 +12,7 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
-from kernel_rl.run.cli import check_plugins, register_configs, route_env_name
+from kernel_rl.run.cli import check_plugins, quiet_libraries, register_configs, route_env_name
 from kernel_rl.run.loop import run
 
 register_configs()
@@ -20,6 +20,7 @@ register_configs()
 
 @hydra.main(version_base="1.3", config_path="configs", config_name="train")
 def main(cfg: DictConfig) -> float:
+    quiet_libraries()  # torchrl's INFO lines only with hydra.verbose=torchrl
     return run(cfg)
 
 

@@ -22,7 +22,7 @@ from omegaconf import DictConfig
 
 from kernel_rl.policy_file import load_policy
 from kernel_rl.run.builders import make_evaluator
-from kernel_rl.run.cli import register_configs, route_env_name
+from kernel_rl.run.cli import quiet_libraries, register_configs, route_env_name
 from kernel_rl.run.validation import validate
 
 #: the keys evaluate reads (a key under one of them included): the policy, its kernel sums and
@@ -46,6 +46,7 @@ def check_overrides(overrides: Sequence[str]) -> None:
 @hydra.main(version_base="1.3", config_path="../configs", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
     check_overrides(HydraConfig.get().overrides.task)
+    quiet_libraries()
     cfg = validate(cfg)
     actor = load_policy(cfg.checkpoint, device=cfg.device)
     metrics = make_evaluator(cfg)(actor)

@@ -527,6 +527,17 @@ def test_an_env_name_alone_trains_that_env_through_train_py(tmp_path):
     assert out.returncode != 0 and "env=gym env.name=CartPole-v1" in out.stderr
 
 
+def test_train_py_is_quiet_but_for_warnings_unless_hydra_verbose_names_torchrl(tmp_path):
+    """torchrl's INFO lines (a gymnasium env's spec check) only with hydra.verbose=torchrl."""
+    args = ("debug=tiny", "env=pendulum", "algorithm=batch", "algorithm.iterations=1")
+    for run_dir in ("quiet", "verbose"):
+        (tmp_path / run_dir).mkdir()
+    out = train(tmp_path / "quiet", *args)
+    assert "[torchrl][INFO]" not in out.stdout + out.stderr
+    out = train(tmp_path / "verbose", *args, "hydra.verbose=torchrl")
+    assert "check_env_specs succeeded" in out.stdout + out.stderr
+
+
 def test_invalid_config_through_train_py_fails_before_training(tmp_path):
     out = train(tmp_path, "kernel.lengthscale=-0.5", check=False)
     assert out.returncode != 0 and "kernel.lengthscale" in out.stderr

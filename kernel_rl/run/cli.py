@@ -5,6 +5,7 @@ check that validates every job before the first one trains."""
 from __future__ import annotations
 
 import importlib.util
+import logging
 import os
 import re
 from collections.abc import Sequence
@@ -25,6 +26,7 @@ __all__ = [
     "check_plugins",
     "compose_config",
     "register_configs",
+    "quiet_libraries",
     "route_env_name",
 ]
 
@@ -109,6 +111,18 @@ def route_env_name(overrides: Sequence[str], name: str = "train") -> list[str]:
     group = next((g for g, env in groups.items() if env == values[0]), "gym")
     at = keys.index("env.name")  # beside it: argparse takes no positional after an option
     return [*overrides[:at], f"env={group}", *overrides[at:]]
+
+
+def quiet_libraries() -> None:
+    """Lower torchrl's INFO lines (env spec checks, storage sizes) to its warnings, so that a
+    run prints its progress bar, warnings and errors; ``hydra.verbose=torchrl`` (or ``true``)
+    keeps them."""
+    from hydra.core.hydra_config import HydraConfig
+
+    verbose = HydraConfig.get().verbose if HydraConfig.initialized() else False
+    names = [verbose] if isinstance(verbose, str) else [] if isinstance(verbose, bool) else verbose
+    if verbose is not True and "torchrl" not in {n for v in names for n in str(v).split(",")}:
+        logging.getLogger("torchrl").setLevel(logging.WARNING)
 
 
 def register_configs() -> None:
