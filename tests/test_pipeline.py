@@ -88,6 +88,20 @@ def test_an_env_group_chooses_its_learner_and_the_env_copies_follow_it(overrides
     assert (cfg.critic.name == "none") == (learner == "sac")  # the learner's own groups
 
 
+@pytest.mark.parametrize(
+    "overrides, hidden",
+    [
+        (["env=inverted_double_pendulum"], []),  # f + linear, chosen on training seeds
+        (["env.name=InvertedDoublePendulum-v5"], []),
+        (["env=inverted_double_pendulum", "policy=kernel"], None),  # the command line wins
+        (["env=pendulum"], None),  # tied there: f alone
+    ],
+)
+def test_an_env_group_chooses_its_actor(overrides, hidden):
+    cfg = validate(compose_config(overrides))
+    assert cfg.policy.parametric_hidden == hidden
+
+
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
 @pytest.mark.parametrize("critic", ["none", "mlp", "kernel"])
 def test_experiments_compose(experiment, critic):
