@@ -140,3 +140,14 @@ def test_a_memmap_stores_files_get_their_disk_blocks_when_made(tmp_path, monkeyp
     with pytest.raises(OSError) as err:
         store(tmp_path / "other").extend(rows(3))
     assert err.value.errno == errno.ENOSPC and err.value.filename.endswith(".memmap")
+
+
+def test_a_store_saved_before_digests_and_relative_paths_still_loads(tmp_path):
+    """Checkpoints before 2026-12-25 held the store's absolute path and no digests."""
+    a = store(tmp_path / "run")
+    a.extend(rows(6))
+    state = {k: v for k, v in a.state_dict().items() if k != "blocks"}
+    state["dir"] = str(tmp_path / "elsewhere" / REPLAY_DIR)  # where the run once was
+    b = store(tmp_path / "run")
+    b.load_state_dict(state, tmp_path / "run")
+    assert (stored(b) == rows(6)).all()

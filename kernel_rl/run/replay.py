@@ -162,7 +162,7 @@ class ReplayStore:
                 storage = self.buffer.storage
                 storage._storage = self._open(self.directory, n)
                 storage.initialized, storage._len = True, n
-                self.blocks = list(state["blocks"] or [])
+                self.blocks = list(state.get("blocks") or [])  # (none before 2026-12-25)
                 self.allocate()
             else:
                 self.buffer.storage.set(slice(0, n), self._open(files, n)[:n].clone())
