@@ -1332,8 +1332,6 @@ def goes_on(args: tuple[str, ...] = KILLED_RUN) -> Callable[[Path, Any], tuple[s
 
 
 def went_on(folder: Path, delay: Any, args: tuple[str, ...]) -> tuple[str, str] | None:
-    from kernel_rl.policy_file import load_policy
-
     run_dir = folder / "run"
     started = (run_dir / "config.yaml").exists() or (run_dir / "checkpoint.pt").exists()
     proc = train_py(folder, *args, f"run_dir={run_dir}",
@@ -1345,8 +1343,7 @@ def went_on(folder: Path, delay: Any, args: tuple[str, ...]) -> tuple[str, str] 
         full = uninterrupted(args)
     except RuntimeError as err:
         return "lost", str(err)
-    a, b = (load_policy(d).state_dict() for d in (run_dir, full))
-    if a.keys() != b.keys() or not all(torch.equal(a[key], b[key]) for key in a):
+    if not same_policy(run_dir, full):
         return (
             "lost",
             f"killed at {delay:.2f} s and resumed, the policy differs from an uninterrupted run",

@@ -45,28 +45,22 @@ CACHED_ROWS = 512
 def safe32(x: Tensor, nonnegative: bool = False) -> Tensor:
     """x in float32, with every |value| <= ``FLOOR`` set to 0 where denormals are not flushed;
     ``nonnegative``: x >= 0 is known (a nonnegative kernel's values), so one threshold of the
-    cast gives the same values: a held float32 RBF design of 102,400 x 625 uniform samples,
-    lengthscale 0.1, filled in 0.36 s against 0.54 s with the signed floor's abs and copysign
-    (two threads; medians of 6).
+    cast gives the same values at fewer passes than the signed floor's abs and copysign.
 
     ``torch.set_flush_denormal`` (``no_denormals``) sets only the calling thread: on more CPU
-    threads the others compute float32 products of tiny kernel values at denormal speed (a
-    float32 X^T X of 102,400 x 625 RBF values took over 9 s on two threads, 0.27 s with this
-    floor, against 1.0 s in float64). On one CPU thread, and on CUDA, a plain cast (the floor's
+    threads the others compute float32 products of tiny kernel values at denormal speed (the
+    timings: docs/measurements.md, "Figures behind the code's choices"). On one CPU thread, and on CUDA, a plain cast (the floor's
     passes cost more than they save there). The floor moves a Gram entry by at most
     N 2^-63 |max factor|."""
     if x.device.type == "cuda" or torch.get_num_threads() == 1:
         return x.float()
-    z = x.float()  # cast first: the floor's passes then read half the bytes (0.14 s against
-    # 0.66 s for a 102,400 x 625 design on two threads); the same values either way
+    z = x.float()  # cast first: the floor's passes then read half the bytes; the same values
     if nonnegative:
         return torch.threshold_(z, FLOOR, 0.0)
     return torch.copysign(torch.threshold_(z.abs(), FLOOR, 0.0), z)
 
 
 #: column blocks of a symmetric product (``add_symmetric``): 4 computes 5/8 of the full product
-#: (0.70 s against 1.27 s for a float64 102,400 x 625 X^T X on two threads; 0.36 s against
-#: 0.51 s in float32)
 SYMMETRIC_PARTS = 4
 
 
@@ -286,7 +280,7 @@ class Design:
             wr = w[rows]
             if w.ndim == 1 and fast and bool((wr >= 0).all()):
                 # Phi^T W Phi = (W^1/2 Phi)^T (W^1/2 Phi), the product in float32 (of a floored
-                # Phi) where Phi is held so: 0.42 s against 1.05 s in float64 at 102,400 x 625
+                # Phi) where Phi is held so
                 root = wr.sqrt()[:, None]
                 u = root.float() * phi if phi.dtype == torch.float32 else root * phi64
                 u = safe32(u, nonnegative)

@@ -211,7 +211,8 @@ class RBFKernel(StationaryKernel):
     def gram(self, x1: Tensor, x2: Tensor) -> Tensor:
         # -r^2 / 2 = a.b - |a|^2/2 - |b|^2/2 as one matmul of augmented points [a, -|a|^2/2, 1] and
         # [b, 1, -|b|^2/2]; then one clamp and exp in place: two passes over the Gram block.
-        # (-|z|^2 / 2 by a matrix-vector product: a sum over a short last axis is 5x slower)
+        # (-|z|^2 / 2 by a matrix-vector product, not a sum over the short last axis: see
+        # docs/measurements.md, "Figures behind the code's choices")
         z1, z2 = self.scale_inputs(x1), self.scale_inputs(x2)
         half = z1.new_full((z1.shape[-1], 1), -0.5)
         u = torch.cat([z1, z1.pow(2) @ half, torch.ones_like(z1[:, :1])], -1)

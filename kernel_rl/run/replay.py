@@ -136,15 +136,21 @@ class ReplayStore:
         directory and the digests of every block of rows counted so far (those written since
         the last call are hashed now). Both: the writer's cursor and the sampler's state."""
         n = len(self)
-        if self.memmap and n > (start := self.blocks[-1]["stop"] if self.blocks else 0):
-            files = _leaves(self.buffer.storage._storage)
-            self.blocks.append({"start": start, "stop": n,
-                                "digests": {k: _digest(t, start, n) for k, t in files.items()}})  # fmt: skip
+        if self.memmap:
+            self._hash_new_rows()
         rows = None if self.memmap or n == 0 else self.buffer.storage[:n].clone()
         return {"rows": rows, "len": n, "dir": REPLAY_DIR if self.memmap else None,
                 "blocks": list(self.blocks) if self.memmap else None,
                 "writer": self.buffer._writer.state_dict(),
                 "sampler": self.buffer._sampler.state_dict()}  # fmt: skip
+
+    def _hash_new_rows(self) -> None:
+        """Append the digests of the rows written since the last block (memmap)."""
+        n, start = len(self), self.blocks[-1]["stop"] if self.blocks else 0
+        if n > start:
+            files = _leaves(self.buffer.storage._storage)
+            digests = {k: _digest(t, start, n) for k, t in files.items()}
+            self.blocks.append({"start": start, "stop": n, "digests": digests})
 
     def load_state_dict(self, state: Mapping[str, Any], source: Path) -> None:
         """Refill the store from ``state_dict``'s output, saved in the run directory ``source``
@@ -171,7 +177,7 @@ class ReplayStore:
             if self.memmap:
                 self.allocate()
                 self.blocks = []
-                self.state_dict()  # the digests of the rows moved into the files
+                self._hash_new_rows()  # the rows moved into the files
         self.buffer._writer.load_state_dict(state["writer"])
         self.buffer._sampler.load_state_dict(state["sampler"])
 

@@ -174,8 +174,8 @@ def backend_names() -> tuple[str, ...]:
 #: ``python benchmarks/kernel_sum.py --crossover`` measures; its figures: docs/measurements.md).
 AUTO_MIN_EVALS = {1: 10**8, 2: 10**8, 3: 3 * 10**8}
 #: ... and from this many centres on: with few centres and many queries (a 625-kernel direction
-#: at 1e6 samples) the grid's per-cell loop costs more than the dense sum (benchmarks/
-#: update_cost.py, natural+grid at N = 1e6: 22.1 s against 20.8 s dense before this floor)
+#: at 1e6 samples) the grid's per-cell loop costs more than the dense sum (measured by
+#: benchmarks/update_cost.py; the figures: docs/measurements.md)
 AUTO_MIN_KERNELS = 10_000
 
 

@@ -19,7 +19,7 @@ def no_denormals() -> Iterator[None]:
     """Flush denormal floats to zero inside the block (restored after).
 
     Products of tiny kernel values (e.g. exp(-80) times a small coefficient or weight) are
-    denormal floats, on which x86 arithmetic is 20-50x slower: a denormal contributes less than
+    denormal floats, on which x86 arithmetic is many times slower: a denormal contributes less than
     1e-37 (float32) to a sum, so flushing it changes no result that matters.
     """
     previous = torch.set_flush_denormal(True)
