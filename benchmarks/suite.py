@@ -79,7 +79,9 @@ BUDGETS = (20_000, 50_000, 150_000)
 CURVE_POINTS = 15
 #: the largest budget of a learner whose per-step cost makes the tasks' largest impractical: SAC
 #: takes a gradient step per env step (the report's run table gives its wall seconds)
-MAX_BUDGET = {"sac": 50_000, "kernel_rl_sac": 50_000, "kernel_rl_td3": 50_000}
+MAX_BUDGET = {
+    "sac": 50_000, "dqn": 50_000, "crossq": 20_000, "kernel_rl_sac": 50_000, "kernel_rl_td3": 50_000
+}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -133,7 +135,7 @@ def _paper_mountain_car() -> Task:
     return Task(
         "mountain_car", "kernel_rl/MountainCar-v0", False, (*BUDGETS, kernel_budget()),
         train_kwargs=train, eval_kwargs=evaluation,
-        zoo={"ppo": "MountainCar-v0"},
+        zoo={"ppo": "MountainCar-v0", "dqn": "MountainCar-v0"},
     )  # fmt: skip
 
 
@@ -141,6 +143,7 @@ def _paper_mountain_car() -> Task:
 def tasks() -> dict[str, Task]:
     """The suite's tasks by name (built once per process: the paper's task composes a config)."""
     bullet = "InvertedDoublePendulumBulletEnv-v0"  # rl-zoo3 has no SAC entry for the MuJoCo pair
+    # nor a CrossQ one: its nearest, Pendulum-v1's (a dense-reward balance, its default networks)
     return {
         "CartPole-v1": Task("cartpole", "CartPole-v1", False),
         "Acrobot-v1": Task("acrobot", "Acrobot-v1", False),
@@ -150,11 +153,11 @@ def tasks() -> dict[str, Task]:
         ),
         "InvertedPendulum-v5": Task(
             "inverted_pendulum", "InvertedPendulum-v5", True,
-            zoo={"ppo": "InvertedPendulum-v2", "sac": bullet},
+            zoo={"ppo": "InvertedPendulum-v2", "sac": bullet, "crossq": "Pendulum-v1"},
         ),
         "InvertedDoublePendulum-v5": Task(
             "inverted_double_pendulum", "InvertedDoublePendulum-v5", True,
-            zoo={"ppo": "InvertedDoublePendulum-v2", "sac": bullet},
+            zoo={"ppo": "InvertedDoublePendulum-v2", "sac": bullet, "crossq": "Pendulum-v1"},
         ),
         "paper Mountain Car": _paper_mountain_car(),
     }  # fmt: skip
@@ -176,18 +179,22 @@ OFF_POLICY = {
     "kernel_rl_sac": ["algorithm=sac", "env.batch_size=1"],
     "kernel_rl_td3": ["algorithm=td3", "env.batch_size=1"],
 }
-LEARNERS = ("kernel_rl", "kernel_rl_tuned", "kernel_rl_sac", "kernel_rl_td3", "ppo", "sac")
+LEARNERS = (
+    "kernel_rl", "kernel_rl_tuned", "kernel_rl_sac", "kernel_rl_td3", "ppo", "sac", "dqn", "crossq"
+)  # fmt: skip
 OURS = ("kernel_rl", "kernel_rl_tuned", "kernel_rl_sac", "kernel_rl_td3")
 #: learners that run only where ``--learners`` names them, not in the suite's rows:
 #: kernel_rl_td3 lost to kernel_rl_sac on training seeds (reports/sac_ablation/td3)
 ON_REQUEST = ("kernel_rl_td3",)
-PEERS = ("ppo", "sac")
+#: the peers: Stable-Baselines3's PPO, SAC and DQN, sb3-contrib's CrossQ (SAC without target
+#: networks, batch renormalisation in its critics; to 20k env steps, its cost per step)
+PEERS = ("ppo", "sac", "dqn", "crossq")
 
 
 def learners_for(name: str, task: Task) -> list[str]:
     """The learners that run on a task."""
     out = ["kernel_rl"] + (["kernel_rl_tuned"] if name in TUNED else []) + ["kernel_rl_sac"]
-    return out + (["kernel_rl_td3", "ppo", "sac"] if task.continuous else ["ppo"])
+    return out + (["kernel_rl_td3", "ppo", "sac", "crossq"] if task.continuous else ["ppo", "dqn"])
 
 
 def kernel_overrides(learner: str, task: str, extra: Sequence[str] = ()) -> list[str]:
@@ -342,6 +349,7 @@ def train_sb3(
     of the task's budgets (with its training observation statistics when it normalises; returns
     discounted by ``eval_gamma``)."""
     import gymnasium as gym
+    import sb3_contrib
     import stable_baselines3 as sb3
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
@@ -364,7 +372,8 @@ def train_sb3(
         )
     if normalize is not None:
         venv = VecNormalize(venv, **normalize)
-    model = getattr(sb3, algo.upper())(policy, venv, seed=seed, device="cpu", verbose=0, **hp)
+    algorithm = {"crossq": sb3_contrib.CrossQ}.get(algo) or getattr(sb3, algo.upper())
+    model = algorithm(policy, venv, seed=seed, device="cpu", verbose=0, **hp)
     points = sorted({*np.linspace(0, budget, CURVE_POINTS + 1).astype(int).tolist(),
                      *(b for b in task.budgets if b <= budget)})  # fmt: skip
     curve, eval_s = [], 0.0
@@ -493,10 +502,11 @@ def report(records: dict[str, dict], meta: dict, out: Path) -> None:
         f"{EPISODES} deterministic episodes on the unmodified gymnasium env from reset seeds "
         f"{EVAL_SEEDS[0]}-{EVAL_SEEDS[-1]}) after the last update within the budget, its 95% "
         "stratified bootstrap interval, the mean and the number of seeds. kernel_rl's verdict "
-        "compares its interval with the best peer's (the highest IQM of PPO and SAC): ahead or "
+        "compares its interval with the best peer's (the highest IQM of the peers measured): ahead or "
         "behind when the intervals do not overlap, tied when they do. Each run trains once to "
         "its task's largest budget (schedules such as PPO's linear ones span that budget), SAC "
-        f"to at most {MAX_BUDGET['sac']:,} env steps (a gradient step per env step); a "
+        f"and DQN to at most {MAX_BUDGET['sac']:,} env steps, CrossQ to "
+        f"{MAX_BUDGET['crossq']:,} (their cost per env step); a "
         f"smaller budget reads its curve. Training seeds {', '.join(map(str, meta['seeds']))}; "
         "kernel_rl's settings were chosen on seeds 0-9.", "",
     ]  # fmt: skip
@@ -734,7 +744,7 @@ def main(argv: list[str] | None = None) -> None:
             number = len(data["invocations"]) - 1
         wanted = set(args.learners.split(",")) if args.learners else set(LEARNERS) - set(ON_REQUEST)
         missing = [m for m in ("stable_baselines3", "rl_zoo3", "rliable")
-                   if wanted & {"ppo", "sac"} and importlib.util.find_spec(m) is None]  # fmt: skip
+                   if wanted & set(PEERS) and importlib.util.find_spec(m) is None]  # fmt: skip
         if missing:
             parser.error(f'the peers need {missing}: pip install -e ".[bench]"')
         extra = args.overrides.split()

@@ -357,6 +357,19 @@ def test_the_off_policy_learners_run_where_their_actions_allow():
     assert set(suite.ON_REQUEST) <= set(suite.LEARNERS) and "kernel_rl_sac" not in suite.ON_REQUEST
 
 
+def test_the_peers_run_where_their_actions_allow_with_a_zoo_entry_each():
+    """DQN on the discrete tasks, SAC and CrossQ on the continuous ones; every peer's run reads
+    rl-zoo3's hyperparameters (its own task's, or the borrowed one the task names)."""
+    pytest.importorskip("rl_zoo3")
+    for name, task in suite.tasks().items():
+        peers = [p for p in suite.learners_for(name, task) if p in suite.PEERS]
+        assert peers == (["ppo", "sac", "crossq"] if task.continuous else ["ppo", "dqn"])
+        for peer in peers:
+            hp = suite.zoo_hyperparams(peer, task.zoo.get(peer, task.gym_id))
+            assert hp["policy"] == "MlpPolicy"
+    assert suite.MAX_BUDGET["crossq"] == 20_000 and suite.MAX_BUDGET["dqn"] == 50_000
+
+
 def test_a_run_s_commit_is_dirty_with_changed_code_not_with_changed_reports(tmp_path):
     def git(*cmd):
         subprocess.run(["git", "-C", str(tmp_path), *cmd], check=True, capture_output=True)
