@@ -16,7 +16,7 @@ Learners:
   ``experiment=mountain_car_paper``, whose settings were chosen on seeds 0-9;
   MountainCarContinuous-v0: the exploration bonus, chosen on seeds 0-4);
 - ``kernel_rl_sac``: the off-policy learner (``algorithm=sac``; discrete actions through
-  ``DiscreteSACLoss``), and ``kernel_rl_td3`` for continuous actions (``algorithm=td3``; only
+  ``KernelSACLoss``'s discrete loss), and ``kernel_rl_td3`` for continuous actions (``algorithm=td3``; only
   where ``--learners`` names it: ``ON_REQUEST``), one env copy as SB3's SAC, to at most 50k env
   steps like SAC (a gradient step per env step), kernel_rl_sac with ``SAC_TUNED``'s settings
   where a task has them (chosen on training seeds), or ``--overrides`` alone on top for an

@@ -1,9 +1,9 @@
 """``algorithm=sac`` and ``algorithm=td3``: a kernel actor on a replay buffer, end to end.
 
-TorchRL's ``SACLoss`` / ``TD3Loss`` train the critics (and SAC's temperature); the kernel actor
-moves along the functional gradient of the loss's actor objective that a ``FunctionCapture``
-records (both gradients are checked against finite differences in
-``tests/test_torchrl_losses.py``). Here: a tiny run of each trains f, a resumed run ends
+``KernelSACLoss`` / ``KernelTD3Loss`` (TorchRL's losses' maths on stacked critics, compared with
+TorchRL's own in ``tests/test_actor_critic.py``) train the critics (and SAC's temperature); the
+kernel actor moves along the functional gradient of the loss's actor objective that a
+``FunctionCapture`` records. Here: a tiny run of each trains f, a resumed run ends
 bit-identical with its replay buffer, the landmark refresh keeps f on the replay states, TD3's
 actor and targets step every ``policy_delay``-th step at a fixed exploration noise, and the
 configs either cannot honour are refused naming the key.
@@ -53,25 +53,23 @@ def test_td3_steps_its_actor_every_policy_delay_th_step_at_a_fixed_noise(tmp_pat
     policy = policy_of(parts.actor)
     assert policy.log_std is not None and not policy.log_std.requires_grad
     torch.testing.assert_close(policy.log_std, torch.full_like(policy.log_std, math.log(0.3)))
-    target = learner.loss.target_qvalue_network_params
+    target = learner.loss.target_qvalue
     moved = []
     for _ in range(6):
         f_before = learner.function.active_coefficients.clone()
-        target_before = target.clone()
+        target_before = [p.clone() for p in target.parameters()]
         learner.gradient_step()
         learner.updates += 1
         f_moved = not torch.equal(learner.function.active_coefficients, f_before)
-        target_moved = not (target == target_before).all()
+        target_moved = not all(map(torch.equal, target.parameters(), target_before))
         assert f_moved == target_moved
         moved.append(f_moved)
     start = learner.updates - 6
     assert moved == [(start + i + 1) % 3 == 0 for i in range(6)]
     # a target actor acts on the normalised observations as the actor does
-    loss = learner.loss
+    mine, theirs = (policy_of(a).normalizer for a in (learner.loss.target_actor, parts.actor))
     for name in ("loc", "scale"):
-        torch.testing.assert_close(
-            leaf(loss.target_actor_network_params, name), leaf(loss.actor_network_params, name)
-        )
+        torch.testing.assert_close(getattr(mine, name), getattr(theirs, name))
 
 
 def test_sac_trains_a_state_dependent_log_std_and_a_linear_part(tmp_path, train_cfg):
@@ -100,19 +98,16 @@ def test_a_parametric_part_steps_at_policy_parametric_lr(tmp_path, algorithm):
                                    "algorithm.lr=0.0001", f"run_dir={tmp_path}"]))  # fmt: skip
     parts = build(cfg, tmp_path)
     parts.collector.shutdown()
-    groups = parts.learner.optimizers["actor"].param_groups
+    groups = {g["name"]: g for g in parts.learner.adam.param_groups}
     layer = policy_of(parts.actor).parametric
-    assert [g["lr"] for g in groups] == ([0.0001, 0.002] if algorithm == "sac" else [0.002])
-    assert {id(p) for p in groups[-1]["params"]} == {id(p) for p in layer.parameters()}
-
-
-def leaf(params, name: str) -> torch.Tensor:
-    """The normaliser's buffer ``name`` in a loss's functional parameters."""
-    return params.get(next(k for k in params.keys(True, True) if k[-2:] == ("normalizer", name)))
+    lrs = {"critic": 0.0001, "parametric": 0.002}
+    lrs.update({"alpha": 0.0001, "actor": 0.0001} if algorithm == "sac" else {})
+    assert {k: g["lr"] for k, g in groups.items()} == lrs
+    assert {id(p) for p in groups["parametric"]["params"]} == {id(p) for p in layer.parameters()}
 
 
 def test_a_tiny_discrete_sac_run_trains_the_logits(tmp_path, train_cfg):
-    """CartPole through TorchRL's DiscreteSACLoss: the sigmoid head's f is the actor."""
+    """CartPole through the discrete KernelSACLoss: the sigmoid head's f is the actor."""
     small = [o for o in SMALL if o != "env=pendulum"]
     run(train_cfg(*small, "env=cartpole", "env.max_steps=60", "algorithm.iterations=3"))
     check_trained(tmp_path, auto=True)
@@ -156,7 +151,7 @@ def test_a_resumed_off_policy_run_ends_bit_identical(tmp_path, train_cfg, algori
     for k, v in full["learner"]["loss"].items():  # critics, targets, log-alpha
         torch.testing.assert_close(resumed["learner"]["loss"][k], v, atol=0, rtol=0, msg=k)
     if algorithm == "td3":
-        assert any(k.startswith("target_actor_network_params") for k in full["learner"]["loss"])
+        assert any(k.startswith("target_actor.") for k in full["learner"]["loss"])
     assert full["learner"]["counters"] == resumed["learner"]["counters"]
     keys = ("train/loss_qvalue", "train/loss_actor", "train/alpha")
     assert [[h.get(k) for k in keys] for h in full["state"].history] == [
@@ -290,7 +285,7 @@ def test_a_non_finite_optimizer_state_stops_the_run_keeping_the_last_checkpoint(
     def overflowing(self):
         out = step(self)
         if self.updates >= 30:  # in the second iteration
-            state = self.optimizers["alpha"].state[self.loss.log_alpha]
+            state = self.adam.state[self.loss.log_alpha]
             state["exp_avg_sq"].fill_(math.inf)
         return out
 

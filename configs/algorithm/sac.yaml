@@ -1,6 +1,6 @@
-# SAC with a kernel actor (off-policy): every transition in a replay buffer, TorchRL's SACLoss for
-# the twin Q-networks and the temperature, f on landmarks of the replay states moved along the
-# captured functional gradient of SAC's actor objective (kernel_rl/run/learners/sac.py; the
+# SAC with a kernel actor (off-policy): every transition in a replay buffer, TorchRL's SACLoss
+# maths on stacked twin Q-networks and the temperature (kernel_rl/objectives/sac.py), f on
+# landmarks of the replay states moved along the captured functional gradient of SAC's actor objective (kernel_rl/run/learners/sac.py; the
 # shared part: offpolicy.py).
 # Defaults as rl-zoo3's SAC where it has one; it reads no critic or compression group.
 defaults:

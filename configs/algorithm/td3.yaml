@@ -1,6 +1,6 @@
 # TD3 with a kernel actor (off-policy, deterministic): every transition in a replay buffer,
-# TorchRL's TD3Loss for the twin Q-networks and the target policy smoothing, f on landmarks of the
-# replay states moved along the captured functional gradient of TD3's actor objective every
+# TorchRL's TD3Loss maths on stacked twin Q-networks and the target policy smoothing
+# (kernel_rl/objectives/td3.py), f on landmarks of the replay states moved along the captured functional gradient of TD3's actor objective every
 # policy_delay-th step (kernel_rl/run/learners/td3.py; the shared part: offpolicy.py).
 # Defaults as Stable-Baselines3's TD3; it reads no critic or compression group.
 defaults:

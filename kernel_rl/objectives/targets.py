@@ -20,13 +20,19 @@ observations as its source does.
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule, SoftUpdate
 
 from kernel_rl.rkhs.compression import project
 from kernel_rl.rkhs.function import RKHSFunction
 
-__all__ = ["KernelSoftUpdate", "kernel_functions", "soft_update_function_"]
+__all__ = [
+    "KernelSoftUpdate",
+    "copy_buffers_",
+    "follow_module_",
+    "kernel_functions",
+    "soft_update_function_",
+]
 
 #: the buffers of an RKHS function, as ``TensorDict.from_module`` names them
 TERMS = ("centres", "coefficients", "count")
@@ -117,3 +123,29 @@ class KernelSoftUpdate(SoftUpdate):
             target = getattr(self.loss_module, f"target_{source_name}")
             for key in keys:
                 target.get(key).copy_(source.get(key))
+
+
+@torch.no_grad()
+def follow_module_(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
+    """target <- (1 - tau) target + tau source for two modules of one structure (a target copy
+    of a kernel actor): each parameter interpolated, each RKHS function by
+    ``soft_update_function_`` (in H), every other buffer (a fitted normaliser, lengthscales)
+    copied."""
+    functions = kernel_functions(source)
+    modules = dict(target.named_modules())
+    for path, function in functions.items():
+        into = TensorDict.from_module(modules[".".join(path)])
+        soft_update_function_(into, TensorDict.from_module(function), function, tau)
+    for mine, theirs in zip(target.parameters(), source.parameters(), strict=True):
+        mine.lerp_(theirs, tau)
+    copy_buffers_(target, source)
+
+
+@torch.no_grad()
+def copy_buffers_(target: torch.nn.Module, source: torch.nn.Module) -> None:
+    """Copy every buffer of ``source`` into ``target`` (one structure) but its RKHS functions'
+    terms: a target acts on the observations as its source does."""
+    terms = {".".join((*path, term)) for path in kernel_functions(source) for term in TERMS}
+    for (name, mine), theirs in zip(target.named_buffers(), source.buffers(), strict=True):
+        if name not in terms:
+            mine.copy_(theirs)

@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
+from torch.profiler import record_function
 from torchrl.modules import ProbabilisticActor
 
 if sys.platform != "win32":
@@ -223,7 +224,8 @@ def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
     torch.manual_seed(s)
     if parts.noise is not None:  # this batch's exploration functions, one per env copy
         parts.noise.redraw_(iteration_seed(cfg.seed, it))
-    batch = next(parts.batches)
+    with record_function("step/collect"):
+        batch = next(parts.batches)
     batch = parts.last_batch = batch.reshape(-1, batch.shape[-1])  # [copies, T]
     fit_normalizers(parts, batch)
     if it == 0 and cfg.kernel.get("lengthscale") == AUTO:

@@ -4,9 +4,12 @@ Every collected transition goes into a ``ReplayStore`` (``kernel_rl.run.replay``
 ``ReplayBuffer`` in memory, or in memmap files under the run directory with ``algorithm.memmap``,
 verified on resume); from
 ``learning_starts`` on, each env step buys ``utd`` gradient steps on ``batch_size`` transitions
-drawn from it. The critic side is one of TorchRL's own losses, not rewritten (``SACLoss`` /
-``DiscreteSACLoss`` for ``algorithm=sac``, ``TD3Loss`` for ``algorithm=td3``: twin MLP
-Q-networks with target copies moved by ``KernelSoftUpdate``). The actor is the kernel policy's
+drawn from it. The critic side is twin MLP Q-networks as one stacked ensemble with a target
+copy, fitted by the maths of TorchRL's own losses (``kernel_rl.objectives.sac`` for
+``algorithm=sac``, ``kernel_rl.objectives.td3`` for ``algorithm=td3``: TorchRL's ``SACLoss`` /
+``DiscreteSACLoss`` / ``TD3Loss`` with the ensemble run as one batched product per layer, not
+through ``vmap`` over TensorDicts, which cost more than the networks' arithmetic on a CPU). The
+actor is the kernel policy's
 f: the loss's actor objective L depends on f only through its values f(s_i) at the batch's
 states, so its functional gradient is sum_i dL/df(s_i) k(s_i, .), which a ``FunctionCapture``
 around the loss records (``kernel_rl.gradient``). f lives on a basis of ``basis_size``
@@ -20,18 +23,22 @@ step moves f's coefficients on them:
   ``algorithm.step``: by default the gradient projected in H onto the landmarks, its length capped
   by the KL of the Gaussian mean in closed form), the basis Gram factored once per refresh.
 
-Any parametric part of the policy (at ``policy.parametric_lr``) and SAC's log-std (at
-``algorithm.lr``) are ordinary parameters with their own Adam.
+The critics, SAC's temperature, the Gaussian head's log-std (at ``algorithm.lr``) and any
+parametric part of the policy (at ``policy.parametric_lr``) step by one fused Adam, a named
+parameter group each. One gradient step (``gradient_step``) reads top to bottom: sample, the
+losses inside a ``FunctionCapture`` of f, one backward, Adam, f along the captured functional
+gradient, the targets' soft update. Its figures stay tensors until the iteration's end (no host
+synchronisation per step).
 A checkpoint holds the replay buffer, the critics, their targets, the loss's other state, the
 landmarks (f's centres) and every optimizer, so a resumed run ends bit-identical to an
 uninterrupted one. ``OffPolicyLearner`` is the shared part; a subclass builds its loss
-(``make_loss``) and takes its gradient step (``gradient_step``).
+(``make_loss``), names its figures and says which steps move the actor (``moves_actor``).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,15 +46,15 @@ from typing import Any
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
-from torch import nn
+from torch import Tensor, nn
+from torch.profiler import record_function
 from torchrl.data import TensorSpec
 from torchrl.envs import EnvBase
-from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
-from torchrl.objectives import LossModule
+from torchrl.modules import ProbabilisticActor
 
 from kernel_rl.envs import EnvShape
 from kernel_rl.gradient import FunctionalGradient, FunctionCapture
-from kernel_rl.objectives.targets import KernelSoftUpdate
+from kernel_rl.objectives.actor_critic import ActorCriticLoss, QEnsemble
 from kernel_rl.optim.bases import kmeans_plus_plus
 from kernel_rl.policy import policy_of
 from kernel_rl.rkhs.compression import project
@@ -57,7 +64,7 @@ from kernel_rl.run.learners.base import FunctionalConfig, FunctionalLearner, loa
 from kernel_rl.run.nodes import choices, nonfinite
 from kernel_rl.run.replay import ReplayStore
 
-__all__ = ["LANDMARK_POOL", "TRANSITION", "OffPolicyConfig", "OffPolicyLearner"]
+__all__ = ["LANDMARK_POOL", "STATE_FORMAT", "TRANSITION", "OffPolicyConfig", "OffPolicyLearner"]
 
 #: the transition keys the replay buffer stores
 TRANSITION = (
@@ -66,6 +73,9 @@ TRANSITION = (
 )  # fmt: skip
 #: replay states k-means++ draws the landmarks from (a uniform sample of the buffer)
 LANDMARK_POOL = 20_000
+#: the learner state's format: 2 since the stacked critics and the one Adam (a checkpoint of
+#: TorchRL's vmapped losses, format 1, is refused on resume, not half loaded)
+STATE_FORMAT = 2
 
 
 def _vanilla() -> dict[str, Any]:
@@ -77,13 +87,16 @@ def _kl() -> dict[str, Any]:
 
 
 def actor_groups(actor: ProbabilisticActor, lr: float, parametric_lr: float) -> list[dict]:
-    """The actor's trained parameters besides f as Adam's groups: a parametric part (the
-    linear or MLP part beside f) at ``parametric_lr`` (``policy.parametric_lr``), the rest (the
-    Gaussian head's log-std) at ``lr`` (``algorithm.lr``); empty groups left out."""
+    """The actor's trained parameters besides f as Adam's named groups: ``parametric`` (the
+    linear or MLP part beside f) at ``parametric_lr`` (``policy.parametric_lr``), ``actor`` the
+    rest (the Gaussian head's log-std) at ``lr`` (``algorithm.lr``); empty groups left out."""
     part = policy_of(actor).parametric
     own = [] if part is None else [p for p in part.parameters() if p.requires_grad]
     rest = [p for p in actor.parameters() if p.requires_grad and all(p is not q for q in own)]
-    groups = [{"params": rest, "lr": lr}, {"params": own, "lr": parametric_lr}]
+    groups = [
+        {"params": rest, "lr": lr, "name": "actor"},
+        {"params": own, "lr": parametric_lr, "name": "parametric"},
+    ]
     return [g for g in groups if g["params"]]
 
 
@@ -119,10 +132,10 @@ class OffPolicyConfig(FunctionalConfig):
 
 
 class OffPolicyLearner(FunctionalLearner):
-    """A kernel actor on a landmark basis trained from a replay buffer by a TorchRL actor-critic
-    loss (see the module docstring). A subclass sets ``name`` and ``Config``, builds its loss
-    (``make_loss``), may add optimizers (``extra_optimizers``), and takes one gradient step
-    (``gradient_step``, with ``backpropagate`` and ``follow`` to hand)."""
+    """A kernel actor on a landmark basis trained from a replay buffer by an actor-critic loss
+    (see the module docstring). A subclass sets ``name`` and ``Config``, builds its loss
+    (``make_loss``), may add Adam groups (``extra_groups``), names the step's ``figures`` and
+    says which gradient steps move the actor (``moves_actor``)."""
 
     Config = OffPolicyConfig
     uses = ()  # its critics are its own (algorithm.hidden); no compression: f stays on landmarks
@@ -140,6 +153,8 @@ class OffPolicyLearner(FunctionalLearner):
     }
     normalize = "auto"  # lengthscales in units of the visited spread where no box is declared
     provides = frozenset({"outputs", "f_values", "scale"})
+    #: the loss's outputs each gradient step reports (averaged over the steps that have them)
+    figures: tuple[str, ...] = ("loss_actor", "loss_qvalue")
 
     def __init__(self, cfg: DictConfig, actor: ProbabilisticActor, env: EnvBase, run_dir: Path):
         super().__init__(cfg, actor, env, run_dir)
@@ -147,15 +162,17 @@ class OffPolicyLearner(FunctionalLearner):
         self.function = policy_of(actor).function
         spec = env.action_spec[(0,) * env.batch_dims] if env.batch_dims else env.action_spec
         d = int(env.observation_spec["observation"].shape[-1])
-        self.loss: LossModule = self.make_loss(actor, spec, d)
-        self.loss.make_value_estimator(gamma=a.gamma)
-        self.target = KernelSoftUpdate(self.loss, tau=a.tau)
-        self.optimizers: dict[str, torch.optim.Optimizer] = {
-            "critic": torch.optim.Adam(self.loss.qvalue_network_params.parameters(), lr=a.lr),
-            **self.extra_optimizers(),
-        }
-        if groups := actor_groups(actor, a.lr, cfg.policy.parametric_lr):
-            self.optimizers["actor"] = torch.optim.Adam(groups)
+        self.loss: ActorCriticLoss = self.make_loss(actor, spec, d)
+        #: one Adam for every parameter but f's coefficients: the critics, the loss's own
+        #: (``extra_groups``), the actor's log-std and parametric part, a named group each
+        self.adam = torch.optim.Adam(
+            [
+                {"params": list(self.loss.qvalue.parameters()), "lr": a.lr, "name": "critic"},
+                *self.extra_groups(),
+                *actor_groups(actor, a.lr, cfg.policy.parametric_lr),
+            ],
+            fused=True,
+        )
         #: Adam on f's coefficients over the current landmarks (``actor_update=adam``)
         self.coefficients: nn.Parameter | None = None
         self.coefficient_optimizer: torch.optim.Optimizer | None = None
@@ -164,24 +181,23 @@ class OffPolicyLearner(FunctionalLearner):
         )
         self.env_steps, self.updates, self.refreshed_at, self.carry = 0, 0, -1, 0.0
 
-    def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> LossModule:
-        """The TorchRL loss of ``actor`` (action spec ``spec``, d-dimensional observations)."""
+    def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> ActorCriticLoss:
+        """The loss of ``actor`` (action spec ``spec``, d-dimensional observations)."""
         raise NotImplementedError
 
-    def extra_optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        """The loss's optimizers besides the critics' (SAC: the temperature's), by name."""
-        return {}
+    def extra_groups(self) -> list[dict[str, Any]]:
+        """The loss's Adam groups besides the critics' (SAC: the temperature's), named."""
+        return []
 
-    def qvalue(self, inputs: int, outputs: int, **keys: Any) -> ValueOperator:
-        """A Q-network of ``algorithm.hidden`` ReLU layers on the run's device: by default
-        Q(s, a) from ``observation`` and ``action`` (``inputs`` = d + the action dimension, one
-        output); ``keys`` (``in_keys``, ``out_keys``) as ``ValueOperator``'s otherwise."""
-        mlp = MLP(
-            in_features=inputs, out_features=outputs, num_cells=list(self.cfg.algorithm.hidden),
-            activation_class=nn.ReLU,
-        )  # fmt: skip
-        keys.setdefault("in_keys", ["observation", "action"])
-        return ValueOperator(mlp, **keys).to(self.cfg.device)
+    def moves_actor(self) -> bool:
+        """Whether the next gradient step moves the actor (and the targets): every one here."""
+        return True
+
+    def qvalue(self, inputs: int, outputs: int) -> QEnsemble:
+        """Twin Q-networks of ``algorithm.hidden`` ReLU layers on the run's device, from
+        ``inputs`` features (d, plus the action dimension for Q(s, a)) to ``outputs``."""
+        a = self.cfg.algorithm
+        return QEnsemble(2, inputs, outputs, list(a.hidden), device=self.cfg.device)
 
     @classmethod
     def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
@@ -254,10 +270,10 @@ class OffPolicyLearner(FunctionalLearner):
                     "optimizer": self.coefficient_optimizer.state_dict()}  # fmt: skip
         return {
             **super().state_dict(),
+            "format": STATE_FORMAT,
             "loss": self._loss_state(),
-            "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
+            "adam": self.adam.state_dict(),
             "coefficients": adam,
-            "target": self.target.state_dict(),
             "buffer": self.buffer.state_dict(),
             "counters": {
                 "env_steps": self.env_steps,
@@ -268,11 +284,22 @@ class OffPolicyLearner(FunctionalLearner):
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        if state.get("format") != STATE_FORMAT:
+            raise ValueError(
+                f"algorithm={self.cfg.algorithm.name}: this checkpoint's learner state is of "
+                f"format {state.get('format', 1)}, written with TorchRL's vmapped losses before "
+                f"the stacked critics (format {STATE_FORMAT}); resume it with the kernel_rl "
+                "version that wrote it, or start the run again"
+            )
         super().load_state_dict(state)
+        mine = self._loss_state()
+        if set(state["loss"]) != set(mine):
+            raise ValueError(
+                f"algorithm={self.cfg.algorithm.name}: the checkpoint's loss state has the keys "
+                f"{sorted(state['loss'])}, this run's loss {sorted(mine)}"
+            )
         self.loss.load_state_dict(state["loss"], strict=False)  # the actor's is the policy's
-        for name, opt in self.optimizers.items():
-            load_optimizer(opt, state["optimizers"][name])
-        self.target.load_state_dict(state["target"])
+        load_optimizer(self.adam, state["adam"])
         self.buffer.load_state_dict(state["buffer"], self.checkpoint_dir)
         counters = state["counters"]
         self.env_steps, self.updates = int(counters["env_steps"]), int(counters["updates"])
@@ -285,13 +312,12 @@ class OffPolicyLearner(FunctionalLearner):
             load_optimizer(self.coefficient_optimizer, state["coefficients"]["optimizer"])
 
     def _loss_state(self) -> dict[str, torch.Tensor]:
-        """The loss's own state: the critics, their targets and the temperature (the actor's
-        parameters are the policy's, saved with it; loaded into the loss they would stop
-        sharing its storage)."""
+        """The loss's own state: the critics, their targets, the temperature, a target actor
+        (the actor's own tensors are the policy's, saved with it)."""
         return {
             k: v.detach().clone()
             for k, v in self.loss.state_dict().items()
-            if not k.startswith("actor_network_params")
+            if not k.startswith("actor.")
         }
 
     # ---------------------------------------------------------------- landmarks
@@ -301,7 +327,7 @@ class OffPolicyLearner(FunctionalLearner):
             return
         self.coefficients = nn.Parameter(self.function.active_coefficients.detach().clone())
         self.coefficient_optimizer = torch.optim.Adam(
-            [self.coefficients], lr=self.cfg.algorithm.actor_lr
+            [self.coefficients], lr=self.cfg.algorithm.actor_lr, fused=True
         )
 
     @torch.no_grad()
@@ -328,7 +354,7 @@ class OffPolicyLearner(FunctionalLearner):
         f.assign_(landmarks, coefficients.to(landmarks.device))
         self.refreshed_at = self.env_steps
         self._new_coefficient_optimizer()
-        self.target.copy_buffers_()  # a target actor's normaliser as the actor's (fitted by now)
+        self.loss.copy_buffers_()  # a target actor's normaliser as the actor's (fitted by now)
         return {"train/landmarks": float(landmarks.shape[0]), "train/refresh_residual": residual}
 
     # ----------------------------------------------------------------- update
@@ -338,7 +364,8 @@ class OffPolicyLearner(FunctionalLearner):
         # in the networks' float32 (a MuJoCo env observes in float64)
         rows = flat.select(*TRANSITION).apply(lambda x: x.float() if x.is_floating_point() else x)
         assert rows is not None
-        self.buffer.extend(rows.to(self.cfg.device))
+        with record_function("step/extend"):
+            self.buffer.extend(rows.to(self.cfg.device))
         self.env_steps += flat.numel()
         done = batch["next", "done"].reshape(batch.shape)
         reward = batch["next", "reward"].reshape(batch.shape)
@@ -352,15 +379,18 @@ class OffPolicyLearner(FunctionalLearner):
         if self.env_steps < max(a.learning_starts, a.batch_size):
             return metrics
         if self.refreshed_at < 0 or self.env_steps - self.refreshed_at >= a.refresh_every:
-            metrics.update(self.refresh())
+            with record_function("step/refresh"):
+                metrics.update(self.refresh())
         steps = self.carry + a.utd * min(flat.numel(), self.env_steps - a.learning_starts)
         n, self.carry = int(steps), steps - int(steps)
-        sums: dict[str, list[float]] = {}
+        sums: dict[str, Tensor] = {}  # read once, after the steps
+        counts: dict[str, int] = {}
         for _ in range(n):
             for key, value in self.gradient_step().items():
-                sums.setdefault(key, []).append(value)
+                sums[key] = sums[key] + value if key in sums else value
+                counts[key] = counts.get(key, 0) + 1
             self.updates += 1
-        metrics.update({f"train/{k}": sum(v) / len(v) for k, v in sums.items()})
+        metrics.update({f"train/{k}": float(v) / counts[k] for k, v in sums.items()})
         metrics["train/updates"] = self.updates
         self.check_optimizers()
         return metrics
@@ -369,48 +399,44 @@ class OffPolicyLearner(FunctionalLearner):
         """``NonFiniteState`` naming the parameter group whose optimizer state is not finite (a
         temperature driven by a huge target entropy, a diverged critic): the run stops with its
         last checkpoint kept, which a resume could not load with it."""
-        optimizers = {**self.optimizers, "coefficients": self.coefficient_optimizer}
-        for name, opt in optimizers.items():
-            if opt is not None and (found := nonfinite(opt.state_dict()["state"])) is not None:
-                raise NonFiniteState(
-                    f"algorithm={self.cfg.algorithm.name}: the optimizer state of the '{name}' "
-                    f"parameters ({found[0]}) is not finite after {self.updates} gradient steps"
-                )
+        groups: list[tuple[str, list, torch.optim.Optimizer]] = [
+            (g["name"], g["params"], self.adam) for g in self.adam.param_groups
+        ]
+        if self.coefficient_optimizer is not None:
+            groups.append(("coefficients", [self.coefficients], self.coefficient_optimizer))
+        for name, params, opt in groups:
+            for p in params:
+                if (found := nonfinite(dict(opt.state.get(p, {})))) is not None:
+                    raise NonFiniteState(
+                        f"algorithm={self.cfg.algorithm.name}: the optimizer state of the '{name}' "
+                        f"parameters ({found[0]}) is not finite after {self.updates} gradient steps"
+                    )
 
-    def gradient_step(self) -> dict[str, float]:
-        """One gradient step on a batch drawn from the buffer; returns its figures (each
-        averaged over the steps of an update that report it)."""
-        raise NotImplementedError
-
-    def backpropagate(
-        self, losses: Callable[[], Mapping[str, torch.Tensor]], keys: tuple[str, ...]
-    ) -> tuple[Mapping[str, torch.Tensor], FunctionCapture]:
-        """Zero every optimizer's gradients, backpropagate the sum of ``losses()``'s ``keys``
-        (in that order) inside a ``FunctionCapture`` of f and step every optimizer (a parameter
-        the losses do not reach has no gradient and stays); returns ``losses()``'s output and
-        the capture (whose ``gradient()`` is the actor objective's functional gradient when
-        the losses evaluated the actor with grad)."""
-        for opt in self.optimizers.values():
-            opt.zero_grad()
-        with FunctionCapture(self.function) as capture:
-            out = losses()
-            total = out[keys[0]]
-            for key in keys[1:]:
-                total = total + out[key]
+    def gradient_step(self) -> dict[str, Tensor]:
+        """One gradient step on a batch drawn from the buffer, as TorchRL's sota SAC's
+        ``update()``: the losses inside a capture of f, one backward of their sum, Adam; on a
+        step that moves the actor (``moves_actor``), f along the captured functional gradient
+        (kept for the run's gradient plot) and the targets' soft update. Returns ``figures``
+        (tensors: read once per iteration), with the functional step's where it has them."""
+        with record_function("step/sample"):
+            sample = self.buffer.sample()
+        moves = self.moves_actor()
+        with record_function("step/losses"), FunctionCapture(self.function) as capture:
+            out = self.loss(sample, actor=moves)
+        with record_function("step/backward"):
+            total = sum(out[k] for k in self.loss.objectives if k in out.keys())
+            self.adam.zero_grad(set_to_none=True)
             total.backward()
-        for opt in self.optimizers.values():
-            opt.step()
-        return out, capture
-
-    def follow(self, capture: FunctionCapture) -> dict[str, float]:
-        """The actor's half of a step that evaluated the actor objective: f along the captured
-        functional gradient (kept for the run's gradient plot), then the targets' soft update;
-        returns the actor step's figures."""
-        gradient = capture.gradient()
-        self.last_gradient = gradient
-        stats = self.actor_step(gradient)
-        self.target.step()
-        return stats
+        with record_function("step/adam"):
+            self.adam.step()
+        figures: dict[str, Any] = {k: out[k].detach() for k in self.figures if k in out.keys()}
+        if moves:
+            with record_function("step/actor"):
+                self.last_gradient = gradient = capture.gradient()
+                figures.update(self.actor_step(gradient))
+            with record_function("step/targets"):
+                self.loss.update_targets(self.cfg.algorithm.tau)
+        return figures
 
     def actor_step(self, gradient: FunctionalGradient) -> dict[str, float]:
         """Move f's coefficients on the landmarks along ``gradient`` (of -L)."""

@@ -1,10 +1,11 @@
 """``algorithm=sac``: SAC with a kernel actor, an off-policy functional actor-critic.
 
-The replay buffer, the landmarks and the actor's step are ``OffPolicyLearner``'s
-(``kernel_rl.run.learners.offpolicy``). The loss is TorchRL's own ``SACLoss`` (twin MLP
-Q-networks with target copies, the automatic entropy temperature); for discrete actions its
-``DiscreteSACLoss`` (Q(s, .) of every action, the policy's softmax or sigmoid logits as f, the
-expectations over actions exact). At the replay states s_i, SAC's actor objective
+The replay buffer, the landmarks and the gradient step are ``OffPolicyLearner``'s
+(``kernel_rl.run.learners.offpolicy``). The loss is ``KernelSACLoss``
+(``kernel_rl.objectives.sac``: the maths of TorchRL's ``SACLoss``, twin Q-networks stacked with
+target copies, the automatic entropy temperature; for discrete actions ``DiscreteSACLoss``'s:
+Q(s, .) of every action, the policy's softmax or sigmoid logits as f, the expectations over
+actions exact). At the replay states s_i, SAC's actor objective
 
     L(f) = mean_i [alpha log pi(a_i | s_i) - min_j Q_j(s_i, a_i)],   a_i = tanh-squashed f(s_i) + noise
 
@@ -18,13 +19,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import torch
 from omegaconf import DictConfig
 from torchrl.data import TensorSpec
 from torchrl.modules import ProbabilisticActor
-from torchrl.objectives import DiscreteSACLoss, LossModule, SACLoss
 
 from kernel_rl.envs import EnvShape
+from kernel_rl.objectives.sac import KernelSACLoss
 from kernel_rl.policy import ActionSpace
 from kernel_rl.run.learners.offpolicy import OffPolicyConfig, OffPolicyLearner
 
@@ -52,23 +52,22 @@ class SACLearner(OffPolicyLearner):
     name = "sac"
     Config = SACConfig
     ranges = {**OffPolicyLearner.ranges, "alpha_init": (0, 1e6, False, True)}
-    gradient_producer = "FunctionCapture around SACLoss"
+    gradient_producer = "FunctionCapture around KernelSACLoss"
+    figures = ("loss_actor", "loss_qvalue", "alpha", "entropy")
 
-    def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> LossModule:
+    def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> KernelSACLoss:
         a = self.cfg.algorithm
         entropy = a.target_entropy if a.target_entropy == "auto" else float(a.target_entropy)
-        common = dict(num_qvalue_nets=2, loss_function="l2", alpha_init=a.alpha_init,
-                      target_entropy=entropy)  # fmt: skip
+        common = dict(gamma=a.gamma, alpha_init=a.alpha_init, target_entropy=entropy)
         space = ActionSpace.from_spec(spec)
         if space.discrete:  # Q(s, .) of every action, the exact expectation
             n = int(space.n)
-            qvalue = self.qvalue(d, n, in_keys=["observation"], out_keys=["action_value"])
-            return DiscreteSACLoss(actor, qvalue, action_space=spec, num_actions=n, **common)
-        qvalue = self.qvalue(d + int(spec.shape[-1]), 1)
-        return SACLoss(actor, qvalue, action_spec=spec, **common)
+            return KernelSACLoss(actor, self.qvalue(d, n), num_actions=n, **common)
+        dim = int(spec.shape[-1])
+        return KernelSACLoss(actor, self.qvalue(d + dim, 1), action_dim=dim, **common)
 
-    def extra_optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        return {"alpha": torch.optim.Adam([self.loss.log_alpha], lr=self.cfg.algorithm.lr)}
+    def extra_groups(self) -> list[dict[str, Any]]:
+        return [{"params": [self.loss.log_alpha], "lr": self.cfg.algorithm.lr, "name": "alpha"}]
 
     @classmethod
     def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
@@ -90,14 +89,3 @@ class SACLearner(OffPolicyLearner):
                 f"{kind} actions: SAC's actor is the Gaussian head for Box actions, the softmax "
                 "or sigmoid head's logits for discrete ones (policy.head=auto picks it)"
             )
-
-    def gradient_step(self) -> dict[str, float]:
-        """One SAC step: the critics, the temperature and the log-std by their Adam, f by the
-        actor update along the captured functional gradient, then the targets' soft update."""
-        sample = self.buffer.sample()
-        out, capture = self.backpropagate(
-            lambda: self.loss(sample), ("loss_actor", "loss_qvalue", "loss_alpha")
-        )
-        stats = self.follow(capture)
-        figures = ("loss_actor", "loss_qvalue", "alpha", "entropy")
-        return {**{k: float(out[k].detach()) for k in figures}, **stats}

@@ -1,10 +1,11 @@
 """``algorithm=td3``: TD3 with a kernel actor, a deterministic off-policy functional actor-critic.
 
-The replay buffer, the landmarks and the actor's step are ``OffPolicyLearner``'s
-(``kernel_rl.run.learners.offpolicy``). The loss is TorchRL's own ``TD3Loss``: twin MLP
-Q-networks fitted to r + gamma min_j Q'_j(s', clip(mu'(s') + clip(eps, +-noise_clip), box)),
-eps ~ N(0, policy_noise^2) (the target actor mu' and the target critics Q'_j follow by
-``KernelSoftUpdate``), and the actor objective at the replay states s_i
+The replay buffer, the landmarks and the gradient step are ``OffPolicyLearner``'s
+(``kernel_rl.run.learners.offpolicy``). The loss is ``KernelTD3Loss``
+(``kernel_rl.objectives.td3``: the maths of TorchRL's ``TD3Loss`` on stacked twin Q-networks):
+the critics fitted to r + gamma min_j Q'_j(s', clip(mu'(s') + clip(eps, +-noise_clip), box)),
+eps ~ N(0, policy_noise^2) (the target actor mu' and the target critics Q'_j follow softly),
+and the actor objective at the replay states s_i
 
     L(f) = -mean_i Q_1(s_i, mu_f(s_i)),   mu_f(s) = the Gaussian head's mode, tanh-squashed f(s)
 
@@ -24,11 +25,10 @@ import torch
 from omegaconf import DictConfig
 from torchrl.data import TensorSpec
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor
-from torchrl.objectives import LossModule, TD3Loss
 
 from kernel_rl.envs import EnvShape
+from kernel_rl.objectives.td3 import KernelTD3Loss
 from kernel_rl.policy import policy_of
 from kernel_rl.run.learners.offpolicy import OffPolicyConfig, OffPolicyLearner
 
@@ -63,7 +63,7 @@ class TD3Learner(OffPolicyLearner):
         "policy_delay": (0, 1e6, False, True),
         "exploration_noise": (0, 1e3, False, True),
     }
-    gradient_producer = "FunctionCapture around TD3Loss"
+    gradient_producer = "FunctionCapture around KernelTD3Loss"
 
     def __init__(self, cfg: DictConfig, actor: ProbabilisticActor, env: EnvBase, run_dir: Path):
         log_std = policy_of(actor).log_std
@@ -73,11 +73,18 @@ class TD3Learner(OffPolicyLearner):
         log_std.requires_grad_(False)  # TD3 explores at a fixed noise
         super().__init__(cfg, actor, env, run_dir)
 
-    def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> LossModule:
+    def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> KernelTD3Loss:
         a = self.cfg.algorithm
-        qvalue = self.qvalue(d + int(spec.shape[-1]), 1)
-        return TD3Loss(actor, qvalue, action_spec=spec, num_qvalue_nets=2, loss_function="l2",
-                       policy_noise=a.policy_noise, noise_clip=a.noise_clip)  # fmt: skip
+        box = spec.space
+        return KernelTD3Loss(
+            actor, self.qvalue(d + int(spec.shape[-1]), 1), gamma=a.gamma,
+            low=torch.as_tensor(box.low), high=torch.as_tensor(box.high),
+            policy_noise=a.policy_noise, noise_clip=a.noise_clip,
+        )  # fmt: skip
+
+    def moves_actor(self) -> bool:
+        """Every ``policy_delay``-th gradient step (the critics step at every one)."""
+        return (self.updates + 1) % self.cfg.algorithm.policy_delay == 0
 
     @classmethod
     def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
@@ -85,7 +92,7 @@ class TD3Learner(OffPolicyLearner):
         if shape.discrete:
             raise ValueError(
                 f"algorithm=td3 on env.name={cfg.env.name}'s discrete actions: TD3's actor is "
-                "deterministic on a Box; use algorithm=sac (DiscreteSACLoss) for discrete ones"
+                "deterministic on a Box; use algorithm=sac (its discrete loss) for discrete ones"
             )
         if cfg.policy.head not in ("auto", "gaussian"):
             raise ValueError(
@@ -103,22 +110,3 @@ class TD3Learner(OffPolicyLearner):
                 "at the fixed algorithm.exploration_noise (its log is the head's log-std); set "
                 "that instead"
             )
-
-    def gradient_step(self) -> dict[str, float]:
-        """One TD3 step: the critics by their Adam; every ``policy_delay``-th step also f along
-        the captured functional gradient of the actor objective (and any parametric part by
-        its Adam), then the targets' soft update. The actor acts by its mode throughout."""
-        sample = self.buffer.sample()
-        delayed = (self.updates + 1) % self.cfg.algorithm.policy_delay == 0
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            if not delayed:
-                out, _ = self.backpropagate(
-                    lambda: {"loss_qvalue": self.loss.value_loss(sample)[0]}, ("loss_qvalue",)
-                )
-                return {"loss_qvalue": float(out["loss_qvalue"].detach())}
-            out, capture = self.backpropagate(
-                lambda: self.loss(sample), ("loss_actor", "loss_qvalue")
-            )
-        stats = self.follow(capture)
-        figures = ("loss_actor", "loss_qvalue")
-        return {**{k: float(out[k].detach()) for k in figures}, **stats}
