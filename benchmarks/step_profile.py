@@ -4,7 +4,7 @@ own matrix products.
     python -m benchmarks.step_profile [--tasks Pendulum-v1,InvertedDoublePendulum-v5]
         [--steps 3000] [--rounds 2] [--out reports/step_profile]
 
-Per task, in one process with one torch thread, ``--rounds`` rounds alternating (so that a drift
+Per task, in one process with one torch thread (``--threads``), ``--rounds`` rounds alternating (so that a drift
 of the host's speed falls on every learner alike):
 
 - ``kernel_rl_sac``: ``python train.py env=<group> algorithm=sac env.batch_size=1`` (the suite's
@@ -18,7 +18,7 @@ of the host's speed falls on every learner alike):
 Each run trains ``--steps`` env steps; its wall per env step is the slope of the wall clock
 against env steps after the first ``SKIP`` (start-up, the first landmark draw), evaluation
 excluded. One more kernel_rl SAC run under ``torch.profiler`` splits its step into the learner's
-profiler ranges (``step/*``: collection, replay sampling, the losses' forward with the capture, the
+profiler ranges over one iteration (``step/*``: collection, replay sampling, the losses' forward with the capture, the
 backward, Adam, the actor's step, the targets, the replay's extension and the landmark refresh;
 their self times, scaled to the unprofiled wall). Beside them, the **roofline**: the step's
 matrix products (the critics' forward and backward, the kernel rows of f) timed as bare
@@ -57,6 +57,10 @@ def slope(marks: list[tuple[int, float]]) -> float:
     return (t1 - t0) / (s1 - s0)
 
 
+#: torch threads of every run (``--threads``)
+THREADS = {"n": 1}
+
+
 def kernel_overrides(task: str, algorithm: str, steps: int, run_dir: Path) -> list[str]:
     from kernel_rl.run.cli import compose_config
 
@@ -67,19 +71,22 @@ def kernel_overrides(task: str, algorithm: str, steps: int, run_dir: Path) -> li
     return [f"env={group}", f"algorithm={algorithm.split('@')[0]}", "env.batch_size=1",
             f"algorithm.iterations={iterations}", f"eval.every={iterations + 1}",
             "eval.episodes=1", f"checkpoint_every={iterations + 1}", "plots=false",
-            "logger.progress=false", "threads=1", f"run_dir={run_dir}", *hidden]  # fmt: skip
+            "logger.progress=false", f"threads={THREADS['n']}", f"run_dir={run_dir}", *hidden]  # fmt: skip
 
 
-def time_kernel_rl(task: str, algorithm: str, steps: int) -> float:
-    """Seconds per env step of a kernel_rl run (see the module docstring)."""
+def time_kernel_rl(
+    task: str, algorithm: str, steps: int, hook: Callable[[], None] = lambda: None
+) -> float:
+    """Seconds per env step of a kernel_rl run (see the module docstring); ``hook()`` after
+    each iteration."""
     from kernel_rl.run.cli import compose_config
     from kernel_rl.run.loop import run
 
     marks: list[tuple[int, float]] = []
     with tempfile.TemporaryDirectory() as tmp:
         cfg = compose_config(kernel_overrides(task, algorithm, steps, Path(tmp) / "run"))
-        run(cfg, on_iteration=lambda actor, state: marks.append(
-            (state.env_steps, time.perf_counter())))  # fmt: skip
+        run(cfg, on_iteration=lambda actor, state: (
+            marks.append((state.env_steps, time.perf_counter())), hook()))  # fmt: skip
     return slope(marks)
 
 
@@ -109,12 +116,13 @@ def time_sb3_sac(task: str, steps: int) -> float:
 
 
 def phase_split(task: str, steps: int) -> dict[str, float]:
-    """The kernel_rl SAC step's profiler ranges: each phase's share of their sum (self times,
-    nested ranges counted once)."""
-    from torch.profiler import ProfilerActivity, profile
+    """The kernel_rl SAC step's profiler ranges over its third iteration (a profile of the whole
+    run grows by gigabytes): each phase's share of their sum."""
+    from torch.profiler import ProfilerActivity, profile, schedule
 
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
-        time_kernel_rl(task, "sac", steps)
+    window = schedule(wait=1, warmup=1, active=1, repeat=1)
+    with profile(activities=[ProfilerActivity.CPU], schedule=window) as prof:
+        time_kernel_rl(task, "sac", steps, hook=prof.step)
     totals = {p: 0.0 for p in PHASES}
     for event in prof.key_averages():
         name = event.key.removeprefix("step/")
@@ -185,9 +193,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--learners", default=",".join(LEARNERS))
     parser.add_argument("--no-phases", action="store_true", help="skip the profiled run")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of every run")
     parser.add_argument("--out", default=str(ROOT / "reports" / "step_profile"))
     args = parser.parse_args(argv)
-    torch.set_num_threads(1)
+    THREADS["n"] = args.threads
+    torch.set_num_threads(args.threads)
     runners: dict[str, Callable[[str], float]] = {
         "kernel_rl_sac": lambda t: time_kernel_rl(t, "sac", args.steps),
         "sb3_sac": lambda t: time_sb3_sac(t, args.steps),
@@ -224,7 +234,8 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps({task: results[task]}, indent=1), flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    meta = {**provenance(), "steps": args.steps, "rounds": args.rounds, "skip": SKIP}
+    meta = {**provenance(), "steps": args.steps, "rounds": args.rounds, "skip": SKIP,
+            "threads": args.threads, "date": time.strftime("%Y-%m-%d")}  # fmt: skip
     (out / "step_profile.json").write_text(json.dumps({"meta": meta, "tasks": results}, indent=1))
     (out / "step_profile.md").write_text(report(results, meta))
     print(f"wrote {out / 'step_profile.md'}")
@@ -233,8 +244,8 @@ def main(argv: list[str] | None = None) -> None:
 def report(results: dict[str, dict], meta: dict) -> str:
     lines = [
         "# One off-policy env step: kernel_rl against SB3's SAC and the step's GEMMs", "",
-        f"`python -m benchmarks.step_profile --steps {meta['steps']} --rounds {meta['rounds']}`"
-        f" ({meta.get('date', '')}, code {meta.get('commit', '')}, one torch thread; medians of "
+        f"`{meta['command']}` ({meta['date']}, code {meta['commit']}, "
+        f"{meta['threads']} torch thread(s); medians of "
         "the rounds, each run's slope after its first "
         f"{meta['skip']} env steps).", "",
         "| task | kernel_rl SAC ms | SB3 SAC ms | ratio | roofline ms | over roofline | "

@@ -1030,6 +1030,17 @@ def test_the_python_defaults_are_the_command_lines():
     assert python == composed
 
 
+@pytest.mark.parametrize("name", LEARNERS.names())
+def test_every_learner_s_dataclass_is_its_yaml_key_by_key(name):
+    """``algorithm=<name>`` composed (its YAML and the groups it picks) holds the values of its
+    dataclass, every key and every nested strategy argument (a run built from the dataclass in
+    Python is the command line's)."""
+    composed = compose_config([f"algorithm={name}"])
+    yaml = OmegaConf.to_container(composed.algorithm, resolve=True)
+    python = OmegaConf.to_container(OmegaConf.structured(LEARNERS.get(name).Config()))
+    assert yaml == python
+
+
 def test_online_traces_carry_long_episodes_over_updates(tmp_path, train_cfg):
     """Algorithm 1 keeps the kernels of each episode in progress across updates: with Mountain
     Car's 400-step episodes and a step every 10, they outgrow one batch's steps (the traces

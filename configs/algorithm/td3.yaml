@@ -15,6 +15,7 @@ iterations: 100        # collected batches of env.batch_size x env.max_steps ste
 gamma: 0.99
 basis: landmarks       # k-means++ seeding of the replay states, redrawn every refresh_every steps
 basis_size: 256
+regularization: 0.0    # (actor_update=functional) lambda of the norm penalty (eq. 2)
 buffer_size: 1000000
 memmap: false          # true: the buffer on disk under the run directory (LazyMemmapStorage)
 learning_starts: 100   # env steps before the first gradient step

@@ -78,19 +78,11 @@ class LearnerConfig:
     gamma: float = 0.98
 
 
-def step_schema() -> dict[str, Any]:
-    """``algorithm.step``: a ``StepRule`` by ``_target_`` (``configs/algorithm/step/kl.yaml``)."""
-    return {"_target_": "kernel_rl.optim.KLStep", "max_kl": 0.2, "at_basis": False}
-
-
-def direction_schema() -> dict[str, Any]:
-    """``algorithm.direction``: a ``Direction`` by ``_target_``
-    (``configs/algorithm/direction/natural.yaml``)."""
-    return {
-        "_target_": "kernel_rl.optim.NaturalDirection",
-        "fisher_regularization": 1e-3,
-        "fisher_samples": None,
-    }
+def strategy(name: str, **arguments: Any) -> Any:
+    """A field whose default is the strategy node ``{"_target_": "kernel_rl.optim.<name>",
+    **arguments}``, as its YAML under ``configs/algorithm/direction`` or ``step`` writes it (a
+    ``Direction`` or a ``StepRule``, built by ``_target_``)."""
+    return field(default_factory=lambda: {"_target_": f"kernel_rl.optim.{name}", **arguments})
 
 
 @dataclass
@@ -102,8 +94,8 @@ class FunctionalConfig(LearnerConfig):
     landmarks: k-means++ seeding of the visited points | grid | auto: grid for d <= 3),
     ``basis_size`` and ``regularization`` (lambda of the norm penalty, eq. 2)."""
 
-    direction: Any = field(default_factory=direction_schema)
-    step: Any = field(default_factory=step_schema)
+    direction: Any = strategy("NaturalDirection", fisher_regularization=1e-3, fisher_samples=None)
+    step: Any = strategy("KLStep", max_kl=0.2, at_basis=False)
     basis: str = "auto"
     basis_size: int = 625
     regularization: float = 0.0

@@ -60,7 +60,12 @@ from kernel_rl.policy import policy_of
 from kernel_rl.rkhs.compression import project
 from kernel_rl.rkhs.design import Design
 from kernel_rl.run.checkpoint import NonFiniteState
-from kernel_rl.run.learners.base import FunctionalConfig, FunctionalLearner, load_optimizer
+from kernel_rl.run.learners.base import (
+    FunctionalConfig,
+    FunctionalLearner,
+    load_optimizer,
+    strategy,
+)
 from kernel_rl.run.nodes import choices, nonfinite
 from kernel_rl.run.replay import ReplayStore
 
@@ -76,14 +81,6 @@ LANDMARK_POOL = 20_000
 #: the learner state's format: 2 since the stacked critics and the one Adam (a checkpoint of
 #: TorchRL's vmapped losses, format 1, is refused on resume, not half loaded)
 STATE_FORMAT = 2
-
-
-def _vanilla() -> dict[str, Any]:
-    return {"_target_": "kernel_rl.optim.VanillaDirection", "eps": 1e-6}
-
-
-def _kl() -> dict[str, Any]:
-    return {"_target_": "kernel_rl.optim.KLStep", "max_kl": 0.01, "line_search_steps": 0}
 
 
 def actor_groups(actor: ProbabilisticActor, lr: float, parametric_lr: float) -> list[dict]:
@@ -113,8 +110,8 @@ class OffPolicyConfig(FunctionalConfig):
 
     iterations: int = 100
     gamma: float = 0.99
-    direction: Any = field(default_factory=_vanilla)
-    step: Any = field(default_factory=_kl)
+    direction: Any = strategy("VanillaDirection", eps=1e-8)
+    step: Any = strategy("KLStep", max_kl=0.01, at_basis=False, line_search_steps=0)
     basis: str = "landmarks"
     basis_size: int = 256
     buffer_size: int = 1_000_000

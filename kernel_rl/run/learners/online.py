@@ -4,7 +4,7 @@ step of f along the estimate; episodes carry over from batch to batch."""
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -14,17 +14,9 @@ from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor
 
 from kernel_rl.objectives import OnlineGPOMDP
-from kernel_rl.run.learners.base import FunctionalConfig, FunctionalLearner
+from kernel_rl.run.learners.base import FunctionalConfig, FunctionalLearner, strategy
 
 __all__ = ["OnlineConfig", "OnlineLearner"]
-
-
-def _vanilla() -> dict[str, Any]:
-    return {"_target_": "kernel_rl.optim.VanillaDirection", "eps": 1e-8}
-
-
-def _norm() -> dict[str, Any]:
-    return {"_target_": "kernel_rl.optim.NormStep", "delta": 1.0}
 
 
 @dataclass
@@ -36,8 +28,8 @@ class OnlineConfig(FunctionalConfig):
     name: str = "online"
     iterations: int = 30
     gamma: float = 0.99
-    direction: Any = field(default_factory=_vanilla)
-    step: Any = field(default_factory=_norm)
+    direction: Any = strategy("VanillaDirection", eps=1e-8)
+    step: Any = strategy("NormStep", delta=1.0)
     basis: str = "samples"
     basis_size: int = 500
     trace_decay: float = 0.98
