@@ -3,6 +3,8 @@
 env:
   batch_size: 4
   max_steps: 60
+algorithm:
+  iterations: 3   # of 240 env steps: seconds for every learner (an off-policy one: 720 gradient steps)
 eval:
   episodes: 2
 logger:
