@@ -215,6 +215,11 @@ def test_cells_read_each_budget_off_the_curve_and_give_verdicts(tmp_path):
     assert table[20_000]["kernel_rl"]["verdict"] == "ahead"  # vs SAC's 60-64
     assert table[50_000]["kernel_rl"]["verdict"] == "behind"  # 10 vs SAC's 70
     assert "sac" not in table[150_000] and table[150_000]["kernel_rl"]["verdict"] == "behind"
+    # a peer measured on fewer than MIN_PEER_SEEDS seeds (runs in progress) judges nothing
+    dqn = [[0, [0.0]], [20_000, [500.0]]]
+    partial = {**runs, "dqn0": _record("Pendulum-v1", "dqn", 0, dqn, 50_000)}
+    row = suite.cells(partial, ["Pendulum-v1"])["Pendulum-v1"][20_000]
+    assert row["dqn"]["n"] == 1 and row["kernel_rl"]["verdict"] == "ahead"
     invocation = {"date": "d", "host": "h", "command": "c", "wall_s": 60.0, "jobs": 2, "runs": 15}
     meta = {"seeds": list(range(5)), "invocations": [invocation]}
     suite.report(runs, meta, tmp_path)
