@@ -90,6 +90,20 @@ def test_sac_trains_a_state_dependent_log_std_and_a_linear_part(tmp_path, train_
     assert scale.std() > 0
 
 
+def test_actor_update_none_holds_f_at_zero_and_trains_the_linear_part_alone(tmp_path, train_cfg):
+    """The linear-only ablation: f stays zero on its landmarks, the linear map beside it moves;
+    without a parametric part the option is refused naming the keys."""
+    run(train_cfg(*SMALL, "algorithm.iterations=3", "algorithm.actor_update=none",
+                  "policy.parametric_hidden=[]"))  # fmt: skip
+    policy = policy_of(load_policy(tmp_path))
+    assert policy.function.num_kernels == 16
+    assert policy.function.active_coefficients.abs().sum() == 0
+    (layer,) = policy.parametric
+    assert layer.weight.abs().sum() > 0
+    with pytest.raises(ValueError, match=r"actor_update=none holds f.*parametric_hidden"):
+        validate(compose_config([*SMALL, "algorithm.actor_update=none"]))
+
+
 @pytest.mark.parametrize("algorithm", ["sac", "td3"])
 def test_a_parametric_part_steps_at_policy_parametric_lr(tmp_path, algorithm):
     """The linear part beside f gets ``policy.parametric_lr``, SAC's log-std ``algorithm.lr``."""

@@ -26,7 +26,7 @@ lr: 3.0e-4             # the critics', the temperature's and the log-std's Adam
 hidden: [256, 256]
 alpha_init: 1.0
 target_entropy: auto   # auto: minus the action dimension
-actor_update: adam     # adam (on f's coefficients) | functional (algorithm.direction and .step)
+actor_update: adam     # adam (on f's coefficients) | functional (algorithm.direction and .step) | none (f held at 0)
 actor_lr: 3.0e-3
 refresh_every: 5000    # env steps between landmark draws (f projected onto the new ones)
 env_copies: 1          # env.batch_size where the env group leaves it to the learner (one, as SB3's)

@@ -28,7 +28,7 @@ policy_noise: 0.2      # target policy smoothing: N(0, 0.2^2) added to the targe
 noise_clip: 0.5        # ... clipped to +-0.5 (the action's units)
 policy_delay: 2        # critic steps per actor (and target) step
 exploration_noise: 0.1 # pre-tanh std of the collector's Gaussian around the actor's mode
-actor_update: adam     # adam (on f's coefficients) | functional (algorithm.direction and .step)
+actor_update: adam     # adam (on f's coefficients) | functional (algorithm.direction and .step) | none (f held at 0)
 actor_lr: 3.0e-3
 refresh_every: 5000    # env steps between landmark draws (f projected onto the new ones)
 env_copies: 1          # env.batch_size where the env group leaves it to the learner (one, as SB3's)

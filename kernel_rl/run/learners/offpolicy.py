@@ -19,6 +19,8 @@ step moves f's coefficients on them:
 
 - ``actor_update=adam``: Adam on the coefficients, whose gradient is the functional gradient's
   Euclidean coordinates dL/da_b = sum_i dL/df(s_i) k(s_i, c_b) (a per-coefficient preconditioner);
+- ``actor_update=none``: f held at zero, so that the parametric part beside it (required) is the
+  whole actor (the linear-only ablation of ``policy=kernel_linear``);
 - ``actor_update=functional``: the ``FunctionalOptimizer``'s step (``algorithm.direction``,
   ``algorithm.step``: by default the gradient projected in H onto the landmarks, its length capped
   by the KL of the Gaussian mean in closed form), the basis Gram factored once per refresh.
@@ -103,7 +105,7 @@ class OffPolicyConfig(FunctionalConfig):
     disk under the run directory); ``learning_starts`` env steps before the first gradient
     step; ``batch_size`` transitions per step; ``utd`` gradient steps per env step; ``tau`` the
     target networks' soft-update rate; ``lr`` the critics' (and the policy's parameters') Adam
-    rate; ``hidden`` the Q-networks' widths; ``actor_update`` (adam | functional) and
+    rate; ``hidden`` the Q-networks' widths; ``actor_update`` (adam | functional | none) and
     ``actor_lr`` the kernel actor's step; ``refresh_every`` env steps between landmark draws
     (``basis_size`` landmarks); ``env_copies`` the env copies (``env.batch_size``) of an env
     group that leaves them to the learner (one, as SB3's SAC)."""
@@ -200,7 +202,13 @@ class OffPolicyLearner(FunctionalLearner):
     def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
         super().check(cfg, shape)
         a = cfg.algorithm
-        choices("algorithm.actor_update", a.actor_update, ("adam", "functional"))
+        choices("algorithm.actor_update", a.actor_update, ("adam", "functional", "none"))
+        if a.actor_update == "none" and cfg.policy.parametric_hidden is None:
+            raise ValueError(
+                "algorithm.actor_update=none holds f at zero: with no parametric part "
+                "(policy.parametric_hidden=null) only the log-std would learn; use "
+                "policy=kernel_linear (or set policy.parametric_hidden)"
+            )
         choices("algorithm.basis", a.basis, ("landmarks",))
         if a.batch_size > a.buffer_size:
             raise ValueError(
@@ -436,8 +444,11 @@ class OffPolicyLearner(FunctionalLearner):
         return figures
 
     def actor_step(self, gradient: FunctionalGradient) -> dict[str, float]:
-        """Move f's coefficients on the landmarks along ``gradient`` (of -L)."""
+        """Move f's coefficients on the landmarks along ``gradient`` (of -L); f stays with
+        ``actor_update=none``."""
         f = self.function
+        if self.cfg.algorithm.actor_update == "none":
+            return {}
         if self.coefficient_optimizer is None:  # the functional step, on the landmarks
             design = Design(f.kernel, gradient.centres.to(f.centres.dtype), f.active_centres)
             stats = self.optimizer.step(gradient, design)
