@@ -90,6 +90,23 @@ def test_sac_trains_a_state_dependent_log_std_and_a_linear_part(tmp_path, train_
     assert scale.std() > 0
 
 
+def test_a_learner_state_of_another_format_or_loss_is_refused_not_half_loaded(tmp_path):
+    """A checkpoint of TorchRL's vmapped losses (format 1: no ``format`` key) and one whose loss
+    holds other tensors are refused naming what differs; the learner's own state loads."""
+    cfg = validate(compose_config(["debug=tiny", *SMALL, f"run_dir={tmp_path}"]))
+    parts = build(cfg, tmp_path)
+    parts.collector.shutdown()
+    learner = parts.learner
+    state = learner.state_dict()
+    learner.load_state_dict(state)
+    old = {k: v for k, v in state.items() if k != "format"}
+    with pytest.raises(ValueError, match="format 1, written with TorchRL's vmapped losses"):
+        learner.load_state_dict(old)
+    other = {**state, "loss": {**state["loss"], "qvalue_network_params.module.0.weight": None}}
+    with pytest.raises(ValueError, match="loss state has the keys"):
+        learner.load_state_dict(other)
+
+
 def test_actor_update_none_holds_f_at_zero_and_trains_the_linear_part_alone(tmp_path, train_cfg):
     """The linear-only ablation: f stays zero on its landmarks, the linear map beside it moves;
     without a parametric part the option is refused naming the keys."""

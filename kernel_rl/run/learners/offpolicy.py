@@ -296,13 +296,13 @@ class OffPolicyLearner(FunctionalLearner):
                 f"the stacked critics (format {STATE_FORMAT}); resume it with the kernel_rl "
                 "version that wrote it, or start the run again"
             )
-        super().load_state_dict(state)
         mine = self._loss_state()
         if set(state["loss"]) != set(mine):
             raise ValueError(
                 f"algorithm={self.cfg.algorithm.name}: the checkpoint's loss state has the keys "
                 f"{sorted(state['loss'])}, this run's loss {sorted(mine)}"
             )
+        super().load_state_dict(state)
         self.loss.load_state_dict(state["loss"], strict=False)  # the actor's is the policy's
         load_optimizer(self.adam, state["adam"])
         self.buffer.load_state_dict(state["buffer"], self.checkpoint_dir)
