@@ -218,3 +218,13 @@ def test_a_critic_reads_the_action_where_the_loss_says():
     with pytest.raises(ValueError, match="gamma must lie in"):
         KernelSACLoss(kernel_actor(spec), QEnsemble(2, D + 1, 1, [4]).double(), gamma=1.5,
                       action_dim=1)  # fmt: skip
+
+
+def test_td3_s_action_bounds_take_the_critics_dtype():
+    """A float64 action box with float32 critics: the target action's clip stays float32 (a
+    promoted action would not enter the critics)."""
+    spec = Bounded(-1.0, 1.0, shape=(1,), dtype=F64)
+    loss = KernelTD3Loss(kernel_actor(spec), QEnsemble(2, D + 1, 1, [4]), gamma=0.9,
+                         low=spec.space.low, high=spec.space.high, policy_noise=0.2,
+                         noise_clip=0.5)  # fmt: skip
+    assert loss.low.dtype == loss.high.dtype == torch.float32

@@ -54,9 +54,9 @@ class KernelTD3Loss(ActorCriticLoss):
         super().__init__(actor, qvalue, gamma, state_action=True)
         self.target_actor = copy.deepcopy(actor)
         self.target_actor.requires_grad_(False)
-        device = next(qvalue.parameters()).device
-        self.register_buffer("low", low.detach().clone().to(device))
-        self.register_buffer("high", high.detach().clone().to(device))
+        weight = next(qvalue.parameters())  # the bounds in the critics' device and dtype
+        self.register_buffer("low", low.detach().to(weight).clone())
+        self.register_buffer("high", high.detach().to(weight).clone())
         self.policy_noise, self.noise_clip = float(policy_noise), float(noise_clip)
 
     def mode(self, actor: ProbabilisticActor, observation: torch.Tensor) -> torch.Tensor:
