@@ -95,9 +95,9 @@ class ActorCriticLoss(LossModule):
     Args:
         actor: the kernel actor (a TorchRL ``ProbabilisticActor`` reading ``observation``).
         qvalue: the critic ensemble: Q(s, a) of ``observation`` and ``action`` concatenated, one
-            output (``state_action=True``), or Q(s, .) of ``observation``, one output per action.
+            output, or Q(s, .) of ``observation``, one output per action (``q`` without an
+            action).
         gamma: the discount of the TD(0) target.
-        state_action: whether the critic reads the action.
 
     The loss reads the transition keys ``observation``, ``action``, ``("next", "observation")``,
     ``("next", "reward")`` and ``("next", "terminated")`` of a replay sample [B].
@@ -106,9 +106,7 @@ class ActorCriticLoss(LossModule):
     #: the losses the step backpropagates (their sum), in this order
     objectives: tuple[str, ...] = ("loss_actor", "loss_qvalue")
 
-    def __init__(
-        self, actor: ProbabilisticActor, qvalue: QEnsemble, gamma: float, state_action: bool
-    ):
+    def __init__(self, actor: ProbabilisticActor, qvalue: QEnsemble, gamma: float):
         super().__init__()
         if not 0.0 <= gamma <= 1.0 or math.isnan(gamma):
             raise ValueError(f"gamma must lie in [0, 1], got {gamma}")
@@ -116,7 +114,6 @@ class ActorCriticLoss(LossModule):
         self.qvalue = qvalue
         self.target_qvalue = qvalue.frozen_copy()
         self.gamma = gamma
-        self.state_action = state_action
 
     def q(self, observation: Tensor, action: Tensor | None = None, *, target: bool = False,
           detached: bool = False, networks: int | None = None) -> Tensor:  # fmt: skip

@@ -68,7 +68,7 @@ class KernelSACLoss(ActorCriticLoss):
     ):
         if (action_dim is None) == (num_actions is None):
             raise ValueError("give action_dim (Box actions) or num_actions (discrete), not both")
-        super().__init__(actor, qvalue, gamma, state_action=num_actions is None)
+        super().__init__(actor, qvalue, gamma)
         self.discrete = num_actions is not None
         if target_entropy == "auto":
             target_entropy = (

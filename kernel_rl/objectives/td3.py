@@ -51,7 +51,7 @@ class KernelTD3Loss(ActorCriticLoss):
         policy_noise: float,
         noise_clip: float,
     ):
-        super().__init__(actor, qvalue, gamma, state_action=True)
+        super().__init__(actor, qvalue, gamma)
         self.target_actor = copy.deepcopy(actor)
         self.target_actor.requires_grad_(False)
         weight = next(qvalue.parameters())  # the bounds in the critics' device and dtype
