@@ -1,6 +1,7 @@
 """Functional-gradient objectives: advantage estimators, batch REINFORCE, online GPOMDP,
-critics."""
+critics, and the off-policy actor-critic losses on stacked critics (SAC, TD3)."""
 
+from kernel_rl.objectives.actor_critic import ActorCriticLoss, QEnsemble
 from kernel_rl.objectives.advantage import (
     CriticAdvantage,
     MeanBaseline,
@@ -11,18 +12,24 @@ from kernel_rl.objectives.critic import Critic, KernelRidgeCritic, MLPCritic
 from kernel_rl.objectives.gpomdp import OnlineGPOMDP
 from kernel_rl.objectives.reinforce import IMPORTANCE, FunctionalReinforceLoss
 from kernel_rl.objectives.returns import Segments, discounted_returns
+from kernel_rl.objectives.sac import KernelSACLoss
 from kernel_rl.objectives.score import HeadGeometry, ScoreTerms, functional_gradient, score_terms
+from kernel_rl.objectives.td3 import KernelTD3Loss
 
 __all__ = [
+    "ActorCriticLoss",
     "Critic",
     "CriticAdvantage",
     "FunctionalReinforceLoss",
     "IMPORTANCE",
     "HeadGeometry",
+    "KernelSACLoss",
+    "KernelTD3Loss",
     "KernelRidgeCritic",
     "MLPCritic",
     "MeanBaseline",
     "OnlineGPOMDP",
+    "QEnsemble",
     "ReferenceBaseline",
     "Returns",
     "ScoreTerms",
