@@ -2,10 +2,11 @@
 own matrix products.
 
     python -m benchmarks.step_profile [--tasks Pendulum-v1,InvertedDoublePendulum-v5]
-        [--steps 3000] [--rounds 2] [--out reports/step_profile]
+        [--steps 3000] [--rounds 2] [--threads 1[,2]] [--out reports/step_profile]
 
-Per task, in one process with one torch thread (``--threads``), ``--rounds`` rounds alternating (so that a drift
-of the host's speed falls on every learner alike):
+Per task, in one process, ``--rounds`` rounds alternating every learner at every thread count
+of ``--threads`` (so that a drift of the host's speed falls on each alike; the first count,
+one torch thread by default, is the main table's, the others a table of their own):
 
 - ``kernel_rl_sac``: ``python train.py env=<group> algorithm=sac env.batch_size=1`` (the suite's
   row: its group's actor, one env copy, a gradient step per env step);
@@ -17,9 +18,9 @@ of the host's speed falls on every learner alike):
 
 Each run trains ``--steps`` env steps; its wall per env step is the slope of the wall clock
 against env steps after the first ``SKIP`` (start-up, the first landmark draw), evaluation
-excluded. One more kernel_rl SAC run under ``torch.profiler`` splits its step into the learner's
-profiler ranges over one iteration (``step/*``: collection, replay sampling, the losses' forward with the capture, the
-backward, Adam, the actor's step, the targets, the replay's extension and the landmark refresh;
+excluded. One more kernel_rl SAC run under ``torch.profiler`` splits its step into the
+learner's profiler ranges over one iteration (``step/*``: collection, replay sampling, the
+losses' forward with the capture, the backward, Adam, the actor's step, the targets, the replay's extension and the landmark refresh;
 their self times, scaled to the unprofiled wall). Beside them, the **roofline**: the step's
 matrix products (the critics' forward and backward, the kernel rows of f) timed as bare
 float32 GEMMs of the same shapes in the same process, the least a step can cost at this host's
@@ -57,11 +58,9 @@ def slope(marks: list[tuple[int, float]]) -> float:
     return (t1 - t0) / (s1 - s0)
 
 
-#: torch threads of every run (``--threads``)
-THREADS = {"n": 1}
-
-
-def kernel_overrides(task: str, algorithm: str, steps: int, run_dir: Path) -> list[str]:
+def kernel_overrides(
+    task: str, algorithm: str, steps: int, run_dir: Path, threads: int = 1
+) -> list[str]:
     from kernel_rl.run.cli import compose_config
 
     group = tasks()[task].env_group
@@ -71,28 +70,29 @@ def kernel_overrides(task: str, algorithm: str, steps: int, run_dir: Path) -> li
     return [f"env={group}", f"algorithm={algorithm.split('@')[0]}", "env.batch_size=1",
             f"algorithm.iterations={iterations}", f"eval.every={iterations + 1}",
             "eval.episodes=1", f"checkpoint_every={iterations + 1}", "plots=false",
-            "logger.progress=false", f"threads={THREADS['n']}", f"run_dir={run_dir}", *hidden]  # fmt: skip
+            "logger.progress=false", f"threads={threads}", f"run_dir={run_dir}",
+            *hidden]  # fmt: skip
 
 
 def time_kernel_rl(
-    task: str, algorithm: str, steps: int, hook: Callable[[], None] = lambda: None
+    task: str, algorithm: str, steps: int, threads: int = 1, hook: Callable[[], None] = lambda: None
 ) -> float:
-    """Seconds per env step of a kernel_rl run (see the module docstring); ``hook()`` after
-    each iteration."""
+    """Seconds per env step of a kernel_rl run on ``threads`` torch threads (see the module
+    docstring); ``hook()`` after each iteration."""
     from kernel_rl.run.cli import compose_config
     from kernel_rl.run.loop import run
 
     marks: list[tuple[int, float]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = compose_config(kernel_overrides(task, algorithm, steps, Path(tmp) / "run"))
+        cfg = compose_config(kernel_overrides(task, algorithm, steps, Path(tmp) / "run", threads))
         run(cfg, on_iteration=lambda actor, state: (
             marks.append((state.env_steps, time.perf_counter())), hook()))  # fmt: skip
     return slope(marks)
 
 
-def time_sb3_sac(task: str, steps: int) -> float:
-    """Seconds per env step of SB3's SAC (SB3's defaults, rl-zoo3's learning rate where the
-    task has an entry)."""
+def time_sb3_sac(task: str, steps: int, threads: int = 1) -> float:
+    """Seconds per env step of SB3's SAC on ``threads`` torch threads (SB3's defaults, rl-zoo3's
+    learning rate where the task has an entry)."""
     import gymnasium as gym
     import stable_baselines3 as sb3
     from stable_baselines3.common.callbacks import BaseCallback
@@ -110,6 +110,7 @@ def time_sb3_sac(task: str, steps: int) -> float:
                 marks.append((self.num_timesteps, time.perf_counter()))
             return True
 
+    torch.set_num_threads(threads)
     model = sb3.SAC("MlpPolicy", gym.make(t.gym_id), seed=0, device="cpu", verbose=0, **lr)
     model.learn(total_timesteps=steps, callback=Mark())
     return slope(marks)
@@ -123,6 +124,7 @@ def phase_split(task: str, steps: int) -> dict[str, float]:
     window = schedule(wait=1, warmup=1, active=1, repeat=1)
     with profile(activities=[ProfilerActivity.CPU], schedule=window) as prof:
         time_kernel_rl(task, "sac", steps, hook=prof.step)
+    torch.set_num_threads(1)
     totals = {p: 0.0 for p in PHASES}
     for event in prof.key_averages():
         name = event.key.removeprefix("step/")
@@ -193,37 +195,41 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--learners", default=",".join(LEARNERS))
     parser.add_argument("--no-phases", action="store_true", help="skip the profiled run")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads of every run")
+    parser.add_argument("--threads", default="1",
+                        help="comma-separated torch thread counts (the first: the main table)")  # fmt: skip
     parser.add_argument("--out", default=str(ROOT / "reports" / "step_profile"))
     args = parser.parse_args(argv)
-    THREADS["n"] = args.threads
-    torch.set_num_threads(args.threads)
-    runners: dict[str, Callable[[str], float]] = {
-        "kernel_rl_sac": lambda t: time_kernel_rl(t, "sac", args.steps),
-        "sb3_sac": lambda t: time_sb3_sac(t, args.steps),
-        "kernel_rl_td3": lambda t: time_kernel_rl(t, "td3", args.steps),
-        "kernel_rl_td3@256": lambda t: time_kernel_rl(t, "td3@256", args.steps),
+    threads = [int(n) for n in args.threads.split(",")]
+    runners: dict[str, Callable[[str, int], float]] = {
+        "kernel_rl_sac": lambda t, n: time_kernel_rl(t, "sac", args.steps, n),
+        "sb3_sac": lambda t, n: time_sb3_sac(t, args.steps, n),
+        "kernel_rl_td3": lambda t, n: time_kernel_rl(t, "td3", args.steps, n),
+        "kernel_rl_td3@256": lambda t, n: time_kernel_rl(t, "td3@256", args.steps, n),
     }
     learners = args.learners.split(",")
     unknown = set(learners) - set(LEARNERS)
     if unknown:
         parser.error(f"unknown learners {sorted(unknown)}; known: {', '.join(LEARNERS)}")
+    torch.set_num_threads(1)
     results: dict[str, dict] = {}
     for task in args.tasks.split(","):
-        walls: dict[str, list[float]] = {name: [] for name in learners}
+        walls: dict[tuple[str, int], list[float]] = {(l, n): [] for n in threads for l in learners}
         for r in range(args.rounds):
-            for name in learners:
-                walls[name].append(runners[name](task))
-                print(f"{task} round {r}: {name} {walls[name][-1] * 1e3:.2f} ms per env step",
-                      flush=True)  # fmt: skip
-        wall = {name: float(np.median(w)) for name, w in walls.items()}
+            for (name, n), times in walls.items():
+                times.append(runners[name](task, n))
+                print(f"{task} round {r}: {name}, {n} thread(s), {times[-1] * 1e3:.2f} ms per "
+                      "env step", flush=True)  # fmt: skip
+        torch.set_num_threads(1)
+        wall = {name: float(np.median(walls[name, threads[0]])) for name in learners}
+        by_threads = {f"{name}@{n}": float(np.median(w)) * 1e3 for (name, n), w in walls.items()}
         roof = {"sac": roofline(task, "sac"), "td3": roofline(task, "td3"),
                 "td3@256": roofline(task, "td3@256")}  # fmt: skip
         nan = {name: math.nan for name in LEARNERS}
         w = {**nan, **wall}
         results[task] = {
             "ms_per_env_step": {k: v * 1e3 for k, v in w.items()},
-            "rounds": {k: [x * 1e3 for x in v] for k, v in walls.items()},
+            "rounds": {f"{k}@{n}": [x * 1e3 for x in v] for (k, n), v in walls.items()},
+            "ms_by_threads": by_threads,
             "roofline_ms": {k: v * 1e3 for k, v in roof.items()},
             "sac_over_sb3": w["kernel_rl_sac"] / w["sb3_sac"],
             "sac_over_roofline": w["kernel_rl_sac"] / roof["sac"],
@@ -235,7 +241,7 @@ def main(argv: list[str] | None = None) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {**provenance(), "steps": args.steps, "rounds": args.rounds, "skip": SKIP,
-            "threads": args.threads, "date": time.strftime("%Y-%m-%d")}  # fmt: skip
+            "threads": threads, "date": time.strftime("%Y-%m-%d")}  # fmt: skip
     (out / "step_profile.json").write_text(json.dumps({"meta": meta, "tasks": results}, indent=1))
     (out / "step_profile.md").write_text(report(results, meta))
     print(f"wrote {out / 'step_profile.md'}")
@@ -245,9 +251,8 @@ def report(results: dict[str, dict], meta: dict) -> str:
     lines = [
         "# One off-policy env step: kernel_rl against SB3's SAC and the step's GEMMs", "",
         f"`{meta['command']}` ({meta['date']}, code {meta['commit']}, "
-        f"{meta['threads']} torch thread(s); medians of "
-        "the rounds, each run's slope after its first "
-        f"{meta['skip']} env steps).", "",
+        f"{meta['threads'][0]} torch thread(s); medians of the rounds, each run's slope after its "
+        f"first {meta['skip']} env steps).", "",
         "| task | kernel_rl SAC ms | SB3 SAC ms | ratio | roofline ms | over roofline | "
         "TD3 ms (ratio to SAC) | TD3 at [256, 256] ms (ratio) |",
         "|---|---|---|---|---|---|---|---|",
@@ -260,12 +265,24 @@ def report(results: dict[str, dict], meta: dict) -> str:
             f"{r['sac_over_roofline']:.2f} | {ms['kernel_rl_td3']:.2f} ({r['td3_over_sac']:.2f}) | "
             f"{ms['kernel_rl_td3@256']:.2f} ({r['td3_256_over_sac']:.2f}) |"
         )
-    lines += ["", "Phase split of kernel_rl's SAC step (profiler ranges' share):", "",
-              "| task | " + " | ".join(PHASES) + " |", "|---" * (len(PHASES) + 1) + "|"]  # fmt: skip
-    for task, r in results.items():
-        if r["phases"]:
-            shares = " | ".join(f"{r['phases'][p]:.0%}" for p in PHASES)
-            lines.append(f"| {task} | {shares} |")
+    if len(meta["threads"]) > 1:  # every learner at every thread count, in the same rounds
+        lines += ["", "By torch threads (ms per env step; ratio to the first count):", "",
+                  "| task | learner | " + " | ".join(f"{n} thread(s)" for n in meta["threads"])
+                  + " |", "|---|---" + "|---" * len(meta["threads"]) + "|"]  # fmt: skip
+        for task, r in results.items():
+            ms = r["ms_by_threads"]
+            for name in sorted({k.rsplit("@", 1)[0] for k in ms}):
+                first = ms[f"{name}@{meta['threads'][0]}"]
+                cells = [f"{ms[f'{name}@{n}']:.2f} ({ms[f'{name}@{n}'] / first:.2f})"
+                         for n in meta["threads"]]  # fmt: skip
+                lines.append(f"| {task} | {name} | " + " | ".join(cells) + " |")
+    profiled = {task: r["phases"] for task, r in results.items() if r["phases"]}
+    if profiled:
+        lines += ["", "Phase split of kernel_rl's SAC step (profiler ranges' share):", "",
+                  "| task | " + " | ".join(PHASES) + " |",
+                  "|---" * (len(PHASES) + 1) + "|"]  # fmt: skip
+    for task, phases in profiled.items():
+        lines.append(f"| {task} | " + " | ".join(f"{phases[p]:.0%}" for p in PHASES) + " |")
     return "\n".join(lines) + "\n"
 
 

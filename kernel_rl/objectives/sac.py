@@ -99,7 +99,7 @@ class KernelSACLoss(ActorCriticLoss):
             return TensorDict(out, batch_size=[])
         if self.discrete:
             prob, log_prob = self._probabilities(s)
-            inner = alpha * log_prob - self.q(s, detached=True).min(0).values
+            inner = alpha * log_prob - q.detach().min(0).values  # the critic's Q(s, .), reused
             loss_actor = (prob * inner).sum(-1).mean()
             log_pi = (prob * log_prob).sum(-1).detach()
         else:

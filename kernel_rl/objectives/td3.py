@@ -69,7 +69,7 @@ class KernelTD3Loss(ActorCriticLoss):
         noise = (torch.randn_like(a) * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
         with torch.no_grad():
             next_action = self.mode(self.target_actor, sample["next", "observation"]) + noise
-            next_action = torch.maximum(torch.minimum(next_action, self.high), self.low)
+            next_action = next_action.clamp(self.low, self.high)
             q_next = self.q(sample["next", "observation"], next_action, target=True)
             y = self.td_target(sample, q_next.squeeze(-1).min(0).values)
         out = {"loss_qvalue": self.critic_loss(self.q(s, a).squeeze(-1), y)}

@@ -49,8 +49,8 @@ def safe32(x: Tensor, nonnegative: bool = False) -> Tensor:
 
     ``torch.set_flush_denormal`` (``no_denormals``) sets only the calling thread: on more CPU
     threads the others compute float32 products of tiny kernel values at denormal speed (the
-    timings: docs/measurements.md, "Figures behind the code's choices"). On one CPU thread, and on CUDA, a plain cast (the floor's
-    passes cost more than they save there). The floor moves a Gram entry by at most
+    timings: docs/measurements.md, "Figures behind the code's choices"). On one CPU thread, and
+    on CUDA, a plain cast (the floor's passes cost more than they save there). The floor moves a Gram entry by at most
     N 2^-63 |max factor|."""
     if x.device.type == "cuda" or torch.get_num_threads() == 1:
         return x.float()

@@ -139,7 +139,8 @@ def size_threads(cfg: DictConfig) -> int:
     """Set torch's thread count: ``threads`` if given; else, inside a Hydra launcher that runs
     several jobs at once, the job's share of the cores: ``n_jobs`` (joblib) divides them, and
     ``cpus_per_task`` (submitit) or ``ray.remote.num_cpus`` (ray) is the share (two 2-thread jobs
-    on 2 cores ran dense kernel sums many times slower: docs/measurements.md); else torch's default. Returns it."""
+    on 2 cores ran dense kernel sums many times slower: docs/measurements.md); else torch's
+    default. Returns it."""
     from hydra.core.hydra_config import HydraConfig
 
     n = cfg.threads
