@@ -13,6 +13,8 @@ one torch thread by default, is the main table's, the others a table of their ow
 - ``kernel_rl_td3``: the same with ``algorithm=td3`` (its own default critics, [400, 300]), and
   ``kernel_rl_td3@256`` with SAC's [256, 256] critics (TD3's arithmetic per step is then below
   SAC's: no entropy term, one critic and every second step for the actor);
+- ``kernel_rl_sac@compile``: the SAC row with ``algorithm.compile=true`` (the critic ensembles
+  through ``torch.compile``; its compilation falls in the skipped first steps);
 - ``sb3_sac``: Stable-Baselines3's SAC with SB3's defaults (one gradient step per env step, a
   batch of 256, [256, 256] networks) and rl-zoo3's learning rate where the task has an entry.
 
@@ -48,7 +50,10 @@ ROOT = Path(__file__).resolve().parents[1]
 SKIP = 600
 PHASES = ("collect", "extend", "refresh", "sample", "losses", "backward", "adam", "actor",
           "targets")  # fmt: skip
-LEARNERS = ("kernel_rl_sac", "sb3_sac", "kernel_rl_td3", "kernel_rl_td3@256")
+LEARNERS = ("kernel_rl_sac", "sb3_sac", "kernel_rl_td3", "kernel_rl_td3@256",
+            "kernel_rl_sac@compile")  # fmt: skip
+#: the overrides of a kernel_rl variant ``<algorithm>@<variant>`` beside ``algorithm=<algorithm>``
+VARIANTS = {"256": ["algorithm.hidden=[256,256]"], "compile": ["algorithm.compile=true"]}
 
 
 def slope(marks: list[tuple[int, float]]) -> float:
@@ -66,12 +71,12 @@ def kernel_overrides(
     group = tasks()[task].env_group
     max_steps = int(compose_config([f"env={group}"]).env.max_steps)
     iterations = math.ceil(steps / max_steps)
-    hidden = ["algorithm.hidden=[256,256]"] if algorithm == "td3@256" else []
-    return [f"env={group}", f"algorithm={algorithm.split('@')[0]}", "env.batch_size=1",
+    base, _, variant = algorithm.partition("@")
+    return [f"env={group}", f"algorithm={base}", "env.batch_size=1",
             f"algorithm.iterations={iterations}", f"eval.every={iterations + 1}",
             "eval.episodes=1", f"checkpoint_every={iterations + 1}", "plots=false",
             "logger.progress=false", f"threads={threads}", f"run_dir={run_dir}",
-            *hidden]  # fmt: skip
+            *VARIANTS.get(variant, [])]  # fmt: skip
 
 
 def time_kernel_rl(
@@ -200,12 +205,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", default=str(ROOT / "reports" / "step_profile"))
     args = parser.parse_args(argv)
     threads = [int(n) for n in args.threads.split(",")]
-    runners: dict[str, Callable[[str, int], float]] = {
-        "kernel_rl_sac": lambda t, n: time_kernel_rl(t, "sac", args.steps, n),
-        "sb3_sac": lambda t, n: time_sb3_sac(t, args.steps, n),
-        "kernel_rl_td3": lambda t, n: time_kernel_rl(t, "td3", args.steps, n),
-        "kernel_rl_td3@256": lambda t, n: time_kernel_rl(t, "td3@256", args.steps, n),
-    }
+
+    def runner(name: str, task: str, n: int) -> float:
+        if name == "sb3_sac":
+            return time_sb3_sac(task, args.steps, n)
+        return time_kernel_rl(task, name.removeprefix("kernel_rl_"), args.steps, n)
+
     learners = args.learners.split(",")
     unknown = set(learners) - set(LEARNERS)
     if unknown:
@@ -216,7 +221,7 @@ def main(argv: list[str] | None = None) -> None:
         walls: dict[tuple[str, int], list[float]] = {(l, n): [] for n in threads for l in learners}
         for r in range(args.rounds):
             for (name, n), times in walls.items():
-                times.append(runners[name](task, n))
+                times.append(runner(name, task, n))
                 print(f"{task} round {r}: {name}, {n} thread(s), {times[-1] * 1e3:.2f} ms per "
                       "env step", flush=True)  # fmt: skip
         torch.set_num_threads(1)
@@ -235,6 +240,7 @@ def main(argv: list[str] | None = None) -> None:
             "sac_over_roofline": w["kernel_rl_sac"] / roof["sac"],
             "td3_over_sac": w["kernel_rl_td3"] / w["kernel_rl_sac"],
             "td3_256_over_sac": w["kernel_rl_td3@256"] / w["kernel_rl_sac"],
+            "compile_over_sac": w["kernel_rl_sac@compile"] / w["kernel_rl_sac"],
             "phases": {} if args.no_phases else phase_split(task, args.steps),
         }
         print(json.dumps({task: results[task]}, indent=1), flush=True)
@@ -254,8 +260,8 @@ def report(results: dict[str, dict], meta: dict) -> str:
         f"{meta['threads'][0]} torch thread(s); medians of the rounds, each run's slope after its "
         f"first {meta['skip']} env steps).", "",
         "| task | kernel_rl SAC ms | SB3 SAC ms | ratio | roofline ms | over roofline | "
-        "TD3 ms (ratio to SAC) | TD3 at [256, 256] ms (ratio) |",
-        "|---|---|---|---|---|---|---|---|",
+        "TD3 ms (ratio to SAC) | TD3 at [256, 256] ms (ratio) | SAC, compiled critics ms (ratio) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     for task, r in results.items():
         ms = r["ms_per_env_step"]
@@ -263,7 +269,8 @@ def report(results: dict[str, dict], meta: dict) -> str:
             f"| {task} | {ms['kernel_rl_sac']:.2f} | {ms['sb3_sac']:.2f} | "
             f"{r['sac_over_sb3']:.2f} | {r['roofline_ms']['sac']:.2f} | "
             f"{r['sac_over_roofline']:.2f} | {ms['kernel_rl_td3']:.2f} ({r['td3_over_sac']:.2f}) | "
-            f"{ms['kernel_rl_td3@256']:.2f} ({r['td3_256_over_sac']:.2f}) |"
+            f"{ms['kernel_rl_td3@256']:.2f} ({r['td3_256_over_sac']:.2f}) | "
+            f"{ms['kernel_rl_sac@compile']:.2f} ({r['compile_over_sac']:.2f}) |"
         )
     if len(meta["threads"]) > 1:  # every learner at every thread count, in the same rounds
         lines += ["", "By torch threads (ms per env step; ratio to the first count):", "",

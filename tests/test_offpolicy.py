@@ -11,6 +11,7 @@ configs either cannot honour are refused naming the key.
 
 import math
 import re
+import warnings
 
 import pytest
 import torch
@@ -188,6 +189,62 @@ def test_a_resumed_off_policy_run_ends_bit_identical(tmp_path, train_cfg, algori
     assert [[h.get(k) for k in keys] for h in full["state"].history] == [
         [h.get(k) for k in keys] for h in resumed["state"].history
     ]
+
+
+@pytest.mark.parametrize("algorithm", ["sac", "td3"])
+def test_a_compiled_critic_step_gives_the_eager_run_to_rounding(tmp_path, train_cfg, algorithm):
+    """``algorithm.compile=true`` evaluates the critic ensembles through ``torch.compile``
+    (inductor, in this process): the same losses, critics, targets and policy as the eager run
+    of the same seed, to float32 rounding."""
+    import torch._dynamo
+    from torch._dynamo.utils import counters
+
+    small = [*SMALL, "algorithm.iterations=2", f"algorithm={algorithm}"]
+    run(train_cfg(*small, run="eager"))
+    torch._dynamo.reset()  # graphs an earlier test compiled would serve this run's ensembles
+    counters.clear()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no fallback to eager
+        run(train_cfg(*small, "algorithm.compile=true", run="compiled"))
+    assert counters["stats"]["unique_graphs"] >= 2  # the online and the target ensemble's
+    eager, compiled = (load_checkpoint(tmp_path / r) for r in ("eager", "compiled"))
+    assert_runs_close(eager, compiled, atol=1e-4, rtol=1e-4)
+
+
+def test_a_compile_failure_falls_back_to_the_eager_step_with_a_warning(
+    tmp_path, train_cfg, monkeypatch
+):
+    """Where inductor cannot build (here: its C++ compiler does not exist, with no cached
+    kernels to reuse), the run warns once, naming the failure, and gives the eager run bit for
+    bit."""
+    import torch._dynamo
+    import torch._inductor.config as inductor
+
+    small = [*SMALL, "algorithm.iterations=2"]
+    run(train_cfg(*small, run="eager"))
+    torch._dynamo.reset()
+    monkeypatch.setattr(inductor.cpp, "cxx", (None, "/nonexistent/g++"))
+    monkeypatch.setattr(inductor, "fx_graph_cache", False)
+    with pytest.warns(RuntimeWarning, match="torch.compile of the critic ensemble is unavailable"):
+        run(train_cfg(*small, "algorithm.compile=true", run="fallback"))
+    torch._dynamo.reset()
+    eager, fallback = (load_checkpoint(tmp_path / r) for r in ("eager", "fallback"))
+    assert_runs_close(eager, fallback, atol=0, rtol=0)
+
+
+def assert_runs_close(a: dict, b: dict, atol: float, rtol: float) -> None:
+    """Two runs' checkpoints: the policy, the loss's state (critics, targets, temperature) and
+    the logged losses of every iteration within the tolerances."""
+    for part in ("policy", "learner"):
+        mine = a["policy"]["state_dict"] if part == "policy" else a["learner"]["loss"]
+        theirs = b["policy"]["state_dict"] if part == "policy" else b["learner"]["loss"]
+        assert set(mine) == set(theirs)
+        for k, v in mine.items():
+            torch.testing.assert_close(theirs[k], v, atol=atol, rtol=rtol, msg=k)
+    keys = ("train/loss_qvalue", "train/loss_actor")
+    logged = [[[h.get(k) for k in keys] for h in r["state"].history] for r in (a, b)]
+    torch.testing.assert_close(torch.tensor(logged[1]), torch.tensor(logged[0]), atol=atol,
+                               rtol=rtol)  # fmt: skip
 
 
 def test_the_landmark_refresh_keeps_f_on_the_replay_states(tmp_path):

@@ -31,6 +31,8 @@ from torch import Tensor, nn
 from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import LossModule
 
+from kernel_rl.compiled import Compiled
+
 __all__ = ["ActorCriticLoss", "QEnsemble"]
 
 
@@ -126,6 +128,14 @@ class ActorCriticLoss(LossModule):
             return net(x)
         params = [p.detach() if detached else p for p in net.parameters()]
         return net(x, [p[:networks] for p in params])
+
+    def compile_critics(self, **options) -> None:
+        """Evaluate the critic ensemble and its target through ``torch.compile`` (``options``
+        its keywords), each falling back to eager with a warning where compilation is
+        unavailable (``kernel_rl.compiled.Compiled``); the arithmetic is the same up to the
+        compiled kernels' rounding."""
+        for net in (self.qvalue, self.target_qvalue):
+            net.forward = Compiled(net.forward, "the critic ensemble", **options)  # type: ignore[method-assign]
 
     def observations(self, observation: Tensor) -> TensorDictBase:
         """The actor's input TensorDict of observations [B, d]."""

@@ -108,7 +108,8 @@ class OffPolicyConfig(FunctionalConfig):
     rate; ``hidden`` the Q-networks' widths; ``actor_update`` (adam | functional | none) and
     ``actor_lr`` the kernel actor's step; ``refresh_every`` env steps between landmark draws
     (``basis_size`` landmarks); ``env_copies`` the env copies (``env.batch_size``) of an env
-    group that leaves them to the learner (one, as SB3's SAC)."""
+    group that leaves them to the learner (one, as SB3's SAC); ``compile`` the critic ensembles
+    evaluated through ``torch.compile`` (eager where it is unavailable, with a warning)."""
 
     iterations: int = 100
     gamma: float = 0.99
@@ -128,6 +129,7 @@ class OffPolicyConfig(FunctionalConfig):
     actor_lr: float = 3e-3
     refresh_every: int = 5000
     env_copies: int = 1
+    compile: bool = False
 
 
 class OffPolicyLearner(FunctionalLearner):
@@ -162,6 +164,8 @@ class OffPolicyLearner(FunctionalLearner):
         spec = env.action_spec[(0,) * env.batch_dims] if env.batch_dims else env.action_spec
         d = int(env.observation_spec["observation"].shape[-1])
         self.loss: ActorCriticLoss = self.make_loss(actor, spec, d)
+        if a.compile:
+            self.loss.compile_critics(dynamic=False)
         #: one Adam for every parameter but f's coefficients: the critics, the loss's own
         #: (``extra_groups``), the actor's log-std and parametric part, a named group each
         self.adam = torch.optim.Adam(
