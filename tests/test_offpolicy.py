@@ -92,8 +92,9 @@ def test_sac_trains_a_state_dependent_log_std_and_a_linear_part(tmp_path, train_
 
 
 def test_a_learner_state_of_another_format_or_loss_is_refused_not_half_loaded(tmp_path):
-    """A checkpoint of TorchRL's vmapped losses (format 1: no ``format`` key) and one whose loss
-    holds other tensors are refused naming what differs; the learner's own state loads."""
+    """A checkpoint of TorchRL's vmapped losses (format 1: no ``format`` key), one of format 2
+    (the actor update's state inside the learner's) and one whose loss holds other tensors are
+    refused naming what differs; the learner's own state loads."""
     cfg = validate(compose_config(["debug=tiny", *SMALL, f"run_dir={tmp_path}"]))
     parts = build(cfg, tmp_path)
     parts.collector.shutdown()
@@ -101,8 +102,10 @@ def test_a_learner_state_of_another_format_or_loss_is_refused_not_half_loaded(tm
     state = learner.state_dict()
     learner.load_state_dict(state)
     old = {k: v for k, v in state.items() if k != "format"}
-    with pytest.raises(ValueError, match="format 1, written with TorchRL's vmapped losses"):
+    with pytest.raises(ValueError, match=r"format 1 \(TorchRL's vmapped losses"):
         learner.load_state_dict(old)
+    with pytest.raises(ValueError, match=r"format 2 \(the stacked critics with the actor update"):
+        learner.load_state_dict({**state, "format": 2})
     other = {**state, "loss": {**state["loss"], "qvalue_network_params.module.0.weight": None}}
     with pytest.raises(ValueError, match="loss state has the keys"):
         learner.load_state_dict(other)
@@ -275,6 +278,20 @@ def test_the_landmark_refresh_keeps_f_on_the_replay_states(tmp_path):
     assert (after - before).square().mean().sqrt() < 0.05 * rms
     assert stats["train/refresh_residual"] < 0.2  # in H, off the data too
     assert torch.isin(f.active_centres, z.to(f.centres.dtype)).all(-1).all()
+
+
+@pytest.mark.parametrize("update", ["adam", "functional", "none"])
+def test_the_functional_step_s_keys_are_read_only_where_they_act(update):
+    """``algorithm.direction`` and ``algorithm.step`` belong to ``actor_update=functional``'s
+    ``FunctionalStep``: a direction that does not build is refused there, naming the key, and
+    not read by Adam on the coefficients or by f held at zero."""
+    overrides = [*SMALL, f"algorithm.actor_update={update}", "policy=kernel_linear",
+                 "algorithm.direction._target_=kernel_rl.optim.NoSuchDirection"]  # fmt: skip
+    if update != "functional":
+        validate(compose_config(overrides))
+        return
+    with pytest.raises(ValueError, match="algorithm.direction"):
+        validate(compose_config(overrides))
 
 
 @pytest.mark.parametrize(

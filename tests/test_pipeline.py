@@ -61,7 +61,7 @@ def test_every_config_composes_and_instantiates(group, option):
     learner = LEARNERS.get(cfg.algorithm.name)(cfg, actor, env, Path("unused"))
     td = env.rollout(3, actor, break_when_any_done=False)
     assert td.shape == (2, 3)
-    assert learner.optimizer.function is policy_of(actor).function
+    assert learner.actor is actor
     if isinstance(learner, BatchLearner):
         assert learner.loss.actor is actor
 

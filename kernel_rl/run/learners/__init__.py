@@ -1,8 +1,10 @@
 """Learners: each algorithm behind one interface (``kernel_rl.run.learners.base.Learner``), with
 the parts, config schema, checks and checkpoint state it owns. ``LEARNERS`` maps
 ``algorithm.name`` to its class: ``batch`` (§3), ``online`` (Algorithm 1), ``sac`` and ``td3``
-(off-policy functional actor-critics on a replay buffer, ``OffPolicyLearner``)."""
+(off-policy functional actor-critics on a replay buffer, ``OffPolicyLearner``, whose actor moves
+by one of ``ACTOR_UPDATES``)."""
 
+from kernel_rl.run.learners.actor_update import ACTOR_UPDATES, ActorUpdate
 from kernel_rl.run.learners.base import (
     LEARNERS,
     FunctionalConfig,
@@ -18,7 +20,9 @@ from kernel_rl.run.learners.sac import SACConfig, SACLearner
 from kernel_rl.run.learners.td3 import TD3Config, TD3Learner
 
 __all__ = [
+    "ACTOR_UPDATES",
     "LEARNERS",
+    "ActorUpdate",
     "BatchConfig",
     "BatchLearner",
     "FunctionalConfig",

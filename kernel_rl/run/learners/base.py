@@ -58,6 +58,7 @@ __all__ = [
     "Learner",
     "LearnerConfig",
     "Range",
+    "build_strategies",
     "load_optimizer",
 ]
 
@@ -99,6 +100,15 @@ class FunctionalConfig(LearnerConfig):
     basis: str = "auto"
     basis_size: int = 625
     regularization: float = 0.0
+
+
+def build_strategies(cfg: DictConfig) -> tuple[Direction, StepRule]:
+    """The direction and step rule ``cfg.algorithm`` builds (ValueError naming the key)."""
+    a = cfg.algorithm
+    direction = build_node("algorithm.direction", a.direction, DIRECTIONS)
+    extra = {"reject_worse": a.reject_worse} if "reject_worse" in a else {}
+    step = build_node("algorithm.step", a.step, STEP_RULES, **extra)
+    return cast(Direction, direction), cast(StepRule, step)
 
 
 def load_optimizer(optimizer: torch.optim.Optimizer, state: dict) -> None:
@@ -234,21 +244,12 @@ class FunctionalLearner(Learner):
         self.optimizer.check(self.provides, self.gradient_producer)
 
     @classmethod
-    def strategies(cls, cfg: DictConfig) -> tuple[Direction, StepRule]:
-        """The direction and step rule ``cfg.algorithm`` builds (ValueError naming the key)."""
-        a = cfg.algorithm
-        direction = build_node("algorithm.direction", a.direction, DIRECTIONS)
-        extra = {"reject_worse": a.reject_worse} if "reject_worse" in a else {}
-        step = build_node("algorithm.step", a.step, STEP_RULES, **extra)
-        return cast(Direction, direction), cast(StepRule, step)
-
-    @classmethod
     def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
         """The base's, then: the strategies build, and need no gradient field the producer
         lacks; the basis is known, and solves the direction."""
         super().check(cfg, shape)
         a = cfg.algorithm
-        direction, step = cls.strategies(cfg)
+        direction, step = build_strategies(cfg)
         producer = f"algorithm={a.name}'s {cls.gradient_producer}"
         for key, strategy in (("direction", direction), ("step", step)):
             require(strategy.needs, cls.provides, f"algorithm.{key}={strategy.name}", producer)

@@ -42,7 +42,12 @@ from kernel_rl.rkhs.kernels import Kernel
 from kernel_rl.run.builders import make_bonus, make_critic, make_loss
 from kernel_rl.run.checkpoint import PolicySnapshot
 from kernel_rl.run.evaluation import first_episode_mask
-from kernel_rl.run.learners.base import FunctionalConfig, FunctionalLearner, load_optimizer
+from kernel_rl.run.learners.base import (
+    FunctionalConfig,
+    FunctionalLearner,
+    build_strategies,
+    load_optimizer,
+)
 from kernel_rl.run.nodes import choices
 from kernel_rl.timing import Stopwatch
 
@@ -158,7 +163,7 @@ class BatchLearner(FunctionalLearner):
         choices("algorithm.baseline", a.baseline, BASELINES)
         choices("algorithm.episodes", a.episodes, ("first", "all"))
         choices("algorithm.importance", a.importance, IMPORTANCE)
-        _, step = cls.strategies(cfg)
+        _, step = build_strategies(cfg)
         basis = make_basis(a.basis, a.basis_size)
         if a.epochs > 1 and not (step.needs_fisher and a.importance == "per_step"):
             raise ValueError(

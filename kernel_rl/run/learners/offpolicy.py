@@ -15,15 +15,9 @@ states, so its functional gradient is sum_i dL/df(s_i) k(s_i, .), which a ``Func
 around the loss records (``kernel_rl.gradient``). f lives on a basis of ``basis_size``
 landmarks, drawn from the replay states by k-means++ seeding and redrawn every
 ``refresh_every`` env steps (f projected onto the new ones by least squares in H); each actor
-step moves f's coefficients on them:
-
-- ``actor_update=adam``: Adam on the coefficients, whose gradient is the functional gradient's
-  Euclidean coordinates dL/da_b = sum_i dL/df(s_i) k(s_i, c_b) (a per-coefficient preconditioner);
-- ``actor_update=none``: f held at zero, so that the parametric part beside it (required) is the
-  whole actor (the linear-only ablation of ``policy=kernel_linear``);
-- ``actor_update=functional``: the ``FunctionalOptimizer``'s step (``algorithm.direction``,
-  ``algorithm.step``: by default the gradient projected in H onto the landmarks, its length capped
-  by the KL of the Gaussian mean in closed form), the basis Gram factored once per refresh.
+step moves f on them by the learner's ``ActorUpdate`` (``algorithm.actor_update``:
+``kernel_rl.run.learners.actor_update``; Adam on the coefficients by default, the functional
+step, or f held at zero), the one part that reads ``algorithm.direction`` / ``step``.
 
 The critics, SAC's temperature, the Gaussian head's log-std (at ``algorithm.lr``) and any
 parametric part of the policy (at ``policy.parametric_lr``) step by one fused Adam, a named
@@ -48,26 +42,21 @@ from typing import Any
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
-from torch import Tensor, nn
+from torch import Tensor
 from torch.profiler import record_function
 from torchrl.data import TensorSpec
 from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor
 
 from kernel_rl.envs import EnvShape
-from kernel_rl.gradient import FunctionalGradient, FunctionCapture
+from kernel_rl.gradient import FunctionCapture
 from kernel_rl.objectives.actor_critic import ActorCriticLoss, QEnsemble
 from kernel_rl.optim.bases import kmeans_plus_plus
 from kernel_rl.policy import policy_of
 from kernel_rl.rkhs.compression import project
-from kernel_rl.rkhs.design import Design
 from kernel_rl.run.checkpoint import NonFiniteState
-from kernel_rl.run.learners.base import (
-    FunctionalConfig,
-    FunctionalLearner,
-    load_optimizer,
-    strategy,
-)
+from kernel_rl.run.learners.actor_update import ACTOR_UPDATES, ActorUpdate
+from kernel_rl.run.learners.base import Learner, LearnerConfig, load_optimizer, strategy
 from kernel_rl.run.nodes import choices, nonfinite
 from kernel_rl.run.replay import ReplayStore
 
@@ -80,9 +69,14 @@ TRANSITION = (
 )  # fmt: skip
 #: replay states k-means++ draws the landmarks from (a uniform sample of the buffer)
 LANDMARK_POOL = 20_000
-#: the learner state's format: 2 since the stacked critics and the one Adam (a checkpoint of
-#: TorchRL's vmapped losses, format 1, is refused on resume, not half loaded)
-STATE_FORMAT = 2
+#: the learner state's format: 3 since the actor update is a part of its own (a checkpoint of
+#: an older format is refused on resume, not half loaded)
+STATE_FORMAT = 3
+#: what wrote each older format (named when a resume refuses it)
+OLD_FORMATS = {
+    1: "TorchRL's vmapped losses, before the stacked critics",
+    2: "the stacked critics with the actor update inherited from FunctionalLearner",
+}
 
 
 def actor_groups(actor: ProbabilisticActor, lr: float, parametric_lr: float) -> list[dict]:
@@ -100,7 +94,7 @@ def actor_groups(actor: ProbabilisticActor, lr: float, parametric_lr: float) -> 
 
 
 @dataclass
-class OffPolicyConfig(FunctionalConfig):
+class OffPolicyConfig(LearnerConfig):
     """The keys every off-policy learner has: ``buffer_size`` transitions kept (``memmap``: on
     disk under the run directory); ``learning_starts`` env steps before the first gradient
     step; ``batch_size`` transitions per step; ``utd`` gradient steps per env step; ``tau`` the
@@ -109,7 +103,9 @@ class OffPolicyConfig(FunctionalConfig):
     ``actor_lr`` the kernel actor's step; ``refresh_every`` env steps between landmark draws
     (``basis_size`` landmarks); ``env_copies`` the env copies (``env.batch_size``) of an env
     group that leaves them to the learner (one, as SB3's SAC); ``compile`` the critic ensembles
-    evaluated through ``torch.compile`` (eager where it is unavailable, with a warning)."""
+    evaluated through ``torch.compile`` (eager where it is unavailable, with a warning);
+    ``direction``, ``step`` and ``regularization`` the functional step's
+    (``actor_update=functional`` only)."""
 
     iterations: int = 100
     gamma: float = 0.99
@@ -117,6 +113,7 @@ class OffPolicyConfig(FunctionalConfig):
     step: Any = strategy("KLStep", max_kl=0.01, at_basis=False, line_search_steps=0)
     basis: str = "landmarks"
     basis_size: int = 256
+    regularization: float = 0.0
     buffer_size: int = 1_000_000
     memmap: bool = False
     learning_starts: int = 100
@@ -132,7 +129,7 @@ class OffPolicyConfig(FunctionalConfig):
     compile: bool = False
 
 
-class OffPolicyLearner(FunctionalLearner):
+class OffPolicyLearner(Learner):
     """A kernel actor on a landmark basis trained from a replay buffer by an actor-critic loss
     (see the module docstring). A subclass sets ``name`` and ``Config``, builds its loss
     (``make_loss``), may add Adam groups (``extra_groups``), names the step's ``figures`` and
@@ -141,7 +138,9 @@ class OffPolicyLearner(FunctionalLearner):
     Config = OffPolicyConfig
     uses = ()  # its critics are its own (algorithm.hidden); no compression: f stays on landmarks
     ranges = {
-        **FunctionalLearner.ranges,
+        **Learner.ranges,
+        "basis_size": (0, 1e6, False, True),
+        "regularization": (0, math.inf, True, False),
         "buffer_size": (0, 1e9, False, True),
         "learning_starts": (0, 1e9, True, True),
         "batch_size": (0, 1e6, False, True),
@@ -153,7 +152,8 @@ class OffPolicyLearner(FunctionalLearner):
         "env_copies": (1, 1e6, True, True),
     }
     normalize = "auto"  # lengthscales in units of the visited spread where no box is declared
-    provides = frozenset({"outputs", "f_values", "scale"})
+    #: what captures the actor's functional gradients (an actor update's messages name it)
+    gradient_producer: str = "FunctionCapture around its loss"
     #: the loss's outputs each gradient step reports (averaged over the steps that have them)
     figures: tuple[str, ...] = ("loss_actor", "loss_qvalue")
 
@@ -176,9 +176,12 @@ class OffPolicyLearner(FunctionalLearner):
             ],
             fused=True,
         )
-        #: Adam on f's coefficients over the current landmarks (``actor_update=adam``)
-        self.coefficients: nn.Parameter | None = None
-        self.coefficient_optimizer: torch.optim.Optimizer | None = None
+        #: the learner's draws (the landmarks), seeded from the run's seed
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        #: how f moves along the captured functional gradient (``algorithm.actor_update``)
+        self.actor_update: ActorUpdate = ACTOR_UPDATES.get(a.actor_update)(
+            cfg, actor, self.generator
+        )
         self.buffer = ReplayStore(
             int(a.buffer_size), int(a.batch_size), cfg.device, run_dir, memmap=bool(a.memmap)
         )
@@ -206,14 +209,15 @@ class OffPolicyLearner(FunctionalLearner):
     def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
         super().check(cfg, shape)
         a = cfg.algorithm
-        choices("algorithm.actor_update", a.actor_update, ("adam", "functional", "none"))
-        if a.actor_update == "none" and cfg.policy.parametric_hidden is None:
-            raise ValueError(
-                "algorithm.actor_update=none holds f at zero: with no parametric part "
-                "(policy.parametric_hidden=null) only the log-std would learn; use "
-                "policy=kernel_linear (or set policy.parametric_hidden)"
-            )
+        choices("algorithm.actor_update", a.actor_update, ACTOR_UPDATES.names())
+        producer = f"algorithm={a.name}'s {cls.gradient_producer}"
+        ACTOR_UPDATES.get(a.actor_update).check(cfg, shape, producer)
         choices("algorithm.basis", a.basis, ("landmarks",))
+        if cfg.policy.capacity < a.basis_size:
+            raise ValueError(
+                f"policy.capacity={cfg.policy.capacity} is below algorithm.basis_size="
+                f"{a.basis_size}: f holds one kernel per landmark"
+            )
         if a.batch_size > a.buffer_size:
             raise ValueError(
                 f"algorithm.batch_size={a.batch_size} exceeds algorithm.buffer_size={a.buffer_size}"
@@ -261,28 +265,14 @@ class OffPolicyLearner(FunctionalLearner):
         learned = min(frames, first * frames - a.learning_starts) + (a.iterations - first) * frames
         return int(a.utd * learned)
 
-    @classmethod
-    def _check_sizes(cls, cfg: DictConfig, d: int, basis: Any) -> None:
-        """f holds its landmarks only: ``policy.capacity`` must hold ``basis_size`` of them."""
-        if cfg.policy.capacity < cfg.algorithm.basis_size:
-            raise ValueError(
-                f"policy.capacity={cfg.policy.capacity} is below algorithm.basis_size="
-                f"{cfg.algorithm.basis_size}: f holds one kernel per landmark"
-            )
-
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
-        adam = None
-        if self.coefficient_optimizer is not None:
-            assert self.coefficients is not None
-            adam = {"value": self.coefficients.detach().clone(),
-                    "optimizer": self.coefficient_optimizer.state_dict()}  # fmt: skip
         return {
-            **super().state_dict(),
             "format": STATE_FORMAT,
+            "generator": self.generator.get_state(),
             "loss": self._loss_state(),
             "adam": self.adam.state_dict(),
-            "coefficients": adam,
+            "actor_update": self.actor_update.state_dict(),
             "buffer": self.buffer.state_dict(),
             "counters": {
                 "env_steps": self.env_steps,
@@ -293,12 +283,12 @@ class OffPolicyLearner(FunctionalLearner):
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        if state.get("format") != STATE_FORMAT:
+        if (found := state.get("format", 1)) != STATE_FORMAT:
             raise ValueError(
                 f"algorithm={self.cfg.algorithm.name}: this checkpoint's learner state is of "
-                f"format {state.get('format', 1)}, written with TorchRL's vmapped losses before "
-                f"the stacked critics (format {STATE_FORMAT}); resume it with the kernel_rl "
-                "version that wrote it, or start the run again"
+                f"format {found} ({OLD_FORMATS.get(found, 'unknown')}), this version's "
+                f"{STATE_FORMAT}; resume it with the kernel_rl version that wrote it, or start "
+                "the run again"
             )
         mine = self._loss_state()
         if set(state["loss"]) != set(mine):
@@ -306,19 +296,14 @@ class OffPolicyLearner(FunctionalLearner):
                 f"algorithm={self.cfg.algorithm.name}: the checkpoint's loss state has the keys "
                 f"{sorted(state['loss'])}, this run's loss {sorted(mine)}"
             )
-        super().load_state_dict(state)
+        self.generator.set_state(state["generator"])
         self.loss.load_state_dict(state["loss"], strict=False)  # the actor's is the policy's
         load_optimizer(self.adam, state["adam"])
         self.buffer.load_state_dict(state["buffer"], self.checkpoint_dir)
         counters = state["counters"]
         self.env_steps, self.updates = int(counters["env_steps"]), int(counters["updates"])
         self.refreshed_at, self.carry = int(counters["refreshed_at"]), float(counters["carry"])
-        if state["coefficients"] is not None:
-            self._new_coefficient_optimizer()
-            assert self.coefficients is not None and self.coefficient_optimizer is not None
-            with torch.no_grad():
-                self.coefficients.copy_(state["coefficients"]["value"])
-            load_optimizer(self.coefficient_optimizer, state["coefficients"]["optimizer"])
+        self.actor_update.load_state_dict(state["actor_update"])
 
     def _loss_state(self) -> dict[str, torch.Tensor]:
         """The loss's own state: the critics, their targets, the temperature, a target actor
@@ -330,23 +315,14 @@ class OffPolicyLearner(FunctionalLearner):
         }
 
     # ---------------------------------------------------------------- landmarks
-    def _new_coefficient_optimizer(self) -> None:
-        """Adam on f's live coefficients (a fresh state: the landmarks changed)."""
-        if self.cfg.algorithm.actor_update != "adam":
-            return
-        self.coefficients = nn.Parameter(self.function.active_coefficients.detach().clone())
-        self.coefficient_optimizer = torch.optim.Adam(
-            [self.coefficients], lr=self.cfg.algorithm.actor_lr, fused=True
-        )
-
     @torch.no_grad()
     def refresh(self) -> dict[str, float]:
         """Draw ``basis_size`` landmarks from the replay states (k-means++ seeding on a uniform
         sample of at most ``LANDMARK_POOL``), project f onto them (least squares in H) and
-        restart the coefficients' optimiser; returns the projection's relative residual in H."""
+        restart the actor update; returns the projection's relative residual in H."""
         policy = policy_of(self.actor)
         n = len(self.buffer)
-        generator = self.optimizer.generator
+        generator = self.generator
         pick = torch.randperm(n, generator=generator)[:LANDMARK_POOL].to(self.cfg.device)
         states = self.buffer.rows(pick)["observation"]
         z = policy.features(states.to(self.function.centres.dtype)).double()
@@ -362,7 +338,7 @@ class OffPolicyLearner(FunctionalLearner):
             coefficients = torch.zeros(landmarks.shape[0], f.output_dim, dtype=torch.float64)
         f.assign_(landmarks, coefficients.to(landmarks.device))
         self.refreshed_at = self.env_steps
-        self._new_coefficient_optimizer()
+        self.actor_update.restart()
         self.loss.copy_buffers_()  # a target actor's normaliser as the actor's (fitted by now)
         return {"train/landmarks": float(landmarks.shape[0]), "train/refresh_residual": residual}
 
@@ -411,9 +387,7 @@ class OffPolicyLearner(FunctionalLearner):
         groups: list[tuple[str, list, torch.optim.Optimizer]] = [
             (g["name"], g["params"], self.adam) for g in self.adam.param_groups
         ]
-        if self.coefficient_optimizer is not None:
-            groups.append(("coefficients", [self.coefficients], self.coefficient_optimizer))
-        for name, params, opt in groups:
+        for name, params, opt in [*groups, *self.actor_update.optimizers()]:
             for p in params:
                 if (found := nonfinite(dict(opt.state.get(p, {})))) is not None:
                     raise NonFiniteState(
@@ -442,28 +416,7 @@ class OffPolicyLearner(FunctionalLearner):
         if moves:
             with record_function("step/actor"):
                 self.last_gradient = gradient = capture.gradient()
-                figures.update(self.actor_step(gradient))
+                figures.update(self.actor_update.step(gradient))
             with record_function("step/targets"):
                 self.loss.update_targets(self.cfg.algorithm.tau)
         return figures
-
-    def actor_step(self, gradient: FunctionalGradient) -> dict[str, float]:
-        """Move f's coefficients on the landmarks along ``gradient`` (of -L); f stays with
-        ``actor_update=none``."""
-        f = self.function
-        if self.cfg.algorithm.actor_update == "none":
-            return {}
-        if self.coefficient_optimizer is None:  # the functional step, on the landmarks
-            design = Design(f.kernel, gradient.centres.to(f.centres.dtype), f.active_centres)
-            stats = self.optimizer.step(gradient, design)
-            return {"eta": stats["eta"], "kl": stats.get("kl", math.nan)}
-        assert self.coefficients is not None
-        phi = f.kernel.gram(gradient.centres.to(f.centres.dtype), f.active_centres)  # [N, B]
-        self.coefficient_optimizer.zero_grad()
-        self.coefficients.grad = -(phi.T @ gradient.coefficients.to(phi.dtype)).to(
-            self.coefficients.dtype
-        )  # dL/da = -Phi^T g
-        self.coefficient_optimizer.step()
-        with torch.no_grad():
-            f.coefficients[: f.num_kernels] = self.coefficients.to(f.coefficients.dtype)
-        return {}
