@@ -27,7 +27,7 @@ from torchrl.envs import EnvBase
 from kernel_rl.registry import Registry
 
 #: the project's envs (and any other ``BatchedTorchEnv`` that sets ``env_name``), by that name
-ENVS: Registry[BatchedTorchEnv] = Registry("env", attribute="env_name")
+ENVS: Registry[BatchedTorchEnv] = Registry("env", attribute="env_name", package=__package__)
 
 
 class BatchedTorchEnv(EnvBase):

@@ -4,15 +4,18 @@ A base class owns a ``Registry``; each concrete subclass adds itself when it is 
 ``__init_subclass__`` calls ``add``), under its ``name``. The choices a config accepts, the
 messages that list them and the rebuilding of saved objects (``kernel_from_config``) all read
 the registry, so a new kernel, step rule or env is one class (plus one YAML file) and nothing
-else to edit. Classes outside ``kernel_rl`` register under their import path
-(``mypackage.kernels.RQKernel``), so a file that names them can be read by a process that has
-not imported them yet: ``get`` imports the module, as Hydra's ``_target_`` does.
+else to edit. A registry that names its home ``package`` imports every module of it before its
+first lookup, so an option in a new module there registers with no import line to add. Classes
+outside ``kernel_rl`` register under their import path (``mypackage.kernels.RQKernel``), so a
+file that names them can be read by a process that has not imported them yet: ``get`` imports
+the module, as Hydra's ``_target_`` does.
 """
 
 from __future__ import annotations
 
 import difflib
 import importlib
+import pkgutil
 from typing import Generic, TypeVar
 
 __all__ = ["Registry"]
@@ -24,11 +27,28 @@ OWN_PACKAGES = ("kernel_rl", "envs")
 
 
 class Registry(Generic[T]):
-    """Named subclasses of one base, in the order they were defined."""
+    """Named subclasses of one base, in the order they were defined.
 
-    def __init__(self, what: str, attribute: str = "name"):
-        self.what, self.attribute = what, attribute
-        self._classes: dict[str, type[T]] = {}
+    Args:
+        what: the options' kind, as messages name it (``"kernel"``, ``"algorithm"``).
+        attribute: the class attribute that holds an option's name.
+        package: the package whose modules hold the options (each imported, once, before the
+            first lookup), or None.
+    """
+
+    def __init__(self, what: str, attribute: str = "name", package: str | None = None):
+        self.what, self.attribute, self.package = what, attribute, package
+        self._added: dict[str, type[T]] = {}
+
+    @property
+    def _classes(self) -> dict[str, type[T]]:
+        """The options, after the home package's modules are imported (once)."""
+        if self.package is not None:
+            package, self.package = self.package, None  # once, even if an import looks up
+            for module in pkgutil.iter_modules(importlib.import_module(package).__path__):
+                if not module.name.startswith("_"):
+                    importlib.import_module(f"{package}.{module.name}")
+        return self._added
 
     def name_of(self, cls: type) -> str:
         """The name ``cls`` registers under: its own ``attribute`` (``name``) when it sets one,
@@ -43,7 +63,7 @@ class Registry(Generic[T]):
         helpers (a leading underscore) are not options."""
         if cls.__name__.startswith("_"):
             return cls
-        self._classes[self.name_of(cls)] = cls
+        self._added[self.name_of(cls)] = cls
         return cls
 
     def names(self) -> tuple[str, ...]:

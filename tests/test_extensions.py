@@ -10,7 +10,9 @@ trained by TorchRL's own ``A2CLoss`` with a ``ValueOperator`` critic, through a
 checkpoint holds, and a resumed run ends bit-identical to an uninterrupted one.
 """
 
+import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -307,3 +309,57 @@ def test_a_new_learner_is_one_class_and_one_yaml_and_resumes_bit_identical(tmp_p
     assert [h["train/loss_critic"] for h in full["state"].history] == [
         h["train/loss_critic"] for h in resumed["state"].history
     ]
+
+
+#: a learner written inside the package (``kernel_rl/run/learners/still.py``): f stays as it is
+STILL = '''
+from dataclasses import dataclass
+from typing import Any
+
+from kernel_rl.run.learners.base import Learner, LearnerConfig
+
+
+@dataclass
+class StillConfig(LearnerConfig):
+    name: str = "still"
+
+
+class StillLearner(Learner):
+    """Leaves f at zero and reports the batch's mean reward."""
+
+    name = "still"
+    Config = StillConfig
+
+    def update(self, batch, iteration: int) -> dict[str, Any]:
+        return {"train/return_mean": float(batch["next", "reward"].mean())}
+'''
+
+
+def test_a_learner_inside_the_package_is_one_class_file_and_one_yaml(tmp_path):
+    """A copy of the project with one more module in ``kernel_rl/run/learners/`` and its
+    ``configs/algorithm`` YAML, and nothing else edited (no import line, no list): ``python
+    train.py algorithm=still`` trains with it, since the learners' registry imports every module
+    of its package before its first lookup."""
+    copy = tmp_path / "project"
+    for part in ("kernel_rl", "envs", "configs"):
+        shutil.copytree(ROOT / part, copy / part, symlinks=True,
+                        ignore=shutil.ignore_patterns("__pycache__"))  # fmt: skip
+    shutil.copy(ROOT / "train.py", copy / "train.py")
+    (copy / "kernel_rl" / "run" / "learners" / "still.py").write_text(STILL)
+    (copy / "configs" / "algorithm" / "still.yaml").write_text(
+        "defaults:\n  - override /critic@_global_.critic: none\n"
+        "  - override /compression@_global_.compression: none\n  - _self_\n\nname: still\n"
+        "iterations: 2\ngamma: 0.98\n"
+    )
+    run_dir = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "train.py", "algorithm=still", "debug=tiny", "env=mountain_car",
+         "kernel.lengthscale=0.5",
+         f"run_dir={run_dir}"],
+        cwd=copy, capture_output=True, text=True, timeout=300,
+        env={**os.environ, "PYTHONPATH": str(copy)},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["iterations"] == 3 and summary["num_kernels"] == 0
+    assert "name: still" in (run_dir / "config.yaml").read_text()

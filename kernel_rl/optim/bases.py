@@ -35,7 +35,7 @@ __all__ = [
     "make_basis",
 ]
 
-BASES: Registry[Basis] = Registry("basis")
+BASES: Registry[Basis] = Registry("basis", package=__package__)
 
 #: the largest observation dimension a grid fills
 GRID_MAX_DIM = 3

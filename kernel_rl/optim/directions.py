@@ -29,7 +29,7 @@ from kernel_rl.rkhs.expansion import EXACT, SumRule
 
 __all__ = ["Direction", "VanillaDirection", "NaturalDirection", "DIRECTIONS"]
 
-DIRECTIONS: Registry[Direction] = Registry("direction")
+DIRECTIONS: Registry[Direction] = Registry("direction", package=__package__)
 
 
 class Direction:

@@ -55,7 +55,7 @@ __all__ = [
     "STEP_RULES",
 ]
 
-STEP_RULES: Registry[StepRule] = Registry("step rule")
+STEP_RULES: Registry[StepRule] = Registry("step rule", package=__package__)
 
 #: the most a run of rejections shrinks the steps: 1/16 of their length (or KL radius)
 MAX_RETREAT = 16.0

@@ -37,7 +37,7 @@ __all__ = [
     "kernel_from_config",
 ]
 
-KERNELS: Registry[Kernel] = Registry("kernel")
+KERNELS: Registry[Kernel] = Registry("kernel", package=__package__)
 
 
 def neg_exp_(x: Tensor) -> Tensor:

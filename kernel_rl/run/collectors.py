@@ -25,7 +25,7 @@ from kernel_rl.run.builders import make_env
 __all__ = ["COLLECTORS", "CollectorFactory"]
 
 #: the ``collector`` group's options by name
-COLLECTORS: Registry[CollectorFactory] = Registry("collector")
+COLLECTORS: Registry[CollectorFactory] = Registry("collector", package=__package__)
 
 
 class CollectorFactory:

@@ -20,7 +20,7 @@ from kernel_rl.registry import Registry
 __all__ = ["LOGGERS", "LoggerFactory", "flat_config"]
 
 #: the ``logger`` group's options by name
-LOGGERS: Registry[LoggerFactory] = Registry("logger")
+LOGGERS: Registry[LoggerFactory] = Registry("logger", package=__package__)
 
 
 class LoggerFactory:

@@ -51,7 +51,7 @@ __all__ = [
 #: how a kernel sum is computed: a ``BACKENDS`` name, or ``auto`` (``pick``)
 Backend = str
 #: the kernel-sum backends by name
-BACKENDS: Registry[SumBackend] = Registry("kernel-sum backend")
+BACKENDS: Registry[SumBackend] = Registry("kernel-sum backend", package=__package__)
 
 
 class SumBackend:

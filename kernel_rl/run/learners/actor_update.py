@@ -40,7 +40,7 @@ from kernel_rl.run.learners.base import build_strategies, load_optimizer
 
 __all__ = ["ACTOR_UPDATES", "ActorUpdate", "AdamOnCoefficients", "FunctionalStep", "HeldAtZero"]
 
-ACTOR_UPDATES: Registry[ActorUpdate] = Registry("algorithm.actor_update")
+ACTOR_UPDATES: Registry[ActorUpdate] = Registry("algorithm.actor_update", package=__package__)
 
 #: the fields of the off-policy learners' captured gradients (a ``FunctionalStep``'s direction
 #: and step rule may need no other)

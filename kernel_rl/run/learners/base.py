@@ -62,7 +62,7 @@ __all__ = [
     "load_optimizer",
 ]
 
-LEARNERS: Registry[Learner] = Registry("algorithm")
+LEARNERS: Registry[Learner] = Registry("algorithm", package=__package__)
 
 #: (low, high, low included, high included) of a numeric key
 Range = tuple[float, float, bool, bool]
