@@ -47,7 +47,7 @@ import numpy as np
 import torch
 from hydra.errors import ConfigCompositionException, MissingConfigException
 
-from kernel_rl.run.loop import StorageError
+from kernel_rl.run.rundir import StorageError
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["env.batch_size=2", "env.max_steps=30", "eval.episodes=1", "logger.progress=false",
@@ -58,7 +58,7 @@ REFUSALS = (ValueError, TypeError, FloatingPointError, FileNotFoundError, FileEx
             MissingConfigException, StorageError)  # fmt: skip
 #: frames of the training loop: an error raised under one of them came after training started
 LOOP = {"train_iteration", "evaluate_iteration", "batch_step", "online_step", "finish"}
-LOCK_NAME = ".lock"  # kernel_rl.run.loop.LOCK: a running process holds it
+LOCK_NAME = ".lock"  # kernel_rl.run.rundir.LOCK: a running process holds it
 GROUPS = ("config", "env", "files", "api", "offpolicy", "multirun", "signals")
 SLOW = ("multirun", "signals")  # subprocesses of train.py
 

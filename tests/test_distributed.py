@@ -64,7 +64,7 @@ def test_ray_collector_resumes_from_the_checkpoint_policy(tmp_path, train_cfg):
     base = ["collector=ray", "compression.budget=150", "policy.capacity=300"]
     run(train_cfg(*base, "algorithm.iterations=1", run="half"))
     cfg = validate(train_cfg(*base, "algorithm.iterations=2", f"resume={tmp_path / 'half'}"))
-    from kernel_rl.run.loop import restore
+    from kernel_rl.run.resume import restore
 
     parts = build(cfg, tmp_path / "resumed")
     try:

@@ -331,7 +331,7 @@ def test_a_storage_fault_names_the_run_dir_and_keeps_the_last_checkpoint(
     The first checkpoint is written before any training: a run that cannot write one stops
     there, and its directory is reused."""
     from kernel_rl.run import checkpoint as ck
-    from kernel_rl.run.loop import StorageError
+    from kernel_rl.run.rundir import StorageError
 
     save, saves = ck.atomic_save, []
 
@@ -937,7 +937,7 @@ def test_the_objective_ranks_a_faster_controller_higher(tmp_path, train_cfg):
 def test_a_running_process_holds_its_run_dir(tmp_path, train_cfg):
     """While a run holds its directory's lock, another run there is refused, even before the
     first has written a file; the lock goes with the run."""
-    from kernel_rl.run.loop import owned_dir
+    from kernel_rl.run.rundir import owned_dir
 
     cfg = validate(train_cfg("algorithm.iterations=1", run="busy"))
     with owned_dir(cfg) as path:

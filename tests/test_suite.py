@@ -257,6 +257,31 @@ def test_cells_read_each_budget_off_the_curve_and_give_verdicts(tmp_path):
     )
 
 
+def test_the_actor_parts_table_takes_each_column_from_its_variants_later_first(tmp_path):
+    """The kernel-only / linear-only / mixed table: each cell from its column's variant store at
+    20k env steps, a later variant of the column replacing an earlier one's task; a task no
+    store of a column has is a dash."""
+
+    def store(variant, scores):  # {task: seed 0's score}, three seeds each
+        runs = {f"{task}{s}": _record(task, "kernel_rl_sac", s, [[0, [0.0]], [20_000, [x + s]]],
+                                      20_000) for task, x in scores.items() for s in range(3)}  # fmt: skip
+        (tmp_path / variant).mkdir()
+        (tmp_path / variant / "suite.json").write_text(json.dumps({"runs": runs}))
+
+    store("adam", {"Pendulum-v1": -150.0})
+    store("linear", {"Pendulum-v1": -140.0, "InvertedDoublePendulum-v5": 500.0})
+    store("linear_parametric_lr", {"InvertedDoublePendulum-v5": 9000.0})
+    lines = suite.actor_parts_table(tmp_path)
+    rows = {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in lines if line.startswith("| ")
+            and " [" in line}  # fmt: skip
+    assert rows["Pendulum-v1"][0].startswith("-149.0 ")
+    assert rows["Pendulum-v1"][0].endswith("`adam`")
+    assert rows["Pendulum-v1"][1] == "—" and rows["Pendulum-v1"][2].endswith("`linear` |")
+    assert rows["InvertedDoublePendulum-v5"][2].startswith("9001.0 ")
+    assert rows["InvertedDoublePendulum-v5"][0] == "—"
+    assert suite.actor_parts_table(tmp_path / "none") == []
+
+
 @pytest.mark.slow
 def test_quick_suite_runs_and_reports(tmp_path):
     pytest.importorskip("stable_baselines3")

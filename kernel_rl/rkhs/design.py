@@ -8,12 +8,12 @@ critic's sweeps, the direction and the step read the same Phi, evaluated once.
 Phi is held when it fits (``HOLD_BYTES``; 256 MiB in float32 at N = 102,400, B = 625), filled by
 the first product; then each later product is one pass of matrix products. The Gram's products
 (the O(N B^2) work) are float32, of factors floored so that no product is denormal (``safe32``:
-on more than one CPU thread a denormal would cost 30x), summed over the blocks in float64; the
-O(N B) products Phi^T b and Phi alpha are float64. A design too large to hold is streamed: each
-product evaluates its blocks again (in float64), at O(block) memory, so an update never needs
-O(N B) memory, let alone O(N^2). The float32 Fisher-weighted Gram is within 3.6e-8 of float64's
-(relative, Frobenius) at N = 102,400, B = 625 on uniform samples of [-1, 1]^2, RBF lengthscale
-0.1 (``benchmarks/update_cost.py``); the tests hold it within 1e-5.
+on more than one CPU thread a denormal costs many normal products: docs/measurements.md), summed
+over the blocks in float64; the O(N B) products Phi^T b and Phi alpha are float64. A design too
+large to hold is streamed: each product evaluates its blocks again (in float64), at O(block)
+memory, so an update never needs O(N B) memory, let alone O(N^2). The float32 Fisher-weighted
+Gram's error against float64's is measured by ``benchmarks/update_cost.py`` (docs/measurements.md);
+the tests hold it within 1e-5.
 """
 
 from __future__ import annotations
@@ -50,8 +50,8 @@ def safe32(x: Tensor, nonnegative: bool = False) -> Tensor:
     ``torch.set_flush_denormal`` (``no_denormals``) sets only the calling thread: on more CPU
     threads the others compute float32 products of tiny kernel values at denormal speed (the
     timings: docs/measurements.md, "Figures behind the code's choices"). On one CPU thread, and
-    on CUDA, a plain cast (the floor's passes cost more than they save there). The floor moves a Gram entry by at most
-    N 2^-63 |max factor|."""
+    on CUDA, a plain cast (the floor's passes cost more than they save there). The floor moves
+    a Gram entry by at most N 2^-63 |max factor|."""
     if x.device.type == "cuda" or torch.get_num_threads() == 1:
         return x.float()
     z = x.float()  # cast first: the floor's passes then read half the bytes; the same values
@@ -223,8 +223,8 @@ class Design:
     def normal(self, alpha: Tensor) -> tuple[Tensor, Tensor]:
         """(Phi^T Phi alpha [B, A], Phi alpha [N, A]) in float64 (exact products of the held
         entries), in one pass over the rows: a held Phi in blocks that stay in cache (a float32
-        Phi read as float64 block by block: 0.037 s at 102,400 x 625 on two threads, against
-        0.065 s for two float64 passes)."""
+        Phi read as float64 block by block costs less than two float64 passes:
+        docs/measurements.md)."""
         a = alpha.double()
         if self._phi is None:
             fitted = self.apply(a)

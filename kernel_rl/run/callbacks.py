@@ -4,7 +4,9 @@ After every iteration the loop (``kernel_rl.run.loop``) calls each callback's ``
 turn with the iteration's metrics, which a callback may add to (the evaluation does), as
 Stable-Baselines3's callbacks and TorchRL's trainer hooks do. ``default_callbacks`` is a run's
 list: evaluate when due, record and log the metrics, show progress, checkpoint, a caller's own
-hook, and stop early at the first near-optimal evaluation when asked.
+hook, and stop early at the first near-optimal evaluation when asked. A callback sees the loop
+through ``LoopView`` (what ``kernel_rl.run.loop.Loop`` holds), so this module does not import
+the loop that calls it.
 """
 
 from __future__ import annotations
@@ -12,7 +14,8 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from pathlib import Path
+from typing import Any, Protocol
 
 from omegaconf import DictConfig
 from torchrl.modules import ProbabilisticActor
@@ -21,11 +24,10 @@ from tqdm import tqdm
 from kernel_rl.policy import policy_of
 from kernel_rl.run.checkpoint import TrainState
 from kernel_rl.run.nodes import nonfinite
-
-if TYPE_CHECKING:
-    from kernel_rl.run.loop import Loop
+from kernel_rl.run.parts import Parts
 
 __all__ = [
+    "LoopView",
     "Callback",
     "Evaluation",
     "MetricLog",
@@ -45,13 +47,28 @@ def check_finite(values: Any, where: str, key: str = "") -> None:
         raise FloatingPointError(f"{where}: {found[0]} = {found[1]} is not finite")
 
 
+class LoopView(Protocol):
+    """What a callback sees of a running loop: the config, the parts, the train state, where
+    the checkpoint goes (``save``), and ``stopped`` (a callback ends the run by setting it)."""
+
+    cfg: DictConfig
+    parts: Parts
+    state: TrainState
+    path: Path
+    stopped: bool
+
+    def save(self) -> Path:
+        """Write the checkpoint now; returns its path."""
+        ...
+
+
 class Callback:
     """A hook of the training loop."""
 
-    def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
+    def on_iteration(self, loop: LoopView, metrics: dict[str, Any]) -> None:
         """After iteration ``loop.state.iteration`` (already counted), with its metrics."""
 
-    def on_end(self, loop: Loop) -> None:
+    def on_end(self, loop: LoopView) -> None:
         """When the loop ends (done, stopped or interrupted), before the final evaluation."""
 
 
@@ -60,7 +77,7 @@ class Evaluation(Callback):
     ``eval.greedy=false``) and, with ``eval.stochastic``, ``eval_stochastic/*``; records the
     first near-optimal iteration of each (the task's notion: ``Task.near_optimal``)."""
 
-    def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
+    def on_iteration(self, loop: LoopView, metrics: dict[str, Any]) -> None:
         cfg, state = loop.cfg, loop.state
         if state.iteration % cfg.eval.every and state.iteration != cfg.algorithm.iterations:
             return
@@ -83,7 +100,7 @@ class Evaluation(Callback):
 class MetricLog(Callback):
     """The metrics into the train state's history and the run's logger."""
 
-    def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
+    def on_iteration(self, loop: LoopView, metrics: dict[str, Any]) -> None:
         loop.state.history.append(metrics)
         for k, v in metrics.items():
             if k != "iteration" and v is not None:
@@ -99,14 +116,14 @@ class Progress(Callback):
             desc="train",
         )  # fmt: skip
 
-    def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
+    def on_iteration(self, loop: LoopView, metrics: dict[str, Any]) -> None:
         ret = metrics.get(loop.parts.learner.progress_key, math.nan)
         self.bar.update(1)
         self.bar.set_postfix(
             ret=f"{ret:.3g}", kernels=policy_of(loop.parts.actor).function.num_kernels
         )
 
-    def on_end(self, loop: Loop) -> None:
+    def on_end(self, loop: LoopView) -> None:
         self.bar.close()
 
 
@@ -117,7 +134,7 @@ class Checkpointing(Callback):
     def __init__(self, every: int):
         self.every = every
 
-    def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
+    def on_iteration(self, loop: LoopView, metrics: dict[str, Any]) -> None:
         if loop.state.iteration % self.every == 0 or loop.state.iteration == 1:
             loop.save()
 
@@ -129,14 +146,14 @@ class Hook(Callback):
     def __init__(self, fn: Callable[[ProbabilisticActor, TrainState], None]):
         self.fn = fn
 
-    def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
+    def on_iteration(self, loop: LoopView, metrics: dict[str, Any]) -> None:
         self.fn(loop.parts.actor, loop.state)
 
 
 class EarlyStop(Callback):
     """Ends the run after the first near-optimal greedy evaluation (``eval.stop_near_optimal``)."""
 
-    def on_iteration(self, loop: Loop, metrics: dict[str, Any]) -> None:
+    def on_iteration(self, loop: LoopView, metrics: dict[str, Any]) -> None:
         if loop.state.near_optimal.get("eval") is not None:
             loop.stopped = True
 

@@ -66,7 +66,7 @@ class SweepCheck(Callback):
         parsed = OverridesParser.create().parse_overrides(list(config.hydra.overrides.task))
         if any(o.is_interval_sweep() for o in parsed):
             return
-        from kernel_rl.run.loop import check_reusable
+        from kernel_rl.run.rundir import check_reusable
 
         for num, job in enumerate(BasicSweeper.split_arguments(parsed, None)[0]):
             try:

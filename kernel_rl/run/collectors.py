@@ -42,6 +42,11 @@ class CollectorFactory:
         COLLECTORS.add(cls)
 
     @classmethod
+    def workers(cls, cfg: DictConfig) -> int:
+        """The collecting processes, each stepping its own ``env.batch_size`` copies."""
+        return int(cfg.collector.num_workers)
+
+    @classmethod
     def make(cls, cfg: DictConfig, env: EnvBase, actor: Any, frames: int, reset_each: bool) -> Any:
         raise NotImplementedError
 
@@ -58,6 +63,10 @@ class Sync(CollectorFactory):
 
     name = "sync"
     in_process = True
+
+    @classmethod
+    def workers(cls, cfg: DictConfig) -> int:
+        return 1
 
     @classmethod
     def make(cls, cfg: DictConfig, env: EnvBase, actor: Any, frames: int, reset_each: bool) -> Any:

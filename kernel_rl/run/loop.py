@@ -6,20 +6,16 @@ from ``kernel_rl.run.schemas.TrainConfig``. What an algorithm does with a batch 
 callbacks (``kernel_rl.run.callbacks``). Each iteration reseeds torch from (seed, iteration),
 and the env too where the collector resets it (else the checkpoint holds the episodes in
 progress: ``kernel_rl.run.episodes``), so a run stopped after iteration k and resumed from its
-checkpoint ends with the same policy as an uninterrupted one.
+checkpoint (``kernel_rl.run.resume``) ends with the same policy as an uninterrupted one. The run
+directory's lock, storage faults, stop signals and threads are ``kernel_rl.run.rundir``'s.
 """
 
 from __future__ import annotations
 
-import errno
 import json
 import os
-import signal
-import sys
 import time
-import warnings
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,159 +25,30 @@ from tensordict import TensorDictBase
 from torch.profiler import record_function
 from torchrl.modules import ProbabilisticActor
 
-if sys.platform != "win32":
-    import fcntl
 from kernel_rl.policy import ObservationNormalizer, policy_of
 from kernel_rl.rkhs.kernels import StationaryKernel
 from kernel_rl.rkhs.lengthscale import AUTO, fill_lengthscale, spread_lengthscales
 from kernel_rl.run.callbacks import check_finite, default_callbacks
-from kernel_rl.run.checkpoint import (
-    FILENAME,
-    NonFiniteState,
-    TrainState,
-    config_changes,
-    find_checkpoint,
-    load_checkpoint,
-    save_checkpoint,
-)  # fmt: skip
-from kernel_rl.run.episodes import load_episodes, save_episodes
+from kernel_rl.run.checkpoint import FILENAME, NonFiniteState, TrainState
 from kernel_rl.run.loggers import LOGGERS
 from kernel_rl.run.parts import Parts, build
 from kernel_rl.run.plots import plot_learning_curve, plot_policy_slice
+from kernel_rl.run.resume import checkpoint, cut_logs, restore
+from kernel_rl.run.rundir import (
+    STORAGE_FAULTS,
+    graceful_stop,
+    never_checkpointed,
+    owned_dir,
+    size_threads,
+    storage_faults,
+)
 from kernel_rl.run.validation import validate
 
 __all__ = ["run", "train_iteration", "Loop"]
 
 
-#: the files that mark a directory as holding a run, and the lock a running process holds
-RUN_FILES = (FILENAME, "summary.json", "config.yaml")
-LOCK = ".lock"
-
-
-@contextmanager
-def owned_dir(cfg: DictConfig) -> Iterator[Path]:
-    """The run's own directory, created, locked and checked before anything is built:
-    ``run_dir`` if set (``run_dir/<job number>`` for each job of a ``-m`` sweep), else Hydra's
-    run dir (unique per process: time to the microsecond and the pid; version_base 1.3 does not
-    chdir), else a fresh ``outputs/python/<time>-<pid>`` outside Hydra.
-
-    The directory is locked (an exclusive ``flock`` on ``.lock``, released when the run ends or
-    its process dies) so that two processes never write into one; a directory that already
-    holds a run (``RUN_FILES``) is refused unless ``resume`` points at it (the directory or its
-    checkpoint): a run never overwrites another's files."""
-    from hydra.core.hydra_config import HydraConfig
-    from hydra.types import RunMode
-
-    if cfg.run_dir is not None:
-        path = Path(cfg.run_dir)
-        if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
-            path = path / str(HydraConfig.get().job.num)
-    elif HydraConfig.initialized():
-        path = Path(HydraConfig.get().runtime.output_dir)
-    else:
-        stamp = time.strftime("%Y-%m-%d_%H-%M-%S") + f"-{time.time_ns() % 10**9:09d}"
-        path = Path("outputs") / "python" / f"{stamp}-{os.getpid()}"
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        lock = open(path / LOCK, "a")  # noqa: SIM115 (held open for the run, closed below)
-    except OSError as err:
-        raise ValueError(f"run_dir={path} is not a writable directory: {err}") from None
-    with lock:
-        if sys.platform != "win32":
-            try:
-                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                raise ValueError(
-                    f"run_dir={path} is in use by another running process: choose another run_dir"
-                ) from None
-        check_reusable(path, cfg.resume)
-        yield path
-
-
-def check_reusable(path: Path, resume: str | None) -> None:
-    """ValueError unless a run may start in ``path``: it holds no run (``RUN_FILES``), or only
-    the config of one killed before its first checkpoint (nothing was learned: the directory is
-    reused, its logs cut), or ``resume`` names it."""
-    held = [name for name in RUN_FILES if (path / name).exists()]
-    if held == ["config.yaml"] and resume is None:
-        return
-    if held and not _resumes(resume, path):
-        raise ValueError(
-            f"run_dir={path} already holds a run ({', '.join(held)}): pass resume={path} "
-            "to continue it, or choose another run_dir"
-        )
-
-
-def _never_checkpointed(cfg: DictConfig) -> bool:
-    """Whether ``resume`` names a run directory killed before its first checkpoint (its
-    config.yaml alone): it is resumed as a fresh start of the same config, warned."""
-    target = Path(cfg.resume)
-    fresh = (
-        target.is_dir() and not (target / FILENAME).exists() and (target / "config.yaml").exists()
-    )
-    if fresh:
-        warnings.warn(
-            f"resume={cfg.resume}: the run stopped before its first checkpoint; starting it afresh",
-            stacklevel=2,
-        )
-    return fresh
-
-
-def _resumes(resume: str | None, path: Path) -> bool:
-    """Whether ``resume`` names the run in ``path`` (the directory or its checkpoint file)."""
-    if resume is None:
-        return False
-    target = Path(resume).resolve()
-    return target in (path.resolve(), (path / FILENAME).resolve())
-
-
-def size_threads(cfg: DictConfig) -> int:
-    """Set torch's thread count: ``threads`` if given; else, inside a Hydra launcher that runs
-    several jobs at once, the job's share of the cores: ``n_jobs`` (joblib) divides them, and
-    ``cpus_per_task`` (submitit) or ``ray.remote.num_cpus`` (ray) is the share (two 2-thread jobs
-    on 2 cores ran dense kernel sums many times slower: docs/measurements.md); else torch's
-    default. Returns it."""
-    from hydra.core.hydra_config import HydraConfig
-
-    n = cfg.threads
-    if n is None and HydraConfig.initialized():
-        launcher = HydraConfig.get().launcher
-        jobs = launcher.get("n_jobs")
-        cores = os.cpu_count() or 1
-        if jobs is not None:
-            n = max(1, cores // (cores if jobs < 0 else max(1, min(jobs, cores))))
-        else:
-            n = launcher.get("cpus_per_task") or OmegaConf.select(launcher, "ray.remote.num_cpus")
-    if n is not None:
-        torch.set_num_threads(int(n))
-    return torch.get_num_threads()
-
-
 def iteration_seed(seed: int, iteration: int) -> int:
     return (seed * 1_000_003 + iteration) % (2**31)
-
-
-@contextmanager
-def graceful_stop():
-    """SIGINT / SIGTERM set ``stop["requested"]``; the loop stops at the end of the iteration."""
-    stop = {"requested": False}
-
-    def handler(signum, frame):
-        if stop["requested"]:  # a second signal: stop now
-            raise KeyboardInterrupt
-        stop["requested"] = True
-
-    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        for s in previous:
-            signal.signal(s, handler)
-    except ValueError:  # not the main thread (e.g. a joblib worker thread): no handlers
-        previous = {}
-    try:
-        yield stop
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
 
 
 def fit_normalizers(parts: Parts, batch: TensorDictBase) -> None:
@@ -243,76 +110,6 @@ def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
     return metrics
 
 
-def checkpoint(parts: Parts, cfg: DictConfig, state: TrainState, wall0: float, path: Path) -> Path:
-    state.wall_time_s = wall0 + time.perf_counter() - parts.started
-    carries_over = not parts.learner.reset_each_batch
-    return save_checkpoint(
-        path, cfg=cfg, state=state, actor=parts.actor, learner=parts.learner.state_dict(),
-        episodes=save_episodes(parts.env, parts.collector, carries_over),
-    )  # fmt: skip
-
-
-def _kernel_state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
-    """The kernel buffers (lengthscales) of a module, as built from the config."""
-    return {k: v.clone() for k, v in module.state_dict().items() if ".kernel." in f".{k}"}
-
-
-def cut_logs(run_dir: Path, iteration: int) -> None:
-    """Drop the CSV log rows after ``iteration``: a run resumed in place logs them again (a run
-    killed after its last checkpoint had logged them once already)."""
-    for csv in (run_dir / "logs").rglob("*.csv"):
-        lines = csv.read_text().splitlines(keepends=True)
-        kept = [line for line in lines if float(line.split(",", 1)[0]) <= iteration]
-        if len(kept) != len(lines):
-            csv.write_text("".join(kept))
-
-
-def restore(parts: Parts, cfg: DictConfig) -> TrainState:
-    """Load a checkpoint into the built parts; returns its train state. A config that differs
-    from the checkpoint's outside ``RESUMABLE`` is refused with the differences, unless
-    ``resume_allow_changes``: then the new values are used (the kernels' and the optimizers'
-    hyperparameters are set from the new config after loading)."""
-    ckpt = load_checkpoint(cfg.resume, device=cfg.device)
-    if ckpt.get("upgraded_from"):  # format 1's flat algorithm node held every learner's keys
-        algorithm = ckpt["config"].get("algorithm", {})
-        ckpt["config"]["algorithm"] = {k: v for k, v in algorithm.items() if k in cfg.algorithm}
-    saved = ckpt["config"].get("algorithm", {}).get("name")
-    if saved not in (None, cfg.algorithm.name):  # another learner's parts: nothing carries over
-        raise ValueError(
-            f"resume={cfg.resume}: the checkpoint is of algorithm={saved}, not "
-            f"algorithm={cfg.algorithm.name}; a learner's state resumes only into the same learner "
-            "(resume_allow_changes does not change it): start a new run to switch"
-        )
-    changes = config_changes(ckpt["config"], cfg)
-    if changes and not cfg.resume_allow_changes:
-        raise ValueError(
-            f"resume={cfg.resume}: the config differs from the checkpoint's in "
-            f"{'; '.join(changes)}. Resume with the checkpoint's values, or pass "
-            "resume_allow_changes=true to train on with the new ones"
-        )
-    # the new config's kernel parameters, unless the first batch set them (``auto``)
-    fitted = cfg.kernel.get("lengthscale") == AUTO
-    modules = [parts.actor, *parts.learner.modules().values()]
-    fresh = [None if fitted else _kernel_state(m) for m in modules]
-    parts.learner.checkpoint_dir = find_checkpoint(cfg.resume).parent
-    try:
-        parts.actor.load_state_dict(ckpt["policy"]["state_dict"])
-        parts.learner.load_state_dict(ckpt["learner"])
-    except (RuntimeError, KeyError) as err:
-        raise ValueError(
-            f"resume={cfg.resume}: the checkpoint's policy or learner state does not fit this "
-            f"config (another env, policy shape or algorithm): "
-            f"{str(err).splitlines()[-1].strip()}"
-        ) from None
-    for module, state in zip(modules, fresh, strict=True):  # after the learner's own state
-        if state:  # the new config's kernel parameters
-            module.load_state_dict(state, strict=False)
-    carries_over = not parts.learner.reset_each_batch
-    load_episodes(parts.env, parts.collector, ckpt["episodes"], carries_over)
-    parts.collector.update_policy_weights_()  # workers holding their own copy (ray) get it too
-    return ckpt["state"]
-
-
 def finish(
     parts: Parts, cfg: DictConfig, state: TrainState, path: Path, interrupted: bool,
     stop: dict[str, bool],
@@ -353,8 +150,10 @@ def finish(
 
 @dataclass
 class Loop:
-    """What the callbacks see of a running loop: the config, the parts, the train state, where
-    the checkpoint goes (``save``), and ``stopped`` (a callback ends the run by setting it)."""
+    """A running loop as its callbacks see it (``kernel_rl.run.callbacks.LoopView``): the config,
+    the parts, the train state, where the checkpoint goes (``save``), and ``stopped`` (a
+    callback ends the run by setting it); ``wall0`` the wall seconds of the run before this
+    process (a resumed run's)."""
 
     cfg: DictConfig
     parts: Parts
@@ -381,45 +180,6 @@ def run(
         return _train(cfg, run_dir, on_iteration)
 
 
-#: the storage faults a run reports as such: what they mean, and what to do
-STORAGE_FAULTS = {
-    errno.ENOSPC: "no space left on its device",
-    errno.EDQUOT: "the disk quota is exhausted",
-    errno.EFBIG: "a file reached the size limit (ulimit -f)",
-    errno.EACCES: "permission denied",
-    errno.EPERM: "the operation is not permitted",
-    errno.EROFS: "its file system is read-only",
-    errno.ENOTDIR: "a file stands where a directory goes",
-}
-
-
-class StorageError(OSError):
-    """A run's write failed for want of space, a size limit or a permission (``errno`` kept)."""
-
-
-@contextmanager
-def storage_faults(run_dir: Path) -> Iterator[None]:
-    """Re-raise a storage fault (``STORAGE_FAULTS``) of a run as a ``StorageError`` naming the
-    run directory, the cause, the last good checkpoint (a checkpoint is written to a temporary
-    file and renamed, so a failed write leaves the previous one) and the command that goes on
-    once the cause is gone."""
-    try:
-        yield
-    except OSError as err:
-        if err.errno not in STORAGE_FAULTS or isinstance(err, StorageError):
-            raise
-        last = run_dir / FILENAME
-        kept = (
-            f"the last good checkpoint is {last}; once the cause is gone, resume={run_dir}"
-            if last.is_file()
-            else "no checkpoint was written; once the cause is gone, run it again"
-        )
-        raise StorageError(
-            err.errno,
-            f"run_dir={run_dir}: {STORAGE_FAULTS[err.errno]} ({err.filename or 'a write'}); {kept}",
-        ) from err
-
-
 def _train(
     cfg: DictConfig,
     run_dir: Path,
@@ -441,7 +201,7 @@ def _iterate(
     run_dir: Path,
     on_iteration: Callable[[ProbabilisticActor, TrainState], None] | None,
 ) -> float:
-    state = restore(parts, cfg) if cfg.resume and not _never_checkpointed(cfg) else TrainState()
+    state = restore(parts, cfg) if cfg.resume and not never_checkpointed(cfg) else TrainState()
     cut_logs(run_dir, state.iteration)
     config = run_dir / "config.yaml"  # written whole or not at all (a kill may come any time)
     OmegaConf.save(cfg, config.with_name(".config.yaml.tmp"))

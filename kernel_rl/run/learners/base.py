@@ -49,6 +49,7 @@ from kernel_rl.optim.bases import GRID_MAX_DIM, GridBasis
 from kernel_rl.registry import Registry
 from kernel_rl.rkhs.kernels import Kernel
 from kernel_rl.run.builders import make_optimizer
+from kernel_rl.run.collectors import COLLECTORS
 from kernel_rl.run.nodes import build_node, choices
 
 __all__ = [
@@ -169,7 +170,7 @@ class Learner:
     @classmethod
     def frames_per_batch(cls, cfg: DictConfig) -> int:
         """Env steps in one collected batch: env copies x steps per copy x workers."""
-        workers = 1 if cfg.collector.name == "sync" else cfg.collector.num_workers
+        workers = COLLECTORS.get(cfg.collector.name).workers(cfg)
         return cfg.env.batch_size * cls.steps_per_batch(cfg) * workers
 
     @classmethod
