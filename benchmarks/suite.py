@@ -546,6 +546,7 @@ def report(records: dict[str, dict], meta: dict, out: Path) -> None:
                 )
     lines += ["", "Curves: " + ", ".join(f"[{n}]({png_name(n)})" for n in names), ""]
     lines += lever_tables(out / "levers")
+    lines += actor_parts_table(out / ABLATION)
     lines += ablation_tables(out / ABLATION)
     (out / "suite.md").write_text("\n".join(lines))
     for n in names:
@@ -572,6 +573,46 @@ def lever_tables(levers: Path) -> list[str]:
 
 #: the off-policy learners' ablation: one store per variant, ``<out>/ABLATION/<variant>/``
 ABLATION = "sac_ablation"
+
+
+#: the kernel actor's parts, side by side: the ablation variants whose stores give each column,
+#: a later one replacing an earlier one's task (``adam``: f alone, the defaults before
+#: ``policy=kernel_linear``; ``linear_only``: the linear part alone, ``policy=kernel_linear
+#: algorithm.actor_update=none``; ``linear``: both, ``policy.parametric_hidden=[]``, and
+#: ``linear_parametric_lr`` the same with the part at ``policy.parametric_lr``)
+ACTOR_PARTS = {
+    "kernel only": ("adam",),
+    "linear only": ("linear_only",),
+    "mixed": ("linear", "linear_parametric_lr"),
+}
+
+
+def actor_parts_table(folder: Path, budget: int = 20_000) -> list[str]:
+    """kernel_rl_sac's actor on training seeds at ``budget`` env steps, per task: f alone, the
+    linear part alone and both (``ACTOR_PARTS``' stores under ``folder``); empty if none is
+    there."""
+    cell: dict[tuple[str, str], tuple[str, dict | None]] = {}  # (column, task) -> (variant, cell)
+    for col, variants in ACTOR_PARTS.items():
+        for variant in variants:
+            runs = load_store(folder / variant / "suite.json")["runs"]
+            names = [n for n in tasks() if any(r["task"] == n for r in runs.values())]
+            for n, row in cells(runs, names).items():
+                cell[col, n] = (variant, row.get(budget, {}).get("kernel_rl_sac"))
+    if not cell:
+        return []
+    lines = [
+        "## The kernel actor's parts on training seeds", "",
+        f"`kernel_rl_sac` at {budget:,} env steps on training seeds: f alone, the linear part "
+        "alone (f held at zero) and both, each cell from the store of an ablation variant under "
+        f"`{ABLATION}/` (named in the cell); where the linear part alone ties the mixed actor, "
+        "the RKHS part is not what learns.", "",
+        "| task | " + " | ".join(ACTOR_PARTS) + " |", "|---" * (len(ACTOR_PARTS) + 1) + "|",
+    ]  # fmt: skip
+    for n in [n for n in tasks() if any(task == n for _, task in cell)]:
+        row = [cell.get((col, n)) for col in ACTOR_PARTS]
+        lines.append(f"| {n} | " + " | ".join(
+            "—" if c is None else f"{_fmt(c[1])} `{c[0]}`" for c in row) + " |")  # fmt: skip
+    return [*lines, ""]
 
 
 def ablation_tables(folder: Path) -> list[str]:
