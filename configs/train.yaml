@@ -12,7 +12,7 @@ defaults:
   - collector: sync
   - logger: csv
   - experiment: null
-  - hparams_search: null   # an Optuna search space (with -m): hparams_search=mountain_car_optuna
+  - hparams_search: null   # an Optuna search space, for python -m kernel_rl.run.search
   - debug: null            # a small run for trying things: debug=tiny (the tests' size)
 
 seed: 0

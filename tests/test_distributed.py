@@ -1,6 +1,6 @@
 """Past one machine, run here without a cluster (`pip install -e ".[test,distributed]"`, then
 `python -m pytest -m slow tests/test_distributed.py`): Ray collectors, the submitit and Ray
-launchers, an Optuna sweep and the MLflow logger. Each starts Ray, subprocesses or a database,
+launchers and the MLflow logger (the Optuna search: tests/test_search.py). Each starts Ray, subprocesses or a database,
 so all are ``slow``."""
 
 import json
@@ -95,25 +95,6 @@ def test_launcher_two_jobs(tmp_path, test_size, plugin, launcher):
     assert {json.loads(p.read_text())["threads"] for p in summaries} == {1}
     if plugin == "hydra_submitit_launcher":
         assert (tmp_path / ".submitit").is_dir()
-
-
-def test_optuna_sweep_of_mountain_car(tmp_path, test_size):
-    pytest.importorskip("hydra_plugins.hydra_optuna_sweeper")
-    summaries = sweep(
-        tmp_path, "experiment=mountain_car_paper", "hparams_search=mountain_car_optuna",
-        "hydra.sweeper.n_trials=3", "algorithm.iterations=1", *test_size,
-    )  # fmt: skip
-    assert len(summaries) == 3
-    result = OmegaConf.load(tmp_path / "optimization_results.yaml")
-    assert set(result.best_params) == {
-        "kernel.lengthscale",
-        "algorithm.step.max_kl",
-        "algorithm.gamma",
-    }
-    returns = [json.loads(p.read_text())["eval_return"] for p in summaries]
-    assert result.best_value == max(returns)  # maximised: train.py returns eval_return
-    lengthscales = {OmegaConf.load(p.parent / "config.yaml").kernel.lengthscale for p in summaries}
-    assert len(lengthscales) == 3 and all(0.03 <= v <= 0.3 for v in lengthscales)
 
 
 def test_mlflow_logger_reads_back(tmp_path, train_cfg):

@@ -505,9 +505,9 @@ def test_a_missing_hydra_plugin_names_its_extra(monkeypatch):
 
     monkeypatch.setattr(cli.importlib.util, "find_spec", lambda name: None)
     with pytest.raises(
-        ValueError, match=r'hydra_optuna_sweeper .*pip install -e "\.\[distributed\]"'
+        ValueError, match=r'hydra_submitit_launcher .*pip install -e "\.\[distributed\]"'
     ):
-        cli.check_plugins(["-m", "hparams_search=mountain_car_optuna"])
+        cli.check_plugins(["-m", "hydra/launcher=slurm"])
     cli.check_plugins(["seed=1", "hydra/launcher=joblib_local"])  # joblib: a core dependency
 
 

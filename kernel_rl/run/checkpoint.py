@@ -144,7 +144,7 @@ def save_checkpoint(
 #: keys a resumed run may change freely (the others need ``resume_allow_changes=true``)
 RESUMABLE = (
     "algorithm.iterations", "logger", "eval", "checkpoint_every", "plots", "resume", "run_dir",
-    "resume_allow_changes", "device",
+    "resume_allow_changes", "device", "search",
 )  # fmt: skip
 
 

@@ -33,7 +33,6 @@ __all__ = [
 
 #: command-line choices that need a Hydra plugin, with the module it installs and the extra
 PLUGINS = {
-    "hparams_search=": ("hydra_plugins.hydra_optuna_sweeper", "distributed"),
     "hydra/launcher=ray_local": ("hydra_plugins.hydra_ray_launcher", "distributed"),
     "hydra/launcher=slurm": ("hydra_plugins.hydra_submitit_launcher", "distributed"),
 }
@@ -41,8 +40,15 @@ PLUGINS = {
 
 def check_plugins(argv: Sequence[str]) -> None:
     """ValueError naming the extra to install when a command line picks a Hydra plugin that is
-    not installed (Hydra itself would only say that it cannot find the config group option)."""
+    not installed (Hydra itself would only say that it cannot find the config group option),
+    or names a search space (``hparams_search=``), which ``python -m kernel_rl.run.search``
+    runs, not ``train.py`` (that would train the defaults once and search nothing)."""
     for arg in argv:
+        if arg.lstrip("+~").startswith("hparams_search="):
+            raise ValueError(
+                f"{arg} is a search space: run it with python -m kernel_rl.run.search "
+                "<the same overrides> (Optuna's own API; train.py would train one run)"
+            )
         for prefix, (module, extra) in PLUGINS.items():
             if arg.lstrip("+~").startswith(prefix) and importlib.util.find_spec(module) is None:
                 raise ValueError(

@@ -26,6 +26,7 @@ __all__ = [
     "CollectorConfig",
     "LoggerConfig",
     "EvalConfig",
+    "SearchConfig",
     "TrainConfig",
     "EvaluateConfig",
     "algorithm_schema",
@@ -204,6 +205,22 @@ class EvalConfig:
 
 
 @dataclass
+class SearchConfig:
+    """``python -m kernel_rl.run.search``'s node, filled by ``hparams_search=<name>``: optimise
+    ``eval.objective`` in ``direction`` (maximize | minimize) over ``n_trials`` finished trials
+    of the study ``study_name`` (its journal and the trials' runs in ``dir``; null:
+    ``outputs/search/<study_name>``), the TPE sampler seeded by ``seed``, each of ``params`` (a
+    key and its range in Hydra's sweep grammar) drawn per trial."""
+
+    direction: str = "maximize"
+    study_name: str = "search"
+    n_trials: int = 20
+    seed: int = 0
+    dir: str | None = None
+    params: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
 class TrainConfig:
     seed: int = 0
     device: str = "cpu"
@@ -223,6 +240,7 @@ class TrainConfig:
     collector: CollectorConfig = field(default_factory=CollectorConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    search: SearchConfig | None = None  # hparams_search=<name>: python -m kernel_rl.run.search
 
 
 @dataclass
