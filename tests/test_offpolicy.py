@@ -20,7 +20,7 @@ from kernel_rl import load_policy, policy_of
 from kernel_rl.run.checkpoint import load_checkpoint
 from kernel_rl.run.cli import compose_config
 from kernel_rl.run.learners.offpolicy import TRANSITION
-from kernel_rl.run.loop import fit_normalizers, run
+from kernel_rl.run.loop import run
 from kernel_rl.run.parts import build
 from kernel_rl.run.validation import validate
 
@@ -49,8 +49,7 @@ def test_td3_steps_its_actor_every_policy_delay_th_step_at_a_fixed_noise(tmp_pat
     learner = parts.learner
     batch = next(parts.batches)
     parts.collector.shutdown()
-    fit_normalizers(parts, batch)
-    learner.update(batch, 0)  # fills the buffer, refreshes the landmarks, steps
+    learner.update(batch, 0)  # fills the buffer, fits the normaliser, refreshes, steps
     policy = policy_of(parts.actor)
     assert policy.log_std is not None and not policy.log_std.requires_grad
     torch.testing.assert_close(policy.log_std, torch.full_like(policy.log_std, math.log(0.3)))
@@ -245,9 +244,63 @@ def assert_runs_close(a: dict, b: dict, atol: float, rtol: float) -> None:
         for k, v in mine.items():
             torch.testing.assert_close(theirs[k], v, atol=atol, rtol=rtol, msg=k)
     keys = ("train/loss_qvalue", "train/loss_actor")
-    logged = [[[h.get(k) for k in keys] for h in r["state"].history] for r in (a, b)]
-    torch.testing.assert_close(torch.tensor(logged[1]), torch.tensor(logged[0]), atol=atol,
-                               rtol=rtol)  # fmt: skip
+    logged = [torch.tensor([[math.nan if h.get(k) is None else h[k] for k in keys]
+                            for h in r["state"].history]) for r in (a, b)]  # fmt: skip
+    torch.testing.assert_close(logged[1], logged[0], atol=atol, rtol=rtol, equal_nan=True)
+
+
+def test_train_freq_episodes_run_on_across_collections_and_resume_bit_identical(
+    tmp_path, train_cfg
+):
+    """``algorithm.train_freq=15`` on the paper's Mountain Car (a project env, 60-step episodes
+    here): each iteration steps both cars 15 times and their episodes run on, so a checkpoint
+    holds them mid-episode, and 4 + 4 iterations end bit-identical to 8."""
+    small = [*SMALL, "env=mountain_car", "algorithm.train_freq=15", "env.batch_size=2",
+             "algorithm.learning_starts=30", "algorithm.batch_size=16"]  # fmt: skip
+    run(train_cfg(*small, "algorithm.iterations=8", run="full"))
+    run(train_cfg(*small, "algorithm.iterations=4", run="half"))
+    half = load_checkpoint(tmp_path / "half")
+    assert half["state"].env_steps == 4 * 2 * 15 and half["episodes"] is not None
+    run(train_cfg(*small, "algorithm.iterations=8", f"resume={tmp_path / 'half'}", run="resumed"))
+    full, resumed = (load_checkpoint(tmp_path / r) for r in ("full", "resumed"))
+    assert_runs_close(full, resumed, atol=0, rtol=0)
+    assert full["learner"]["counters"]["env_steps"] == 240
+
+
+def test_train_freq_1_fits_the_normaliser_from_the_replay_not_the_first_step(tmp_path, train_cfg):
+    """One env copy stepped once per iteration: the first batch is one observation, from which
+    no normaliser can be fitted; the off-policy learner fits it from the replay's states at its
+    first landmark draw (``learning_starts`` of them), then trains."""
+    small = [*SMALL, "algorithm.train_freq=1", "env.batch_size=1", "algorithm.learning_starts=32",
+             "algorithm.batch_size=32", "algorithm.iterations=40", "algorithm.utd=1"]  # fmt: skip
+    run(train_cfg(*small))
+    ckpt = load_checkpoint(tmp_path)
+    state = ckpt["policy"]["state_dict"]
+    norm = {k.rsplit(".", 1)[-1]: v for k, v in state.items() if "normalizer" in k or "norm." in k}
+    assert not norm.get("to_fit", torch.zeros(1)).any()
+    assert ckpt["learner"]["counters"]["updates"] > 0 and ckpt["state"].env_steps == 40
+
+
+def test_a_training_return_counts_an_episode_from_its_start_in_an_earlier_batch(tmp_path):
+    """With episodes running on, an episode's training return sums its rewards over every
+    batch it spans (each copy's running return is carried, and checkpointed)."""
+    cfg = validate(compose_config(["debug=tiny", *SMALL, "algorithm.train_freq=3",
+                                   "env.batch_size=2", "algorithm.iterations=20",
+                                   f"run_dir={tmp_path}"]))  # fmt: skip
+    learner = build(cfg, tmp_path).learner
+    from tensordict import TensorDict
+
+    def batch(rewards, dones):
+        r, d = torch.tensor(rewards)[..., None], torch.tensor(dones)[..., None]
+        return TensorDict({"next": {"reward": r, "done": d}}, batch_size=r.shape[:2])
+
+    first = learner.episode_returns(batch([[1.0, 1.0, 1.0], [2.0, 2.0, 2.0]],
+                                          [[False, True, False], [False, False, False]]))  # fmt: skip
+    assert first.tolist() == [2.0]
+    second = learner.episode_returns(batch([[1.0, 1.0, 1.0], [2.0, 2.0, 2.0]],
+                                           [[False, False, True], [True, False, False]]))  # fmt: skip
+    assert sorted(second.tolist()) == [4.0, 8.0]  # copy 1: 2+2+2 then 2; copy 0: 1, then 1+1+1
+    assert learner.state_dict()["running"].tolist() == [0.0, 4.0]
 
 
 def test_the_landmark_refresh_keeps_f_on_the_replay_states(tmp_path):
@@ -257,10 +310,8 @@ def test_the_landmark_refresh_keeps_f_on_the_replay_states(tmp_path):
                                    f"run_dir={tmp_path}"]))  # fmt: skip
     parts = build(cfg, tmp_path)
     learner = parts.learner
-    for i in range(3):
+    for _ in range(3):
         batch = next(parts.batches).reshape(-1, cfg.env.max_steps)
-        if i == 0:
-            fit_normalizers(parts, batch)
         learner.buffer.extend(batch.reshape(-1).select(*TRANSITION))
         learner.env_steps += batch.numel()
     parts.collector.shutdown()
@@ -364,7 +415,7 @@ def test_the_gradient_steps_of_a_run_are_counted_as_update_takes_them(
     from kernel_rl.run.learners.sac import SACLearner
 
     a = {"iterations": iterations, "learning_starts": learning_starts, "batch_size": batch_size,
-         "utd": utd}  # fmt: skip
+         "utd": utd, "train_freq": None}  # fmt: skip
     cfg = OmegaConf.create({"algorithm": a, "env": {"batch_size": 1, "max_steps": frames},
                             "collector": {"name": "sync"}})  # fmt: skip
     assert SACLearner.gradient_steps(cfg) == steps

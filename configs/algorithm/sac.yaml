@@ -30,6 +30,7 @@ actor_update: adam     # adam (on f's coefficients) | functional (algorithm.dire
 actor_lr: 3.0e-3
 refresh_every: 5000    # env steps between landmark draws (f projected onto the new ones)
 env_copies: 1          # env.batch_size where the env group leaves it to the learner (one, as SB3's)
+train_freq: null       # env steps per env copy per collection, episodes running on (null: env.max_steps, reset each)
 compile: false         # true: the critic ensembles through torch.compile (eager where unavailable)
 step:
   max_kl: 0.01

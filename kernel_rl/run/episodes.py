@@ -1,6 +1,6 @@
 """Episodes in progress across a checkpoint.
 
-A learner whose episodes run on from batch to batch (``reset_each_batch = False``: the online
+A learner whose episodes run on from batch to batch (``resets_each_batch`` false: the online
 GPOMDP) stops mid-episode at every checkpoint. To resume exactly, the checkpoint holds what the
 next batch steps on from: the env copies' state (``BatchedTorchEnv.episode_state``: positions,
 step counters, the generator) and the collector's current step (its carrier: the observations

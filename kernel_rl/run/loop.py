@@ -21,13 +21,10 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDictBase
 from torch.profiler import record_function
 from torchrl.modules import ProbabilisticActor
 
-from kernel_rl.policy import ObservationNormalizer, policy_of
-from kernel_rl.rkhs.kernels import StationaryKernel
-from kernel_rl.rkhs.lengthscale import AUTO, fill_lengthscale, spread_lengthscales
+from kernel_rl.policy import policy_of
 from kernel_rl.run.callbacks import check_finite, default_callbacks
 from kernel_rl.run.checkpoint import FILENAME, NonFiniteState, TrainState
 from kernel_rl.run.loggers import LOGGERS
@@ -51,35 +48,6 @@ def iteration_seed(seed: int, iteration: int) -> int:
     return (seed * 1_000_003 + iteration) % (2**31)
 
 
-def fit_normalizers(parts: Parts, batch: TensorDictBase) -> None:
-    """Set the observation normalisers' dimensions left to data (``policy.normalize=auto``:
-    the unbounded ones) from the first batch, before anything has read them: the initial f is
-    zero (and a parametric part starts at zero), so the batch did not depend on them. The
-    policy's and the critic's normalisers get the same statistics; they stay fixed after."""
-    modules = [parts.actor, *parts.learner.modules().values()]
-    for module in modules:
-        for norm in module.modules():
-            if isinstance(norm, ObservationNormalizer):
-                norm.fit_(batch["observation"])
-
-
-def fit_lengthscales(parts: Parts, cfg: DictConfig, batch: TensorDictBase) -> None:
-    """``kernel.lengthscale=auto``: set the ARD lengthscales of the kernels built from the
-    kernel group (the policy's, and the learner's that follow it: ``kernels_like_policy``)
-    from the first batch's observations, after the normalisers: the initial f is zero, so
-    nothing has been summed with them yet. They are saved with the policy and stay fixed."""
-    policy = policy_of(parts.actor)
-    obs = batch["observation"]
-    z = policy.features(obs.reshape(-1, obs.shape[-1]).to(policy.function.centres.dtype))
-    norm = next(m for m in parts.actor.modules() if isinstance(m, ObservationNormalizer))
-    fill = fill_lengthscale(cfg.algorithm.basis_size, z.shape[-1])
-    lengthscale = spread_lengthscales(z, norm.bounded, fill)
-    kernels = [policy.function.kernel, *parts.learner.kernels_like_policy()]
-    for kernel in kernels:
-        assert isinstance(kernel, StationaryKernel)  # validated
-        kernel.lengthscale.copy_(lengthscale.to(kernel.lengthscale))
-
-
 def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
     """One iteration: seed torch from (seed, iteration), and the envs too for a learner that
     resets them at each batch (else at the first: its episodes run on, and a checkpoint holds
@@ -87,7 +55,7 @@ def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
     it, learner = state.iteration, parts.learner
     t0 = time.perf_counter()
     s = iteration_seed(cfg.seed, it)
-    if learner.reset_each_batch or it == 0:
+    if learner.resets_each_batch(cfg) or it == 0:
         parts.collector.set_seed(s)  # every worker's env, from (seed, iteration)
     torch.manual_seed(s)
     if parts.noise is not None:  # this batch's exploration functions, one per env copy
@@ -95,9 +63,7 @@ def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
     with record_function("step/collect"):
         batch = next(parts.batches)
     batch = parts.last_batch = batch.reshape(-1, batch.shape[-1])  # [copies, T]
-    fit_normalizers(parts, batch)
-    if it == 0 and cfg.kernel.get("lengthscale") == AUTO:
-        fit_lengthscales(parts, cfg, batch)
+    learner.fit(batch["observation"], first=it == 0)
     t1 = time.perf_counter()
     metrics = learner.update(batch, it)
     parts.collector.update_policy_weights_()

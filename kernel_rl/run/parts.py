@@ -53,7 +53,7 @@ def build(cfg: DictConfig, run_dir: Path) -> Parts:
     noise = make_noise(cfg, actor)
     behaviour = actor if noise is None else TensorDictSequential(actor, noise)
     collector = COLLECTORS.get(cfg.collector.name).make(
-        cfg, env, behaviour, frames, reset_each=cls.reset_each_batch
+        cfg, env, behaviour, frames, reset_each=cls.resets_each_batch(cfg)
     )
     return Parts(
         env=env,

@@ -30,7 +30,7 @@ __all__ = ["checkpoint", "cut_logs", "restore"]
 
 def checkpoint(parts: Parts, cfg: DictConfig, state: TrainState, wall0: float, path: Path) -> Path:
     state.wall_time_s = wall0 + time.perf_counter() - parts.started
-    carries_over = not parts.learner.reset_each_batch
+    carries_over = not parts.learner.resets_each_batch(cfg)
     return save_checkpoint(
         path, cfg=cfg, state=state, actor=parts.actor, learner=parts.learner.state_dict(),
         episodes=save_episodes(parts.env, parts.collector, carries_over),
@@ -92,7 +92,7 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
     for module, state in zip(modules, fresh, strict=True):  # after the learner's own state
         if state:  # the new config's kernel parameters
             module.load_state_dict(state, strict=False)
-    carries_over = not parts.learner.reset_each_batch
+    carries_over = not parts.learner.resets_each_batch(cfg)
     load_episodes(parts.env, parts.collector, ckpt["episodes"], carries_over)
     parts.collector.update_policy_weights_()  # workers holding their own copy (ray) get it too
     return ckpt["state"]

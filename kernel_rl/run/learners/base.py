@@ -8,7 +8,7 @@ TensorDicts). A new algorithm is one ``Learner`` subclass (it registers under it
 ``algorithm.name``) with its config schema (``Config``, a dataclass of ``LearnerConfig``'s keys
 and its own) and one YAML file ``configs/algorithm/<name>.yaml``.
 
-A learner declares how its batches are collected (``steps_per_batch``, ``reset_each_batch``),
+A learner declares how its batches are collected (``steps_per_batch``, ``resets_each_batch``),
 the config groups it reads besides ``algorithm`` (``uses``: a run that picks an option of a group
 it ignores is refused), the ranges of its own numeric keys (``ranges``), its other config rules
 (``check``) and the metric a progress bar shows (``progress_key``).
@@ -29,7 +29,7 @@ from typing import Any, ClassVar, cast
 import torch
 from omegaconf import MISSING, DictConfig
 from tensordict import TensorDictBase
-from torch import nn
+from torch import Tensor, nn
 from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor
 
@@ -48,8 +48,10 @@ from kernel_rl.optim import (
 from kernel_rl.optim.bases import GRID_MAX_DIM, GridBasis
 from kernel_rl.registry import Registry
 from kernel_rl.rkhs.kernels import Kernel
+from kernel_rl.rkhs.lengthscale import AUTO
 from kernel_rl.run.builders import make_optimizer
 from kernel_rl.run.collectors import COLLECTORS
+from kernel_rl.run.fitting import fit_lengthscales, fit_normalizers
 from kernel_rl.run.nodes import build_node, choices
 
 __all__ = [
@@ -142,8 +144,6 @@ class Learner:
         "iterations": (0, 1e9, False, True),
         "gamma": (0, 1, True, True),
     }
-    #: the collector resets every env copy at each batch (else episodes carry over)
-    reset_each_batch: ClassVar[bool] = True
     #: the training metric a progress bar shows
     progress_key: ClassVar[str] = "train/return_mean"
     #: ``policy.normalize`` when the config leaves it null
@@ -166,6 +166,12 @@ class Learner:
     def steps_per_batch(cls, cfg: DictConfig) -> int:
         """Steps per env copy in each collected batch."""
         return int(cfg.env.max_steps)
+
+    @classmethod
+    def resets_each_batch(cls, cfg: DictConfig) -> bool:
+        """Whether the collector resets every env copy at each batch (else episodes carry over,
+        and a checkpoint holds them: ``kernel_rl.run.episodes``); the base: it does."""
+        return True
 
     @classmethod
     def frames_per_batch(cls, cfg: DictConfig) -> int:
@@ -206,6 +212,17 @@ class Learner:
         """Kernels built from the kernel group that take the policy's lengthscales when the
         first batch sets them (``kernel.lengthscale=auto``)."""
         return []
+
+    def fit(self, observations: Tensor, first: bool) -> None:
+        """Fit what the config leaves to data (``kernel_rl.run.fitting``) from a collected
+        batch's observations [B, T, d] (``first``: the run's first batch), before ``update``:
+        the normalisers' dimensions left to data, once, and with ``kernel.lengthscale=auto`` the
+        lengthscales, at the first batch. A learner that fits from other data overrides it."""
+        fit_normalizers([self.actor, *self.modules().values()], observations)
+        if first and self.cfg.kernel.get("lengthscale") == AUTO:
+            fit_lengthscales(
+                self.actor, self.kernels_like_policy(), self.cfg.algorithm.basis_size, observations
+            )
 
     def update(self, batch: TensorDictBase, iteration: int) -> dict[str, Any]:
         """Learn from ``batch`` [B, T] (collected at ``iteration``); returns ``train/*``

@@ -25,9 +25,15 @@ parameter group each. One gradient step (``gradient_step``) reads top to bottom:
 losses inside a ``FunctionCapture`` of f, one backward, Adam, f along the captured functional
 gradient, the targets' soft update. Its figures stay tensors until the iteration's end (no host
 synchronisation per step).
+Collection is SB3's with ``train_freq``: each iteration steps every env copy ``train_freq``
+times and its episodes run on into the next (as ``algorithm=online``'s; null: ``env.max_steps``
+steps with every copy reset at each iteration, as before). What the config leaves to data (the
+normaliser's unbounded dimensions, ``kernel.lengthscale=auto``) is fitted from the replay at the
+first landmark draw, not from the first batch, which may hold a single step.
 A checkpoint holds the replay buffer, the critics, their targets, the loss's other state, the
-landmarks (f's centres) and every optimizer, so a resumed run ends bit-identical to an
-uninterrupted one. ``OffPolicyLearner`` is the shared part; a subclass builds its loss
+landmarks (f's centres), every optimizer and the episodes in progress (exact for a project env,
+restarted with a warning for a gymnasium one: ``kernel_rl.run.episodes``), so a resumed run
+ends bit-identical to an uninterrupted one where its envs can be saved. ``OffPolicyLearner`` is the shared part; a subclass builds its loss
 (``make_loss``), names its figures and says which steps move the actor (``moves_actor``).
 """
 
@@ -102,7 +108,9 @@ class OffPolicyConfig(LearnerConfig):
     rate; ``hidden`` the Q-networks' widths; ``actor_update`` (adam | functional | none) and
     ``actor_lr`` the kernel actor's step; ``refresh_every`` env steps between landmark draws
     (``basis_size`` landmarks); ``env_copies`` the env copies (``env.batch_size``) of an env
-    group that leaves them to the learner (one, as SB3's SAC); ``compile`` the critic ensembles
+    group that leaves them to the learner (one, as SB3's SAC); ``train_freq`` env steps per env
+    copy per collection, episodes running on across collections (null: ``env.max_steps``, every
+    copy reset at each collection); ``compile`` the critic ensembles
     evaluated through ``torch.compile`` (eager where it is unavailable, with a warning);
     ``direction``, ``step`` and ``regularization`` the functional step's
     (``actor_update=functional`` only)."""
@@ -126,6 +134,7 @@ class OffPolicyConfig(LearnerConfig):
     actor_lr: float = 3e-3
     refresh_every: int = 5000
     env_copies: int = 1
+    train_freq: int | None = None
     compile: bool = False
 
 
@@ -150,6 +159,7 @@ class OffPolicyLearner(Learner):
         "actor_lr": (0, 1e3, False, True),
         "refresh_every": (0, 1e9, False, True),
         "env_copies": (1, 1e6, True, True),
+        "train_freq": (1, 1e9, True, True),
     }
     normalize = "auto"  # lengthscales in units of the visited spread where no box is declared
     #: what captures the actor's functional gradients (an actor update's messages name it)
@@ -186,6 +196,8 @@ class OffPolicyLearner(Learner):
             int(a.buffer_size), int(a.batch_size), cfg.device, run_dir, memmap=bool(a.memmap)
         )
         self.env_steps, self.updates, self.refreshed_at, self.carry = 0, 0, -1, 0.0
+        #: each env copy's return so far in its episode in progress (episodes that run on)
+        self.running: Tensor | None = None
 
     def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> ActorCriticLoss:
         """The loss of ``actor`` (action spec ``spec``, d-dimensional observations)."""
@@ -194,6 +206,20 @@ class OffPolicyLearner(Learner):
     def extra_groups(self) -> list[dict[str, Any]]:
         """The loss's Adam groups besides the critics' (SAC: the temperature's), named."""
         return []
+
+    @classmethod
+    def steps_per_batch(cls, cfg: DictConfig) -> int:
+        """``algorithm.train_freq`` steps per env copy, else ``env.max_steps``."""
+        a = cfg.algorithm
+        return int(a.train_freq) if a.train_freq is not None else int(cfg.env.max_steps)
+
+    @classmethod
+    def resets_each_batch(cls, cfg: DictConfig) -> bool:
+        """Without ``train_freq`` only: with it, episodes run on across collections."""
+        return cfg.algorithm.train_freq is None
+
+    def fit(self, observations: Tensor, first: bool) -> None:
+        """Nothing from a batch: the first landmark draw fits from the replay (``refresh``)."""
 
     def moves_actor(self) -> bool:
         """Whether the next gradient step moves the actor (and the targets): every one here."""
@@ -280,6 +306,7 @@ class OffPolicyLearner(Learner):
                 "refreshed_at": self.refreshed_at,
                 "carry": self.carry,
             },  # fmt: skip
+            "running": None if self.running is None else self.running.clone(),
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -303,6 +330,7 @@ class OffPolicyLearner(Learner):
         counters = state["counters"]
         self.env_steps, self.updates = int(counters["env_steps"]), int(counters["updates"])
         self.refreshed_at, self.carry = int(counters["refreshed_at"]), float(counters["carry"])
+        self.running = None if state["running"] is None else state["running"].clone()
         self.actor_update.load_state_dict(state["actor_update"])
 
     def _loss_state(self) -> dict[str, torch.Tensor]:
@@ -319,9 +347,14 @@ class OffPolicyLearner(Learner):
     def refresh(self) -> dict[str, float]:
         """Draw ``basis_size`` landmarks from the replay states (k-means++ seeding on a uniform
         sample of at most ``LANDMARK_POOL``), project f onto them (least squares in H) and
-        restart the actor update; returns the projection's relative residual in H."""
+        restart the actor update; returns the projection's relative residual in H. The first
+        draw fits what the config leaves to data from every replay state first (``Learner.fit``:
+        f and any parametric part are still zero, so no action depended on it)."""
         policy = policy_of(self.actor)
         n = len(self.buffer)
+        if self.refreshed_at < 0:
+            whole = torch.arange(n, device=self.cfg.device)
+            super().fit(self.buffer.rows(whole)["observation"], first=True)
         generator = self.generator
         pick = torch.randperm(n, generator=generator)[:LANDMARK_POOL].to(self.cfg.device)
         states = self.buffer.rows(pick)["observation"]
@@ -352,13 +385,10 @@ class OffPolicyLearner(Learner):
         with record_function("step/extend"):
             self.buffer.extend(rows.to(self.cfg.device))
         self.env_steps += flat.numel()
-        done = batch["next", "done"].reshape(batch.shape)
-        reward = batch["next", "reward"].reshape(batch.shape)
-        ended = done.flip(1).long().cumsum(1).flip(1) > 0  # steps of episodes that ended here
-        episodes = int(done.sum())
+        returns = self.episode_returns(batch)
         metrics: dict[str, Any] = {
-            "train/return_mean": float(torch.where(ended, reward, 0).sum() / max(1, episodes)),
-            "train/episodes": episodes,
+            "train/return_mean": float(returns.mean()) if returns.numel() else 0.0,
+            "train/episodes": returns.numel(),
             "train/buffer": len(self.buffer),
         }
         if self.env_steps < max(a.learning_starts, a.batch_size):
@@ -379,6 +409,23 @@ class OffPolicyLearner(Learner):
         metrics["train/updates"] = self.updates
         self.check_optimizers()
         return metrics
+
+    def episode_returns(self, batch: TensorDictBase) -> Tensor:
+        """The returns of the episodes that ended in ``batch`` [copies, T] (float64, in the
+        order they ended), each from its start, which may lie in an earlier batch when episodes
+        run on (``self.running`` carries each copy's return so far)."""
+        done = batch["next", "done"].reshape(batch.shape)
+        reward = batch["next", "reward"].reshape(batch.shape).double()
+        running = torch.zeros_like(reward[:, 0])
+        if self.running is not None and not self.resets_each_batch(self.cfg):
+            running = self.running.to(reward.device)
+        ended = []
+        for t in range(batch.shape[1]):
+            running = running + reward[:, t]
+            ended.append(running[done[:, t]])
+            running = torch.where(done[:, t], 0.0, running)
+        self.running = running.cpu()
+        return torch.cat(ended)
 
     def check_optimizers(self) -> None:
         """``NonFiniteState`` naming the parameter group whose optimizer state is not finite (a

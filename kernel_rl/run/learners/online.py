@@ -46,7 +46,6 @@ class OnlineLearner(FunctionalLearner):
         "trace_decay": (0, 1, True, False),
         "update_every": (0, 1e9, False, True),
     }
-    reset_each_batch = False
     progress_key = "train/reward_mean"
     gradient_producer = "OnlineGPOMDP (Algorithm 1: kernels and coefficients only)"
     provides = OnlineGPOMDP.provides
@@ -61,6 +60,10 @@ class OnlineLearner(FunctionalLearner):
     @classmethod
     def steps_per_batch(cls, cfg: DictConfig) -> int:
         return int(cfg.algorithm.update_every)
+
+    @classmethod
+    def resets_each_batch(cls, cfg: DictConfig) -> bool:
+        return False  # Algorithm 1's traces run on through the episode
 
     def state_dict(self) -> dict[str, Any]:
         return {**super().state_dict(), "traces": self.gpomdp.state_dict()}
