@@ -40,6 +40,7 @@ from kernel_rl.optim import StepRule
 from kernel_rl.policy import policy_of
 from kernel_rl.rkhs.compression import Compressor
 from kernel_rl.rkhs.kernels import StationaryKernel
+from kernel_rl.run.knobs import knob
 from kernel_rl.run.learners import FunctionalConfig, FunctionalLearner, load_optimizer
 
 
@@ -120,7 +121,7 @@ class DoubleIntegrator(BatchedTorchEnv):
 @dataclass
 class A2CConfig(FunctionalConfig):
     name: str = "kernel_rl_extension.a2c"
-    critic_lr: float = 1e-2
+    critic_lr: float = knob(1e-2, "the critic's Adam rate", (0, 1, False, True))
     gae_lambda: float = 0.95
 
 
@@ -129,7 +130,6 @@ class A2CLearner(FunctionalLearner):
 
     name = "a2c"
     Config = A2CConfig
-    ranges = {**FunctionalLearner.ranges, "critic_lr": (0, 1, False, True)}
     gradient_producer = "a FunctionCapture around A2CLoss"
     provides = frozenset({"outputs", "f_values", "scale"})
 

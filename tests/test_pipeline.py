@@ -1041,6 +1041,22 @@ def test_every_learner_s_dataclass_is_its_yaml_key_by_key(name):
     assert yaml == python
 
 
+def test_every_learner_key_is_declared_once_with_a_doc_and_the_docs_are_current():
+    """Each key of every learner inside the package has a one-line doc on its ``Config`` field
+    (``kernel_rl.run.knobs.knob``), every numeric one a range there, and the generated key
+    tables of docs/configuration.md are what ``python -m kernel_rl.run.schemas`` writes."""
+    from kernel_rl.run import knobs, schemas
+
+    for cls in schemas.own_learners():
+        defaults = cls.Config()
+        for key, meta in knobs.declared(cls.Config).items():
+            assert meta.get("doc"), f"algorithm={cls.name}: {key} has no doc"
+            value = getattr(defaults, key)
+            numeric = isinstance(value, int | float) and not isinstance(value, bool)
+            assert not numeric or meta.get("range"), f"algorithm={cls.name}: {key} has no range"
+    assert schemas.generated() in schemas.DOCS.read_text(), "run python -m kernel_rl.run.schemas"
+
+
 def test_online_traces_carry_long_episodes_over_updates(tmp_path, train_cfg):
     """Algorithm 1 keeps the kernels of each episode in progress across updates: with Mountain
     Car's 400-step episodes and a step every 10, they outgrow one batch's steps (the traces

@@ -5,17 +5,23 @@ rejects a wrong type with the key's name, and ``kernel_rl.run.validation.validat
 out-of-range values and combinations, before any training starts. The ``algorithm`` node is the
 learner's own: its schema is the learner's ``Config`` (``kernel_rl.run.learners``), checked when
 the learner is known. The same dataclasses build a run from Python without Hydra:
-``run(OmegaConf.structured(TrainConfig(...)))``.
+``run(OmegaConf.structured(TrainConfig(...)))``. The key tables of docs/configuration.md are
+generated from the learners' ``Config`` fields (``kernel_rl.run.knobs``): ``python -m
+kernel_rl.run.schemas`` rewrites them.
 """
 
 from __future__ import annotations
 
+import re
+import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from kernel_rl.run.learners import BatchConfig, Learner, LearnerConfig
+from kernel_rl.run import knobs
+from kernel_rl.run.learners import LEARNERS, BatchConfig, Learner, LearnerConfig
 
 __all__ = [
     "EnvConfig",
@@ -30,7 +36,10 @@ __all__ = [
     "TrainConfig",
     "EvaluateConfig",
     "algorithm_schema",
+    "generated",
+    "own_learners",
     "schema",
+    "write_docs",
 ]
 
 
@@ -267,3 +276,36 @@ def algorithm_schema(learner: type[Learner]) -> DictConfig:
         if hasattr(config, key):
             setattr(config, key, MISSING)
     return OmegaConf.structured(config)
+
+
+# ------------------------------------------------------- the generated key tables
+DOCS = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
+
+
+def own_learners() -> list[type[Learner]]:
+    """The learners registered from inside ``kernel_rl`` (not an extension's)."""
+    classes = [LEARNERS.get(name) for name in LEARNERS.names()]
+    return [cls for cls in classes if cls.__module__.startswith("kernel_rl.")]
+
+
+def generated() -> str:
+    """The generated part of docs/configuration.md: each of ``own_learners``' keys."""
+    lines = [knobs.BEGIN, ""]
+    for cls in own_learners():
+        lines += [f"### `algorithm={cls.name}`", "", *knobs.knob_table(cls.Config), ""]
+    return "\n".join([*lines, knobs.END])
+
+
+def write_docs(path: Path = DOCS) -> bool:
+    """Rewrite the generated part of ``path``; returns whether it changed."""
+    text = path.read_text()
+    pattern = re.compile(re.escape(knobs.BEGIN) + ".*?" + re.escape(knobs.END), re.DOTALL)
+    if not pattern.search(text):
+        raise ValueError(f"{path} has no generated part ({knobs.BEGIN} ... {knobs.END})")
+    new = pattern.sub(lambda _: generated(), text)
+    path.write_text(new)
+    return new != text
+
+
+if __name__ == "__main__":
+    print(f"{DOCS}: {'rewritten' if write_docs() else 'current'}", file=sys.stderr)

@@ -26,6 +26,7 @@ from kernel_rl.rkhs.function import MAX_CAPACITY
 from kernel_rl.rkhs.kernel_sum.backends import BACKENDS, backend_names
 from kernel_rl.rkhs.kernels import Kernel, StationaryKernel, has_random_features
 from kernel_rl.rkhs.lengthscale import AUTO, FILL, LENGTHSCALE_RANGE
+from kernel_rl.run import knobs
 from kernel_rl.run.collectors import COLLECTORS
 from kernel_rl.run.evaluation import OBJECTIVES
 from kernel_rl.run.learners import LEARNERS, Learner
@@ -41,8 +42,8 @@ INF = math.inf
 #: the allowed range of every numeric key, (low, high, low included, high included); keys whose
 #: value may be null are checked only when set. Every number is also checked to be finite. Sizes
 #: are capped far above any run this machine class can hold, so that a typo (1e12 envs) fails
-#: here and not in an allocation. The ``algorithm`` keys' ranges are their learner's
-#: (``Learner.ranges``).
+#: here and not in an allocation. The ``algorithm`` keys' ranges are declared on their learner's
+#: ``Config`` fields (``kernel_rl.run.knobs``).
 RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "seed": (0, 2**31 - 1, True, True),
     "checkpoint_every": (0, 1e9, False, True),
@@ -96,7 +97,7 @@ def ranges_of(learner: type[Learner] | str) -> dict[str, tuple[float, float, boo
     the learner's own ``ranges`` under ``algorithm.`` first (an env key may interpolate one of
     them: a bad value is named where it was set), then ``RANGES``."""
     cls = LEARNERS.get(learner) if isinstance(learner, str) else learner
-    return {**{f"algorithm.{key}": r for key, r in cls.ranges.items()}, **RANGES}
+    return {**{f"algorithm.{key}": r for key, r in knobs.ranges(cls.Config).items()}, **RANGES}
 
 
 def check_kernel(k: DictConfig) -> Kernel:

@@ -52,6 +52,7 @@ from kernel_rl.rkhs.lengthscale import AUTO
 from kernel_rl.run.builders import make_optimizer
 from kernel_rl.run.collectors import COLLECTORS
 from kernel_rl.run.fitting import fit_lengthscales, fit_normalizers
+from kernel_rl.run.knobs import Range, knob
 from kernel_rl.run.nodes import build_node, choices
 
 __all__ = [
@@ -67,9 +68,6 @@ __all__ = [
 
 LEARNERS: Registry[Learner] = Registry("algorithm", package=__package__)
 
-#: (low, high, low included, high included) of a numeric key
-Range = tuple[float, float, bool, bool]
-
 
 @dataclass
 class LearnerConfig:
@@ -77,16 +75,26 @@ class LearnerConfig:
     collected and learned from) and ``gamma`` (the discount; also the evaluation's, unless
     ``eval.gamma``)."""
 
-    name: str = MISSING
-    iterations: int = 8
-    gamma: float = 0.98
+    name: str = knob(MISSING, "the registered learner")
+    iterations: int = knob(8, "batches collected and learned from", (0, 1e9, False, True))
+    gamma: float = knob(0.98, "the discount (also the evaluation's, unless eval.gamma)",
+                        (0, 1, True, True))  # fmt: skip
 
 
-def strategy(name: str, **arguments: Any) -> Any:
+#: the docs of the strategy keys (``algorithm.direction``, ``algorithm.step``)
+DIRECTION_DOC = "algorithm/direction=vanilla | natural: g's preconditioner, its arguments here"
+STEP_DOC = "algorithm/step=<rule>: the step's length rule, its arguments here"
+
+
+def strategy(name: str, doc: str | None = None, **arguments: Any) -> Any:
     """A field whose default is the strategy node ``{"_target_": "kernel_rl.optim.<name>",
     **arguments}``, as its YAML under ``configs/algorithm/direction`` or ``step`` writes it (a
-    ``Direction`` or a ``StepRule``, built by ``_target_``)."""
-    return field(default_factory=lambda: {"_target_": f"kernel_rl.optim.{name}", **arguments})
+    ``Direction`` or a ``StepRule``, built by ``_target_``); ``doc`` its one-line doc (none: a
+    redeclaration keeps its base's, ``kernel_rl.run.knobs``)."""
+    return field(
+        default_factory=lambda: {"_target_": f"kernel_rl.optim.{name}", **arguments},
+        metadata={"doc": doc} if doc is not None else {},
+    )
 
 
 @dataclass
@@ -98,11 +106,13 @@ class FunctionalConfig(LearnerConfig):
     landmarks: k-means++ seeding of the visited points | grid | auto: grid for d <= 3),
     ``basis_size`` and ``regularization`` (lambda of the norm penalty, eq. 2)."""
 
-    direction: Any = strategy("NaturalDirection", fisher_regularization=1e-3, fisher_samples=None)
-    step: Any = strategy("KLStep", max_kl=0.2, at_basis=False)
-    basis: str = "auto"
-    basis_size: int = 625
-    regularization: float = 0.0
+    direction: Any = strategy("NaturalDirection", DIRECTION_DOC, fisher_regularization=1e-3,
+                              fisher_samples=None)  # fmt: skip
+    step: Any = strategy("KLStep", STEP_DOC, max_kl=0.2, at_basis=False)
+    basis: str = knob("auto", "samples | batch | landmarks | grid | auto: the basis g is solved on")
+    basis_size: int = knob(625, "the basis's points (grid: at least 2^d)", (0, 1e6, False, True))
+    regularization: float = knob(0.0, "lambda of the norm penalty (eq. 2)",
+                                 (0, math.inf, True, False))  # fmt: skip
 
 
 def build_strategies(cfg: DictConfig) -> tuple[Direction, StepRule]:
@@ -139,11 +149,6 @@ class Learner:
     #: the config groups the learner reads besides ``algorithm`` (a run choosing an option of
     #: another group, other than ``none``, is refused)
     uses: ClassVar[tuple[str, ...]] = ()
-    #: the ranges of its numeric keys (relative to ``algorithm``), as ``validate`` checks them
-    ranges: ClassVar[dict[str, Range]] = {
-        "iterations": (0, 1e9, False, True),
-        "gamma": (0, 1, True, True),
-    }
     #: the training metric a progress bar shows
     progress_key: ClassVar[str] = "train/return_mean"
     #: ``policy.normalize`` when the config leaves it null
@@ -246,11 +251,6 @@ class FunctionalLearner(Learner):
 
     Config = FunctionalConfig
     uses: ClassVar[tuple[str, ...]] = ("compression",)
-    ranges = {
-        **Learner.ranges,
-        "basis_size": (0, 1e6, False, True),
-        "regularization": (0, math.inf, True, False),
-    }
     gradient_producer: ClassVar[str] = "its loss"
     provides: ClassVar[frozenset[str]] = frozenset()
 

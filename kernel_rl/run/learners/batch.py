@@ -42,6 +42,7 @@ from kernel_rl.rkhs.kernels import Kernel
 from kernel_rl.run.builders import make_bonus, make_critic, make_loss
 from kernel_rl.run.checkpoint import PolicySnapshot
 from kernel_rl.run.evaluation import first_episode_mask
+from kernel_rl.run.knobs import knob
 from kernel_rl.run.learners.base import (
     FunctionalConfig,
     FunctionalLearner,
@@ -69,17 +70,22 @@ class BatchConfig(FunctionalConfig):
     step started from, within ``max_total_kl``; needs a KL step and ``importance=per_step``)."""
 
     name: str = "batch"
-    returns: str = "reward_to_go"
-    baseline: str | None = None
-    episodes: str = "all"
-    normalize_advantage: bool = False
-    entropy_coef: float = 0.0
-    reject_worse: bool = True
-    reuse_batches: int = 0
-    importance: str = "self_normalized"
-    importance_clip: float = 10.0
-    epochs: int = 1
-    max_total_kl: float = 1.0
+    returns: str = knob("reward_to_go", "total | discounted_reward_to_go | reward_to_go")
+    baseline: str | None = knob(None, "none | mean | reference | critic (null: critic with a "
+                                "critic option, else mean)")  # fmt: skip
+    episodes: str = knob("all", "first (each row's first episode) | all (every complete one)")
+    normalize_advantage: bool = knob(False, "standardise the advantages over the batch")
+    entropy_coef: float = knob(0.0, "the entropy bonus's weight (beyond 1e6 it overflows)",
+                               (0, 1e6, True, True))  # fmt: skip
+    reject_worse: bool = knob(True, "undo a step after which the return fell by > 1 SE")
+    reuse_batches: int = knob(0, "stored batches whose importance-weighted gradient joins",
+                              (0, 1000, True, True))  # fmt: skip
+    importance: str = knob("self_normalized", "none | plain | clip | self_normalized | per_step")
+    importance_clip: float = knob(10.0, "the clip of the importance ratios",
+                                  (0, math.inf, False, False))  # fmt: skip
+    epochs: int = knob(1, "trust-region steps per batch", (1, 1000, True, True))
+    max_total_kl: float = knob(1.0, "the KL radius of all epochs from the batch's first policy",
+                               (0, math.inf, False, False))  # fmt: skip
 
 
 def episodes_mask(done: torch.Tensor, episodes: str, keep_tail: bool) -> torch.Tensor:
@@ -111,14 +117,6 @@ class BatchLearner(FunctionalLearner):
     name = "batch"
     Config = BatchConfig
     uses = ("compression", "critic", "exploration")
-    ranges = {
-        **FunctionalLearner.ranges,
-        "entropy_coef": (0, 1e6, True, True),  # (beyond, the bonus overflows the advantages)
-        "reuse_batches": (0, 1000, True, True),
-        "importance_clip": (0, math.inf, False, False),
-        "epochs": (1, 1000, True, True),
-        "max_total_kl": (0, math.inf, False, False),
-    }
     gradient_producer = "FunctionalReinforceLoss"
     provides = FunctionalReinforceLoss.provides
 

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -61,8 +61,16 @@ from kernel_rl.optim.bases import kmeans_plus_plus
 from kernel_rl.policy import policy_of
 from kernel_rl.rkhs.compression import project
 from kernel_rl.run.checkpoint import NonFiniteState
+from kernel_rl.run.knobs import knob
 from kernel_rl.run.learners.actor_update import ACTOR_UPDATES, ActorUpdate
-from kernel_rl.run.learners.base import Learner, LearnerConfig, load_optimizer, strategy
+from kernel_rl.run.learners.base import (
+    DIRECTION_DOC,
+    STEP_DOC,
+    Learner,
+    LearnerConfig,
+    load_optimizer,
+    strategy,
+)
 from kernel_rl.run.nodes import choices, nonfinite
 from kernel_rl.run.replay import ReplayStore
 
@@ -117,25 +125,32 @@ class OffPolicyConfig(LearnerConfig):
 
     iterations: int = 100
     gamma: float = 0.99
-    direction: Any = strategy("VanillaDirection", eps=1e-8)
-    step: Any = strategy("KLStep", max_kl=0.01, at_basis=False, line_search_steps=0)
-    basis: str = "landmarks"
-    basis_size: int = 256
-    regularization: float = 0.0
-    buffer_size: int = 1_000_000
-    memmap: bool = False
-    learning_starts: int = 100
-    batch_size: int = 256
-    utd: float = 1.0
-    tau: float = 0.005
-    lr: float = 3e-4
-    hidden: list[int] = field(default_factory=lambda: [256, 256])
-    actor_update: str = "adam"
-    actor_lr: float = 3e-3
-    refresh_every: int = 5000
-    env_copies: int = 1
-    train_freq: int | None = None
-    compile: bool = False
+    direction: Any = strategy("VanillaDirection", DIRECTION_DOC + " (actor_update=functional)",
+                              eps=1e-8)  # fmt: skip
+    step: Any = strategy("KLStep", STEP_DOC + " (actor_update=functional)", max_kl=0.01,
+                         at_basis=False, line_search_steps=0)  # fmt: skip
+    basis: str = knob("landmarks", "landmarks: k-means++ seeding of the replay states")
+    basis_size: int = knob(256, "the landmarks f lives on", (0, 1e6, False, True))
+    regularization: float = knob(0.0, "lambda of the norm penalty (actor_update=functional)",
+                                 (0, math.inf, True, False))  # fmt: skip
+    buffer_size: int = knob(1_000_000, "transitions kept", (0, 1e9, False, True))
+    memmap: bool = knob(False, "the buffer on disk under the run directory")
+    learning_starts: int = knob(100, "env steps before the first gradient step",
+                                (0, 1e9, True, True))  # fmt: skip
+    batch_size: int = knob(256, "transitions per gradient step", (0, 1e6, False, True))
+    utd: float = knob(1.0, "gradient steps per env step", (0, 1000, False, True))
+    tau: float = knob(0.005, "the target networks' soft-update rate", (0, 1, False, True))
+    lr: float = knob(3e-4, "the critics', temperature's and log-std's Adam rate",
+                     (0, 1, False, True))  # fmt: skip
+    hidden: list[int] = knob([256, 256], "the twin Q-networks' hidden widths")
+    actor_update: str = knob("adam", "adam | functional | none: how f moves (ACTOR_UPDATES)")
+    actor_lr: float = knob(3e-3, "Adam's rate on f's coefficients", (0, 1e3, False, True))
+    refresh_every: int = knob(5000, "env steps between landmark draws", (0, 1e9, False, True))
+    env_copies: int = knob(1, "env.batch_size where the env group leaves it to the learner",
+                           (1, 1e6, True, True))  # fmt: skip
+    train_freq: int | None = knob(None, "env steps per copy per collection, episodes running "
+                                  "on (null: env.max_steps, reset each)", (1, 1e9, True, True))  # fmt: skip
+    compile: bool = knob(False, "the critic ensembles through torch.compile")
 
 
 class OffPolicyLearner(Learner):
@@ -146,21 +161,6 @@ class OffPolicyLearner(Learner):
 
     Config = OffPolicyConfig
     uses = ()  # its critics are its own (algorithm.hidden); no compression: f stays on landmarks
-    ranges = {
-        **Learner.ranges,
-        "basis_size": (0, 1e6, False, True),
-        "regularization": (0, math.inf, True, False),
-        "buffer_size": (0, 1e9, False, True),
-        "learning_starts": (0, 1e9, True, True),
-        "batch_size": (0, 1e6, False, True),
-        "utd": (0, 1000, False, True),
-        "tau": (0, 1, False, True),
-        "lr": (0, 1, False, True),
-        "actor_lr": (0, 1e3, False, True),
-        "refresh_every": (0, 1e9, False, True),
-        "env_copies": (1, 1e6, True, True),
-        "train_freq": (1, 1e9, True, True),
-    }
     normalize = "auto"  # lengthscales in units of the visited spread where no box is declared
     #: what captures the actor's functional gradients (an actor update's messages name it)
     gradient_producer: str = "FunctionCapture around its loss"

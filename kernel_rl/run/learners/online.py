@@ -14,6 +14,7 @@ from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor
 
 from kernel_rl.objectives import OnlineGPOMDP
+from kernel_rl.run.knobs import knob
 from kernel_rl.run.learners.base import FunctionalConfig, FunctionalLearner, strategy
 
 __all__ = ["OnlineConfig", "OnlineLearner"]
@@ -32,8 +33,8 @@ class OnlineConfig(FunctionalConfig):
     step: Any = strategy("NormStep", delta=1.0)
     basis: str = "samples"
     basis_size: int = 500
-    trace_decay: float = 0.98
-    update_every: int = 50
+    trace_decay: float = knob(0.98, "beta, the eligibility traces' decay", (0, 1, True, False))
+    update_every: int = knob(50, "steps per env copy between updates of f", (0, 1e9, False, True))
 
 
 class OnlineLearner(FunctionalLearner):
@@ -41,11 +42,6 @@ class OnlineLearner(FunctionalLearner):
 
     name = "online"
     Config = OnlineConfig
-    ranges = {
-        **FunctionalLearner.ranges,
-        "trace_decay": (0, 1, True, False),
-        "update_every": (0, 1e9, False, True),
-    }
     progress_key = "train/reward_mean"
     gradient_producer = "OnlineGPOMDP (Algorithm 1: kernels and coefficients only)"
     provides = OnlineGPOMDP.provides

@@ -26,6 +26,7 @@ from torchrl.modules import ProbabilisticActor
 from kernel_rl.envs import EnvShape
 from kernel_rl.objectives.sac import KernelSACLoss
 from kernel_rl.policy import ActionSpace
+from kernel_rl.run.knobs import knob
 from kernel_rl.run.learners.offpolicy import OffPolicyConfig, OffPolicyLearner
 
 __all__ = ["MAX_TARGET_ENTROPY", "SACConfig", "SACLearner"]
@@ -42,8 +43,8 @@ class SACConfig(OffPolicyConfig):
     temperature's; ``lr`` is also the temperature's and the log-std's Adam rate."""
 
     name: str = "sac"
-    alpha_init: float = 1.0
-    target_entropy: Any = "auto"
+    alpha_init: float = knob(1.0, "the temperature's start", (0, 1e6, False, True))
+    target_entropy: Any = knob("auto", "a number of nats, or auto (minus the action dimension)")
 
 
 class SACLearner(OffPolicyLearner):
@@ -51,7 +52,6 @@ class SACLearner(OffPolicyLearner):
 
     name = "sac"
     Config = SACConfig
-    ranges = {**OffPolicyLearner.ranges, "alpha_init": (0, 1e6, False, True)}
     gradient_producer = "FunctionCapture around KernelSACLoss"
     figures = ("loss_actor", "loss_qvalue", "alpha", "entropy")
 

@@ -30,6 +30,7 @@ from torchrl.modules import ProbabilisticActor
 from kernel_rl.envs import EnvShape
 from kernel_rl.objectives.td3 import KernelTD3Loss
 from kernel_rl.policy import policy_of
+from kernel_rl.run.knobs import knob
 from kernel_rl.run.learners.offpolicy import OffPolicyConfig, OffPolicyLearner
 
 __all__ = ["TD3Config", "TD3Learner"]
@@ -45,10 +46,12 @@ class TD3Config(OffPolicyConfig):
     name: str = "td3"
     lr: float = 1e-3
     hidden: list[int] = field(default_factory=lambda: [400, 300])
-    policy_noise: float = 0.2
-    noise_clip: float = 0.5
-    policy_delay: int = 2
-    exploration_noise: float = 0.1
+    policy_noise: float = knob(0.2, "the target policy smoothing's noise (action units)",
+                               (0, 1e6, True, True))  # fmt: skip
+    noise_clip: float = knob(0.5, "the clip of that noise (action units)", (0, 1e6, True, True))
+    policy_delay: int = knob(2, "critic steps per actor and target step", (0, 1e6, False, True))
+    exploration_noise: float = knob(0.1, "the pre-tanh std the actor explores with",
+                                    (0, 1e3, False, True))  # fmt: skip
 
 
 class TD3Learner(OffPolicyLearner):
@@ -56,13 +59,6 @@ class TD3Learner(OffPolicyLearner):
 
     name = "td3"
     Config = TD3Config
-    ranges = {
-        **OffPolicyLearner.ranges,
-        "policy_noise": (0, 1e6, True, True),
-        "noise_clip": (0, 1e6, True, True),
-        "policy_delay": (0, 1e6, False, True),
-        "exploration_noise": (0, 1e3, False, True),
-    }
     gradient_producer = "FunctionCapture around KernelTD3Loss"
 
     def __init__(self, cfg: DictConfig, actor: ProbabilisticActor, env: EnvBase, run_dir: Path):
