@@ -253,16 +253,20 @@ def check_seeds(train_seeds: set[int]) -> None:
 # ---------------------------------------------------------------- learners
 def train_kernel_rl(task: Task, seed: int, budget: int, overrides: list[str]) -> dict:
     """kernel_rl for the largest whole number of iterations within ``budget``; evaluated before
-    training and after every iteration."""
+    training and after the first iteration at or past every ``env.batch_size x env.max_steps``
+    env steps (every iteration, unless an off-policy learner's ``train_freq`` makes them
+    shorter) and after the last."""
     from kernel_rl import predict
     from kernel_rl.run import builders
     from kernel_rl.run.cli import compose_config
+    from kernel_rl.run.learners import LEARNERS
     from kernel_rl.run.loop import iteration_seed, run
     from kernel_rl.run.validation import validate
 
     base = [f"env={task.env_group}", *overrides]
     probe = compose_config(base)
-    per_iteration = probe.env.batch_size * probe.env.max_steps
+    per_iteration = LEARNERS.get(probe.algorithm.name).frames_per_batch(probe)
+    spacing = probe.env.batch_size * probe.env.max_steps  # of the curve's evaluations
     iterations = budget // per_iteration
     if iterations < 1:
         raise ValueError(f"{task.env_group}: one iteration ({per_iteration} steps) > {budget}")
@@ -277,6 +281,9 @@ def train_kernel_rl(task: Task, seed: int, budget: int, overrides: list[str]) ->
         curve.append([env_steps, returns])
         eval_s += time.perf_counter() - t0
 
+    def due(state) -> bool:  # the first iteration at or past a multiple of the spacing, the last
+        return state.env_steps % spacing < per_iteration or state.iteration == iterations
+
     with tempfile.TemporaryDirectory() as tmp:
         cfg = validate(compose_config([
             *base, f"seed={seed}", f"algorithm.iterations={iterations}", f"run_dir={tmp}",
@@ -285,7 +292,7 @@ def train_kernel_rl(task: Task, seed: int, budget: int, overrides: list[str]) ->
         ]))  # fmt: skip
         record(builders.make_actor(cfg, builders.make_env(cfg)), 0)  # f = 0: the start
         eval_s, t0 = 0.0, time.perf_counter()
-        run(cfg, on_iteration=lambda actor, state: record(actor, state.env_steps))
+        run(cfg, on_iteration=lambda actor, state: due(state) and record(actor, state.env_steps))
         wall = time.perf_counter() - t0 - eval_s
     return {"curve": curve, "train_wall_s": wall, "config": " ".join(base),
             "iterations": iterations}  # fmt: skip
