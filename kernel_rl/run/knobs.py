@@ -3,9 +3,9 @@
 ``knob(default, doc, range)`` is a dataclass field whose metadata holds the doc and the range;
 validation reads the ranges (``ranges``: no table of key names beside the schema), and the key
 tables of ``docs/configuration.md`` are generated from them (``knob_table``; ``python -m
-kernel_rl.run.schemas`` rewrites them, a test checks they are current). A subclass that only changes a default
-redeclares the field plainly (``iterations: int = 30``): its doc and range stay the nearest
-base's.
+kernel_rl.run.schemas`` rewrites them, a test checks they are current). A subclass that only
+changes a default redeclares the field plainly (``iterations: int = 30``): its doc and range
+stay the nearest base's.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""How an off-policy learner moves the kernel actor's f on its landmarks: ``algorithm.actor_update``.
+"""How an off-policy learner moves the kernel actor's f on its landmarks (``actor_update``).
 
 The learner captures the functional gradient g = sum_i g_i k(s_i, .) of its actor objective
 (of -L) and hands it to its ``ActorUpdate``, one registered option per way of following it:

@@ -10,8 +10,9 @@ and its own) and one YAML file ``configs/algorithm/<name>.yaml``.
 
 A learner declares how its batches are collected (``steps_per_batch``, ``resets_each_batch``),
 the config groups it reads besides ``algorithm`` (``uses``: a run that picks an option of a group
-it ignores is refused), the ranges of its own numeric keys (``ranges``), its other config rules
-(``check``) and the metric a progress bar shows (``progress_key``).
+it ignores is refused), its other config rules (``check``) and the metric a progress bar shows
+(``progress_key``); each key of its ``Config`` carries its own doc and range
+(``kernel_rl.run.knobs.knob``).
 
 ``FunctionalLearner`` is the base of the learners that step f with a ``FunctionalOptimizer``
 (direction, step rule, basis and norm regularisation from ``algorithm.*``, compression from the
@@ -71,9 +72,7 @@ LEARNERS: Registry[Learner] = Registry("algorithm", package=__package__)
 
 @dataclass
 class LearnerConfig:
-    """The keys every learner has: ``name`` (the registered learner), ``iterations`` (batches
-    collected and learned from) and ``gamma`` (the discount; also the evaluation's, unless
-    ``eval.gamma``)."""
+    """The keys every learner has (each one's doc and range on its field)."""
 
     name: str = knob(MISSING, "the registered learner")
     iterations: int = knob(8, "batches collected and learned from", (0, 1e9, False, True))
@@ -99,12 +98,10 @@ def strategy(name: str, doc: str | None = None, **arguments: Any) -> Any:
 
 @dataclass
 class FunctionalConfig(LearnerConfig):
-    """A functional optimizer's keys: ``direction`` (a ``Direction``, chosen with
-    ``algorithm/direction=vanilla | natural``), ``step`` (a ``StepRule``,
-    ``algorithm/step=<name>``, its arguments under ``algorithm.step``), ``basis`` (a registered
-    ``Basis``: samples, g itself, O(N^2) | batch: ``basis_size`` random visited points |
-    landmarks: k-means++ seeding of the visited points | grid | auto: grid for d <= 3),
-    ``basis_size`` and ``regularization`` (lambda of the norm penalty, eq. 2)."""
+    """A functional optimizer's keys (each one's doc and range on its field): ``direction``
+    builds a ``Direction``, ``step`` a ``StepRule`` (by ``_target_``), ``basis`` names a
+    registered ``Basis`` (samples: g itself, O(N^2); batch: ``basis_size`` random visited points;
+    landmarks: k-means++ seeding of them; grid; auto: grid for d <= 3)."""
 
     direction: Any = strategy("NaturalDirection", DIRECTION_DOC, fisher_regularization=1e-3,
                               fisher_samples=None)  # fmt: skip

@@ -57,17 +57,11 @@ __all__ = ["BatchConfig", "BatchLearner", "chronological", "episodes_mask"]
 
 @dataclass
 class BatchConfig(FunctionalConfig):
-    """``algorithm=batch``. ``returns``: total | discounted_reward_to_go | reward_to_go.
-    ``baseline``: none | mean | reference (a reference strategy's return on the same inputs) |
-    critic (with a ``critic`` group option). ``episodes``: first (each collector row's first
-    episode) | all (every complete episode, and with a critic the truncated tail too).
-    ``reject_worse``: undo a step after which the batch's return fell by more than one standard
-    error. ``reuse_batches``: stored batches whose importance-weighted gradient joins the
-    batch's (``importance``: none | plain | clip | self_normalized | per_step, clipped at
-    ``importance_clip``). ``epochs``: trust-region steps per batch (the function-space
-    analogue of PPO's epochs: each after the first re-solves the direction on the batch with
-    per-step importance ratios, within the step's radius and, from the policy the batch's first
-    step started from, within ``max_total_kl``; needs a KL step and ``importance=per_step``)."""
+    """``algorithm=batch`` (each key's doc and range on its field). ``epochs`` > 1 is the
+    function-space analogue of PPO's epochs: each step after the first re-solves the direction
+    on the batch with per-step importance ratios, within the step's radius and, from the policy
+    the batch's first step started from, within ``max_total_kl`` (it needs a KL step and
+    ``importance=per_step``); ``reuse_batches`` stored batches join by importance weights."""
 
     name: str = "batch"
     returns: str = knob("reward_to_go", "total | discounted_reward_to_go | reward_to_go")

@@ -33,8 +33,9 @@ first landmark draw, not from the first batch, which may hold a single step.
 A checkpoint holds the replay buffer, the critics, their targets, the loss's other state, the
 landmarks (f's centres), every optimizer and the episodes in progress (exact for a project env,
 restarted with a warning for a gymnasium one: ``kernel_rl.run.episodes``), so a resumed run
-ends bit-identical to an uninterrupted one where its envs can be saved. ``OffPolicyLearner`` is the shared part; a subclass builds its loss
-(``make_loss``), names its figures and says which steps move the actor (``moves_actor``).
+ends bit-identical to an uninterrupted one where its envs can be saved. ``OffPolicyLearner`` is
+the shared part; a subclass builds its loss (``make_loss``), names its figures and says which
+steps move the actor (``moves_actor``).
 """
 
 from __future__ import annotations
@@ -109,19 +110,9 @@ def actor_groups(actor: ProbabilisticActor, lr: float, parametric_lr: float) -> 
 
 @dataclass
 class OffPolicyConfig(LearnerConfig):
-    """The keys every off-policy learner has: ``buffer_size`` transitions kept (``memmap``: on
-    disk under the run directory); ``learning_starts`` env steps before the first gradient
-    step; ``batch_size`` transitions per step; ``utd`` gradient steps per env step; ``tau`` the
-    target networks' soft-update rate; ``lr`` the critics' (and the policy's parameters') Adam
-    rate; ``hidden`` the Q-networks' widths; ``actor_update`` (adam | functional | none) and
-    ``actor_lr`` the kernel actor's step; ``refresh_every`` env steps between landmark draws
-    (``basis_size`` landmarks); ``env_copies`` the env copies (``env.batch_size``) of an env
-    group that leaves them to the learner (one, as SB3's SAC); ``train_freq`` env steps per env
-    copy per collection, episodes running on across collections (null: ``env.max_steps``, every
-    copy reset at each collection); ``compile`` the critic ensembles
-    evaluated through ``torch.compile`` (eager where it is unavailable, with a warning);
-    ``direction``, ``step`` and ``regularization`` the functional step's
-    (``actor_update=functional`` only)."""
+    """The keys every off-policy learner has, each declared with its doc and range on its field
+    (``knob``: docs/configuration.md's generated table lists them); ``direction``, ``step`` and
+    ``regularization`` are read by ``actor_update=functional`` only."""
 
     iterations: int = 100
     gamma: float = 0.99
@@ -148,8 +139,11 @@ class OffPolicyConfig(LearnerConfig):
     refresh_every: int = knob(5000, "env steps between landmark draws", (0, 1e9, False, True))
     env_copies: int = knob(1, "env.batch_size where the env group leaves it to the learner",
                            (1, 1e6, True, True))  # fmt: skip
-    train_freq: int | None = knob(None, "env steps per copy per collection, episodes running "
-                                  "on (null: env.max_steps, reset each)", (1, 1e9, True, True))  # fmt: skip
+    train_freq: int | None = knob(
+        None,
+        "env steps per copy per collection, episodes running on (null: env.max_steps, reset each)",
+        (1, 1e9, True, True),
+    )
     compile: bool = knob(False, "the critic ensembles through torch.compile")
 
 

@@ -22,9 +22,8 @@ __all__ = ["OnlineConfig", "OnlineLearner"]
 
 @dataclass
 class OnlineConfig(FunctionalConfig):
-    """``algorithm=online``: ``trace_decay`` (beta, the eligibility traces' decay) and
-    ``update_every`` (steps per env copy between updates of f); each step's kernels are its own
-    visited points (``basis: samples``)."""
+    """``algorithm=online`` (each key's doc and range on its field); each step's kernels are
+    its own visited points (``basis: samples``)."""
 
     name: str = "online"
     iterations: int = 30

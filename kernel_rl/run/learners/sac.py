@@ -39,8 +39,7 @@ MAX_TARGET_ENTROPY = 1e4
 @dataclass
 class SACConfig(OffPolicyConfig):
     """``algorithm=sac`` (defaults as rl-zoo3's SAC where it has one): ``OffPolicyConfig``'s
-    keys, and ``alpha_init`` and ``target_entropy`` (``auto``: minus the action dimension) the
-    temperature's; ``lr`` is also the temperature's and the log-std's Adam rate."""
+    keys and the temperature's (each key's doc and range on its field)."""
 
     name: str = "sac"
     alpha_init: float = knob(1.0, "the temperature's start", (0, 1e6, False, True))

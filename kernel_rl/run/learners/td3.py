@@ -38,10 +38,9 @@ __all__ = ["TD3Config", "TD3Learner"]
 
 @dataclass
 class TD3Config(OffPolicyConfig):
-    """``algorithm=td3`` (defaults as Stable-Baselines3's TD3): ``OffPolicyConfig``'s keys, and
-    ``policy_noise`` / ``noise_clip`` the target policy smoothing's (in the action's units, as
-    TorchRL's ``TD3Loss`` adds them), ``policy_delay`` critic steps per actor step,
-    ``exploration_noise`` the pre-tanh standard deviation the actor explores with."""
+    """``algorithm=td3`` (defaults as Stable-Baselines3's TD3): ``OffPolicyConfig``'s keys and
+    the target policy smoothing's, the delay's and the exploration's (each key's doc and range
+    on its field; the noises in the action's units, as TorchRL's ``TD3Loss`` adds them)."""
 
     name: str = "td3"
     lr: float = 1e-3
