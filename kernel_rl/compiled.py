@@ -7,8 +7,8 @@ so a missing C++ compiler (inductor on a CPU) or a backend error surfaces inside
 one of Dynamo's exceptions (``TorchDynamoException``: ``BackendCompilerFailed``, ``Unsupported``,
 ...). ``Compiled`` catches those, warns once, and runs ``fn`` itself from then on; any other
 exception is ``fn``'s own and propagates (one that Dynamo meets while tracing, e.g. a shape
-mismatch, comes wrapped: it falls back too, and then raises from the eager run). A Python that ``torch.compile`` refuses outright falls
-back at construction.
+mismatch, comes wrapped: it falls back too, and then raises from the eager run). A Python that
+``torch.compile`` refuses outright falls back at construction.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ class Compiled:
             RuntimeWarning,
             stacklevel=3,
         )
-        self._call, self.compiled = self.fn, False
+        self.compiled = False
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         if not self.compiled:

@@ -3,8 +3,8 @@
 ``policy.normalize=auto`` leaves the normalisers' unbounded dimensions to data (their mean to 0,
 their spread to +-1); ``kernel.lengthscale=auto`` leaves the ARD lengthscales of the kernels
 built from the kernel group to the spread of the normalised observations. Both are fitted while
-f is still zero (and a parametric part too), so the data they come from did not depend on
-them; they are saved with the policy and stay fixed after. A learner says from which
+f is still zero (and a parametric part too), so the policy's mean had not depended on them (a
+state-dependent exploration noise reads the features, unfitted until then); they are saved with the policy and stay fixed after. A learner says from which
 observations (``Learner.fit``: the first batch by default; an off-policy learner's replay at its
 first landmark draw).
 """

@@ -29,6 +29,7 @@ from kernel_rl.rkhs.lengthscale import AUTO, FILL, LENGTHSCALE_RANGE
 from kernel_rl.run import knobs
 from kernel_rl.run.collectors import COLLECTORS
 from kernel_rl.run.evaluation import OBJECTIVES
+from kernel_rl.run.knobs import Range
 from kernel_rl.run.learners import LEARNERS, Learner
 from kernel_rl.run.loggers import LOGGERS
 from kernel_rl.run.nodes import choices, finite_leaves, in_range, unknown_keys
@@ -44,7 +45,7 @@ INF = math.inf
 #: are capped far above any run this machine class can hold, so that a typo (1e12 envs) fails
 #: here and not in an allocation. The ``algorithm`` keys' ranges are declared on their learner's
 #: ``Config`` fields (``kernel_rl.run.knobs``).
-RANGES: dict[str, tuple[float, float, bool, bool]] = {
+RANGES: dict[str, Range] = {
     "seed": (0, 2**31 - 1, True, True),
     "checkpoint_every": (0, 1e9, False, True),
     "threads": (0, 4096, False, True),
@@ -92,7 +93,7 @@ WIDTHS = ("policy.parametric_hidden", "critic.hidden", "algorithm.hidden")
 MAX_WIDTH = 2**16
 
 
-def ranges_of(learner: type[Learner] | str) -> dict[str, tuple[float, float, bool, bool]]:
+def ranges_of(learner: type[Learner] | str) -> dict[str, Range]:
     """Every numeric key's range in a run of ``learner`` (a class or its registered name):
     the learner's own ``ranges`` under ``algorithm.`` first (an env key may interpolate one of
     them: a bad value is named where it was set), then ``RANGES``."""

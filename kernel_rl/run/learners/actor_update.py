@@ -30,7 +30,7 @@ from torch import Tensor, nn
 from torchrl.modules import ProbabilisticActor
 
 from kernel_rl.envs import EnvShape
-from kernel_rl.gradient import FunctionalGradient, require
+from kernel_rl.gradient import FunctionalGradient
 from kernel_rl.optim import FunctionalOptimizer
 from kernel_rl.policy import policy_of
 from kernel_rl.registry import Registry
@@ -70,7 +70,7 @@ class ActorUpdate:
     @classmethod
     def check(cls, cfg: DictConfig, shape: EnvShape, producer: str) -> None:
         """ValueError naming the keys of a config this update cannot honour (``producer``: what
-        captures the gradients, for the message); the base refuses nothing."""
+        captures the learner's gradients, for the message); the base refuses nothing."""
 
     def restart(self) -> None:
         """f's landmarks changed (f was re-projected onto new ones)."""
@@ -158,9 +158,7 @@ class FunctionalStep(ActorUpdate):
     @classmethod
     def check(cls, cfg: DictConfig, shape: EnvShape, producer: str) -> None:
         """The direction and the step rule build and need no field the capture lacks."""
-        direction, step = build_strategies(cfg)
-        for key, strategy in (("direction", direction), ("step", step)):
-            require(strategy.needs, CAPTURED, f"algorithm.{key}={strategy.name}", producer)
+        build_strategies(cfg, CAPTURED, producer)
 
     def step(self, gradient: FunctionalGradient) -> dict[str, Any]:
         f = self.function

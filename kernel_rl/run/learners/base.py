@@ -53,7 +53,7 @@ from kernel_rl.rkhs.lengthscale import AUTO
 from kernel_rl.run.builders import make_optimizer
 from kernel_rl.run.collectors import COLLECTORS
 from kernel_rl.run.fitting import fit_lengthscales, fit_normalizers
-from kernel_rl.run.knobs import Range, knob
+from kernel_rl.run.knobs import knob
 from kernel_rl.run.nodes import build_node, choices
 
 __all__ = [
@@ -62,7 +62,6 @@ __all__ = [
     "FunctionalLearner",
     "Learner",
     "LearnerConfig",
-    "Range",
     "build_strategies",
     "load_optimizer",
 ]
@@ -112,13 +111,20 @@ class FunctionalConfig(LearnerConfig):
                                  (0, math.inf, True, False))  # fmt: skip
 
 
-def build_strategies(cfg: DictConfig) -> tuple[Direction, StepRule]:
-    """The direction and step rule ``cfg.algorithm`` builds (ValueError naming the key)."""
+def build_strategies(
+    cfg: DictConfig, provides: frozenset[str], producer: str
+) -> tuple[Direction, StepRule]:
+    """The direction and step rule ``cfg.algorithm`` builds (ValueError naming the key), each
+    refused if it needs a gradient field that the learner's ``producer`` (what computes its
+    gradients) does not provide (``provides``)."""
     a = cfg.algorithm
-    direction = build_node("algorithm.direction", a.direction, DIRECTIONS)
+    who = f"algorithm={a.name}'s {producer}"
+    direction = cast(Direction, build_node("algorithm.direction", a.direction, DIRECTIONS))
     extra = {"reject_worse": a.reject_worse} if "reject_worse" in a else {}
-    step = build_node("algorithm.step", a.step, STEP_RULES, **extra)
-    return cast(Direction, direction), cast(StepRule, step)
+    step = cast(StepRule, build_node("algorithm.step", a.step, STEP_RULES, **extra))
+    for key, strategy in (("direction", direction), ("step", step)):
+        require(strategy.needs, provides, f"algorithm.{key}={strategy.name}", who)
+    return direction, step
 
 
 def load_optimizer(optimizer: torch.optim.Optimizer, state: dict) -> None:
@@ -264,10 +270,7 @@ class FunctionalLearner(Learner):
         lacks; the basis is known, and solves the direction."""
         super().check(cfg, shape)
         a = cfg.algorithm
-        direction, step = build_strategies(cfg)
-        producer = f"algorithm={a.name}'s {cls.gradient_producer}"
-        for key, strategy in (("direction", direction), ("step", step)):
-            require(strategy.needs, cls.provides, f"algorithm.{key}={strategy.name}", producer)
+        direction, _ = build_strategies(cfg, cls.provides, cls.gradient_producer)
         choices("algorithm.basis", a.basis, BASES.names())
         basis = make_basis(a.basis, a.basis_size)
         if basis.own_centres and not direction.identity_on_samples:

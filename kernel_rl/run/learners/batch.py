@@ -155,7 +155,7 @@ class BatchLearner(FunctionalLearner):
         choices("algorithm.baseline", a.baseline, BASELINES)
         choices("algorithm.episodes", a.episodes, ("first", "all"))
         choices("algorithm.importance", a.importance, IMPORTANCE)
-        _, step = build_strategies(cfg)
+        _, step = build_strategies(cfg, cls.provides, cls.gradient_producer)
         basis = make_basis(a.basis, a.basis_size)
         if a.epochs > 1 and not (step.needs_fisher and a.importance == "per_step"):
             raise ValueError(

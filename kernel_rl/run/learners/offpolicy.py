@@ -230,8 +230,7 @@ class OffPolicyLearner(Learner):
         super().check(cfg, shape)
         a = cfg.algorithm
         choices("algorithm.actor_update", a.actor_update, ACTOR_UPDATES.names())
-        producer = f"algorithm={a.name}'s {cls.gradient_producer}"
-        ACTOR_UPDATES.get(a.actor_update).check(cfg, shape, producer)
+        ACTOR_UPDATES.get(a.actor_update).check(cfg, shape, cls.gradient_producer)
         choices("algorithm.basis", a.basis, ("landmarks",))
         if cfg.policy.capacity < a.basis_size:
             raise ValueError(
@@ -343,7 +342,7 @@ class OffPolicyLearner(Learner):
         sample of at most ``LANDMARK_POOL``), project f onto them (least squares in H) and
         restart the actor update; returns the projection's relative residual in H. The first
         draw fits what the config leaves to data from every replay state first (``Learner.fit``:
-        f and any parametric part are still zero, so no action depended on it)."""
+        f and any parametric part are still zero, so the policy's mean had not depended on it)."""
         policy = policy_of(self.actor)
         n = len(self.buffer)
         if self.refreshed_at < 0:
