@@ -26,7 +26,7 @@ from kernel_rl.run import builders
 from kernel_rl.run.checkpoint import load_checkpoint
 from kernel_rl.run.cli import CONFIG_DIR, compose_config, route_env_name
 from kernel_rl.run.collectors import COLLECTORS
-from kernel_rl.run.learners import LEARNERS, BatchLearner
+from kernel_rl.run.learners import LEARNERS, BatchLearner, FunctionalLearner
 from kernel_rl.run.loop import run
 from kernel_rl.run.parts import build
 from kernel_rl.run.validation import validate
@@ -62,6 +62,8 @@ def test_every_config_composes_and_instantiates(group, option):
     td = env.rollout(3, actor, break_when_any_done=False)
     assert td.shape == (2, 3)
     assert learner.actor is actor
+    if isinstance(learner, FunctionalLearner):
+        assert learner.optimizer.function is policy_of(actor).function
     if isinstance(learner, BatchLearner):
         assert learner.loss.actor is actor
 

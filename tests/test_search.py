@@ -70,6 +70,28 @@ def test_a_search_maximises_the_objective_and_resumes_from_its_journal(tmp_path)
     assert states.count(optuna.trial.TrialState.FAIL) == 1
 
 
+def test_a_trial_another_process_is_running_is_left_to_it(tmp_path):
+    """Several processes share a study: one that starts while another trains a trial (its run
+    directory locked) leaves that trial running instead of failing it."""
+    import fcntl
+
+    from kernel_rl.run.rundir import LOCK
+
+    folder = tmp_path / "search"
+    search([*TINY, "search.n_trials=1", f"search.dir={folder}"])
+    storage = optuna.storages.JournalStorage(
+        optuna.storages.journal.JournalFileBackend(str(folder / "study.log"))
+    )
+    live = optuna.load_study(study_name="mountain_car", storage=storage).ask()
+    (folder / str(live.number)).mkdir()
+    with open(folder / str(live.number) / LOCK, "a") as lock:  # the other process's run
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        search([*TINY, "search.n_trials=2", f"search.dir={folder}"])
+    study = optuna.load_study(study_name="mountain_car", storage=storage)
+    assert study.trials[live.number].state == optuna.trial.TrialState.RUNNING
+    assert [t.state for t in study.trials].count(optuna.trial.TrialState.COMPLETE) == 2
+
+
 def test_no_search_space_is_refused_and_train_py_points_at_the_search(tmp_path):
     with pytest.raises(ValueError, match="no search space"):
         search(["debug=tiny"])

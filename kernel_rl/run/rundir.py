@@ -34,6 +34,7 @@ __all__ = [
     "StorageError",
     "check_reusable",
     "graceful_stop",
+    "in_use",
     "never_checkpointed",
     "owned_dir",
     "size_threads",
@@ -84,6 +85,21 @@ def owned_dir(cfg: DictConfig) -> Iterator[Path]:
                 ) from None
         check_reusable(path, cfg.resume)
         yield path
+
+
+def in_use(path: Path) -> bool:
+    """Whether a running process holds the run directory ``path`` (its ``LOCK``, which
+    ``owned_dir`` holds for the run and the kernel releases when the process dies); False where
+    ``flock`` does not exist (Windows)."""
+    if sys.platform == "win32" or not (path / LOCK).is_file():
+        return False
+    with open(path / LOCK, "a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(lock, fcntl.LOCK_UN)
+    return False
 
 
 def check_reusable(path: Path, resume: str | None) -> None:

@@ -13,8 +13,9 @@ trial composes the config with the command line and the trial's values, trains i
 (``kernel_rl.run.loop.run``) in ``<search.dir>/<trial number>`` and reports its objective.
 
 Nothing is lost when the search is stopped: the study lives in a journal file in the search
-directory (``study.log``), so the same command resumes it (a trial a kill interrupted is marked
-failed and drawn again as a new one; its run directory stays), and the best trial so far is written after each one
+directory (``study.log``), so the same command resumes it (a trial a kill interrupted, its run
+directory no longer locked by a live process, is marked failed and drawn again as a new one;
+its run directory stays), and the best trial so far is written after each one
 (``optimization_results.yaml``: ``best_params``, ``best_value``, ``best_trial``). Several
 processes given the same command (a Slurm array, Ray tasks, shells on a shared disk) share the
 study through that file, each training its own trials. A trial whose run diverges
@@ -81,6 +82,7 @@ def search(overrides: Sequence[str]) -> DictConfig:
 
     from kernel_rl.run.checkpoint import NonFiniteState
     from kernel_rl.run.loop import run
+    from kernel_rl.run.rundir import in_use
 
     cfg = compose_config(overrides)
     s = cfg.get("search")
@@ -100,7 +102,8 @@ def search(overrides: Sequence[str]) -> DictConfig:
         sampler=optuna.samplers.TPESampler(seed=s.seed), load_if_exists=True,
     )  # fmt: skip
     for stale in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        study.tell(stale.number, state=TrialState.FAIL)  # killed mid-trial (or another process')
+        if not in_use(folder / str(stale.number)):  # killed mid-trial, not another process' run
+            study.tell(stale.number, state=TrialState.FAIL)
 
     def finished() -> int:  # completed or diverged (not killed: those are trained again)
         return sum(t.state == TrialState.COMPLETE or t.user_attrs.get("diverged", False)
