@@ -31,8 +31,9 @@ Learners:
 
 Each run is one process with one torch thread; ``--jobs`` runs at once (default: the cores).
 Finished runs are kept in ``<out>/suite.json``, each with the commit of the code it ran, and
-skipped when the suite is run again, so a stopped run resumes; ``--rerun-stale`` also re-runs
-those measured at another commit. Suites sharing one store merge their runs (``locked``).
+skipped when the suite is run again; a kernel_rl run stopped part way resumes from its last
+checkpoint (every ``RESUME_EVERY`` env steps, in ``<out>/partial/``) if the code is unchanged.
+``--rerun-stale`` also re-runs those measured at another commit. Suites sharing one store merge their runs (``locked``).
 Writes ``<out>/suite.md`` and ``<out>/suite_<task>.png`` (greedy return against env steps, mean
 and 95% band over seeds, every learner on one axis).
 
@@ -46,11 +47,13 @@ Needs ``pip install -e ".[bench]"`` (SB3, rl-zoo3, rliable, MuJoCo).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import importlib.util
 import json
 import os
 import platform
+import shutil
 import sys
 import tempfile
 import time
@@ -71,6 +74,10 @@ ROOT = Path(__file__).resolve().parents[1]
 #: evaluation episodes per point of a curve, and their reset seeds (disjoint from every
 #: training seed: ``check_seeds``)
 EPISODES = 20
+#: a kernel_rl run's checkpoint period in env steps, and its curve so far in its scratch folder
+#: (``<out>/partial/<run>/``, removed once the run is stored): a stopped run resumes from there
+RESUME_EVERY = 5_000
+PROGRESS = "suite_progress.json"
 EVAL_SEEDS = tuple(range(2_000_000_000, 2_000_000_000 + EPISODES))
 #: the suite's training seeds: held out from the seeds 0-9 that kernel_rl's settings were chosen on
 SEEDS = (100, 101, 102, 103, 104)
@@ -251,13 +258,23 @@ def check_seeds(train_seeds: set[int]) -> None:
 
 
 # ---------------------------------------------------------------- learners
-def train_kernel_rl(task: Task, seed: int, budget: int, overrides: list[str]) -> dict:
+def train_kernel_rl(
+    task: Task, seed: int, budget: int, overrides: list[str], scratch: Path | None = None,
+    commit: str = "unknown",
+) -> dict:  # fmt: skip
     """kernel_rl for the largest whole number of iterations within ``budget``; evaluated before
     training and after the first iteration at or past every ``env.batch_size x env.max_steps``
     env steps (every iteration, unless an off-policy learner's ``train_freq`` makes them
-    shorter) and after the last."""
+    shorter) and after the last.
+
+    With ``scratch``, a folder of this run's own, the run is resumable: its run directory
+    (checkpointed about every ``RESUME_EVERY`` env steps) and its curve so far
+    (``PROGRESS``) live there, and a run stopped part way resumes from its last checkpoint,
+    bit-identical, if the code is still at ``commit`` (else it starts afresh, said so). Its train
+    wall is then its segments' walls up to the checkpoint each resumed from."""
     from kernel_rl import predict
     from kernel_rl.run import builders
+    from kernel_rl.run.checkpoint import FILENAME
     from kernel_rl.run.cli import compose_config
     from kernel_rl.run.learners import LEARNERS
     from kernel_rl.run.loop import iteration_seed, run
@@ -272,29 +289,57 @@ def train_kernel_rl(task: Task, seed: int, budget: int, overrides: list[str]) ->
         raise ValueError(f"{task.env_group}: one iteration ({per_iteration} steps) > {budget}")
     check_seeds({iteration_seed(seed, i) + k for i in range(iterations)
                  for k in range(probe.env.batch_size)})  # fmt: skip
-    curve, eval_s = [], 0.0
+    with contextlib.ExitStack() as stack:
+        if scratch is None:
+            scratch = Path(stack.enter_context(tempfile.TemporaryDirectory()))
+        run_dir, progress = scratch / "run", scratch / PROGRESS
+        mark = {"commit": commit, "base": base, "seed": seed, "iterations": iterations}
+        saved = json.loads(progress.read_text()) if progress.exists() else None
+        resume = saved is not None and saved["mark"] == mark and (run_dir / FILENAME).exists()
+        if saved is not None and not resume:
+            print(f"{scratch}: a run of another commit or config, or never checkpointed: "
+                  "starting afresh", flush=True)  # fmt: skip
+        if not resume:
+            shutil.rmtree(scratch, ignore_errors=True)
+            scratch.mkdir(parents=True)
+            saved = {"mark": mark, "curve": [], "walls": []}
+        curve, walls = saved["curve"], saved["walls"]
+        segment = {"eval_s": 0.0, "t0": 0.0, "prior": 0.0, "first": resume}
 
-    def record(actor, env_steps: int) -> None:
-        nonlocal eval_s
-        t0 = time.perf_counter()
-        returns = evaluate(lambda o: predict(actor, o), task.gym_id, task.eval_kwargs)
-        curve.append([env_steps, returns])
-        eval_s += time.perf_counter() - t0
+        def record(actor, env_steps: int) -> None:
+            t = time.perf_counter()
+            returns = evaluate(lambda o: predict(actor, o), task.gym_id, task.eval_kwargs)
+            now = time.perf_counter()
+            segment["eval_s"] += now - t
+            curve.append([env_steps, returns])
+            walls.append(segment["prior"] + now - segment["t0"] - segment["eval_s"])
+            tmp = progress.with_suffix(".tmp")
+            tmp.write_text(json.dumps(saved))
+            os.replace(tmp, progress)
 
-    def due(state) -> bool:  # the first iteration at or past a multiple of the spacing, the last
-        return state.env_steps % spacing < per_iteration or state.iteration == iterations
+        def on_iteration(actor, state) -> None:
+            if segment["first"]:  # resumed: drop what was recorded past the checkpoint
+                segment["first"] = False
+                keep = sum(steps <= state.env_steps - per_iteration for steps, _ in curve)
+                del curve[keep:], walls[keep:]
+                segment["prior"] = walls[-1] if walls else 0.0
+            if state.env_steps % spacing < per_iteration or state.iteration == iterations:
+                record(actor, state.env_steps)
 
-    with tempfile.TemporaryDirectory() as tmp:
         cfg = validate(compose_config([
-            *base, f"seed={seed}", f"algorithm.iterations={iterations}", f"run_dir={tmp}",
+            *base, f"seed={seed}", f"algorithm.iterations={iterations}", f"run_dir={run_dir}",
             "threads=1", "plots=false", "logger.progress=false", f"eval.every={iterations}",
-            "eval.stop_near_optimal=false", f"checkpoint_every={iterations}",
+            "eval.stop_near_optimal=false",
+            f"checkpoint_every={max(1, RESUME_EVERY // per_iteration)}",
+            *([f"resume={run_dir}"] if resume else []),
         ]))  # fmt: skip
-        record(builders.make_actor(cfg, builders.make_env(cfg)), 0)  # f = 0: the start
-        eval_s, t0 = 0.0, time.perf_counter()
-        run(cfg, on_iteration=lambda actor, state: due(state) and record(actor, state.env_steps))
-        wall = time.perf_counter() - t0 - eval_s
-    return {"curve": curve, "train_wall_s": wall, "config": " ".join(base),
+        if not curve:  # f = 0: the start
+            actor = builders.make_actor(cfg, builders.make_env(cfg))
+            segment["t0"] = time.perf_counter()
+            record(actor, 0)
+        segment["eval_s"], segment["t0"] = 0.0, time.perf_counter()
+        run(cfg, on_iteration=on_iteration)
+    return {"curve": curve, "train_wall_s": walls[-1], "config": " ".join(base),
             "iterations": iterations}  # fmt: skip
 
 
@@ -430,9 +475,11 @@ def run_config(record: dict) -> str:
     return record["config"] + (" (batch-1 copies: `start: mixed` always explored)" if old else "")
 
 
-def run_job(job: dict) -> dict:
+def run_job(job: dict, scratch: Path | None = None, commit: str = "unknown") -> dict:
     """One run (a process of its own, one torch thread): ``job`` names task, learner, seed and
-    budget; returns the run's record (curve, wall seconds, config)."""
+    budget; returns the run's record (curve, wall seconds, config). A kernel_rl run resumes
+    from ``scratch`` (``train_kernel_rl``) if a run of the same job at ``commit`` stopped
+    there."""
     import torch
 
     torch.set_num_threads(1)
@@ -440,7 +487,7 @@ def run_job(job: dict) -> dict:
     learner, seed, budget = job["learner"], job["seed"], job["budget"]
     if learner in OURS:
         overrides = kernel_overrides(learner, job["task"], job.get("overrides", ()))
-        out = train_kernel_rl(task, seed, budget, overrides)
+        out = train_kernel_rl(task, seed, budget, overrides, scratch, commit)
     else:
         out = train_sb3(learner, task, seed, budget, task.zoo.get(learner, task.gym_id))
     return {**job, **out, "env_steps": out["curve"][-1][0], "date": time.strftime("%Y-%m-%d")}
@@ -448,6 +495,11 @@ def run_job(job: dict) -> dict:
 
 def key(job: dict) -> str:
     return f"{job['task']}|{job['learner']}|{job['seed']}"
+
+
+def partial(out: Path, job: dict) -> Path:
+    """The scratch folder of ``job``'s run under ``out`` while it is unfinished."""
+    return out / "partial" / "".join(c if c.isalnum() else "_" for c in key(job))
 
 
 # ---------------------------------------------------------------- statistics and report
@@ -754,7 +806,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--tasks", help="comma-separated task names (default: all)")
     parser.add_argument("--learners", help=f"comma-separated, of {', '.join(LEARNERS)}")
     parser.add_argument("--seeds", help="comma-separated training seeds")
-    parser.add_argument("--budget", type=int, help="train every run to this many env steps")
+    parser.add_argument("--budget", type=int, help="train every run to this many env steps "
+                        "(MAX_BUDGET's caps included)")  # fmt: skip
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--out", help="folder of suite.json/md/PNGs (default reports/, "
                         "reports/suite_quick with --quick)")  # fmt: skip
@@ -800,7 +853,7 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(f'the peers need {missing}: pip install -e ".[bench]"')
         extra = args.overrides.split()
         jobs = [{"task": n, "learner": l, "seed": s,
-                 "budget": min(budget_of[n], MAX_BUDGET.get(l, budget_of[n])),
+                 "budget": args.budget or min(budget_of[n], MAX_BUDGET.get(l, budget_of[n])),
                  **({"overrides": extra} if extra and l in OFF_POLICY else {})}
                 for n in names for l in learners_for(n, known[n]) if l in wanted
                 for s in seeds]  # fmt: skip
@@ -814,7 +867,7 @@ def main(argv: list[str] | None = None) -> None:
             os.environ[var] = "1"
         with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn"),
                                  max_tasks_per_child=1) as pool:  # fmt: skip
-            futures = {pool.submit(run_job, j): j for j in todo}
+            futures = {pool.submit(run_job, j, partial(out, j), commit): j for j in todo}
             for done in as_completed(futures):
                 job = futures[done]
                 try:
@@ -828,6 +881,7 @@ def main(argv: list[str] | None = None) -> None:
                 with locked(store) as data:  # merged with what other suites wrote meanwhile
                     data["runs"][key(job)] = {**record, "host": host, "commit": commit}
                     data["invocations"][number] = invocation
+                shutil.rmtree(partial(out, job), ignore_errors=True)
                 print(
                     f"{key(job)}: return {np.mean(record['curve'][-1][1]):.1f} at "
                     f"{record['env_steps']} steps, {record['train_wall_s']:.0f} s",

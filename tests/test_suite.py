@@ -497,3 +497,40 @@ def test_the_benchmarks_import_as_a_user_runs_them(tmp_path):
     done = subprocess.run([sys.executable, "-m", "benchmarks.reproduce", "--help"],
                           cwd=ROOT, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
+
+
+def test_a_stopped_kernel_run_resumes_from_its_scratch_folder_to_the_same_curve(
+    tmp_path, monkeypatch
+):
+    """A kernel_rl run stopped part way (here: by its own evaluation raising) resumes from the
+    checkpoint in its scratch folder and ends with the curve of an unstopped run; a scratch
+    folder left by another commit is started afresh."""
+    probe = np.random.default_rng(0).uniform(-1, 1, size=(4, 3)).astype(np.float32)
+    calls = {"n": 0, "stop_at": None}
+
+    def fingerprint(act, env_id, kwargs=None):  # the actions on fixed states: the actor itself
+        calls["n"] += 1
+        if calls["n"] == calls["stop_at"]:
+            raise KeyboardInterrupt
+        return [float(a) for a in np.ravel(act(probe))]
+
+    monkeypatch.setattr(suite, "evaluate", fingerprint)
+    monkeypatch.setattr(suite, "RESUME_EVERY", 60)  # a checkpoint every 3 iterations of 20
+    task = suite.tasks()["Pendulum-v1"]
+    tiny = [*suite.OFF_POLICY["kernel_rl_sac"], "env.max_steps=20", "algorithm.hidden=[8]",
+            "algorithm.batch_size=8", "algorithm.basis_size=8", "algorithm.learning_starts=10"]  # fmt: skip
+    whole = suite.train_kernel_rl(task, 0, 200, tiny, tmp_path / "whole", "abc")
+    assert [s for s, _ in whole["curve"]] == list(range(0, 201, 20))
+    calls.update(n=0, stop_at=7)  # the start, then iterations 1-5 evaluated: stopped in 6
+    with pytest.raises(KeyboardInterrupt):
+        suite.train_kernel_rl(task, 0, 200, tiny, tmp_path / "cut", "abc")
+    progress = json.loads((tmp_path / "cut" / suite.PROGRESS).read_text())
+    assert len(progress["curve"]) == 6
+    calls.update(n=0, stop_at=None)
+    resumed = suite.train_kernel_rl(task, 0, 200, tiny, tmp_path / "cut", "abc")
+    assert resumed["curve"] == whole["curve"]
+    assert calls["n"] == 10 - 3  # iterations 4-10: from the checkpoint after iteration 3
+    assert 0 < resumed["train_wall_s"]
+    calls.update(n=0)
+    again = suite.train_kernel_rl(task, 0, 200, tiny, tmp_path / "cut", "another")
+    assert again["curve"] == whole["curve"] and calls["n"] == 11  # afresh: the start and 10

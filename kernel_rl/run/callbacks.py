@@ -164,11 +164,10 @@ def default_callbacks(
     on_iteration: Callable[[ProbabilisticActor, TrainState], None] | None = None,
 ) -> list[Callback]:
     """A run's callbacks, in the order they act on an iteration."""
-    callbacks: list[Callback] = [
-        Evaluation(), MetricLog(), Progress(cfg, start), Checkpointing(cfg.checkpoint_every),
-    ]  # fmt: skip
-    if on_iteration is not None:
+    callbacks: list[Callback] = [Evaluation(), MetricLog(), Progress(cfg, start)]
+    if on_iteration is not None:  # before the checkpoint: what it records is in that state
         callbacks.append(Hook(on_iteration))
+    callbacks.append(Checkpointing(cfg.checkpoint_every))
     if cfg.eval.stop_near_optimal:
         callbacks.append(EarlyStop())
     return callbacks
