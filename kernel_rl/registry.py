@@ -8,7 +8,8 @@ else to edit. A registry that names its home ``package`` imports every module of
 first lookup, so an option in a new module there registers with no import line to add. Classes
 outside ``kernel_rl`` register under their import path (``mypackage.kernels.RQKernel``), so a
 file that names them can be read by a process that has not imported them yet: ``get`` imports
-the module, as Hydra's ``_target_`` does.
+the module, as Hydra's ``_target_`` does. An ``optional`` registry's group may choose nothing:
+its ``none`` option (``NONE``: ``critic=none``) builds no object, and ``chosen`` tells it apart.
 """
 
 from __future__ import annotations
@@ -18,12 +19,14 @@ import importlib
 import pkgutil
 from typing import Generic, TypeVar
 
-__all__ = ["Registry"]
+__all__ = ["NONE", "Registry"]
 
 T = TypeVar("T")
 
 #: packages whose classes register under their short name
 OWN_PACKAGES = ("kernel_rl", "envs")
+#: the option of an optional group that builds nothing
+NONE = "none"
 
 
 class Registry(Generic[T]):
@@ -34,10 +37,15 @@ class Registry(Generic[T]):
         attribute: the class attribute that holds an option's name.
         package: the package whose modules hold the options (each imported, once, before the
             first lookup), or None.
+        optional: whether the group may choose nothing (``NONE``, listed first by ``names``).
     """
 
-    def __init__(self, what: str, attribute: str = "name", package: str | None = None):
+    def __init__(
+        self, what: str, attribute: str = "name", package: str | None = None,
+        optional: bool = False,
+    ):  # fmt: skip
         self.what, self.attribute, self.package = what, attribute, package
+        self.optional = optional
         self._added: dict[str, type[T]] = {}
 
     @property
@@ -67,7 +75,16 @@ class Registry(Generic[T]):
         return cls
 
     def names(self) -> tuple[str, ...]:
-        return tuple(self._classes)
+        """Every name a config may choose (``NONE`` first in an optional registry)."""
+        return ((NONE,) if self.optional else ()) + tuple(self._classes)
+
+    def chosen(self, name: str) -> bool:
+        """Whether ``name`` chooses an option: False for an optional group's ``NONE``; a
+        ValueError (``get``'s) for a name that is neither."""
+        if self.optional and name == NONE:
+            return False
+        self.get(name)
+        return True
 
     def __contains__(self, name: object) -> bool:
         return name in self._classes

@@ -421,9 +421,9 @@ def test_bad_max_kl_is_refused(max_kl):
 
 
 def judge(rule, returns):
-    """``observe`` the batch drawn after a step (the optimizer tells the rule it stepped)."""
+    """``assess`` the batch drawn after a step (the optimizer tells the rule it stepped)."""
     rule.step_taken()
-    return rule.observe(returns)
+    return rule.assess(returns)
 
 
 def test_adaptive_trust_region_follows_the_measured_change_of_the_return():
@@ -431,7 +431,7 @@ def test_adaptive_trust_region_follows_the_measured_change_of_the_return():
     beyond it, stays otherwise, within [max_kl / span, max_kl * span]; kl leaves it alone."""
     rule = AdaptiveKLStep(max_kl=0.1, kl_growth=2.0, kl_span=4.0)
     noise = torch.tensor([-1.0, 1.0] * 50)  # standard error 0.1005
-    assert rule.observe(noise)["max_kl"] == 0.1  # the first batch only sets the reference
+    assert rule.assess(noise)["max_kl"] == 0.1  # the first batch only sets the reference
     assert judge(rule, noise + 0.1)["max_kl"] == 0.1  # z = 0.70: within the noise
     assert judge(rule, noise + 0.4)["max_kl"] == pytest.approx(0.2)  # z = 2.1
     assert rule.initial(0, 1.0, 4.0) == pytest.approx(math.sqrt(2 * 0.2 / 4.0))
@@ -441,27 +441,27 @@ def test_adaptive_trust_region_follows_the_measured_change_of_the_return():
     for k in range(1, 7):
         judge(rule, noise - k)
     assert rule.radius == pytest.approx(0.025)  # floored at max_kl / span
-    assert rule.observe(noise + 100)["return_z"] == 0.0  # no step since: nothing to judge
+    assert rule.assess(noise + 100)["return_z"] == 0.0  # no step since: nothing to judge
     assert rule.radius == pytest.approx(0.025)
     state = rule.state_dict()
     fresh = AdaptiveKLStep(max_kl=0.1, kl_growth=2.0, kl_span=4.0)
     fresh.load_state_dict(state)
     assert (fresh.radius, fresh.last, fresh.pending) == (rule.radius, rule.last, rule.pending)
     fixed = KLStep(max_kl=0.1)
-    assert fixed.observe(noise) == {} and fixed.observe(noise + 10) == {} and fixed.radius == 0.1
+    assert fixed.assess(noise) == {} and fixed.assess(noise + 10) == {} and fixed.radius == 0.1
 
 
 def test_reject_worse_rejects_a_significant_fall_and_keeps_the_reference():
     rule = KLStep(max_kl=0.1, reject_worse=True)
     noise = torch.tensor([-1.0, 1.0] * 50)  # standard error 0.1005
-    assert rule.observe(noise + 5)["rejected"] == 0.0
+    assert rule.assess(noise + 5)["rejected"] == 0.0
     assert judge(rule, noise + 4.9)["rejected"] == 0.0  # within the noise: accepted
     out = judge(rule, noise + 4.5)  # z = -2.8 against the last accepted batch (4.9)
     assert out["rejected"] == 1.0 and out["return_z"] == pytest.approx(-2.81, abs=0.01)
     assert rule.last is not None and rule.last[0] == pytest.approx(4.9)  # the reference stays
     assert judge(rule, noise + 4.85)["rejected"] == 0.0 and rule.radius == 0.1
     with pytest.raises(ValueError, match="finite returns"):
-        rule.observe(torch.tensor([1.0]))
+        rule.assess(torch.tensor([1.0]))
     for bad in ({"kl_growth": 0.5}, {"kl_span": float("nan")}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             AdaptiveKLStep(**bad)
@@ -473,9 +473,9 @@ def test_the_batch_after_a_rejection_is_not_judged_but_becomes_the_reference():
     took no step), so it is accepted and becomes the reference, unselected."""
     rule = KLStep(max_kl=0.1, reject_worse=True)
     noise = torch.tensor([-1.0, 1.0] * 50)
-    rule.observe(noise + 5)
+    rule.assess(noise + 5)
     assert judge(rule, noise + 4.0)["rejected"] == 1.0
-    out = rule.observe(noise + 3.0)  # the restored policy's batch, far below the reference
+    out = rule.assess(noise + 3.0)  # the restored policy's batch, far below the reference
     assert out == {"max_kl": 0.1, "return_z": 0.0, "rejected": 0.0, "retreat": 0.5}
     assert rule.last is not None and rule.last[0] == pytest.approx(3.0)
     assert judge(rule, noise + 2.5)["rejected"] == 1.0  # the next step is judged against it
@@ -500,7 +500,7 @@ def test_a_rejected_step_is_not_retaken_unchanged(rule):
     # the learner's batches: each fall is rejected (the restored policy's next batch is not
     # judged and a smaller step is taken from it), five in a row, then a step that passes
     for returns in (5, 4, 4, 3, 3, 2, 2, 1, 1, 0, 0, 10):
-        out = step.observe(noise + returns)
+        out = step.assess(noise + returns)
         if out["rejected"]:
             continue  # the learner restores the policy the step started from
         stats = opt.step(loss(batch)["gradient"])

@@ -736,14 +736,14 @@ def test_a_rejected_step_restores_the_policy_it_started_from(tmp_path, train_cfg
     the one before that step (f and the Gaussian head's log-std), and no step is taken: the batch
     of iteration 3 judges step 2, so the policy after 3 iterations is the one after 1."""
     calls = []
-    judge = StepRule.observe
+    judge = StepRule.assess
 
-    def observe(self, returns):
+    def assess(self, returns):
         out = judge(self, returns)
         calls.append(out)
         return {**out, "rejected": 1.0} if len(calls) == 3 else out
 
-    monkeypatch.setattr(StepRule, "observe", observe)
+    monkeypatch.setattr(StepRule, "assess", assess)
     fits = []
     fit_critic = BatchLearner.fit_critic
     monkeypatch.setattr(
@@ -1044,18 +1044,22 @@ def test_every_learner_s_dataclass_is_its_yaml_key_by_key(name):
 
 
 def test_every_learner_key_is_declared_once_with_a_doc_and_the_docs_are_current():
-    """Each key of every learner inside the package has a one-line doc on its ``Config`` field
-    (``kernel_rl.run.knobs.knob``), every numeric one a range there, and the generated key
-    tables of docs/configuration.md are what ``python -m kernel_rl.run.schemas`` writes."""
+    """Each key of the run, of every group's dataclass and of every learner inside the package
+    has a one-line doc on its field (``kernel_rl.run.knobs.knob``), every numeric one a range
+    there, and the generated key tables of docs/configuration.md are what ``python -m
+    kernel_rl.run.schemas`` writes."""
     from kernel_rl.run import knobs, schemas
 
-    for cls in schemas.own_learners():
-        defaults = cls.Config()
-        for key, meta in knobs.declared(cls.Config).items():
-            assert meta.get("doc"), f"algorithm={cls.name}: {key} has no doc"
+    nodes = {f"algorithm={cls.name}": cls.Config for cls in schemas.own_learners()}
+    for where, config in {**nodes, **schemas.GROUPS, "the run": schemas.TrainConfig}.items():
+        defaults = config()
+        for key, meta in knobs.declared(config).items():
+            if config is schemas.TrainConfig and key in schemas.NODES:
+                continue
+            assert meta.get("doc"), f"{where}: {key} has no doc"
             value = getattr(defaults, key)
             numeric = isinstance(value, int | float) and not isinstance(value, bool)
-            assert not numeric or meta.get("range"), f"algorithm={cls.name}: {key} has no range"
+            assert not numeric or meta.get("range"), f"{where}: {key} has no range"
     assert schemas.generated() in schemas.DOCS.read_text(), "run python -m kernel_rl.run.schemas"
 
 

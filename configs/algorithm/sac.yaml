@@ -31,6 +31,9 @@ actor_lr: 3.0e-3
 refresh_every: 5000    # env steps between landmark draws (f projected onto the new ones)
 env_copies: 1          # env.batch_size where the env group leaves it to the learner (one, as SB3's)
 train_freq: null       # env steps per env copy per collection, episodes running on (null: env.max_steps, reset each)
+                       # null chosen on training seeds 0-2 at 20k against train_freq=1: Pendulum-v1 -146.8 / -144.3 /
+                       # -147.4 against -147.0 / -150.0 / -147.3, InvertedDoublePendulum-v5 (f + linear) 9358.9 /
+                       # 9359.5 / 8459.5 against 9359.5 / 9359.7 / 2750.7 (reports/sac_ablation/train_freq_1)
 compile: false         # true: the critic ensembles through torch.compile (eager where unavailable)
 step:
   max_kl: 0.01

@@ -31,7 +31,7 @@ __all__ = ["CRITICS", "Critic", "KernelRidgeCritic", "MLPCritic"]
 
 
 #: the ``critic`` group's options by name (``none``: no critic)
-CRITICS: Registry[Critic] = Registry("critic", package=__package__)
+CRITICS: Registry[Critic] = Registry("critic", package=__package__, optional=True)
 
 
 class Critic(TensorDictModule):

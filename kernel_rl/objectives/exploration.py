@@ -28,7 +28,9 @@ from kernel_rl.rkhs.kernels import Kernel
 __all__ = ["EXPLORATIONS", "DensityBonus", "ExplorationBonus"]
 
 #: the ``exploration`` group's options by name (``none``: no bonus)
-EXPLORATIONS: Registry[ExplorationBonus] = Registry("exploration", package=__package__)
+EXPLORATIONS: Registry[ExplorationBonus] = Registry(
+    "exploration", package=__package__, optional=True
+)
 
 
 class ExplorationBonus:

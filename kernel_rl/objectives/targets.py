@@ -29,7 +29,7 @@ from kernel_rl.rkhs.function import RKHSFunction
 __all__ = [
     "KernelSoftUpdate",
     "copy_buffers_",
-    "follow_module_",
+    "soft_update_",
     "kernel_functions",
     "soft_update_function_",
 ]
@@ -126,7 +126,7 @@ class KernelSoftUpdate(SoftUpdate):
 
 
 @torch.no_grad()
-def follow_module_(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
+def soft_update_(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
     """target <- (1 - tau) target + tau source for two modules of one structure (a target copy
     of a kernel actor): each parameter interpolated, each RKHS function by
     ``soft_update_function_`` (in H), every other buffer (a fitted normaliser, lengthscales)

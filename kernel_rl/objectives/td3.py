@@ -24,7 +24,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.modules import ProbabilisticActor
 
 from kernel_rl.objectives.actor_critic import ActorCriticLoss, QEnsemble
-from kernel_rl.objectives.targets import copy_buffers_, follow_module_
+from kernel_rl.objectives.targets import copy_buffers_, soft_update_
 
 __all__ = ["KernelTD3Loss"]
 
@@ -81,7 +81,7 @@ class KernelTD3Loss(ActorCriticLoss):
     @torch.no_grad()
     def update_targets(self, tau: float) -> None:
         super().update_targets(tau)
-        follow_module_(self.target_actor, self.actor, tau)
+        soft_update_(self.target_actor, self.actor, tau)
 
     def copy_buffers_(self) -> None:
         copy_buffers_(self.target_actor, self.actor)

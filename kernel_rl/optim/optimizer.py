@@ -144,9 +144,9 @@ class FunctionalOptimizer:
         if "step_rule" in state:  # files written before the adaptive trust region had none
             self.step_rule.load_state_dict(state["step_rule"])
 
-    def observe(self, returns: Tensor) -> dict[str, float]:
-        """The step rule's ``observe``: returns [n] of a fresh batch from the current f."""
-        return self.step_rule.observe(returns)
+    def assess(self, returns: Tensor) -> dict[str, float]:
+        """The step rule's ``assess``: returns [n] of a fresh batch from the current f."""
+        return self.step_rule.assess(returns)
 
     # ------------------------------------------------------------------- step
     @torch.no_grad()

@@ -3,7 +3,7 @@
 Each rule is a class registered under its ``name`` (``STEP_RULES``) and built by ``_target_``
 from ``configs/algorithm/step/<name>.yaml`` with its own arguments. A rule declares what it
 needs, and the optimizer computes only that: ``needs_norm`` (||d||_H), ``needs_fisher`` (the
-quadratic d^T F d and the exact KL of the batch), ``adapts`` (it reads ``observe``'s verdict).
+quadratic d^T F d and the exact KL of the batch), ``adapts`` (it reads ``assess``'s verdict).
 
 - ``constant`` eta; ``decay`` eta / (1 + k / decay_steps) ** decay_power;
 - ``norm``: eta = delta / ||d||_H (a step of length delta in H); ``norm_decay``: delta decays;
@@ -17,7 +17,7 @@ quadratic d^T F d and the exact KL of the batch), ``adapts`` (it reads ``observe
 - ``kl_adaptive``: the same step within a radius r that the outcome of the last step adapts, as
   a classical trust-region method does (Nocedal & Wright, Alg. 4.1, with the measured change of
   the return standing in for its ratio of actual to predicted decrease). Before each step the
-  optimizer ``observe``s the returns of a fresh batch from the policy the last step made:
+  optimizer ``assess``es the returns of a fresh batch from the policy the last step made:
   z = (mean_k - mean_{k-1}) / sqrt(se_k^2 + se_{k-1}^2); z > 1 (the step helped, beyond the
   noise) grows r by ``kl_growth``, z < -1 (it hurt) shrinks r by it, else r stays; r starts at
   ``max_kl`` and stays within [max_kl / kl_span, max_kl * kl_span].
@@ -132,7 +132,7 @@ class StepRule:
         self.retreat = 1.0
 
     def step_taken(self) -> None:
-        """The optimizer took a step: the next ``observe`` judges it."""
+        """The optimizer took a step: the next ``assess`` judges it."""
         self.pending = True
 
     def initial(self, iteration: int, norm: float, fisher_quadratic: float) -> float:
@@ -146,18 +146,18 @@ class StepRule:
         return frozenset()
 
     @property
-    def observes(self) -> bool:
-        """Whether ``observe`` acts (the rule adapts, or rejects worse steps)."""
+    def assesses(self) -> bool:
+        """Whether ``assess`` acts (the rule adapts, or rejects worse steps)."""
         return self.adapts or self.reject_worse
 
     def adapt(self, z: float) -> None:
         """Move the rule's own state by the last step's verdict z (``adapts`` rules)."""
 
     def report(self) -> dict[str, float]:
-        """Figures of the rule's own state, logged with ``observe``'s verdict."""
+        """Figures of the rule's own state, logged with ``assess``'s verdict."""
         return {}
 
-    def observe(self, returns: Tensor) -> dict[str, float]:
+    def assess(self, returns: Tensor) -> dict[str, float]:
         """Judge the last step by the returns [n] of a fresh batch (one per episode, n >= 2) from
         the policy it made, against those of the last accepted policy's batch:
         z = (mean - mean_ref) / sqrt(se^2 + se_ref^2); an ``adapts`` rule moves by z; with
@@ -165,11 +165,11 @@ class StepRule:
         it started from, and the reference stays). A batch with no step to judge (the first, or
         the one after a rejection) becomes the reference (z = 0). Returns ``return_z``,
         ``rejected`` and the rule's ``report``; {} when the rule neither adapts nor rejects."""
-        if not self.observes:
+        if not self.assesses:
             return {}
         returns = returns.detach().double().flatten()
         if returns.numel() < 2 or not bool(returns.isfinite().all()):
-            raise ValueError(f"observe needs >= 2 finite returns, got {returns.tolist()[:5]}")
+            raise ValueError(f"assess needs >= 2 finite returns, got {returns.tolist()[:5]}")
         now = (float(returns.mean()), float(returns.std() / math.sqrt(returns.numel())))
         z = 0.0
         if self.last is not None and self.pending:

@@ -34,7 +34,7 @@ __all__ = [
 
 
 #: the ``compression`` group's options by name (``none``: no compression)
-COMPRESSORS: Registry[Compressor] = Registry("compression", package=__package__)
+COMPRESSORS: Registry[Compressor] = Registry("compression", package=__package__, optional=True)
 
 
 @dataclass

@@ -120,7 +120,7 @@ def make_actor(cfg: DictConfig, env: EnvBase) -> ProbabilisticActor:
 def make_critic(cfg: DictConfig, env: EnvBase) -> Critic | None:
     """The ``critic`` group's critic (None for ``critic=none``)."""
     x = cfg.critic
-    if x.name == "none":
+    if not CRITICS.chosen(x.name):
         return None
     d = observation_dim(env)
     budget = x.get("budget")
@@ -141,12 +141,12 @@ def make_critic(cfg: DictConfig, env: EnvBase) -> Critic | None:
 
 def make_bonus(cfg: DictConfig, env: EnvBase) -> ExplorationBonus | None:
     """The ``exploration`` group's bonus (None for ``exploration=none``)."""
-    x = cfg.exploration
-    if x.name == "none":
+    e = cfg.exploration
+    if not EXPLORATIONS.chosen(e.name):
         return None
-    kernel = make_kernel(cfg, x.lengthscale, observation_dim=observation_dim(env))
+    kernel = make_kernel(cfg, e.lengthscale, observation_dim=observation_dim(env))
     generator = torch.Generator().manual_seed(cfg.seed + 2)
-    return EXPLORATIONS.get(x.name).from_config(x, kernel.to(cfg.device), generator, cfg.device)
+    return EXPLORATIONS.get(e.name).from_config(e, kernel.to(cfg.device), generator, cfg.device)
 
 
 def make_noise(cfg: DictConfig, actor: ProbabilisticActor) -> FunctionNoise | None:
@@ -180,7 +180,7 @@ def make_loss(
 def make_compressor(cfg: DictConfig, budget: int, generator: torch.Generator) -> Compressor | None:
     """The ``compression`` group's compressor of ``budget`` kernels (None for ``none``)."""
     c = cfg.compression
-    if c.name == "none":
+    if not COMPRESSORS.chosen(c.name):
         return None
     return COMPRESSORS.get(c.name).from_config(c, budget, generator)
 

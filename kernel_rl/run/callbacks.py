@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from kernel_rl.policy import policy_of
 from kernel_rl.run.checkpoint import TrainState
-from kernel_rl.run.nodes import nonfinite
+from kernel_rl.run.checks import nonfinite
 from kernel_rl.run.parts import Parts
 
 __all__ = [

@@ -21,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 
 from kernel_rl.policy_file import FILENAME, atomic_save, check_record, policy_record, safe_load
-from kernel_rl.run.nodes import nonfinite
+from kernel_rl.run.checks import nonfinite
 
 __all__ = [
     "RESUMABLE", "NonFiniteState", "PolicySnapshot", "TrainState", "config_changes", "find_checkpoint",

@@ -16,7 +16,7 @@ import math
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["BEGIN", "END", "Range", "declared", "knob", "knob_table", "ranges"]
+__all__ = ["BEGIN", "END", "Range", "declared", "knob", "knob_table", "nested_ranges", "ranges"]
 
 #: (low, high, low included, high included) of a numeric key
 Range = tuple[float, float, bool, bool]
@@ -51,6 +51,17 @@ def ranges(cls: type) -> dict[str, Range]:
     return {name: m["range"] for name, m in declared(cls).items() if m.get("range") is not None}
 
 
+def nested_ranges(instance: Any, prefix: str = "") -> dict[str, Range]:
+    """The declared ranges of the dataclass ``instance``'s numeric keys, and of the dataclass
+    nodes it holds, by their dotted keys (``policy.capacity``)."""
+    out = {f"{prefix}{name}": r for name, r in ranges(type(instance)).items()}
+    for f in dataclasses.fields(instance):
+        value = getattr(instance, f.name)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            out.update(nested_ranges(value, f"{prefix}{f.name}."))
+    return out
+
+
 def _range_text(r: Range | None) -> str:
     if r is None:
         return ""
@@ -69,12 +80,14 @@ def _default_text(value: Any) -> str:
     return "null" if value is None else str(value)
 
 
-def knob_table(cls: type) -> Iterator[str]:
-    """The markdown rows of ``cls``'s keys: key, default, range, doc."""
+def knob_table(cls: type, skip: tuple[str, ...] = ()) -> Iterator[str]:
+    """The markdown rows of ``cls``'s keys but ``skip``: key, default, range, doc."""
     defaults = cls()
     yield "| key | default | range | what |"
     yield "|---|---|---|---|"
     for name, meta in declared(cls).items():
+        if name in skip:
+            continue
         doc = str(meta.get("doc", "")).replace("|", "\\|")
         default = _default_text(getattr(defaults, name)).replace("|", "\\|")
         yield f"| `{name}` | `{default}` | {_range_text(meta.get('range'))} | {doc} |"

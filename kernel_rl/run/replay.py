@@ -110,16 +110,14 @@ class ReplayStore:
         that fills up as the store grows would otherwise kill the process with SIGBUS at a
         write into the mapping; reserved, a full disk is an ``OSError`` (ENOSPC) here, at the
         store's creation. (A file system without ``posix_fallocate`` keeps the files sparse.)"""
-        for tensor in _leaves(self.buffer.storage._storage).values():
-            filename = getattr(tensor, "filename", None)
-            if filename is None:
-                continue
-            fd = os.open(filename, os.O_RDWR)
+        assert self.directory is not None
+        for file in sorted(self.directory.rglob("*.memmap")):  # each made at its full size
+            fd = os.open(file, os.O_RDWR)
             try:
-                os.posix_fallocate(fd, 0, tensor.numel() * tensor.element_size())
+                os.posix_fallocate(fd, 0, file.stat().st_size)
             except OSError as err:
                 if err.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
-                    raise OSError(err.errno, err.strerror, filename) from None
+                    raise OSError(err.errno, err.strerror, str(file)) from None
             finally:
                 os.close(fd)
 
@@ -141,15 +139,15 @@ class ReplayStore:
         rows = None if self.memmap or n == 0 else self.buffer.storage[:n].clone()
         return {"rows": rows, "len": n, "dir": REPLAY_DIR if self.memmap else None,
                 "blocks": list(self.blocks) if self.memmap else None,
-                "writer": self.buffer._writer.state_dict(),
-                "sampler": self.buffer._sampler.state_dict()}  # fmt: skip
+                "writer": self.buffer.writer.state_dict(),
+                "sampler": self.buffer.sampler.state_dict()}  # fmt: skip
 
     def _hash_new_rows(self) -> None:
         """Append the digests of the rows written since the last block (memmap)."""
         n, start = len(self), self.blocks[-1]["stop"] if self.blocks else 0
         if n > start:
-            files = _leaves(self.buffer.storage._storage)
-            digests = {k: _digest(t, start, n) for k, t in files.items()}
+            rows = _leaves(self.buffer.storage[start:n])
+            digests = {k: _digest(t, 0, n - start) for k, t in rows.items()}
             self.blocks.append({"start": start, "stop": n, "digests": digests})
 
     def load_state_dict(self, state: Mapping[str, Any], source: Path) -> None:
@@ -165,6 +163,9 @@ class ReplayStore:
                 assert self.directory is not None
                 if files.resolve() != self.directory.resolve():
                     shutil.copytree(files, self.directory, dirs_exist_ok=True)
+                # reopened in place at the checkpoint's count: TorchRL's ``loads`` would take
+                # the count of its own metadata, which a kill between it and the checkpoint
+                # leaves ahead (the one write to the storage's private fields)
                 storage = self.buffer.storage
                 storage._storage = self._open(self.directory, n)
                 storage.initialized, storage._len = True, n
@@ -178,8 +179,8 @@ class ReplayStore:
                 self.allocate()
                 self.blocks = []
                 self._hash_new_rows()  # the rows moved into the files
-        self.buffer._writer.load_state_dict(state["writer"])
-        self.buffer._sampler.load_state_dict(state["sampler"])
+        self.buffer.writer.load_state_dict(state["writer"])
+        self.buffer.sampler.load_state_dict(state["sampler"])
 
     def _saved_files(self, state: Mapping[str, Any], source: Path, n: int) -> Path:
         """The saved store's directory, its files checked against the checkpoint's digests."""

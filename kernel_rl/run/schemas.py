@@ -12,6 +12,7 @@ kernel_rl.run.schemas`` rewrites them.
 
 from __future__ import annotations
 
+import math
 import re
 import sys
 from dataclasses import dataclass, field
@@ -20,7 +21,11 @@ from typing import Any
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from kernel_rl.registry import NONE
+from kernel_rl.rkhs.function import MAX_CAPACITY
+from kernel_rl.rkhs.lengthscale import LENGTHSCALE_RANGE
 from kernel_rl.run import knobs
+from kernel_rl.run.knobs import knob
 from kernel_rl.run.learners import LEARNERS, BatchConfig, Learner, LearnerConfig
 
 __all__ = [
@@ -43,23 +48,23 @@ __all__ = [
 ]
 
 
+INF = math.inf
+LS = (*LENGTHSCALE_RANGE, True, True)  # a lengthscale's range, in normalised units
+
+
 @dataclass
 class EnvConfig:
-    """``name``: ``mountain_car``, ``portfolio`` or a gymnasium id; ``options``: the env's kwargs
-    for training; ``eval_name`` / ``eval_options``: another env and option overrides for
-    evaluation; ``max_steps``: the steps per env copy in each collected batch, and the episode
-    limit of a project env (unless its ``options.max_steps`` sets another).
+    """The env and its copies. An env group option (``configs/env/*.yaml``) replaces the env as
+    a whole: the schema Hydra composes on has no env defaults (``EnvConfig()``), while
+    ``TrainConfig()`` holds the default run's env (``mountain_car_env``)."""
 
-    An env group option (``configs/env/*.yaml``) replaces the env as a whole: the schema Hydra
-    composes on has no env defaults (``EnvConfig()``), while ``TrainConfig()`` holds the default
-    run's env (``mountain_car_env``)."""
-
-    name: str = MISSING
-    eval_name: str | None = None
-    batch_size: int = 32
-    max_steps: int = 400
-    options: dict[str, Any] = field(default_factory=dict)
-    eval_options: dict[str, Any] = field(default_factory=dict)
+    name: str = knob(MISSING, "mountain_car, portfolio or a gymnasium id")
+    eval_name: str | None = knob(None, "another env to evaluate on (null: name)")
+    batch_size: int = knob(32, "env copies stepped together", (0, 2**20, False, True))
+    max_steps: int = knob(400, "steps per env copy per collected batch; a project env's episode "
+                          "limit (unless options.max_steps)", (0, 1e7, False, True))  # fmt: skip
+    options: dict[str, Any] = knob({}, "the env's keyword arguments for training")
+    eval_options: dict[str, Any] = knob({}, "option overrides for evaluation")
 
 
 def mountain_car_env() -> EnvConfig:
@@ -85,132 +90,118 @@ def kernel_schema() -> dict[str, Any]:
 
 @dataclass
 class PolicyConfig:
-    """``head``: auto | sigmoid | softmax | gaussian; ``normalize`` (None: the learner's own
-    default, ``Learner.normalize``): bounds (the observation box
-    onto [-1, 1]^d, unbounded dimensions raw) | auto (the same, unbounded dimensions from the
-    first batch's statistics: ``ObservationNormalizer.fit_``) | none;
-    ``state_log_std``: (Gaussian head) the log-std a second RKHS output per action dimension,
-    about the learned offset ``init_log_std`` (``KernelPolicy``);
-    ``parametric_hidden``: a parametric part added to f: None none, [] a linear map, else an
-    MLP's hidden widths; ``backend``:
-    dense | tree | grid | auto kernel sums, within ``atol`` per unit of sum |a_i|, ``tol`` in
-    f's own units, or a relative RMS error ``rtol`` met on the data (one of them; see
-    ``RKHSFunction``);
-    ``mean_bound``: the Gaussian head's pre-tanh mean is c tanh(f / c) (null: f);
-    ``noise``: white (each step's sampling noise afresh) | function (state-dependent: a random
-    function of the state per env copy and batch, ``kernel_rl.noise.FunctionNoise``, of
-    ``noise_features`` random Fourier features, of lengthscale ``noise_lengthscale`` in
-    normalised units (null: the kernel's), a share ``noise_correlation`` of each step's noise
-    variance, the rest white)."""
+    """The kernel policy: f's head, capacity and kernel sums, the observation normaliser, an
+    optional parametric part beside f, and the exploration noise (``KernelPolicy``,
+    ``RKHSFunction``, ``kernel_rl.noise.FunctionNoise``)."""
 
-    head: str = "auto"
-    capacity: int = 2000
-    normalize: str | None = None  # None: the learner's (``Learner.normalize``)
-    init_log_std: float = 0.0
-    state_log_std: bool = False
-    mean_bound: float | None = 3.0
-    parametric_hidden: list[int] | None = None
-    parametric_lr: float = 1e-3
-    backend: str = "dense"
-    atol: float = 1e-4
-    tol: float = 0.0
-    rtol: float = 0.0
-    noise: str = "white"
-    noise_features: int = 256
-    noise_lengthscale: float | None = None
-    noise_correlation: float = 1.0
+    head: str = knob("auto", "auto | sigmoid | softmax | gaussian")
+    capacity: int = knob(2000, "most kernels f holds", (0, MAX_CAPACITY, False, True))
+    normalize: str | None = knob(None, "bounds (the box onto [-1, 1]^d) | auto (unbounded "
+                                 "dimensions from data) | none; null: the learner's")  # fmt: skip
+    init_log_std: float = knob(0.0, "the Gaussian head's initial log-std", (-20, 5, True, True))
+    state_log_std: bool = knob(False, "the log-std a second RKHS output per action dimension")
+    mean_bound: float | None = knob(3.0, "the pre-tanh mean c tanh(f / c) (null: f)",
+                                    (0, 100, False, True))  # fmt: skip
+    parametric_hidden: list[int] | None = knob(None, "a parametric part beside f: null none, [] "
+                                               "a linear map, else an MLP's widths")  # fmt: skip
+    parametric_lr: float = knob(1e-3, "the parametric part's Adam rate", (0, INF, False, False))
+    backend: str = knob("dense", "kernel sums: dense | tree | grid | auto")
+    atol: float = knob(1e-4, "a sum's error per unit of sum |a_i|", (0, 1, True, False))
+    tol: float = knob(0.0, "a sum's error in f's units (0: unused)", (0, INF, True, False))
+    rtol: float = knob(0.0, "a relative RMS error met on the data (0: unused)", (0, 1, True, False))
+    noise: str = knob("white", "white (afresh each step) | function (state-dependent)")
+    noise_features: int = knob(256, "the noise function's random Fourier features",
+                               (0, 1e6, False, True))  # fmt: skip
+    noise_lengthscale: float | None = knob(None, "its lengthscale (null: the kernel's)", LS)
+    noise_correlation: float = knob(1.0, "its share of each step's noise variance",
+                                    (0, 1, False, True))  # fmt: skip
 
 
 @dataclass
 class CriticConfig:
-    """``name``: none | mlp | kernel. ``advantage``: mc | gae. The kernel critic uses the kernel
-    group's kernel (``lengthscale``: its own lengthscale, None: the kernel's). ``sweeps``: fitted
-    TD(lambda) rounds per iteration (targets recomputed with the refitted critic), on the batch and
-    the last ``stored_batches`` stored ones; the MLP takes up
-    to ``updates`` Adam steps per round, stopping when its loss stops falling. ``basis``: the
-    kernel critic's basis: ``fresh`` (each round draws ``budget`` random samples), ``shared``
-    (the rounds share one such draw and one factored Gram: later rounds cost O(N B), not
-    O(N B^2)) or ``policy`` (the rounds share the policy's basis and the iteration's design,
-    which the direction reuses: ``budget`` is then the basis's size)."""
+    """A baseline critic: an MLP or a kernel ridge regression fitted by TD(lambda) rounds on
+    the batch and stored ones (``kernel_rl.objectives.critic``)."""
 
-    name: str = "kernel"
-    advantage: str = "gae"
-    gae_lambda: float = 0.95
-    hidden: list[int] = field(default_factory=lambda: [64, 64])
-    lr: float = 1e-3
-    updates: int = 5
-    ridge: float = 1e-4
-    budget: int = 625
-    lengthscale: float | None = None
-    sweeps: int = 3
-    stored_batches: int = 0
-    basis: str = "fresh"
-    max_samples: int | None = None
-    solver: str = "sketch"
-    sketch_rows: int = 20_000
-    tol: float = 1e-2
+    name: str = knob("kernel", "none | mlp | kernel")
+    advantage: str = knob("gae", "mc | gae")
+    gae_lambda: float = knob(0.95, "GAE's lambda", (0, 1, True, True))
+    hidden: list[int] = knob([64, 64], "the MLP's hidden widths")
+    lr: float = knob(1e-3, "the MLP's Adam rate", (0, INF, False, False))
+    updates: int = knob(5, "the MLP's most Adam steps per round", (0, 1e6, False, True))
+    ridge: float = knob(1e-4, "the kernel critic's ridge", (0, INF, False, False))
+    budget: int = knob(625, "the kernel critic's basis size", (0, 1e6, False, True))
+    lengthscale: float | None = knob(None, "the kernel critic's (null: the kernel's)", LS)
+    sweeps: int = knob(3, "fitted TD(lambda) rounds per iteration", (0, 100, False, True))
+    stored_batches: int = knob(0, "past batches fitted beside the current one",
+                               (0, 1000, True, True))  # fmt: skip
+    basis: str = knob("fresh", "fresh (a draw per round) | shared (one draw, one factored Gram) "
+                      "| policy (the policy's basis and design)")  # fmt: skip
+    max_samples: int | None = knob(None, "most samples fitted (null: all)", (0, 1e9, False, True))
+    solver: str = knob("sketch", "the kernel critic's least-squares solver")
+    sketch_rows: int = knob(20_000, "the sketch's rows", (0, 1e9, False, True))
+    tol: float = knob(1e-2, "the solver's relative tolerance", (0, 1, False, False))
 
 
 @dataclass
 class CompressionConfig:
-    """``name``: none | random | greedy; ``budget``: most kernels in the policy."""
+    """The sparse compression of f after each step (``kernel_rl.rkhs.compression``)."""
 
-    name: str = "random"
-    budget: int = 1500
-    tol: float = 0.0
-    eps: float = 1e-8
+    name: str = knob("random", "none | random | greedy")
+    budget: int = knob(1500, "most kernels kept", (0, 1e8, False, True))
+    tol: float = knob(0.0, "greedy: stop below this residual", (0, 1, True, False))
+    eps: float = knob(1e-8, "the projection's ridge", (0, INF, True, False))
 
 
 @dataclass
 class ExplorationConfig:
-    """``name``: none | density (``kernel_rl.objectives.exploration.DensityBonus``: the
-    intrinsic reward ``scale`` / sqrt(1 + n(y)) of a state's pseudo-count n(y) from the kernel
-    density of ``memory`` kept visited states; training rewards only). ``lengthscale``: its
-    kernel's (the kernel group's kernel), None: the policy's."""
+    """An exploration bonus on the training rewards: ``density``, the intrinsic reward scale /
+    sqrt(1 + n(y)) of a state's pseudo-count n(y) from the kernel density of the kept visited
+    states (``kernel_rl.objectives.exploration.DensityBonus``)."""
 
-    name: str = "none"
-    scale: float = 0.1
-    memory: int = 2048
-    lengthscale: float | None = None
+    name: str = knob(NONE, "none | density")
+    scale: float = knob(0.1, "the bonus's scale", (0, INF, False, False))
+    memory: int = knob(2048, "visited states kept", (0, 1e7, False, True))
+    lengthscale: float | None = knob(None, "its kernel's (null: the policy's)", LS)
 
 
 @dataclass
 class CollectorConfig:
-    """``name``: sync (torchrl ``Collector``) | multi_sync (``MultiSyncCollector``, one process
-    per worker) | ray (``RayCollector``: ``num_workers`` remote collectors of ``env.batch_size``
-    copies each, on the Ray instance at ``ray_address``, or a local one of ``ray_num_cpus`` CPUs
-    when null; each collector reserves ``cpus_per_worker`` CPUs and uses as many torch threads)."""
+    """How batches are collected: sync (torchrl ``Collector``) | multi_sync
+    (``MultiSyncCollector``, a process per worker) | ray (``RayCollector``: remote collectors of
+    ``env.batch_size`` copies each)."""
 
-    name: str = "sync"
-    num_workers: int = 2
-    ray_address: str | None = None
-    ray_num_cpus: int | None = None
-    cpus_per_worker: int = 1
+    name: str = knob("sync", "sync | multi_sync | ray")
+    num_workers: int = knob(2, "worker processes or remote collectors", (0, 256, False, True))
+    ray_address: str | None = knob(None, "the Ray instance (null: a local one)")
+    ray_num_cpus: int | None = knob(None, "a local Ray's CPUs", (0, 4096, False, True))
+    cpus_per_worker: int = knob(1, "CPUs (and torch threads) per remote collector",
+                                (0, 4096, False, True))  # fmt: skip
 
 
 @dataclass
 class LoggerConfig:
-    """``name``: csv | tensorboard | mlflow (torchrl's ``MLFlowLogger``: the run's metrics, its
-    resolved config as params, checkpoint, summary and PNGs as artifacts, in the experiment
-    ``experiment`` of the tracking store ``tracking_uri``, by default
-    ``sqlite:///<run dir>/mlflow.db``)."""
+    """Where metrics go: csv | tensorboard | mlflow (torchrl's ``MLFlowLogger``: metrics, the
+    resolved config as params, checkpoint, summary and PNGs as artifacts)."""
 
-    name: str = "csv"
-    progress: bool = True
-    tracking_uri: str | None = None
-    experiment: str = "kernel_rl"
+    name: str = knob("csv", "csv | tensorboard | mlflow")
+    progress: bool = knob(True, "a progress bar")
+    tracking_uri: str | None = knob(None, "mlflow's store (null: sqlite:///<run dir>/mlflow.db)")
+    experiment: str = knob("kernel_rl", "mlflow's experiment")
 
 
 @dataclass
 class EvalConfig:
-    episodes: int = 10
-    every: int = 5
-    greedy: bool = True
-    stochastic: bool = False
-    seed: int = 12345
-    stop_near_optimal: bool = False
-    objective: str = "return"  # the metric run() returns (a sweeper's objective): OBJECTIVES
-    gamma: float | None = None  # the discount of the discounted return (None: algorithm.gamma)
+    """The evaluation every ``every`` iterations and at the end."""
+
+    episodes: int = knob(10, "episodes per evaluation", (0, 1e6, False, True))
+    every: int = knob(5, "iterations between evaluations", (0, 1e9, False, True))
+    greedy: bool = knob(True, "evaluate the greedy (mode) actions")
+    stochastic: bool = knob(False, "also evaluate sampled actions")
+    seed: int = knob(12345, "the evaluation episodes' first reset seed", (0, 2**31 - 1, True, True))
+    stop_near_optimal: bool = knob(False, "end the run at the first near-optimal evaluation")
+    objective: str = knob("return", "the metric run() returns (a sweeper's objective)")
+    gamma: float | None = knob(None, "the discounted return's discount (null: algorithm.gamma)",
+                               (0, 1, True, True))  # fmt: skip
 
 
 @dataclass
@@ -231,14 +222,17 @@ class SearchConfig:
 
 @dataclass
 class TrainConfig:
-    seed: int = 0
-    device: str = "cpu"
-    run_dir: str | None = None
-    resume: str | None = None
-    resume_allow_changes: bool = False
-    threads: int | None = None  # torch threads; None: all cores, or their share per parallel job
-    checkpoint_every: int = 10
-    plots: bool = True
+    """A training run: its own keys, then one node per config group."""
+
+    seed: int = knob(0, "seeds torch, the envs and every generator", (0, 2**31 - 1, True, True))
+    device: str = knob("cpu", "cpu | cuda[:n]")
+    run_dir: str | None = knob(None, "the run directory (null: Hydra's)")
+    resume: str | None = knob(None, "a run directory or checkpoint to continue")
+    resume_allow_changes: bool = knob(False, "resume with a changed config")
+    threads: int | None = knob(None, "torch threads (null: the cores, or a share per parallel job)",
+                               (0, 4096, False, True))  # fmt: skip
+    checkpoint_every: int = knob(10, "iterations between checkpoints", (0, 1e9, False, True))
+    plots: bool = knob(True, "the PNGs at the end")
     env: EnvConfig = field(default_factory=mountain_car_env)
     kernel: Any = field(default_factory=kernel_schema)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
@@ -288,9 +282,23 @@ def own_learners() -> list[type[Learner]]:
     return [cls for cls in classes if cls.__module__.startswith("kernel_rl.")]
 
 
+#: the config groups whose node is a dataclass of this module, by their key
+GROUPS: dict[str, type] = {
+    "env": EnvConfig, "policy": PolicyConfig, "critic": CriticConfig,
+    "compression": CompressionConfig, "exploration": ExplorationConfig,
+    "collector": CollectorConfig, "logger": LoggerConfig, "eval": EvalConfig,
+}  # fmt: skip
+#: ``TrainConfig``'s nodes, each a group's (the kernel's and the learner's documented apart)
+NODES = (*GROUPS, "kernel", "algorithm", "search")
+
+
 def generated() -> str:
-    """The generated part of docs/configuration.md: each of ``own_learners``' keys."""
-    lines = [knobs.BEGIN, ""]
+    """The generated part of docs/configuration.md: the run's own keys, each group's and each
+    of ``own_learners``' keys."""
+    lines = [knobs.BEGIN, "", "### the run's own keys", "",
+             *knobs.knob_table(TrainConfig, skip=NODES), ""]  # fmt: skip
+    for group, cls in GROUPS.items():
+        lines += [f"### `{group}`", "", *knobs.knob_table(cls), ""]
     for cls in own_learners():
         lines += [f"### `algorithm={cls.name}`", "", *knobs.knob_table(cls.Config), ""]
     return "\n".join([*lines, knobs.END])

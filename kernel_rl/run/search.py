@@ -35,8 +35,8 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import ChoiceSweep, IntervalSweep, RangeSweep
 from omegaconf import DictConfig, OmegaConf
 
+from kernel_rl.run.checks import choices
 from kernel_rl.run.cli import compose_config, quiet_libraries
-from kernel_rl.run.nodes import choices
 
 __all__ = ["distribution", "main", "search", "write_results"]
 

@@ -20,19 +20,19 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from kernel_rl.envs import check_env, env_exists, evaluation_options, unknown_env, with_horizon
 from kernel_rl.objectives.critic import CRITICS, KernelRidgeCritic
 from kernel_rl.objectives.exploration import EXPLORATIONS
+from kernel_rl.registry import NONE
 from kernel_rl.resources import check_device, check_memory
 from kernel_rl.rkhs.compression import COMPRESSORS
-from kernel_rl.rkhs.function import MAX_CAPACITY
 from kernel_rl.rkhs.kernel_sum.backends import BACKENDS, backend_names
 from kernel_rl.rkhs.kernels import Kernel, StationaryKernel, has_random_features
 from kernel_rl.rkhs.lengthscale import AUTO, FILL, LENGTHSCALE_RANGE
 from kernel_rl.run import knobs
+from kernel_rl.run.checks import choices, finite_leaves, in_range, unknown_keys
 from kernel_rl.run.collectors import COLLECTORS
 from kernel_rl.run.evaluation import OBJECTIVES
 from kernel_rl.run.knobs import Range
 from kernel_rl.run.learners import LEARNERS, Learner
 from kernel_rl.run.loggers import LOGGERS
-from kernel_rl.run.nodes import choices, finite_leaves, in_range, unknown_keys
 from kernel_rl.run.schemas import EvaluateConfig, TrainConfig, algorithm_schema, schema
 
 __all__ = ["RANGES", "check_kernel", "ranges_of", "validate"]
@@ -40,52 +40,15 @@ __all__ = ["RANGES", "check_kernel", "ranges_of", "validate"]
 
 INF = math.inf
 
-#: the allowed range of every numeric key, (low, high, low included, high included); keys whose
-#: value may be null are checked only when set. Every number is also checked to be finite. Sizes
-#: are capped far above any run this machine class can hold, so that a typo (1e12 envs) fails
-#: here and not in an allocation. The ``algorithm`` keys' ranges are declared on their learner's
-#: ``Config`` fields (``kernel_rl.run.knobs``).
+#: the allowed range of every numeric key outside ``algorithm``, as declared on the schemas'
+#: fields (``knob``; keys whose value may be null are checked only when set). Every number is
+#: also checked to be finite. Sizes are capped far above any run this machine class can hold, so
+#: that a typo (1e12 envs) fails here and not in an allocation. The ``algorithm`` keys' ranges
+#: are declared on their learner's ``Config`` fields.
 RANGES: dict[str, Range] = {
-    "seed": (0, 2**31 - 1, True, True),
-    "checkpoint_every": (0, 1e9, False, True),
-    "threads": (0, 4096, False, True),
-    "env.batch_size": (0, 2**20, False, True),
-    "env.max_steps": (0, 1e7, False, True),
-    "policy.capacity": (0, MAX_CAPACITY, False, True),
-    "policy.init_log_std": (-20, 5, True, True),
-    "policy.mean_bound": (0, 100, False, True),
-    "policy.parametric_lr": (0, INF, False, False),
-    "policy.atol": (0, 1, True, False),
-    "policy.tol": (0, INF, True, False),
-    "policy.rtol": (0, 1, True, False),
-    "policy.noise_features": (0, 1e6, False, True),
-    "policy.noise_lengthscale": (*LENGTHSCALE_RANGE, True, True),
-    "policy.noise_correlation": (0, 1, False, True),
-    "critic.gae_lambda": (0, 1, True, True),
-    "critic.lr": (0, INF, False, False),
-    "critic.updates": (0, 1e6, False, True),
-    "critic.ridge": (0, INF, False, False),
-    "critic.budget": (0, 1e6, False, True),
-    "critic.lengthscale": (*LENGTHSCALE_RANGE, True, True),
-    "critic.sweeps": (0, 100, False, True),
-    "critic.stored_batches": (0, 1000, True, True),
-    "critic.max_samples": (0, 1e9, False, True),
-    "critic.sketch_rows": (0, 1e9, False, True),
-    "critic.tol": (0, 1, False, False),
-    "compression.budget": (0, 1e8, False, True),
-    "exploration.scale": (0, INF, False, False),
-    "exploration.memory": (0, 1e7, False, True),
-    "exploration.lengthscale": (*LENGTHSCALE_RANGE, True, True),
-    "compression.tol": (0, 1, True, False),
-    "compression.eps": (0, INF, True, False),
-    "collector.num_workers": (0, 256, False, True),
-    "collector.ray_num_cpus": (0, 4096, False, True),
-    "collector.cpus_per_worker": (0, 4096, False, True),
-    "eval.episodes": (0, 1e6, False, True),
-    "eval.every": (0, 1e9, False, True),
-    "eval.seed": (0, 2**31 - 1, True, True),
-    "eval.gamma": (0, 1, True, True),
-}
+    key: r for key, r in knobs.nested_ranges(TrainConfig()).items()
+    if not key.startswith("algorithm.")
+}  # fmt: skip
 
 
 #: the keys that list an MLP's hidden widths (where a run has them), and the widest layer
@@ -158,7 +121,7 @@ def validate(cfg: DictConfig) -> DictConfig:
         raise
     except Exception as err:  # omegaconf's ValidationError names the full key
         raise ValueError(f"invalid config: {err}") from err
-    learner.complete(cfg)
+    learner.fill_defaults(cfg)
     c, k, p, x = cfg.compression, cfg.kernel, cfg.policy, cfg.critic
     for resolve in (False, True):  # the key typed first, then what interpolations carry
         finite_leaves(OmegaConf.to_container(cfg, resolve=resolve, throw_on_missing=False))
@@ -237,12 +200,12 @@ def validate(cfg: DictConfig) -> DictConfig:
             f"policy.atol={p.atol}, policy.tol={p.tol} and policy.rtol={p.rtol}: give one "
             "tolerance (set the others to 0)"
         )
-    choices("critic.name", x.name, ("none", *CRITICS.names()))
+    choices("critic.name", x.name, CRITICS.names())
     choices("critic.advantage", x.advantage, ("mc", "gae"))
     choices("critic.solver", x.solver, KernelRidgeCritic.SOLVERS)
-    choices("compression.name", c.name, ("none", *COMPRESSORS.names()))
-    choices("exploration.name", cfg.exploration.name, ("none", *EXPLORATIONS.names()))
-    if c.name != "none" and c.budget > p.capacity:
+    choices("compression.name", c.name, COMPRESSORS.names())
+    choices("exploration.name", cfg.exploration.name, EXPLORATIONS.names())
+    if COMPRESSORS.chosen(c.name) and c.budget > p.capacity:
         raise ValueError(f"compression.budget={c.budget} exceeds policy.capacity={p.capacity}")
     choices("collector.name", cfg.collector.name, COLLECTORS.names())
     choices("logger.name", cfg.logger.name, LOGGERS.names())
@@ -282,7 +245,7 @@ def _learner(cfg: DictConfig) -> type[Learner]:
         raise ValueError(f"algorithm.name={name!r}: {err}") from None
     for group in OPTIONAL_GROUPS:
         chosen = OmegaConf.select(cfg, f"{group}.name")
-        if group not in learner.uses and chosen not in (None, "none"):
+        if group not in learner.uses and chosen is not None and chosen != NONE:
             reads = ", ".join(learner.uses) or "no group beside algorithm"
             raise ValueError(
                 f"{group}={chosen} with algorithm={name}: algorithm={name} does not read the "

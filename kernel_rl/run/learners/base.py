@@ -48,13 +48,14 @@ from kernel_rl.optim import (
 )
 from kernel_rl.optim.bases import GRID_MAX_DIM, GridBasis
 from kernel_rl.registry import Registry
+from kernel_rl.rkhs.compression import COMPRESSORS
 from kernel_rl.rkhs.kernels import Kernel
 from kernel_rl.rkhs.lengthscale import AUTO
 from kernel_rl.run.builders import make_optimizer
+from kernel_rl.run.checks import build_node, choices
 from kernel_rl.run.collectors import COLLECTORS
 from kernel_rl.run.fitting import fit_lengthscales, fit_normalizers
 from kernel_rl.run.knobs import knob
-from kernel_rl.run.nodes import build_node, choices
 
 __all__ = [
     "LEARNERS",
@@ -193,7 +194,7 @@ class Learner:
         return 0
 
     @classmethod
-    def complete(cls, cfg: DictConfig) -> None:
+    def fill_defaults(cls, cfg: DictConfig) -> None:
         """Fill in the keys whose defaults depend on the learner or the rest of the config (in
         place, before the ranges are checked): the base sets a null ``policy.normalize`` to
         the learner's ``normalize``."""
@@ -281,6 +282,11 @@ class FunctionalLearner(Learner):
         cls._check_sizes(cfg, shape.observation_dim, basis)
 
     @classmethod
+    def updates_per_batch(cls, cfg: DictConfig) -> int:
+        """Functional steps taken on each collected batch, each adding kernels (one)."""
+        return 1
+
+    @classmethod
     def _check_sizes(cls, cfg: DictConfig, d: int, basis: Basis) -> None:
         """Refuse sizes the run cannot honour, now that the observation size d is known: a grid
         basis beyond d = 3 or below its 2^d minimum; with ``compression=none``, a policy
@@ -297,13 +303,13 @@ class FunctionalLearner(Learner):
                 f"algorithm.basis_size={a.basis_size}: a grid basis in d={d} has at least 2 "
                 f"points per dimension, {2**d} in all"
             )
-        if cfg.compression.name != "none":
+        if COMPRESSORS.chosen(cfg.compression.name):
             return
         if grid:  # the same centres every iteration
             added, total = "the grid's", cast(GridBasis, basis).points_per_dim(d) ** d
             hint = ""
         else:
-            frames, epochs = cls.frames_per_batch(cfg), int(a.get("epochs", 1))
+            frames, epochs = cls.frames_per_batch(cfg), cls.updates_per_batch(cfg)
             per_step = frames if basis.own_centres else min(a.basis_size, frames)
             added = f"{a.iterations} iterations x {epochs} epochs x {per_step}"
             total = a.iterations * epochs * per_step

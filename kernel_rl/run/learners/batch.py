@@ -33,6 +33,7 @@ from kernel_rl.envs import EnvShape
 from kernel_rl.gradient import FunctionalGradient
 from kernel_rl.objectives import Critic, FunctionalReinforceLoss, KernelRidgeCritic, MLPCritic
 from kernel_rl.objectives.advantage import BASELINES, RETURNS
+from kernel_rl.objectives.critic import CRITICS
 from kernel_rl.objectives.exploration import ExplorationBonus
 from kernel_rl.objectives.reinforce import IMPORTANCE
 from kernel_rl.optim import make_basis
@@ -41,6 +42,7 @@ from kernel_rl.rkhs.design import Design
 from kernel_rl.rkhs.kernels import Kernel
 from kernel_rl.run.builders import make_bonus, make_critic, make_loss
 from kernel_rl.run.checkpoint import PolicySnapshot
+from kernel_rl.run.checks import choices
 from kernel_rl.run.evaluation import first_episode_mask
 from kernel_rl.run.knobs import knob
 from kernel_rl.run.learners.base import (
@@ -49,7 +51,6 @@ from kernel_rl.run.learners.base import (
     build_strategies,
     load_optimizer,
 )
-from kernel_rl.run.nodes import choices
 from kernel_rl.timing import Stopwatch
 
 __all__ = ["BatchConfig", "BatchLearner", "chronological", "episodes_mask"]
@@ -137,15 +138,19 @@ class BatchLearner(FunctionalLearner):
         self.bonus: ExplorationBonus | None = make_bonus(cfg, env)
 
     @classmethod
+    def updates_per_batch(cls, cfg: DictConfig) -> int:
+        return int(cfg.algorithm.epochs)
+
+    @classmethod
     def stored_batches(cls, cfg: DictConfig) -> int:
         return max(cfg.algorithm.reuse_batches, cfg.critic.stored_batches)
 
     @classmethod
-    def complete(cls, cfg: DictConfig) -> None:
+    def fill_defaults(cls, cfg: DictConfig) -> None:
         """``algorithm.baseline: null`` is the critic's with a critic, else the batch mean."""
-        super().complete(cfg)
+        super().fill_defaults(cfg)
         if cfg.algorithm.baseline is None:
-            cfg.algorithm.baseline = "critic" if cfg.critic.name != "none" else "mean"
+            cfg.algorithm.baseline = "critic" if CRITICS.chosen(cfg.critic.name) else "mean"
 
     @classmethod
     def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
@@ -172,19 +177,19 @@ class BatchLearner(FunctionalLearner):
                 "no basis of its own there (it is g itself); use critic.basis=fresh or shared, "
                 "or algorithm.basis=batch, grid or auto"
             )
-        if x.name == "none" and x.advantage == "gae":
+        if not CRITICS.chosen(x.name) and x.advantage == "gae":
             raise ValueError(
                 "critic.advantage=gae with critic.name=none: GAE reads a critic's values; "
                 "choose critic=kernel | mlp, or critic.advantage=mc"
             )
-        if (a.baseline == "critic") != (x.name != "none"):
+        if (a.baseline == "critic") != CRITICS.chosen(x.name):
             raise ValueError(
                 f"algorithm.baseline={a.baseline} with critic={x.name}: algorithm.baseline=critic "
                 "and critic.name (mlp | kernel) go together (an experiment that picks another "
                 "baseline, e.g. portfolio_paper's reference, needs algorithm.baseline=critic "
                 "with a critic)"
             )
-        if step.observes and cfg.env.batch_size < 2:
+        if step.assesses and cfg.env.batch_size < 2:
             raise ValueError(
                 f"env.batch_size={cfg.env.batch_size} with algorithm.reject_worse="
                 f"{a.reject_worse}, algorithm.step={step.name}: judging a step compares the "
@@ -207,7 +212,7 @@ class BatchLearner(FunctionalLearner):
         return kernels
 
     # ------------------------------------------------------------------ state
-    def stateful(self) -> dict[str, Any]:
+    def named_optimizers(self) -> dict[str, Any]:
         """Every optimizer of the learner (and the policy snapshot, and the exploration bonus's
         visit counts), by checkpoint name."""
         bonus = {} if self.bonus is None else {"exploration": self.bonus}
@@ -218,7 +223,7 @@ class BatchLearner(FunctionalLearner):
         critic = None if self.critic is None else self.critic.state_dict()
         return {
             "critic": None if critic is None else {k: v.detach().cpu() for k, v in critic.items()},
-            "optimizers": {k: o.state_dict() for k, o in self.stateful().items()},
+            "optimizers": {k: o.state_dict() for k, o in self.named_optimizers().items()},
             "generator": self.generator.get_state(),
             "replay": [b.cpu() for b in chronological(self.replay)],
         }
@@ -227,7 +232,7 @@ class BatchLearner(FunctionalLearner):
         if self.critic is not None and state.get("critic") is not None:
             self.critic.load_state_dict(state["critic"])
         saved = state["optimizers"]
-        for name, opt in self.stateful().items():
+        for name, opt in self.named_optimizers().items():
             if name in ("snapshot", "exploration") and name not in saved:
                 continue  # files written before step rejection existed, or a bonus added
             if isinstance(opt, torch.optim.Optimizer):
@@ -297,8 +302,8 @@ class BatchLearner(FunctionalLearner):
         # the last step is judged first: a rejected policy's batch fits no critic
         first = first_episode_mask(batch["next", "done"])  # one episode per row: the start law's
         returns = torch.where(first, batch["next", "reward"].reshape(first.shape), 0).sum(1)
-        judged = self.optimizer.observe(returns)
-        metrics = {f"train/{k}": v for k, v in judged.items()}
+        verdict = self.optimizer.assess(returns)
+        metrics = {f"train/{k}": v for k, v in verdict.items()}
         mask = batch["collector", "mask"]
         reward = torch.where(mask, batch["next", "reward"].reshape(mask.shape), 0)
         episodes = max(1, int((batch["next", "done"].reshape(mask.shape) & mask).sum()))
@@ -308,7 +313,7 @@ class BatchLearner(FunctionalLearner):
         )  # fmt: skip
         if self.bonus is not None:  # after the judging, which reads the env's reward
             metrics.update(self.add_bonus(self.bonus, batch))
-        if judged.get("rejected"):  # the last step made things worse: undo it, draw again
+        if verdict.get("rejected"):  # the last step made things worse: undo it, draw again
             self.snapshot.restore(self.actor)
             return {**metrics, "train/eta": 0.0}
         watch, design = Stopwatch(self.cfg.device), None

@@ -62,6 +62,7 @@ from kernel_rl.optim.bases import kmeans_plus_plus
 from kernel_rl.policy import policy_of
 from kernel_rl.rkhs.compression import project
 from kernel_rl.run.checkpoint import NonFiniteState
+from kernel_rl.run.checks import choices, nonfinite
 from kernel_rl.run.knobs import knob
 from kernel_rl.run.learners.actor_update import ACTOR_UPDATES, ActorUpdate
 from kernel_rl.run.learners.base import (
@@ -72,7 +73,6 @@ from kernel_rl.run.learners.base import (
     load_optimizer,
     strategy,
 )
-from kernel_rl.run.nodes import choices, nonfinite
 from kernel_rl.run.replay import ReplayStore
 
 __all__ = ["LANDMARK_POOL", "STATE_FORMAT", "TRANSITION", "OffPolicyConfig", "OffPolicyLearner"]
@@ -189,7 +189,7 @@ class OffPolicyLearner(Learner):
         self.buffer = ReplayStore(
             int(a.buffer_size), int(a.batch_size), cfg.device, run_dir, memmap=bool(a.memmap)
         )
-        self.env_steps, self.updates, self.refreshed_at, self.carry = 0, 0, -1, 0.0
+        self.env_steps, self.updates, self.refreshed_at, self.fractional_steps = 0, 0, -1, 0.0
         #: each env copy's return so far in its episode in progress (episodes that run on)
         self.running: Tensor | None = None
 
@@ -297,7 +297,7 @@ class OffPolicyLearner(Learner):
                 "env_steps": self.env_steps,
                 "updates": self.updates,
                 "refreshed_at": self.refreshed_at,
-                "carry": self.carry,
+                "fractional_steps": self.fractional_steps,
             },  # fmt: skip
             "running": None if self.running is None else self.running.clone(),
         }
@@ -322,7 +322,9 @@ class OffPolicyLearner(Learner):
         self.buffer.load_state_dict(state["buffer"], self.checkpoint_dir)
         counters = state["counters"]
         self.env_steps, self.updates = int(counters["env_steps"]), int(counters["updates"])
-        self.refreshed_at, self.carry = int(counters["refreshed_at"]), float(counters["carry"])
+        self.refreshed_at = int(counters["refreshed_at"])
+        # (named "carry" in files written before 2026-12-25)
+        self.fractional_steps = float(counters.get("fractional_steps", counters.get("carry")))
         self.running = None if state["running"] is None else state["running"].clone()
         self.actor_update.load_state_dict(state["actor_update"])
 
@@ -389,8 +391,10 @@ class OffPolicyLearner(Learner):
         if self.refreshed_at < 0 or self.env_steps - self.refreshed_at >= a.refresh_every:
             with record_function("step/refresh"):
                 metrics.update(self.refresh())
-        steps = self.carry + a.utd * min(flat.numel(), self.env_steps - a.learning_starts)
-        n, self.carry = int(steps), steps - int(steps)
+        steps = self.fractional_steps + a.utd * min(
+            flat.numel(), self.env_steps - a.learning_starts
+        )
+        n, self.fractional_steps = int(steps), steps - int(steps)
         sums: dict[str, Tensor] = {}  # read once, after the steps
         counts: dict[str, int] = {}
         for _ in range(n):
