@@ -79,12 +79,9 @@ class Registry(Generic[T]):
         return ((NONE,) if self.optional else ()) + tuple(self._classes)
 
     def chosen(self, name: str) -> bool:
-        """Whether ``name`` chooses an option: False for an optional group's ``NONE``; a
-        ValueError (``get``'s) for a name that is neither."""
-        if self.optional and name == NONE:
-            return False
-        self.get(name)
-        return True
+        """Whether ``name`` chooses an option, i.e. is not an optional group's ``NONE`` (whether
+        it is a known one is ``get``'s, or validation's, to say: naming the key)."""
+        return not (self.optional and name == NONE)
 
     def __contains__(self, name: object) -> bool:
         return name in self._classes
