@@ -1182,3 +1182,36 @@ def test_auto_lengthscales_are_set_by_the_first_batch_and_kept_on_resume(tmp_pat
     fill = fill_lengthscale(compose_config([]).algorithm.basis_size, 2)
     assert scales["a"].shape == (2,) and (scales["a"] <= fill).all() and (scales["a"] < fill).any()
     torch.testing.assert_close(scales["a"], scales["b"], atol=0, rtol=0)
+
+
+@pytest.mark.parametrize(
+    "group,option",
+    [
+        (g, p.stem)
+        for g in ("policy", "critic", "compression", "exploration", "collector", "logger")
+        for p in sorted((ROOT / "configs" / g).glob("*.yaml"))
+    ],  # fmt: skip
+)
+def test_every_group_option_is_its_dataclass_plus_what_its_yaml_changes(group, option):
+    """A group option's YAML (and the options it extends) sets only the keys where the option
+    differs from its dataclass's default, so each default is written once, on the field; the
+    composed ``group=option`` node is the dataclass's defaults with those keys, value by value."""
+    from kernel_rl.run import schemas
+
+    default = OmegaConf.to_container(OmegaConf.structured(schemas.GROUPS[group]()))
+    own: dict = {}
+    for layer in _option_layers(ROOT / "configs" / group, option):
+        own.update({k: v for k, v in layer.items() if k != "defaults"})
+    repeated = [k for k, v in own.items() if k != "name" and k in default and v == default[k]]
+    assert not repeated, (
+        f"configs/{group}/{option}.yaml repeats the dataclass's defaults {repeated}"
+    )
+    composed = OmegaConf.to_container(compose_config([f"{group}={option}"])[group], resolve=True)
+    assert composed == {**default, **own}
+
+
+def _option_layers(folder: Path, option: str) -> list[dict]:
+    """The YAML of ``option`` and of the options its ``defaults`` list extends, base first."""
+    node = OmegaConf.to_container(OmegaConf.load(folder / f"{option}.yaml")) or {}
+    bases = [d for d in node.get("defaults", []) if isinstance(d, str) and d != "_self_"]
+    return [layer for b in bases for layer in _option_layers(folder, b)] + [node]

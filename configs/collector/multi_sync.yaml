@@ -1,3 +1,2 @@
 # torchrl MultiSyncCollector: one worker process per env copy (resume is then not bit-exact)
 name: multi_sync
-num_workers: 2

@@ -5,7 +5,3 @@
 # each worker draws actions from its own torch RNG, so batches (and a resumed run) are not
 # bit-exact repeats; a resumed run does start from the checkpoint's policy on every worker.
 name: ray
-num_workers: 2
-ray_address: null
-ray_num_cpus: null     # CPUs of the local instance (null: all); not with ray_address
-cpus_per_worker: 1     # CPUs each remote collector reserves (= its torch threads)

@@ -1,4 +1,2 @@
 # §3.1: a random subset of the kernels, then the RKHS least-squares projection.
 name: random
-budget: 1500
-eps: 1.0e-08

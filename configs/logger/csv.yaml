@@ -1,2 +1,1 @@
 name: csv
-progress: true

@@ -2,6 +2,3 @@
 # config as params, checkpoint / summary / PNGs as artifacts. Read back with
 #   mlflow.set_tracking_uri("sqlite:///<run dir>/mlflow.db"); mlflow.search_runs(experiment_names=["kernel_rl"])
 name: mlflow
-progress: true
-tracking_uri: null     # null: sqlite:///<run dir>/mlflow.db; or a shared store (sqlite:///..., http://...)
-experiment: kernel_rl

@@ -1,3 +1,2 @@
 # needs `pip install -e ".[tensorboard]"`
 name: tensorboard
-progress: true

@@ -4,4 +4,3 @@ defaults:
   - _self_
 
 parametric_hidden: [32]
-parametric_lr: 0.001
