@@ -22,7 +22,7 @@ from kernel_rl import load_policy, policy_of
 from kernel_rl.objectives import KernelRidgeCritic
 from kernel_rl.optim import StepRule
 from kernel_rl.policy_file import CHECKSUM
-from kernel_rl.run import builders
+from kernel_rl.run import builders, schemas
 from kernel_rl.run.checkpoint import load_checkpoint
 from kernel_rl.run.cli import CONFIG_DIR, compose_config, route_env_name
 from kernel_rl.run.collectors import COLLECTORS
@@ -1048,7 +1048,7 @@ def test_every_learner_key_is_declared_once_with_a_doc_and_the_docs_are_current(
     has a one-line doc on its field (``kernel_rl.run.knobs.knob``), every numeric one a range
     there, and the generated key tables of docs/configuration.md are what ``python -m
     kernel_rl.run.schemas`` writes."""
-    from kernel_rl.run import knobs, schemas
+    from kernel_rl.run import knobs
 
     nodes = {f"algorithm={cls.name}": cls.Config for cls in schemas.own_learners()}
     for where, config in {**nodes, **schemas.GROUPS, "the run": schemas.TrainConfig}.items():
@@ -1186,32 +1186,29 @@ def test_auto_lengthscales_are_set_by_the_first_batch_and_kept_on_resume(tmp_pat
 
 @pytest.mark.parametrize(
     "group,option",
-    [
-        (g, p.stem)
-        for g in ("policy", "critic", "compression", "exploration", "collector", "logger")
-        for p in sorted((ROOT / "configs" / g).glob("*.yaml"))
-    ],  # fmt: skip
+    [(g, p.stem) for g in schemas.PRESET_GROUPS for p in sorted((CONFIG_DIR / g).glob("*.yaml"))],
 )
 def test_every_group_option_is_its_dataclass_plus_what_its_yaml_changes(group, option):
     """A group option's YAML (and the options it extends) sets only the keys where the option
     differs from its dataclass's default, so each default is written once, on the field; the
-    composed ``group=option`` node is the dataclass's defaults with those keys, value by value."""
-    from kernel_rl.run import schemas
-
+    composed ``group=option`` node is ``schemas.option(group, option)``, the dataclass a run
+    built from Python gets, value by value."""
     default = OmegaConf.to_container(OmegaConf.structured(schemas.GROUPS[group]()))
     own: dict = {}
-    for layer in _option_layers(ROOT / "configs" / group, option):
+    for layer in schemas.option_layers(group, option):
         own.update({k: v for k, v in layer.items() if k != "defaults"})
     repeated = [k for k, v in own.items() if k != "name" and k in default and v == default[k]]
     assert not repeated, (
         f"configs/{group}/{option}.yaml repeats the dataclass's defaults {repeated}"
     )
     composed = OmegaConf.to_container(compose_config([f"{group}={option}"])[group], resolve=True)
-    assert composed == {**default, **own}
+    preset = schemas.option(group, option)
+    assert isinstance(preset, schemas.GROUPS[group])
+    assert composed == OmegaConf.to_container(OmegaConf.structured(preset)) == {**default, **own}
 
 
-def _option_layers(folder: Path, option: str) -> list[dict]:
-    """The YAML of ``option`` and of the options its ``defaults`` list extends, base first."""
-    node = OmegaConf.to_container(OmegaConf.load(folder / f"{option}.yaml")) or {}
-    bases = [d for d in node.get("defaults", []) if isinstance(d, str) and d != "_self_"]
-    return [layer for b in bases for layer in _option_layers(folder, b)] + [node]
+def test_an_unknown_option_or_group_is_refused_naming_the_known_ones():
+    with pytest.raises(ValueError, match="options: kernel, mlp, none"):
+        schemas.option("critic", "mpl")
+    with pytest.raises(ValueError, match="presets of policy"):
+        schemas.option("env", "pendulum")

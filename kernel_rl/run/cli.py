@@ -17,7 +17,7 @@ from hydra.core.config_store import ConfigStore
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-from kernel_rl.run.schemas import EvaluateConfig, TrainConfig, schema
+from kernel_rl.run.schemas import CONFIG_DIR, EvaluateConfig, TrainConfig, schema
 from kernel_rl.run.validation import validate
 
 __all__ = [
@@ -81,9 +81,6 @@ class SweepCheck(Callback):
                     check_reusable(Path(cfg.run_dir) / str(num), cfg.resume)
             except Exception as err:  # Hydra turns a callback's Exception into a warning
                 raise SystemExit(f"Error: sweep job {num} ({' '.join(job)}): {err}") from None
-
-
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
 
 def compose_config(overrides: Sequence[str] = (), name: str = "train") -> DictConfig:

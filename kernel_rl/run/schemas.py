@@ -17,7 +17,7 @@ import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
@@ -41,6 +41,7 @@ __all__ = [
     "TrainConfig",
     "EvaluateConfig",
     "algorithm_schema",
+    "option",
     "generated",
     "own_learners",
     "schema",
@@ -270,6 +271,38 @@ def algorithm_schema(learner: type[Learner]) -> DictConfig:
         if hasattr(config, key):
             setattr(config, key, MISSING)
     return OmegaConf.structured(config)
+
+
+#: the Hydra config tree (``configs/``)
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+#: the groups whose options are presets of their dataclass (an env option replaces the env)
+PRESET_GROUPS = ("policy", "critic", "compression", "exploration", "collector", "logger")
+
+
+def option_layers(group: str, name: str) -> list[dict[str, Any]]:
+    """The YAML of ``group``'s option ``name`` and of the options its ``defaults`` list
+    extends, base first (a ValueError naming the options for an unknown one)."""
+    path = CONFIG_DIR / group / f"{name}.yaml"
+    if not path.is_file():
+        known = sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))
+        raise ValueError(f"{group} has no option {name!r}; options: {', '.join(known)}")
+    node = cast(dict, OmegaConf.to_container(OmegaConf.load(path)) or {})
+    bases = [d for d in node.get("defaults", []) if isinstance(d, str) and d != "_self_"]
+    return [layer for b in bases for layer in option_layers(group, b)] + [node]
+
+
+def option(group: str, name: str) -> Any:
+    """``group``'s dataclass as the option ``name`` composes it on the command line (its YAML's
+    keys, and those of the options it extends, over the dataclass's defaults), so that a run
+    built from Python gets what ``group=name`` gets: ``option("critic", "mlp")`` is
+    ``CriticConfig(name="mlp", advantage="mc", sweeps=1)``. ``group`` is one of
+    ``PRESET_GROUPS``."""
+    if group not in PRESET_GROUPS:
+        raise ValueError(f"group {group!r}: options are presets of {', '.join(PRESET_GROUPS)}")
+    keys: dict[str, Any] = {}
+    for layer in option_layers(group, name):
+        keys.update({k: v for k, v in layer.items() if k != "defaults"})
+    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(GROUPS[group]()), keys))
 
 
 # ------------------------------------------------------- the generated key tables
