@@ -249,21 +249,21 @@ def gradient_expansion(n: int) -> tuple[torch.Tensor, torch.Tensor]:
     import tempfile
 
     from kernel_rl.run.cli import compose_config
-    from kernel_rl.run.parts import build
+    from kernel_rl.run.components import build
     from kernel_rl.run.validation import validate
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg = validate(compose_config([f"run_dir={tmp}", "logger.progress=false", "critic=none",
                                        "algorithm.baseline=mean"]))  # fmt: skip
-        parts = build(cfg, Path(tmp))
+        components = build(cfg, Path(tmp))
         cs, cf = [], []
         while sum(len(c) for c in cs) < n:
-            batch = next(parts.batches)
-            g = parts.learner.loss(batch.reshape(-1, batch.shape[-1]))["gradient"]
+            batch = next(components.batches)
+            g = components.learner.loss(batch.reshape(-1, batch.shape[-1]))["gradient"]
             keep = g.coefficients.abs().sum(1) > 0
             cs.append(g.centres[keep].float())
             cf.append(g.coefficients[keep].float())
-        parts.collector.shutdown()
+        components.collector.shutdown()
     return torch.cat(cs)[:n], torch.cat(cf)[:n]
 
 

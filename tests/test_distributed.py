@@ -14,8 +14,8 @@ from omegaconf import OmegaConf
 
 from kernel_rl import policy_of
 from kernel_rl.run.checkpoint import TrainState
+from kernel_rl.run.components import build
 from kernel_rl.run.loop import run, train_iteration
-from kernel_rl.run.parts import build
 from kernel_rl.run.validation import validate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,23 +40,23 @@ def test_ray_collector_workers_run_the_synced_policy(tmp_path, train_cfg, backen
             f"policy.backend={backend}",
         )
     )  # fmt: skip
-    parts = build(cfg, tmp_path)
+    components = build(cfg, tmp_path)
     try:
         state = TrainState()
         for _ in range(2):
-            train_iteration(parts, cfg, state)
+            train_iteration(components, cfg, state)
         # two remote collectors of env.batch_size copies each, stacked
-        assert parts.last_batch.shape == (2 * cfg.env.batch_size, cfg.env.max_steps)
-        local = policy_of(parts.actor).function
-        obs = parts.last_batch["observation"].reshape(-1, local.input_dim)
+        assert components.last_batch.shape == (2 * cfg.env.batch_size, cfg.env.max_steps)
+        local = policy_of(components.actor).function
+        obs = components.last_batch["observation"].reshape(-1, local.input_dim)
         assert local.num_kernels > 0
-        for remote in parts.collector.get_distant_attr("policy"):
+        for remote in components.collector.get_distant_attr("policy"):
             f = policy_of(remote).function
             assert f.num_kernels == local.num_kernels
             torch.testing.assert_close(f.active_centres, local.active_centres, rtol=0, atol=0)
             torch.testing.assert_close(f(obs), local(obs), rtol=0, atol=0)
     finally:
-        parts.collector.shutdown()
+        components.collector.shutdown()
 
 
 def test_ray_collector_resumes_from_the_checkpoint_policy(tmp_path, train_cfg):
@@ -66,17 +66,17 @@ def test_ray_collector_resumes_from_the_checkpoint_policy(tmp_path, train_cfg):
     cfg = validate(train_cfg(*base, "algorithm.iterations=2", f"resume={tmp_path / 'half'}"))
     from kernel_rl.run.resume import restore
 
-    parts = build(cfg, tmp_path / "resumed")
+    components = build(cfg, tmp_path / "resumed")
     try:
-        restore(parts, cfg)
-        local = policy_of(parts.actor).function
+        restore(components, cfg)
+        local = policy_of(components.actor).function
         assert local.num_kernels > 0
-        for remote in parts.collector.get_distant_attr("policy"):
+        for remote in components.collector.get_distant_attr("policy"):
             torch.testing.assert_close(
                 policy_of(remote).function.active_coefficients, local.active_coefficients
             )
     finally:
-        parts.collector.shutdown()
+        components.collector.shutdown()
 
 
 @pytest.mark.parametrize(

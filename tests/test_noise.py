@@ -15,8 +15,8 @@ from kernel_rl import load_policy, policy_of
 from kernel_rl.noise import FunctionNoise
 from kernel_rl.policy import make_kernel_actor
 from kernel_rl.rkhs.kernels import LaplacianKernel, MaternKernel, RBFKernel
+from kernel_rl.run.components import build
 from kernel_rl.run.loop import run
-from kernel_rl.run.parts import build
 from kernel_rl.run.validation import validate
 
 KERNELS = [RBFKernel(0.7), LaplacianKernel(0.7), MaternKernel(0.7, 1.5), MaternKernel(0.7, 2.5)]
@@ -170,11 +170,11 @@ def test_a_collected_batch_explores_alike_in_nearby_states(tmp_path, train_cfg):
     share, n = {}, 0
     for noise in ("white", "function"):
         cfg = validate(train_cfg(f"policy.noise={noise}", "env.batch_size=16", run=noise))
-        parts = build(cfg, tmp_path / noise)
-        batch = next(parts.batches)
-        parts.collector.shutdown()
+        components = build(cfg, tmp_path / noise)
+        batch = next(components.batches)
+        components.collector.shutdown()
         share[noise] = repeat_share(batch)
-        n = policy_of(parts.actor).action_space.n
+        n = policy_of(components.actor).action_space.n
     assert share["white"] == pytest.approx(1 / n, abs=0.05)
     assert share["function"] > 0.8, share
 

@@ -19,9 +19,9 @@ import torch
 from kernel_rl import load_policy, policy_of
 from kernel_rl.run.checkpoint import load_checkpoint
 from kernel_rl.run.cli import compose_config
+from kernel_rl.run.components import build
 from kernel_rl.run.learners.offpolicy import TRANSITION
 from kernel_rl.run.loop import run
-from kernel_rl.run.parts import build
 from kernel_rl.run.validation import validate
 
 #: a SAC of seconds: 4 Pendulum copies x 60 steps per iteration, small critics and basis
@@ -45,12 +45,12 @@ def test_td3_steps_its_actor_every_policy_delay_th_step_at_a_fixed_noise(tmp_pat
     the head's log-std is log(exploration_noise) and stays."""
     cfg = validate(compose_config(["debug=tiny", *SMALL, "algorithm=td3", f"run_dir={tmp_path}",
                                    "algorithm.policy_delay=3", "algorithm.exploration_noise=0.3"]))  # fmt: skip
-    parts = build(cfg, tmp_path)
-    learner = parts.learner
-    batch = next(parts.batches)
-    parts.collector.shutdown()
+    components = build(cfg, tmp_path)
+    learner = components.learner
+    batch = next(components.batches)
+    components.collector.shutdown()
     learner.update(batch, 0)  # fills the buffer, fits the normaliser, refreshes, steps
-    policy = policy_of(parts.actor)
+    policy = policy_of(components.actor)
     assert policy.log_std is not None and not policy.log_std.requires_grad
     torch.testing.assert_close(policy.log_std, torch.full_like(policy.log_std, math.log(0.3)))
     target = learner.loss.target_qvalue
@@ -67,7 +67,7 @@ def test_td3_steps_its_actor_every_policy_delay_th_step_at_a_fixed_noise(tmp_pat
     start = learner.updates - 6
     assert moved == [(start + i + 1) % 3 == 0 for i in range(6)]
     # a target actor acts on the normalised observations as the actor does
-    mine, theirs = (policy_of(a).normalizer for a in (learner.loss.target_actor, parts.actor))
+    mine, theirs = (policy_of(a).normalizer for a in (learner.loss.target_actor, components.actor))
     for name in ("loc", "scale"):
         torch.testing.assert_close(getattr(mine, name), getattr(theirs, name))
 
@@ -95,9 +95,9 @@ def test_a_learner_state_of_another_format_or_loss_is_refused_not_half_loaded(tm
     (the actor update's state inside the learner's) and one whose loss holds other tensors are
     refused naming what differs; the learner's own state loads."""
     cfg = validate(compose_config(["debug=tiny", *SMALL, f"run_dir={tmp_path}"]))
-    parts = build(cfg, tmp_path)
-    parts.collector.shutdown()
-    learner = parts.learner
+    components = build(cfg, tmp_path)
+    components.collector.shutdown()
+    learner = components.learner
     state = learner.state_dict()
     learner.load_state_dict(state)
     old = {k: v for k, v in state.items() if k != "format"}
@@ -130,10 +130,10 @@ def test_a_parametric_part_steps_at_policy_parametric_lr(tmp_path, algorithm):
     cfg = validate(compose_config(["debug=tiny", *SMALL, f"algorithm={algorithm}",
                                    "policy.parametric_hidden=[]", "policy.parametric_lr=0.002",
                                    "algorithm.lr=0.0001", f"run_dir={tmp_path}"]))  # fmt: skip
-    parts = build(cfg, tmp_path)
-    parts.collector.shutdown()
-    groups = {g["name"]: g for g in parts.learner.adam.param_groups}
-    layer = policy_of(parts.actor).parametric
+    components = build(cfg, tmp_path)
+    components.collector.shutdown()
+    groups = {g["name"]: g for g in components.learner.adam.param_groups}
+    layer = policy_of(components.actor).parametric
     lrs = {"critic": 0.0001, "parametric": 0.002}
     lrs.update({"alpha": 0.0001, "actor": 0.0001} if algorithm == "sac" else {})
     assert {k: g["lr"] for k, g in groups.items()} == lrs
@@ -308,18 +308,18 @@ def test_the_landmark_refresh_keeps_f_on_the_replay_states(tmp_path):
     states f moves by under 5% of its RMS (relative RMS), and the landmarks are replay states."""
     cfg = validate(compose_config(["debug=tiny", *SMALL, "algorithm.basis_size=64",
                                    f"run_dir={tmp_path}"]))  # fmt: skip
-    parts = build(cfg, tmp_path)
-    learner = parts.learner
+    components = build(cfg, tmp_path)
+    learner = components.learner
     for _ in range(3):
-        batch = next(parts.batches).reshape(-1, cfg.env.max_steps)
+        batch = next(components.batches).reshape(-1, cfg.env.max_steps)
         learner.buffer.extend(batch.reshape(-1).select(*TRANSITION))
         learner.env_steps += batch.numel()
-    parts.collector.shutdown()
+    components.collector.shutdown()
     learner.refresh()
     f = learner.function
     gen = torch.Generator().manual_seed(0)
     f.coefficients[: f.num_kernels] = torch.randn(f.num_kernels, 1, generator=gen)
-    z = policy_of(parts.actor).features(
+    z = policy_of(components.actor).features(
         learner.buffer.rows(torch.arange(len(learner.buffer)))["observation"]
     )
     before = f(z).clone()

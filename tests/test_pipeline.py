@@ -26,9 +26,9 @@ from kernel_rl.run import builders, schemas
 from kernel_rl.run.checkpoint import load_checkpoint
 from kernel_rl.run.cli import CONFIG_DIR, compose_config, route_env_name
 from kernel_rl.run.collectors import COLLECTORS
+from kernel_rl.run.components import build
 from kernel_rl.run.learners import LEARNERS, BatchLearner, FunctionalLearner
 from kernel_rl.run.loop import run
-from kernel_rl.run.parts import build
 from kernel_rl.run.validation import validate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -1094,8 +1094,8 @@ def test_auto_normalisation_fits_the_unbounded_dimensions_on_the_first_batch(tmp
     policy's and the kernel critic's normalisers hold the same first-batch statistics there and
     the box's map elsewhere; the file keeps them."""
     cfg = validate(train_cfg("env=cartpole", "policy.normalize=auto", "algorithm.iterations=2"))
-    parts = build(cfg, tmp_path / "parts")
-    fresh = policy_of(parts.actor).normalizer
+    components = build(cfg, tmp_path / "parts")
+    fresh = policy_of(components.actor).normalizer
     assert fresh.to_fit.tolist() == [False, True, False, True]
     run(cfg)
     saved = policy_of(load_policy(tmp_path)).normalizer
@@ -1119,18 +1119,18 @@ def test_an_update_on_cuda_is_the_cpu_update_and_cuda_trains(tmp_path, train_cfg
                                 f"critic.basis={critic_basis}", run=dev))
         for dev in ("cpu", "cuda")
     }  # fmt: skip
-    parts = {}
+    components = {}
     for dev, cfg in cfgs.items():
         (tmp_path / dev).mkdir()
-        parts[dev] = build(cfg, tmp_path / dev)
-    batch = next(parts["cpu"].batches)
+        components[dev] = build(cfg, tmp_path / dev)
+    batch = next(components["cpu"].batches)
     batch = batch.reshape(-1, batch.shape[-1])
-    for dev, p in parts.items():
+    for dev, p in components.items():
         p.learner.update(batch.clone().to(dev), 0)
         p.collector.shutdown()
     probe = torch.rand(500, batch["observation"].shape[-1]) * 2 - 1  # normalised points
-    f_cpu = policy_of(parts["cpu"].actor).function(probe)
-    f_cuda = policy_of(parts["cuda"].actor).function(probe.cuda()).cpu()
+    f_cpu = policy_of(components["cpu"].actor).function(probe)
+    f_cuda = policy_of(components["cuda"].actor).function(probe.cuda()).cpu()
     scale = float(f_cpu.abs().max())
     assert scale > 0
     torch.testing.assert_close(f_cuda, f_cpu, atol=1e-3 * scale, rtol=1e-3)

@@ -1,2 +1,2 @@
-"""A training run: its config (``config``), the parts built from it (``builders``), the loop
+"""A training run: its config (``config``), the components built from it (``builders``, ``components``), the loop
 (``loop.run``) with its learners and callbacks, checkpoints, evaluation and plots."""

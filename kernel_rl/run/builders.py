@@ -1,5 +1,5 @@
 """Construction helpers: one function per component, from the (validated) run config. The run's
-parts are made once by ``kernel_rl.run.parts.build``; a learner makes its own with these."""
+parts are made once by ``kernel_rl.run.components.build``; a learner makes its own with these."""
 
 from __future__ import annotations
 

@@ -24,7 +24,7 @@ from tqdm import tqdm
 from kernel_rl.policy import policy_of
 from kernel_rl.run.checkpoint import TrainState
 from kernel_rl.run.checks import nonfinite
-from kernel_rl.run.parts import Parts
+from kernel_rl.run.components import Components
 
 __all__ = [
     "LoopView",
@@ -48,11 +48,11 @@ def check_finite(values: Any, where: str, key: str = "") -> None:
 
 
 class LoopView(Protocol):
-    """What a callback sees of a running loop: the config, the parts, the train state, where
+    """What a callback sees of a running loop: the config, the components, the train state, where
     the checkpoint goes (``save``), and ``stopped`` (a callback ends the run by setting it)."""
 
     cfg: DictConfig
-    parts: Parts
+    components: Components
     state: TrainState
     path: Path
     stopped: bool
@@ -82,13 +82,13 @@ class Evaluation(Callback):
         if state.iteration % cfg.eval.every and state.iteration != cfg.algorithm.iterations:
             return
         t0 = time.perf_counter()
-        evaluator = loop.parts.evaluator
+        evaluator = loop.components.evaluator
         modes = [("eval", cfg.eval.greedy)] + (
             [("eval_stochastic", False)] if cfg.eval.stochastic else []
         )
         evaluation = {}
         for prefix, greedy in modes:
-            ev = evaluator(loop.parts.actor, greedy=greedy)
+            ev = evaluator(loop.components.actor, greedy=greedy)
             evaluation.update({f"{prefix}/{k}": v for k, v in ev.items()})
             if evaluator.task.near_optimal(ev) and state.near_optimal.get(prefix) is None:
                 state.near_optimal[prefix] = state.iteration
@@ -104,7 +104,7 @@ class MetricLog(Callback):
         loop.state.history.append(metrics)
         for k, v in metrics.items():
             if k != "iteration" and v is not None:
-                loop.parts.logger.log_scalar(k, float(v), step=loop.state.iteration)
+                loop.components.logger.log_scalar(k, float(v), step=loop.state.iteration)
 
 
 class Progress(Callback):
@@ -117,10 +117,10 @@ class Progress(Callback):
         )  # fmt: skip
 
     def on_iteration(self, loop: LoopView, metrics: dict[str, Any]) -> None:
-        ret = metrics.get(loop.parts.learner.progress_key, math.nan)
+        ret = metrics.get(loop.components.learner.progress_key, math.nan)
         self.bar.update(1)
         self.bar.set_postfix(
-            ret=f"{ret:.3g}", kernels=policy_of(loop.parts.actor).function.num_kernels
+            ret=f"{ret:.3g}", kernels=policy_of(loop.components.actor).function.num_kernels
         )
 
     def on_end(self, loop: LoopView) -> None:
@@ -147,7 +147,7 @@ class Hook(Callback):
         self.fn = fn
 
     def on_iteration(self, loop: LoopView, metrics: dict[str, Any]) -> None:
-        self.fn(loop.parts.actor, loop.state)
+        self.fn(loop.components.actor, loop.state)
 
 
 class EarlyStop(Callback):

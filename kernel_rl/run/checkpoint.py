@@ -188,8 +188,8 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> dic
     file = find_checkpoint(path)
     obj = safe_load(file, map_location=device)
     if obj.get("format") == FORMAT_1:  # the batch learner's parts, at the top level
-        parts = ("critic", "optimizers", "generator", "replay")
-        obj["learner"] = {k: obj.pop(k) for k in parts if k in obj}
+        components = ("critic", "optimizers", "generator", "replay")
+        obj["learner"] = {k: obj.pop(k) for k in components if k in obj}
         obj["learner"]["replay"] = [{TENSORDICT: r} for r in obj["learner"].get("replay", [])]
         obj["upgraded_from"] = FORMAT_1
     elif obj.get("format") != FORMAT:

@@ -27,8 +27,8 @@ from torchrl.modules import ProbabilisticActor
 from kernel_rl.policy import policy_of
 from kernel_rl.run.callbacks import check_finite, default_callbacks
 from kernel_rl.run.checkpoint import FILENAME, NonFiniteState, TrainState
+from kernel_rl.run.components import Components, build
 from kernel_rl.run.loggers import LOGGERS
-from kernel_rl.run.parts import Parts, build
 from kernel_rl.run.plots import plot_learning_curve, plot_policy_slice
 from kernel_rl.run.resume import checkpoint, cut_logs, restore
 from kernel_rl.run.rundir import (
@@ -48,25 +48,25 @@ def iteration_seed(seed: int, iteration: int) -> int:
     return (seed * 1_000_003 + iteration) % (2**31)
 
 
-def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
+def train_iteration(components: Components, cfg: DictConfig, state: TrainState) -> dict:
     """One iteration: seed torch from (seed, iteration), and the envs too for a learner that
     resets them at each batch (else at the first: its episodes run on, and a checkpoint holds
     them), collect, the learner's update, sync the collector's copy of the policy."""
-    it, learner = state.iteration, parts.learner
+    it, learner = state.iteration, components.learner
     t0 = time.perf_counter()
     s = iteration_seed(cfg.seed, it)
     if learner.resets_each_batch(cfg) or it == 0:
-        parts.collector.set_seed(s)  # every worker's env, from (seed, iteration)
+        components.collector.set_seed(s)  # every worker's env, from (seed, iteration)
     torch.manual_seed(s)
-    if parts.noise is not None:  # this batch's exploration functions, one per env copy
-        parts.noise.redraw_(iteration_seed(cfg.seed, it))
+    if components.noise is not None:  # this batch's exploration functions, one per env copy
+        components.noise.redraw_(iteration_seed(cfg.seed, it))
     with record_function("step/collect"):
-        batch = next(parts.batches)
-    batch = parts.last_batch = batch.reshape(-1, batch.shape[-1])  # [copies, T]
+        batch = next(components.batches)
+    batch = components.last_batch = batch.reshape(-1, batch.shape[-1])  # [copies, T]
     learner.fit(batch["observation"], first=it == 0)
     t1 = time.perf_counter()
     metrics = learner.update(batch, it)
-    parts.collector.update_policy_weights_()
+    components.collector.update_policy_weights_()
     t2 = time.perf_counter()
     state.iteration, state.env_steps = it + 1, state.env_steps + batch.numel()
     metrics.update(
@@ -77,7 +77,7 @@ def train_iteration(parts: Parts, cfg: DictConfig, state: TrainState) -> dict:
 
 
 def finish(
-    parts: Parts, cfg: DictConfig, state: TrainState, path: Path, interrupted: bool,
+    components: Components, cfg: DictConfig, state: TrainState, path: Path, interrupted: bool,
     stop: dict[str, bool],
 ) -> float:  # fmt: skip
     """Final evaluation, summary.json and the PNGs; returns the final evaluation's
@@ -85,13 +85,13 @@ def finish(
     evaluation (``stop``) is recorded as ``interrupted``; a non-finite figure raises
     ``FloatingPointError`` (the checkpoint at ``path`` is the last good state) and writes no
     summary."""
-    final = parts.evaluator(parts.actor)
-    task, run_dir = parts.evaluator.task, path.parent
+    final = components.evaluator(components.actor)
+    task, run_dir = components.evaluator.task, path.parent
     interrupted = interrupted or stop["requested"]
     summary = {
         "eval_return": final["return"], "eval_episode_length": final["episode_length"],
         "iterations": state.iteration, "env_steps": state.env_steps,
-        "wall_time_s": state.wall_time_s, "num_kernels": policy_of(parts.actor).function.num_kernels,
+        "wall_time_s": state.wall_time_s, "num_kernels": policy_of(components.actor).function.num_kernels,
         "threads": torch.get_num_threads(),
         "checkpoint": str(path), "interrupted": interrupted, "eval": final, **task.reference,
         **task.summary(final),
@@ -105,31 +105,31 @@ def finish(
     if cfg.plots:
         title = f"{cfg.env.name}, seed {cfg.seed}"
         pngs.append(plot_learning_curve(state.history, run_dir / "learning_curve.png", title))
-        if parts.last_batch is not None:
+        if components.last_batch is not None:
             pngs += plot_policy_slice(
-                parts.actor, parts.last_batch, parts.learner.last_gradient, run_dir,
+                components.actor, components.last_batch, components.learner.last_gradient, run_dir,
                 task.plot_dims, task.plot_names,
             )  # fmt: skip
-    LOGGERS.get(cfg.logger.name).close(parts.logger, [path, run_dir / "summary.json", *pngs])
+    LOGGERS.get(cfg.logger.name).close(components.logger, [path, run_dir / "summary.json", *pngs])
     return final[cfg.eval.objective]
 
 
 @dataclass
 class Loop:
     """A running loop as its callbacks see it (``kernel_rl.run.callbacks.LoopView``): the config,
-    the parts, the train state, where the checkpoint goes (``save``), and ``stopped`` (a
+    the components, the train state, where the checkpoint goes (``save``), and ``stopped`` (a
     callback ends the run by setting it); ``wall0`` the wall seconds of the run before this
     process (a resumed run's)."""
 
     cfg: DictConfig
-    parts: Parts
+    components: Components
     state: TrainState
     path: Path
     wall0: float
     stopped: bool = False
 
     def save(self) -> Path:
-        return checkpoint(self.parts, self.cfg, self.state, self.wall0, self.path)
+        return checkpoint(self.components, self.cfg, self.state, self.wall0, self.path)
 
 
 def run(
@@ -152,34 +152,34 @@ def _train(
     on_iteration: Callable[[ProbabilisticActor, TrainState], None] | None,
 ) -> float:
     torch.manual_seed(cfg.seed)
-    parts = build(cfg, run_dir)
+    components = build(cfg, run_dir)
     try:
-        return _iterate(cfg, parts, run_dir, on_iteration)
+        return _iterate(cfg, components, run_dir, on_iteration)
     except OSError as err:
         if err.errno in STORAGE_FAULTS:  # its buffered rows would fail again at exit, raw
-            LOGGERS.get(cfg.logger.name).discard(parts.logger)
+            LOGGERS.get(cfg.logger.name).discard(components.logger)
         raise
 
 
 def _iterate(
     cfg: DictConfig,
-    parts: Parts,
+    components: Components,
     run_dir: Path,
     on_iteration: Callable[[ProbabilisticActor, TrainState], None] | None,
 ) -> float:
-    state = restore(parts, cfg) if cfg.resume and not never_checkpointed(cfg) else TrainState()
+    state = restore(components, cfg) if cfg.resume and not never_checkpointed(cfg) else TrainState()
     cut_logs(run_dir, state.iteration)
     config = run_dir / "config.yaml"  # written whole or not at all (a kill may come any time)
     OmegaConf.save(cfg, config.with_name(".config.yaml.tmp"))
     os.replace(config.with_name(".config.yaml.tmp"), config)
-    loop = Loop(cfg, parts, state, run_dir / FILENAME, state.wall_time_s)
+    loop = Loop(cfg, components, state, run_dir / FILENAME, state.wall_time_s)
     if state.iteration == 0:  # the dir is writable and holds a checkpoint, before any training
         loop.save()
     callbacks = default_callbacks(cfg, state.iteration, on_iteration)
     with graceful_stop() as stop:
         while state.iteration < cfg.algorithm.iterations and not loop.stopped:
             try:
-                metrics = train_iteration(parts, cfg, state)
+                metrics = train_iteration(components, cfg, state)
                 for callback in callbacks:
                     callback.on_iteration(loop, metrics)
             except NonFiniteState as err:  # not savable: the last checkpoint is the good state
@@ -190,5 +190,5 @@ def _iterate(
         for callback in callbacks:
             callback.on_end(loop)
         path = loop.save()  # the episodes in progress are read from the collector: before its end
-        parts.collector.shutdown()
-        return finish(parts, cfg, state, path, loop.stopped, stop)
+        components.collector.shutdown()
+        return finish(components, cfg, state, path, loop.stopped, stop)

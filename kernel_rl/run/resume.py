@@ -22,18 +22,20 @@ from kernel_rl.run.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )  # fmt: skip
+from kernel_rl.run.components import Components
 from kernel_rl.run.episodes import load_episodes, save_episodes
-from kernel_rl.run.parts import Parts
 
 __all__ = ["checkpoint", "cut_logs", "restore"]
 
 
-def checkpoint(parts: Parts, cfg: DictConfig, state: TrainState, wall0: float, path: Path) -> Path:
-    state.wall_time_s = wall0 + time.perf_counter() - parts.started
-    carries_over = not parts.learner.resets_each_batch(cfg)
+def checkpoint(
+    components: Components, cfg: DictConfig, state: TrainState, wall0: float, path: Path
+) -> Path:
+    state.wall_time_s = wall0 + time.perf_counter() - components.started
+    carries_over = not components.learner.resets_each_batch(cfg)
     return save_checkpoint(
-        path, cfg=cfg, state=state, actor=parts.actor, learner=parts.learner.state_dict(),
-        episodes=save_episodes(parts.env, parts.collector, carries_over),
+        path, cfg=cfg, state=state, actor=components.actor, learner=components.learner.state_dict(),
+        episodes=save_episodes(components.env, components.collector, carries_over),
     )  # fmt: skip
 
 
@@ -52,7 +54,7 @@ def cut_logs(run_dir: Path, iteration: int) -> None:
             csv.write_text("".join(kept))
 
 
-def restore(parts: Parts, cfg: DictConfig) -> TrainState:
+def restore(components: Components, cfg: DictConfig) -> TrainState:
     """Load a checkpoint into the built parts; returns its train state. A config that differs
     from the checkpoint's outside ``RESUMABLE`` is refused with the differences, unless
     ``resume_allow_changes``: then the new values are used (the kernels' and the optimizers'
@@ -77,12 +79,12 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
         )
     # the new config's kernel parameters, unless the first batch set them (``auto``)
     fitted = cfg.kernel.get("lengthscale") == AUTO
-    modules = [parts.actor, *parts.learner.modules().values()]
+    modules = [components.actor, *components.learner.modules().values()]
     fresh = [None if fitted else _kernel_state(m) for m in modules]
-    parts.learner.checkpoint_dir = find_checkpoint(cfg.resume).parent
+    components.learner.checkpoint_dir = find_checkpoint(cfg.resume).parent
     try:
-        parts.actor.load_state_dict(ckpt["policy"]["state_dict"])
-        parts.learner.load_state_dict(ckpt["learner"])
+        components.actor.load_state_dict(ckpt["policy"]["state_dict"])
+        components.learner.load_state_dict(ckpt["learner"])
     except (RuntimeError, KeyError) as err:
         raise ValueError(
             f"resume={cfg.resume}: the checkpoint's policy or learner state does not fit this "
@@ -92,7 +94,7 @@ def restore(parts: Parts, cfg: DictConfig) -> TrainState:
     for module, state in zip(modules, fresh, strict=True):  # after the learner's own state
         if state:  # the new config's kernel parameters
             module.load_state_dict(state, strict=False)
-    carries_over = not parts.learner.resets_each_batch(cfg)
-    load_episodes(parts.env, parts.collector, ckpt["episodes"], carries_over)
-    parts.collector.update_policy_weights_()  # workers holding their own copy (ray) get it too
+    carries_over = not components.learner.resets_each_batch(cfg)
+    load_episodes(components.env, components.collector, ckpt["episodes"], carries_over)
+    components.collector.update_policy_weights_()  # workers holding their own copy (ray) get it too
     return ckpt["state"]

@@ -1,4 +1,4 @@
-"""The parts of a run, built once from a validated config: the env, the actor, the learner (which
+"""The components of a run, built once from a validated config: the env, the actor, the learner (which
 builds its own loss, critics, optimisers and replay store), the collector that feeds it, the
 logger and the evaluation."""
 
@@ -22,11 +22,11 @@ from kernel_rl.run.evaluation import Evaluator
 from kernel_rl.run.learners import LEARNERS, Learner
 from kernel_rl.run.loggers import LOGGERS
 
-__all__ = ["Parts", "build"]
+__all__ = ["Components", "build"]
 
 
 @dataclass
-class Parts:
+class Components:
     """Everything a run is made of, built once by ``build``."""
 
     env: EnvBase
@@ -41,7 +41,7 @@ class Parts:
     noise: FunctionNoise | None = None  # state-dependent sampling noise (policy.noise=function)
 
 
-def build(cfg: DictConfig, run_dir: Path) -> Parts:
+def build(cfg: DictConfig, run_dir: Path) -> Components:
     """Build every part of a run from a validated config (torch's seed set by the caller: the
     parametric parts and an MLP critic draw their initial weights in this order)."""
     started = time.perf_counter()
@@ -55,7 +55,7 @@ def build(cfg: DictConfig, run_dir: Path) -> Parts:
     collector = COLLECTORS.get(cfg.collector.name).make(
         cfg, env, behaviour, frames, reset_each=cls.resets_each_batch(cfg)
     )
-    return Parts(
+    return Components(
         env=env,
         actor=actor,
         learner=learner,
