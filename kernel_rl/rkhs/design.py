@@ -23,6 +23,7 @@ from collections.abc import Iterator
 import torch
 from torch import Tensor
 
+from kernel_rl.resources import physical_memory
 from kernel_rl.rkhs.expansion import SumRule
 from kernel_rl.rkhs.kernel_sum.dense import DEFAULT_BLOCK, no_denormals
 from kernel_rl.rkhs.kernels import Kernel
@@ -86,8 +87,6 @@ def mirror_(out: Tensor) -> Tensor:
 
 
 def _hold_limit() -> int:
-    from kernel_rl.resources import physical_memory
-
     return min(HOLD_BYTES, physical_memory() // 8)
 
 

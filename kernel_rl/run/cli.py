@@ -17,6 +17,7 @@ from hydra.core.config_store import ConfigStore
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
+from kernel_rl.run.rundir import check_reusable
 from kernel_rl.run.schemas import CONFIG_DIR, EvaluateConfig, TrainConfig, schema
 from kernel_rl.run.validation import validate
 
@@ -72,8 +73,6 @@ class SweepCheck(Callback):
         parsed = OverridesParser.create().parse_overrides(list(config.hydra.overrides.task))
         if any(o.is_interval_sweep() for o in parsed):
             return
-        from kernel_rl.run.rundir import check_reusable
-
         for num, job in enumerate(BasicSweeper.split_arguments(parsed, None)[0]):
             try:
                 cfg = validate(compose(config.hydra.job.config_name, overrides=list(job)))

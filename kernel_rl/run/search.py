@@ -35,8 +35,11 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import ChoiceSweep, IntervalSweep, RangeSweep
 from omegaconf import DictConfig, OmegaConf
 
+from kernel_rl.run.checkpoint import NonFiniteState
 from kernel_rl.run.checks import choices
 from kernel_rl.run.cli import compose_config, quiet_libraries
+from kernel_rl.run.loop import run
+from kernel_rl.run.rundir import in_use
 
 __all__ = ["distribution", "main", "search", "write_results"]
 
@@ -79,10 +82,6 @@ def search(overrides: Sequence[str]) -> DictConfig:
     from optuna.storages import JournalStorage
     from optuna.storages.journal import JournalFileBackend
     from optuna.trial import TrialState
-
-    from kernel_rl.run.checkpoint import NonFiniteState
-    from kernel_rl.run.loop import run
-    from kernel_rl.run.rundir import in_use
 
     cfg = compose_config(overrides)
     s = cfg.get("search")
