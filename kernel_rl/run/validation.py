@@ -17,7 +17,14 @@ from typing import cast
 from hydra.utils import get_class, instantiate
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from kernel_rl.envs import check_env, env_exists, evaluation_options, unknown_env, with_horizon
+from kernel_rl.envs import (
+    EnvShape,
+    check_env,
+    env_exists,
+    evaluation_options,
+    unknown_env,
+    with_horizon,
+)
 from kernel_rl.objectives.critic import CRITICS, KernelRidgeCritic
 from kernel_rl.objectives.exploration import EXPLORATIONS
 from kernel_rl.registry import NONE
@@ -105,6 +112,23 @@ def validate(cfg: DictConfig) -> DictConfig:
             "false is critic.basis=fresh (and critic.basis=policy shares the policy's design)"
         )
     learner = _learner(cfg)
+    cfg, evaluating = _merged(cfg, learner)
+    learner.fill_defaults(cfg)
+    _check_numbers(cfg, learner)
+    check_device(str(cfg.device))
+    shape = _check_env(cfg)
+    _check_kernel_and_policy(cfg, shape)
+    _check_groups(cfg)
+    learner.check(cfg, shape)
+    if not evaluating:
+        learner.check_budget(cfg)
+    _memory(cfg, shape.observation_dim, learner)
+    return cfg
+
+
+def _merged(cfg: DictConfig, learner: type[Learner]) -> tuple[DictConfig, bool]:
+    """``cfg`` merged onto its schema (``EvaluateConfig`` when it names a checkpoint) with
+    ``algorithm`` onto the learner's ``Config``, and whether it is an evaluation's."""
     try:
         evaluating = "checkpoint" in cfg.keys()  # (``in cfg`` is False while it is ???)
         if evaluating and OmegaConf.is_missing(cfg, "checkpoint"):
@@ -121,8 +145,11 @@ def validate(cfg: DictConfig) -> DictConfig:
         raise
     except Exception as err:  # omegaconf's ValidationError names the full key
         raise ValueError(f"invalid config: {err}") from err
-    learner.fill_defaults(cfg)
-    c, k, p, x = cfg.compression, cfg.kernel, cfg.policy, cfg.critic
+    return cfg, evaluating
+
+
+def _check_numbers(cfg: DictConfig, learner: type[Learner]) -> None:
+    """Every number finite, every numeric key in its range, every width list of widths."""
     for resolve in (False, True):  # the key typed first, then what interpolations carry
         finite_leaves(OmegaConf.to_container(cfg, resolve=resolve, throw_on_missing=False))
     for key, bounds in ranges_of(learner).items():
@@ -137,7 +164,10 @@ def validate(cfg: DictConfig) -> DictConfig:
             raise ValueError(
                 f"{key} lists layer widths, each an integer in [1, {MAX_WIDTH}], got {list(widths)}"
             )
-    check_device(str(cfg.device))
+
+
+def _check_env(cfg: DictConfig) -> EnvShape:
+    """The env names exist and their options build; returns the training env's shape."""
     if OmegaConf.is_missing(cfg.env, "name"):
         raise ValueError(
             "env.name is missing: name the env (env=gym env.name=<gymnasium id>, or an env group)"
@@ -151,12 +181,17 @@ def validate(cfg: DictConfig) -> DictConfig:
     if env["eval_name"] in (None, env["name"]):  # the training env, its options overridden
         evaluation = {**evaluation_options(env["name"], env["options"]), **evaluation}
     eval_name = env["eval_name"] or env["name"]
-    shape = check_env(
+    return check_env(
         env["name"],
         with_horizon(env["name"], env["options"], env["max_steps"]),
         eval_name,
         with_horizon(eval_name, evaluation, env["max_steps"]),
     )
+
+
+def _check_kernel_and_policy(cfg: DictConfig, shape: EnvShape) -> None:
+    """The kernel builds, and the policy's head, normaliser, sums and noise fit it and the env."""
+    k, p = cfg.kernel, cfg.policy
     kernel = check_kernel(k)
     if k.get("lengthscale") == AUTO and not isinstance(kernel, StationaryKernel):
         raise ValueError(
@@ -174,7 +209,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     if p.state_log_std and (shape.discrete or p.head not in ("auto", "gaussian")):
         raise ValueError(
             f"policy.state_log_std=true needs the Gaussian head on Box actions; env.name="
-            f"{env['name']} with policy.head={p.head} has logits, no log-std"
+            f"{cfg.env.name} with policy.head={p.head} has logits, no log-std"
         )
     for key, unset in (("noise_lengthscale", None), ("noise_correlation", 1.0)):
         if p[key] != unset and p.noise != "function":
@@ -200,6 +235,12 @@ def validate(cfg: DictConfig) -> DictConfig:
             f"policy.atol={p.atol}, policy.tol={p.tol} and policy.rtol={p.rtol}: give one "
             "tolerance (set the others to 0)"
         )
+
+
+def _check_groups(cfg: DictConfig) -> None:
+    """The critic, compression, exploration, collector, logger and eval choices are known and
+    their packages installed."""
+    c, p, x = cfg.compression, cfg.policy, cfg.critic
     choices("critic.name", x.name, CRITICS.names())
     choices("critic.advantage", x.advantage, ("mc", "gae"))
     choices("critic.solver", x.solver, KernelRidgeCritic.SOLVERS)
@@ -222,11 +263,6 @@ def validate(cfg: DictConfig) -> DictConfig:
                 f'{key}={option.name} needs the {module} package: pip install -e ".[{extra}]"'
             )
     choices("eval.objective", cfg.eval.objective, OBJECTIVES)
-    learner.check(cfg, shape)
-    if not evaluating:
-        learner.check_budget(cfg)
-    _memory(cfg, shape.observation_dim, learner)
-    return cfg
 
 
 #: the config groups a learner may leave unread: their ``none`` option is required then
