@@ -42,6 +42,28 @@ def test_a_saved_store_loads_back_the_same_rows_and_cursor(tmp_path, memmap):
     assert (stored(b)[10:] == rows(3, 100)).all()
 
 
+@pytest.mark.parametrize("metadata", ["ahead", "absent"])
+def test_a_memmap_store_reopens_at_the_checkpoints_count_whatever_torchrls_metadata_says(
+    tmp_path, metadata
+):
+    """The files' own metadata (TorchRL's ``dumps``) may count more rows than the checkpoint (a
+    kill between the next checkpoint's ``dumps`` and its file) or be absent (files written
+    before the store dumped): the resume holds the checkpoint's rows, and sampling and the
+    writer go on from there as after an uninterrupted load."""
+    a = store(tmp_path)
+    a.extend(rows(10))
+    state = a.state_dict()
+    a.extend(rows(5, 10))
+    a.buffer.storage.dumps(tmp_path / REPLAY_DIR)  # the next checkpoint's, killed before its file
+    if metadata == "absent":
+        (tmp_path / REPLAY_DIR / "storage_metadata.json").unlink()
+    b = store(tmp_path)
+    b.load_state_dict(state, tmp_path)
+    assert len(b) == 10 and (stored(b) == rows(10)).all()
+    b.extend(rows(3, 100))
+    assert len(b) == 13 and (stored(b)[10:] == rows(3, 100)).all()
+
+
 def test_a_killed_stores_leftover_files_are_rewritten_not_refused(tmp_path):
     """Killed after its files were made and before a checkpoint counted a row: a resume (or a
     fresh start in the same directory) writes over them."""

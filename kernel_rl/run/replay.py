@@ -6,7 +6,8 @@ In memory (``LazyTensorStorage``) a checkpoint holds the filled rows themselves 
 checksum covers them). On disk (``LazyMemmapStorage`` in ``<run_dir>/replay``, ``memmap=True``)
 the rows stay in their files and the checkpoint holds their count, the directory relative to the
 run directory (so a moved or copied run resumes) and the digests of the rows written since the
-previous checkpoint, one per file and block, which a resume verifies before reading a row. A
+previous checkpoint, one per file and block, which a resume verifies before reading a row; the
+files are written and reopened through TorchRL's ``dumps`` / ``loads``, at the checkpoint's count. A
 memmap store is append-only (the learner refuses one that would wrap), so what a kill leaves
 beyond the checkpoint's count is rewritten by the resumed run, never trusted; a fresh run
 overwrites the files of one killed before its first transitions were counted.
@@ -134,7 +135,8 @@ class ReplayStore:
         directory and the digests of every block of rows counted so far (those written since
         the last call are hashed now). Both: the writer's cursor and the sampler's state."""
         n = len(self)
-        if self.memmap:
+        if self.memmap and n:
+            self.buffer.storage.dumps(self.directory)  # in place: its metadata, the count
             self._hash_new_rows()
         rows = None if self.memmap or n == 0 else self.buffer.storage[:n].clone()
         return {"rows": rows, "len": n, "dir": REPLAY_DIR if self.memmap else None,
@@ -163,12 +165,7 @@ class ReplayStore:
                 assert self.directory is not None
                 if files.resolve() != self.directory.resolve():
                     shutil.copytree(files, self.directory, dirs_exist_ok=True)
-                # reopened in place at the checkpoint's count: TorchRL's ``loads`` would take
-                # the count of its own metadata, which a kill between it and the checkpoint
-                # leaves ahead (the one write to the storage's private fields)
-                storage = self.buffer.storage
-                storage._storage = self._open(self.directory, n)
-                storage.initialized, storage._len = True, n
+                self._reopen(n)
                 self.blocks = list(state.get("blocks") or [])  # (none before 2026-12-25)
                 self.allocate()
             else:
@@ -181,6 +178,23 @@ class ReplayStore:
                 self._hash_new_rows()  # the rows moved into the files
         self.buffer.writer.load_state_dict(state["writer"])
         self.buffer.sampler.load_state_dict(state["sampler"])
+
+    def _reopen(self, n: int) -> None:
+        """Open the verified files in place at the checkpoint's count ``n`` (TorchRL's
+        ``loads``). Its count is that of the files' own metadata, which a kill between the
+        checkpoint's ``dumps`` and the checkpoint file leaves ahead of ``n`` (and files written
+        before the store dumped have none): then the first ``n`` rows are set again through
+        the public API, from a copy, and the rest are left to be rewritten."""
+        storage = self.buffer.storage
+        assert self.directory is not None
+        try:
+            storage.loads(self.directory)
+        except FileNotFoundError:  # no metadata: nothing was opened
+            pass
+        if len(self) != n:
+            rows = self._open(self.directory, n)[:n].clone()
+            self.buffer.empty()
+            storage.set(slice(0, n), rows)
 
     def _saved_files(self, state: Mapping[str, Any], source: Path, n: int) -> Path:
         """The saved store's directory, its files checked against the checkpoint's digests."""
