@@ -9,6 +9,7 @@ actor and targets step every ``policy_delay``-th step at a fixed exploration noi
 configs either cannot honour are refused naming the key.
 """
 
+import json
 import math
 import re
 import warnings
@@ -456,3 +457,20 @@ def test_a_non_finite_optimizer_state_stops_the_run_keeping_the_last_checkpoint(
     monkeypatch.setattr(SACLearner, "gradient_step", step)
     run(train_cfg(*SMALL, "algorithm.iterations=3", f"resume={tmp_path / 'run'}", run="run"))
     assert load_checkpoint(tmp_path / "run")["state"].iteration == 3
+
+
+@pytest.mark.parametrize("algorithm", ["sac", "td3"])
+def test_total_steps_is_the_budget_in_env_steps_in_whole_collections(
+    tmp_path, train_cfg, algorithm
+):
+    """``algorithm.total_steps`` replaces ``iterations``: the run trains exactly that many env
+    steps (with ``train_freq``, any number); a budget that is not whole collections is refused
+    naming the nearest ones."""
+    cfg = validate(train_cfg(*SMALL, f"algorithm={algorithm}", "algorithm.total_steps=150",
+                             "algorithm.train_freq=5", "env.batch_size=2"))  # fmt: skip
+    assert cfg.algorithm.iterations == 15
+    run(cfg)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["env_steps"] == 150 and summary["iterations"] == 15
+    with pytest.raises(ValueError, match=r"total_steps=500 .* use 480 or 720"):
+        validate(train_cfg(*SMALL, f"algorithm={algorithm}", "algorithm.total_steps=500"))

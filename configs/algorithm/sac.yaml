@@ -12,6 +12,7 @@ defaults:
 
 name: sac
 iterations: 100        # collected batches of env.batch_size x env.max_steps steps
+total_steps: null       # env steps to train, replacing iterations (whole collections of them)
 gamma: 0.99
 basis: landmarks       # k-means++ seeding of the replay states, redrawn every refresh_every steps
 basis_size: 256

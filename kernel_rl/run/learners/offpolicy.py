@@ -115,6 +115,10 @@ class OffPolicyConfig(LearnerConfig):
     ``regularization`` are read by ``actor_update=functional`` only."""
 
     iterations: int = 100
+    total_steps: int | None = knob(
+        None, "env steps to train, replacing iterations (whole collections of them)",
+        (1, 1e12, True, True),
+    )  # fmt: skip
     gamma: float = 0.99
     direction: Any = strategy("VanillaDirection", DIRECTION_DOC + " (actor_update=functional)",
                               eps=1e-8)  # fmt: skip
@@ -206,6 +210,26 @@ class OffPolicyLearner(Learner):
         """``algorithm.train_freq`` steps per env copy, else ``env.max_steps``."""
         a = cfg.algorithm
         return int(a.train_freq) if a.train_freq is not None else int(cfg.env.max_steps)
+
+    @classmethod
+    def fill_defaults(cls, cfg: DictConfig) -> None:
+        """``algorithm.total_steps``, when set, gives ``iterations``: that many env steps in
+        whole collections (``frames_per_batch``); a budget that is not a whole number of them
+        is refused, naming the nearest that are."""
+        super().fill_defaults(cfg)
+        a = cfg.algorithm
+        if a.total_steps is None or a.total_steps < 1:  # (a bad value: the range check's)
+            return
+        per = cls.frames_per_batch(cfg)
+        if a.total_steps % per:
+            low, high = a.total_steps // per * per, (a.total_steps // per + 1) * per
+            raise ValueError(
+                f"algorithm.total_steps={a.total_steps} is not a whole number of collections of "
+                f"{per} env steps (env.batch_size x algorithm.train_freq, or x env.max_steps "
+                f"without it): use {low or high}{f' or {high}' if low else ''}, or set "
+                "algorithm.train_freq"
+            )
+        a.iterations = a.total_steps // per
 
     @classmethod
     def resets_each_batch(cls, cfg: DictConfig) -> bool:
