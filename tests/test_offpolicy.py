@@ -162,14 +162,18 @@ def check_trained(tmp_path, auto: bool) -> None:
     assert ckpt["learner"]["counters"]["env_steps"] == 720
 
 
-@pytest.mark.parametrize("algorithm, memmap", [("sac", False), ("sac", True), ("td3", False)])
-def test_a_resumed_off_policy_run_ends_bit_identical(tmp_path, train_cfg, algorithm, memmap):
+@pytest.mark.parametrize(
+    "algorithm, memmap, bonus",
+    [("sac", False, False), ("sac", True, False), ("td3", False, False), ("sac", False, True)],
+)
+def test_a_resumed_off_policy_run_ends_bit_identical(tmp_path, train_cfg, algorithm, memmap, bonus):
     """The replay buffer, the critics and their targets (TD3: the target actor's f too), the
-    temperature, the landmarks and every optimizer are checkpointed: 2 + 2 iterations equal 4
-    (a refresh falls in between). A memmap buffer stays in its files: the checkpoint holds its
-    count, not its rows, and the run resumes in place after its directory was moved."""
+    temperature, the landmarks, an exploration bonus's visit counts and every optimizer are
+    checkpointed: 2 + 2 iterations equal 4 (a refresh falls in between). A memmap buffer stays
+    in its files: the checkpoint holds its count, not its rows, and the run resumes in place
+    after its directory was moved."""
     small = [*SMALL, f"algorithm.memmap={memmap}", "algorithm.buffer_size=2000",
-             f"algorithm={algorithm}"]  # fmt: skip
+             f"algorithm={algorithm}", *(["exploration=density"] if bonus else [])]  # fmt: skip
     run(train_cfg(*small, "algorithm.iterations=4", run="full"))
     run(train_cfg(*small, "algorithm.iterations=2", run="half"))
     half = load_checkpoint(tmp_path / "half")["learner"]["buffer"]
@@ -474,3 +478,23 @@ def test_total_steps_is_the_budget_in_env_steps_in_whole_collections(
     assert summary["env_steps"] == 150 and summary["iterations"] == 15
     with pytest.raises(ValueError, match=r"total_steps=500 .* use 480 or 720"):
         validate(train_cfg(*SMALL, f"algorithm={algorithm}", "algorithm.total_steps=500"))
+
+
+def test_the_exploration_bonus_is_stored_with_the_rewards_not_in_the_training_return(
+    tmp_path, train_cfg
+):
+    """``exploration=density`` with an off-policy learner: each transition's reward in the replay
+    is the env's plus the bonus of its next state (positive, at most ``exploration.scale``),
+    the logged training return is the env's alone, and the counts are in the checkpoint."""
+    run(train_cfg(*SMALL, "algorithm.iterations=2", "exploration=density",
+                  "exploration.scale=0.5"))  # fmt: skip
+    plain_dir = tmp_path / "plain"
+    run(train_cfg(*SMALL, "algorithm.iterations=2", run="plain"))
+    bonus, plain = (load_checkpoint(d)["learner"] for d in (tmp_path, plain_dir))
+    stored, env = (
+        bonus["buffer"]["rows"]["next", "reward"],
+        plain["buffer"]["rows"]["next", "reward"],
+    )
+    extra = (stored - env)[:240]  # the first batch: f = 0 in both, the same env steps
+    assert bool((extra > 0).all()) and bool((extra <= 0.5 + 1e-6).all())
+    assert bonus["exploration"]["seen"] == 480 and plain["exploration"] is None

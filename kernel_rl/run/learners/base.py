@@ -36,6 +36,7 @@ from torchrl.modules import ProbabilisticActor
 
 from kernel_rl.envs import EnvShape
 from kernel_rl.gradient import FunctionalGradient, require
+from kernel_rl.objectives.exploration import ExplorationBonus
 from kernel_rl.optim import (
     BASES,
     DIRECTIONS,
@@ -47,6 +48,7 @@ from kernel_rl.optim import (
     make_basis,
 )
 from kernel_rl.optim.bases import GRID_MAX_DIM, GridBasis
+from kernel_rl.policy import policy_of
 from kernel_rl.registry import Registry
 from kernel_rl.rkhs.compression import COMPRESSORS
 from kernel_rl.rkhs.kernels import Kernel
@@ -65,6 +67,7 @@ __all__ = [
     "LearnerConfig",
     "build_strategies",
     "load_optimizer",
+    "visit_bonus",
 ]
 
 LEARNERS: Registry[Learner] = Registry("algorithm", package=__package__)
@@ -245,6 +248,21 @@ class Learner:
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore ``state_dict``'s output (the config's hyperparameters are kept)."""
+
+
+def visit_bonus(
+    actor: ProbabilisticActor,
+    bonus: ExplorationBonus,
+    states: Tensor,
+    counted: Tensor | None = None,
+) -> Tensor:
+    """The exploration bonus r_int [N] of reaching ``states`` [N, d] (in the policy's features),
+    then their visits counted (those where ``counted`` [N] is true; all by default)."""
+    policy = policy_of(actor)
+    z = policy.features(states.to(policy.function.centres.dtype))
+    r_int = bonus(z)
+    bonus.update_(z if counted is None else z[counted])
+    return r_int
 
 
 class FunctionalLearner(Learner):

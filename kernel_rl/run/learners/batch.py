@@ -50,6 +50,7 @@ from kernel_rl.run.learners.base import (
     FunctionalLearner,
     build_strategies,
     load_optimizer,
+    visit_bonus,
 )
 from kernel_rl.timing import Stopwatch
 
@@ -280,14 +281,11 @@ class BatchLearner(FunctionalLearner):
     def add_bonus(self, bonus: ExplorationBonus, batch: TensorDictBase) -> dict[str, float]:
         """Add the exploration bonus of each step's next state to the batch's reward (in
         place), then count the batch's visits (``exploration=density``)."""
-        policy = policy_of(self.actor)
         obs = batch["next", "observation"]
-        z = policy.features(obs.reshape(-1, obs.shape[-1]).to(policy.function.centres.dtype))
-        r_int = bonus(z)
+        mask = batch["collector", "mask"].reshape(-1)
+        r_int = visit_bonus(self.actor, bonus, obs.reshape(-1, obs.shape[-1]), mask)
         reward = batch["next", "reward"]
         batch["next", "reward"] = reward + r_int.reshape(reward.shape).to(reward.dtype)
-        mask = batch["collector", "mask"].reshape(-1)
-        bonus.update_(z[mask])
         return {"train/bonus_mean": float(r_int[mask].mean()) if bool(mask.any()) else 0.0}
 
     def update(self, batch: TensorDictBase, iteration: int) -> dict[str, Any]:

@@ -49,7 +49,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
-from torch import Tensor
+from torch import Tensor, nn
 from torch.profiler import record_function
 from torchrl.data import TensorSpec
 from torchrl.envs import EnvBase
@@ -58,9 +58,12 @@ from torchrl.modules import ProbabilisticActor
 from kernel_rl.envs import EnvShape
 from kernel_rl.gradient import FunctionCapture
 from kernel_rl.objectives.actor_critic import ActorCriticLoss, QEnsemble
+from kernel_rl.objectives.exploration import ExplorationBonus
 from kernel_rl.optim.bases import kmeans_plus_plus
 from kernel_rl.policy import policy_of
 from kernel_rl.rkhs.compression import project
+from kernel_rl.rkhs.kernels import Kernel
+from kernel_rl.run.builders import make_bonus
 from kernel_rl.run.checkpoint import NonFiniteState
 from kernel_rl.run.checks import choices, nonfinite
 from kernel_rl.run.knobs import knob
@@ -72,6 +75,7 @@ from kernel_rl.run.learners.base import (
     LearnerConfig,
     load_optimizer,
     strategy,
+    visit_bonus,
 )
 from kernel_rl.run.replay import ReplayStore
 
@@ -158,7 +162,9 @@ class OffPolicyLearner(Learner):
     says which gradient steps move the actor (``moves_actor``)."""
 
     Config = OffPolicyConfig
-    uses = ()  # its critics are its own (algorithm.hidden); no compression: f stays on landmarks
+    #: its critics are its own (algorithm.hidden); no compression: f stays on landmarks; an
+    #: exploration bonus is added to the rewards the replay stores
+    uses = ("exploration",)
     normalize = "auto"  # lengthscales in units of the visited spread where no box is declared
     #: what captures the actor's functional gradients (an actor update's messages name it)
     gradient_producer: str = "FunctionCapture around its loss"
@@ -196,6 +202,18 @@ class OffPolicyLearner(Learner):
         self.env_steps, self.updates, self.refreshed_at, self.fractional_steps = 0, 0, -1, 0.0
         #: each env copy's return so far in its episode in progress (episodes that run on)
         self.running: Tensor | None = None
+        #: the ``exploration`` group's bonus on the stored rewards (None: exploration=none)
+        self.bonus: ExplorationBonus | None = make_bonus(cfg, env)
+
+    def modules(self) -> dict[str, nn.Module]:
+        if self.bonus is None:
+            return {}
+        return {"exploration": nn.ModuleDict({"kernel": self.bonus.kernel})}
+
+    def kernels_like_policy(self) -> list[Kernel]:
+        if self.bonus is not None and self.cfg.exploration.lengthscale is None:
+            return [self.bonus.kernel]
+        return []
 
     def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> ActorCriticLoss:
         """The loss of ``actor`` (action spec ``spec``, d-dimensional observations)."""
@@ -324,6 +342,7 @@ class OffPolicyLearner(Learner):
                 "fractional_steps": self.fractional_steps,
             },  # fmt: skip
             "running": None if self.running is None else self.running.clone(),
+            "exploration": None if self.bonus is None else self.bonus.state_dict(),
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -351,6 +370,8 @@ class OffPolicyLearner(Learner):
         self.fractional_steps = float(counters.get("fractional_steps", counters.get("carry")))
         self.running = None if state["running"] is None else state["running"].clone()
         self.actor_update.load_state_dict(state["actor_update"])
+        if self.bonus is not None and state.get("exploration") is not None:
+            self.bonus.load_state_dict(state["exploration"])
 
     def _loss_state(self) -> dict[str, torch.Tensor]:
         """The loss's own state: the critics, their targets, the temperature, a target actor
@@ -401,15 +422,17 @@ class OffPolicyLearner(Learner):
         # in the networks' float32 (a MuJoCo env observes in float64)
         rows = flat.select(*TRANSITION).apply(lambda x: x.float() if x.is_floating_point() else x)
         assert rows is not None
-        with record_function("step/extend"):
-            self.buffer.extend(rows.to(self.cfg.device))
-        self.env_steps += flat.numel()
-        returns = self.episode_returns(batch)
+        returns = self.episode_returns(batch)  # the env's own rewards
         metrics: dict[str, Any] = {
             "train/return_mean": float(returns.mean()) if returns.numel() else 0.0,
             "train/episodes": returns.numel(),
-            "train/buffer": len(self.buffer),
         }
+        if self.bonus is not None:
+            metrics.update(self.add_bonus(self.bonus, rows))
+        with record_function("step/extend"):
+            self.buffer.extend(rows.to(self.cfg.device))
+        self.env_steps += flat.numel()
+        metrics["train/buffer"] = len(self.buffer)
         if self.env_steps < max(a.learning_starts, a.batch_size):
             return metrics
         if self.refreshed_at < 0 or self.env_steps - self.refreshed_at >= a.refresh_every:
@@ -430,6 +453,14 @@ class OffPolicyLearner(Learner):
         metrics["train/updates"] = self.updates
         self.check_optimizers()
         return metrics
+
+    def add_bonus(self, bonus: ExplorationBonus, rows: TensorDictBase) -> dict[str, float]:
+        """Add the exploration bonus of each transition's next state to the reward it is stored
+        with (fixed at collection, as a count-based bonus is), then count the visits."""
+        r_int = visit_bonus(self.actor, bonus, rows["next", "observation"])
+        reward = rows["next", "reward"]
+        rows["next", "reward"] = reward + r_int.reshape(reward.shape).to(reward.dtype)
+        return {"train/bonus_mean": float(r_int.mean())}
 
     def episode_returns(self, batch: TensorDictBase) -> Tensor:
         """The returns of the episodes that ended in ``batch`` [copies, T] (float64, in the
