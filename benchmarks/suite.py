@@ -292,37 +292,28 @@ def train_kernel_rl(
     with contextlib.ExitStack() as stack:
         if scratch is None:
             scratch = Path(stack.enter_context(tempfile.TemporaryDirectory()))
-        run_dir, progress = scratch / "run", scratch / PROGRESS
+        run_dir = scratch / "run"
         mark = {"commit": commit, "base": base, "seed": seed, "iterations": iterations}
-        saved = json.loads(progress.read_text()) if progress.exists() else None
-        resume = saved is not None and saved["mark"] == mark and (run_dir / FILENAME).exists()
-        if saved is not None and not resume:
-            print(f"{scratch}: a run of another commit or config, or never checkpointed: "
-                  "starting afresh", flush=True)  # fmt: skip
-        if not resume:
+        curve = Curve.resume(scratch / PROGRESS, mark) if (run_dir / FILENAME).exists() else None
+        if curve is None:
+            if (scratch / PROGRESS).exists():
+                print(f"{scratch}: a run of another commit or config, or never checkpointed: "
+                      "starting afresh", flush=True)  # fmt: skip
             shutil.rmtree(scratch, ignore_errors=True)
             scratch.mkdir(parents=True)
-            saved = {"mark": mark, "curve": [], "walls": []}
-        curve, walls = saved["curve"], saved["walls"]
-        segment = {"eval_s": 0.0, "t0": 0.0, "prior": 0.0, "first": resume}
+            curve = Curve(scratch / PROGRESS, mark)
+        resumed = bool(curve.points)
 
         def record(actor, env_steps: int) -> None:
             t = time.perf_counter()
             returns = evaluate(lambda o: predict(actor, o), task.gym_id, task.eval_kwargs)
-            now = time.perf_counter()
-            segment["eval_s"] += now - t
-            curve.append([env_steps, returns])
-            walls.append(segment["prior"] + now - segment["t0"] - segment["eval_s"])
-            tmp = progress.with_suffix(".tmp")
-            tmp.write_text(json.dumps(saved))
-            os.replace(tmp, progress)
+            curve.add(env_steps, returns, time.perf_counter() - t)
 
         def on_iteration(actor, state) -> None:
-            if segment["first"]:  # resumed: drop what was recorded past the checkpoint
-                segment["first"] = False
-                keep = sum(steps <= state.env_steps - per_iteration for steps, _ in curve)
-                del curve[keep:], walls[keep:]
-                segment["prior"] = walls[-1] if walls else 0.0
+            nonlocal resumed
+            if resumed:  # the first iteration after the checkpoint: drop what came after it
+                resumed = False
+                curve.cut(state.env_steps - per_iteration)
             if state.env_steps % spacing < per_iteration or state.iteration == iterations:
                 record(actor, state.env_steps)
 
@@ -331,16 +322,58 @@ def train_kernel_rl(
             "threads=1", "plots=false", "logger.progress=false", f"eval.every={iterations}",
             "eval.stop_near_optimal=false",
             f"checkpoint_every={max(1, RESUME_EVERY // per_iteration)}",
-            *([f"resume={run_dir}"] if resume else []),
+            *([f"resume={run_dir}"] if curve.points else []),
         ]))  # fmt: skip
-        if not curve:  # f = 0: the start
+        if not curve.points:  # f = 0: the start
             actor = builders.make_actor(cfg, builders.make_env(cfg))
-            segment["t0"] = time.perf_counter()
+            curve.start()
             record(actor, 0)
-        segment["eval_s"], segment["t0"] = 0.0, time.perf_counter()
+        curve.start()
         run(cfg, on_iteration=on_iteration)
-    return {"curve": curve, "train_wall_s": walls[-1], "config": " ".join(base),
+    return {"curve": curve.points, "train_wall_s": curve.walls[-1], "config": " ".join(base),
             "iterations": iterations}  # fmt: skip
+
+
+@dataclass
+class Curve:
+    """A suite run's evaluations so far, ``points`` ([env steps, returns]), with its train wall
+    at each (``walls``: evaluation excluded), written whole to ``path`` at every point, so that
+    a stopped run resumes them (``mark``: what the run was; ``resume`` refuses another's)."""
+
+    path: Path
+    mark: dict
+    points: list = field(default_factory=list)
+    walls: list = field(default_factory=list)
+    prior: float = 0.0  # the train wall before this process's segment
+    t0: float = 0.0  # this segment's start
+    eval_s: float = 0.0  # its evaluations' seconds
+
+    @classmethod
+    def resume(cls, path: Path, mark: dict) -> Curve | None:
+        """The curve saved at ``path`` by a run of the same ``mark``, else None."""
+        saved = json.loads(path.read_text()) if path.exists() else None
+        if saved is None or saved["mark"] != mark or not saved["points"]:
+            return None
+        return cls(path, mark, saved["points"], saved["walls"], prior=saved["walls"][-1])
+
+    def start(self) -> None:
+        """This segment's clock starts now."""
+        self.t0, self.eval_s = time.perf_counter(), 0.0
+
+    def add(self, env_steps: int, returns: list[float], eval_seconds: float) -> None:
+        self.eval_s += eval_seconds
+        self.points.append([env_steps, returns])
+        self.walls.append(self.prior + time.perf_counter() - self.t0 - self.eval_s)
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"mark": self.mark, "points": self.points, "walls": self.walls}))
+        os.replace(tmp, self.path)
+
+    def cut(self, env_steps: int) -> None:
+        """Drop the points past ``env_steps`` (a resumed run's checkpoint), whose iterations
+        the run does again; the wall before this segment is the last kept point's."""
+        keep = sum(steps <= env_steps for steps, _ in self.points)
+        del self.points[keep:], self.walls[keep:]
+        self.prior = self.walls[-1] if self.walls else 0.0
 
 
 def zoo_hyperparams(algo: str, env_id: str, table: dict | None = None) -> dict:

@@ -525,7 +525,7 @@ def test_a_stopped_kernel_run_resumes_from_its_scratch_folder_to_the_same_curve(
     with pytest.raises(KeyboardInterrupt):
         suite.train_kernel_rl(task, 0, 200, tiny, tmp_path / "cut", "abc")
     progress = json.loads((tmp_path / "cut" / suite.PROGRESS).read_text())
-    assert len(progress["curve"]) == 6
+    assert len(progress["points"]) == 6
     calls.update(n=0, stop_at=None)
     resumed = suite.train_kernel_rl(task, 0, 200, tiny, tmp_path / "cut", "abc")
     assert resumed["curve"] == whole["curve"]
