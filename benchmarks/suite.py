@@ -180,10 +180,11 @@ TUNED = {
     "MountainCarContinuous-v0": ["exploration=density", "exploration.scale=1.0"],
 }
 #: kernel_rl_sac's settings per task beyond OFF_POLICY's in the suite's rows (not in an
-#: ablation, whose ``--overrides`` stand alone), each chosen on training seeds 0-2: function-space
-#: exploration noise on MountainCarContinuous-v0 (94.1 / 39.0 / 91.3 against -0.0 / -0.1 / -0.1 at 20k,
-#: reports/sac_ablation/function_noise and adam)
-SAC_TUNED = {"MountainCarContinuous-v0": ["policy.noise=function"]}
+#: ablation, whose ``--overrides`` stand alone), each chosen on training seeds 0-2: the density
+#: bonus on MountainCarContinuous-v0 (92.8 / 94.4 / 93.3 at 20k, against function-space noise's
+#: 94.1 / 39.0 / 91.3 and white noise's -0.0 / -0.1 / -0.1: reports/sac_ablation/density_1,
+#: function_noise and adam)
+SAC_TUNED = {"MountainCarContinuous-v0": ["exploration=density", "exploration.scale=1.0"]}
 #: kernel_rl's off-policy learners, one env copy as SB3's SAC has
 OFF_POLICY = {
     "kernel_rl_sac": ["algorithm=sac", "env.batch_size=1"],

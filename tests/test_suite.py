@@ -431,10 +431,10 @@ def test_each_row_runs_its_own_learner_whatever_the_env_group_chooses():
     alone)."""
     assert suite.kernel_overrides("kernel_rl", "Pendulum-v1") == ["algorithm=batch"]
     sac = suite.kernel_overrides("kernel_rl_sac", "MountainCarContinuous-v0")
-    assert sac == [*suite.OFF_POLICY["kernel_rl_sac"], "policy.noise=function"]
+    assert sac == [*suite.OFF_POLICY["kernel_rl_sac"], *suite.SAC_TUNED["MountainCarContinuous-v0"]]
     ablation = suite.kernel_overrides("kernel_rl_sac", "MountainCarContinuous-v0", ["x=1"])
     assert ablation == [*suite.OFF_POLICY["kernel_rl_sac"], "x=1"]
-    assert "policy.noise=function" not in suite.kernel_overrides(
+    assert "exploration=density" not in suite.kernel_overrides(
         "kernel_rl_td3", "MountainCarContinuous-v0"
     )
     for learner, overrides in (("kernel_rl", ["algorithm=batch"]), ("kernel_rl_sac", sac)):
