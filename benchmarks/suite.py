@@ -82,9 +82,9 @@ EVAL_SEEDS = tuple(range(2_000_000_000, 2_000_000_000 + EPISODES))
 #: the suite's training seeds: held out from the seeds 0-9 that kernel_rl's settings were chosen on
 SEEDS = (100, 101, 102, 103, 104)
 BUDGETS = (20_000, 50_000, 150_000)
-#: the seeds a peer's cell needs to count as the best peer of a verdict (a cell of one or two
-#: seeds, e.g. a peer's runs still in progress, is shown but judges nothing)
-MIN_PEER_SEEDS = 3
+#: the seeds a cell needs to take part in a verdict, as kernel_rl's judged cell or as the best
+#: peer (a cell of one or two seeds, e.g. runs still in progress, is shown and judges nothing)
+MIN_SEEDS = 3
 #: points of a peer's curve between 0 and its largest budget (kernel_rl: one per iteration)
 CURVE_POINTS = 15
 #: the largest budget of a learner whose per-step cost makes the tasks' largest impractical: SAC
@@ -563,11 +563,11 @@ def cells(records: dict[str, dict], names: list[str]) -> dict:
                         "mean": stats.interval(scores, stats.mean),
                         "iqm": stats.interval(scores, stats.iqm),
                     }  # fmt: skip
-            peers = [row[p] for p in PEERS if p in row and row[p]["n"] >= MIN_PEER_SEEDS]
+            peers = [row[p] for p in PEERS if p in row and row[p]["n"] >= MIN_SEEDS]
             if peers:
                 best = max(peers, key=lambda c: c["iqm"].estimate)
                 for learner in OURS:
-                    if learner in row:
+                    if learner in row and row[learner]["n"] >= MIN_SEEDS:
                         row[learner]["verdict"] = stats.verdict(row[learner]["iqm"], best["iqm"])
     return table
 
@@ -598,7 +598,7 @@ def report(records: dict[str, dict], meta: dict, out: Path) -> None:
         f"{EPISODES} deterministic episodes on the unmodified gymnasium env from reset seeds "
         f"{EVAL_SEEDS[0]}-{EVAL_SEEDS[-1]}) after the last update within the budget, its 95% "
         "stratified bootstrap interval, the mean and the number of seeds. kernel_rl's verdict "
-        f"compares its interval with the best peer's (the highest IQM of the peers measured on at least {MIN_PEER_SEEDS} seeds): ahead or "
+        f"compares its interval with the best peer's (the highest IQM of the peers measured on at least {MIN_SEEDS} seeds; a kernel_rl cell of fewer seeds has none): ahead or "
         "behind when the intervals do not overlap, tied when they do. Each run trains once to "
         "its task's largest budget (schedules such as PPO's linear ones span that budget), SAC "
         f"and DQN to at most {MAX_BUDGET['sac']:,} env steps, CrossQ to "

@@ -215,11 +215,15 @@ def test_cells_read_each_budget_off_the_curve_and_give_verdicts(tmp_path):
     assert table[20_000]["kernel_rl"]["verdict"] == "ahead"  # vs SAC's 60-64
     assert table[50_000]["kernel_rl"]["verdict"] == "behind"  # 10 vs SAC's 70
     assert "sac" not in table[150_000] and table[150_000]["kernel_rl"]["verdict"] == "behind"
-    # a peer measured on fewer than MIN_PEER_SEEDS seeds (runs in progress) judges nothing
+    # a peer measured on fewer than MIN_SEEDS seeds (runs in progress) judges nothing
     dqn = [[0, [0.0]], [20_000, [500.0]]]
     partial = {**runs, "dqn0": _record("Pendulum-v1", "dqn", 0, dqn, 50_000)}
     row = suite.cells(partial, ["Pendulum-v1"])["Pendulum-v1"][20_000]
     assert row["dqn"]["n"] == 1 and row["kernel_rl"]["verdict"] == "ahead"
+    # nor is a kernel_rl cell of fewer seeds judged
+    few = {k: r for k, r in runs.items() if not k.startswith("kernel_rl") or k == "kernel_rl0"}
+    row = suite.cells(few, ["Pendulum-v1"])["Pendulum-v1"][20_000]
+    assert row["kernel_rl"]["n"] == 1 and "verdict" not in row["kernel_rl"]
     invocation = {"date": "d", "host": "h", "command": "c", "wall_s": 60.0, "jobs": 2, "runs": 15}
     meta = {"seeds": list(range(5)), "invocations": [invocation]}
     suite.report(runs, meta, tmp_path)
