@@ -30,8 +30,11 @@ times and its episodes run on into the next (as ``algorithm=online``'s; null: ``
 steps with every copy reset at each iteration, as before). What the config leaves to data (the
 normaliser's unbounded dimensions, ``kernel.lengthscale=auto``) is fitted from the replay at the
 first landmark draw, not from the first batch, which may hold a single step.
+``algorithm.total_steps`` gives the budget in env steps (whole collections) in place of
+``iterations``. An ``exploration`` bonus (``exploration=density``) is added to each transition's
+reward as it is stored, from its next state, fixed from then on as a count-based bonus is.
 A checkpoint holds the replay buffer, the critics, their targets, the loss's other state, the
-landmarks (f's centres), every optimizer and the episodes in progress (exact for a project env,
+landmarks (f's centres), every optimizer, a bonus's visit counts and the episodes in progress (exact for a project env,
 restarted with a warning for a gymnasium one: ``kernel_rl.run.episodes``), so a resumed run
 ends bit-identical to an uninterrupted one where its envs can be saved. ``OffPolicyLearner`` is
 the shared part; a subclass builds its loss (``make_loss``), names its figures and says which
