@@ -514,9 +514,12 @@ def run_job(job: dict, scratch: Path | None = None, commit: str = "unknown") -> 
     budget; returns the run's record (curve, wall seconds, config). A kernel_rl run resumes
     from ``scratch`` (``train_kernel_rl``) if a run of the same job at ``commit`` stopped
     there."""
+    import logging
+
     import torch
 
     torch.set_num_threads(1)
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines drown the log
     task = tasks()[job["task"]]
     learner, seed, budget = job["learner"], job["seed"], job["budget"]
     if learner in OURS:
