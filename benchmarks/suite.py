@@ -33,7 +33,8 @@ Each run is one process with one torch thread; ``--jobs`` runs at once (default:
 Finished runs are kept in ``<out>/suite.json``, each with the commit of the code it ran, and
 skipped when the suite is run again; a kernel_rl run stopped part way resumes from its last
 checkpoint (every ``RESUME_EVERY`` env steps, in ``<out>/partial/``) if the code is unchanged.
-``--rerun-stale`` also re-runs those measured at another commit. Suites sharing one store merge their runs (``locked``).
+``--rerun-stale`` also re-runs those measured at another commit. Suites sharing one store
+merge their runs (``locked``).
 Writes ``<out>/suite.md`` and ``<out>/suite_<task>.png`` (greedy return against env steps, mean
 and 95% band over seeds, every learner on one axis).
 
@@ -601,7 +602,8 @@ def report(records: dict[str, dict], meta: dict, out: Path) -> None:
         f"{EPISODES} deterministic episodes on the unmodified gymnasium env from reset seeds "
         f"{EVAL_SEEDS[0]}-{EVAL_SEEDS[-1]}) after the last update within the budget, its 95% "
         "stratified bootstrap interval, the mean and the number of seeds. kernel_rl's verdict "
-        f"compares its interval with the best peer's (the highest IQM of the peers measured on at least {MIN_SEEDS} seeds; a kernel_rl cell of fewer seeds has none): ahead or "
+        "compares its interval with the best peer's (the highest IQM of the peers measured on "
+        f"at least {MIN_SEEDS} seeds; a kernel_rl cell of fewer seeds has none): ahead or "
         "behind when the intervals do not overlap, tied when they do. Each run trains once to "
         "its task's largest budget (schedules such as PPO's linear ones span that budget), SAC "
         f"and DQN to at most {MAX_BUDGET['sac']:,} env steps, CrossQ to "

@@ -522,7 +522,8 @@ def test_a_stopped_kernel_run_resumes_from_its_scratch_folder_to_the_same_curve(
     monkeypatch.setattr(suite, "RESUME_EVERY", 60)  # a checkpoint every 3 iterations of 20
     task = suite.tasks()["Pendulum-v1"]
     tiny = [*suite.OFF_POLICY["kernel_rl_sac"], "env.max_steps=20", "algorithm.hidden=[8]",
-            "algorithm.batch_size=8", "algorithm.basis_size=8", "algorithm.learning_starts=10"]  # fmt: skip
+            "algorithm.batch_size=8", "algorithm.basis_size=8",
+            "algorithm.learning_starts=10"]  # fmt: skip
     whole = suite.train_kernel_rl(task, 0, 200, tiny, tmp_path / "whole", "abc")
     assert [s for s, _ in whole["curve"]] == list(range(0, 201, 20))
     calls.update(n=0, stop_at=7)  # the start, then iterations 1-5 evaluated: stopped in 6

@@ -1,6 +1,6 @@
-"""The components of a run, built once from a validated config: the env, the actor, the learner (which
-builds its own loss, critics, optimisers and replay store), the collector that feeds it, the
-logger and the evaluation."""
+"""The components of a run, built once from a validated config: the env, the actor, the learner
+(which builds its own loss, critics, optimisers and replay store), the collector that feeds it,
+the logger and the evaluation."""
 
 from __future__ import annotations
 

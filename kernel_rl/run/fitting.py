@@ -4,9 +4,9 @@
 their spread to +-1); ``kernel.lengthscale=auto`` leaves the ARD lengthscales of the kernels
 built from the kernel group to the spread of the normalised observations. Both are fitted while
 f is still zero (and a parametric part too), so the policy's mean had not depended on them (a
-state-dependent exploration noise reads the features, unfitted until then); they are saved with the policy and stay fixed after. A learner says from which
-observations (``Learner.fit``: the first batch by default; an off-policy learner's replay at its
-first landmark draw).
+state-dependent exploration noise reads the features, unfitted until then); they are saved
+with the policy and stay fixed after. A learner says from which observations (``Learner.fit``:
+the first batch by default; an off-policy learner's replay at its first landmark draw).
 """
 
 from __future__ import annotations

@@ -91,7 +91,8 @@ def finish(
     summary = {
         "eval_return": final["return"], "eval_episode_length": final["episode_length"],
         "iterations": state.iteration, "env_steps": state.env_steps,
-        "wall_time_s": state.wall_time_s, "num_kernels": policy_of(components.actor).function.num_kernels,
+        "wall_time_s": state.wall_time_s,
+        "num_kernels": policy_of(components.actor).function.num_kernels,
         "threads": torch.get_num_threads(),
         "checkpoint": str(path), "interrupted": interrupted, "eval": final, **task.reference,
         **task.summary(final),

@@ -67,7 +67,6 @@ __all__ = [
     "LearnerConfig",
     "build_strategies",
     "load_optimizer",
-    "visit_bonus",
 ]
 
 LEARNERS: Registry[Learner] = Registry("algorithm", package=__package__)
@@ -173,6 +172,8 @@ class Learner:
         self.checkpoint_dir = run_dir
         #: the last functional gradient (for the run's gradient plot), or None
         self.last_gradient: FunctionalGradient | None = None
+        #: the ``exploration`` group's bonus, built by a learner that reads the group, or None
+        self.bonus: ExplorationBonus | None = None
 
     @classmethod
     def steps_per_batch(cls, cfg: DictConfig) -> int:
@@ -217,13 +218,36 @@ class Learner:
     def modules(self) -> dict[str, nn.Module]:
         """The learner's networks that read observations, by name: their normalisers are
         fitted on the first batch like the actor's, and their kernels keep the configured
-        lengthscales on a resume."""
-        return {}
+        lengthscales on a resume (the base's: the exploration bonus's kernel)."""
+        if self.bonus is None:
+            return {}
+        return {"exploration": nn.ModuleDict({"kernel": self.bonus.kernel})}
 
     def kernels_like_policy(self) -> list[Kernel]:
         """Kernels built from the kernel group that take the policy's lengthscales when the
-        first batch sets them (``kernel.lengthscale=auto``)."""
+        first batch sets them (``kernel.lengthscale=auto``; the base's: the bonus's, unless
+        ``exploration.lengthscale`` sets its own)."""
+        if self.bonus is not None and self.cfg.exploration.lengthscale is None:
+            return [self.bonus.kernel]
         return []
+
+    def add_bonus(
+        self, transitions: TensorDictBase, counted: Tensor | None = None
+    ) -> dict[str, float]:
+        """Add to each transition's ``("next", "reward")`` the exploration bonus of its next
+        state (in the policy's features), in place, then count the visits (where ``counted``
+        [N] is true over the flattened transitions; all by default); returns the counted
+        transitions' mean bonus."""
+        assert self.bonus is not None
+        policy = policy_of(self.actor)
+        obs = transitions["next", "observation"]
+        z = policy.features(obs.reshape(-1, obs.shape[-1]).to(policy.function.centres.dtype))
+        r_int = self.bonus(z)
+        reward = transitions["next", "reward"]
+        transitions["next", "reward"] = reward + r_int.reshape(reward.shape).to(reward.dtype)
+        counted_r = r_int if counted is None else r_int[counted]
+        self.bonus.update_(z if counted is None else z[counted])
+        return {"train/bonus_mean": float(counted_r.mean()) if counted_r.numel() else 0.0}
 
     def fit(self, observations: Tensor, first: bool) -> None:
         """Fit what the config leaves to data (``kernel_rl.run.fitting``) from a collected
@@ -248,21 +272,6 @@ class Learner:
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore ``state_dict``'s output (the config's hyperparameters are kept)."""
-
-
-def visit_bonus(
-    actor: ProbabilisticActor,
-    bonus: ExplorationBonus,
-    states: Tensor,
-    counted: Tensor | None = None,
-) -> Tensor:
-    """The exploration bonus r_int [N] of reaching ``states`` [N, d] (in the policy's features),
-    then their visits counted (those where ``counted`` [N] is true; all by default)."""
-    policy = policy_of(actor)
-    z = policy.features(states.to(policy.function.centres.dtype))
-    r_int = bonus(z)
-    bonus.update_(z if counted is None else z[counted])
-    return r_int
 
 
 class FunctionalLearner(Learner):

@@ -34,7 +34,6 @@ from kernel_rl.gradient import FunctionalGradient
 from kernel_rl.objectives import Critic, FunctionalReinforceLoss, KernelRidgeCritic, MLPCritic
 from kernel_rl.objectives.advantage import BASELINES, RETURNS
 from kernel_rl.objectives.critic import CRITICS
-from kernel_rl.objectives.exploration import ExplorationBonus
 from kernel_rl.objectives.reinforce import IMPORTANCE
 from kernel_rl.optim import make_basis
 from kernel_rl.policy import policy_of
@@ -50,7 +49,6 @@ from kernel_rl.run.learners.base import (
     FunctionalLearner,
     build_strategies,
     load_optimizer,
-    visit_bonus,
 )
 from kernel_rl.timing import Stopwatch
 
@@ -136,7 +134,7 @@ class BatchLearner(FunctionalLearner):
         self.generator = torch.Generator().manual_seed(cfg.seed + 1)  # the critic's basis draws
         self.replay = ReplayBuffer(storage=ListStorage(self.stored_batches(cfg) + 1))
         self.snapshot = PolicySnapshot()  # the policy the last step started from
-        self.bonus: ExplorationBonus | None = make_bonus(cfg, env)
+        self.bonus = make_bonus(cfg, env)
 
     @classmethod
     def updates_per_batch(cls, cfg: DictConfig) -> int:
@@ -199,18 +197,14 @@ class BatchLearner(FunctionalLearner):
             )
 
     def modules(self) -> dict[str, nn.Module]:
-        out: dict[str, nn.Module] = {} if self.critic is None else {"critic": self.critic}
-        if self.bonus is not None:
-            out["exploration"] = nn.ModuleDict({"kernel": self.bonus.kernel})
-        return out
+        critic: dict[str, nn.Module] = {} if self.critic is None else {"critic": self.critic}
+        return {**critic, **super().modules()}
 
     def kernels_like_policy(self) -> list[Kernel]:
         kernels = []
         if isinstance(self.critic, KernelRidgeCritic) and self.cfg.critic.lengthscale is None:
             kernels.append(self.critic.function.kernel)
-        if self.bonus is not None and self.cfg.exploration.lengthscale is None:
-            kernels.append(self.bonus.kernel)
-        return kernels
+        return [*kernels, *super().kernels_like_policy()]
 
     # ------------------------------------------------------------------ state
     def named_optimizers(self) -> dict[str, Any]:
@@ -278,16 +272,6 @@ class BatchLearner(FunctionalLearner):
             out["train/critic_iterations"] = iterations
         return out, design
 
-    def add_bonus(self, bonus: ExplorationBonus, batch: TensorDictBase) -> dict[str, float]:
-        """Add the exploration bonus of each step's next state to the batch's reward (in
-        place), then count the batch's visits (``exploration=density``)."""
-        obs = batch["next", "observation"]
-        mask = batch["collector", "mask"].reshape(-1)
-        r_int = visit_bonus(self.actor, bonus, obs.reshape(-1, obs.shape[-1]), mask)
-        reward = batch["next", "reward"]
-        batch["next", "reward"] = reward + r_int.reshape(reward.shape).to(reward.dtype)
-        return {"train/bonus_mean": float(r_int[mask].mean()) if bool(mask.any()) else 0.0}
-
     def update(self, batch: TensorDictBase, iteration: int) -> dict[str, Any]:
         a = self.cfg.algorithm
         batch.set(
@@ -310,7 +294,7 @@ class BatchLearner(FunctionalLearner):
              "train/used_steps": int(mask.sum())}
         )  # fmt: skip
         if self.bonus is not None:  # after the judging, which reads the env's reward
-            metrics.update(self.add_bonus(self.bonus, batch))
+            metrics.update(self.add_bonus(batch, batch["collector", "mask"].reshape(-1)))
         if verdict.get("rejected"):  # the last step made things worse: undo it, draw again
             self.snapshot.restore(self.actor)
             return {**metrics, "train/eta": 0.0}

@@ -34,9 +34,10 @@ first landmark draw, not from the first batch, which may hold a single step.
 ``iterations``. An ``exploration`` bonus (``exploration=density``) is added to each transition's
 reward as it is stored, from its next state, fixed from then on as a count-based bonus is.
 A checkpoint holds the replay buffer, the critics, their targets, the loss's other state, the
-landmarks (f's centres), every optimizer, a bonus's visit counts and the episodes in progress (exact for a project env,
-restarted with a warning for a gymnasium one: ``kernel_rl.run.episodes``), so a resumed run
-ends bit-identical to an uninterrupted one where its envs can be saved. ``OffPolicyLearner`` is
+landmarks (f's centres), every optimizer, a bonus's visit counts and the episodes in progress
+(exact for a project env, restarted with a warning for a gymnasium one:
+``kernel_rl.run.episodes``), so a resumed run ends bit-identical to an uninterrupted one where
+its envs can be saved. ``OffPolicyLearner`` is
 the shared part; a subclass builds its loss (``make_loss``), names its figures and says which
 steps move the actor (``moves_actor``).
 """
@@ -52,7 +53,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
-from torch import Tensor, nn
+from torch import Tensor
 from torch.profiler import record_function
 from torchrl.data import TensorSpec
 from torchrl.envs import EnvBase
@@ -61,11 +62,9 @@ from torchrl.modules import ProbabilisticActor
 from kernel_rl.envs import EnvShape
 from kernel_rl.gradient import FunctionCapture
 from kernel_rl.objectives.actor_critic import ActorCriticLoss, QEnsemble
-from kernel_rl.objectives.exploration import ExplorationBonus
 from kernel_rl.optim.bases import kmeans_plus_plus
 from kernel_rl.policy import policy_of
 from kernel_rl.rkhs.compression import project
-from kernel_rl.rkhs.kernels import Kernel
 from kernel_rl.run.builders import make_bonus
 from kernel_rl.run.checkpoint import NonFiniteState
 from kernel_rl.run.checks import choices, nonfinite
@@ -78,7 +77,6 @@ from kernel_rl.run.learners.base import (
     LearnerConfig,
     load_optimizer,
     strategy,
-    visit_bonus,
 )
 from kernel_rl.run.replay import ReplayStore
 
@@ -205,18 +203,7 @@ class OffPolicyLearner(Learner):
         self.env_steps, self.updates, self.refreshed_at, self.fractional_steps = 0, 0, -1, 0.0
         #: each env copy's return so far in its episode in progress (episodes that run on)
         self.running: Tensor | None = None
-        #: the ``exploration`` group's bonus on the stored rewards (None: exploration=none)
-        self.bonus: ExplorationBonus | None = make_bonus(cfg, env)
-
-    def modules(self) -> dict[str, nn.Module]:
-        if self.bonus is None:
-            return {}
-        return {"exploration": nn.ModuleDict({"kernel": self.bonus.kernel})}
-
-    def kernels_like_policy(self) -> list[Kernel]:
-        if self.bonus is not None and self.cfg.exploration.lengthscale is None:
-            return [self.bonus.kernel]
-        return []
+        self.bonus = make_bonus(cfg, env)  # added to the rewards as they are stored
 
     def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> ActorCriticLoss:
         """The loss of ``actor`` (action spec ``spec``, d-dimensional observations)."""
@@ -243,12 +230,12 @@ class OffPolicyLearner(Learner):
             return
         per = cls.frames_per_batch(cfg)
         if a.total_steps % per:
-            low, high = a.total_steps // per * per, (a.total_steps // per + 1) * per
+            below = a.total_steps // per * per
+            nearest = " or ".join(str(n) for n in (below, below + per) if n > 0)
             raise ValueError(
                 f"algorithm.total_steps={a.total_steps} is not a whole number of collections of "
                 f"{per} env steps (env.batch_size x algorithm.train_freq, or x env.max_steps "
-                f"without it): use {low or high}{f' or {high}' if low else ''}, or set "
-                "algorithm.train_freq"
+                f"without it): use {nearest}, or set algorithm.train_freq"
             )
         a.iterations = a.total_steps // per
 
@@ -431,7 +418,7 @@ class OffPolicyLearner(Learner):
             "train/episodes": returns.numel(),
         }
         if self.bonus is not None:
-            metrics.update(self.add_bonus(self.bonus, rows))
+            metrics.update(self.add_bonus(rows))
         with record_function("step/extend"):
             self.buffer.extend(rows.to(self.cfg.device))
         self.env_steps += flat.numel()
@@ -456,14 +443,6 @@ class OffPolicyLearner(Learner):
         metrics["train/updates"] = self.updates
         self.check_optimizers()
         return metrics
-
-    def add_bonus(self, bonus: ExplorationBonus, rows: TensorDictBase) -> dict[str, float]:
-        """Add the exploration bonus of each transition's next state to the reward it is stored
-        with (fixed at collection, as a count-based bonus is), then count the visits."""
-        r_int = visit_bonus(self.actor, bonus, rows["next", "observation"])
-        reward = rows["next", "reward"]
-        rows["next", "reward"] = reward + r_int.reshape(reward.shape).to(reward.dtype)
-        return {"train/bonus_mean": float(r_int.mean())}
 
     def episode_returns(self, batch: TensorDictBase) -> Tensor:
         """The returns of the episodes that ended in ``batch`` [copies, T] (float64, in the
