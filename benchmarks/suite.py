@@ -91,7 +91,8 @@ CURVE_POINTS = 15
 #: the largest budget of a learner whose per-step cost makes the tasks' largest impractical: SAC
 #: takes a gradient step per env step (the report's run table gives its wall seconds)
 MAX_BUDGET = {
-    "sac": 50_000, "dqn": 50_000, "crossq": 20_000, "kernel_rl_sac": 50_000, "kernel_rl_td3": 50_000
+    "sac": 50_000, "dqn": 50_000, "crossq": 20_000, "kernel_rl_sac": 50_000,
+    "kernel_rl_td3": 50_000, "kernel_rl_dqn": 50_000,
 }  # fmt: skip
 
 
@@ -190,11 +191,15 @@ SAC_TUNED = {"MountainCarContinuous-v0": ["exploration=density", "exploration.sc
 OFF_POLICY = {
     "kernel_rl_sac": ["algorithm=sac", "env.batch_size=1"],
     "kernel_rl_td3": ["algorithm=td3", "env.batch_size=1"],
+    "kernel_rl_dqn": ["algorithm=dqn", "env.batch_size=1"],
 }
+#: kernel_rl_dqn's settings beyond rl-zoo3's DQN schedule for the task (``dqn_schedule``)
+DQN_CHOICES = ["policy=kernel_linear"]
 LEARNERS = (
-    "kernel_rl", "kernel_rl_tuned", "kernel_rl_sac", "kernel_rl_td3", "ppo", "sac", "dqn", "crossq"
+    "kernel_rl", "kernel_rl_tuned", "kernel_rl_sac", "kernel_rl_td3", "kernel_rl_dqn", "ppo",
+    "sac", "dqn", "crossq",
 )  # fmt: skip
-OURS = ("kernel_rl", "kernel_rl_tuned", "kernel_rl_sac", "kernel_rl_td3")
+OURS = ("kernel_rl", "kernel_rl_tuned", "kernel_rl_sac", "kernel_rl_td3", "kernel_rl_dqn")
 #: learners that run only where ``--learners`` names them, not in the suite's rows:
 #: kernel_rl_td3 lost to kernel_rl_sac on training seeds (reports/sac_ablation/td3)
 ON_REQUEST = ("kernel_rl_td3",)
@@ -206,7 +211,34 @@ PEERS = ("ppo", "sac", "dqn", "crossq")
 def learners_for(name: str, task: Task) -> list[str]:
     """The learners that run on a task."""
     out = ["kernel_rl"] + (["kernel_rl_tuned"] if name in TUNED else []) + ["kernel_rl_sac"]
-    return out + (["kernel_rl_td3", "ppo", "sac", "crossq"] if task.continuous else ["ppo", "dqn"])
+    if task.continuous:
+        return [*out, "kernel_rl_td3", "ppo", "sac", "crossq"]
+    return [*out, "kernel_rl_dqn", "ppo", "dqn"]
+
+
+def dqn_schedule(task: Task) -> list[str]:
+    """rl-zoo3's DQN schedule for the task (its entry, or the borrowed one) as ``algorithm=dqn``
+    overrides: the buffer, the batch, the start, the discount, the exploration, ``train_freq``
+    and ``gradient_steps`` (as ``utd``); SB3's target interval counts env steps, but its
+    target copies happen during collection, while the network stands still, so it is
+    max(gradient_steps, interval x utd) gradient steps here. The learning rates are not
+    mapped: an MLP's is not a kernel expansion's."""
+    hp = zoo_hyperparams("dqn", task.zoo.get("dqn", task.gym_id))
+    freq = int(hp.get("train_freq", 4))
+    steps = int(hp.get("gradient_steps", 1))
+    steps = freq if steps < 0 else steps
+    interval = max(steps, round(int(hp.get("target_update_interval", 10_000)) * steps / freq))
+    return [
+        f"algorithm.batch_size={hp.get('batch_size', 32)}",
+        f"algorithm.buffer_size={int(hp.get('buffer_size', 1_000_000))}",
+        f"algorithm.learning_starts={int(hp.get('learning_starts', 100))}",
+        f"algorithm.gamma={hp.get('gamma', 0.99)}",
+        f"algorithm.train_freq={freq}",
+        f"algorithm.utd={steps / freq}",
+        f"algorithm.target_update_interval={interval}",
+        f"algorithm.exploration_fraction={hp.get('exploration_fraction', 0.1)}",
+        f"algorithm.exploration_final_eps={hp.get('exploration_final_eps', 0.05)}",
+    ]
 
 
 def kernel_overrides(learner: str, task: str, extra: Sequence[str] = ()) -> list[str]:
@@ -216,6 +248,9 @@ def kernel_overrides(learner: str, task: str, extra: Sequence[str] = ()) -> list
         return list(TUNED[task])
     if learner not in OFF_POLICY:
         return ["algorithm=batch"]
+    if learner == "kernel_rl_dqn":  # the schedule always; the choices unless an ablation's
+        schedule = dqn_schedule(tasks()[task])
+        return [*OFF_POLICY[learner], *schedule, *(extra or DQN_CHOICES)]
     tuned = SAC_TUNED.get(task, []) if learner == "kernel_rl_sac" and not extra else []
     return [*OFF_POLICY[learner], *tuned, *extra]
 

@@ -1,5 +1,6 @@
 """Functional-gradient objectives: advantage estimators, batch REINFORCE, online GPOMDP,
-critics, and the off-policy actor-critic losses on stacked critics (SAC, TD3)."""
+critics, the off-policy losses on replay samples (``TDLoss``): the actor-critics' on stacked
+critics (SAC, TD3) and DQN's on a kernel Q-function."""
 
 from kernel_rl.objectives.actor_critic import ActorCriticLoss, QEnsemble
 from kernel_rl.objectives.advantage import (
@@ -9,12 +10,14 @@ from kernel_rl.objectives.advantage import (
     Returns,
 )
 from kernel_rl.objectives.critic import Critic, KernelRidgeCritic, MLPCritic
+from kernel_rl.objectives.dqn import KernelDQNLoss
 from kernel_rl.objectives.gpomdp import OnlineGPOMDP
 from kernel_rl.objectives.reinforce import IMPORTANCE, FunctionalReinforceLoss
 from kernel_rl.objectives.returns import Segments, discounted_returns
 from kernel_rl.objectives.sac import KernelSACLoss
 from kernel_rl.objectives.score import HeadGeometry, ScoreTerms, functional_gradient, score_terms
 from kernel_rl.objectives.td3 import KernelTD3Loss
+from kernel_rl.objectives.temporal_difference import TDLoss
 
 __all__ = [
     "ActorCriticLoss",
@@ -22,6 +25,7 @@ __all__ = [
     "CriticAdvantage",
     "FunctionalReinforceLoss",
     "IMPORTANCE",
+    "KernelDQNLoss",
     "HeadGeometry",
     "KernelSACLoss",
     "KernelTD3Loss",
@@ -34,6 +38,7 @@ __all__ = [
     "Returns",
     "ScoreTerms",
     "Segments",
+    "TDLoss",
     "discounted_returns",
     "functional_gradient",
     "score_terms",

@@ -16,22 +16,21 @@ Each network is initialised as ``torch.nn.Linear`` initialises its layers (Torch
     loss_qvalue = mean_i sum_j (Q_j(s_i, a_i) - y_i)^2
 
 to targets y that a subclass computes (``kernel_rl.objectives.sac``, ``kernel_rl.objectives.td3``),
-with TorchRL's losses' maths, output keys and its TD(0) target y = r + gamma (1 - terminated) V(s').
+with TorchRL's losses' maths and output keys, on ``TDLoss``'s TD(0) target
+y = r + gamma (1 - terminated) V(s').
 """
 
 from __future__ import annotations
 
 import copy
-import math
 from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 from torchrl.modules import ProbabilisticActor
-from torchrl.objectives import LossModule
 
 from kernel_rl.compiled import Compiled
+from kernel_rl.objectives.temporal_difference import TDLoss
 
 __all__ = ["ActorCriticLoss", "QEnsemble"]
 
@@ -90,9 +89,10 @@ class QEnsemble(nn.Module):
         return target
 
 
-class ActorCriticLoss(LossModule):
+class ActorCriticLoss(TDLoss):
     """The shared part of ``KernelSACLoss`` and ``KernelTD3Loss``: the actor, the critic
-    ``qvalue`` (a ``QEnsemble``), its target copy, and the critic's regression.
+    ``qvalue`` (a ``QEnsemble``), its target copy, and the critic's regression (the TD(0)
+    target is ``TDLoss``'s).
 
     Args:
         actor: the kernel actor (a TorchRL ``ProbabilisticActor`` reading ``observation``).
@@ -105,17 +105,12 @@ class ActorCriticLoss(LossModule):
     ``("next", "reward")`` and ``("next", "terminated")`` of a replay sample [B].
     """
 
-    #: the losses the step backpropagates (their sum), in this order
     objectives: tuple[str, ...] = ("loss_actor", "loss_qvalue")
 
     def __init__(self, actor: ProbabilisticActor, qvalue: QEnsemble, gamma: float):
-        super().__init__()
-        if not 0.0 <= gamma <= 1.0 or math.isnan(gamma):
-            raise ValueError(f"gamma must lie in [0, 1], got {gamma}")
-        self.actor = actor
+        super().__init__(actor, gamma)
         self.qvalue = qvalue
         self.target_qvalue = qvalue.frozen_copy()
-        self.gamma = gamma
 
     def q(self, observation: Tensor, action: Tensor | None = None, *, target: bool = False,
           detached: bool = False, networks: int | None = None) -> Tensor:  # fmt: skip
@@ -137,27 +132,9 @@ class ActorCriticLoss(LossModule):
         for net in (self.qvalue, self.target_qvalue):
             net.forward = Compiled(net.forward, "the critic ensemble", **options)  # type: ignore[method-assign]
 
-    def observations(self, observation: Tensor) -> TensorDictBase:
-        """The actor's input TensorDict of observations [B, d]."""
-        return TensorDict({"observation": observation}, batch_size=observation.shape[:1])
-
-    def td_target(self, sample: TensorDictBase, next_value: Tensor) -> Tensor:
-        """y = r + gamma (1 - terminated) V(s') [B] from V(s') [B]."""
-        reward = sample["next", "reward"].reshape(-1)
-        terminated = sample["next", "terminated"].reshape(-1)
-        return reward + self.gamma * (~terminated) * next_value
-
     def critic_loss(self, predicted: Tensor, target: Tensor) -> Tensor:
         """mean_i sum_j (Q_j(s_i, a_i) - y_i)^2 of predictions [n, B] and targets [B]."""
         return (predicted - target).square().sum(0).mean()
-
-    def forward(self, sample: TensorDictBase, actor: bool = True) -> TensorDictBase:
-        """The losses and figures (scalars) of a replay sample [B]: ``loss_qvalue``, and the
-        actor's (``loss_actor``, ...) with ``actor``."""
-        raise NotImplementedError
-
-    def copy_buffers_(self) -> None:
-        """Copy the actor's buffers into a target actor's (none here)."""
 
     @torch.no_grad()
     def update_targets(self, tau: float) -> None:

@@ -51,7 +51,7 @@ def build(cfg: DictConfig, run_dir: Path) -> Components:
     learner = cls(cfg, actor, env, run_dir)
     frames = cfg.env.batch_size * cls.steps_per_batch(cfg)
     noise = make_noise(cfg, actor)
-    behaviour = actor if noise is None else TensorDictSequential(actor, noise)
+    behaviour = learner.behaviour(actor if noise is None else TensorDictSequential(actor, noise))
     collector = COLLECTORS.get(cfg.collector.name).make(
         cfg, env, behaviour, frames, reset_each=cls.resets_each_batch(cfg)
     )

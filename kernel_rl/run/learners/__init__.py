@@ -1,8 +1,9 @@
 """Learners: each algorithm behind one interface (``kernel_rl.run.learners.base.Learner``), with
 the parts, config schema, checks and checkpoint state it owns. ``LEARNERS`` maps
 ``algorithm.name`` to its class: ``batch`` (§3), ``online`` (Algorithm 1), ``sac`` and ``td3``
-(off-policy functional actor-critics on a replay buffer, ``OffPolicyLearner``, whose actor moves
-by one of ``ACTOR_UPDATES``)."""
+(off-policy functional actor-critics on a replay buffer, ``ActorCriticLearner``) and ``dqn`` (a
+kernel Q-function on one), each an ``OffPolicyLearner`` whose f moves by one of
+``ACTOR_UPDATES``)."""
 
 from kernel_rl.run.learners.actor_update import ACTOR_UPDATES, ActorUpdate
 from kernel_rl.run.learners.base import (

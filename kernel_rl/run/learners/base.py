@@ -30,6 +30,7 @@ from typing import Any, ClassVar, cast
 import torch
 from omegaconf import MISSING, DictConfig
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor
@@ -214,6 +215,11 @@ class Learner:
     def check_budget(cls, cfg: DictConfig) -> None:
         """ValueError naming the keys of a training budget that would learn nothing (checked
         for training only, not by ``python -m kernel_rl.evaluate``; the base refuses nothing)."""
+
+    def behaviour(self, policy: TensorDictModuleBase) -> TensorDictModuleBase:
+        """The collector's policy, from the actor (with any sampling noise after it): the
+        base's acts as it is (DQN's adds its epsilon-greedy exploration)."""
+        return policy
 
     def modules(self) -> dict[str, nn.Module]:
         """The learner's networks that read observations, by name: their normalisers are

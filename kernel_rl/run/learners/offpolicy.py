@@ -1,29 +1,27 @@
-"""The off-policy functional actor-critics: a kernel actor learning from a replay store.
+"""The off-policy functional learners: a kernel f learning from a replay store.
 
 Every collected transition goes into a ``ReplayStore`` (``kernel_rl.run.replay``: TorchRL's
 ``ReplayBuffer`` in memory, or in memmap files under the run directory with ``algorithm.memmap``,
-verified on resume); from
-``learning_starts`` on, each env step buys ``utd`` gradient steps on ``batch_size`` transitions
-drawn from it. The critic side is twin MLP Q-networks as one stacked ensemble with a target
-copy, fitted by the maths of TorchRL's own losses (``kernel_rl.objectives.sac`` for
-``algorithm=sac``, ``kernel_rl.objectives.td3`` for ``algorithm=td3``: TorchRL's ``SACLoss`` /
-``DiscreteSACLoss`` / ``TD3Loss`` with the ensemble run as one batched product per layer, not
-through ``vmap`` over TensorDicts, which cost more than the networks' arithmetic on a CPU). The
-actor is the kernel policy's
-f: the loss's actor objective L depends on f only through its values f(s_i) at the batch's
-states, so its functional gradient is sum_i dL/df(s_i) k(s_i, .), which a ``FunctionCapture``
-around the loss records (``kernel_rl.gradient``). f lives on a basis of ``basis_size``
+verified on resume); from ``learning_starts`` on, each env step buys ``utd`` gradient steps on
+``batch_size`` transitions drawn from it, each on the learner's ``TDLoss``
+(``kernel_rl.objectives.temporal_difference``): an actor-critic's, whose twin MLP critics are
+its own (``kernel_rl.run.learners.actor_critic``: ``algorithm=sac``, ``algorithm=td3``, the
+maths of TorchRL's ``SACLoss`` / ``DiscreteSACLoss`` / ``TD3Loss`` on stacked critics), or
+DQN's, whose Q-function is f itself (``algorithm=dqn``). The loss depends on the kernel
+policy's f only through its values f(s_i) at the batch's states, so its functional gradient is
+sum_i dL/df(s_i) k(s_i, .), which a ``FunctionCapture`` around the loss records
+(``kernel_rl.gradient``). f lives on a basis of ``basis_size``
 landmarks, drawn from the replay states by k-means++ seeding and redrawn every
 ``refresh_every`` env steps (f projected onto the new ones by least squares in H); each actor
 step moves f on them by the learner's ``ActorUpdate`` (``algorithm.actor_update``:
 ``kernel_rl.run.learners.actor_update``; Adam on the coefficients by default, the functional
 step, or f held at zero), the one part that reads ``algorithm.direction`` / ``step``.
 
-The critics, SAC's temperature, the Gaussian head's log-std (at ``algorithm.lr``) and any
-parametric part of the policy (at ``policy.parametric_lr``) step by one fused Adam, a named
-parameter group each. One gradient step (``gradient_step``) reads top to bottom: sample, the
-losses inside a ``FunctionCapture`` of f, one backward, Adam, f along the captured functional
-gradient, the targets' soft update. Its figures stay tensors until the iteration's end (no host
+Every other trained parameter (an actor-critic's critics, SAC's temperature, the Gaussian head's
+log-std, at ``algorithm.lr``; any parametric part of the policy at ``policy.parametric_lr``)
+steps by one fused Adam, a named parameter group each. One gradient step (``gradient_step``)
+reads top to bottom: sample, the losses inside a ``FunctionCapture`` of f, one backward, Adam,
+f along the captured functional gradient, the targets' soft update. Its figures stay tensors until the iteration's end (no host
 synchronisation per step).
 Collection is SB3's with ``train_freq``: each iteration steps every env copy ``train_freq``
 times and its episodes run on into the next (as ``algorithm=online``'s; null: ``env.max_steps``
@@ -37,9 +35,9 @@ A checkpoint holds the replay buffer, the critics, their targets, the loss's oth
 landmarks (f's centres), every optimizer, a bonus's visit counts and the episodes in progress
 (exact for a project env, restarted with a warning for a gymnasium one:
 ``kernel_rl.run.episodes``), so a resumed run ends bit-identical to an uninterrupted one where
-its envs can be saved. ``OffPolicyLearner`` is
-the shared part; a subclass builds its loss (``make_loss``), names its figures and says which
-steps move the actor (``moves_actor``).
+its envs can be saved. ``OffPolicyLearner`` is the shared part; a subclass builds its loss
+(``make_loss``), names its figures and says which steps move the actor and the targets
+(``moves_actor``, ``moves_targets``).
 """
 
 from __future__ import annotations
@@ -61,7 +59,7 @@ from torchrl.modules import ProbabilisticActor
 
 from kernel_rl.envs import EnvShape
 from kernel_rl.gradient import FunctionCapture
-from kernel_rl.objectives.actor_critic import ActorCriticLoss, QEnsemble
+from kernel_rl.objectives.temporal_difference import TDLoss
 from kernel_rl.optim.bases import kmeans_plus_plus
 from kernel_rl.policy import policy_of
 from kernel_rl.rkhs.compression import project
@@ -99,14 +97,21 @@ OLD_FORMATS = {
 }
 
 
-def actor_groups(actor: ProbabilisticActor, lr: float, parametric_lr: float) -> list[dict]:
+def actor_groups(actor: ProbabilisticActor, lr: float | None, parametric_lr: float) -> list[dict]:
     """The actor's trained parameters besides f as Adam's named groups: ``parametric`` (the
     linear or MLP part beside f) at ``parametric_lr`` (``policy.parametric_lr``), ``actor`` the
-    rest (the Gaussian head's log-std) at ``lr`` (``algorithm.lr``); empty groups left out."""
+    rest (the Gaussian head's log-std) at ``lr`` (``algorithm.lr``); empty groups left out. With
+    ``lr`` None the actor may have no such rest (a learner whose actor has no log-std to train
+    says so), else ValueError."""
     part = policy_of(actor).parametric
     own = [] if part is None else [p for p in part.parameters() if p.requires_grad]
     rest = [p for p in actor.parameters() if p.requires_grad and all(p is not q for q in own)]
-    groups = [
+    if rest and lr is None:
+        raise ValueError(
+            f"the actor has {len(rest)} trained parameter tensors besides f and its parametric "
+            "part (a Gaussian head's log-std) that this learner has no learning rate for"
+        )
+    groups: list[dict[str, Any]] = [
         {"params": rest, "lr": lr, "name": "actor"},
         {"params": own, "lr": parametric_lr, "name": "parametric"},
     ]
@@ -140,9 +145,6 @@ class OffPolicyConfig(LearnerConfig):
     batch_size: int = knob(256, "transitions per gradient step", (0, 1e6, False, True))
     utd: float = knob(1.0, "gradient steps per env step", (0, 1000, False, True))
     tau: float = knob(0.005, "the target networks' soft-update rate", (0, 1, False, True))
-    lr: float = knob(3e-4, "the critics', temperature's and log-std's Adam rate",
-                     (0, 1, False, True))  # fmt: skip
-    hidden: list[int] = knob([256, 256], "the twin Q-networks' hidden widths")
     actor_update: str = knob("adam", "adam | functional | none: how f moves (ACTOR_UPDATES)")
     actor_lr: float = knob(3e-3, "Adam's rate on f's coefficients", (0, 1e3, False, True))
     refresh_every: int = knob(5000, "env steps between landmark draws", (0, 1e9, False, True))
@@ -153,17 +155,16 @@ class OffPolicyConfig(LearnerConfig):
         "env steps per copy per collection, episodes running on (null: env.max_steps, reset each)",
         (1, 1e9, True, True),
     )
-    compile: bool = knob(False, "the critic ensembles through torch.compile")
 
 
 class OffPolicyLearner(Learner):
-    """A kernel actor on a landmark basis trained from a replay buffer by an actor-critic loss
-    (see the module docstring). A subclass sets ``name`` and ``Config``, builds its loss
-    (``make_loss``), may add Adam groups (``extra_groups``), names the step's ``figures`` and
-    says which gradient steps move the actor (``moves_actor``)."""
+    """A kernel actor on a landmark basis trained from a replay buffer by a ``TDLoss`` (see the
+    module docstring). A subclass sets ``name`` and ``Config``, builds its loss (``make_loss``),
+    may add Adam groups (``adam_groups``), names the step's ``figures`` and says which gradient
+    steps move the actor and the targets (``moves_actor``, ``moves_targets``)."""
 
     Config = OffPolicyConfig
-    #: its critics are its own (algorithm.hidden); no compression: f stays on landmarks; an
+    #: no critic or compression group (a critic is the loss's own; f stays on landmarks); an
     #: exploration bonus is added to the rewards the replay stores
     uses = ("exploration",)
     normalize = "auto"  # lengthscales in units of the visited spread where no box is declared
@@ -178,19 +179,12 @@ class OffPolicyLearner(Learner):
         self.function = policy_of(actor).function
         spec = env.action_spec[(0,) * env.batch_dims] if env.batch_dims else env.action_spec
         d = int(env.observation_spec["observation"].shape[-1])
-        self.loss: ActorCriticLoss = self.make_loss(actor, spec, d)
-        if a.compile:
-            self.loss.compile_critics(dynamic=False)
-        #: one Adam for every parameter but f's coefficients: the critics, the loss's own
-        #: (``extra_groups``), the actor's log-std and parametric part, a named group each
-        self.adam = torch.optim.Adam(
-            [
-                {"params": list(self.loss.qvalue.parameters()), "lr": a.lr, "name": "critic"},
-                *self.extra_groups(),
-                *actor_groups(actor, a.lr, cfg.policy.parametric_lr),
-            ],
-            fused=True,
-        )
+        self.loss: TDLoss = self.make_loss(actor, spec, d)
+        #: one Adam for every parameter but f's coefficients (``adam_groups``: a critic's, the
+        #: loss's own, the actor's log-std and parametric part, a named group each); None where
+        #: there are none (a kernel Q-function alone)
+        groups = self.adam_groups()
+        self.adam = torch.optim.Adam(groups, fused=True) if groups else None
         #: the learner's draws (the landmarks), seeded from the run's seed
         self.generator = torch.Generator().manual_seed(cfg.seed)
         #: how f moves along the captured functional gradient (``algorithm.actor_update``)
@@ -205,13 +199,15 @@ class OffPolicyLearner(Learner):
         self.running: Tensor | None = None
         self.bonus = make_bonus(cfg, env)  # added to the rewards as they are stored
 
-    def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> ActorCriticLoss:
+    def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> TDLoss:
         """The loss of ``actor`` (action spec ``spec``, d-dimensional observations)."""
         raise NotImplementedError
 
-    def extra_groups(self) -> list[dict[str, Any]]:
-        """The loss's Adam groups besides the critics' (SAC: the temperature's), named."""
-        return []
+    def adam_groups(self) -> list[dict[str, Any]]:
+        """The named parameter groups of the learner's Adam: here the actor's parametric part
+        at ``policy.parametric_lr`` (an actor-critic adds its critics', its loss's and the
+        log-std's)."""
+        return actor_groups(self.actor, None, self.cfg.policy.parametric_lr)
 
     @classmethod
     def steps_per_batch(cls, cfg: DictConfig) -> int:
@@ -248,14 +244,12 @@ class OffPolicyLearner(Learner):
         """Nothing from a batch: the first landmark draw fits from the replay (``refresh``)."""
 
     def moves_actor(self) -> bool:
-        """Whether the next gradient step moves the actor (and the targets): every one here."""
+        """Whether the next gradient step moves the actor: every one here."""
         return True
 
-    def qvalue(self, inputs: int, outputs: int) -> QEnsemble:
-        """Twin Q-networks of ``algorithm.hidden`` ReLU layers on the run's device, from
-        ``inputs`` features (d, plus the action dimension for Q(s, a)) to ``outputs``."""
-        a = self.cfg.algorithm
-        return QEnsemble(2, inputs, outputs, list(a.hidden), device=self.cfg.device)
+    def moves_targets(self) -> bool:
+        """Whether the next gradient step moves the targets: with the actor, here."""
+        return self.moves_actor()
 
     @classmethod
     def check(cls, cfg: DictConfig, shape: EnvShape) -> None:
@@ -322,7 +316,7 @@ class OffPolicyLearner(Learner):
             "format": STATE_FORMAT,
             "generator": self.generator.get_state(),
             "loss": self._loss_state(),
-            "adam": self.adam.state_dict(),
+            "adam": None if self.adam is None else self.adam.state_dict(),
             "actor_update": self.actor_update.state_dict(),
             "buffer": self.buffer.state_dict(),
             "counters": {
@@ -351,7 +345,8 @@ class OffPolicyLearner(Learner):
             )
         self.generator.set_state(state["generator"])
         self.loss.load_state_dict(state["loss"], strict=False)  # the actor's is the policy's
-        load_optimizer(self.adam, state["adam"])
+        if self.adam is not None:
+            load_optimizer(self.adam, state["adam"])
         self.buffer.load_state_dict(state["buffer"], self.checkpoint_dir)
         counters = state["counters"]
         self.env_steps, self.updates = int(counters["env_steps"]), int(counters["updates"])
@@ -465,9 +460,10 @@ class OffPolicyLearner(Learner):
         """``NonFiniteState`` naming the parameter group whose optimizer state is not finite (a
         temperature driven by a huge target entropy, a diverged critic): the run stops with its
         last checkpoint kept, which a resume could not load with it."""
-        groups: list[tuple[str, list, torch.optim.Optimizer]] = [
-            (g["name"], g["params"], self.adam) for g in self.adam.param_groups
-        ]
+        adam = self.adam
+        groups: list[tuple[str, list, torch.optim.Optimizer]] = (
+            [] if adam is None else [(g["name"], g["params"], adam) for g in adam.param_groups]
+        )
         for name, params, opt in [*groups, *self.actor_update.optimizers()]:
             for p in params:
                 if (found := nonfinite(dict(opt.state.get(p, {})))) is not None:
@@ -489,15 +485,18 @@ class OffPolicyLearner(Learner):
             out = self.loss(sample, actor=moves)
         with record_function("step/backward"):
             total = sum(out[k] for k in self.loss.objectives if k in out.keys())
-            self.adam.zero_grad(set_to_none=True)
+            if self.adam is not None:
+                self.adam.zero_grad(set_to_none=True)
             total.backward()
-        with record_function("step/adam"):
-            self.adam.step()
+        if self.adam is not None:
+            with record_function("step/adam"):
+                self.adam.step()
         figures: dict[str, Any] = {k: out[k].detach() for k in self.figures if k in out.keys()}
         if moves:
             with record_function("step/actor"):
                 self.last_gradient = gradient = capture.gradient()
                 figures.update(self.actor_update.step(gradient))
+        if self.moves_targets():
             with record_function("step/targets"):
                 self.loss.update_targets(self.cfg.algorithm.tau)
         return figures

@@ -1,7 +1,7 @@
 """``algorithm=sac``: SAC with a kernel actor, an off-policy functional actor-critic.
 
 The replay buffer, the landmarks and the gradient step are ``OffPolicyLearner``'s
-(``kernel_rl.run.learners.offpolicy``). The loss is ``KernelSACLoss``
+(``kernel_rl.run.learners.offpolicy``), the critics ``ActorCriticLearner``'s. The loss is ``KernelSACLoss``
 (``kernel_rl.objectives.sac``: the maths of TorchRL's ``SACLoss``, twin Q-networks stacked with
 target copies, the automatic entropy temperature; for discrete actions ``DiscreteSACLoss``'s:
 Q(s, .) of every action, the policy's softmax or sigmoid logits as f, the expectations over
@@ -27,7 +27,7 @@ from kernel_rl.envs import EnvShape
 from kernel_rl.objectives.sac import KernelSACLoss
 from kernel_rl.policy import ActionSpace
 from kernel_rl.run.knobs import knob
-from kernel_rl.run.learners.offpolicy import OffPolicyConfig, OffPolicyLearner
+from kernel_rl.run.learners.actor_critic import ActorCriticConfig, ActorCriticLearner
 
 __all__ = ["MAX_TARGET_ENTROPY", "SACConfig", "SACLearner"]
 
@@ -37,8 +37,8 @@ MAX_TARGET_ENTROPY = 1e4
 
 
 @dataclass
-class SACConfig(OffPolicyConfig):
-    """``algorithm=sac`` (defaults as rl-zoo3's SAC where it has one): ``OffPolicyConfig``'s
+class SACConfig(ActorCriticConfig):
+    """``algorithm=sac`` (defaults as rl-zoo3's SAC where it has one): ``ActorCriticConfig``'s
     keys and the temperature's (each key's doc and range on its field)."""
 
     name: str = "sac"
@@ -46,7 +46,7 @@ class SACConfig(OffPolicyConfig):
     target_entropy: Any = knob("auto", "a number of nats, or auto (minus the action dimension)")
 
 
-class SACLearner(OffPolicyLearner):
+class SACLearner(ActorCriticLearner):
     """SAC with a kernel actor on a landmark basis (see the module docstring)."""
 
     name = "sac"

@@ -1,7 +1,7 @@
 """``algorithm=td3``: TD3 with a kernel actor, a deterministic off-policy functional actor-critic.
 
 The replay buffer, the landmarks and the gradient step are ``OffPolicyLearner``'s
-(``kernel_rl.run.learners.offpolicy``). The loss is ``KernelTD3Loss``
+(``kernel_rl.run.learners.offpolicy``), the critics ``ActorCriticLearner``'s. The loss is ``KernelTD3Loss``
 (``kernel_rl.objectives.td3``: the maths of TorchRL's ``TD3Loss`` on stacked twin Q-networks):
 the critics fitted to r + gamma min_j Q'_j(s', clip(mu'(s') + clip(eps, +-noise_clip), box)),
 eps ~ N(0, policy_noise^2) (the target actor mu' and the target critics Q'_j follow softly),
@@ -31,14 +31,14 @@ from kernel_rl.envs import EnvShape
 from kernel_rl.objectives.td3 import KernelTD3Loss
 from kernel_rl.policy import policy_of
 from kernel_rl.run.knobs import knob
-from kernel_rl.run.learners.offpolicy import OffPolicyConfig, OffPolicyLearner
+from kernel_rl.run.learners.actor_critic import ActorCriticConfig, ActorCriticLearner
 
 __all__ = ["TD3Config", "TD3Learner"]
 
 
 @dataclass
-class TD3Config(OffPolicyConfig):
-    """``algorithm=td3`` (defaults as Stable-Baselines3's TD3): ``OffPolicyConfig``'s keys and
+class TD3Config(ActorCriticConfig):
+    """``algorithm=td3`` (defaults as Stable-Baselines3's TD3): ``ActorCriticConfig``'s keys and
     the target policy smoothing's, the delay's and the exploration's (each key's doc and range
     on its field; the noises in the action's units, as TorchRL's ``TD3Loss`` adds them)."""
 
@@ -53,7 +53,7 @@ class TD3Config(OffPolicyConfig):
                                     (0, 1e3, False, True))  # fmt: skip
 
 
-class TD3Learner(OffPolicyLearner):
+class TD3Learner(ActorCriticLearner):
     """TD3 with a kernel actor on a landmark basis (see the module docstring)."""
 
     name = "td3"
