@@ -193,8 +193,10 @@ OFF_POLICY = {
     "kernel_rl_td3": ["algorithm=td3", "env.batch_size=1"],
     "kernel_rl_dqn": ["algorithm=dqn", "env.batch_size=1"],
 }
-#: kernel_rl_dqn's settings beyond rl-zoo3's DQN schedule for the task (``dqn_schedule``)
-DQN_CHOICES = ["policy=kernel_linear"]
+#: kernel_rl_dqn's settings beyond rl-zoo3's DQN schedule for the task (``dqn_schedule``): f
+#: plus a linear part, both at rl-zoo3's Acrobot-v1 learning rate (a first training-seed run,
+#: seed 0 at 50k: -104.7 at 20k, -99.8 at 25k; the ablation: reports/dqn_ablation)
+DQN_CHOICES = ["policy=kernel_linear", "algorithm.actor_lr=6.3e-4", "policy.parametric_lr=6.3e-4"]
 LEARNERS = (
     "kernel_rl", "kernel_rl_tuned", "kernel_rl_sac", "kernel_rl_td3", "kernel_rl_dqn", "ppo",
     "sac", "dqn", "crossq",
