@@ -129,6 +129,14 @@ def test_the_dqn_loss_is_the_huber_loss_to_the_target_copy_s_max_and_its_capture
     from_capture = -(f.kernel.gram(gradient.centres.to(dtype), f.active_centres).T
                      @ gradient.coefficients.to(dtype))  # fmt: skip
     torch.testing.assert_close(from_capture, coefficients.grad, atol=1e-5, rtol=1e-5)
+    double = KernelDQNLoss(actor, gamma=0.9, double=True)
+    target = policy_of(double.target_actor).function
+    with torch.no_grad():
+        target.coefficients.mul_(0.5)
+        chosen = f(z2).argmax(-1, keepdim=True)
+        y2 = y - 0.9 * alive * (target_f(z2).max(-1).values - target(z2).gather(-1, chosen)[:, 0])
+        expected = torch.nn.functional.smooth_l1_loss(q, y2)
+    torch.testing.assert_close(double(sample)["loss"].to(dtype), expected, atol=1e-5, rtol=1e-5)
     loss.update_targets(1.0)
     torch.testing.assert_close(target_f.active_coefficients, f.active_coefficients)
 

@@ -29,6 +29,7 @@ exploration_fraction: 0.1     # eps falls linearly over this share of the run's 
 exploration_initial_eps: 1.0  # ... from this ...
 exploration_final_eps: 0.05   # ... to this
 loss_function: smooth_l1      # smooth_l1 (Huber, SB3's) | l2 (TorchRL's DQNLoss default)
+double: false                 # true: Double DQN's target, the online Q choosing the action at s'
 actor_update: adam     # adam (on f's coefficients) | functional (algorithm.direction and .step) | none (f held at 0)
 actor_lr: 3.0e-3
 refresh_every: 5000    # env steps between landmark draws (f projected onto the new ones)

@@ -8,6 +8,9 @@ target copy Q' of the whole actor (its RKHS function included) following it by
     y     = r + gamma (1 - terminated) max_a Q'(s', a)
     loss  = mean_i rho(Q(s_i, a_i) - y_i),   rho the Huber loss (smooth_l1, threshold 1) or x^2 (l2)
 
+or with ``double`` (Double DQN, van Hasselt et al. 2016; TorchRL's ``double_dqn``) the target's
+action chosen by the online Q: y = r + gamma (1 - terminated) Q'(s', argmax_a Q(s', a)).
+
 The loss depends on f only through f(s_i) at the batch's states, which a ``FunctionCapture``
 records: its functional gradient is sum_i dloss/dQ(s_i, a_i) e_(a_i) k(s_i, .). The target's
 functions follow in H (``kernel_rl.objectives.targets.soft_update_``: with tau = 1, as SB3's
@@ -41,6 +44,7 @@ class KernelDQNLoss(TDLoss):
         actor: the kernel actor with the softmax head: its logits [B, n] are Q(s, .).
         gamma: the discount.
         loss_function: ``smooth_l1`` (Huber) or ``l2``.
+        double: Double DQN's target.
     """
 
     objectives = ("loss",)
@@ -51,6 +55,7 @@ class KernelDQNLoss(TDLoss):
         *,
         gamma: float,
         loss_function: Literal["smooth_l1", "l2"] = "smooth_l1",
+        double: bool = False,
     ):
         super().__init__(actor, gamma)
         if loss_function not in LOSS_FUNCTIONS:
@@ -62,7 +67,7 @@ class KernelDQNLoss(TDLoss):
                 f"a kernel Q-function is the softmax head's logits, one per action; got the "
                 f"{policy_of(actor).head} head"
             )
-        self.loss_function = loss_function
+        self.loss_function, self.double = loss_function, bool(double)
         self.target_actor = copy.deepcopy(actor)
         self.target_actor.requires_grad_(False)
 
@@ -73,9 +78,15 @@ class KernelDQNLoss(TDLoss):
     def forward(self, sample: TensorDictBase, actor: bool = True) -> TensorDictBase:
         """``loss`` and ``q_value`` (the mean Q(s_i, a_i)) of a replay sample [B] (``actor``:
         every step moves the Q-function, which is the actor)."""
-        with torch.no_grad():
-            next_q = self.values(self.target_actor, sample["next", "observation"])
-            y = self.td_target(sample, next_q.max(-1).values)
+        s2 = sample["next", "observation"]
+        with torch.no_grad():  # (nothing recorded by a capture: no graph)
+            next_q = self.values(self.target_actor, s2)
+            if self.double:
+                chosen = self.values(self.actor, s2).argmax(-1, keepdim=True)
+                next_value = next_q.gather(-1, chosen).squeeze(-1)
+            else:
+                next_value = next_q.max(-1).values
+            y = self.td_target(sample, next_value)
         q = self.values(self.actor, sample["observation"])
         taken = sample["action"].reshape(q.shape[0], -1)
         index = taken.argmax(-1) if taken.shape[-1] == q.shape[-1] else taken[:, 0].long()

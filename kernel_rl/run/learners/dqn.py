@@ -62,6 +62,7 @@ class DQNConfig(OffPolicyConfig):
     exploration_final_eps: float = knob(0.05, "eps from the end of the fall on",
                                         (0, 1, True, True))  # fmt: skip
     loss_function: str = knob("smooth_l1", "smooth_l1 (Huber, SB3's) | l2 (TorchRL's default)")
+    double: bool = knob(False, "Double DQN's target: the online Q picks the action at s'")
 
 
 def epsilon(step: int, total: int, initial: float, final: float, fraction: float) -> float:
@@ -87,7 +88,7 @@ class DQNLearner(OffPolicyLearner):
 
     def make_loss(self, actor: ProbabilisticActor, spec: TensorSpec, d: int) -> KernelDQNLoss:
         a = self.cfg.algorithm
-        return KernelDQNLoss(actor, gamma=a.gamma, loss_function=a.loss_function)
+        return KernelDQNLoss(actor, gamma=a.gamma, loss_function=a.loss_function, double=a.double)
 
     def behaviour(self, policy: TensorDictModuleBase) -> TensorDictModuleBase:
         """The actor followed by its epsilon-greedy exploration."""
