@@ -389,6 +389,31 @@ def test_the_off_policy_learners_run_where_their_actions_allow():
         suite.learners_for("Pendulum-v1", known["Pendulum-v1"])
     )
     assert set(suite.ON_REQUEST) <= set(suite.LEARNERS) and "kernel_rl_sac" not in suite.ON_REQUEST
+    for name, task in known.items():  # the kernel Q-learner where actions are discrete
+        assert ("kernel_rl_dqn" in suite.learners_for(name, task)) == (not task.continuous)
+
+
+def test_kernel_rl_dqn_runs_rl_zoo3_s_dqn_schedule_with_its_own_choices_on_top():
+    """The buffer, batch, start, exploration and cadence of rl-zoo3's DQN entry (Acrobot-v1:
+    train_freq 4, gradient_steps -1, a target copy every 250 env steps; the paper's Mountain Car
+    borrows MountainCar-v0's), SB3's env-step target interval as gradient steps; an ablation's
+    overrides replace the choices, not the schedule; every row validates."""
+    pytest.importorskip("rl_zoo3")
+    acrobot = suite.kernel_overrides("kernel_rl_dqn", "Acrobot-v1")
+    assert acrobot[: len(suite.OFF_POLICY["kernel_rl_dqn"])] == suite.OFF_POLICY["kernel_rl_dqn"]
+    assert {"algorithm.train_freq=4", "algorithm.utd=1.0", "algorithm.batch_size=128",
+            "algorithm.target_update_interval=250", "algorithm.exploration_final_eps=0.1",
+            "algorithm.buffer_size=50000"} <= set(acrobot)  # fmt: skip
+    assert acrobot[-len(suite.DQN_CHOICES) :] == suite.DQN_CHOICES
+    cartpole = suite.kernel_overrides("kernel_rl_dqn", "CartPole-v1")  # 128 steps per 256
+    assert {"algorithm.utd=0.5", "algorithm.target_update_interval=128"} <= set(cartpole)
+    ablation = suite.kernel_overrides("kernel_rl_dqn", "Acrobot-v1", ["policy=kernel"])
+    assert ablation == [*acrobot[: -len(suite.DQN_CHOICES)], "policy=kernel"]
+    for name, task in suite.tasks().items():
+        if not task.continuous:
+            overrides = suite.kernel_overrides("kernel_rl_dqn", name)
+            cfg = validate(compose_config([f"env={task.env_group}", *overrides]))
+            assert cfg.algorithm.name == "dqn" and cfg.policy.head == "softmax"
 
 
 def test_the_peers_run_where_their_actions_allow_with_a_zoo_entry_each():
