@@ -1,5 +1,6 @@
 """The off-policy losses on stacked critics (``kernel_rl.objectives.actor_critic``, ``.sac``,
-``.td3``) compute what TorchRL's own ``SACLoss``, ``DiscreteSACLoss`` and ``TD3Loss`` compute.
+``.td3``, ``.dqn``) compute what TorchRL's own ``SACLoss``, ``DiscreteSACLoss``, ``TD3Loss`` and
+``DQNLoss`` compute.
 
 Each pair gets one kernel actor (float64), critics with the same weights (the stacked ensemble's
 copied into TorchRL's vmapped parameters) and the same seed before each evaluation: the losses,
@@ -228,3 +229,42 @@ def test_td3_s_action_bounds_take_the_critics_dtype():
                          low=spec.space.low, high=spec.space.high, policy_noise=0.2,
                          noise_clip=0.5)  # fmt: skip
     assert loss.low.dtype == loss.high.dtype == torch.float32
+
+
+def test_kernel_dqn_loss_is_torchrl_s_dqn_loss():
+    """KernelDQNLoss against TorchRL's DQNLoss on the same kernel Q(s, .) (the softmax head's
+    logits as the action values, QValueModule's greedy action; the target copy made at
+    construction in both): the Huber loss and the gradient it gives f's coefficients agree."""
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+    from torchrl.modules import QValueModule
+    from torchrl.objectives import DQNLoss
+
+    from kernel_rl.objectives.dqn import KernelDQNLoss
+
+    spec = Categorical(3)
+    actor = make_kernel_actor(spec, D, RBFKernel(0.6), capacity=64, dtype=F64, head="softmax")
+    gen = torch.Generator().manual_seed(1)
+    f = policy_of(actor).function
+    f.assign_(torch.rand(12, D, generator=gen, dtype=F64) * 2 - 1,
+              0.5 * torch.randn(12, 3, generator=gen, dtype=F64))  # fmt: skip
+    values = TensorDictSequential(
+        policy_of(actor),
+        TensorDictModule(lambda q: q, in_keys=["logits"], out_keys=["action_value"]),
+        QValueModule(action_space="categorical", spec=spec),
+    )
+    theirs = DQNLoss(values, loss_function="smooth_l1", delay_value=True, action_space=spec)
+    theirs.make_value_estimator(gamma=0.9)
+    mine = KernelDQNLoss(actor, gamma=0.9)
+    td = transitions(torch.randint(0, 3, (N,)))
+
+    def loss_and_gradient(loss):
+        with FunctionCapture(f) as capture:
+            out = loss(td.clone())["loss"]
+            out.backward()
+        g = capture.gradient()
+        phi = f.kernel.gram(g.centres.to(F64), f.active_centres)
+        return out.detach(), phi.T @ g.coefficients.to(F64)
+
+    (lm, gm), (lt, gt) = loss_and_gradient(mine), loss_and_gradient(theirs)
+    torch.testing.assert_close(lm, lt, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(gm, gt, rtol=1e-10, atol=1e-12)
