@@ -21,6 +21,9 @@ Learners:
   steps like SAC (a gradient step per env step), kernel_rl_sac with ``SAC_TUNED``'s settings
   where a task has them (chosen on training seeds), or ``--overrides`` alone on top for an
   ablation on training seeds (``--seeds 0,1,2 --out <its own>``);
+- ``kernel_rl_dqn``: the kernel Q-learner for discrete actions (``algorithm=dqn``, one env copy)
+  on rl-zoo3's DQN schedule for the task (``dqn_schedule``) with ``DQN_CHOICES`` on top (an
+  ablation's ``--overrides`` replace the choices, not the schedule), to at most 50k env steps;
 - ``ppo``, and ``sac`` for continuous actions (to at most 50k env steps: ``MAX_BUDGET``):
   Stable-Baselines3 with rl-zoo3's hyperparameters for the task, read from the installed rl-zoo3 (``zoo_hyperparams``; where it has no entry, a
   borrowed one, named in the report). Observation normalisation (``normalize``) is applied to
