@@ -196,10 +196,17 @@ OFF_POLICY = {
     "kernel_rl_td3": ["algorithm=td3", "env.batch_size=1"],
     "kernel_rl_dqn": ["algorithm=dqn", "env.batch_size=1"],
 }
-#: kernel_rl_dqn's settings beyond rl-zoo3's DQN schedule for the task (``dqn_schedule``): f
-#: plus a linear part, both at rl-zoo3's Acrobot-v1 learning rate (a first training-seed run,
-#: seed 0 at 50k: -104.7 at 20k, -99.8 at 25k; the ablation: reports/dqn_ablation)
-DQN_CHOICES = ["policy=kernel_linear", "algorithm.actor_lr=6.3e-4", "policy.parametric_lr=6.3e-4"]
+#: kernel_rl_dqn's settings beyond rl-zoo3's DQN schedule for the task (``dqn_schedule``),
+#: chosen on Acrobot-v1's training seeds at 50k (reports/dqn_ablation, docs/measurements.md): f
+#: plus a linear part, both at rl-zoo3's Acrobot-v1 learning rate, and ARD lengthscales from the
+#: replay's spread at the first landmark draw (``kernel.lengthscale=auto``: the box-normalised
+#: velocities are narrow, which ``fill`` barely resolves; seeds 0 / 1 at 20k -109.5 / -96.0
+#: against -500.0 / -86.3 with ``fill``, both at about -100 from 10k on where ``fill`` swings
+#: between -85 and -500)
+DQN_CHOICES = [
+    "policy=kernel_linear", "algorithm.actor_lr=6.3e-4", "policy.parametric_lr=6.3e-4",
+    "kernel.lengthscale=auto",
+]  # fmt: skip
 LEARNERS = (
     "kernel_rl", "kernel_rl_tuned", "kernel_rl_sac", "kernel_rl_td3", "kernel_rl_dqn", "ppo",
     "sac", "dqn", "crossq",
