@@ -223,3 +223,25 @@ def test_dqn_with_a_linear_part_trains_it_at_parametric_lr(tmp_path, train_cfg):
 def test_what_dqn_cannot_honour_is_refused_naming_the_key(overrides, key):
     with pytest.raises(ValueError, match=re.escape(key)):
         validate(compose_config([*SMALL, *overrides]))
+
+
+def test_train_py_runs_dqn_on_a_gymnasium_task_and_a_sweep_over_double(tmp_path):
+    """End to end through the command line: ``python train.py -m env=cartpole algorithm=dqn
+    algorithm.double=false,true`` (two jobs) writes each job's summary with its evaluation."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, str(root / "train.py"), "-m", f"hydra.sweep.dir={tmp_path}",
+           "debug=tiny", "env=cartpole", "algorithm=dqn", "algorithm.train_freq=20",
+           "algorithm.learning_starts=32", "algorithm.basis_size=16", "algorithm.iterations=2",
+           "env.batch_size=2", "threads=1", "algorithm.double=false,true"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-2000:]
+    summaries = sorted(tmp_path.glob("*/summary.json"))
+    assert len(summaries) == 2
+    for path in summaries:
+        summary = json.loads(path.read_text())
+        assert summary["env_steps"] == 2 * 2 * 20 and summary["eval"]["episodes"] >= 1
