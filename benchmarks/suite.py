@@ -60,6 +60,7 @@ import platform
 import shutil
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -557,15 +558,34 @@ def run_config(record: dict) -> str:
     return record["config"] + (" (batch-1 copies: `start: mixed` always explored)" if old else "")
 
 
-def run_job(job: dict, scratch: Path | None = None, commit: str = "unknown") -> dict:
+def exit_with_parent(parent: int, every: float = 2.0) -> threading.Thread:
+    """Start a daemon thread that ends this process once its parent ``parent`` is gone (this
+    process re-parented): a stopped suite's workers would otherwise run on, orphaned, into the
+    scratch folders that the suite, started again, resumes from."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(every)
+        os._exit(3)
+
+    thread = threading.Thread(target=watch, name="exit-with-parent", daemon=True)
+    thread.start()
+    return thread
+
+
+def run_job(
+    job: dict, scratch: Path | None = None, commit: str = "unknown", parent: int | None = None
+) -> dict:
     """One run (a process of its own, one torch thread): ``job`` names task, learner, seed and
     budget; returns the run's record (curve, wall seconds, config). A kernel_rl run resumes
     from ``scratch`` (``train_kernel_rl``) if a run of the same job at ``commit`` stopped
-    there."""
+    there. With ``parent`` (the suite's pid) the process ends when the suite does."""
     import logging
 
     import torch
 
+    if parent is not None:
+        exit_with_parent(parent)
     torch.set_num_threads(1)
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines drown the log
     task = tasks()[job["task"]]
@@ -953,7 +973,9 @@ def main(argv: list[str] | None = None) -> None:
             os.environ[var] = "1"
         with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn"),
                                  max_tasks_per_child=1) as pool:  # fmt: skip
-            futures = {pool.submit(run_job, j, partial(out, j), commit): j for j in todo}
+            futures = {
+                pool.submit(run_job, j, partial(out, j), commit, os.getpid()): j for j in todo
+            }
             for done in as_completed(futures):
                 job = futures[done]
                 try:

@@ -564,3 +564,39 @@ def test_a_stopped_kernel_run_resumes_from_its_scratch_folder_to_the_same_curve(
     calls.update(n=0)
     again = suite.train_kernel_rl(task, 0, 200, tiny, tmp_path / "cut", "another")
     assert again["curve"] == whole["curve"] and calls["n"] == 11  # afresh: the start and 10
+
+
+def test_a_suite_worker_ends_when_the_suite_is_stopped():
+    """A worker whose suite process is gone (re-parented) exits instead of running on orphaned
+    into the scratch folder a restarted suite resumes: a parent starts a child watching it and
+    exits at once; the child, which would sleep for a minute, is gone within seconds."""
+    import os
+    import time
+
+    child = (
+        "import time; from benchmarks.suite import exit_with_parent; "
+        "exit_with_parent(PARENT, every=0.05); time.sleep(60)"
+    )
+    parent = (
+        "import os, subprocess, sys; "
+        f"code = {child!r}.replace('PARENT', str(os.getpid())); "
+        "p = subprocess.Popen([sys.executable, '-c', code], stdout=subprocess.DEVNULL, "
+        "stderr=subprocess.DEVNULL); print(p.pid, flush=True)"
+    )
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", parent], capture_output=True, text=True,
+                         cwd=root, timeout=60, check=True)  # fmt: skip
+    pid = int(out.stdout.split()[0])
+
+    def alive() -> bool:  # a zombie (exited, not yet reaped by its new parent) is gone
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except (FileNotFoundError, ProcessLookupError):
+            return False
+
+    deadline = time.monotonic() + 30
+    while alive() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    if alive():
+        os.kill(pid, 9)
+        raise AssertionError(f"the orphaned worker {pid} ran on after its parent ended")
