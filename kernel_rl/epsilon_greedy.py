@@ -9,7 +9,8 @@ sampled action with
 and its log-probability log((1 - eps) [a = argmax] + eps / n); under deterministic interaction
 (evaluation, ``predict``) it passes the actor's mode, the greedy action, through. ``eps`` is a
 buffer the learner sets (``set_eps``) from its schedule; the draws come from torch's global
-generator, as the actor's own sampling does (a checkpoint holds its state).
+generator, as the actor's own sampling does (the run loop seeds it at every iteration, so a
+resumed run draws what the uninterrupted one did).
 """
 
 from __future__ import annotations

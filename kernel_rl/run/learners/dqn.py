@@ -18,6 +18,7 @@ the policy's mode, which evaluation and ``predict`` take.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -109,7 +110,7 @@ class DQNLearner(OffPolicyLearner):
         metrics["train/eps"] = eps
         return metrics
 
-    def load_state_dict(self, state: Any) -> None:
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
         super().load_state_dict(state)
         self.greedy.set_eps(self.eps())
 
