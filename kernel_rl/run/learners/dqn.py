@@ -13,7 +13,9 @@ default) and the parametric part by Adam at ``policy.parametric_lr``.
 The collector acts epsilon-greedily on Q (``kernel_rl.epsilon_greedy``), eps falling linearly
 from ``exploration_initial_eps`` to ``exploration_final_eps`` over the first
 ``exploration_fraction`` of the run's env steps, as SB3's schedule does; the greedy action is
-the policy's mode, which evaluation and ``predict`` take.
+the policy's mode, which evaluation and ``predict`` take. Unlike SB3's DQN, no gradient is
+clipped (SB3 clips the network's at norm 10): f's coefficients and the parametric part step by
+Adams of their own, whose steps do not grow with the gradient's scale.
 """
 
 from __future__ import annotations

@@ -21,8 +21,8 @@ Every other trained parameter (an actor-critic's critics, SAC's temperature, the
 log-std, at ``algorithm.lr``; any parametric part of the policy at ``policy.parametric_lr``)
 steps by one fused Adam, a named parameter group each. One gradient step (``gradient_step``)
 reads top to bottom: sample, the losses inside a ``FunctionCapture`` of f, one backward, Adam,
-f along the captured functional gradient, the targets' soft update. Its figures stay tensors until the iteration's end (no host
-synchronisation per step).
+f along the captured functional gradient, the targets' soft update. Its figures stay tensors
+until the iteration's end (no host synchronisation per step).
 Collection is SB3's with ``train_freq``: each iteration steps every env copy ``train_freq``
 times and its episodes run on into the next (as ``algorithm=online``'s; null: ``env.max_steps``
 steps with every copy reset at each iteration, as before). What the config leaves to data (the

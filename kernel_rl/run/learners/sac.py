@@ -1,11 +1,11 @@
 """``algorithm=sac``: SAC with a kernel actor, an off-policy functional actor-critic.
 
 The replay buffer, the landmarks and the gradient step are ``OffPolicyLearner``'s
-(``kernel_rl.run.learners.offpolicy``), the critics ``ActorCriticLearner``'s. The loss is ``KernelSACLoss``
-(``kernel_rl.objectives.sac``: the maths of TorchRL's ``SACLoss``, twin Q-networks stacked with
-target copies, the automatic entropy temperature; for discrete actions ``DiscreteSACLoss``'s:
-Q(s, .) of every action, the policy's softmax or sigmoid logits as f, the expectations over
-actions exact). At the replay states s_i, SAC's actor objective
+(``kernel_rl.run.learners.offpolicy``), the critics ``ActorCriticLearner``'s. The loss is
+``KernelSACLoss`` (``kernel_rl.objectives.sac``: the maths of TorchRL's ``SACLoss``, twin
+Q-networks stacked with target copies, the automatic entropy temperature; for discrete actions
+``DiscreteSACLoss``'s: Q(s, .) of every action, the policy's softmax or sigmoid logits as f, the
+expectations over actions exact). At the replay states s_i, SAC's actor objective
 
     L(f) = mean_i [alpha log pi(a_i | s_i) - min_j Q_j(s_i, a_i)],   a_i = tanh-squashed f(s_i) + noise
 

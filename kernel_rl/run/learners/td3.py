@@ -1,9 +1,9 @@
 """``algorithm=td3``: TD3 with a kernel actor, a deterministic off-policy functional actor-critic.
 
 The replay buffer, the landmarks and the gradient step are ``OffPolicyLearner``'s
-(``kernel_rl.run.learners.offpolicy``), the critics ``ActorCriticLearner``'s. The loss is ``KernelTD3Loss``
-(``kernel_rl.objectives.td3``: the maths of TorchRL's ``TD3Loss`` on stacked twin Q-networks):
-the critics fitted to r + gamma min_j Q'_j(s', clip(mu'(s') + clip(eps, +-noise_clip), box)),
+(``kernel_rl.run.learners.offpolicy``), the critics ``ActorCriticLearner``'s. The loss is
+``KernelTD3Loss`` (``kernel_rl.objectives.td3``: the maths of TorchRL's ``TD3Loss`` on stacked
+twin Q-networks): the critics fitted to r + gamma min_j Q'_j(s', clip(mu'(s') + clip(eps, +-noise_clip), box)),
 eps ~ N(0, policy_noise^2) (the target actor mu' and the target critics Q'_j follow softly),
 and the actor objective at the replay states s_i
 
