@@ -4,8 +4,11 @@ The replay buffer, the landmarks and the gradient step are ``OffPolicyLearner``'
 (``kernel_rl.run.learners.offpolicy``), the critics ``ActorCriticLearner``'s. The loss is
 ``KernelTD3Loss`` (``kernel_rl.objectives.td3``: the maths of TorchRL's ``TD3Loss`` on stacked
 twin Q-networks): the critics fitted to
-r + gamma min_j Q'_j(s', clip(mu'(s') + clip(eps, +-noise_clip), box)), eps ~ N(0, policy_noise^2) (the target actor mu' and the target critics Q'_j follow softly),
-and the actor objective at the replay states s_i
+
+    r + gamma min_j Q'_j(s', clip(mu'(s') + clip(eps, +-noise_clip), box)),   eps ~ N(0, policy_noise^2)
+
+(the target actor mu' and the target critics Q'_j follow softly), and the actor objective at the
+replay states s_i
 
     L(f) = -mean_i Q_1(s_i, mu_f(s_i)),   mu_f(s) = the Gaussian head's mode, tanh-squashed f(s)
 
